@@ -1,0 +1,196 @@
+//! Checker patterns of the multi-frequency illumination (paper §4.1, §5).
+//!
+//! A pattern of square size `p` px shifted by `(s_x, s_y)` px has value 1 where
+//! `⌊(y−s_y)/p⌋ + ⌊(x−s_x)/p⌋` is even and 0 elsewhere, with the origin at the
+//! top-left pixel, `x` right and `y` down. A capture lists every frame's exact
+//! shift, so the phase scheme only decides which shifts are taken.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Result, SolverError};
+use crate::plane::Plane;
+
+/// One projected pattern: pitch (square size) and shift in projector pixels.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub struct CheckerPattern {
+    /// Square size `p` in projector pixels.
+    pub pitch_px: u32,
+    /// `(s_x, s_y)` in projector pixels.
+    pub shift_px: [i64; 2],
+}
+
+impl CheckerPattern {
+    /// Value (0 or 1) at pixel `(x, y)`; coordinates may be negative (padding).
+    #[inline]
+    pub fn value(&self, x: i64, y: i64) -> f32 {
+        let p = self.pitch_px as i64;
+        let cx = (x - self.shift_px[0]).div_euclid(p);
+        let cy = (y - self.shift_px[1]).div_euclid(p);
+        if (cx + cy).rem_euclid(2) == 0 {
+            1.0
+        } else {
+            0.0
+        }
+    }
+
+    /// Render over the rectangle whose top-left pixel is `(x0, y0)` in pattern
+    /// coordinates (`x0 = -pad` renders a domain padded by `pad`).
+    pub fn render(&self, x0: i64, y0: i64, width: usize, height: usize) -> Plane {
+        Plane::from_fn(width, height, |x, y| {
+            self.value(x0 + x as i64, y0 + y as i64)
+        })
+    }
+
+    /// Shifts reduced modulo the pattern period `2p` (patterns equal iff these are).
+    pub fn reduced_shift(&self) -> [i64; 2] {
+        let period = 2 * self.pitch_px as i64;
+        [
+            self.shift_px[0].rem_euclid(period),
+            self.shift_px[1].rem_euclid(period),
+        ]
+    }
+}
+
+/// Which shifts of each pitch a capture takes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum PhaseScheme {
+    /// `s_x = s_y = round(k·p/3)`, `k = 0, 1, 2`: 3 phases, the design default (54 frames).
+    #[default]
+    Diagonal3,
+    /// `s_x = round(k·p/3)`, `s_y = 0`, `k = 0, 1, 2`.
+    X3,
+    /// `s_x = round(i·p/3)`, `s_y = round(j·p/3)`, `i, j < 3`: 9 phases.
+    Grid9,
+    /// Every distinct `p/3` shift: `s_x = round(i·p/3)`, `i < 6`; `s_y = round(j·p/3)`, `j < 3`.
+    Full18,
+}
+
+impl PhaseScheme {
+    /// All scheme names, for help texts.
+    pub const NAMES: [&'static str; 4] = ["diagonal3", "x3", "grid9", "full18"];
+
+    /// The shifts `(s_x, s_y)` taken for pitch `p`.
+    pub fn shifts(&self, pitch_px: u32) -> Vec<[i64; 2]> {
+        let third = |k: i64| ((k as f64) * pitch_px as f64 / 3.0).round() as i64;
+        match self {
+            PhaseScheme::Diagonal3 => (0..3).map(|k| [third(k), third(k)]).collect(),
+            PhaseScheme::X3 => (0..3).map(|k| [third(k), 0]).collect(),
+            PhaseScheme::Grid9 => (0..3)
+                .flat_map(|j| (0..3).map(move |i| (i, j)))
+                .map(|(i, j)| [third(i), third(j)])
+                .collect(),
+            PhaseScheme::Full18 => (0..3)
+                .flat_map(|j| (0..6).map(move |i| (i, j)))
+                .map(|(i, j)| [third(i), third(j)])
+                .collect(),
+        }
+    }
+
+    /// The patterns of a whole capture, pitch by pitch.
+    pub fn plan(&self, pitches: &[u32]) -> Vec<CheckerPattern> {
+        pitches
+            .iter()
+            .flat_map(|&p| {
+                self.shifts(p).into_iter().map(move |s| CheckerPattern {
+                    pitch_px: p,
+                    shift_px: s,
+                })
+            })
+            .collect()
+    }
+}
+
+impl std::str::FromStr for PhaseScheme {
+    type Err = SolverError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "diagonal3" => Ok(Self::Diagonal3),
+            "x3" => Ok(Self::X3),
+            "grid9" => Ok(Self::Grid9),
+            "full18" => Ok(Self::Full18),
+            other => Err(SolverError::InvalidParameter(format!(
+                "unknown phase scheme '{other}' (expected one of {})",
+                Self::NAMES.join(", ")
+            ))),
+        }
+    }
+}
+
+impl std::fmt::Display for PhaseScheme {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let i = *self as usize;
+        f.write_str(Self::NAMES[i])
+    }
+}
+
+/// The paper's pitches: 3 to 20 px in steps of 1 (18 pitches).
+pub fn default_pitches() -> Vec<u32> {
+    (3..=20).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn origin_square_is_white_and_alternates() {
+        let p = CheckerPattern {
+            pitch_px: 3,
+            shift_px: [0, 0],
+        };
+        assert_eq!(p.value(0, 0), 1.0);
+        assert_eq!(p.value(2, 2), 1.0);
+        assert_eq!(p.value(3, 0), 0.0);
+        assert_eq!(p.value(3, 3), 1.0);
+        assert_eq!(p.value(-1, 0), 0.0);
+    }
+
+    #[test]
+    fn shift_moves_the_pattern() {
+        let a = CheckerPattern {
+            pitch_px: 5,
+            shift_px: [0, 0],
+        };
+        let b = CheckerPattern {
+            pitch_px: 5,
+            shift_px: [2, 1],
+        };
+        for y in -7..7 {
+            for x in -7..7 {
+                assert_eq!(b.value(x + 2, y + 1), a.value(x, y));
+            }
+        }
+    }
+
+    #[test]
+    fn schemes_have_their_frame_counts() {
+        let pitches = default_pitches();
+        assert_eq!(pitches.len(), 18);
+        assert_eq!(PhaseScheme::Diagonal3.plan(&pitches).len(), 54);
+        assert_eq!(PhaseScheme::Full18.plan(&pitches).len(), 18 * 18);
+        assert_eq!(
+            PhaseScheme::Diagonal3.shifts(10),
+            vec![[0, 0], [3, 3], [7, 7]]
+        );
+        assert_eq!(PhaseScheme::Full18.shifts(3)[5], [5, 0]);
+    }
+
+    #[test]
+    fn full18_shifts_are_distinct_patterns() {
+        for p in 3..=20 {
+            let mut seen = std::collections::HashSet::new();
+            for s in PhaseScheme::Full18.shifts(p) {
+                assert!(
+                    seen.insert(
+                        CheckerPattern {
+                            pitch_px: p,
+                            shift_px: s
+                        }
+                        .reduced_shift()
+                    )
+                );
+            }
+        }
+    }
+}
