@@ -1,1 +1,75 @@
-fn main() {}
+//! # lamina
+//!
+//! A daemon and command line for multi-frequency illumination (Tanaka et al.,
+//! CVPR 2015): it recovers the hidden inner layers of translucent objects —
+//! paintings, murals, paper — from checker patterns of 18 pitches projected by a
+//! coaxial projector-camera rig.
+//!
+//! This binary wires the library crates together:
+//! `lamina-solver` (pure numerics), `lamina-capture` (the `lamina.capture/1`
+//! directory format). Offline commands: `simulate` renders a capture of a
+//! simulated scene, `solve` recovers slices from a capture, `reproduce` runs the
+//! paper's §5.1 experiments beside the paper's numbers.
+
+mod cache;
+mod cmd;
+mod progress;
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+
+/// See inside paintings: multi-frequency illumination on a coaxial projector-camera rig.
+#[derive(Debug, Parser)]
+#[command(name = "lamina", version, about, long_about = None)]
+struct Cli {
+    /// More log output (-v info, -vv debug).
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    verbose: u8,
+    /// Log as JSON lines instead of human-readable text.
+    #[arg(long, global = true)]
+    log_json: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Render a lamina.capture/1 directory of a simulated layered scene (Eq. 18–19).
+    Simulate(cmd::simulate::Args),
+    /// Recover the inner slices of a capture directory.
+    Solve(cmd::solve::Args),
+    /// Run the paper's §5.1 experiments and print our numbers beside the paper's.
+    Reproduce(cmd::reproduce::Args),
+}
+
+fn main() {
+    let cli = Cli::parse();
+    init_logging(cli.verbose, cli.log_json);
+    let result: Result<()> = match cli.command {
+        Command::Simulate(a) => cmd::simulate::run(a),
+        Command::Solve(a) => cmd::solve::run(a),
+        Command::Reproduce(a) => cmd::reproduce::run(a),
+    };
+    if let Err(e) = result {
+        // One line: the cause chain, then (for our own errors) what to do about it.
+        let chain: Vec<String> = e.chain().map(|c| c.to_string()).collect();
+        eprintln!("error: {}", chain.join(": "));
+        std::process::exit(1);
+    }
+}
+
+fn init_logging(verbose: u8, json: bool) {
+    use tracing_subscriber::EnvFilter;
+    let default = match verbose {
+        0 => "warn",
+        1 => "info",
+        _ => "debug",
+    };
+    let filter = EnvFilter::try_from_env("LAMINA_LOG").unwrap_or_else(|_| EnvFilter::new(default));
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    if json {
+        builder.json().init();
+    } else {
+        builder.init();
+    }
+}

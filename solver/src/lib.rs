@@ -31,6 +31,7 @@ pub mod lasso;
 pub mod metrics;
 pub mod model;
 pub mod pattern;
+pub mod pipeline;
 pub mod plane;
 pub mod psf;
 pub mod ratio;

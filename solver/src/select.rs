@@ -186,3 +186,377 @@ mod tests {
         assert!(e.to_string().contains("no pixel"));
     }
 }
+
+// ---------------------------------------------------------------------------
+// Model-based selection (beyond the paper)
+// ---------------------------------------------------------------------------
+
+use nalgebra::DMatrix;
+
+use crate::model::{ModelOptions, invert};
+use crate::pattern::CheckerPattern;
+use crate::plane::Plane;
+use crate::psf::Medium;
+use crate::ratio::{PitchShifts, RatioInputs, ratio_matrix};
+use crate::recover::{Recovery, recover_slices};
+
+/// Options of the model-based depth search.
+///
+/// The search runs in two stages. **Stage 1** scores every set of one or two
+/// candidates (and three on a coarser grid) by how well the span of their ratio
+/// columns explains the direct components of all pixels (the Eq. 12 residual,
+/// computed in `O(1)` per set from the `m × m` second-moment matrix of `D`). That
+/// landscape is flat along depth, so it only supplies seeds. **Stage 2** refines
+/// the seeds by a pattern search on the residual of the full image-formation model
+/// (Eq. 19) fitted to the raw frames of a central crop, and picks the number of
+/// layers by the Bayesian information criterion.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ModelSelection {
+    /// Largest number of layers considered (1 to 3).
+    pub max_layers: usize,
+    /// Side of the central crop the model is fitted on, px.
+    pub crop_px: usize,
+    /// Phases per pitch used for the fits (the first ones of each pitch).
+    pub phases_per_pitch: usize,
+    /// CG iterations of each model fit.
+    pub fit_iterations: usize,
+    /// Depths of one set are at least this far apart.
+    pub min_separation: f64,
+    /// Pattern-search step sizes in `T`, coarse to fine.
+    pub refine_steps: Vec<f64>,
+    /// Seeds refined per layer count.
+    pub seeds: usize,
+}
+
+impl Default for ModelSelection {
+    fn default() -> Self {
+        Self {
+            max_layers: 3,
+            crop_px: 64,
+            phases_per_pitch: 3,
+            fit_iterations: 12,
+            min_separation: 1.0,
+            refine_steps: vec![2.0, 1.0, 0.5, 0.25, 0.1],
+            seeds: 2,
+        }
+    }
+}
+
+/// One model fit the search made.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Evaluation {
+    /// The depth set.
+    pub depths: Vec<f64>,
+    /// Relative residual `||model − frames||² / ||frames||²` on the crop.
+    pub misfit: f64,
+}
+
+/// What the model-based search decided, and how.
+#[derive(Clone, Debug)]
+pub struct ModelSelectionResult {
+    /// Per-candidate score and the selected depths.
+    pub profile: DepthProfile,
+    /// What the score is.
+    pub score_name: String,
+    /// Every fit evaluated, in order.
+    pub trace: Vec<Evaluation>,
+    /// The best set found for each number of layers, with its criterion.
+    pub by_layer_count: Vec<LayerCountFit>,
+}
+
+/// The best depth set of one size.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LayerCountFit {
+    /// The depths, shallow to deep.
+    pub depths: Vec<f64>,
+    /// Its relative residual.
+    pub misfit: f64,
+    /// Bayesian information criterion (lower is better).
+    pub bic: f64,
+}
+
+/// Stage 1: Eq. 12 residual of depth sets, from `C = Σ_c D(c) D(c)ᵀ`.
+#[derive(Debug)]
+struct SubspaceScorer {
+    /// `AᵀA`.
+    gram: DMatrix<f64>,
+    /// `AᵀCA`.
+    gram_c: DMatrix<f64>,
+    trace_c: f64,
+}
+
+impl SubspaceScorer {
+    fn new(a: &DMatrix<f64>, direct: &[Plane]) -> Self {
+        let m = direct.len();
+        let mut c = DMatrix::<f64>::zeros(m, m);
+        let px = direct[0].len();
+        let mut v = vec![0.0; m];
+        for k in 0..px {
+            for i in 0..m {
+                v[i] = direct[i].data[k] as f64;
+            }
+            for i in 0..m {
+                for j in i..m {
+                    c[(i, j)] += v[i] * v[j];
+                }
+            }
+        }
+        for i in 0..m {
+            for j in 0..i {
+                c[(i, j)] = c[(j, i)];
+            }
+        }
+        let gram = a.transpose() * a;
+        let gram_c = a.transpose() * &c * a;
+        Self { gram, gram_c, trace_c: c.trace().max(1e-300) }
+    }
+
+    /// Fraction of `Σ ||D||²` outside the span of the columns `set`.
+    fn residual(&self, set: &[usize]) -> f64 {
+        // Orthonormalise the columns in the Gram metric (Gram–Schmidt on coefficient vectors).
+        let k = set.len();
+        let mut basis: Vec<Vec<f64>> = Vec::with_capacity(k); // coefficients over `set`
+        let inner = |x: &[f64], y: &[f64], g: &DMatrix<f64>| -> f64 {
+            let mut s = 0.0;
+            for (a, &xa) in x.iter().enumerate() {
+                for (b, &yb) in y.iter().enumerate() {
+                    s += xa * yb * g[(set[a], set[b])];
+                }
+            }
+            s
+        };
+        let mut explained = 0.0;
+        for i in 0..k {
+            let mut v = vec![0.0; k];
+            v[i] = 1.0;
+            for q in &basis {
+                let proj = inner(q, &v, &self.gram);
+                for (vi, qi) in v.iter_mut().zip(q) {
+                    *vi -= proj * qi;
+                }
+            }
+            let norm2 = inner(&v, &v, &self.gram);
+            if norm2 <= 1e-24 * self.gram[(set[i], set[i])] {
+                continue;
+            }
+            let norm = norm2.sqrt();
+            v.iter_mut().for_each(|x| *x /= norm);
+            explained += inner(&v, &v, &self.gram_c);
+            basis.push(v);
+        }
+        (1.0 - explained / self.trace_c).max(0.0)
+    }
+}
+
+/// Best sets of `k` candidate indices by the subspace residual, at least
+/// `min_sep` apart in `T`, `count` of them, mutually distinct by `min_sep`.
+fn subspace_seeds(scorer: &SubspaceScorer, candidates: &[f64], k: usize, min_sep: f64, count: usize) -> Vec<(Vec<usize>, f64)> {
+    let n = candidates.len();
+    let stride = if k >= 3 { 4 } else { 1 };
+    let grid: Vec<usize> = (0..n).step_by(stride).collect();
+    let mut sets: Vec<(Vec<usize>, f64)> = Vec::new();
+    let mut push = |set: Vec<usize>| {
+        let r = scorer.residual(&set);
+        sets.push((set, r));
+    };
+    match k {
+        1 => grid.iter().for_each(|&i| push(vec![i])),
+        2 => {
+            for (a, &i) in grid.iter().enumerate() {
+                for &j in &grid[a + 1..] {
+                    if candidates[j] - candidates[i] >= min_sep {
+                        push(vec![i, j]);
+                    }
+                }
+            }
+        }
+        _ => {
+            for (a, &i) in grid.iter().enumerate() {
+                for (b, &j) in grid.iter().enumerate().skip(a + 1) {
+                    if candidates[j] - candidates[i] < min_sep {
+                        continue;
+                    }
+                    for &l in &grid[b + 1..] {
+                        if candidates[l] - candidates[j] >= min_sep {
+                            push(vec![i, j, l]);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    sets.sort_by(|a, b| a.1.total_cmp(&b.1));
+    let mut chosen: Vec<(Vec<usize>, f64)> = Vec::new();
+    for (set, r) in sets {
+        let far = chosen.iter().all(|(c, _)| {
+            c.iter().zip(&set).any(|(&x, &y)| (candidates[x] - candidates[y]).abs() >= min_sep)
+        });
+        if far {
+            chosen.push((set, r));
+            if chosen.len() >= count {
+                break;
+            }
+        }
+    }
+    chosen
+}
+
+/// The crop and frame subset the model fits run on.
+fn selection_data(
+    frames: &[(CheckerPattern, Plane)],
+    direct: &[Plane],
+    opts: &ModelSelection,
+) -> (Vec<(CheckerPattern, Plane)>, Vec<Plane>) {
+    let (w, h) = (direct[0].width, direct[0].height);
+    let side_w = opts.crop_px.min(w);
+    let side_h = opts.crop_px.min(h);
+    let (x0, y0) = ((w - side_w) / 2, (h - side_h) / 2);
+    let mut per_pitch: std::collections::BTreeMap<u32, usize> = Default::default();
+    let mut sub = Vec::new();
+    for (pat, frame) in frames {
+        let n = per_pitch.entry(pat.pitch_px).or_default();
+        if *n < opts.phases_per_pitch.max(2) {
+            *n += 1;
+            // Shift the pattern so that it stays registered with the cropped pixels.
+            let shifted = CheckerPattern {
+                pitch_px: pat.pitch_px,
+                shift_px: [pat.shift_px[0] - x0 as i64, pat.shift_px[1] - y0 as i64],
+            };
+            sub.push((shifted, frame.crop(x0, y0, side_w, side_h)));
+        }
+    }
+    let direct_crop = direct.iter().map(|d| d.crop(x0, y0, side_w, side_h)).collect();
+    (sub, direct_crop)
+}
+
+/// Model-based selection of the informative depths (see [`ModelSelection`]).
+#[allow(clippy::too_many_arguments)]
+pub fn select_model(
+    frames: &[(CheckerPattern, Plane)],
+    direct: &[Plane],
+    a_full: &DMatrix<f64>,
+    candidates: &[f64],
+    medium: &Medium,
+    opts: &ModelSelection,
+    cancel: &(dyn Fn() -> bool + Sync),
+    progress: &(dyn Fn(u64, u64) + Sync),
+) -> Result<ModelSelectionResult> {
+    if frames.is_empty() {
+        return Err(SolverError::NotEnoughData("the model-based selection needs the raw frames".into()));
+    }
+    if a_full.ncols() != candidates.len() || a_full.nrows() != direct.len() {
+        return Err(SolverError::SizeMismatch("ratio matrix does not match candidates and pitches".into()));
+    }
+    let max_layers = opts.max_layers.clamp(1, 3);
+    let scorer = SubspaceScorer::new(a_full, direct);
+    let (sub_frames, direct_crop) = selection_data(frames, direct, opts);
+    let mut pitch_shifts: std::collections::BTreeMap<u32, Vec<[i64; 2]>> = Default::default();
+    for (p, _) in &sub_frames {
+        pitch_shifts.entry(p.pitch_px).or_default().push(p.shift_px);
+    }
+    let pitches: Vec<PitchShifts> =
+        pitch_shifts.into_iter().map(|(pitch_px, shifts)| PitchShifts { pitch_px, shifts }).collect();
+    let (t_min, t_max) = (candidates[0], *candidates.last().expect("non-empty"));
+    let model_opts = ModelOptions { max_iterations: opts.fit_iterations, ..ModelOptions::default() };
+
+    let mut trace: Vec<Evaluation> = Vec::new();
+    let mut memo: Vec<(Vec<f64>, f64)> = Vec::new();
+    let total_budget = (max_layers * opts.seeds.max(1) * (1 + opts.refine_steps.len() * 6)) as u64;
+    let mut evaluate = |depths: &[f64]| -> Result<f64> {
+        if cancel() {
+            return Err(SolverError::Cancelled);
+        }
+        let key: Vec<f64> = depths.iter().map(|t| (t * 1e6).round() / 1e6).collect();
+        if let Some((_, v)) = memo.iter().find(|(k, _)| *k == key) {
+            return Ok(*v);
+        }
+        let a = ratio_matrix(&RatioInputs { medium: *medium, candidates: key.clone(), pitches: pitches.clone() }, &crate::ratio::NoStore)?;
+        let init = recover_slices(&a, &direct_crop, Recovery::LeastSquares)?;
+        let fit = invert(&sub_frames, &key, medium, Some(&init), &model_opts, cancel, &|_, _| {})?;
+        let misfit = fit.relative_residual * fit.relative_residual;
+        memo.push((key.clone(), misfit));
+        trace.push(Evaluation { depths: key, misfit });
+        progress((trace.len() as u64).min(total_budget), total_budget);
+        Ok(misfit)
+    };
+
+    let valid = |set: &[f64]| -> bool {
+        set.iter().all(|&t| t >= t_min && t <= t_max) && set.windows(2).all(|w| w[1] - w[0] >= opts.min_separation)
+    };
+    let mut best_per_k: Vec<(Vec<f64>, f64)> = Vec::new();
+    for k in 1..=max_layers {
+        let seeds = subspace_seeds(&scorer, candidates, k, opts.min_separation, opts.seeds.max(1));
+        let mut best: Option<(Vec<f64>, f64)> = None;
+        for (seed, _) in seeds {
+            let mut current: Vec<f64> = seed.iter().map(|&i| candidates[i]).collect();
+            let mut value = evaluate(&current)?;
+            for &step in &opts.refine_steps {
+                let mut improved = true;
+                while improved {
+                    improved = false;
+                    for layer in 0..k {
+                        for dir in [-1.0, 1.0] {
+                            let mut trial = current.clone();
+                            trial[layer] += dir * step;
+                            if !valid(&trial) {
+                                continue;
+                            }
+                            let v = evaluate(&trial)?;
+                            if v < value {
+                                value = v;
+                                current = trial;
+                                improved = true;
+                            }
+                        }
+                    }
+                }
+            }
+            if best.as_ref().is_none_or(|b| value < b.1) {
+                best = Some((current, value));
+            }
+        }
+        best_per_k.push(best.expect("at least one seed"));
+    }
+
+    // Number of layers by BIC: N ln(J_k) + k P ln N, with N measurements and P
+    // pixels (unknowns per layer) of the crop.
+    let pixels = direct_crop[0].len() as f64;
+    let n_meas = pixels * sub_frames.len() as f64;
+    let bic: Vec<f64> = best_per_k
+        .iter()
+        .enumerate()
+        .map(|(i, (_, j))| n_meas * j.max(1e-300).ln() + (i + 1) as f64 * pixels * n_meas.ln())
+        .collect();
+    let k_best = (0..bic.len()).min_by(|&a, &b| bic[a].total_cmp(&bic[b])).expect("non-empty");
+    let chosen = best_per_k[k_best].0.clone();
+
+    // The per-candidate score for the plot: best subspace fit of any k-set containing T.
+    let score: Vec<f64> = (0..candidates.len())
+        .map(|i| {
+            let best = trace
+                .iter()
+                .filter(|e| e.depths.len() == chosen.len() && e.depths.iter().any(|&t| (t - candidates[i]).abs() < 0.5 * 0.05 + 1e-9))
+                .map(|e| e.misfit)
+                .fold(f64::INFINITY, f64::min);
+            if best.is_finite() { -best.log10() } else { 1.0 - scorer.residual(&[i]) }
+        })
+        .collect();
+    let selected: Vec<usize> = chosen
+        .iter()
+        .map(|&t| {
+            (0..candidates.len()).min_by(|&a, &b| (candidates[a] - t).abs().total_cmp(&(candidates[b] - t).abs())).expect("non-empty")
+        })
+        .collect();
+    let profile = DepthProfile { candidates: candidates.to_vec(), smoothed: score.clone(), score, selected };
+    let by_layer_count = best_per_k
+        .into_iter()
+        .zip(bic)
+        .map(|((depths, misfit), bic)| LayerCountFit { depths, misfit, bic })
+        .collect();
+    Ok(ModelSelectionResult {
+        profile,
+        score_name: "model fit: -log10 relative residual of the best set containing T".into(),
+        trace,
+        by_layer_count,
+    })
+}

@@ -1,0 +1,315 @@
+//! The whole solve of one capture, frame by frame: separation (Eq. 6) streams as
+//! frames arrive; `finish` builds the ratio matrix (Eq. 14), selects the
+//! informative depths (Eq. 15–16, or the model-based search), recovers the slices
+//! (Eq. 17, optionally refined by the model-based inversion of Eq. 19) and the
+//! relative thickness map.
+//!
+//! The daemon and `lamina solve` both drive this type, so a capture solves the
+//! same way whether it streams off a rig or is read from disk.
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Result, SolverError};
+use crate::lasso::{DEFAULT_RELATIVE_LAMBDA, NonNegativeLasso, PixelSupports, solve_image};
+use crate::model::{ModelOptions, invert};
+use crate::pattern::CheckerPattern;
+use crate::plane::Plane;
+use crate::psf::{Medium, default_candidates};
+use crate::ratio::{PitchShifts, RatioInputs, RatioStore, ratio_matrix};
+use crate::recover::{Recovery, recover_slices};
+use crate::select::{DepthProfile, ModelSelection, PaperSelection, select_model, select_paper};
+use crate::separate::{Separation, StreamingSeparator};
+use crate::thickness::thickness_map;
+
+/// Which depths to recover.
+#[derive(Clone, Debug, PartialEq, Default)]
+pub enum DepthChoice {
+    /// Select them from the data.
+    #[default]
+    Auto,
+    /// These optical depths, as given.
+    Given(Vec<f64>),
+}
+
+/// How depths are selected when [`DepthChoice::Auto`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SelectMethod {
+    /// The paper's per-pixel lasso and peak counting (Eq. 15–16).
+    Paper,
+    /// Model-based search over depth sets on the residual of Eq. 19 (default).
+    #[default]
+    Model,
+}
+
+/// How slices are recovered once depths are known.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Method {
+    /// HFI direct components and the pseudo-inverse of Eq. 17 (the paper).
+    Hfi,
+    /// Eq. 17 refined by fitting Eq. 19 to all frames at once (default).
+    #[default]
+    Model,
+}
+
+/// What a solve does.
+#[derive(Clone, Debug)]
+pub struct SolveOptions {
+    /// Candidate depths for selection (default `T = 1.01 … 20.01` step 0.05).
+    pub candidates: Vec<f64>,
+    /// Depths: automatic or given.
+    pub depths: DepthChoice,
+    /// Selection method when automatic.
+    pub select: SelectMethod,
+    /// Recovery method.
+    pub method: Method,
+    /// Relative `λ` of Eq. 15 (`λ = lam · λ_max(D(c))`).
+    pub lambda_rel: f64,
+    /// Peak picking of the paper's selection.
+    pub paper: PaperSelection,
+    /// Options of the model-based selection.
+    pub model_selection: ModelSelection,
+    /// Eq. 17 least squares or non-negative.
+    pub recovery: Recovery,
+    /// Thickness map with this patch size, when `Some`.
+    pub thickness_patch: Option<usize>,
+    /// Options of the model-based inversion.
+    pub model: ModelOptions,
+}
+
+impl Default for SolveOptions {
+    fn default() -> Self {
+        Self {
+            candidates: default_candidates(),
+            depths: DepthChoice::Auto,
+            select: SelectMethod::default(),
+            method: Method::default(),
+            lambda_rel: DEFAULT_RELATIVE_LAMBDA,
+            paper: PaperSelection::default(),
+            model_selection: ModelSelection::default(),
+            recovery: Recovery::LeastSquares,
+            thickness_patch: None,
+            model: ModelOptions::default(),
+        }
+    }
+}
+
+/// The stages a solve reports progress in.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Stage {
+    /// Building the ratio matrix `A` (Eq. 14).
+    Ratio,
+    /// Per-pixel lasso (Eq. 15).
+    Lasso,
+    /// Choosing depths (Eq. 16 or the model-based search).
+    Select,
+    /// Eq. 17.
+    Recover,
+    /// Model-based inversion (Eq. 19).
+    Model,
+    /// Patch-based thickness.
+    Thickness,
+}
+
+/// Progress callback: `(stage, done, total)`; called from worker threads.
+pub type ProgressFn<'a> = &'a (dyn Fn(Stage, u64, u64) + Sync);
+/// Cancellation check, polled between and inside stages.
+pub type CancelFn<'a> = &'a (dyn Fn() -> bool + Sync);
+
+/// Everything a solve produced.
+#[derive(Clone, Debug)]
+pub struct SolveOutput {
+    /// The recovered optical depths, shallow to deep.
+    pub depths: Vec<f64>,
+    /// One slice per depth.
+    pub slices: Vec<Plane>,
+    /// The depth profile the selection looked at (absent when depths were given).
+    pub profile: Option<DepthProfile>,
+    /// Name of the profile's score (for plots).
+    pub profile_score: String,
+    /// Relative thickness map, when asked for.
+    pub thickness: Option<Plane>,
+    /// Direct/global components per pitch, ascending pitch.
+    pub separations: Vec<Separation>,
+    /// Diagnostics (timings, residuals, counts) as JSON.
+    pub diagnostics: serde_json::Value,
+}
+
+/// One capture's solve, fed frame by frame.
+#[derive(Debug)]
+pub struct Pipeline {
+    medium: Medium,
+    opts: SolveOptions,
+    separator: StreamingSeparator,
+    shifts: BTreeMap<u32, Vec<[i64; 2]>>,
+    frames: Vec<(CheckerPattern, Plane)>,
+    keep_frames: bool,
+}
+
+impl Pipeline {
+    /// A pipeline for frames of `medium` solved with `opts`.
+    pub fn new(medium: Medium, opts: SolveOptions) -> Result<Self> {
+        medium.validate()?;
+        if let DepthChoice::Given(d) = &opts.depths {
+            if d.is_empty() {
+                return Err(SolverError::InvalidParameter("no depths given".into()));
+            }
+            if let Some(&t) = d.iter().find(|&&t| !(t > 1.0)) {
+                return Err(SolverError::DepthTooShallow(t));
+            }
+        }
+        if opts.candidates.is_empty() {
+            return Err(SolverError::InvalidParameter("empty candidate grid".into()));
+        }
+        let keep_frames = opts.method == Method::Model
+            || (opts.depths == DepthChoice::Auto && opts.select == SelectMethod::Model);
+        Ok(Self { medium, opts, separator: StreamingSeparator::new(), shifts: BTreeMap::new(), frames: Vec::new(), keep_frames })
+    }
+
+    /// Fold in one frame.
+    pub fn push(&mut self, pattern: CheckerPattern, frame: Plane) -> Result<()> {
+        self.separator.push(&pattern, &frame)?;
+        self.shifts.entry(pattern.pitch_px).or_default().push(pattern.shift_px);
+        if self.keep_frames {
+            self.frames.push((pattern, frame));
+        }
+        Ok(())
+    }
+
+    /// Frames pushed so far.
+    pub fn frames_received(&self) -> usize {
+        self.shifts.values().map(Vec::len).sum()
+    }
+
+    /// Run everything after the last frame.
+    pub fn finish(self, store: &dyn RatioStore, cancel: CancelFn<'_>, progress: ProgressFn<'_>) -> Result<SolveOutput> {
+        let Pipeline { medium, opts, separator, shifts, frames, .. } = self;
+        let mut diag = serde_json::Map::new();
+        let separations = separator.finish()?;
+        let pitches: Vec<PitchShifts> =
+            shifts.into_iter().map(|(pitch_px, shifts)| PitchShifts { pitch_px, shifts }).collect();
+        let direct: Vec<Plane> = separations.iter().map(|s| s.direct.clone()).collect();
+        let (w, h) = (direct[0].width, direct[0].height);
+        let check = || if cancel() { Err(SolverError::Cancelled) } else { Ok(()) };
+
+        // Which candidate grid the ratio matrix needs.
+        let needs_lasso = opts.thickness_patch.is_some()
+            || (opts.depths == DepthChoice::Auto && opts.select == SelectMethod::Paper);
+        let started = Instant::now();
+        progress(Stage::Ratio, 0, 1);
+        let a_full = if needs_lasso || opts.depths == DepthChoice::Auto {
+            Some(ratio_matrix(
+                &RatioInputs { medium, candidates: opts.candidates.clone(), pitches: pitches.clone() },
+                store,
+            )?)
+        } else {
+            None
+        };
+        progress(Stage::Ratio, 1, 1);
+        diag.insert("ratio_seconds".into(), started.elapsed().as_secs_f64().into());
+        check()?;
+
+        let mut supports: Option<PixelSupports> = None;
+        if needs_lasso {
+            let a = a_full.as_ref().expect("built above");
+            let started = Instant::now();
+            let problem = NonNegativeLasso::new(a)?;
+            let total = (w * h) as u64;
+            let s = solve_image(&problem, &direct, opts.lambda_rel, cancel, &|done| {
+                progress(Stage::Lasso, done as u64, total)
+            })?;
+            let secs = started.elapsed().as_secs_f64();
+            diag.insert("lasso_seconds".into(), secs.into());
+            diag.insert("lasso_pixels_per_second".into(), ((w * h) as f64 / secs.max(1e-9)).into());
+            diag.insert("lasso_non_converged".into(), s.non_converged.into());
+            supports = Some(s);
+        }
+        check()?;
+
+        let started = Instant::now();
+        let (depths, profile, profile_score) = match &opts.depths {
+            DepthChoice::Given(d) => {
+                let mut d = d.clone();
+                d.sort_by(f64::total_cmp);
+                (d, None, String::new())
+            }
+            DepthChoice::Auto => match opts.select {
+                SelectMethod::Paper => {
+                    progress(Stage::Select, 0, 1);
+                    let counts = supports.as_ref().expect("lasso ran").counts_per_candidate();
+                    let p = select_paper(&opts.candidates, &counts, &opts.paper)?;
+                    progress(Stage::Select, 1, 1);
+                    (p.selected_depths(), Some(p), "f(T): pixels with a non-zero lasso coefficient (Eq. 16)".to_string())
+                }
+                SelectMethod::Model => {
+                    let a = a_full.as_ref().expect("built above");
+                    let sel = select_model(
+                        &frames,
+                        &direct,
+                        a,
+                        &opts.candidates,
+                        &medium,
+                        &opts.model_selection,
+                        cancel,
+                        &|done, total| progress(Stage::Select, done, total),
+                    )?;
+                    diag.insert("selection_fits".into(), serde_json::to_value(&sel.trace).unwrap_or_default());
+                    diag.insert("selection_by_layer_count".into(), serde_json::to_value(&sel.by_layer_count).unwrap_or_default());
+                    let score = sel.score_name.clone();
+                    (sel.profile.selected_depths(), Some(sel.profile), score)
+                }
+            },
+        };
+        diag.insert("select_seconds".into(), started.elapsed().as_secs_f64().into());
+        if depths.is_empty() {
+            return Err(SolverError::NotEnoughData("no informative depth was found".into()));
+        }
+        check()?;
+
+        // Eq. 17 at the chosen depths.
+        let started = Instant::now();
+        progress(Stage::Recover, 0, 1);
+        let a_sel = ratio_matrix(&RatioInputs { medium, candidates: depths.clone(), pitches }, store)?;
+        let mut slices = recover_slices(&a_sel, &direct, opts.recovery)?;
+        progress(Stage::Recover, 1, 1);
+        diag.insert("recover_seconds".into(), started.elapsed().as_secs_f64().into());
+        check()?;
+
+        if opts.method == Method::Model {
+            let started = Instant::now();
+            let total = opts.model.max_iterations as u64;
+            let fit = invert(&frames, &depths, &medium, Some(&slices), &opts.model, cancel, &|it, _res| {
+                progress(Stage::Model, it as u64, total)
+            })?;
+            diag.insert("model_seconds".into(), started.elapsed().as_secs_f64().into());
+            diag.insert("model_iterations".into(), fit.iterations.into());
+            diag.insert("model_relative_residual".into(), fit.relative_residual.into());
+            slices = fit.slices;
+        }
+        check()?;
+
+        let thickness = match (opts.thickness_patch, &supports) {
+            (Some(patch), Some(s)) => {
+                progress(Stage::Thickness, 0, 1);
+                let t = thickness_map(w, h, &opts.candidates, |k| s.pixel(k).0, patch)?;
+                progress(Stage::Thickness, 1, 1);
+                Some(t)
+            }
+            _ => None,
+        };
+        Ok(SolveOutput {
+            depths,
+            slices,
+            profile,
+            profile_score,
+            thickness,
+            separations,
+            diagnostics: serde_json::Value::Object(diag),
+        })
+    }
+}
