@@ -288,7 +288,9 @@ impl Fft2d {
             for (s, d) in src.chunks_exact(w).zip(dst.chunks_exact_mut(b)) {
                 scratch.0.copy_from_slice(s);
                 // Lengths are right by construction; realfft cannot fail here.
-                let _ = self.r2c.process_with_scratch(&mut scratch.0, d, &mut scratch.1);
+                let _ = self
+                    .r2c
+                    .process_with_scratch(&mut scratch.0, d, &mut scratch.1);
             }
         };
         let init = || (vec![0.0f32; w], self.r2c.make_scratch_vec());
@@ -311,9 +313,7 @@ impl Fft2d {
         let init = || vec![Complex32::new(0.0, 0.0); scratch_len];
         let g = lines_per_task(h);
         if par {
-            out.data
-                .par_chunks_mut(h * g)
-                .for_each_init(init, col_job);
+            out.data.par_chunks_mut(h * g).for_each_init(init, col_job);
         } else {
             let mut sc = init();
             col_job(&mut sc, &mut out.data);
@@ -323,7 +323,11 @@ impl Fft2d {
     fn inverse_impl(&self, spec: &mut Spectrum, out: &mut [f32], par: bool) {
         let (w, h, b) = (self.width, self.height, self.bins);
         assert_eq!(out.len(), w * h, "output is not {w}x{h}");
-        assert_eq!((spec.bins, spec.height), (b, h), "spectrum of the wrong size");
+        assert_eq!(
+            (spec.bins, spec.height),
+            (b, h),
+            "spectrum of the wrong size"
+        );
         let scratch_len = self.col_inv.get_inplace_scratch_len();
         let col_job = |scratch: &mut Vec<Complex32>, chunk: &mut [Complex32]| {
             self.col_inv.process_with_scratch(chunk, scratch);
@@ -331,9 +335,7 @@ impl Fft2d {
         let init = || vec![Complex32::new(0.0, 0.0); scratch_len];
         let g = lines_per_task(h);
         if par {
-            spec.data
-                .par_chunks_mut(h * g)
-                .for_each_init(init, col_job);
+            spec.data.par_chunks_mut(h * g).for_each_init(init, col_job);
         } else {
             let mut sc = init();
             col_job(&mut sc, &mut spec.data);
@@ -437,8 +439,14 @@ mod tests {
                 let (re, im) = naive_dft(&x, w, h, kx, ky);
                 let v = s.data[kx * h + ky];
                 let scale = (w * h) as f64;
-                assert!((v.re as f64 - re).abs() < 1e-4 * scale, "{w}x{h} ({kx},{ky})");
-                assert!((v.im as f64 - im).abs() < 1e-4 * scale, "{w}x{h} ({kx},{ky})");
+                assert!(
+                    (v.re as f64 - re).abs() < 1e-4 * scale,
+                    "{w}x{h} ({kx},{ky})"
+                );
+                assert!(
+                    (v.im as f64 - im).abs() < 1e-4 * scale,
+                    "{w}x{h} ({kx},{ky})"
+                );
             }
             let mut back = fft.grid_zeros();
             fft.inverse(&mut s, &mut back);
