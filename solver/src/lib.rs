@@ -25,6 +25,7 @@
 //! row-major `f32` planes, `x` right, `y` down, origin at the top-left pixel.
 
 pub mod error;
+pub mod experiments;
 pub mod fft;
 pub mod forward;
 pub mod lasso;
@@ -38,6 +39,7 @@ pub mod ratio;
 pub mod recover;
 pub mod select;
 pub mod separate;
+pub mod simulate;
 pub mod textures;
 pub mod thickness;
 

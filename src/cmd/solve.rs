@@ -1,0 +1,247 @@
+//! `lamina solve`: recover the inner slices of a `lamina.capture/1` directory and
+//! write `results/` (slices, depth profile, thickness, summary).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use lamina_capture::CaptureDir;
+use lamina_solver::Medium;
+use lamina_solver::metrics::zncc;
+use lamina_solver::pipeline::{DepthChoice, Method, Pipeline, SelectMethod, SolveOptions, SolveOutput};
+use lamina_solver::psf::{default_candidates, depth_grid, paper_candidates};
+use lamina_solver::recover::Recovery;
+
+use crate::cache::DiskRatioStore;
+use crate::progress::StageBars;
+
+/// Arguments of `lamina solve`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// The capture directory (with manifest.json).
+    pub dir: PathBuf,
+    /// Where results go (default DIR/results).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// `auto`, or the optical depths to recover, e.g. `5,15`.
+    #[arg(long, default_value = "auto")]
+    pub depths: String,
+    /// Depth selection: `model` (model-based search, default) or `paper` (Eq. 15–16 counting).
+    #[arg(long, default_value = "model")]
+    pub select: String,
+    /// Slice recovery: `model` (fit Eq. 19 to all frames, default) or `hfi` (Eq. 17 pseudo-inverse).
+    #[arg(long, default_value = "model")]
+    pub method: String,
+    /// Relative λ of Eq. 15 (λ = lam · λ_max(D(c))).
+    #[arg(long, default_value_t = lamina_solver::lasso::DEFAULT_RELATIVE_LAMBDA)]
+    pub lambda: f64,
+    /// Candidate depths `START:END:STEP`, `default` (1.01:20.01:0.05) or `paper` (1.01:10.01:0.05).
+    #[arg(long, default_value = "default")]
+    pub candidates: String,
+    /// Also write a relative thickness map (patch-based Eq. 16).
+    #[arg(long)]
+    pub thickness: bool,
+    /// Patch side of the thickness map (odd).
+    #[arg(long, default_value_t = lamina_solver::thickness::DEFAULT_PATCH)]
+    pub patch: usize,
+    /// Non-negative Eq. 17 (and model inversion).
+    #[arg(long)]
+    pub non_negative: bool,
+    /// Model-inversion iterations.
+    #[arg(long)]
+    pub iterations: Option<usize>,
+    /// Override the medium's σ [1/px] (else the manifest's, else 4).
+    #[arg(long)]
+    pub sigma: Option<f64>,
+    /// Override the medium's q (else the manifest's, else 0.9).
+    #[arg(long)]
+    pub q: Option<f64>,
+    /// Do not read or write the ratio-matrix cache.
+    #[arg(long)]
+    pub no_cache: bool,
+    /// No progress bars.
+    #[arg(long, short)]
+    pub quiet: bool,
+}
+
+fn parse_candidates(s: &str) -> Result<Vec<f64>> {
+    Ok(match s {
+        "default" => default_candidates(),
+        "paper" => paper_candidates(),
+        _ => {
+            let parts: Vec<&str> = s.split(':').collect();
+            if parts.len() != 3 {
+                bail!("candidates '{s}' is not START:END:STEP, default or paper");
+            }
+            let v: Vec<f64> = parts
+                .iter()
+                .map(|p| p.parse::<f64>().with_context(|| format!("'{p}' in candidates is not a number")))
+                .collect::<Result<_>>()?;
+            let grid = depth_grid(v[0], v[1], v[2])?;
+            if grid.len() > u16::MAX as usize {
+                bail!("{} candidates is too many (at most 65535)", grid.len());
+            }
+            grid
+        }
+    })
+}
+
+/// Build solver options from the command line.
+pub fn options(args: &Args) -> Result<SolveOptions> {
+    let mut opts = SolveOptions { candidates: parse_candidates(&args.candidates)?, ..SolveOptions::default() };
+    opts.depths = if args.depths == "auto" {
+        DepthChoice::Auto
+    } else {
+        let d: Vec<f64> = args
+            .depths
+            .split(',')
+            .map(|t| t.trim().parse::<f64>().with_context(|| format!("depth '{t}' is not a number")))
+            .collect::<Result<_>>()?;
+        DepthChoice::Given(d)
+    };
+    opts.select = match args.select.as_str() {
+        "model" => SelectMethod::Model,
+        "paper" => SelectMethod::Paper,
+        other => bail!("selection '{other}' is not model or paper"),
+    };
+    opts.method = match args.method.as_str() {
+        "model" => Method::Model,
+        "hfi" => Method::Hfi,
+        other => bail!("method '{other}' is not model or hfi"),
+    };
+    if !(args.lambda > 0.0 && args.lambda < 1.0) {
+        bail!("lambda {} must be in (0, 1): it is relative to λ_max of each pixel", args.lambda);
+    }
+    opts.lambda_rel = args.lambda;
+    opts.thickness_patch = args.thickness.then_some(args.patch);
+    if args.non_negative {
+        opts.recovery = Recovery::NonNegative;
+        opts.model.non_negative = true;
+    }
+    if let Some(it) = args.iterations {
+        opts.model.max_iterations = it;
+    }
+    Ok(opts)
+}
+
+/// Run `lamina solve`.
+pub fn run(args: Args) -> Result<()> {
+    let opts = options(&args)?;
+    let capture = CaptureDir::open(&args.dir)?;
+    let mut medium = capture.manifest.medium.unwrap_or_else(|| {
+        tracing::warn!("the manifest has no medium; using q = 0.9, sigma = 4/px unless --q/--sigma say otherwise");
+        Medium::default()
+    });
+    if let Some(s) = args.sigma {
+        medium.sigma_per_px = s;
+    }
+    if let Some(q) = args.q {
+        medium.q = q;
+    }
+    medium.validate()?;
+    let out_dir = args.out.clone().unwrap_or_else(|| args.dir.join("results"));
+    let bars = StageBars::new(args.quiet);
+    let started = Instant::now();
+    let mut pipeline = Pipeline::new(medium, opts.clone())?;
+    let read_bar = bars.counter(capture.frame_count() as u64, "reading frames");
+    for item in capture.frames() {
+        let (pattern, frame) = item?;
+        pipeline.push(pattern, frame)?;
+        read_bar.inc(1);
+    }
+    read_bar.finish_and_clear();
+    let store = DiskRatioStore::new(args.no_cache);
+    let output = pipeline.finish(&store, &|| false, &|s, d, t| bars.update(s, d, t))?;
+    bars.finish();
+    let elapsed = started.elapsed().as_secs_f64();
+    let truth = capture.read_truth()?;
+    let scores = write_results(&out_dir, &output, &truth, &opts, elapsed)?;
+    print_summary(&args.dir, &out_dir, &output, &truth, &scores, elapsed);
+    Ok(())
+}
+
+/// ZNCC of each truth layer against the slice at the nearest recovered depth.
+pub fn truth_scores(output: &SolveOutput, truth: &[(f64, lamina_solver::Plane)]) -> Vec<(f64, f64, f64)> {
+    truth
+        .iter()
+        .filter_map(|(t, plane)| {
+            let (i, _) = output
+                .depths
+                .iter()
+                .enumerate()
+                .min_by(|a, b| (a.1 - t).abs().total_cmp(&(b.1 - t).abs()))?;
+            plane.same_size(&output.slices[i]).then(|| (*t, output.depths[i], zncc(plane, &output.slices[i])))
+        })
+        .collect()
+}
+
+fn write_results(
+    out: &Path,
+    output: &SolveOutput,
+    truth: &[(f64, lamina_solver::Plane)],
+    opts: &SolveOptions,
+    elapsed: f64,
+) -> Result<Vec<(f64, f64, f64)>> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    // A results directory is complete when summary.json exists: remove a stale one first.
+    let summary_path = out.join("summary.json");
+    if summary_path.exists() {
+        std::fs::remove_file(&summary_path).with_context(|| format!("removing stale {}", summary_path.display()))?;
+    }
+    for (i, s) in output.slices.iter().enumerate() {
+        lamina_capture::write_slice(out, i, s)?;
+    }
+    if let Some(p) = &output.profile {
+        let profile = lamina_capture::DepthProfile {
+            candidates: p.candidates.clone(),
+            score: p.score.clone(),
+            score_name: output.profile_score.clone(),
+            selected: p.selected_depths(),
+            method: format!("{:?}", opts.select).to_lowercase(),
+            extra: serde_json::json!({ "smoothed": p.smoothed }),
+        };
+        lamina_capture::write_depth_profile(out, &profile)?;
+    }
+    if let Some(t) = &output.thickness {
+        lamina_capture::write_thickness(out, t)?;
+    }
+    let scores = truth_scores(output, truth);
+    let summary = serde_json::json!({
+        "depths": output.depths,
+        "slices": (0..output.slices.len()).map(|i| format!("slice_{i}.tiff")).collect::<Vec<_>>(),
+        "method": format!("{:?}", opts.method).to_lowercase(),
+        "select": match opts.depths { DepthChoice::Auto => format!("{:?}", opts.select).to_lowercase(), _ => "given".into() },
+        "seconds": elapsed,
+        "truth_zncc": scores.iter().map(|(t, d, z)| serde_json::json!({"truth_depth": t, "slice_depth": d, "zncc": z})).collect::<Vec<_>>(),
+        "diagnostics": output.diagnostics,
+        "software": format!("lamina {}", env!("CARGO_PKG_VERSION")),
+    });
+    lamina_capture::write_atomic(&summary_path, serde_json::to_string_pretty(&summary)?.as_bytes())
+        .with_context(|| format!("writing {}", summary_path.display()))?;
+    Ok(scores)
+}
+
+fn print_summary(
+    dir: &Path,
+    out: &Path,
+    output: &SolveOutput,
+    truth: &[(f64, lamina_solver::Plane)],
+    scores: &[(f64, f64, f64)],
+    elapsed: f64,
+) {
+    println!("capture   {}", dir.display());
+    println!(
+        "depths    {}",
+        output.depths.iter().map(|t| format!("T={t:.2}")).collect::<Vec<_>>().join("  ")
+    );
+    for (i, (t, s)) in output.depths.iter().zip(&output.slices).enumerate() {
+        println!("slice {i}   T={t:<6.2} mean {:>9.4}  range [{:.4}, {:.4}]", s.mean(), s.min(), s.max());
+    }
+    if !truth.is_empty() {
+        for (t, d, z) in scores {
+            println!("truth     T={t:<6.2} vs slice T={d:<6.2} ZNCC {z:.4}");
+        }
+    }
+    println!("results   {}", out.display());
+    println!("time      {elapsed:.2} s");
+}
