@@ -90,7 +90,8 @@ fn span(values: impl Iterator<Item = f64>) -> (f64, f64) {
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
             (a.min(v), b.max(v))
         });
-    if !(lo <= hi) {
+    if lo > hi {
+        // No finite value at all.
         (0.0, 1.0)
     } else if hi - lo <= 1e-12 * lo.abs().max(1.0) {
         (lo - 0.5, hi + 0.5)
