@@ -104,6 +104,8 @@ pub struct NonNegativeLasso {
     a_rows: Vec<f64>,
     /// `G = AᵀA`, column `j` at `gram[j*n .. (j+1)*n]` (symmetric).
     gram: Vec<f64>,
+    /// `1 / G_jj` (0 for a zero column).
+    inv_diag: Vec<f64>,
     max_active: usize,
     max_iterations: usize,
 }
@@ -204,7 +206,14 @@ impl NonNegativeLasso {
                 gram[j * n + i] = 0.5 * (gm[(i, j)] + gm[(j, i)]);
             }
         }
+        let inv_diag = (0..n)
+            .map(|j| {
+                let g = gram[j * n + j];
+                if g > 0.0 { 1.0 / g } else { 0.0 }
+            })
+            .collect();
         Ok(Self {
+            inv_diag,
             a: a.clone(),
             m,
             n,
@@ -422,11 +431,13 @@ impl NonNegativeLasso {
             w.copy_from_slice(b);
             self.sub_gram_columns(active, &r[..active.len()], w);
             // Entering column: largest positive residual, lowest index on ties.
-            let mut best = enter_tol;
+            let mut best = 0.0;
             let mut enter = usize::MAX;
-            for (j, (&wj, &sj)) in w.iter().zip(state.iter()).enumerate() {
-                if sj == 0 && wj > best {
-                    best = wj;
+            for (j, ((&wj, &sj), &ig)) in w.iter().zip(state.iter()).zip(&self.inv_diag).enumerate()
+            {
+                let score = wj * wj * ig;
+                if sj == 0 && wj > enter_tol && score > best {
+                    best = score;
                     enter = j;
                 }
             }
@@ -979,6 +990,61 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn kkt_down_to_tiny_lambda_on_depth_grids() {
+        for shape in [shape_exp as fn(f64, f64) -> f64, shape_sat] {
+            let a = depth_matrix(shape);
+            let problem = NonNegativeLasso::new(&a).unwrap();
+            let mut ws = problem.workspace();
+            let mut rng = ChaCha8Rng::seed_from_u64(99);
+            for lam in [1e-3, 1e-4, 1e-5, 1e-6, 1e-8, 0.0] {
+                let mut nc = 0;
+                let mut maxv: f64 = 0.0;
+                let mut maxit = 0;
+                let mut maxs = 0;
+                for _ in 0..200 {
+                    let d = sparse_data(&a, &mut rng, 1e-3);
+                    let sol = problem.solve(&d, lam, &mut ws);
+                    if !sol.converged {
+                        nc += 1;
+                    }
+                    maxv = maxv.max(problem.kkt_violation(&d, &sol));
+                    maxit = maxit.max(sol.iterations);
+                    maxs = maxs.max(sol.support.len());
+                }
+                eprintln!(
+                    "lam {lam:e}: nonconv {nc} maxviol {maxv:e} maxit {maxit} maxsupp {maxs}"
+                );
+                assert_eq!(nc, 0, "lam {lam}");
+                assert!(maxv < 1e-8, "lam {lam}: {maxv}");
+                assert!(maxs >= 3);
+            }
+        }
+    }
+
+    #[test]
+    fn zz_iter_stats() {
+        let a = depth_matrix(shape_sat);
+        let problem = NonNegativeLasso::new(&a).unwrap();
+        let mut ws = problem.workspace();
+        let mut rng = ChaCha8Rng::seed_from_u64(99);
+        let mut hist = vec![0; 240];
+        let mut tot = 0;
+        let t0 = std::time::Instant::now();
+        for _ in 0..4000 {
+            let d = sparse_data(&a, &mut rng, 1e-2);
+            let sol = problem.solve(&d, 0.05, &mut ws);
+            hist[sol.iterations] += 1;
+            tot += sol.iterations;
+        }
+        eprintln!(
+            "avg it {} {:?} time {:?}",
+            tot as f64 / 4000.0,
+            &hist[..40],
+            t0.elapsed()
+        );
     }
 
     #[test]
