@@ -86,6 +86,9 @@ pub const KKT_TOLERANCE: f64 = 1e-9;
 /// (i.e. the sine of its angle to the active span is below ~3·10⁻⁶).
 pub const DEPENDENCE_TOLERANCE: f64 = 1e-11;
 
+/// Column block width of the correlation kernel.
+const BLOCK: usize = 8;
+
 /// Pixels per work item of [`solve_image`]; cancel and progress are polled per item.
 const CHUNK_PIXELS: usize = 2048;
 
@@ -104,6 +107,9 @@ pub struct NonNegativeLasso {
     a_rows: Vec<f64>,
     /// `G = AᵀA`, column `j` at `gram[j*n .. (j+1)*n]` (symmetric).
     gram: Vec<f64>,
+    /// `A` in 8-column blocks: `a_blocks[(jb*m + i)*8 + t] = A[(i, 8*jb + t)]`, zero
+    /// padded.
+    a_blocks: Vec<f64>,
     /// `1 / G_jj` (0 for a zero column).
     inv_diag: Vec<f64>,
     max_active: usize,
@@ -119,8 +125,8 @@ pub struct LassoWorkspace {
     c: Vec<f64>,
     /// Dual residual `w = b − G R` at the current point (`b = c − λ/2`).
     w: Vec<f64>,
-    /// 0 = free, 1 = active, 2 = blocked (dependent).
-    state: Vec<u8>,
+    /// Entering weights: `1/G_jj` for free columns, 0 for active or blocked ones.
+    mask: Vec<f64>,
     blocked: Vec<usize>,
     /// Active columns in insertion order (the order of the Cholesky factor).
     active: Vec<usize>,
@@ -206,6 +212,14 @@ impl NonNegativeLasso {
                 gram[j * n + i] = 0.5 * (gm[(i, j)] + gm[(j, i)]);
             }
         }
+        let nb = n.div_ceil(BLOCK);
+        let mut a_blocks = vec![0.0; nb * m * BLOCK];
+        for j in 0..n {
+            let (jb, t) = (j / BLOCK, j % BLOCK);
+            for i in 0..m {
+                a_blocks[(jb * m + i) * BLOCK + t] = a[(i, j)];
+            }
+        }
         let inv_diag = (0..n)
             .map(|j| {
                 let g = gram[j * n + j];
@@ -213,6 +227,7 @@ impl NonNegativeLasso {
             })
             .collect();
         Ok(Self {
+            a_blocks,
             inv_diag,
             a: a.clone(),
             m,
@@ -255,7 +270,7 @@ impl NonNegativeLasso {
             d: vec![0.0; m],
             c: vec![0.0; n],
             w: vec![0.0; n],
-            state: vec![0; n],
+            mask: vec![0.0; n],
             blocked: Vec::with_capacity(n),
             active: Vec::with_capacity(k),
             chol: vec![0.0; k * k],
@@ -349,15 +364,19 @@ impl NonNegativeLasso {
             + sol.lambda * sol.coefficients.iter().map(|v| v.abs()).sum::<f64>()
     }
 
-    /// `c = AᵀD` as `Σ_i D_i · (row i of A)`: contiguous axpys.
+    /// `c = AᵀD`, eight columns at a time with the accumulators in registers
+    /// (`a_blocks` holds each 8-column block of `A` row after row).
     fn correlate(&self, d: &[f64], c: &mut [f64]) {
-        let n = self.n;
-        c.fill(0.0);
-        for (i, &di) in d.iter().enumerate().take(self.m) {
-            let row = &self.a_rows[i * n..(i + 1) * n];
-            for (cj, aj) in c.iter_mut().zip(row) {
-                *cj += di * aj;
+        let m = self.m;
+        for (jb, cb) in c.chunks_mut(BLOCK).enumerate() {
+            let blk = &self.a_blocks[jb * m * BLOCK..(jb + 1) * m * BLOCK];
+            let mut acc = [0.0f64; BLOCK];
+            for (row, &di) in blk.chunks_exact(BLOCK).zip(d) {
+                for t in 0..BLOCK {
+                    acc[t] += di * row[t];
+                }
             }
+            cb.copy_from_slice(&acc[..cb.len()]);
         }
     }
 
@@ -383,7 +402,7 @@ impl NonNegativeLasso {
             d,
             c,
             w,
-            state,
+            mask,
             blocked,
             active,
             chol,
@@ -395,12 +414,8 @@ impl NonNegativeLasso {
         } = ws;
         self.correlate(d, c);
 
-        let mut cmax = f64::NEG_INFINITY;
-        let mut cabs: f64 = 0.0;
-        for &cj in c.iter() {
-            cmax = cmax.max(cj);
-            cabs = cabs.max(cj.abs());
-        }
+        let (cmax, cmin) = max_min(c);
+        let cabs = cmax.abs().max(cmin.abs());
         let lambda_max = 2.0 * cmax;
         let lambda = lambda_rel * lambda_max.max(0.0);
         if lambda_max <= 0.0 || lambda >= lambda_max {
@@ -420,7 +435,7 @@ impl NonNegativeLasso {
         }
         let b = &*c;
 
-        state.fill(0);
+        mask.copy_from_slice(&self.inv_diag);
         blocked.clear();
         active.clear();
         let mut iterations = 0;
@@ -430,17 +445,10 @@ impl NonNegativeLasso {
             // Dual residual w = b − G_{:,S} R_S, fresh from the current point.
             w.copy_from_slice(b);
             self.sub_gram_columns(active, &r[..active.len()], w);
-            // Entering column: largest positive residual, lowest index on ties.
-            let mut best = 0.0;
-            let mut enter = usize::MAX;
-            for (j, ((&wj, &sj), &ig)) in w.iter().zip(state.iter()).zip(&self.inv_diag).enumerate()
-            {
-                let score = wj * wj * ig;
-                if sj == 0 && wj > enter_tol && score > best {
-                    best = score;
-                    enter = j;
-                }
-            }
+            // Entering column: largest w_j²/G_jj among free columns with w_j > 0
+            // (the decrease of the objective when R_j alone moves), lowest index on
+            // ties. Two passes keep the max reduction branch-free and vectorised.
+            let enter = argmax_score(w, mask, enter_tol);
             if enter == usize::MAX {
                 break;
             }
@@ -454,20 +462,20 @@ impl NonNegativeLasso {
             match self.chol_add(j, active, chol, lrow) {
                 Ok(()) => {
                     r[k] = 0.0;
-                    state[j] = 1;
+                    mask[j] = 0.0;
                 }
                 Err(schur) => {
                     // `j` lies (numerically) in the span of the active columns. Move
                     // along the null direction e_j − β (β = G_SS⁻¹ G_Sj), which keeps
                     // A R fixed and lowers the ℓ1 term, until an active coefficient
                     // hits 0; then swap that column for `j`.
-                    if !self.try_swap(j, w[j], schur, active, chol, lrow, r, z, state) {
-                        state[j] = 2;
+                    if !self.try_swap(j, w[j], schur, active, chol, lrow, r, z, mask) {
+                        mask[j] = 0.0;
                         blocked.push(j);
                         continue;
                     }
                     for &q in blocked.iter() {
-                        state[q] = 0;
+                        mask[q] = self.inv_diag[q];
                     }
                     blocked.clear();
                 }
@@ -492,7 +500,7 @@ impl NonNegativeLasso {
                     let p = pos_new.unwrap_or(0);
                     self.chol_remove(p, active, chol);
                     remove_at(r, p, k);
-                    state[just_added] = 2;
+                    mask[just_added] = 0.0;
                     blocked.push(just_added);
                     break;
                 }
@@ -525,11 +533,11 @@ impl NonNegativeLasso {
                         let s = active[p];
                         self.chol_remove(p, active, chol);
                         remove_at(r, p, active.len() + 1);
-                        state[s] = 0;
+                        mask[s] = self.inv_diag[s];
                     }
                 }
                 for &q in blocked.iter() {
-                    state[q] = 0;
+                    mask[q] = self.inv_diag[q];
                 }
                 blocked.clear();
                 if active.is_empty() {
@@ -546,10 +554,10 @@ impl NonNegativeLasso {
             w.copy_from_slice(b);
             self.sub_gram_columns(active, &r[..active.len()], w);
         }
-        let mut viol: f64 = 0.0;
-        for (&wj, &sj) in w.iter().zip(state.iter()) {
-            let v = if sj == 1 { wj.abs() } else { wj.max(0.0) };
-            viol = viol.max(2.0 * v);
+        // Off S: w_j ≤ 0; on S: w_j = 0 (|w| there also bounds max(w, 0)).
+        let mut viol = 2.0 * max_positive(w);
+        for &sj in active.iter() {
+            viol = viol.max(2.0 * w[sj].abs());
         }
         for (p, &s) in active.iter().enumerate() {
             if r[p] > 0.0 {
@@ -601,7 +609,7 @@ impl NonNegativeLasso {
         lrow: &mut [f64],
         r: &mut [f64],
         beta: &mut [f64],
-        state: &mut [u8],
+        mask: &mut [f64],
     ) -> bool {
         let k = active.len();
         if k == 0 {
@@ -633,10 +641,10 @@ impl NonNegativeLasso {
         r[hit] = 0.0;
         self.chol_remove(hit, active, chol);
         remove_at(r, hit, k);
-        state[removed] = 0;
+        mask[removed] = self.inv_diag[removed];
         if self.chol_add(j, active, chol, lrow).is_ok() {
             r[k - 1] = s_hit;
-            state[j] = 1;
+            mask[j] = 0.0;
             true
         } else {
             // Still dependent: restore the removed column (it was independent of the
@@ -646,7 +654,7 @@ impl NonNegativeLasso {
             }
             if self.chol_add(removed, active, chol, lrow).is_ok() {
                 r[k - 1] = s_hit * beta[hit];
-                state[removed] = 1;
+                mask[removed] = 0.0;
             }
             false
         }
@@ -666,7 +674,7 @@ impl NonNegativeLasso {
         let ld = self.max_active;
         let n = self.n;
         let gjj = self.gram[j * n + j];
-        if !(gjj > 0.0) {
+        if gjj.is_nan() || gjj <= 0.0 {
             return Err(0.0);
         }
         // Solve L l = G_Sj.
@@ -680,7 +688,7 @@ impl NonNegativeLasso {
             ss += l * l;
         }
         let schur = gjj - ss;
-        if k >= ld || !(schur > DEPENDENCE_TOLERANCE * gjj) {
+        if k >= ld || schur.is_nan() || schur <= DEPENDENCE_TOLERANCE * gjj {
             return Err(schur.max(0.0));
         }
         chol[k * ld..k * ld + k].copy_from_slice(&lrow[..k]);
@@ -742,6 +750,72 @@ impl NonNegativeLasso {
             x[i] = v / chol[i * ld + i];
         }
     }
+}
+
+/// `(max, min)` of a non-empty slice of finite values, in a vectorisable form.
+fn max_min(v: &[f64]) -> (f64, f64) {
+    let mut hi = [f64::NEG_INFINITY; 4];
+    let mut lo = [f64::INFINITY; 4];
+    let mut chunks = v.chunks_exact(4);
+    for ch in &mut chunks {
+        for t in 0..4 {
+            hi[t] = if ch[t] > hi[t] { ch[t] } else { hi[t] };
+            lo[t] = if ch[t] < lo[t] { ch[t] } else { lo[t] };
+        }
+    }
+    for &x in chunks.remainder() {
+        hi[0] = if x > hi[0] { x } else { hi[0] };
+        lo[0] = if x < lo[0] { x } else { lo[0] };
+    }
+    let h = hi[0].max(hi[1]).max(hi[2].max(hi[3]));
+    let l = lo[0].min(lo[1]).min(lo[2].min(lo[3]));
+    (h, l)
+}
+
+/// `max(0, max_j v_j)`.
+fn max_positive(v: &[f64]) -> f64 {
+    let mut hi = [0.0f64; 4];
+    let mut chunks = v.chunks_exact(4);
+    for ch in &mut chunks {
+        for t in 0..4 {
+            hi[t] = if ch[t] > hi[t] { ch[t] } else { hi[t] };
+        }
+    }
+    for &x in chunks.remainder() {
+        hi[0] = if x > hi[0] { x } else { hi[0] };
+    }
+    hi[0].max(hi[1]).max(hi[2].max(hi[3]))
+}
+
+/// Entering score `w_j² · mask_j` if `w_j > tol`, else 0.
+#[inline(always)]
+fn score(wj: f64, mj: f64, tol: f64) -> f64 {
+    if wj > tol { wj * wj * mj } else { 0.0 }
+}
+
+/// First index of the largest positive score, `usize::MAX` if none is positive.
+fn argmax_score(w: &[f64], mask: &[f64], tol: f64) -> usize {
+    let mut hi = [0.0f64; 4];
+    let mut wc = w.chunks_exact(4);
+    let mut mc = mask.chunks_exact(4);
+    for (cw, cm) in (&mut wc).zip(&mut mc) {
+        for t in 0..4 {
+            let s = score(cw[t], cm[t], tol);
+            hi[t] = if s > hi[t] { s } else { hi[t] };
+        }
+    }
+    for (&x, &m) in wc.remainder().iter().zip(mc.remainder()) {
+        let s = score(x, m, tol);
+        hi[0] = if s > hi[0] { s } else { hi[0] };
+    }
+    let best = hi[0].max(hi[1]).max(hi[2].max(hi[3]));
+    if best.is_nan() || best <= 0.0 {
+        return usize::MAX;
+    }
+    w.iter()
+        .zip(mask)
+        .position(|(&x, &m)| score(x, m, tol) == best)
+        .unwrap_or(usize::MAX)
 }
 
 /// Remove entry `p` of the first `len` entries of `v`, shifting the rest down.
@@ -1024,27 +1098,26 @@ mod tests {
         }
     }
 
+    /// The normalised entering rule finds the support in about |S| steps on the
+    /// correlated grid (the plain max-residual rule slides along neighbouring depths).
     #[test]
-    fn zz_iter_stats() {
+    fn few_steps_per_pixel_on_depth_grid() {
         let a = depth_matrix(shape_sat);
         let problem = NonNegativeLasso::new(&a).unwrap();
         let mut ws = problem.workspace();
         let mut rng = ChaCha8Rng::seed_from_u64(99);
-        let mut hist = vec![0; 240];
-        let mut tot = 0;
-        let t0 = std::time::Instant::now();
-        for _ in 0..4000 {
+        let (mut steps, mut nnz) = (0, 0);
+        let pixels = 2000;
+        for _ in 0..pixels {
             let d = sparse_data(&a, &mut rng, 1e-2);
-            let sol = problem.solve(&d, 0.05, &mut ws);
-            hist[sol.iterations] += 1;
-            tot += sol.iterations;
+            let sol = problem.solve(&d, DEFAULT_RELATIVE_LAMBDA, &mut ws);
+            assert!(sol.converged);
+            steps += sol.iterations;
+            nnz += sol.support.len();
         }
-        eprintln!(
-            "avg it {} {:?} time {:?}",
-            tot as f64 / 4000.0,
-            &hist[..40],
-            t0.elapsed()
-        );
+        let per_px = steps as f64 / pixels as f64;
+        assert!(per_px < 3.0, "{per_px} steps per pixel");
+        assert!(nnz >= pixels, "supports unexpectedly empty");
     }
 
     #[test]
@@ -1160,7 +1233,7 @@ mod tests {
         assert!(problem.lambda_max(&neg) <= 0.0);
         let sol = problem.solve(&neg, 0.05, &mut ws);
         assert!(sol.support.is_empty() && sol.converged);
-        let sol = problem.solve(&vec![0.0; 18], 0.05, &mut ws);
+        let sol = problem.solve(&[0.0; 18], 0.05, &mut ws);
         assert!(sol.support.is_empty() && sol.converged);
     }
 
