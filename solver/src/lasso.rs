@@ -87,7 +87,7 @@ pub const KKT_TOLERANCE: f64 = 1e-9;
 pub const DEPENDENCE_TOLERANCE: f64 = 1e-11;
 
 /// Column block width of the correlation kernel.
-const BLOCK: usize = 8;
+const BLOCK: usize = 16;
 
 /// Pixels per work item of [`solve_image`]; cancel and progress are polled per item.
 const CHUNK_PIXELS: usize = 2048;
@@ -107,7 +107,7 @@ pub struct NonNegativeLasso {
     a_rows: Vec<f64>,
     /// `G = AᵀA`, column `j` at `gram[j*n .. (j+1)*n]` (symmetric).
     gram: Vec<f64>,
-    /// `A` in 8-column blocks: `a_blocks[(jb*m + i)*8 + t] = A[(i, 8*jb + t)]`, zero
+    /// `A` in 16-column blocks: `a_blocks[(jb*m + i)*16 + t] = A[(i, 16*jb + t)]`, zero
     /// padded.
     a_blocks: Vec<f64>,
     /// `1 / G_jj` (0 for a zero column).
@@ -364,7 +364,7 @@ impl NonNegativeLasso {
             + sol.lambda * sol.coefficients.iter().map(|v| v.abs()).sum::<f64>()
     }
 
-    /// `c = AᵀD`, eight columns at a time with the accumulators in registers
+    /// `c = AᵀD`, sixteen columns at a time with the accumulators in registers
     /// (`a_blocks` holds each 8-column block of `A` row after row).
     fn correlate(&self, d: &[f64], c: &mut [f64]) {
         let m = self.m;
@@ -443,9 +443,8 @@ impl NonNegativeLasso {
 
         loop {
             // Dual residual w = b − G_{:,S} R_S, fresh from the current point.
-            w.copy_from_slice(b);
-            self.sub_gram_columns(active, &r[..active.len()], w);
-            // Entering column: largest w_j²/G_jj among free columns with w_j > 0
+            self.residual(b, active, &r[..active.len()], w);
+            // Entering column: largest w_j²/G_jj among free columns with w_j > tol
             // (the decrease of the objective when R_j alone moves), lowest index on
             // ties. Two passes keep the max reduction branch-free and vectorised.
             let enter = argmax_score(w, mask, enter_tol);
@@ -551,8 +550,7 @@ impl NonNegativeLasso {
 
         // KKT at the final point (w is fresh for the final R unless the budget ran out).
         if !budget_ok {
-            w.copy_from_slice(b);
-            self.sub_gram_columns(active, &r[..active.len()], w);
+            self.residual(b, active, &r[..active.len()], w);
         }
         // Off S: w_j ≤ 0; on S: w_j = 0 (|w| there also bounds max(w, 0)).
         let mut viol = 2.0 * max_positive(w);
@@ -573,25 +571,40 @@ impl NonNegativeLasso {
         }
     }
 
-    /// `w −= Σ_p r_p · G[:, active_p]`. Two columns per pass halve the traffic on `w`.
+    /// `w = b − Σ_p r_p · G[:, active_p]`: one pass that reads `b`, then in-place
+    /// passes over two columns at a time (halving the traffic on `w`).
     #[inline]
-    fn sub_gram_columns(&self, active: &[usize], r: &[f64], w: &mut [f64]) {
+    fn residual(&self, b: &[f64], active: &[usize], r: &[f64], w: &mut [f64]) {
         let n = self.n;
-        let mut pairs = active.chunks_exact(2).zip(r.chunks_exact(2));
-        for (s, rp) in &mut pairs {
-            let c0 = &self.gram[s[0] * n..(s[0] + 1) * n];
-            let c1 = &self.gram[s[1] * n..(s[1] + 1) * n];
-            let (r0, r1) = (rp[0], rp[1]);
+        let col = |s: usize| &self.gram[s * n..(s + 1) * n];
+        let k = active.len();
+        let rest = match k {
+            0 => {
+                w.copy_from_slice(b);
+                return;
+            }
+            _ if k % 2 == 1 => {
+                let (c0, r0) = (col(active[0]), r[0]);
+                for ((wj, bj), g0) in w.iter_mut().zip(b).zip(c0) {
+                    *wj = bj - r0 * g0;
+                }
+                1
+            }
+            _ => {
+                let (c0, c1, r0, r1) = (col(active[0]), col(active[1]), r[0], r[1]);
+                for (((wj, bj), g0), g1) in w.iter_mut().zip(b).zip(c0).zip(c1) {
+                    *wj = bj - (r0 * g0 + r1 * g1);
+                }
+                2
+            }
+        };
+        for (s, rp) in active[rest..k]
+            .chunks_exact(2)
+            .zip(r[rest..k].chunks_exact(2))
+        {
+            let (c0, c1, r0, r1) = (col(s[0]), col(s[1]), rp[0], rp[1]);
             for ((wj, g0), g1) in w.iter_mut().zip(c0).zip(c1) {
                 *wj -= r0 * g0 + r1 * g1;
-            }
-        }
-        if active.len() % 2 == 1 {
-            let s = active[active.len() - 1];
-            let rp = r[active.len() - 1];
-            let col = &self.gram[s * n..(s + 1) * n];
-            for (wj, g) in w.iter_mut().zip(col) {
-                *wj -= rp * g;
             }
         }
     }
@@ -787,35 +800,52 @@ fn max_positive(v: &[f64]) -> f64 {
     hi[0].max(hi[1]).max(hi[2].max(hi[3]))
 }
 
-/// Entering score `w_j² · mask_j` if `w_j > tol`, else 0.
+/// Entering score `max(w_j, 0)² · mask_j`, branch-free so that the scan vectorises.
 #[inline(always)]
-fn score(wj: f64, mj: f64, tol: f64) -> f64 {
-    if wj > tol { wj * wj * mj } else { 0.0 }
+fn score(wj: f64, mj: f64) -> f64 {
+    let p = if wj > 0.0 { wj } else { 0.0 };
+    p * p * mj
 }
 
-/// First index of the largest positive score, `usize::MAX` if none is positive.
+/// First index of the largest score among columns with `w_j > tol`, `usize::MAX` if
+/// there is none.
 fn argmax_score(w: &[f64], mask: &[f64], tol: f64) -> usize {
     let mut hi = [0.0f64; 4];
     let mut wc = w.chunks_exact(4);
     let mut mc = mask.chunks_exact(4);
     for (cw, cm) in (&mut wc).zip(&mut mc) {
         for t in 0..4 {
-            let s = score(cw[t], cm[t], tol);
+            let s = score(cw[t], cm[t]);
             hi[t] = if s > hi[t] { s } else { hi[t] };
         }
     }
     for (&x, &m) in wc.remainder().iter().zip(mc.remainder()) {
-        let s = score(x, m, tol);
+        let s = score(x, m);
         hi[0] = if s > hi[0] { s } else { hi[0] };
     }
     let best = hi[0].max(hi[1]).max(hi[2].max(hi[3]));
     if best.is_nan() || best <= 0.0 {
         return usize::MAX;
     }
-    w.iter()
+    let j = w
+        .iter()
         .zip(mask)
-        .position(|(&x, &m)| score(x, m, tol) == best)
-        .unwrap_or(usize::MAX)
+        .position(|(&x, &m)| score(x, m) == best)
+        .unwrap_or(usize::MAX);
+    if j < w.len() && w[j] > tol {
+        return j;
+    }
+    // Rare: the best score belongs to a round-off residual; scan exactly.
+    let mut best = 0.0;
+    let mut arg = usize::MAX;
+    for (i, (&x, &m)) in w.iter().zip(mask).enumerate() {
+        let s = score(x, m);
+        if x > tol && s > best {
+            best = s;
+            arg = i;
+        }
+    }
+    arg
 }
 
 /// Remove entry `p` of the first `len` entries of `v`, shifting the rest down.
