@@ -526,9 +526,11 @@ impl NonNegativeLasso {
                     r[p] += alpha * (z[p] - r[p]);
                 }
                 r[hit] = 0.0;
-                // Remove every coefficient that reached 0, from the back.
+                // Remove every coefficient that reached 0, from the back. The entering
+                // column stays unless it is the blocking one: with α = 0 it still sits
+                // at 0 and would otherwise be removed and re-chosen forever.
                 for p in (0..k).rev() {
-                    if r[p] <= 0.0 {
+                    if r[p] <= 0.0 && (p == hit || active[p] != just_added) {
                         let s = active[p];
                         self.chol_remove(p, active, chol);
                         remove_at(r, p, active.len() + 1);
@@ -648,6 +650,8 @@ impl NonNegativeLasso {
             return false;
         }
         let removed = active[hit];
+        #[cfg(test)]
+        tests::SWAPS.with(|c| c.set(c.get() + 1));
         for p in 0..k {
             r[p] = (r[p] - s_hit * beta[p]).max(0.0);
         }
@@ -1034,6 +1038,11 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
     use rand_distr::{Distribution, Normal};
 
+    thread_local! {
+        /// Dependent-column swaps taken on this thread (tests check the path is hit).
+        pub(super) static SWAPS: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+    }
+
     /// The paper-like grid: pitches 3..=20, depths 1.01..=20.01 step 0.05 (381).
     fn depth_matrix(shape: fn(f64, f64) -> f64) -> DMatrix<f64> {
         let pitches: Vec<f64> = (3..=20).map(f64::from).collect();
@@ -1150,6 +1159,32 @@ mod tests {
         assert!(nnz >= pixels, "supports unexpectedly empty");
     }
 
+    /// With more active columns than pitches allow (m = 2, λ → 0), entering columns
+    /// are dependent and must be swapped in along the null direction; the result
+    /// still matches the exhaustive solve.
+    #[test]
+    fn dependent_columns_are_swapped_exactly() {
+        let mut rng = ChaCha8Rng::seed_from_u64(31);
+        let before = SWAPS.with(|c| c.get());
+        for _ in 0..300 {
+            let (m, n) = (2, 7);
+            let a = DMatrix::from_fn(m, n, |_, _| rng.random_range(0.1..1.0));
+            let d: Vec<f64> = (0..m).map(|_| rng.random_range(0.1..1.0)).collect();
+            let problem = NonNegativeLasso::new(&a).unwrap();
+            let mut ws = problem.workspace();
+            for lam in [1e-2, 1e-4, 1e-7] {
+                let sol = problem.solve(&d, lam, &mut ws);
+                assert!(sol.converged, "{sol:?}");
+                assert!(problem.kkt_violation(&d, &sol) < 1e-8);
+                let (_, obj_bf) = brute_force(&a, &d, sol.lambda);
+                let obj = problem.objective(&d, &sol);
+                assert!((obj - obj_bf).abs() <= 1e-9 * obj_bf.abs().max(1e-300));
+            }
+        }
+        let swaps = SWAPS.with(|c| c.get()) - before;
+        assert!(swaps > 0, "the swap path was never taken");
+    }
+
     #[test]
     fn kkt_on_random_gaussian_problems() {
         let mut rng = ChaCha8Rng::seed_from_u64(7);
@@ -1218,7 +1253,7 @@ mod tests {
             let d: Vec<f64> = (0..m).map(|_| nd.sample(&mut rng)).collect();
             let problem = NonNegativeLasso::new(&a).unwrap();
             let mut ws = problem.workspace();
-            for lam in [0.6, 0.25, 0.05, 0.01] {
+            for lam in [0.6, 0.25, 0.05, 0.01, 1e-4] {
                 let sol = problem.solve(&d, lam, &mut ws);
                 assert!(sol.converged);
                 let (x_bf, obj_bf) = brute_force(&a, &d, sol.lambda);
