@@ -28,8 +28,10 @@
 //! on the Gram matrix, run directly at the target `λ`:
 //!
 //! 1. `w = b − G_{:,S} R_S` (recomputed from scratch, so no error accumulates);
-//!    if `max_{j∉S} w_j ≤ 10⁻¹³·scale`, stop. Otherwise the most violating column
-//!    (lowest index on ties) enters.
+//!    if `max_{j∉S} w_j ≤ 10⁻¹³·scale`, stop. Otherwise the column with the largest
+//!    `w_j²/G_jj` (the objective decrease if `R_j` alone moved; lowest index on ties)
+//!    enters. Normalising by `G_jj` matters: with the plain largest `w_j` the support
+//!    slides through neighbouring depths (≈11 steps per pixel instead of ≈1.7).
 //! 2. Inner loop: solve the equality subproblem `G_SS z = b_S` by Cholesky. If
 //!    `z > 0`, accept it; else step from `R` towards `z` until the first coefficient
 //!    hits 0, remove the zeros, repeat.
