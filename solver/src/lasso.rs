@@ -28,8 +28,10 @@
 //! on the Gram matrix, run directly at the target `λ`:
 //!
 //! 1. `w = b − G_{:,S} R_S` (recomputed from scratch, so no error accumulates);
-//!    if `max_{j∉S} w_j ≤ 10⁻¹³·scale`, stop. Otherwise the most violating column
-//!    (lowest index on ties) enters.
+//!    if `max_{j∉S} w_j ≤ 10⁻¹³·scale`, stop. Otherwise the column with the largest
+//!    `w_j²/G_jj` (the objective decrease if `R_j` alone moved; lowest index on ties)
+//!    enters. Normalising by `G_jj` matters: with the plain largest `w_j` the support
+//!    slides through neighbouring depths (≈11 steps per pixel instead of ≈1.7).
 //! 2. Inner loop: solve the equality subproblem `G_SS z = b_S` by Cholesky. If
 //!    `z > 0`, accept it; else step from `R` towards `z` until the first coefficient
 //!    hits 0, remove the zeros, repeat.
@@ -86,6 +88,9 @@ pub const KKT_TOLERANCE: f64 = 1e-9;
 /// (i.e. the sine of its angle to the active span is below ~3·10⁻⁶).
 pub const DEPENDENCE_TOLERANCE: f64 = 1e-11;
 
+/// Column block width of the correlation kernel.
+const BLOCK: usize = 16;
+
 /// Pixels per work item of [`solve_image`]; cancel and progress are polled per item.
 const CHUNK_PIXELS: usize = 2048;
 
@@ -104,6 +109,11 @@ pub struct NonNegativeLasso {
     a_rows: Vec<f64>,
     /// `G = AᵀA`, column `j` at `gram[j*n .. (j+1)*n]` (symmetric).
     gram: Vec<f64>,
+    /// `A` in 16-column blocks: `a_blocks[(jb*m + i)*16 + t] = A[(i, 16*jb + t)]`, zero
+    /// padded.
+    a_blocks: Vec<f64>,
+    /// `1 / G_jj` (0 for a zero column).
+    inv_diag: Vec<f64>,
     max_active: usize,
     max_iterations: usize,
 }
@@ -117,8 +127,8 @@ pub struct LassoWorkspace {
     c: Vec<f64>,
     /// Dual residual `w = b − G R` at the current point (`b = c − λ/2`).
     w: Vec<f64>,
-    /// 0 = free, 1 = active, 2 = blocked (dependent).
-    state: Vec<u8>,
+    /// Entering weights: `1/G_jj` for free columns, 0 for active or blocked ones.
+    mask: Vec<f64>,
     blocked: Vec<usize>,
     /// Active columns in insertion order (the order of the Cholesky factor).
     active: Vec<usize>,
@@ -204,7 +214,23 @@ impl NonNegativeLasso {
                 gram[j * n + i] = 0.5 * (gm[(i, j)] + gm[(j, i)]);
             }
         }
+        let nb = n.div_ceil(BLOCK);
+        let mut a_blocks = vec![0.0; nb * m * BLOCK];
+        for j in 0..n {
+            let (jb, t) = (j / BLOCK, j % BLOCK);
+            for i in 0..m {
+                a_blocks[(jb * m + i) * BLOCK + t] = a[(i, j)];
+            }
+        }
+        let inv_diag = (0..n)
+            .map(|j| {
+                let g = gram[j * n + j];
+                if g > 0.0 { 1.0 / g } else { 0.0 }
+            })
+            .collect();
         Ok(Self {
+            a_blocks,
+            inv_diag,
             a: a.clone(),
             m,
             n,
@@ -246,7 +272,7 @@ impl NonNegativeLasso {
             d: vec![0.0; m],
             c: vec![0.0; n],
             w: vec![0.0; n],
-            state: vec![0; n],
+            mask: vec![0.0; n],
             blocked: Vec::with_capacity(n),
             active: Vec::with_capacity(k),
             chol: vec![0.0; k * k],
@@ -340,15 +366,19 @@ impl NonNegativeLasso {
             + sol.lambda * sol.coefficients.iter().map(|v| v.abs()).sum::<f64>()
     }
 
-    /// `c = AᵀD` as `Σ_i D_i · (row i of A)`: contiguous axpys.
+    /// `c = AᵀD`, sixteen columns at a time with the accumulators in registers
+    /// (`a_blocks` holds each 8-column block of `A` row after row).
     fn correlate(&self, d: &[f64], c: &mut [f64]) {
-        let n = self.n;
-        c.fill(0.0);
-        for (i, &di) in d.iter().enumerate().take(self.m) {
-            let row = &self.a_rows[i * n..(i + 1) * n];
-            for (cj, aj) in c.iter_mut().zip(row) {
-                *cj += di * aj;
+        let m = self.m;
+        for (jb, cb) in c.chunks_mut(BLOCK).enumerate() {
+            let blk = &self.a_blocks[jb * m * BLOCK..(jb + 1) * m * BLOCK];
+            let mut acc = [0.0f64; BLOCK];
+            for (row, &di) in blk.chunks_exact(BLOCK).zip(d) {
+                for t in 0..BLOCK {
+                    acc[t] += di * row[t];
+                }
             }
+            cb.copy_from_slice(&acc[..cb.len()]);
         }
     }
 
@@ -374,7 +404,7 @@ impl NonNegativeLasso {
             d,
             c,
             w,
-            state,
+            mask,
             blocked,
             active,
             chol,
@@ -386,12 +416,8 @@ impl NonNegativeLasso {
         } = ws;
         self.correlate(d, c);
 
-        let mut cmax = f64::NEG_INFINITY;
-        let mut cabs: f64 = 0.0;
-        for &cj in c.iter() {
-            cmax = cmax.max(cj);
-            cabs = cabs.max(cj.abs());
-        }
+        let (cmax, cmin) = max_min(c);
+        let cabs = cmax.abs().max(cmin.abs());
         let lambda_max = 2.0 * cmax;
         let lambda = lambda_rel * lambda_max.max(0.0);
         if lambda_max <= 0.0 || lambda >= lambda_max {
@@ -411,7 +437,7 @@ impl NonNegativeLasso {
         }
         let b = &*c;
 
-        state.fill(0);
+        mask.copy_from_slice(&self.inv_diag);
         blocked.clear();
         active.clear();
         let mut iterations = 0;
@@ -419,17 +445,11 @@ impl NonNegativeLasso {
 
         loop {
             // Dual residual w = b − G_{:,S} R_S, fresh from the current point.
-            w.copy_from_slice(b);
-            self.sub_gram_columns(active, &r[..active.len()], w);
-            // Entering column: largest positive residual, lowest index on ties.
-            let mut best = enter_tol;
-            let mut enter = usize::MAX;
-            for (j, (&wj, &sj)) in w.iter().zip(state.iter()).enumerate() {
-                if sj == 0 && wj > best {
-                    best = wj;
-                    enter = j;
-                }
-            }
+            self.residual(b, active, &r[..active.len()], w);
+            // Entering column: largest w_j²/G_jj among free columns with w_j > tol
+            // (the decrease of the objective when R_j alone moves), lowest index on
+            // ties. Two passes keep the max reduction branch-free and vectorised.
+            let enter = argmax_score(w, mask, enter_tol);
             if enter == usize::MAX {
                 break;
             }
@@ -443,20 +463,20 @@ impl NonNegativeLasso {
             match self.chol_add(j, active, chol, lrow) {
                 Ok(()) => {
                     r[k] = 0.0;
-                    state[j] = 1;
+                    mask[j] = 0.0;
                 }
                 Err(schur) => {
                     // `j` lies (numerically) in the span of the active columns. Move
                     // along the null direction e_j − β (β = G_SS⁻¹ G_Sj), which keeps
                     // A R fixed and lowers the ℓ1 term, until an active coefficient
                     // hits 0; then swap that column for `j`.
-                    if !self.try_swap(j, w[j], schur, active, chol, lrow, r, z, state) {
-                        state[j] = 2;
+                    if !self.try_swap(j, w[j], schur, active, chol, lrow, r, z, mask) {
+                        mask[j] = 0.0;
                         blocked.push(j);
                         continue;
                     }
                     for &q in blocked.iter() {
-                        state[q] = 0;
+                        mask[q] = self.inv_diag[q];
                     }
                     blocked.clear();
                 }
@@ -481,7 +501,7 @@ impl NonNegativeLasso {
                     let p = pos_new.unwrap_or(0);
                     self.chol_remove(p, active, chol);
                     remove_at(r, p, k);
-                    state[just_added] = 2;
+                    mask[just_added] = 0.0;
                     blocked.push(just_added);
                     break;
                 }
@@ -508,17 +528,19 @@ impl NonNegativeLasso {
                     r[p] += alpha * (z[p] - r[p]);
                 }
                 r[hit] = 0.0;
-                // Remove every coefficient that reached 0, from the back.
+                // Remove every coefficient that reached 0, from the back. The entering
+                // column stays unless it is the blocking one: with α = 0 it still sits
+                // at 0 and would otherwise be removed and re-chosen forever.
                 for p in (0..k).rev() {
-                    if r[p] <= 0.0 {
+                    if r[p] <= 0.0 && (p == hit || active[p] != just_added) {
                         let s = active[p];
                         self.chol_remove(p, active, chol);
                         remove_at(r, p, active.len() + 1);
-                        state[s] = 0;
+                        mask[s] = self.inv_diag[s];
                     }
                 }
                 for &q in blocked.iter() {
-                    state[q] = 0;
+                    mask[q] = self.inv_diag[q];
                 }
                 blocked.clear();
                 if active.is_empty() {
@@ -532,13 +554,12 @@ impl NonNegativeLasso {
 
         // KKT at the final point (w is fresh for the final R unless the budget ran out).
         if !budget_ok {
-            w.copy_from_slice(b);
-            self.sub_gram_columns(active, &r[..active.len()], w);
+            self.residual(b, active, &r[..active.len()], w);
         }
-        let mut viol: f64 = 0.0;
-        for (&wj, &sj) in w.iter().zip(state.iter()) {
-            let v = if sj == 1 { wj.abs() } else { wj.max(0.0) };
-            viol = viol.max(2.0 * v);
+        // Off S: w_j ≤ 0; on S: w_j = 0 (|w| there also bounds max(w, 0)).
+        let mut viol = 2.0 * max_positive(w);
+        for &sj in active.iter() {
+            viol = viol.max(2.0 * w[sj].abs());
         }
         for (p, &s) in active.iter().enumerate() {
             if r[p] > 0.0 {
@@ -554,25 +575,40 @@ impl NonNegativeLasso {
         }
     }
 
-    /// `w −= Σ_p r_p · G[:, active_p]`. Two columns per pass halve the traffic on `w`.
+    /// `w = b − Σ_p r_p · G[:, active_p]`: one pass that reads `b`, then in-place
+    /// passes over two columns at a time (halving the traffic on `w`).
     #[inline]
-    fn sub_gram_columns(&self, active: &[usize], r: &[f64], w: &mut [f64]) {
+    fn residual(&self, b: &[f64], active: &[usize], r: &[f64], w: &mut [f64]) {
         let n = self.n;
-        let mut pairs = active.chunks_exact(2).zip(r.chunks_exact(2));
-        for (s, rp) in &mut pairs {
-            let c0 = &self.gram[s[0] * n..(s[0] + 1) * n];
-            let c1 = &self.gram[s[1] * n..(s[1] + 1) * n];
-            let (r0, r1) = (rp[0], rp[1]);
+        let col = |s: usize| &self.gram[s * n..(s + 1) * n];
+        let k = active.len();
+        let rest = match k {
+            0 => {
+                w.copy_from_slice(b);
+                return;
+            }
+            _ if k % 2 == 1 => {
+                let (c0, r0) = (col(active[0]), r[0]);
+                for ((wj, bj), g0) in w.iter_mut().zip(b).zip(c0) {
+                    *wj = bj - r0 * g0;
+                }
+                1
+            }
+            _ => {
+                let (c0, c1, r0, r1) = (col(active[0]), col(active[1]), r[0], r[1]);
+                for (((wj, bj), g0), g1) in w.iter_mut().zip(b).zip(c0).zip(c1) {
+                    *wj = bj - (r0 * g0 + r1 * g1);
+                }
+                2
+            }
+        };
+        for (s, rp) in active[rest..k]
+            .chunks_exact(2)
+            .zip(r[rest..k].chunks_exact(2))
+        {
+            let (c0, c1, r0, r1) = (col(s[0]), col(s[1]), rp[0], rp[1]);
             for ((wj, g0), g1) in w.iter_mut().zip(c0).zip(c1) {
                 *wj -= r0 * g0 + r1 * g1;
-            }
-        }
-        if active.len() % 2 == 1 {
-            let s = active[active.len() - 1];
-            let rp = r[active.len() - 1];
-            let col = &self.gram[s * n..(s + 1) * n];
-            for (wj, g) in w.iter_mut().zip(col) {
-                *wj -= rp * g;
             }
         }
     }
@@ -590,7 +626,7 @@ impl NonNegativeLasso {
         lrow: &mut [f64],
         r: &mut [f64],
         beta: &mut [f64],
-        state: &mut [u8],
+        mask: &mut [f64],
     ) -> bool {
         let k = active.len();
         if k == 0 {
@@ -616,16 +652,18 @@ impl NonNegativeLasso {
             return false;
         }
         let removed = active[hit];
+        #[cfg(test)]
+        tests::SWAPS.with(|c| c.set(c.get() + 1));
         for p in 0..k {
             r[p] = (r[p] - s_hit * beta[p]).max(0.0);
         }
         r[hit] = 0.0;
         self.chol_remove(hit, active, chol);
         remove_at(r, hit, k);
-        state[removed] = 0;
+        mask[removed] = self.inv_diag[removed];
         if self.chol_add(j, active, chol, lrow).is_ok() {
             r[k - 1] = s_hit;
-            state[j] = 1;
+            mask[j] = 0.0;
             true
         } else {
             // Still dependent: restore the removed column (it was independent of the
@@ -635,7 +673,7 @@ impl NonNegativeLasso {
             }
             if self.chol_add(removed, active, chol, lrow).is_ok() {
                 r[k - 1] = s_hit * beta[hit];
-                state[removed] = 1;
+                mask[removed] = 0.0;
             }
             false
         }
@@ -655,7 +693,7 @@ impl NonNegativeLasso {
         let ld = self.max_active;
         let n = self.n;
         let gjj = self.gram[j * n + j];
-        if !(gjj > 0.0) {
+        if gjj.is_nan() || gjj <= 0.0 {
             return Err(0.0);
         }
         // Solve L l = G_Sj.
@@ -669,7 +707,7 @@ impl NonNegativeLasso {
             ss += l * l;
         }
         let schur = gjj - ss;
-        if k >= ld || !(schur > DEPENDENCE_TOLERANCE * gjj) {
+        if k >= ld || schur.is_nan() || schur <= DEPENDENCE_TOLERANCE * gjj {
             return Err(schur.max(0.0));
         }
         chol[k * ld..k * ld + k].copy_from_slice(&lrow[..k]);
@@ -731,6 +769,89 @@ impl NonNegativeLasso {
             x[i] = v / chol[i * ld + i];
         }
     }
+}
+
+/// `(max, min)` of a non-empty slice of finite values, in a vectorisable form.
+fn max_min(v: &[f64]) -> (f64, f64) {
+    let mut hi = [f64::NEG_INFINITY; 4];
+    let mut lo = [f64::INFINITY; 4];
+    let mut chunks = v.chunks_exact(4);
+    for ch in &mut chunks {
+        for t in 0..4 {
+            hi[t] = if ch[t] > hi[t] { ch[t] } else { hi[t] };
+            lo[t] = if ch[t] < lo[t] { ch[t] } else { lo[t] };
+        }
+    }
+    for &x in chunks.remainder() {
+        hi[0] = if x > hi[0] { x } else { hi[0] };
+        lo[0] = if x < lo[0] { x } else { lo[0] };
+    }
+    let h = hi[0].max(hi[1]).max(hi[2].max(hi[3]));
+    let l = lo[0].min(lo[1]).min(lo[2].min(lo[3]));
+    (h, l)
+}
+
+/// `max(0, max_j v_j)`.
+fn max_positive(v: &[f64]) -> f64 {
+    let mut hi = [0.0f64; 4];
+    let mut chunks = v.chunks_exact(4);
+    for ch in &mut chunks {
+        for t in 0..4 {
+            hi[t] = if ch[t] > hi[t] { ch[t] } else { hi[t] };
+        }
+    }
+    for &x in chunks.remainder() {
+        hi[0] = if x > hi[0] { x } else { hi[0] };
+    }
+    hi[0].max(hi[1]).max(hi[2].max(hi[3]))
+}
+
+/// Entering score `max(w_j, 0)² · mask_j`, branch-free so that the scan vectorises.
+#[inline(always)]
+fn score(wj: f64, mj: f64) -> f64 {
+    let p = if wj > 0.0 { wj } else { 0.0 };
+    p * p * mj
+}
+
+/// First index of the largest score among columns with `w_j > tol`, `usize::MAX` if
+/// there is none.
+fn argmax_score(w: &[f64], mask: &[f64], tol: f64) -> usize {
+    let mut hi = [0.0f64; 4];
+    let mut wc = w.chunks_exact(4);
+    let mut mc = mask.chunks_exact(4);
+    for (cw, cm) in (&mut wc).zip(&mut mc) {
+        for t in 0..4 {
+            let s = score(cw[t], cm[t]);
+            hi[t] = if s > hi[t] { s } else { hi[t] };
+        }
+    }
+    for (&x, &m) in wc.remainder().iter().zip(mc.remainder()) {
+        let s = score(x, m);
+        hi[0] = if s > hi[0] { s } else { hi[0] };
+    }
+    let best = hi[0].max(hi[1]).max(hi[2].max(hi[3]));
+    if best.is_nan() || best <= 0.0 {
+        return usize::MAX;
+    }
+    let j = w
+        .iter()
+        .zip(mask)
+        .position(|(&x, &m)| score(x, m) == best)
+        .unwrap_or(usize::MAX);
+    if j < w.len() && w[j] > tol {
+        return j;
+    }
+    // Rare: the best score belongs to a round-off residual; scan exactly.
+    let mut best = 0.0;
+    let mut arg = usize::MAX;
+    for (i, (&x, &m)) in w.iter().zip(mask).enumerate() {
+        let s = score(x, m);
+        if x > tol && s > best {
+            best = s;
+            arg = i;
+        }
+    }
+    arg
 }
 
 /// Remove entry `p` of the first `len` entries of `v`, shifting the rest down.
@@ -919,6 +1040,11 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
     use rand_distr::{Distribution, Normal};
 
+    thread_local! {
+        /// Dependent-column swaps taken on this thread (tests check the path is hit).
+        pub(super) static SWAPS: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+    }
+
     /// The paper-like grid: pitches 3..=20, depths 1.01..=20.01 step 0.05 (381).
     fn depth_matrix(shape: fn(f64, f64) -> f64) -> DMatrix<f64> {
         let pitches: Vec<f64> = (3..=20).map(f64::from).collect();
@@ -979,6 +1105,86 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn kkt_down_to_tiny_lambda_on_depth_grids() {
+        for shape in [shape_exp as fn(f64, f64) -> f64, shape_sat] {
+            let a = depth_matrix(shape);
+            let problem = NonNegativeLasso::new(&a).unwrap();
+            let mut ws = problem.workspace();
+            let mut rng = ChaCha8Rng::seed_from_u64(99);
+            for lam in [1e-3, 1e-4, 1e-5, 1e-6, 1e-8, 0.0] {
+                let mut nc = 0;
+                let mut maxv: f64 = 0.0;
+                let mut maxit = 0;
+                let mut maxs = 0;
+                for _ in 0..200 {
+                    let d = sparse_data(&a, &mut rng, 1e-3);
+                    let sol = problem.solve(&d, lam, &mut ws);
+                    if !sol.converged {
+                        nc += 1;
+                    }
+                    maxv = maxv.max(problem.kkt_violation(&d, &sol));
+                    maxit = maxit.max(sol.iterations);
+                    maxs = maxs.max(sol.support.len());
+                }
+                eprintln!(
+                    "lam {lam:e}: nonconv {nc} maxviol {maxv:e} maxit {maxit} maxsupp {maxs}"
+                );
+                assert_eq!(nc, 0, "lam {lam}");
+                assert!(maxv < 1e-8, "lam {lam}: {maxv}");
+                assert!(maxs >= 3);
+            }
+        }
+    }
+
+    /// The normalised entering rule finds the support in about |S| steps on the
+    /// correlated grid (the plain max-residual rule slides along neighbouring depths).
+    #[test]
+    fn few_steps_per_pixel_on_depth_grid() {
+        let a = depth_matrix(shape_sat);
+        let problem = NonNegativeLasso::new(&a).unwrap();
+        let mut ws = problem.workspace();
+        let mut rng = ChaCha8Rng::seed_from_u64(99);
+        let (mut steps, mut nnz) = (0, 0);
+        let pixels = 2000;
+        for _ in 0..pixels {
+            let d = sparse_data(&a, &mut rng, 1e-2);
+            let sol = problem.solve(&d, DEFAULT_RELATIVE_LAMBDA, &mut ws);
+            assert!(sol.converged);
+            steps += sol.iterations;
+            nnz += sol.support.len();
+        }
+        let per_px = steps as f64 / pixels as f64;
+        assert!(per_px < 3.0, "{per_px} steps per pixel");
+        assert!(nnz >= pixels, "supports unexpectedly empty");
+    }
+
+    /// With more active columns than pitches allow (m = 2, λ → 0), entering columns
+    /// are dependent and must be swapped in along the null direction; the result
+    /// still matches the exhaustive solve.
+    #[test]
+    fn dependent_columns_are_swapped_exactly() {
+        let mut rng = ChaCha8Rng::seed_from_u64(31);
+        let before = SWAPS.with(|c| c.get());
+        for _ in 0..300 {
+            let (m, n) = (2, 7);
+            let a = DMatrix::from_fn(m, n, |_, _| rng.random_range(0.1..1.0));
+            let d: Vec<f64> = (0..m).map(|_| rng.random_range(0.1..1.0)).collect();
+            let problem = NonNegativeLasso::new(&a).unwrap();
+            let mut ws = problem.workspace();
+            for lam in [1e-2, 1e-4, 1e-7] {
+                let sol = problem.solve(&d, lam, &mut ws);
+                assert!(sol.converged, "{sol:?}");
+                assert!(problem.kkt_violation(&d, &sol) < 1e-8);
+                let (_, obj_bf) = brute_force(&a, &d, sol.lambda);
+                let obj = problem.objective(&d, &sol);
+                assert!((obj - obj_bf).abs() <= 1e-9 * obj_bf.abs().max(1e-300));
+            }
+        }
+        let swaps = SWAPS.with(|c| c.get()) - before;
+        assert!(swaps > 0, "the swap path was never taken");
     }
 
     #[test]
@@ -1049,7 +1255,7 @@ mod tests {
             let d: Vec<f64> = (0..m).map(|_| nd.sample(&mut rng)).collect();
             let problem = NonNegativeLasso::new(&a).unwrap();
             let mut ws = problem.workspace();
-            for lam in [0.6, 0.25, 0.05, 0.01] {
+            for lam in [0.6, 0.25, 0.05, 0.01, 1e-4] {
                 let sol = problem.solve(&d, lam, &mut ws);
                 assert!(sol.converged);
                 let (x_bf, obj_bf) = brute_force(&a, &d, sol.lambda);
@@ -1094,7 +1300,7 @@ mod tests {
         assert!(problem.lambda_max(&neg) <= 0.0);
         let sol = problem.solve(&neg, 0.05, &mut ws);
         assert!(sol.support.is_empty() && sol.converged);
-        let sol = problem.solve(&vec![0.0; 18], 0.05, &mut ws);
+        let sol = problem.solve(&[0.0; 18], 0.05, &mut ws);
         assert!(sol.support.is_empty() && sol.converged);
     }
 
