@@ -40,6 +40,10 @@ enum Command {
     Solve(cmd::solve::Args),
     /// Run the paper's §5.1 experiments and print our numbers beside the paper's.
     Reproduce(cmd::reproduce::Args),
+    /// Simulate the built-in two-layer scene and solve it: the whole method in one command.
+    Demo(cmd::demo::Args),
+    /// Measure the solver's speed and memory on simulated captures and print the figures.
+    Bench(cmd::bench::Args),
 }
 
 fn main() {
@@ -49,6 +53,8 @@ fn main() {
         Command::Simulate(a) => cmd::simulate::run(a),
         Command::Solve(a) => cmd::solve::run(a),
         Command::Reproduce(a) => cmd::reproduce::run(a),
+        Command::Demo(a) => cmd::demo::run(a),
+        Command::Bench(a) => cmd::bench::run(a),
     };
     if let Err(e) = result {
         // One line: the cause chain, then (for our own errors) what to do about it.

@@ -1,5 +1,7 @@
 //! The offline subcommands.
 
+pub mod bench;
+pub mod demo;
 pub mod reproduce;
 pub mod simulate;
 pub mod solve;

@@ -54,6 +54,9 @@ pub struct Args {
     /// No progress bar.
     #[arg(long, short)]
     pub quiet: bool,
+    /// Recorded in the manifest's metadata as `note` (used by `lamina demo`).
+    #[arg(skip)]
+    pub generator_note: Option<String>,
 }
 
 /// Parse `SOURCE:T` into a layer resampled to `w x h`.
@@ -133,6 +136,7 @@ pub fn run(args: Args) -> Result<()> {
         "layers": sources,
         "noise": noise,
         "seed": args.seed,
+        "note": args.generator_note,
     }));
     writer.finish()?;
     bar.finish_and_clear();

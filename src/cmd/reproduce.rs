@@ -1,0 +1,179 @@
+//! `lamina reproduce`: the paper's §5.1 simulations, our numbers beside the paper's.
+
+use anyhow::{Result, bail};
+use lamina_solver::Medium;
+use lamina_solver::experiments::{
+    SceneOutcome, Stats, Table1Protocol, approximation, given_depths, layer_scores, simulate_textures, solve_capture,
+    table1,
+};
+use lamina_solver::pattern::PhaseScheme;
+use lamina_solver::pipeline::{Method, SelectMethod, SolveOptions};
+use lamina_solver::simulate::Noise;
+
+use crate::progress::StageBars;
+
+/// Which experiment.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum Experiment {
+    /// Fig. 4: ZNCC between direct components and the slice, one-layer scenes.
+    Approximation,
+    /// Table 1: 20 two-layer scenes at T = 5 and 15.
+    Table1,
+    /// Fig. 5: three layers.
+    ThreeLayer,
+}
+
+/// Arguments of `lamina reproduce`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// The experiment to run.
+    #[arg(value_enum)]
+    pub experiment: Experiment,
+    /// Number of scenes (Table 1) or textures (approximation).
+    #[arg(long)]
+    pub scenes: Option<usize>,
+    /// Side of the square scenes, px.
+    #[arg(long, default_value_t = 96)]
+    pub size: usize,
+    /// σ [1/px] of the medium.
+    #[arg(long, default_value_t = 24.0)]
+    pub sigma: f64,
+    /// Phase scheme.
+    #[arg(long, default_value = "full18")]
+    pub phases: String,
+    /// Camera noise (none, gaussian:STD, poisson:PEAK).
+    #[arg(long, default_value = "none")]
+    pub noise: String,
+    /// Depth selection for the automatic run: model or paper.
+    #[arg(long, default_value = "model")]
+    pub select: String,
+    /// Seed of texture pairing and noise.
+    #[arg(long, default_value_t = 2015)]
+    pub seed: u64,
+    /// Print per-scene rows.
+    #[arg(long)]
+    pub verbose_rows: bool,
+    /// No progress bars.
+    #[arg(long, short)]
+    pub quiet: bool,
+}
+
+fn print_stats(label: &str, ours: Stats, paper: Option<(f64, f64, f64)>) {
+    let paper = paper.map(|(a, b, c)| format!("   paper {a:.2} / {b:.2} / {c:.2}")).unwrap_or_default();
+    println!("  {label:<14} max {:.3}  mean {:.3}  min {:.3}{paper}", ours.max, ours.mean, ours.min);
+}
+
+fn summarise(title: &str, rows: &[SceneOutcome], paper: bool, verbose: bool) {
+    println!("{title}");
+    if verbose {
+        for (i, r) in rows.iter().enumerate() {
+            println!(
+                "  scene {i:>2} textures {:>2}/{:<2} depths {:<24} ZNCC {}  {}  {:.1}s",
+                r.textures.0,
+                r.textures.1,
+                r.depths.iter().map(|d| format!("{d:.2}")).collect::<Vec<_>>().join(","),
+                r.zncc.iter().map(|z| format!("{z:.3}")).collect::<Vec<_>>().join(" "),
+                if r.found { "found" } else { "MISSED" },
+                r.seconds
+            );
+        }
+    }
+    let top: Vec<f64> = rows.iter().map(|r| r.zncc[0]).collect();
+    let bottom: Vec<f64> = rows.iter().map(|r| r.zncc[1]).collect();
+    print_stats("top layer", Stats::of(&top), paper.then_some((0.99, 0.93, 0.89)));
+    print_stats("bottom layer", Stats::of(&bottom), paper.then_some((0.92, 0.84, 0.67)));
+    let found = rows.iter().filter(|r| r.found).count();
+    println!("  depths found   {found}/{} (both within 10%, nothing else selected)", rows.len());
+    println!("  time per scene {:.2} s", rows.iter().map(|r| r.seconds).sum::<f64>() / rows.len().max(1) as f64);
+}
+
+/// Run `lamina reproduce`.
+pub fn run(args: Args) -> Result<()> {
+    let scheme: PhaseScheme = args.phases.parse()?;
+    let noise: Noise = args.noise.parse()?;
+    let medium = Medium::new(0.9, args.sigma);
+    medium.validate()?;
+    if args.size < 16 {
+        bail!("--size {} is too small (at least 16 px)", args.size);
+    }
+    let bars = StageBars::new(args.quiet);
+    match args.experiment {
+        Experiment::Approximation => {
+            let textures = args.scenes.unwrap_or(15).min(15);
+            let depths: Vec<f64> = (4..=18).step_by(2).map(f64::from).collect();
+            let bar = bars.counter((depths.len() * textures) as u64, "one-layer scenes");
+            let cells = approximation(&depths, textures, args.size, medium, scheme, &|d, _| bar.set_position(d as u64))?;
+            bar.finish_and_clear();
+            println!(
+                "Approximation of Eq. 10 (Fig. 4): ZNCC(D_T(p), R_T), {textures} textures, {}x{} px, σ = {}/px, {scheme}",
+                args.size, args.size, args.sigma
+            );
+            print!("  T \\ p ");
+            for p in 3..=20 {
+                print!("{p:>6}");
+            }
+            println!();
+            for chunk in cells.chunks(18) {
+                print!("  {:>5.1}", chunk[0].depth_t);
+                for c in chunk {
+                    print!("{:>6.3}", c.mean_zncc);
+                }
+                println!();
+            }
+            let all: Vec<f64> = cells.iter().map(|c| c.mean_zncc).collect();
+            let s = Stats::of(&all);
+            println!("  ours: min {:.3}, mean {:.3}    paper: min 0.982, mean 0.992", s.min, s.mean);
+        }
+        Experiment::Table1 => {
+            let protocol = Table1Protocol {
+                scenes: args.scenes.unwrap_or(20),
+                size: args.size,
+                medium,
+                scheme,
+                noise,
+                seed: args.seed,
+                ..Table1Protocol::default()
+            };
+            println!(
+                "Table 1: {} two-layer scenes, T = 5 and 15, {}x{} px, σ = {}/px, {scheme}, noise {}",
+                protocol.scenes, args.size, args.size, args.sigma, args.noise
+            );
+            let base = SolveOptions::default();
+            let runs: [(&str, SolveOptions, bool); 3] = [
+                ("depths given, --method hfi (the paper's Eq. 17)", given_depths(&SolveOptions { method: Method::Hfi, ..base.clone() }, &protocol.depths), true),
+                ("depths given, --method model", given_depths(&base, &protocol.depths), true),
+                (
+                    "automatic selection, --method model",
+                    SolveOptions {
+                        select: if args.select == "paper" { SelectMethod::Paper } else { SelectMethod::Model },
+                        ..base.clone()
+                    },
+                    true,
+                ),
+            ];
+            for (title, opts, paper) in runs {
+                let bar = bars.counter(protocol.scenes as u64, "scenes");
+                let rows = table1(&protocol, &opts, &|d, _| bar.set_position(d as u64))?;
+                bar.finish_and_clear();
+                summarise(&format!("{title} (select {})", args.select), &rows, paper, args.verbose_rows);
+            }
+        }
+        Experiment::ThreeLayer => {
+            let depths = [1.01, 5.0, 15.0];
+            let cap = simulate_textures(&[(6, depths[0]), (3, depths[1]), (4, depths[2])], args.size, medium, scheme, noise, args.seed)?;
+            println!("Three layers (Fig. 5): T = 1.01, 5, 15 (the paper's d = 1 is T ≤ 1, where Eq. 4 diverges)");
+            for (label, opts) in [
+                ("--method hfi", given_depths(&SolveOptions { method: Method::Hfi, ..SolveOptions::default() }, &depths)),
+                ("--method model", given_depths(&SolveOptions::default(), &depths)),
+            ] {
+                let out = solve_capture(&cap, &opts)?;
+                let z = layer_scores(&cap, &out);
+                println!(
+                    "  {label:<16} ZNCC {:.3} / {:.3} / {:.3}    paper 0.98 / 0.83 / 0.51",
+                    z[0], z[1], z[2]
+                );
+            }
+        }
+    }
+    Ok(())
+}
