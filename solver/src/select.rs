@@ -206,10 +206,15 @@ use crate::recover::{Recovery, recover_slices};
 /// candidates (and three on a coarser grid) by how well the span of their ratio
 /// columns explains the direct components of all pixels (the Eq. 12 residual,
 /// computed in `O(1)` per set from the `m × m` second-moment matrix of `D`). That
-/// landscape is flat along depth, so it only supplies seeds. **Stage 2** refines
-/// the seeds by a pattern search on the residual of the full image-formation model
-/// (Eq. 19) fitted to the raw frames of a central crop, and picks the number of
-/// layers by the Bayesian information criterion.
+/// landscape is a long flat valley (a shallower top layer trades against a
+/// shallower bottom one), so it only supplies the valley. **Stage 2** searches
+/// along the valley and then depth by depth (discrete golden-section searches on
+/// the candidate grid) on the residual of the full image-formation model (Eq. 19)
+/// fitted to the raw frames of a central crop, each fit started from the Eq. 17
+/// solution and run to convergence: converged, the model residual has a sharp
+/// minimum at the true depths where the Eq. 12 residual does not. The number of
+/// layers is chosen by the Bayesian information criterion, and no further layer
+/// is tried once a model fits to [`ModelSelection::exact_misfit`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ModelSelection {
     /// Largest number of layers considered (1 to 3).
@@ -222,22 +227,22 @@ pub struct ModelSelection {
     pub fit_iterations: usize,
     /// Depths of one set are at least this far apart.
     pub min_separation: f64,
-    /// Pattern-search step sizes in `T`, coarse to fine.
-    pub refine_steps: Vec<f64>,
-    /// Seeds refined per layer count.
-    pub seeds: usize,
+    /// Half-width in `T` of the local refinement of each depth.
+    pub refine_window: f64,
+    /// Misfit below which a model is taken as exact (no further layer is tried).
+    pub exact_misfit: f64,
 }
 
 impl Default for ModelSelection {
     fn default() -> Self {
         Self {
             max_layers: 3,
-            crop_px: 64,
+            crop_px: 128,
             phases_per_pitch: 3,
-            fit_iterations: 12,
+            fit_iterations: 150,
             min_separation: 1.0,
-            refine_steps: vec![2.0, 1.0, 0.5, 0.25, 0.1],
-            seeds: 2,
+            refine_window: 3.0,
+            exact_misfit: 1e-6,
         }
     }
 }
@@ -348,59 +353,6 @@ impl SubspaceScorer {
     }
 }
 
-/// Best sets of `k` candidate indices by the subspace residual, at least
-/// `min_sep` apart in `T`, `count` of them, mutually distinct by `min_sep`.
-fn subspace_seeds(scorer: &SubspaceScorer, candidates: &[f64], k: usize, min_sep: f64, count: usize) -> Vec<(Vec<usize>, f64)> {
-    let n = candidates.len();
-    let stride = if k >= 3 { 4 } else { 1 };
-    let grid: Vec<usize> = (0..n).step_by(stride).collect();
-    let mut sets: Vec<(Vec<usize>, f64)> = Vec::new();
-    let mut push = |set: Vec<usize>| {
-        let r = scorer.residual(&set);
-        sets.push((set, r));
-    };
-    match k {
-        1 => grid.iter().for_each(|&i| push(vec![i])),
-        2 => {
-            for (a, &i) in grid.iter().enumerate() {
-                for &j in &grid[a + 1..] {
-                    if candidates[j] - candidates[i] >= min_sep {
-                        push(vec![i, j]);
-                    }
-                }
-            }
-        }
-        _ => {
-            for (a, &i) in grid.iter().enumerate() {
-                for (b, &j) in grid.iter().enumerate().skip(a + 1) {
-                    if candidates[j] - candidates[i] < min_sep {
-                        continue;
-                    }
-                    for &l in &grid[b + 1..] {
-                        if candidates[l] - candidates[j] >= min_sep {
-                            push(vec![i, j, l]);
-                        }
-                    }
-                }
-            }
-        }
-    }
-    sets.sort_by(|a, b| a.1.total_cmp(&b.1));
-    let mut chosen: Vec<(Vec<usize>, f64)> = Vec::new();
-    for (set, r) in sets {
-        let far = chosen.iter().all(|(c, _)| {
-            c.iter().zip(&set).any(|(&x, &y)| (candidates[x] - candidates[y]).abs() >= min_sep)
-        });
-        if far {
-            chosen.push((set, r));
-            if chosen.len() >= count {
-                break;
-            }
-        }
-    }
-    chosen
-}
-
 /// The crop and frame subset the model fits run on.
 fn selection_data(
     frames: &[(CheckerPattern, Plane)],
@@ -429,6 +381,75 @@ fn selection_data(
     (sub, direct_crop)
 }
 
+/// Model fits with memo and trace.
+struct Evaluator<'a> {
+    frames: Vec<(CheckerPattern, Plane)>,
+    direct: Vec<Plane>,
+    pitches: Vec<PitchShifts>,
+    medium: Medium,
+    model_opts: ModelOptions,
+    memo: Vec<(Vec<f64>, f64)>,
+    trace: Vec<Evaluation>,
+    cancel: &'a (dyn Fn() -> bool + Sync),
+    progress: &'a (dyn Fn(u64, u64) + Sync),
+    budget: u64,
+}
+
+impl Evaluator<'_> {
+    fn misfit(&mut self, depths: &[f64]) -> Result<f64> {
+        if (self.cancel)() {
+            return Err(SolverError::Cancelled);
+        }
+        let mut key: Vec<f64> = depths.iter().map(|t| (t * 1e6).round() / 1e6).collect();
+        key.sort_by(f64::total_cmp);
+        if let Some((_, v)) = self.memo.iter().find(|(k, _)| *k == key) {
+            return Ok(*v);
+        }
+        let a = ratio_matrix(
+            &RatioInputs { medium: self.medium, candidates: key.clone(), pitches: self.pitches.clone() },
+            &crate::ratio::NoStore,
+        )?;
+        let init = recover_slices(&a, &self.direct, Recovery::LeastSquares)?;
+        let fit = invert(&self.frames, &key, &self.medium, Some(&init), &self.model_opts, self.cancel, &|_, _| {})?;
+        let misfit = fit.relative_residual * fit.relative_residual;
+        self.memo.push((key.clone(), misfit));
+        self.trace.push(Evaluation { depths: key, misfit });
+        self.budget = self.budget.max(self.trace.len() as u64 + 1);
+        (self.progress)(self.trace.len() as u64, self.budget);
+        Ok(misfit)
+    }
+
+    /// Discrete golden-section search of `f(values[i])` over `values` (assumed
+    /// unimodal); returns the best index seen and its value.
+    fn golden(&mut self, len: usize, mut f: impl FnMut(&mut Self, usize) -> Result<f64>) -> Result<(usize, f64)> {
+        if len == 0 {
+            return Err(SolverError::NotEnoughData("empty search range".into()));
+        }
+        let mut seen: Vec<(usize, f64)> = Vec::new();
+        let mut eval = |this: &mut Self, i: usize, seen: &mut Vec<(usize, f64)>| -> Result<f64> {
+            if let Some(&(_, v)) = seen.iter().find(|(j, _)| *j == i) {
+                return Ok(v);
+            }
+            let v = f(this, i)?;
+            seen.push((i, v));
+            Ok(v)
+        };
+        let (mut lo, mut hi) = (0usize, len - 1);
+        const INV_PHI: f64 = 0.618_033_988_75;
+        while hi - lo > 3 {
+            let span = (hi - lo) as f64;
+            let a = lo + (span * (1.0 - INV_PHI)).round() as usize;
+            let b = lo + (span * INV_PHI).round() as usize;
+            let (a, b) = if a == b { (a, b + 1) } else { (a, b) };
+            if eval(self, a, &mut seen)? <= eval(self, b, &mut seen)? { hi = b } else { lo = a }
+        }
+        for i in lo..=hi {
+            eval(self, i, &mut seen)?;
+        }
+        Ok(seen.into_iter().min_by(|x, y| x.1.total_cmp(&y.1)).expect("evaluated"))
+    }
+}
+
 /// Model-based selection of the informative depths (see [`ModelSelection`]).
 #[allow(clippy::too_many_arguments)]
 pub fn select_model(
@@ -447,7 +468,9 @@ pub fn select_model(
     if a_full.ncols() != candidates.len() || a_full.nrows() != direct.len() {
         return Err(SolverError::SizeMismatch("ratio matrix does not match candidates and pitches".into()));
     }
+    let n = candidates.len();
     let max_layers = opts.max_layers.clamp(1, 3);
+    let sep = opts.min_separation;
     let scorer = SubspaceScorer::new(a_full, direct);
     let (sub_frames, direct_crop) = selection_data(frames, direct, opts);
     let mut pitch_shifts: std::collections::BTreeMap<u32, Vec<[i64; 2]>> = Default::default();
@@ -456,107 +479,149 @@ pub fn select_model(
     }
     let pitches: Vec<PitchShifts> =
         pitch_shifts.into_iter().map(|(pitch_px, shifts)| PitchShifts { pitch_px, shifts }).collect();
-    let (t_min, t_max) = (candidates[0], *candidates.last().expect("non-empty"));
-    let model_opts = ModelOptions { max_iterations: opts.fit_iterations, ..ModelOptions::default() };
-
-    let mut trace: Vec<Evaluation> = Vec::new();
-    let mut memo: Vec<(Vec<f64>, f64)> = Vec::new();
-    let total_budget = (max_layers * opts.seeds.max(1) * (1 + opts.refine_steps.len() * 6)) as u64;
-    let mut evaluate = |depths: &[f64]| -> Result<f64> {
-        if cancel() {
-            return Err(SolverError::Cancelled);
-        }
-        let key: Vec<f64> = depths.iter().map(|t| (t * 1e6).round() / 1e6).collect();
-        if let Some((_, v)) = memo.iter().find(|(k, _)| *k == key) {
-            return Ok(*v);
-        }
-        let a = ratio_matrix(&RatioInputs { medium: *medium, candidates: key.clone(), pitches: pitches.clone() }, &crate::ratio::NoStore)?;
-        let init = recover_slices(&a, &direct_crop, Recovery::LeastSquares)?;
-        let fit = invert(&sub_frames, &key, medium, Some(&init), &model_opts, cancel, &|_, _| {})?;
-        let misfit = fit.relative_residual * fit.relative_residual;
-        memo.push((key.clone(), misfit));
-        trace.push(Evaluation { depths: key, misfit });
-        progress((trace.len() as u64).min(total_budget), total_budget);
-        Ok(misfit)
-    };
-
-    let valid = |set: &[f64]| -> bool {
-        set.iter().all(|&t| t >= t_min && t <= t_max) && set.windows(2).all(|w| w[1] - w[0] >= opts.min_separation)
-    };
-    let mut best_per_k: Vec<(Vec<f64>, f64)> = Vec::new();
-    for k in 1..=max_layers {
-        let seeds = subspace_seeds(&scorer, candidates, k, opts.min_separation, opts.seeds.max(1));
-        let mut best: Option<(Vec<f64>, f64)> = None;
-        for (seed, _) in seeds {
-            let mut current: Vec<f64> = seed.iter().map(|&i| candidates[i]).collect();
-            let mut value = evaluate(&current)?;
-            for &step in &opts.refine_steps {
-                let mut improved = true;
-                while improved {
-                    improved = false;
-                    for layer in 0..k {
-                        for dir in [-1.0, 1.0] {
-                            let mut trial = current.clone();
-                            trial[layer] += dir * step;
-                            if !valid(&trial) {
-                                continue;
-                            }
-                            let v = evaluate(&trial)?;
-                            if v < value {
-                                value = v;
-                                current = trial;
-                                improved = true;
-                            }
-                        }
-                    }
-                }
-            }
-            if best.as_ref().is_none_or(|b| value < b.1) {
-                best = Some((current, value));
-            }
-        }
-        best_per_k.push(best.expect("at least one seed"));
-    }
-
-    // Number of layers by BIC: N ln(J_k) + k P ln N, with N measurements and P
-    // pixels (unknowns per layer) of the crop.
     let pixels = direct_crop[0].len() as f64;
     let n_meas = pixels * sub_frames.len() as f64;
-    let bic: Vec<f64> = best_per_k
-        .iter()
-        .enumerate()
-        .map(|(i, (_, j))| n_meas * j.max(1e-300).ln() + (i + 1) as f64 * pixels * n_meas.ln())
-        .collect();
-    let k_best = (0..bic.len()).min_by(|&a, &b| bic[a].total_cmp(&bic[b])).expect("non-empty");
-    let chosen = best_per_k[k_best].0.clone();
+    let mut ev = Evaluator {
+        frames: sub_frames,
+        direct: direct_crop,
+        pitches,
+        medium: *medium,
+        model_opts: ModelOptions { max_iterations: opts.fit_iterations, ..ModelOptions::default() },
+        memo: Vec::new(),
+        trace: Vec::new(),
+        cancel,
+        progress,
+        budget: 40 * max_layers as u64,
+    };
+    // Indices within `window` of `t`, optionally bounded.
+    let window = |t: f64, lo: f64, hi: f64| -> Vec<usize> {
+        (0..n)
+            .filter(|&i| (candidates[i] - t).abs() <= opts.refine_window && candidates[i] >= lo && candidates[i] <= hi)
+            .collect()
+    };
+    let (t_lo, t_hi) = (candidates[0], candidates[n - 1]);
 
-    // The per-candidate score for the plot: best subspace fit of any k-set containing T.
-    let score: Vec<f64> = (0..candidates.len())
-        .map(|i| {
-            let best = trace
-                .iter()
-                .filter(|e| e.depths.len() == chosen.len() && e.depths.iter().any(|&t| (t - candidates[i]).abs() < 0.5 * 0.05 + 1e-9))
-                .map(|e| e.misfit)
-                .fold(f64::INFINITY, f64::min);
-            if best.is_finite() { -best.log10() } else { 1.0 - scorer.residual(&[i]) }
-        })
-        .collect();
-    let selected: Vec<usize> = chosen
+    // One layer: golden search over the whole grid.
+    let (i1, j1) = ev.golden(n, |e, i| e.misfit(&[candidates[i]]))?;
+    let mut best: Vec<(Vec<f64>, f64)> = vec![(vec![candidates[i1]], j1)];
+
+    // Two layers: along the Eq. 12 valley, then depth by depth.
+    if max_layers >= 2 && j1 > opts.exact_misfit {
+        let valley: Vec<(usize, usize)> = (0..n)
+            .filter_map(|i| {
+                (0..n)
+                    .filter(|&j| candidates[j] - candidates[i] >= sep)
+                    .map(|j| (j, scorer.residual(&[i, j])))
+                    .min_by(|a, b| a.1.total_cmp(&b.1))
+                    .map(|(j, _)| (i, j))
+            })
+            .collect();
+        let (k, _) = ev.golden(valley.len(), |e, k| {
+            let (i, j) = valley[k];
+            e.misfit(&[candidates[i], candidates[j]])
+        })?;
+        let mut pair = [candidates[valley[k].0], candidates[valley[k].1]];
+        let mut value = ev.misfit(&pair)?;
+        for _round in 0..2 {
+            let before = pair;
+            for layer in [1usize, 0] {
+                let (lo, hi) = if layer == 0 { (t_lo, pair[1] - sep) } else { (pair[0] + sep, t_hi) };
+                let idx = window(pair[layer], lo, hi);
+                if idx.is_empty() {
+                    continue;
+                }
+                let fixed = pair;
+                let (b, v) = ev.golden(idx.len(), |e, m| {
+                    let mut trial = fixed;
+                    trial[layer] = candidates[idx[m]];
+                    e.misfit(&trial)
+                })?;
+                if v <= value {
+                    pair[layer] = candidates[idx[b]];
+                    value = v;
+                }
+            }
+            if pair == before {
+                break;
+            }
+        }
+        best.push((pair.to_vec(), value));
+    }
+
+    // Number of layers by BIC: N ln(J_k) + k P ln N (N measurements, P unknowns per layer).
+    let bic = |k: usize, j: f64| n_meas * j.max(1e-300).ln() + k as f64 * pixels * n_meas.ln();
+    let accept = |prev: &(Vec<f64>, f64), next: &(Vec<f64>, f64)| {
+        prev.1 > opts.exact_misfit && bic(next.0.len(), next.1) < bic(prev.0.len(), prev.1)
+    };
+
+    // Three layers: the best pair plus the best third depth by Eq. 12, refined.
+    if max_layers >= 3 && best.len() == 2 && accept(&best[0], &best[1]) && best[1].1 > opts.exact_misfit {
+        let pair_idx: Vec<usize> = best[1]
+            .0
+            .iter()
+            .map(|&t| (0..n).min_by(|&a, &b| (candidates[a] - t).abs().total_cmp(&(candidates[b] - t).abs())).expect("n>0"))
+            .collect();
+        let third = (0..n)
+            .filter(|&l| pair_idx.iter().all(|&p| (candidates[p] - candidates[l]).abs() >= sep))
+            .min_by(|&a, &b| {
+                let ra = scorer.residual(&[pair_idx[0], pair_idx[1], a]);
+                let rb = scorer.residual(&[pair_idx[0], pair_idx[1], b]);
+                ra.total_cmp(&rb)
+            });
+        if let Some(l) = third {
+            let mut set = vec![best[1].0[0], best[1].0[1], candidates[l]];
+            set.sort_by(f64::total_cmp);
+            let mut value = ev.misfit(&set)?;
+            for layer in 0..3 {
+                let lo = if layer == 0 { t_lo } else { set[layer - 1] + sep };
+                let hi = if layer == 2 { t_hi } else { set[layer + 1] - sep };
+                let idx = window(set[layer], lo, hi);
+                if idx.is_empty() {
+                    continue;
+                }
+                let fixed = set.clone();
+                let (b, v) = ev.golden(idx.len(), |e, m| {
+                    let mut trial = fixed.clone();
+                    trial[layer] = candidates[idx[m]];
+                    e.misfit(&trial)
+                })?;
+                if v <= value {
+                    set[layer] = candidates[idx[b]];
+                    value = v;
+                }
+            }
+            best.push((set, value));
+        }
+    }
+
+    let mut k_best = 0;
+    while k_best + 1 < best.len() && accept(&best[k_best], &best[k_best + 1]) {
+        k_best += 1;
+    }
+    let chosen = best[k_best].0.clone();
+    let chosen_idx: Vec<usize> = chosen
         .iter()
-        .map(|&t| {
-            (0..candidates.len()).min_by(|&a, &b| (candidates[a] - t).abs().total_cmp(&(candidates[b] - t).abs())).expect("non-empty")
+        .map(|&t| (0..n).min_by(|&a, &b| (candidates[a] - t).abs().total_cmp(&(candidates[b] - t).abs())).expect("n>0"))
+        .collect();
+    // The plotted score: Eq. 12 fit of the chosen set with one depth moved to T.
+    let score: Vec<f64> = (0..n)
+        .map(|i| {
+            let r = (0..chosen_idx.len())
+                .map(|moved| {
+                    let mut set = chosen_idx.clone();
+                    set[moved] = i;
+                    scorer.residual(&set)
+                })
+                .fold(f64::INFINITY, f64::min);
+            -(r.max(1e-300)).log10()
         })
         .collect();
-    let profile = DepthProfile { candidates: candidates.to_vec(), smoothed: score.clone(), score, selected };
-    let by_layer_count = best_per_k
-        .into_iter()
-        .zip(bic)
-        .map(|((depths, misfit), bic)| LayerCountFit { depths, misfit, bic })
-        .collect();
+    let by_layer_count =
+        best.iter().map(|(d, j)| LayerCountFit { depths: d.clone(), misfit: *j, bic: bic(d.len(), *j) }).collect();
     Ok(ModelSelectionResult {
-        profile,
-        score_name: "model fit: -log10 relative residual of the best set containing T".into(),
-        trace,
+        profile: DepthProfile { candidates: candidates.to_vec(), smoothed: score.clone(), score, selected: chosen_idx },
+        score_name: "-log10 Eq. 12 residual with one selected depth moved to T".into(),
+        trace: ev.trace,
         by_layer_count,
     })
 }
