@@ -70,7 +70,7 @@ impl Scene {
                     l.radiance.data.len()
                 )));
             }
-            if !(l.depth_t > 1.0) {
+            if l.depth_t.is_nan() || l.depth_t <= 1.0 {
                 return Err(SolverError::DepthTooShallow(l.depth_t));
             }
         }

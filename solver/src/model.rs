@@ -1,1 +1,1454 @@
-//! TODO
+//! Model-based inversion of Eq. 19 (`--method model`): the radiance slices fitted to
+//! all frames at once.
+//!
+//! For fixed depths the frame under pattern `f` is linear in the slices,
+//! `L_f = Σ_i F_{i,f} R_i` with
+//! `F_{i,f} R = crop(h_i * (P_{i,f} ∘ pad(R)))`, `P_{i,f} = l_f * h_i`
+//! on the domain padded by the kernel radius `r` (see [`crate::forward`] for the
+//! padding conventions), and `pad` the mirror padding, whose adjoint folds the
+//! border back onto the domain. [`invert`] minimises
+//!
+//! `Σ_f ‖Σ_i F_{i,f} R_i − L_f‖² + λ Σ_i ‖∇R_i‖²`
+//!
+//! by preconditioned conjugate gradients on the normal equations (CGLS form: the
+//! frame residuals are updated, so the reported residual is exact). One iteration
+//! costs, per frame, `L + 1` FFTs for `F p` (the layer spectra are summed before the
+//! single inverse FFT) and `1 + L` for the adjoint (one FFT of the residual shared
+//! by all layers), on a grid of `fast_len(W + 2r) × fast_len(H + 2r)`.
+//!
+//! ## Preconditioning (measured; none is the default)
+//!
+//! Two preconditioners are implemented and selectable ([`Preconditioner`]):
+//!
+//! * `FrequencyBlock`: the normal operator `Σ_f D(P_{i,f}) H_iᵀ H_j D(P_{j,f})`
+//!   replaced by its stationary (Fourier-diagonal) part, a block convolution with
+//!   kernel `K_ij(τ) = c_ij(τ) · g_ij(τ)`, `c_ij` the exact pattern
+//!   cross-correlation (from one `2p × 2p` period of every `l * h`), `g_ij = h_i ⋆ h_j`;
+//!   an `L × L` Hermitian block per frequency, inverted by Cholesky.
+//! * `Jacobi`: the diagonal `Σ_f P_{i,f}(u)² Σ h_i²` per layer and pixel.
+//!
+//! Both *slow convergence down* here (64², noiseless, two layers at T = 5, 15,
+//! σ = 4, diagonal3, 30 iterations: none 0.977/0.907 ZNCC, Jacobi 0.913/0.693,
+//! frequency block 0.906/0.480). The pattern modulation couples frequencies
+//! strongly — diagonal shifts never move the checker along its anti-diagonal
+//! harmonic, so those couplings do not average out over the phases — and the
+//! Fourier-diagonal part underestimates the curvature of the deep layer's high
+//! frequencies by orders of magnitude; inverting it amplifies exactly the
+//! components the data do not determine. Plain CG (with early stopping acting as
+//! a regulariser) reaches the targets fastest, so it is the default.
+//!
+//! `l * h` (the blurred illumination `P`) is cached process-wide per domain size,
+//! pitch, reduced shift, depth and medium, bounded by [`ILLUMINATION_CACHE_BYTES`].
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, OnceLock};
+
+use rayon::prelude::*;
+
+use crate::error::{Result, SolverError};
+use crate::fft::{Complex32, Fft2d, Spectrum, fast_len};
+use crate::pattern::CheckerPattern;
+use crate::plane::Plane;
+use crate::psf::{Medium, depth_psf};
+
+/// Upper bound of the process-wide cache of blurred illuminations `l * h`.
+pub const ILLUMINATION_CACHE_BYTES: usize = 512 << 20;
+
+/// How [`invert`] preconditions its conjugate gradients.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Preconditioner {
+    /// Plain CG on the normal equations (default: measured fastest, see the
+    /// module documentation).
+    #[default]
+    None,
+    /// Diagonal of the normal operator, `Σ_f P_{i,f}(u)² Σ h_i²` (+ the
+    /// regulariser's diagonal) per layer and pixel.
+    Jacobi,
+    /// Per-frequency `L × L` blocks of the stationary normal operator.
+    FrequencyBlock,
+}
+
+/// Options of [`invert`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ModelOptions {
+    /// Iteration cap (default 60).
+    pub max_iterations: usize,
+    /// Stop when the preconditioned gradient norm falls below this fraction of its
+    /// initial value (default 1e-3).
+    pub tolerance: f64,
+    /// Weight `μ` of the gradient penalty, dimensionless: `λ = μ · c₀` with `c₀` the
+    /// data term's mean curvature at zero frequency (`≈ Σ_f mean(P_{i,f}²)` for
+    /// unit-sum kernels). Default `1e-4`: barely visible on the top layer, it keeps
+    /// the noise in the frequencies the deep PSF erases from being amplified.
+    /// `0` disables it.
+    pub regularization: f64,
+    /// Constrain the slices to be `≥ 0` (active-set projected CG with restarts).
+    /// Default false.
+    pub non_negative: bool,
+    /// The preconditioner (default [`Preconditioner::None`]).
+    pub preconditioner: Preconditioner,
+}
+
+impl Default for ModelOptions {
+    fn default() -> Self {
+        Self {
+            max_iterations: 60,
+            tolerance: 1e-3,
+            regularization: 1e-4,
+            non_negative: false,
+            preconditioner: Preconditioner::None,
+        }
+    }
+}
+
+/// The result of [`invert`].
+#[derive(Clone, Debug)]
+pub struct ModelFit {
+    /// One slice per depth, on the projector grid.
+    pub slices: Vec<Plane>,
+    /// Iterations run.
+    pub iterations: usize,
+    /// `‖model − L‖ / ‖L‖` over all frames at the end.
+    pub relative_residual: f64,
+    /// The relative residual before the first and after every iteration.
+    pub residual_history: Vec<f64>,
+}
+
+// ---------------------------------------------------------------------------
+// Blurred illumination cache.
+
+#[derive(Clone, Copy, PartialEq, Eq, Hash)]
+struct IllumKey {
+    width: usize,
+    height: usize,
+    pitch: u32,
+    shift: [i64; 2],
+    depth_bits: u64,
+    q_bits: u64,
+    sigma_bits: u64,
+    radius: usize,
+    normalization: crate::psf::PsfNormalization,
+}
+
+#[derive(Default)]
+struct IllumCache {
+    map: HashMap<IllumKey, Arc<Vec<f32>>>,
+    bytes: usize,
+}
+
+fn illum_cache() -> &'static Mutex<IllumCache> {
+    static CACHE: OnceLock<Mutex<IllumCache>> = OnceLock::new();
+    CACHE.get_or_init(|| Mutex::new(IllumCache::default()))
+}
+
+/// `P = l * h` on the domain padded by `r`, `(W + 2r) × (H + 2r)` row-major, for
+/// several depths at once (one FFT of the pattern shared by the depths).
+fn blurred_illumination(
+    pattern: &CheckerPattern,
+    depths: &[f64],
+    medium: &Medium,
+    width: usize,
+    height: usize,
+    fft4: &Fft2d,
+    kspec4: &[Spectrum],
+) -> Vec<Arc<Vec<f32>>> {
+    let r = medium.psf_radius_px;
+    let key = |d: f64| IllumKey {
+        width,
+        height,
+        pitch: pattern.pitch_px,
+        shift: pattern.reduced_shift(),
+        depth_bits: d.to_bits(),
+        q_bits: medium.q.to_bits(),
+        sigma_bits: medium.sigma_per_px.to_bits(),
+        radius: r,
+        normalization: medium.psf_normalization,
+    };
+    let mut out: Vec<Option<Arc<Vec<f32>>>> = {
+        let c = illum_cache().lock().expect("illumination cache poisoned");
+        depths
+            .iter()
+            .map(|&d| c.map.get(&key(d)).cloned())
+            .collect()
+    };
+    if out.iter().all(Option::is_some) {
+        return out.into_iter().map(Option::unwrap).collect();
+    }
+    let (pw, ph) = (width + 2 * r, height + 2 * r);
+    let gw = fft4.width();
+    let mut grid = fft4.grid_zeros();
+    let off = -2 * r as i64;
+    for (y, row) in grid.chunks_exact_mut(gw).take(height + 4 * r).enumerate() {
+        for (x, v) in row[..width + 4 * r].iter_mut().enumerate() {
+            *v = pattern.value(off + x as i64, off + y as i64);
+        }
+    }
+    let mut spec = fft4.spectrum_zeros();
+    fft4.forward_seq(&grid, &mut spec);
+    let mut tmp = fft4.spectrum_zeros();
+    let mut fresh = Vec::new();
+    for (i, slot) in out.iter_mut().enumerate() {
+        if slot.is_some() {
+            continue;
+        }
+        tmp.data.copy_from_slice(&spec.data);
+        tmp.mul_assign(&kspec4[i]);
+        fft4.inverse_seq(&mut tmp, &mut grid);
+        let mut p = Vec::with_capacity(pw * ph);
+        for y in 0..ph {
+            p.extend_from_slice(&grid[(y + r) * gw + r..(y + r) * gw + r + pw]);
+        }
+        let p = Arc::new(p);
+        fresh.push((key(depths[i]), p.clone()));
+        *slot = Some(p);
+    }
+    let mut c = illum_cache().lock().expect("illumination cache poisoned");
+    for (k, p) in fresh {
+        let bytes = p.len() * 4;
+        if c.bytes + bytes > ILLUMINATION_CACHE_BYTES {
+            c.map.clear();
+            c.bytes = 0;
+        }
+        if bytes <= ILLUMINATION_CACHE_BYTES && c.map.insert(k, p).is_none() {
+            c.bytes += bytes;
+        }
+    }
+    out.into_iter().map(Option::unwrap).collect()
+}
+
+// ---------------------------------------------------------------------------
+// The linear operator.
+
+/// Per-task buffers of the operator.
+struct Workspace {
+    /// Input grid: the padded domain at the top-left, zeros elsewhere.
+    qgrid: Vec<f32>,
+    /// Residual grid: the domain at offset `(r, r)`, zeros elsewhere.
+    ygrid: Vec<f32>,
+    /// Output of inverse transforms.
+    ogrid: Vec<f32>,
+    acc: Spectrum,
+    tmp: Spectrum,
+}
+
+/// `x ↦ (F_f x)_f` for one set of depths and frames.
+struct Operator {
+    w: usize,
+    h: usize,
+    r: usize,
+    pw: usize,
+    ph: usize,
+    layers: usize,
+    fft: Fft2d,
+    kspec: Vec<Spectrum>,
+    /// The frames' patterns.
+    patterns: Vec<CheckerPattern>,
+    /// The layers' PSFs.
+    kernels: Vec<Arc<crate::psf::Kernel>>,
+    /// `illum[f][i]`: `P_{i,f}` on the padded domain.
+    illum: Vec<Vec<Arc<Vec<f32>>>>,
+    /// Source index of each padded column / row (mirror padding).
+    src_x: Vec<usize>,
+    src_y: Vec<usize>,
+}
+
+fn reflect_table(n: usize, pad: usize) -> Vec<usize> {
+    let period = 2 * n as i64;
+    (0..n + 2 * pad)
+        .map(|j| {
+            let m = (j as i64 - pad as i64).rem_euclid(period);
+            (if m < n as i64 { m } else { period - 1 - m }) as usize
+        })
+        .collect()
+}
+
+fn dot(a: &[f32], b: &[f32]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(&x, &y)| x as f64 * y as f64)
+        .sum::<f64>()
+}
+
+impl Operator {
+    fn new(
+        patterns: &[CheckerPattern],
+        depths: &[f64],
+        medium: &Medium,
+        w: usize,
+        h: usize,
+    ) -> Result<Self> {
+        medium.validate()?;
+        if depths.is_empty() {
+            return Err(SolverError::NotEnoughData("no depths to fit".into()));
+        }
+        for &d in depths {
+            if d.is_nan() || d <= 1.0 {
+                return Err(SolverError::DepthTooShallow(d));
+            }
+        }
+        let r = medium.psf_radius_px;
+        let kernels = depths
+            .iter()
+            .map(|&d| depth_psf(d, medium))
+            .collect::<Result<Vec<_>>>()?;
+        let fft = Fft2d::new(
+            fast_len((w + 2 * r).max(4 * r + 1)),
+            fast_len((h + 2 * r).max(4 * r + 1)),
+        );
+        let kspec: Vec<Spectrum> = kernels.iter().map(|k| fft.kernel_spectrum(k)).collect();
+        let fft4 = Fft2d::new(fast_len(w + 4 * r), fast_len(h + 4 * r));
+        let kspec4: Vec<Spectrum> = kernels.iter().map(|k| fft4.kernel_spectrum(k)).collect();
+        let illum: Vec<Vec<Arc<Vec<f32>>>> = patterns
+            .par_iter()
+            .map(|p| blurred_illumination(p, depths, medium, w, h, &fft4, &kspec4))
+            .collect();
+        Ok(Self {
+            w,
+            h,
+            r,
+            pw: w + 2 * r,
+            ph: h + 2 * r,
+            layers: depths.len(),
+            fft,
+            kspec,
+            patterns: patterns.to_vec(),
+            kernels,
+            illum,
+            src_x: reflect_table(w, r),
+            src_y: reflect_table(h, r),
+        })
+    }
+
+    fn frames(&self) -> usize {
+        self.illum.len()
+    }
+
+    fn workspace(&self) -> Workspace {
+        Workspace {
+            qgrid: self.fft.grid_zeros(),
+            ygrid: self.fft.grid_zeros(),
+            ogrid: self.fft.grid_zeros(),
+            acc: self.fft.spectrum_zeros(),
+            tmp: self.fft.spectrum_zeros(),
+        }
+    }
+
+    /// Mirror padding, `W × H → (W + 2r) × (H + 2r)`.
+    fn pad(&self, x: &[f32]) -> Vec<f32> {
+        let mut out = Vec::with_capacity(self.pw * self.ph);
+        for &sy in &self.src_y {
+            let row = &x[sy * self.w..(sy + 1) * self.w];
+            out.extend(self.src_x.iter().map(|&sx| row[sx]));
+        }
+        out
+    }
+
+    /// Adjoint of [`Operator::pad`]: fold the border back onto the domain.
+    fn fold(&self, g: &[f32]) -> Vec<f32> {
+        let mut out = vec![0.0f32; self.w * self.h];
+        for (py, &sy) in self.src_y.iter().enumerate() {
+            let src = &g[py * self.pw..(py + 1) * self.pw];
+            let row = &mut out[sy * self.w..(sy + 1) * self.w];
+            for (&v, &sx) in src.iter().zip(&self.src_x) {
+                row[sx] += v;
+            }
+        }
+        out
+    }
+
+    /// `out = F_f x` (the padded slices `xpad`), on the domain.
+    fn forward_frame(&self, f: usize, xpad: &[Vec<f32>], ws: &mut Workspace, out: &mut [f32]) {
+        let gw = self.fft.width();
+        let pw = self.pw;
+        ws.acc.clear();
+        for ((p, xi), ks) in self.illum[f].iter().zip(xpad).zip(&self.kspec) {
+            for y in 0..self.ph {
+                let dst = &mut ws.qgrid[y * gw..y * gw + pw];
+                let a = &p[y * pw..(y + 1) * pw];
+                let b = &xi[y * pw..(y + 1) * pw];
+                for ((d, &u), &v) in dst.iter_mut().zip(a).zip(b) {
+                    *d = u * v;
+                }
+            }
+            self.fft.forward_seq(&ws.qgrid, &mut ws.tmp);
+            ws.acc.mul_acc(&ws.tmp, ks);
+        }
+        self.fft.inverse_seq(&mut ws.acc, &mut ws.ogrid);
+        let r = self.r;
+        for y in 0..self.h {
+            out[y * self.w..(y + 1) * self.w]
+                .copy_from_slice(&ws.ogrid[(y + r) * gw + r..(y + r) * gw + r + self.w]);
+        }
+    }
+
+    /// `acc_i += (F_{i,f})ᵀ y` before folding (on the padded domain).
+    fn adjoint_frame(&self, f: usize, y: &[f32], ws: &mut Workspace, acc: &mut [Vec<f32>]) {
+        let gw = self.fft.width();
+        let (r, pw) = (self.r, self.pw);
+        for yy in 0..self.h {
+            ws.ygrid[(yy + r) * gw + r..(yy + r) * gw + r + self.w]
+                .copy_from_slice(&y[yy * self.w..(yy + 1) * self.w]);
+        }
+        self.fft.forward_seq(&ws.ygrid, &mut ws.acc);
+        for (i, acc_i) in acc.iter_mut().enumerate() {
+            ws.tmp.data.copy_from_slice(&ws.acc.data);
+            ws.tmp.mul_conj_assign(&self.kspec[i]);
+            self.fft.inverse_seq(&mut ws.tmp, &mut ws.ogrid);
+            let p = &self.illum[f][i];
+            for yy in 0..self.ph {
+                let src = &ws.ogrid[yy * gw..yy * gw + pw];
+                let a = &p[yy * pw..(yy + 1) * pw];
+                let dst = &mut acc_i[yy * pw..(yy + 1) * pw];
+                for ((d, &u), &v) in dst.iter_mut().zip(a).zip(src) {
+                    *d += u * v;
+                }
+            }
+        }
+    }
+
+    /// The diagonal of `Σ_f F_fᵀ F_f` per layer (interior approximation: the
+    /// kernel energy `Σ h²` times `Σ_f P²`), and the data curvature at zero
+    /// frequency, `mean_i mean_u Σ_f P_{i,f}² (Σ h_i)²`.
+    fn diagonal(&self) -> (Vec<Vec<f32>>, f64) {
+        let (w, h, r, pw) = (self.w, self.h, self.r, self.pw);
+        let per_layer: Vec<(Vec<f32>, f64)> = (0..self.layers)
+            .into_par_iter()
+            .map(|i| {
+                let k = &self.kernels[i];
+                let energy: f64 = k.values.iter().map(|v| v * v).sum();
+                let mass: f64 = k.sum();
+                let mut d = vec![0.0f64; w * h];
+                for f in 0..self.frames() {
+                    let p = &self.illum[f][i];
+                    for y in 0..h {
+                        let src = &p[(y + r) * pw + r..(y + r) * pw + r + w];
+                        d[y * w..(y + 1) * w]
+                            .iter_mut()
+                            .zip(src)
+                            .for_each(|(a, &v)| *a += (v as f64) * (v as f64));
+                    }
+                }
+                let mean = d.iter().sum::<f64>() / (w * h) as f64;
+                (
+                    d.into_iter().map(|v| (v * energy) as f32).collect(),
+                    mean * mass * mass,
+                )
+            })
+            .collect();
+        let dc = per_layer.iter().map(|p| p.1).sum::<f64>() / self.layers as f64;
+        (per_layer.into_iter().map(|p| p.0).collect(), dc)
+    }
+
+    /// `(F_f x)_f` for all frames.
+    fn forward(&self, x: &[Vec<f32>]) -> Vec<Vec<f32>> {
+        let xpad: Vec<Vec<f32>> = x.iter().map(|xi| self.pad(xi)).collect();
+        let mut out = vec![vec![0.0f32; self.w * self.h]; self.frames()];
+        out.par_iter_mut()
+            .enumerate()
+            .with_min_len(2)
+            .for_each_init(
+                || self.workspace(),
+                |ws, (f, o)| self.forward_frame(f, &xpad, ws, o),
+            );
+        out
+    }
+
+    fn zero_acc(&self) -> Vec<Vec<f32>> {
+        vec![vec![0.0f32; self.pw * self.ph]; self.layers]
+    }
+
+    fn reduce_acc(&self, mut a: Vec<Vec<f32>>, b: Vec<Vec<f32>>) -> Vec<Vec<f32>> {
+        for (ai, bi) in a.iter_mut().zip(b) {
+            ai.iter_mut().zip(bi).for_each(|(u, v)| *u += v);
+        }
+        a
+    }
+
+    /// `Σ_f F_fᵀ y_f`.
+    fn adjoint(&self, ys: &[Vec<f32>]) -> Vec<Vec<f32>> {
+        let acc = ys
+            .par_iter()
+            .enumerate()
+            .with_min_len(2)
+            .fold(
+                || (self.workspace(), self.zero_acc()),
+                |(mut ws, mut acc), (f, y)| {
+                    self.adjoint_frame(f, y, &mut ws, &mut acc);
+                    (ws, acc)
+                },
+            )
+            .map(|(_, acc)| acc)
+            .reduce(|| self.zero_acc(), |a, b| self.reduce_acc(a, b));
+        acc.iter().map(|a| self.fold(a)).collect()
+    }
+
+    /// `q_f = F_f p` (written to `q`) and `Σ_f F_fᵀ q_f` (returned), fused per frame.
+    fn normal(&self, p: &[Vec<f32>], q: &mut [Vec<f32>]) -> Vec<Vec<f32>> {
+        let ppad: Vec<Vec<f32>> = p.iter().map(|pi| self.pad(pi)).collect();
+        let acc = q
+            .par_iter_mut()
+            .enumerate()
+            .with_min_len(2)
+            .fold(
+                || (self.workspace(), self.zero_acc()),
+                |(mut ws, mut acc), (f, qf)| {
+                    self.forward_frame(f, &ppad, &mut ws, qf);
+                    self.adjoint_frame(f, qf, &mut ws, &mut acc);
+                    (ws, acc)
+                },
+            )
+            .map(|(_, acc)| acc)
+            .reduce(|| self.zero_acc(), |a, b| self.reduce_acc(a, b));
+        acc.iter().map(|a| self.fold(a)).collect()
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Regulariser: forward differences inside the domain (Neumann boundary).
+
+/// `Dᵀ D x` for the forward-difference gradient, added scaled by `lambda` to `out`.
+fn add_gradient_penalty(x: &[f32], w: usize, h: usize, lambda: f32, out: &mut [f32]) {
+    for y in 0..h {
+        for xx in 0..w {
+            let i = y * w + xx;
+            let v = x[i];
+            let mut s = 0.0f32;
+            if xx > 0 {
+                s += v - x[i - 1];
+            }
+            if xx + 1 < w {
+                s += v - x[i + 1];
+            }
+            if y > 0 {
+                s += v - x[i - w];
+            }
+            if y + 1 < h {
+                s += v - x[i + w];
+            }
+            out[i] += lambda * s;
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Preconditioner.
+
+/// Inverse per-frequency blocks of the stationary normal operator.
+struct BlockPreconditioner {
+    layers: usize,
+    /// `layers²` values per bin, row-major block, bin-major like [`Spectrum`].
+    inverse: Vec<Complex32>,
+}
+
+impl BlockPreconditioner {
+    /// The stationary blocks without regulariser; `lambda_of` turns the DC curvature
+    /// into `λ`, which is added as `λ |D̂(k)|²` before inversion.
+    fn new(op: &Operator, mu: f64) -> Self {
+        let fft = &op.fft;
+        let l = op.layers;
+        let (gw, gh) = (fft.width(), fft.height());
+        let r = op.r;
+        let pairs: Vec<(usize, usize)> = (0..l).flat_map(|i| (i..l).map(move |j| (i, j))).collect();
+        // c_ij(τ) = Σ_f mean_u P_{i,f}(u) P_{j,f}(u − τ), exactly, from one period
+        // (2p × 2p) of each pattern: P is l * h with the kernel wrapped onto the
+        // period torus, and the cross-correlation is an FFT on that torus. This is
+        // the stationary average over an infinite domain, and positive semi-definite.
+        let lag = 2 * r as i64;
+        let side = (2 * lag + 1) as usize;
+        let mut by_pitch: HashMap<u32, Vec<usize>> = HashMap::new();
+        for (f, p) in op.patterns.iter().enumerate() {
+            by_pitch.entry(p.pitch_px).or_default().push(f);
+        }
+        let zero_c = || vec![vec![0.0f64; side * side]; pairs.len()];
+        let corr: Vec<Vec<f64>> = by_pitch
+            .into_par_iter()
+            .map(|(pitch, fs)| {
+                let n = 2 * pitch as usize;
+                let tfft = Fft2d::new(n, n);
+                let wrapped: Vec<Spectrum> =
+                    op.kernels.iter().map(|k| tfft.kernel_spectrum(k)).collect();
+                let mut acc = zero_c();
+                let mut grid = tfft.grid_zeros();
+                let mut lspec = tfft.spectrum_zeros();
+                for f in fs {
+                    let pat = op.patterns[f];
+                    for (y, row) in grid.chunks_exact_mut(n).enumerate() {
+                        for (x, v) in row.iter_mut().enumerate() {
+                            *v = pat.value(x as i64, y as i64);
+                        }
+                    }
+                    tfft.forward_seq(&grid, &mut lspec);
+                    let pspec: Vec<Spectrum> = wrapped
+                        .iter()
+                        .map(|hk| {
+                            let mut p = lspec.clone();
+                            p.mul_assign(hk);
+                            p
+                        })
+                        .collect();
+                    for (k, &(i, j)) in pairs.iter().enumerate() {
+                        let mut c = tfft.spectrum_zeros();
+                        c.mul_conj_acc(&pspec[i], &pspec[j]);
+                        tfft.inverse_seq(&mut c, &mut grid);
+                        let norm = 1.0 / (n * n) as f64;
+                        for ty in -lag..=lag {
+                            let py = ty.rem_euclid(n as i64) as usize;
+                            let row = &mut acc[k][(ty + lag) as usize * side..][..side];
+                            for (tx, o) in (-lag..=lag).zip(row.iter_mut()) {
+                                let px = tx.rem_euclid(n as i64) as usize;
+                                *o += grid[py * n + px] as f64 * norm;
+                            }
+                        }
+                    }
+                }
+                acc
+            })
+            .reduce(zero_c, |mut a, b| {
+                for (x, y) in a.iter_mut().zip(b) {
+                    x.iter_mut().zip(y).for_each(|(u, v)| *u += v);
+                }
+                a
+            });
+        // K_ij(τ) = c_ij(τ) g_ij(τ) with g_ij = h_i ⋆ h_j (zero beyond 2r); its
+        // spectrum per pair.
+        let blocks: Vec<Spectrum> = pairs
+            .par_iter()
+            .zip(corr)
+            .map(|(&(i, j), c)| {
+                let mut g = fft.spectrum_zeros();
+                g.data
+                    .iter_mut()
+                    .zip(op.kspec[i].data.iter().zip(&op.kspec[j].data))
+                    .for_each(|(o, (&a, &b))| *o = a.conj() * b);
+                let mut gg = fft.grid_zeros();
+                fft.inverse_seq(&mut g, &mut gg);
+                let mut k = fft.grid_zeros();
+                for ty in -lag..=lag {
+                    let gy = ty.rem_euclid(gh as i64) as usize;
+                    for tx in -lag..=lag {
+                        let gx = tx.rem_euclid(gw as i64) as usize;
+                        let idx = gy * gw + gx;
+                        let ci = (ty + lag) as usize * side + (tx + lag) as usize;
+                        k[idx] = (c[ci] * gg[idx] as f64) as f32;
+                    }
+                }
+                let mut s = fft.spectrum_zeros();
+                fft.forward_seq(&k, &mut s);
+                s
+            })
+            .collect();
+        let pair_index = |i: usize, j: usize| {
+            let (a, b) = if i <= j { (i, j) } else { (j, i) };
+            pairs.iter().position(|&p| p == (a, b)).expect("pair")
+        };
+        let dc_curvature = (0..l)
+            .map(|i| blocks[pair_index(i, i)].data[0].re as f64)
+            .sum::<f64>()
+            / l as f64;
+        let lambda = mu * dc_curvature;
+        let ridge = 1e-6 * dc_curvature;
+        let bins = fft.bins();
+        let mut inverse = vec![Complex32::new(0.0, 0.0); bins * gh * l * l];
+        inverse
+            .par_chunks_mut(gh * l * l)
+            .enumerate()
+            .for_each(|(kx, chunk)| {
+                let sx = (std::f64::consts::PI * kx as f64 / gw as f64).sin();
+                let mut m = vec![(0.0f64, 0.0f64); l * l];
+                for ky in 0..gh {
+                    let sy = (std::f64::consts::PI * ky as f64 / gh as f64).sin();
+                    let d2 = 4.0 * (sx * sx + sy * sy);
+                    let b = kx * gh + ky;
+                    for i in 0..l {
+                        for j in 0..l {
+                            let v = blocks[pair_index(i, j)].data[b];
+                            // Blocks hold (i ≤ j); the lower triangle is the conjugate.
+                            m[i * l + j] = if i <= j {
+                                (v.re as f64, v.im as f64)
+                            } else {
+                                (v.re as f64, -v.im as f64)
+                            };
+                        }
+                        m[i * l + i].0 += lambda * d2 + ridge;
+                        m[i * l + i].1 = 0.0;
+                    }
+                    let inv = hermitian_inverse(&m, l, ridge);
+                    for (o, v) in chunk[ky * l * l..(ky + 1) * l * l].iter_mut().zip(inv) {
+                        *o = Complex32::new(v.0 as f32, v.1 as f32);
+                    }
+                }
+            });
+        Self { layers: l, inverse }
+    }
+
+    /// `z = M⁻¹ s`, slices on the domain.
+    fn apply(&self, op: &Operator, s: &[Vec<f32>]) -> Vec<Vec<f32>> {
+        let fft = &op.fft;
+        let (w, h) = (op.w, op.h);
+        let gw = fft.width();
+        let l = self.layers;
+        let specs: Vec<Spectrum> = s
+            .par_iter()
+            .map(|si| {
+                let mut grid = fft.grid_zeros();
+                for y in 0..h {
+                    grid[y * gw..y * gw + w].copy_from_slice(&si[y * w..(y + 1) * w]);
+                }
+                let mut sp = fft.spectrum_zeros();
+                fft.forward(&grid, &mut sp);
+                sp
+            })
+            .collect();
+        let mut outs = vec![fft.spectrum_zeros(); l];
+        let n = specs[0].data.len();
+        for b in 0..n {
+            let blk = &self.inverse[b * l * l..(b + 1) * l * l];
+            for (i, o) in outs.iter_mut().enumerate() {
+                let mut acc = Complex32::new(0.0, 0.0);
+                for (j, sj) in specs.iter().enumerate() {
+                    acc += blk[i * l + j] * sj.data[b];
+                }
+                o.data[b] = acc;
+            }
+        }
+        outs.into_par_iter()
+            .map(|mut o| {
+                let mut grid = fft.grid_zeros();
+                fft.inverse(&mut o, &mut grid);
+                let mut z = Vec::with_capacity(w * h);
+                for y in 0..h {
+                    z.extend_from_slice(&grid[y * gw..y * gw + w]);
+                }
+                z
+            })
+            .collect()
+    }
+}
+
+/// Inverse of a Hermitian positive `l × l` matrix (complex as `(re, im)`), by
+/// Cholesky; the ridge is increased until the factorisation succeeds.
+fn hermitian_inverse(m: &[(f64, f64)], l: usize, ridge: f64) -> Vec<(f64, f64)> {
+    type C = (f64, f64);
+    let mul = |a: C, b: C| (a.0 * b.0 - a.1 * b.1, a.0 * b.1 + a.1 * b.0);
+    let conj = |a: C| (a.0, -a.1);
+    let mut extra = 0.0;
+    loop {
+        let mut lo = vec![(0.0f64, 0.0f64); l * l];
+        let mut ok = true;
+        for j in 0..l {
+            let mut d = m[j * l + j].0 + extra;
+            for k in 0..j {
+                let v = lo[j * l + k];
+                d -= v.0 * v.0 + v.1 * v.1;
+            }
+            if d.is_nan() || d <= 0.0 {
+                ok = false;
+                break;
+            }
+            let d = d.sqrt();
+            lo[j * l + j] = (d, 0.0);
+            for i in j + 1..l {
+                let mut s = m[i * l + j];
+                for k in 0..j {
+                    let t = mul(lo[i * l + k], conj(lo[j * l + k]));
+                    s = (s.0 - t.0, s.1 - t.1);
+                }
+                lo[i * l + j] = (s.0 / d, s.1 / d);
+            }
+        }
+        if ok {
+            // inverse = L⁻ᴴ L⁻¹: solve column by column.
+            let mut inv = vec![(0.0f64, 0.0f64); l * l];
+            for c in 0..l {
+                // Forward: L y = e_c.
+                let mut y = vec![(0.0f64, 0.0f64); l];
+                for i in 0..l {
+                    let mut s = if i == c { (1.0, 0.0) } else { (0.0, 0.0) };
+                    for k in 0..i {
+                        let t = mul(lo[i * l + k], y[k]);
+                        s = (s.0 - t.0, s.1 - t.1);
+                    }
+                    let d = lo[i * l + i].0;
+                    y[i] = (s.0 / d, s.1 / d);
+                }
+                // Backward: Lᴴ x = y.
+                let mut x = vec![(0.0f64, 0.0f64); l];
+                for i in (0..l).rev() {
+                    let mut s = y[i];
+                    for k in i + 1..l {
+                        let t = mul(conj(lo[k * l + i]), x[k]);
+                        s = (s.0 - t.0, s.1 - t.1);
+                    }
+                    let d = lo[i * l + i].0;
+                    x[i] = (s.0 / d, s.1 / d);
+                }
+                for i in 0..l {
+                    inv[i * l + c] = x[i];
+                }
+            }
+            return inv;
+        }
+        extra = if extra == 0.0 {
+            ridge.max(1e-30)
+        } else {
+            extra * 10.0
+        };
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Public API.
+
+fn check_frames(frames: &[(CheckerPattern, Plane)]) -> Result<(usize, usize)> {
+    let first = frames
+        .first()
+        .ok_or_else(|| SolverError::NotEnoughData("no frames to fit".into()))?;
+    let (w, h) = (first.1.width, first.1.height);
+    if w == 0 || h == 0 {
+        return Err(SolverError::InvalidParameter(format!(
+            "empty frame {w}x{h}"
+        )));
+    }
+    for (i, (_, f)) in frames.iter().enumerate() {
+        first.1.check_same_size(f, &format!("frame {i}"))?;
+        if f.data.len() != w * h {
+            return Err(SolverError::SizeMismatch(format!(
+                "frame {i}: bad sample count"
+            )));
+        }
+        if let Some(p) = f.data.iter().position(|v| !v.is_finite()) {
+            return Err(SolverError::InvalidParameter(format!(
+                "frame {i} has a non-finite sample at index {p}"
+            )));
+        }
+    }
+    for (i, (p, _)) in frames.iter().enumerate() {
+        if p.pitch_px == 0 {
+            return Err(SolverError::InvalidParameter(format!("frame {i}: pitch 0")));
+        }
+    }
+    Ok((w, h))
+}
+
+fn check_slices(slices: &[Plane], depths: &[f64], w: usize, h: usize, what: &str) -> Result<()> {
+    if slices.len() != depths.len() {
+        return Err(SolverError::SizeMismatch(format!(
+            "{what}: {} slices for {} depths",
+            slices.len(),
+            depths.len()
+        )));
+    }
+    for (i, s) in slices.iter().enumerate() {
+        if s.width != w || s.height != h || s.data.len() != w * h {
+            return Err(SolverError::SizeMismatch(format!(
+                "{what} {i}: {}x{} vs frames {w}x{h}",
+                s.width, s.height
+            )));
+        }
+    }
+    Ok(())
+}
+
+fn norm2_frames(fr: &[Vec<f32>]) -> f64 {
+    fr.par_iter().map(|f| dot(f, f)).sum()
+}
+
+/// Fit the slices at `depths` to all frames at once (Eq. 19, least squares).
+///
+/// `frames`: (pattern, observed frame) pairs on the projector grid; `depths`: the
+/// layers' `T`; `init`: optional starting slices (the pipeline passes the Eq. 17
+/// solution). `cancel` is polled once per iteration; `progress` receives
+/// `(iteration, relative residual)` after each one.
+pub fn invert(
+    frames: &[(CheckerPattern, Plane)],
+    depths: &[f64],
+    medium: &Medium,
+    init: Option<&[Plane]>,
+    opts: &ModelOptions,
+    cancel: &(dyn Fn() -> bool + Sync),
+    progress: &(dyn Fn(usize, f64) + Sync),
+) -> Result<ModelFit> {
+    let (w, h) = check_frames(frames)?;
+    if let Some(s) = init {
+        check_slices(s, depths, w, h, "initial slice")?;
+    }
+    if !(opts.regularization >= 0.0 && opts.regularization.is_finite()) {
+        return Err(SolverError::InvalidParameter(format!(
+            "regularization = {} must be a finite number >= 0",
+            opts.regularization
+        )));
+    }
+    let patterns: Vec<CheckerPattern> = frames.iter().map(|(p, _)| *p).collect();
+    let op = Operator::new(&patterns, depths, medium, w, h)?;
+    let l = depths.len();
+    let n = w * h;
+    if cancel() {
+        return Err(SolverError::Cancelled);
+    }
+    let (jacobi_diag, dc_curvature) = op.diagonal();
+    let lambda = (opts.regularization * dc_curvature) as f32;
+    let block = (opts.preconditioner == Preconditioner::FrequencyBlock)
+        .then(|| BlockPreconditioner::new(&op, opts.regularization));
+    let inv_diag: Option<Vec<Vec<f32>>> =
+        (opts.preconditioner == Preconditioner::Jacobi).then(|| {
+            jacobi_diag
+                .iter()
+                .map(|d| {
+                    d.iter()
+                        .map(|&v| 1.0 / (v + 4.0 * lambda).max(1e-12))
+                        .collect()
+                })
+                .collect()
+        });
+
+    let observed: Vec<Vec<f32>> = frames.iter().map(|(_, f)| f.data.clone()).collect();
+    let b_norm = norm2_frames(&observed).sqrt();
+    let mut x: Vec<Vec<f32>> = match init {
+        Some(s) => s
+            .iter()
+            .map(|p| {
+                if opts.non_negative {
+                    p.data.iter().map(|&v| v.max(0.0)).collect()
+                } else {
+                    p.data.clone()
+                }
+            })
+            .collect(),
+        None => vec![vec![0.0; n]; l],
+    };
+    let mut history = Vec::new();
+    let mut iterations = 0usize;
+    let mut q: Vec<Vec<f32>> = vec![vec![0.0; n]; frames.len()];
+    // Restart interval of the projected variant.
+    let restart = if opts.non_negative { 10 } else { usize::MAX };
+    let mut gamma0: Option<f64> = None;
+
+    'outer: loop {
+        // Residual frames r = b − F x and gradient s = Fᵀ r − λ DᵀD x.
+        let mut res: Vec<Vec<f32>> = if x.iter().all(|xi| xi.iter().all(|&v| v == 0.0)) {
+            observed.clone()
+        } else {
+            let fx = op.forward(&x);
+            observed
+                .par_iter()
+                .zip(fx)
+                .map(|(o, m)| o.iter().zip(m).map(|(&a, b)| a - b).collect())
+                .collect()
+        };
+        let rel = |res: &[Vec<f32>]| {
+            if b_norm > 0.0 {
+                norm2_frames(res).sqrt() / b_norm
+            } else {
+                0.0
+            }
+        };
+        if history.is_empty() {
+            history.push(rel(&res));
+        }
+        if b_norm == 0.0 {
+            break;
+        }
+        let mut s = op.adjoint(&res);
+        if lambda > 0.0 {
+            for (si, xi) in s.iter_mut().zip(&x) {
+                add_gradient_penalty(xi, w, h, -lambda, si);
+            }
+        }
+        // Active set of the projected variant: pinned at 0 with the gradient pushing down.
+        let mask: Option<Vec<Vec<bool>>> = opts.non_negative.then(|| {
+            x.iter()
+                .zip(&s)
+                .map(|(xi, si)| {
+                    xi.iter()
+                        .zip(si)
+                        .map(|(&a, &g)| a > 0.0 || g > 0.0)
+                        .collect()
+                })
+                .collect()
+        });
+        let apply_mask = |v: &mut [Vec<f32>]| {
+            if let Some(m) = &mask {
+                for (vi, mi) in v.iter_mut().zip(m) {
+                    vi.iter_mut().zip(mi).for_each(|(a, &free)| {
+                        if !free {
+                            *a = 0.0
+                        }
+                    });
+                }
+            }
+        };
+        apply_mask(&mut s);
+        let precondition = |s: &[Vec<f32>]| -> Vec<Vec<f32>> {
+            let mut z = if let Some(b) = &block {
+                b.apply(&op, s)
+            } else if let Some(d) = &inv_diag {
+                s.iter()
+                    .zip(d)
+                    .map(|(si, di)| si.iter().zip(di).map(|(&a, &b)| a * b).collect())
+                    .collect()
+            } else {
+                s.to_vec()
+            };
+            apply_mask(&mut z);
+            z
+        };
+        let mut z = precondition(&s);
+        let mut gamma: f64 = s.iter().zip(&z).map(|(a, b)| dot(a, b)).sum();
+        if gamma0.is_none() {
+            gamma0 = Some(gamma);
+        }
+        let mut p = z.clone();
+        let mut inner = 0usize;
+        while iterations < opts.max_iterations {
+            if cancel() {
+                return Err(SolverError::Cancelled);
+            }
+            if gamma.is_nan() || gamma <= 0.0 {
+                break 'outer;
+            }
+            let mut t = op.normal(&p, &mut q);
+            let mut delta: f64 = norm2_frames(&q);
+            if lambda > 0.0 {
+                for (ti, pi) in t.iter_mut().zip(&p) {
+                    add_gradient_penalty(pi, w, h, lambda, ti);
+                }
+                delta = t.iter().zip(&p).map(|(a, b)| dot(a, b)).sum();
+            }
+            apply_mask(&mut t);
+            if delta.is_nan() || delta <= 0.0 {
+                break 'outer;
+            }
+            let alpha = gamma / delta;
+            let af = alpha as f32;
+            for (xi, pi) in x.iter_mut().zip(&p) {
+                xi.iter_mut().zip(pi).for_each(|(a, &b)| *a += af * b);
+            }
+            res.par_iter_mut().zip(&q).for_each(|(ri, qi)| {
+                ri.iter_mut().zip(qi).for_each(|(a, &b)| *a -= af * b);
+            });
+            for (si, ti) in s.iter_mut().zip(&t) {
+                si.iter_mut().zip(ti).for_each(|(a, &b)| *a -= af * b);
+            }
+            z = precondition(&s);
+            let gamma_new: f64 = s.iter().zip(&z).map(|(a, b)| dot(a, b)).sum();
+            let beta = (gamma_new / gamma) as f32;
+            gamma = gamma_new;
+            for (pi, zi) in p.iter_mut().zip(&z) {
+                pi.iter_mut().zip(zi).for_each(|(a, &b)| *a = b + beta * *a);
+            }
+            iterations += 1;
+            inner += 1;
+            let rr = rel(&res);
+            history.push(rr);
+            progress(iterations, rr);
+            let g0 = gamma0.unwrap_or(0.0);
+            if g0 > 0.0 && (gamma / g0).sqrt() < opts.tolerance {
+                break;
+            }
+            if inner >= restart {
+                break;
+            }
+        }
+        if opts.non_negative {
+            let mut clamped = false;
+            for xi in &mut x {
+                for v in xi.iter_mut() {
+                    if *v < 0.0 {
+                        *v = 0.0;
+                        clamped = true;
+                    }
+                }
+            }
+            if iterations < opts.max_iterations && inner >= restart {
+                continue 'outer;
+            }
+            if clamped {
+                // Exact residual of the projected slices.
+                let fx = op.forward(&x);
+                let r2: f64 = observed
+                    .par_iter()
+                    .zip(fx)
+                    .map(|(o, m)| {
+                        o.iter()
+                            .zip(m)
+                            .map(|(&a, b)| ((a - b) as f64).powi(2))
+                            .sum::<f64>()
+                    })
+                    .sum();
+                if let Some(last) = history.last_mut() {
+                    *last = r2.sqrt() / b_norm;
+                }
+            }
+        }
+        break;
+    }
+    let relative_residual = *history.last().unwrap_or(&0.0);
+    Ok(ModelFit {
+        slices: x
+            .into_iter()
+            .map(|d| Plane::from_vec(w, h, d))
+            .collect::<Result<Vec<_>>>()?,
+        iterations,
+        relative_residual,
+        residual_history: history,
+    })
+}
+
+/// The data misfit for given slices (used by depth selection):
+/// `Σ_f ‖model − L_f‖² / Σ_f ‖L_f‖²`.
+pub fn relative_misfit(
+    frames: &[(CheckerPattern, Plane)],
+    depths: &[f64],
+    medium: &Medium,
+    slices: &[Plane],
+) -> Result<f64> {
+    let (w, h) = check_frames(frames)?;
+    check_slices(slices, depths, w, h, "slice")?;
+    let patterns: Vec<CheckerPattern> = frames.iter().map(|(p, _)| *p).collect();
+    let op = Operator::new(&patterns, depths, medium, w, h)?;
+    let x: Vec<Vec<f32>> = slices.iter().map(|s| s.data.clone()).collect();
+    let fx = op.forward(&x);
+    let (num, den) = frames
+        .par_iter()
+        .zip(fx)
+        .map(|((_, o), m)| {
+            let mut num = 0.0f64;
+            let mut den = 0.0f64;
+            for (&a, b) in o.data.iter().zip(m) {
+                num += ((a - b) as f64).powi(2);
+                den += (a as f64).powi(2);
+            }
+            (num, den)
+        })
+        .reduce(|| (0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
+    Ok(if den > 0.0 { num / den } else { 0.0 })
+}
+
+#[cfg(test)]
+pub(crate) mod tests_support {
+    use super::*;
+    use crate::forward::{ForwardModel, Layer, Scene};
+    use crate::pattern::{PhaseScheme, default_pitches};
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+    use rand_distr::{Distribution, Normal};
+
+    pub fn zncc(a: &Plane, b: &Plane) -> f64 {
+        let (ma, mb) = (a.mean(), b.mean());
+        let (mut sab, mut saa, mut sbb) = (0.0, 0.0, 0.0);
+        for (&x, &y) in a.data.iter().zip(&b.data) {
+            let (u, v) = (x as f64 - ma, y as f64 - mb);
+            sab += u * v;
+            saa += u * u;
+            sbb += v * v;
+        }
+        sab / (saa * sbb).sqrt()
+    }
+
+    /// Smooth random blobs plus stripes, in about [0.1, 0.9].
+    pub fn texture(w: usize, h: usize, seed: u64) -> Plane {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let blobs: Vec<(f32, f32, f32, f32)> = (0..12)
+            .map(|_| {
+                (
+                    rng.random_range(0.0..w as f32),
+                    rng.random_range(0.0..h as f32),
+                    rng.random_range(2.0..8.0f32),
+                    rng.random_range(-1.0..1.0f32),
+                )
+            })
+            .collect();
+        let (fx, fy, ph) = (
+            rng.random_range(0.1..0.5f32),
+            rng.random_range(0.1..0.5f32),
+            rng.random_range(0.0..6.0f32),
+        );
+        Plane::from_fn(w, h, |x, y| {
+            let (x, y) = (x as f32, y as f32);
+            let mut v = 0.5 + 0.12 * (fx * x + fy * y + ph).sin();
+            for &(cx, cy, s, a) in &blobs {
+                let d2 = (x - cx).powi(2) + (y - cy).powi(2);
+                v += 0.3 * a * (-d2 / (2.0 * s * s)).exp();
+            }
+            v.clamp(0.05, 0.95)
+        })
+    }
+
+    pub fn medium() -> Medium {
+        Medium::new(0.9, 4.0)
+    }
+
+    pub fn capture(
+        w: usize,
+        h: usize,
+        depths: &[f64],
+    ) -> (Vec<Plane>, Vec<(CheckerPattern, Plane)>) {
+        let truth: Vec<Plane> = (0..depths.len())
+            .map(|i| texture(w, h, 11 + i as u64))
+            .collect();
+        let scene = Scene {
+            medium: medium(),
+            layers: depths
+                .iter()
+                .zip(&truth)
+                .map(|(&d, r)| Layer {
+                    depth_t: d,
+                    radiance: r.clone(),
+                })
+                .collect(),
+        };
+        let model = ForwardModel::new(&scene).unwrap();
+        let frames = PhaseScheme::Diagonal3
+            .plan(&default_pitches())
+            .into_iter()
+            .map(|p| (p, model.render(&p)))
+            .collect();
+        (truth, frames)
+    }
+
+    pub fn capture_noisy(
+        w: usize,
+        h: usize,
+        depths: &[f64],
+        noise: f32,
+    ) -> (Vec<Plane>, Vec<(CheckerPattern, Plane)>) {
+        let (truth, mut frames) = capture(w, h, depths);
+        if noise > 0.0 {
+            let mut rng = ChaCha8Rng::seed_from_u64(99);
+            for (_, f) in &mut frames {
+                let sd = noise * f.max();
+                let nd = Normal::new(0.0, sd).unwrap();
+                f.data.iter_mut().for_each(|v| *v += nd.sample(&mut rng));
+            }
+        }
+        (truth, frames)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::tests_support::*;
+    use super::*;
+    use crate::pattern::PhaseScheme;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    #[test]
+    fn adjoint_is_the_adjoint() {
+        let (w, h) = (37, 29);
+        let mut m = medium();
+        m.psf_radius_px = 9;
+        let patterns = PhaseScheme::Diagonal3.plan(&[3, 5, 8]);
+        let op = Operator::new(&patterns, &[3.0, 9.0], &m, w, h).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let x: Vec<Vec<f32>> = (0..2)
+            .map(|_| (0..w * h).map(|_| rng.random_range(-1.0..1.0)).collect())
+            .collect();
+        let y: Vec<Vec<f32>> = (0..patterns.len())
+            .map(|_| (0..w * h).map(|_| rng.random_range(-1.0..1.0)).collect())
+            .collect();
+        let fx = op.forward(&x);
+        let fty = op.adjoint(&y);
+        let lhs: f64 = fx.iter().zip(&y).map(|(a, b)| dot(a, b)).sum();
+        let rhs: f64 = x.iter().zip(&fty).map(|(a, b)| dot(a, b)).sum();
+        assert!(
+            (lhs - rhs).abs() <= 1e-4 * lhs.abs().max(rhs.abs()),
+            "{lhs} vs {rhs}"
+        );
+        // The fused normal operator agrees with forward + adjoint.
+        let mut q = vec![vec![0.0; w * h]; patterns.len()];
+        let n = op.normal(&x, &mut q);
+        let n2 = op.adjoint(&fx);
+        for (a, b) in n.iter().flatten().zip(n2.iter().flatten()) {
+            assert!((a - b).abs() < 1e-4 * (1.0 + b.abs()));
+        }
+        // Pad and fold are adjoint.
+        let xp = op.pad(&x[0]);
+        let g: Vec<f32> = (0..xp.len()).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let (a, b) = (dot(&xp, &g), dot(&x[0], &op.fold(&g)));
+        assert!((a - b).abs() < 1e-6 * a.abs().max(1.0));
+    }
+
+    #[test]
+    fn forward_operator_matches_forward_model() {
+        let (truth, frames) = capture(40, 36, &[5.0, 15.0]);
+        let misfit = relative_misfit(&frames, &[5.0, 15.0], &medium(), &truth).unwrap();
+        assert!(misfit < 1e-9, "misfit {misfit}");
+        let zeros = vec![Plane::zeros(40, 36); 2];
+        let m0 = relative_misfit(&frames, &[5.0, 15.0], &medium(), &zeros).unwrap();
+        assert!((m0 - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn recovers_two_layers_with_true_depths() {
+        let depths = [5.0, 15.0];
+        let (truth, frames) = capture(64, 64, &depths);
+        let opts = ModelOptions::default();
+        let fit = invert(
+            &frames,
+            &depths,
+            &medium(),
+            None,
+            &opts,
+            &|| false,
+            &|_, _| {},
+        )
+        .unwrap();
+        let (z0, z1) = (
+            zncc(&fit.slices[0], &truth[0]),
+            zncc(&fit.slices[1], &truth[1]),
+        );
+        eprintln!(
+            "iterations {} residual {:.2e} zncc {z0:.4} {z1:.4}",
+            fit.iterations, fit.relative_residual
+        );
+        assert!(z0 >= 0.95, "top zncc {z0}");
+        assert!(z1 >= 0.8, "bottom zncc {z1}");
+        assert!(fit.relative_residual < 0.01 * fit.residual_history[0]);
+        // Starting from the (perturbed) truth converges at least as well.
+        let init: Vec<Plane> = truth
+            .iter()
+            .map(|t| {
+                let mut p = t.clone();
+                p.scale(0.8);
+                p
+            })
+            .collect();
+        let fit2 = invert(
+            &frames,
+            &depths,
+            &medium(),
+            Some(&init),
+            &opts,
+            &|| false,
+            &|_, _| {},
+        )
+        .unwrap();
+        assert!(zncc(&fit2.slices[0], &truth[0]) >= z0 - 0.01);
+        // Non-negative variant.
+        let nn = ModelOptions {
+            non_negative: true,
+            ..opts
+        };
+        let fit3 = invert(
+            &frames,
+            &depths,
+            &medium(),
+            None,
+            &nn,
+            &|| false,
+            &|_, _| {},
+        )
+        .unwrap();
+        assert!(fit3.slices.iter().all(|s| s.min() >= 0.0));
+        assert!(zncc(&fit3.slices[0], &truth[0]) >= 0.95);
+    }
+
+    #[test]
+    fn cancel_and_bad_input() {
+        let (_, frames) = capture(24, 20, &[5.0]);
+        let r = invert(
+            &frames,
+            &[5.0],
+            &medium(),
+            None,
+            &ModelOptions::default(),
+            &|| true,
+            &|_, _| {},
+        );
+        assert!(matches!(r, Err(SolverError::Cancelled)));
+        let bad = vec![Plane::zeros(23, 20)];
+        assert!(
+            invert(
+                &frames,
+                &[5.0],
+                &medium(),
+                Some(&bad),
+                &ModelOptions::default(),
+                &|| false,
+                &|_, _| {}
+            )
+            .is_err()
+        );
+        assert!(
+            invert(
+                &[],
+                &[5.0],
+                &medium(),
+                None,
+                &ModelOptions::default(),
+                &|| false,
+                &|_, _| {}
+            )
+            .is_err()
+        );
+    }
+}
+
+#[cfg(test)]
+mod diag {
+    use super::tests_support::*;
+    use super::*;
+
+    #[test]
+    #[ignore]
+    fn diagnose() {
+        let n: usize = std::env::var("N")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(64);
+        let mu: f64 = std::env::var("MU")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(1e-4);
+        let it: usize = std::env::var("IT")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(60);
+        let noise: f32 = std::env::var("NOISE")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0.0);
+        let pc = std::env::var("PC").unwrap_or_default();
+        let depths: Vec<f64> = std::env::var("DEPTHS")
+            .unwrap_or("5,15".into())
+            .split(',')
+            .map(|v| v.parse().unwrap())
+            .collect();
+        let (truth, frames) = capture_noisy(n, n, &depths, noise);
+        let opts = ModelOptions {
+            max_iterations: it,
+            regularization: mu,
+            tolerance: 1e-9,
+            preconditioner: match pc.as_str() {
+                "none" => Preconditioner::None,
+                "block" => Preconditioner::FrequencyBlock,
+                _ => Preconditioner::Jacobi,
+            },
+            ..Default::default()
+        };
+        let t = std::time::Instant::now();
+        let fit = invert(
+            &frames,
+            &depths,
+            &medium(),
+            None,
+            &opts,
+            &|| false,
+            &|k, r| {
+                if k % 5 == 0 {
+                    eprintln!("  it {k} res {r:.3e}");
+                }
+            },
+        )
+        .unwrap();
+        eprintln!(
+            "time {:.3}s iterations {} residual {:.3e} zncc {:.4} {:.4}",
+            t.elapsed().as_secs_f64(),
+            fit.iterations,
+            fit.relative_residual,
+            zncc(&fit.slices[0], &truth[0]),
+            zncc(fit.slices.last().unwrap(), truth.last().unwrap())
+        );
+    }
+}
