@@ -73,8 +73,10 @@ pub enum Preconditioner {
 pub struct ModelOptions {
     /// Iteration cap (default 60).
     pub max_iterations: usize,
-    /// Stop when the preconditioned gradient norm falls below this fraction of its
-    /// initial value (default 1e-3).
+    /// Stop when the (preconditioned) gradient norm falls below this fraction of
+    /// its initial value (default 1e-6: the well-determined low frequencies dominate
+    /// the gradient, so a looser value stops long before the deep layer converges;
+    /// 1e-3 stopped after 8 iterations at 0.84/0.56 ZNCC in the 64² test).
     pub tolerance: f64,
     /// Weight `μ` of the gradient penalty, dimensionless: `λ = μ · c₀` with `c₀` the
     /// data term's mean curvature at zero frequency (`≈ Σ_f mean(P_{i,f}²)` for
@@ -93,7 +95,7 @@ impl Default for ModelOptions {
     fn default() -> Self {
         Self {
             max_iterations: 60,
-            tolerance: 1e-3,
+            tolerance: 1e-6,
             regularization: 1e-4,
             non_negative: false,
             preconditioner: Preconditioner::None,
