@@ -71,7 +71,9 @@ pub enum Preconditioner {
 /// Options of [`invert`].
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ModelOptions {
-    /// Iteration cap (default 60).
+    /// Iteration cap (default 30: on the 256² two-layer diagonal3 benchmark with
+    /// noise 0.002, 20 / 30 / 60 iterations give ZNCC 0.94/0.73, 0.97/0.80 and
+    /// 0.99/0.91 at ~45 ms per iteration on 2 cores).
     pub max_iterations: usize,
     /// Stop when the (preconditioned) gradient norm falls below this fraction of
     /// its initial value (default 1e-6: the well-determined low frequencies dominate
@@ -94,7 +96,7 @@ pub struct ModelOptions {
 impl Default for ModelOptions {
     fn default() -> Self {
         Self {
-            max_iterations: 60,
+            max_iterations: 30,
             tolerance: 1e-6,
             regularization: 1e-4,
             non_negative: false,
