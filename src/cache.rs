@@ -25,8 +25,12 @@ impl DiskRatioStore {
         let dir = std::env::var_os("LAMINA_CACHE_DIR")
             .map(PathBuf::from)
             .or_else(|| std::env::var_os("XDG_CACHE_HOME").map(|d| PathBuf::from(d).join("lamina")))
-            .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache").join("lamina")));
-        Self { dir: dir.map(|d| d.join("ratio")) }
+            .or_else(|| {
+                std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache").join("lamina"))
+            });
+        Self {
+            dir: dir.map(|d| d.join("ratio")),
+        }
     }
 
     fn path(&self, key: &str) -> Option<PathBuf> {
@@ -46,7 +50,12 @@ impl RatioStore for DiskRatioStore {
         if (r, c) != (rows, cols) {
             return None;
         }
-        Some(bytes[28..].chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes"))).collect())
+        Some(
+            bytes[28..]
+                .chunks_exact(8)
+                .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")))
+                .collect(),
+        )
     }
 
     fn store(&self, key: &str, rows: usize, cols: usize, values: &[f64]) {
@@ -55,7 +64,9 @@ impl RatioStore for DiskRatioStore {
         bytes.extend_from_slice(MAGIC);
         bytes.extend_from_slice(&(rows as u64).to_le_bytes());
         bytes.extend_from_slice(&(cols as u64).to_le_bytes());
-        values.iter().for_each(|v| bytes.extend_from_slice(&v.to_le_bytes()));
+        values
+            .iter()
+            .for_each(|v| bytes.extend_from_slice(&v.to_le_bytes()));
         let result = path
             .parent()
             .map(std::fs::create_dir_all)
@@ -74,9 +85,14 @@ mod tests {
     #[test]
     fn round_trip_and_damage_is_ignored() {
         let dir = tempfile::tempdir().unwrap();
-        let store = DiskRatioStore { dir: Some(dir.path().join("ratio")) };
+        let store = DiskRatioStore {
+            dir: Some(dir.path().join("ratio")),
+        };
         store.store("abc", 2, 3, &[1.0, 2.0, 3.0, 4.0, 5.0, 6.5]);
-        assert_eq!(store.load("abc", 2, 3).unwrap(), vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.5]);
+        assert_eq!(
+            store.load("abc", 2, 3).unwrap(),
+            vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.5]
+        );
         assert!(store.load("abc", 3, 2).is_none());
         let p = dir.path().join("ratio/abc.bin");
         let mut b = std::fs::read(&p).unwrap();

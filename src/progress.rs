@@ -17,7 +17,10 @@ pub struct StageBars {
 impl StageBars {
     /// Bars when stderr is a terminal and `quiet` is not set.
     pub fn new(quiet: bool) -> Self {
-        Self { enabled: !quiet && std::io::stderr().is_terminal(), current: Mutex::new(None) }
+        Self {
+            enabled: !quiet && std::io::stderr().is_terminal(),
+            current: Mutex::new(None),
+        }
     }
 
     /// A plain bar for a counted loop (e.g. rendering frames).

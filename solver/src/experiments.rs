@@ -41,12 +41,21 @@ pub fn simulate_textures(
 ) -> Result<SimulatedCapture> {
     let scene = Scene {
         medium,
-        layers: layers.iter().map(|&(id, t)| Layer { depth_t: t, radiance: texture(id, size, size) }).collect(),
+        layers: layers
+            .iter()
+            .map(|&(id, t)| Layer {
+                depth_t: t,
+                radiance: texture(id, size, size),
+            })
+            .collect(),
     };
     let plan = scheme.plan(&default_pitches());
     let mut rendered = render_capture(&scene, &plan)?;
     add_noise(&mut rendered, noise, seed)?;
-    Ok(SimulatedCapture { scene, frames: plan.into_iter().zip(rendered).collect() })
+    Ok(SimulatedCapture {
+        scene,
+        frames: plan.into_iter().zip(rendered).collect(),
+    })
 }
 
 /// Solve a simulated capture with `opts`.
@@ -66,7 +75,11 @@ pub fn layer_scores(capture: &SimulatedCapture, out: &SolveOutput) -> Vec<f64> {
         .iter()
         .map(|l| {
             let i = (0..out.depths.len())
-                .min_by(|&a, &b| (out.depths[a] - l.depth_t).abs().total_cmp(&(out.depths[b] - l.depth_t).abs()))
+                .min_by(|&a, &b| {
+                    (out.depths[a] - l.depth_t)
+                        .abs()
+                        .total_cmp(&(out.depths[b] - l.depth_t).abs())
+                })
                 .expect("at least one slice");
             zncc(&l.radiance, &out.slices[i])
         })
@@ -163,7 +176,11 @@ pub const FOUND_TOLERANCE: f64 = 0.10;
 /// Whether `selected` is exactly the `truth` depths, each within 10%.
 pub fn depths_found(truth: &[f64], selected: &[f64]) -> bool {
     truth.len() == selected.len()
-        && truth.iter().all(|&t| selected.iter().any(|&s| (s - t).abs() <= FOUND_TOLERANCE * t + 1e-9))
+        && truth.iter().all(|&t| {
+            selected
+                .iter()
+                .any(|&s| (s - t).abs() <= FOUND_TOLERANCE * t + 1e-9)
+        })
 }
 
 /// Run the Table-1 protocol with `opts` (depths given or automatic). Scenes run
@@ -188,7 +205,13 @@ pub fn table1(
         let res = solve_capture(&cap, opts)?;
         let seconds = started.elapsed().as_secs_f64();
         let found = depths_found(&protocol.depths, &res.depths);
-        out.push(SceneOutcome { textures: (top, bottom), depths: res.depths.clone(), zncc: layer_scores(&cap, &res), found, seconds });
+        out.push(SceneOutcome {
+            textures: (top, bottom),
+            depths: res.depths.clone(),
+            zncc: layer_scores(&cap, &res),
+            found,
+            seconds,
+        });
         progress(i + 1, pairs.len());
     }
     Ok(out)
@@ -196,7 +219,10 @@ pub fn table1(
 
 /// Options with the protocol's true depths given.
 pub fn given_depths(opts: &SolveOptions, depths: &[f64]) -> SolveOptions {
-    SolveOptions { depths: DepthChoice::Given(depths.to_vec()), ..opts.clone() }
+    SolveOptions {
+        depths: DepthChoice::Given(depths.to_vec()),
+        ..opts.clone()
+    }
 }
 
 /// One cell of the approximation experiment (Fig. 4).
@@ -234,8 +260,15 @@ pub fn approximation(
                         sep.push(p, f)?;
                     }
                     let truth = &cap.scene.layers[0].radiance;
-                    let z = sep.finish()?.iter().map(|s| zncc(&s.direct, truth)).collect();
-                    progress(done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1, depths.len() * textures);
+                    let z = sep
+                        .finish()?
+                        .iter()
+                        .map(|s| zncc(&s.direct, truth))
+                        .collect();
+                    progress(
+                        done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1,
+                        depths.len() * textures,
+                    );
                     Ok(z)
                 })
                 .collect::<Result<_>>()?;

@@ -91,6 +91,11 @@ pub struct ModelOptions {
     pub non_negative: bool,
     /// The preconditioner (default [`Preconditioner::None`]).
     pub preconditioner: Preconditioner,
+    /// Leave the frame pixels within this many px of the edge out of the data
+    /// term (default 0). The depth search fits crops of larger captures, whose
+    /// edges the mirror padding does not model; ignoring a band keeps that model
+    /// error out of the residual.
+    pub ignore_border_px: usize,
 }
 
 impl Default for ModelOptions {
@@ -101,6 +106,7 @@ impl Default for ModelOptions {
             regularization: 1e-4,
             non_negative: false,
             preconditioner: Preconditioner::None,
+            ignore_border_px: 0,
         }
     }
 }
@@ -254,6 +260,8 @@ struct Operator {
     /// Source index of each padded column / row (mirror padding).
     src_x: Vec<usize>,
     src_y: Vec<usize>,
+    /// Frame pixels this close to the edge are left out of the data term.
+    ignore_border: usize,
 }
 
 fn reflect_table(n: usize, pad: usize) -> Vec<usize> {
@@ -280,8 +288,14 @@ impl Operator {
         medium: &Medium,
         w: usize,
         h: usize,
+        ignore_border: usize,
     ) -> Result<Self> {
         medium.validate()?;
+        if 2 * ignore_border >= w.min(h) {
+            return Err(SolverError::InvalidParameter(format!(
+                "ignoring {ignore_border} px at the border leaves nothing of a {w}x{h} frame"
+            )));
+        }
         if depths.is_empty() {
             return Err(SolverError::NotEnoughData("no depths to fit".into()));
         }
@@ -320,6 +334,7 @@ impl Operator {
             illum,
             src_x: reflect_table(w, r),
             src_y: reflect_table(h, r),
+            ignore_border,
         })
     }
 
@@ -383,15 +398,46 @@ impl Operator {
             out[y * self.w..(y + 1) * self.w]
                 .copy_from_slice(&ws.ogrid[(y + r) * gw + r..(y + r) * gw + r + self.w]);
         }
+        self.mask_border(out);
+    }
+
+    /// Zero the frame pixels left out of the data term (the mask `M` of
+    /// `min ||M (F x − b)||²`; `M² = M`, so applying it in both the forward and
+    /// the adjoint keeps the normal operator `Fᵀ M F`).
+    fn mask_border(&self, frame: &mut [f32]) {
+        let b = self.ignore_border;
+        if b == 0 {
+            return;
+        }
+        let (w, h) = (self.w, self.h);
+        for y in 0..h {
+            let row = &mut frame[y * w..(y + 1) * w];
+            if y < b || y + b >= h {
+                row.iter_mut().for_each(|v| *v = 0.0);
+            } else {
+                row[..b].iter_mut().for_each(|v| *v = 0.0);
+                row[w - b..].iter_mut().for_each(|v| *v = 0.0);
+            }
+        }
     }
 
     /// `acc_i += (F_{i,f})ᵀ y` before folding (on the padded domain).
     fn adjoint_frame(&self, f: usize, y: &[f32], ws: &mut Workspace, acc: &mut [Vec<f32>]) {
         let gw = self.fft.width();
         let (r, pw) = (self.r, self.pw);
+        let b = self.ignore_border;
         for yy in 0..self.h {
-            ws.ygrid[(yy + r) * gw + r..(yy + r) * gw + r + self.w]
-                .copy_from_slice(&y[yy * self.w..(yy + 1) * self.w]);
+            let dst = &mut ws.ygrid[(yy + r) * gw + r..(yy + r) * gw + r + self.w];
+            dst.copy_from_slice(&y[yy * self.w..(yy + 1) * self.w]);
+            if b > 0 {
+                if yy < b || yy + b >= self.h {
+                    dst.iter_mut().for_each(|v| *v = 0.0);
+                } else {
+                    let w = self.w;
+                    dst[..b].iter_mut().for_each(|v| *v = 0.0);
+                    dst[w - b..].iter_mut().for_each(|v| *v = 0.0);
+                }
+            }
         }
         self.fft.forward_seq(&ws.ygrid, &mut ws.acc);
         for (i, acc_i) in acc.iter_mut().enumerate() {
@@ -883,7 +929,7 @@ pub fn invert(
         )));
     }
     let patterns: Vec<CheckerPattern> = frames.iter().map(|(p, _)| *p).collect();
-    let op = Operator::new(&patterns, depths, medium, w, h)?;
+    let op = Operator::new(&patterns, depths, medium, w, h, opts.ignore_border_px)?;
     let l = depths.len();
     let n = w * h;
     if cancel() {
@@ -905,7 +951,14 @@ pub fn invert(
                 .collect()
         });
 
-    let observed: Vec<Vec<f32>> = frames.iter().map(|(_, f)| f.data.clone()).collect();
+    let observed: Vec<Vec<f32>> = frames
+        .iter()
+        .map(|(_, f)| {
+            let mut d = f.data.clone();
+            op.mask_border(&mut d);
+            d
+        })
+        .collect();
     let b_norm = norm2_frames(&observed).sqrt();
     let mut x: Vec<Vec<f32>> = match init {
         Some(s) => s
@@ -1109,7 +1162,7 @@ pub fn relative_misfit(
     let (w, h) = check_frames(frames)?;
     check_slices(slices, depths, w, h, "slice")?;
     let patterns: Vec<CheckerPattern> = frames.iter().map(|(p, _)| *p).collect();
-    let op = Operator::new(&patterns, depths, medium, w, h)?;
+    let op = Operator::new(&patterns, depths, medium, w, h, 0)?;
     let x: Vec<Vec<f32>> = slices.iter().map(|s| s.data.clone()).collect();
     let fx = op.forward(&x);
     let (num, den) = frames
@@ -1243,34 +1296,44 @@ mod tests {
         let mut m = medium();
         m.psf_radius_px = 9;
         let patterns = PhaseScheme::Diagonal3.plan(&[3, 5, 8]);
-        let op = Operator::new(&patterns, &[3.0, 9.0], &m, w, h).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(5);
-        let x: Vec<Vec<f32>> = (0..2)
-            .map(|_| (0..w * h).map(|_| rng.random_range(-1.0..1.0)).collect())
-            .collect();
-        let y: Vec<Vec<f32>> = (0..patterns.len())
-            .map(|_| (0..w * h).map(|_| rng.random_range(-1.0..1.0)).collect())
-            .collect();
-        let fx = op.forward(&x);
-        let fty = op.adjoint(&y);
-        let lhs: f64 = fx.iter().zip(&y).map(|(a, b)| dot(a, b)).sum();
-        let rhs: f64 = x.iter().zip(&fty).map(|(a, b)| dot(a, b)).sum();
-        assert!(
-            (lhs - rhs).abs() <= 1e-4 * lhs.abs().max(rhs.abs()),
-            "{lhs} vs {rhs}"
-        );
-        // The fused normal operator agrees with forward + adjoint.
-        let mut q = vec![vec![0.0; w * h]; patterns.len()];
-        let n = op.normal(&x, &mut q);
-        let n2 = op.adjoint(&fx);
-        for (a, b) in n.iter().flatten().zip(n2.iter().flatten()) {
-            assert!((a - b).abs() < 1e-4 * (1.0 + b.abs()));
+        // With and without a masked border band (the operator is then M F).
+        for border in [4usize, 0] {
+            let op = Operator::new(&patterns, &[3.0, 9.0], &m, w, h, border).unwrap();
+            let x: Vec<Vec<f32>> = (0..2)
+                .map(|_| (0..w * h).map(|_| rng.random_range(-1.0..1.0)).collect())
+                .collect();
+            let y: Vec<Vec<f32>> = (0..patterns.len())
+                .map(|_| (0..w * h).map(|_| rng.random_range(-1.0..1.0)).collect())
+                .collect();
+            let fx = op.forward(&x);
+            let fty = op.adjoint(&y);
+            let lhs: f64 = fx.iter().zip(&y).map(|(a, b)| dot(a, b)).sum();
+            let rhs: f64 = x.iter().zip(&fty).map(|(a, b)| dot(a, b)).sum();
+            assert!(
+                (lhs - rhs).abs() <= 1e-4 * lhs.abs().max(rhs.abs()),
+                "{lhs} vs {rhs}"
+            );
+            // The fused normal operator agrees with forward + adjoint.
+            let mut q = vec![vec![0.0; w * h]; patterns.len()];
+            let n = op.normal(&x, &mut q);
+            let n2 = op.adjoint(&fx);
+            for (a, b) in n.iter().flatten().zip(n2.iter().flatten()) {
+                assert!((a - b).abs() < 1e-4 * (1.0 + b.abs()));
+            }
+            if border > 0 {
+                assert!(
+                    fx[0][0] == 0.0 && fx[0][w * h - 1] == 0.0,
+                    "border is masked"
+                );
+                continue;
+            }
+            // Pad and fold are adjoint.
+            let xp = op.pad(&x[0]);
+            let g: Vec<f32> = (0..xp.len()).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let (a, b) = (dot(&xp, &g), dot(&x[0], &op.fold(&g)));
+            assert!((a - b).abs() < 1e-6 * a.abs().max(1.0));
         }
-        // Pad and fold are adjoint.
-        let xp = op.pad(&x[0]);
-        let g: Vec<f32> = (0..xp.len()).map(|_| rng.random_range(-1.0..1.0)).collect();
-        let (a, b) = (dot(&xp, &g), dot(&x[0], &op.fold(&g)));
-        assert!((a - b).abs() < 1e-6 * a.abs().max(1.0));
     }
 
     #[test]

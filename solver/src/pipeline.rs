@@ -168,13 +168,23 @@ impl Pipeline {
         }
         let keep_frames = opts.method == Method::Model
             || (opts.depths == DepthChoice::Auto && opts.select == SelectMethod::Model);
-        Ok(Self { medium, opts, separator: StreamingSeparator::new(), shifts: BTreeMap::new(), frames: Vec::new(), keep_frames })
+        Ok(Self {
+            medium,
+            opts,
+            separator: StreamingSeparator::new(),
+            shifts: BTreeMap::new(),
+            frames: Vec::new(),
+            keep_frames,
+        })
     }
 
     /// Fold in one frame.
     pub fn push(&mut self, pattern: CheckerPattern, frame: Plane) -> Result<()> {
         self.separator.push(&pattern, &frame)?;
-        self.shifts.entry(pattern.pitch_px).or_default().push(pattern.shift_px);
+        self.shifts
+            .entry(pattern.pitch_px)
+            .or_default()
+            .push(pattern.shift_px);
         if self.keep_frames {
             self.frames.push((pattern, frame));
         }
@@ -187,15 +197,35 @@ impl Pipeline {
     }
 
     /// Run everything after the last frame.
-    pub fn finish(self, store: &dyn RatioStore, cancel: CancelFn<'_>, progress: ProgressFn<'_>) -> Result<SolveOutput> {
-        let Pipeline { medium, opts, separator, shifts, frames, .. } = self;
+    pub fn finish(
+        self,
+        store: &dyn RatioStore,
+        cancel: CancelFn<'_>,
+        progress: ProgressFn<'_>,
+    ) -> Result<SolveOutput> {
+        let Pipeline {
+            medium,
+            opts,
+            separator,
+            shifts,
+            frames,
+            ..
+        } = self;
         let mut diag = serde_json::Map::new();
         let separations = separator.finish()?;
-        let pitches: Vec<PitchShifts> =
-            shifts.into_iter().map(|(pitch_px, shifts)| PitchShifts { pitch_px, shifts }).collect();
+        let pitches: Vec<PitchShifts> = shifts
+            .into_iter()
+            .map(|(pitch_px, shifts)| PitchShifts { pitch_px, shifts })
+            .collect();
         let direct: Vec<Plane> = separations.iter().map(|s| s.direct.clone()).collect();
         let (w, h) = (direct[0].width, direct[0].height);
-        let check = || if cancel() { Err(SolverError::Cancelled) } else { Ok(()) };
+        let check = || {
+            if cancel() {
+                Err(SolverError::Cancelled)
+            } else {
+                Ok(())
+            }
+        };
 
         // Which candidate grid the ratio matrix needs.
         let needs_lasso = opts.thickness_patch.is_some()
@@ -204,14 +234,21 @@ impl Pipeline {
         progress(Stage::Ratio, 0, 1);
         let a_full = if needs_lasso || opts.depths == DepthChoice::Auto {
             Some(ratio_matrix(
-                &RatioInputs { medium, candidates: opts.candidates.clone(), pitches: pitches.clone() },
+                &RatioInputs {
+                    medium,
+                    candidates: opts.candidates.clone(),
+                    pitches: pitches.clone(),
+                },
                 store,
             )?)
         } else {
             None
         };
         progress(Stage::Ratio, 1, 1);
-        diag.insert("ratio_seconds".into(), started.elapsed().as_secs_f64().into());
+        diag.insert(
+            "ratio_seconds".into(),
+            started.elapsed().as_secs_f64().into(),
+        );
         check()?;
 
         let mut supports: Option<PixelSupports> = None;
@@ -225,7 +262,10 @@ impl Pipeline {
             })?;
             let secs = started.elapsed().as_secs_f64();
             diag.insert("lasso_seconds".into(), secs.into());
-            diag.insert("lasso_pixels_per_second".into(), ((w * h) as f64 / secs.max(1e-9)).into());
+            diag.insert(
+                "lasso_pixels_per_second".into(),
+                ((w * h) as f64 / secs.max(1e-9)).into(),
+            );
             diag.insert("lasso_non_converged".into(), s.non_converged.into());
             supports = Some(s);
         }
@@ -244,7 +284,11 @@ impl Pipeline {
                     let counts = supports.as_ref().expect("lasso ran").counts_per_candidate();
                     let p = select_paper(&opts.candidates, &counts, &opts.paper)?;
                     progress(Stage::Select, 1, 1);
-                    (p.selected_depths(), Some(p), "f(T): pixels with a non-zero lasso coefficient (Eq. 16)".to_string())
+                    (
+                        p.selected_depths(),
+                        Some(p),
+                        "f(T): pixels with a non-zero lasso coefficient (Eq. 16)".to_string(),
+                    )
                 }
                 SelectMethod::Model => {
                     let a = a_full.as_ref().expect("built above");
@@ -258,37 +302,70 @@ impl Pipeline {
                         cancel,
                         &|done, total| progress(Stage::Select, done, total),
                     )?;
-                    diag.insert("selection_fits".into(), serde_json::to_value(&sel.trace).unwrap_or_default());
-                    diag.insert("selection_by_layer_count".into(), serde_json::to_value(&sel.by_layer_count).unwrap_or_default());
+                    diag.insert(
+                        "selection_fits".into(),
+                        serde_json::to_value(&sel.trace).unwrap_or_default(),
+                    );
+                    diag.insert(
+                        "selection_by_layer_count".into(),
+                        serde_json::to_value(&sel.by_layer_count).unwrap_or_default(),
+                    );
                     let score = sel.score_name.clone();
                     (sel.profile.selected_depths(), Some(sel.profile), score)
                 }
             },
         };
-        diag.insert("select_seconds".into(), started.elapsed().as_secs_f64().into());
+        diag.insert(
+            "select_seconds".into(),
+            started.elapsed().as_secs_f64().into(),
+        );
         if depths.is_empty() {
-            return Err(SolverError::NotEnoughData("no informative depth was found".into()));
+            return Err(SolverError::NotEnoughData(
+                "no informative depth was found".into(),
+            ));
         }
         check()?;
 
         // Eq. 17 at the chosen depths.
         let started = Instant::now();
         progress(Stage::Recover, 0, 1);
-        let a_sel = ratio_matrix(&RatioInputs { medium, candidates: depths.clone(), pitches }, store)?;
+        let a_sel = ratio_matrix(
+            &RatioInputs {
+                medium,
+                candidates: depths.clone(),
+                pitches,
+            },
+            store,
+        )?;
         let mut slices = recover_slices(&a_sel, &direct, opts.recovery)?;
         progress(Stage::Recover, 1, 1);
-        diag.insert("recover_seconds".into(), started.elapsed().as_secs_f64().into());
+        diag.insert(
+            "recover_seconds".into(),
+            started.elapsed().as_secs_f64().into(),
+        );
         check()?;
 
         if opts.method == Method::Model {
             let started = Instant::now();
             let total = opts.model.max_iterations as u64;
-            let fit = invert(&frames, &depths, &medium, Some(&slices), &opts.model, cancel, &|it, _res| {
-                progress(Stage::Model, it as u64, total)
-            })?;
-            diag.insert("model_seconds".into(), started.elapsed().as_secs_f64().into());
+            let fit = invert(
+                &frames,
+                &depths,
+                &medium,
+                Some(&slices),
+                &opts.model,
+                cancel,
+                &|it, _res| progress(Stage::Model, it as u64, total),
+            )?;
+            diag.insert(
+                "model_seconds".into(),
+                started.elapsed().as_secs_f64().into(),
+            );
             diag.insert("model_iterations".into(), fit.iterations.into());
-            diag.insert("model_relative_residual".into(), fit.relative_residual.into());
+            diag.insert(
+                "model_relative_residual".into(),
+                fit.relative_residual.into(),
+            );
             slices = fit.slices;
         }
         check()?;

@@ -221,6 +221,9 @@ pub struct ModelSelection {
     pub max_layers: usize,
     /// Side of the central crop the model is fitted on, px.
     pub crop_px: usize,
+    /// When the crop is smaller than the capture, frame pixels this close to the
+    /// crop's edge are left out of the fits.
+    pub crop_border_px: usize,
     /// Phases per pitch used for the fits (the first ones of each pitch).
     pub phases_per_pitch: usize,
     /// CG iterations of each model fit.
@@ -238,6 +241,7 @@ impl Default for ModelSelection {
         Self {
             max_layers: 3,
             crop_px: 128,
+            crop_border_px: 16,
             phases_per_pitch: 3,
             fit_iterations: 150,
             min_separation: 1.0,
@@ -313,7 +317,11 @@ impl SubspaceScorer {
         }
         let gram = a.transpose() * a;
         let gram_c = a.transpose() * &c * a;
-        Self { gram, gram_c, trace_c: c.trace().max(1e-300) }
+        Self {
+            gram,
+            gram_c,
+            trace_c: c.trace().max(1e-300),
+        }
     }
 
     /// Fraction of `Σ ||D||²` outside the span of the columns `set`.
@@ -377,7 +385,10 @@ fn selection_data(
             sub.push((shifted, frame.crop(x0, y0, side_w, side_h)));
         }
     }
-    let direct_crop = direct.iter().map(|d| d.crop(x0, y0, side_w, side_h)).collect();
+    let direct_crop = direct
+        .iter()
+        .map(|d| d.crop(x0, y0, side_w, side_h))
+        .collect();
     (sub, direct_crop)
 }
 
@@ -406,14 +417,29 @@ impl Evaluator<'_> {
             return Ok(*v);
         }
         let a = ratio_matrix(
-            &RatioInputs { medium: self.medium, candidates: key.clone(), pitches: self.pitches.clone() },
+            &RatioInputs {
+                medium: self.medium,
+                candidates: key.clone(),
+                pitches: self.pitches.clone(),
+            },
             &crate::ratio::NoStore,
         )?;
         let init = recover_slices(&a, &self.direct, Recovery::LeastSquares)?;
-        let fit = invert(&self.frames, &key, &self.medium, Some(&init), &self.model_opts, self.cancel, &|_, _| {})?;
+        let fit = invert(
+            &self.frames,
+            &key,
+            &self.medium,
+            Some(&init),
+            &self.model_opts,
+            self.cancel,
+            &|_, _| {},
+        )?;
         let misfit = fit.relative_residual * fit.relative_residual;
         self.memo.push((key.clone(), misfit));
-        self.trace.push(Evaluation { depths: key, misfit });
+        self.trace.push(Evaluation {
+            depths: key,
+            misfit,
+        });
         self.budget = self.budget.max(self.trace.len() as u64 + 1);
         (self.progress)(self.trace.len() as u64, self.budget);
         Ok(misfit)
@@ -421,7 +447,11 @@ impl Evaluator<'_> {
 
     /// Discrete golden-section search of `f(values[i])` over `values` (assumed
     /// unimodal); returns the best index seen and its value.
-    fn golden(&mut self, len: usize, mut f: impl FnMut(&mut Self, usize) -> Result<f64>) -> Result<(usize, f64)> {
+    fn golden(
+        &mut self,
+        len: usize,
+        mut f: impl FnMut(&mut Self, usize) -> Result<f64>,
+    ) -> Result<(usize, f64)> {
         if len == 0 {
             return Err(SolverError::NotEnoughData("empty search range".into()));
         }
@@ -441,12 +471,19 @@ impl Evaluator<'_> {
             let a = lo + (span * (1.0 - INV_PHI)).round() as usize;
             let b = lo + (span * INV_PHI).round() as usize;
             let (a, b) = if a == b { (a, b + 1) } else { (a, b) };
-            if eval(self, a, &mut seen)? <= eval(self, b, &mut seen)? { hi = b } else { lo = a }
+            if eval(self, a, &mut seen)? <= eval(self, b, &mut seen)? {
+                hi = b
+            } else {
+                lo = a
+            }
         }
         for i in lo..=hi {
             eval(self, i, &mut seen)?;
         }
-        Ok(seen.into_iter().min_by(|x, y| x.1.total_cmp(&y.1)).expect("evaluated"))
+        Ok(seen
+            .into_iter()
+            .min_by(|x, y| x.1.total_cmp(&y.1))
+            .expect("evaluated"))
     }
 }
 
@@ -463,10 +500,14 @@ pub fn select_model(
     progress: &(dyn Fn(u64, u64) + Sync),
 ) -> Result<ModelSelectionResult> {
     if frames.is_empty() {
-        return Err(SolverError::NotEnoughData("the model-based selection needs the raw frames".into()));
+        return Err(SolverError::NotEnoughData(
+            "the model-based selection needs the raw frames".into(),
+        ));
     }
     if a_full.ncols() != candidates.len() || a_full.nrows() != direct.len() {
-        return Err(SolverError::SizeMismatch("ratio matrix does not match candidates and pitches".into()));
+        return Err(SolverError::SizeMismatch(
+            "ratio matrix does not match candidates and pitches".into(),
+        ));
     }
     let n = candidates.len();
     let max_layers = opts.max_layers.clamp(1, 3);
@@ -477,8 +518,20 @@ pub fn select_model(
     for (p, _) in &sub_frames {
         pitch_shifts.entry(p.pitch_px).or_default().push(p.shift_px);
     }
-    let pitches: Vec<PitchShifts> =
-        pitch_shifts.into_iter().map(|(pitch_px, shifts)| PitchShifts { pitch_px, shifts }).collect();
+    let pitches: Vec<PitchShifts> = pitch_shifts
+        .into_iter()
+        .map(|(pitch_px, shifts)| PitchShifts { pitch_px, shifts })
+        .collect();
+    // A crop of a larger capture has edges the mirror padding does not model:
+    // leave a band of frame pixels out of the fits.
+    let cropped =
+        direct_crop[0].width < direct[0].width || direct_crop[0].height < direct[0].height;
+    let ignore_border_px = if cropped {
+        opts.crop_border_px
+            .min(direct_crop[0].width.min(direct_crop[0].height) / 4)
+    } else {
+        0
+    };
     let pixels = direct_crop[0].len() as f64;
     let n_meas = pixels * sub_frames.len() as f64;
     let mut ev = Evaluator {
@@ -486,7 +539,11 @@ pub fn select_model(
         direct: direct_crop,
         pitches,
         medium: *medium,
-        model_opts: ModelOptions { max_iterations: opts.fit_iterations, ..ModelOptions::default() },
+        model_opts: ModelOptions {
+            max_iterations: opts.fit_iterations,
+            ignore_border_px,
+            ..ModelOptions::default()
+        },
         memo: Vec::new(),
         trace: Vec::new(),
         cancel,
@@ -496,7 +553,11 @@ pub fn select_model(
     // Indices within `window` of `t`, optionally bounded.
     let window = |t: f64, lo: f64, hi: f64| -> Vec<usize> {
         (0..n)
-            .filter(|&i| (candidates[i] - t).abs() <= opts.refine_window && candidates[i] >= lo && candidates[i] <= hi)
+            .filter(|&i| {
+                (candidates[i] - t).abs() <= opts.refine_window
+                    && candidates[i] >= lo
+                    && candidates[i] <= hi
+            })
             .collect()
     };
     let (t_lo, t_hi) = (candidates[0], candidates[n - 1]);
@@ -525,7 +586,11 @@ pub fn select_model(
         for _round in 0..2 {
             let before = pair;
             for layer in [1usize, 0] {
-                let (lo, hi) = if layer == 0 { (t_lo, pair[1] - sep) } else { (pair[0] + sep, t_hi) };
+                let (lo, hi) = if layer == 0 {
+                    (t_lo, pair[1] - sep)
+                } else {
+                    (pair[0] + sep, t_hi)
+                };
                 let idx = window(pair[layer], lo, hi);
                 if idx.is_empty() {
                     continue;
@@ -555,14 +620,30 @@ pub fn select_model(
     };
 
     // Three layers: the best pair plus the best third depth by Eq. 12, refined.
-    if max_layers >= 3 && best.len() == 2 && accept(&best[0], &best[1]) && best[1].1 > opts.exact_misfit {
+    if max_layers >= 3
+        && best.len() == 2
+        && accept(&best[0], &best[1])
+        && best[1].1 > opts.exact_misfit
+    {
         let pair_idx: Vec<usize> = best[1]
             .0
             .iter()
-            .map(|&t| (0..n).min_by(|&a, &b| (candidates[a] - t).abs().total_cmp(&(candidates[b] - t).abs())).expect("n>0"))
+            .map(|&t| {
+                (0..n)
+                    .min_by(|&a, &b| {
+                        (candidates[a] - t)
+                            .abs()
+                            .total_cmp(&(candidates[b] - t).abs())
+                    })
+                    .expect("n>0")
+            })
             .collect();
         let third = (0..n)
-            .filter(|&l| pair_idx.iter().all(|&p| (candidates[p] - candidates[l]).abs() >= sep))
+            .filter(|&l| {
+                pair_idx
+                    .iter()
+                    .all(|&p| (candidates[p] - candidates[l]).abs() >= sep)
+            })
             .min_by(|&a, &b| {
                 let ra = scorer.residual(&[pair_idx[0], pair_idx[1], a]);
                 let rb = scorer.residual(&[pair_idx[0], pair_idx[1], b]);
@@ -573,8 +654,16 @@ pub fn select_model(
             set.sort_by(f64::total_cmp);
             let mut value = ev.misfit(&set)?;
             for layer in 0..3 {
-                let lo = if layer == 0 { t_lo } else { set[layer - 1] + sep };
-                let hi = if layer == 2 { t_hi } else { set[layer + 1] - sep };
+                let lo = if layer == 0 {
+                    t_lo
+                } else {
+                    set[layer - 1] + sep
+                };
+                let hi = if layer == 2 {
+                    t_hi
+                } else {
+                    set[layer + 1] - sep
+                };
                 let idx = window(set[layer], lo, hi);
                 if idx.is_empty() {
                     continue;
@@ -601,7 +690,15 @@ pub fn select_model(
     let chosen = best[k_best].0.clone();
     let chosen_idx: Vec<usize> = chosen
         .iter()
-        .map(|&t| (0..n).min_by(|&a, &b| (candidates[a] - t).abs().total_cmp(&(candidates[b] - t).abs())).expect("n>0"))
+        .map(|&t| {
+            (0..n)
+                .min_by(|&a, &b| {
+                    (candidates[a] - t)
+                        .abs()
+                        .total_cmp(&(candidates[b] - t).abs())
+                })
+                .expect("n>0")
+        })
         .collect();
     // The plotted score: Eq. 12 fit of the chosen set with one depth moved to T.
     let score: Vec<f64> = (0..n)
@@ -616,10 +713,21 @@ pub fn select_model(
             -(r.max(1e-300)).log10()
         })
         .collect();
-    let by_layer_count =
-        best.iter().map(|(d, j)| LayerCountFit { depths: d.clone(), misfit: *j, bic: bic(d.len(), *j) }).collect();
+    let by_layer_count = best
+        .iter()
+        .map(|(d, j)| LayerCountFit {
+            depths: d.clone(),
+            misfit: *j,
+            bic: bic(d.len(), *j),
+        })
+        .collect();
     Ok(ModelSelectionResult {
-        profile: DepthProfile { candidates: candidates.to_vec(), smoothed: score.clone(), score, selected: chosen_idx },
+        profile: DepthProfile {
+            candidates: candidates.to_vec(),
+            smoothed: score.clone(),
+            score,
+            selected: chosen_idx,
+        },
         score_name: "-log10 Eq. 12 residual with one selected depth moved to T".into(),
         trace: ev.trace,
         by_layer_count,

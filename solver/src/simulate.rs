@@ -71,32 +71,41 @@ pub fn add_noise(frames: &mut [Plane], noise: Noise, seed: u64) -> Result<()> {
     if !(peak > 0.0) {
         return Ok(());
     }
-    frames.par_iter_mut().enumerate().try_for_each(|(i, frame)| -> Result<()> {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ (i as u64).wrapping_mul(0xA076_1D64_78BD_642F));
-        match noise {
-            Noise::None => {}
-            Noise::Gaussian { relative_std } => {
-                if relative_std > 0.0 {
-                    let n = Normal::new(0.0, relative_std * peak)
-                        .map_err(|e| SolverError::InvalidParameter(e.to_string()))?;
-                    frame.data.iter_mut().for_each(|v| *v += n.sample(&mut rng) as f32);
+    frames
+        .par_iter_mut()
+        .enumerate()
+        .try_for_each(|(i, frame)| -> Result<()> {
+            let mut rng =
+                ChaCha8Rng::seed_from_u64(seed ^ (i as u64).wrapping_mul(0xA076_1D64_78BD_642F));
+            match noise {
+                Noise::None => {}
+                Noise::Gaussian { relative_std } => {
+                    if relative_std > 0.0 {
+                        let n = Normal::new(0.0, relative_std * peak)
+                            .map_err(|e| SolverError::InvalidParameter(e.to_string()))?;
+                        frame
+                            .data
+                            .iter_mut()
+                            .for_each(|v| *v += n.sample(&mut rng) as f32);
+                    }
+                }
+                Noise::Poisson { peak: electrons } => {
+                    let gain = electrons / peak;
+                    for v in frame.data.iter_mut() {
+                        let lambda = (*v as f64 * gain).max(0.0);
+                        let k = if lambda > 0.0 {
+                            Poisson::new(lambda)
+                                .map_err(|e| SolverError::InvalidParameter(e.to_string()))?
+                                .sample(&mut rng)
+                        } else {
+                            0.0
+                        };
+                        *v = (k / gain) as f32;
+                    }
                 }
             }
-            Noise::Poisson { peak: electrons } => {
-                let gain = electrons / peak;
-                for v in frame.data.iter_mut() {
-                    let lambda = (*v as f64 * gain).max(0.0);
-                    let k = if lambda > 0.0 {
-                        Poisson::new(lambda).map_err(|e| SolverError::InvalidParameter(e.to_string()))?.sample(&mut rng)
-                    } else {
-                        0.0
-                    };
-                    *v = (k / gain) as f32;
-                }
-            }
-        }
-        Ok(())
-    })
+            Ok(())
+        })
 }
 
 #[cfg(test)]
@@ -106,8 +115,16 @@ mod tests {
 
     #[test]
     fn noise_parses_and_rejects_garbage() {
-        assert_eq!("gaussian:0.002".parse::<Noise>().unwrap(), Noise::Gaussian { relative_std: 0.002 });
-        assert_eq!("poisson:1000".parse::<Noise>().unwrap(), Noise::Poisson { peak: 1000.0 });
+        assert_eq!(
+            "gaussian:0.002".parse::<Noise>().unwrap(),
+            Noise::Gaussian {
+                relative_std: 0.002
+            }
+        );
+        assert_eq!(
+            "poisson:1000".parse::<Noise>().unwrap(),
+            Noise::Poisson { peak: 1000.0 }
+        );
         assert!("gaussian:-1".parse::<Noise>().is_err());
         assert!("laplace:1".parse::<Noise>().is_err());
     }
@@ -120,7 +137,12 @@ mod tests {
         let mut b = clean.clone();
         add_noise(&mut b, Noise::Gaussian { relative_std: 0.01 }, 7).unwrap();
         assert_eq!(a, b);
-        let var: f64 = a[0].data.iter().zip(&clean[0].data).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>()
+        let var: f64 = a[0]
+            .data
+            .iter()
+            .zip(&clean[0].data)
+            .map(|(x, y)| ((x - y) as f64).powi(2))
+            .sum::<f64>()
             / 40000.0;
         assert!((var.sqrt() - 0.01).abs() < 0.0005, "std {}", var.sqrt());
         assert!(zncc(&a[0], &clean[0]) > 0.99);
@@ -133,7 +155,16 @@ mod tests {
         add_noise(&mut a, Noise::Poisson { peak: 100.0 }, 1).unwrap();
         // 100 electrons at 2.0: std = 2.0 / sqrt(100) = 0.2.
         let mean = a[0].mean();
-        let var = a[0].data.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / 90000.0;
-        assert!((mean - 2.0).abs() < 0.01 && (var.sqrt() - 0.2).abs() < 0.01, "{mean} {}", var.sqrt());
+        let var = a[0]
+            .data
+            .iter()
+            .map(|&v| (v as f64 - mean).powi(2))
+            .sum::<f64>()
+            / 90000.0;
+        assert!(
+            (mean - 2.0).abs() < 0.01 && (var.sqrt() - 0.2).abs() < 0.01,
+            "{mean} {}",
+            var.sqrt()
+        );
     }
 }

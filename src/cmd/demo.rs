@@ -23,9 +23,14 @@ pub struct Args {
 pub fn run(args: Args) -> Result<()> {
     if args.out.exists() {
         let manifest = args.out.join(lamina_capture::MANIFEST_FILE);
-        let is_demo = std::fs::read_to_string(&manifest).map(|m| m.contains("lamina demo")).unwrap_or(false);
+        let is_demo = std::fs::read_to_string(&manifest)
+            .map(|m| m.contains("lamina demo"))
+            .unwrap_or(false);
         if !is_demo {
-            bail!("{} exists and is not an earlier demo; choose another --out", args.out.display());
+            bail!(
+                "{} exists and is not an earlier demo; choose another --out",
+                args.out.display()
+            );
         }
         std::fs::remove_dir_all(&args.out)?;
     }

@@ -10,9 +10,17 @@ use anyhow::{Context, Result, bail};
 
 /// Parse `WxH`.
 pub fn parse_size(s: &str) -> Result<(usize, usize)> {
-    let (w, h) = s.split_once(['x', 'X']).with_context(|| format!("size '{s}' is not WxH, e.g. 256x256"))?;
-    let w: usize = w.trim().parse().with_context(|| format!("width in '{s}' is not a number"))?;
-    let h: usize = h.trim().parse().with_context(|| format!("height in '{s}' is not a number"))?;
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .with_context(|| format!("size '{s}' is not WxH, e.g. 256x256"))?;
+    let w: usize = w
+        .trim()
+        .parse()
+        .with_context(|| format!("width in '{s}' is not a number"))?;
+    let h: usize = h
+        .trim()
+        .parse()
+        .with_context(|| format!("height in '{s}' is not a number"))?;
     if w < 8 || h < 8 || w > 16384 || h > 16384 {
         bail!("size {w}x{h} is outside 8x8 ..= 16384x16384");
     }
@@ -31,7 +39,10 @@ pub fn parse_pitches(s: &str) -> Result<Vec<u32>> {
             }
             out.extend(a..=b);
         } else {
-            out.push(part.parse().with_context(|| format!("pitch '{part}' is not a whole number"))?);
+            out.push(
+                part.parse()
+                    .with_context(|| format!("pitch '{part}' is not a whole number"))?,
+            );
         }
     }
     if let Some(p) = out.iter().find(|&&p| !(2..=512).contains(&p)) {

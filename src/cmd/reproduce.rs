@@ -3,8 +3,8 @@
 use anyhow::{Result, bail};
 use lamina_solver::Medium;
 use lamina_solver::experiments::{
-    SceneOutcome, Stats, Table1Protocol, approximation, given_depths, layer_scores, simulate_textures, solve_capture,
-    table1,
+    SceneOutcome, Stats, Table1Protocol, approximation, given_depths, layer_scores,
+    simulate_textures, solve_capture, table1,
 };
 use lamina_solver::pattern::PhaseScheme;
 use lamina_solver::pipeline::{Method, SelectMethod, SolveOptions};
@@ -59,8 +59,13 @@ pub struct Args {
 }
 
 fn print_stats(label: &str, ours: Stats, paper: Option<(f64, f64, f64)>) {
-    let paper = paper.map(|(a, b, c)| format!("   paper {a:.2} / {b:.2} / {c:.2}")).unwrap_or_default();
-    println!("  {label:<14} max {:.3}  mean {:.3}  min {:.3}{paper}", ours.max, ours.mean, ours.min);
+    let paper = paper
+        .map(|(a, b, c)| format!("   paper {a:.2} / {b:.2} / {c:.2}"))
+        .unwrap_or_default();
+    println!(
+        "  {label:<14} max {:.3}  mean {:.3}  min {:.3}{paper}",
+        ours.max, ours.mean, ours.min
+    );
 }
 
 fn summarise(title: &str, rows: &[SceneOutcome], paper: bool, verbose: bool) {
@@ -71,8 +76,16 @@ fn summarise(title: &str, rows: &[SceneOutcome], paper: bool, verbose: bool) {
                 "  scene {i:>2} textures {:>2}/{:<2} depths {:<24} ZNCC {}  {}  {:.1}s",
                 r.textures.0,
                 r.textures.1,
-                r.depths.iter().map(|d| format!("{d:.2}")).collect::<Vec<_>>().join(","),
-                r.zncc.iter().map(|z| format!("{z:.3}")).collect::<Vec<_>>().join(" "),
+                r.depths
+                    .iter()
+                    .map(|d| format!("{d:.2}"))
+                    .collect::<Vec<_>>()
+                    .join(","),
+                r.zncc
+                    .iter()
+                    .map(|z| format!("{z:.3}"))
+                    .collect::<Vec<_>>()
+                    .join(" "),
                 if r.found { "found" } else { "MISSED" },
                 r.seconds
             );
@@ -80,11 +93,25 @@ fn summarise(title: &str, rows: &[SceneOutcome], paper: bool, verbose: bool) {
     }
     let top: Vec<f64> = rows.iter().map(|r| r.zncc[0]).collect();
     let bottom: Vec<f64> = rows.iter().map(|r| r.zncc[1]).collect();
-    print_stats("top layer", Stats::of(&top), paper.then_some((0.99, 0.93, 0.89)));
-    print_stats("bottom layer", Stats::of(&bottom), paper.then_some((0.92, 0.84, 0.67)));
+    print_stats(
+        "top layer",
+        Stats::of(&top),
+        paper.then_some((0.99, 0.93, 0.89)),
+    );
+    print_stats(
+        "bottom layer",
+        Stats::of(&bottom),
+        paper.then_some((0.92, 0.84, 0.67)),
+    );
     let found = rows.iter().filter(|r| r.found).count();
-    println!("  depths found   {found}/{} (both within 10%, nothing else selected)", rows.len());
-    println!("  time per scene {:.2} s", rows.iter().map(|r| r.seconds).sum::<f64>() / rows.len().max(1) as f64);
+    println!(
+        "  depths found   {found}/{} (both within 10%, nothing else selected)",
+        rows.len()
+    );
+    println!(
+        "  time per scene {:.2} s",
+        rows.iter().map(|r| r.seconds).sum::<f64>() / rows.len().max(1) as f64
+    );
 }
 
 /// Run `lamina reproduce`.
@@ -102,7 +129,9 @@ pub fn run(args: Args) -> Result<()> {
             let textures = args.scenes.unwrap_or(15).min(15);
             let depths: Vec<f64> = (4..=18).step_by(2).map(f64::from).collect();
             let bar = bars.counter((depths.len() * textures) as u64, "one-layer scenes");
-            let cells = approximation(&depths, textures, args.size, medium, scheme, &|d, _| bar.set_position(d as u64))?;
+            let cells = approximation(&depths, textures, args.size, medium, scheme, &|d, _| {
+                bar.set_position(d as u64)
+            })?;
             bar.finish_and_clear();
             println!(
                 "Approximation of Eq. 10 (Fig. 4): ZNCC(D_T(p), R_T), {textures} textures, {}x{} px, σ = {}/px, {scheme}",
@@ -122,7 +151,10 @@ pub fn run(args: Args) -> Result<()> {
             }
             let all: Vec<f64> = cells.iter().map(|c| c.mean_zncc).collect();
             let s = Stats::of(&all);
-            println!("  ours: min {:.3}, mean {:.3}    paper: min 0.982, mean 0.992", s.min, s.mean);
+            println!(
+                "  ours: min {:.3}, mean {:.3}    paper: min 0.982, mean 0.992",
+                s.min, s.mean
+            );
         }
         Experiment::Table1 => {
             let protocol = Table1Protocol {
@@ -140,12 +172,30 @@ pub fn run(args: Args) -> Result<()> {
             );
             let base = SolveOptions::default();
             let runs: [(&str, SolveOptions, bool); 3] = [
-                ("depths given, --method hfi (the paper's Eq. 17)", given_depths(&SolveOptions { method: Method::Hfi, ..base.clone() }, &protocol.depths), true),
-                ("depths given, --method model", given_depths(&base, &protocol.depths), true),
+                (
+                    "depths given, --method hfi (the paper's Eq. 17)",
+                    given_depths(
+                        &SolveOptions {
+                            method: Method::Hfi,
+                            ..base.clone()
+                        },
+                        &protocol.depths,
+                    ),
+                    true,
+                ),
+                (
+                    "depths given, --method model",
+                    given_depths(&base, &protocol.depths),
+                    true,
+                ),
                 (
                     "automatic selection, --method model",
                     SolveOptions {
-                        select: if args.select == "paper" { SelectMethod::Paper } else { SelectMethod::Model },
+                        select: if args.select == "paper" {
+                            SelectMethod::Paper
+                        } else {
+                            SelectMethod::Model
+                        },
                         ..base.clone()
                     },
                     true,
@@ -155,16 +205,42 @@ pub fn run(args: Args) -> Result<()> {
                 let bar = bars.counter(protocol.scenes as u64, "scenes");
                 let rows = table1(&protocol, &opts, &|d, _| bar.set_position(d as u64))?;
                 bar.finish_and_clear();
-                summarise(&format!("{title} (select {})", args.select), &rows, paper, args.verbose_rows);
+                summarise(
+                    &format!("{title} (select {})", args.select),
+                    &rows,
+                    paper,
+                    args.verbose_rows,
+                );
             }
         }
         Experiment::ThreeLayer => {
             let depths = [1.01, 5.0, 15.0];
-            let cap = simulate_textures(&[(6, depths[0]), (3, depths[1]), (4, depths[2])], args.size, medium, scheme, noise, args.seed)?;
-            println!("Three layers (Fig. 5): T = 1.01, 5, 15 (the paper's d = 1 is T ≤ 1, where Eq. 4 diverges)");
+            let cap = simulate_textures(
+                &[(6, depths[0]), (3, depths[1]), (4, depths[2])],
+                args.size,
+                medium,
+                scheme,
+                noise,
+                args.seed,
+            )?;
+            println!(
+                "Three layers (Fig. 5): T = 1.01, 5, 15 (the paper's d = 1 is T ≤ 1, where Eq. 4 diverges)"
+            );
             for (label, opts) in [
-                ("--method hfi", given_depths(&SolveOptions { method: Method::Hfi, ..SolveOptions::default() }, &depths)),
-                ("--method model", given_depths(&SolveOptions::default(), &depths)),
+                (
+                    "--method hfi",
+                    given_depths(
+                        &SolveOptions {
+                            method: Method::Hfi,
+                            ..SolveOptions::default()
+                        },
+                        &depths,
+                    ),
+                ),
+                (
+                    "--method model",
+                    given_depths(&SolveOptions::default(), &depths),
+                ),
             ] {
                 let out = solve_capture(&cap, &opts)?;
                 let z = layer_scores(&cap, &out);

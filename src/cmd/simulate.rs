@@ -61,19 +61,31 @@ pub struct Args {
 
 /// Parse `SOURCE:T` into a layer resampled to `w x h`.
 fn load_layer(spec: &str, w: usize, h: usize) -> Result<(String, Layer)> {
-    let (source, t) = spec.rsplit_once(':').with_context(|| format!("layer '{spec}' is not SOURCE:T"))?;
-    let depth_t: f64 = t.parse().with_context(|| format!("depth '{t}' of layer '{spec}' is not a number"))?;
+    let (source, t) = spec
+        .rsplit_once(':')
+        .with_context(|| format!("layer '{spec}' is not SOURCE:T"))?;
+    let depth_t: f64 = t
+        .parse()
+        .with_context(|| format!("depth '{t}' of layer '{spec}' is not a number"))?;
     if !(depth_t > 1.0) {
-        bail!("layer '{spec}': optical depth T = {depth_t} must be > 1 (the RTE series diverges at T <= 1)");
+        bail!(
+            "layer '{spec}': optical depth T = {depth_t} must be > 1 (the RTE series diverges at T <= 1)"
+        );
     }
     let radiance = if let Some(id) = source.strip_prefix("builtin:") {
-        let id: usize = id.parse().with_context(|| format!("builtin texture '{id}' is not a number 0-14"))?;
+        let id: usize = id
+            .parse()
+            .with_context(|| format!("builtin texture '{id}' is not a number 0-14"))?;
         texture(id, w, h)
     } else {
         let plane = lamina_capture::read_plane(std::path::Path::new(source))
             .with_context(|| format!("reading layer image {source}"))?;
         let (mn, mx) = (plane.min(), plane.max());
-        let mut p = if plane.width == w && plane.height == h { plane } else { plane.resize_bilinear(w, h) };
+        let mut p = if plane.width == w && plane.height == h {
+            plane
+        } else {
+            plane.resize_bilinear(w, h)
+        };
         // Images are taken as relative radiance: scale to [0, 1] by the file's maximum.
         if mx > 0.0 && mx > mn {
             p.scale(1.0 / mx);
@@ -87,7 +99,11 @@ fn load_layer(spec: &str, w: usize, h: usize) -> Result<(String, Layer)> {
 pub fn run(args: Args) -> Result<()> {
     let (w, h) = super::parse_size(&args.size)?;
     let scheme: PhaseScheme = args.phases.parse()?;
-    let pitches = if args.pitches == "3-20" { default_pitches() } else { super::parse_pitches(&args.pitches)? };
+    let pitches = if args.pitches == "3-20" {
+        default_pitches()
+    } else {
+        super::parse_pitches(&args.pitches)?
+    };
     let noise: Noise = args.noise.parse()?;
     let format = match args.format.as_str() {
         "tiff32" => FrameFormat::Tiff32Float,
@@ -95,7 +111,10 @@ pub fn run(args: Args) -> Result<()> {
         "png16" => FrameFormat::Png16,
         other => bail!("frame format '{other}' is not tiff32, tiff16 or png16"),
     };
-    let medium = Medium { psf_radius_px: args.psf_radius, ..Medium::new(args.q, args.sigma) };
+    let medium = Medium {
+        psf_radius_px: args.psf_radius,
+        ..Medium::new(args.q, args.sigma)
+    };
     medium.validate()?;
     let specs = if args.layers.is_empty() {
         vec!["builtin:2:5".to_string(), "builtin:5:15".to_string()]
@@ -117,7 +136,11 @@ pub fn run(args: Args) -> Result<()> {
     add_noise(&mut frames, noise, args.seed)?;
     if matches!(format, FrameFormat::Tiff16 | FrameFormat::Png16) {
         // Scale to 16-bit counts: the brightest noiseless-or-not sample maps to 60000.
-        let peak = frames.iter().map(Plane::max).fold(0.0f32, f32::max).max(1e-12);
+        let peak = frames
+            .iter()
+            .map(Plane::max)
+            .fold(0.0f32, f32::max)
+            .max(1e-12);
         frames.iter_mut().for_each(|f| f.scale(60000.0 / peak));
     }
     let mut writer = CaptureWriter::create(&args.out, w as u32, h as u32, format)
@@ -147,7 +170,12 @@ pub fn run(args: Args) -> Result<()> {
         w,
         h,
         scene.layers.len(),
-        scene.layers.iter().map(|l| format!("{}", l.depth_t)).collect::<Vec<_>>().join(", "),
+        scene
+            .layers
+            .iter()
+            .map(|l| format!("{}", l.depth_t))
+            .collect::<Vec<_>>()
+            .join(", "),
         args.sigma,
         args.noise
     );

@@ -8,7 +8,9 @@ use anyhow::{Context, Result, bail};
 use lamina_capture::CaptureDir;
 use lamina_solver::Medium;
 use lamina_solver::metrics::zncc;
-use lamina_solver::pipeline::{DepthChoice, Method, Pipeline, SelectMethod, SolveOptions, SolveOutput};
+use lamina_solver::pipeline::{
+    DepthChoice, Method, Pipeline, SelectMethod, SolveOptions, SolveOutput,
+};
 use lamina_solver::psf::{default_candidates, depth_grid, paper_candidates};
 use lamina_solver::recover::Recovery;
 
@@ -75,7 +77,10 @@ fn parse_candidates(s: &str) -> Result<Vec<f64>> {
             }
             let v: Vec<f64> = parts
                 .iter()
-                .map(|p| p.parse::<f64>().with_context(|| format!("'{p}' in candidates is not a number")))
+                .map(|p| {
+                    p.parse::<f64>()
+                        .with_context(|| format!("'{p}' in candidates is not a number"))
+                })
                 .collect::<Result<_>>()?;
             let grid = depth_grid(v[0], v[1], v[2])?;
             if grid.len() > u16::MAX as usize {
@@ -88,14 +93,21 @@ fn parse_candidates(s: &str) -> Result<Vec<f64>> {
 
 /// Build solver options from the command line.
 pub fn options(args: &Args) -> Result<SolveOptions> {
-    let mut opts = SolveOptions { candidates: parse_candidates(&args.candidates)?, ..SolveOptions::default() };
+    let mut opts = SolveOptions {
+        candidates: parse_candidates(&args.candidates)?,
+        ..SolveOptions::default()
+    };
     opts.depths = if args.depths == "auto" {
         DepthChoice::Auto
     } else {
         let d: Vec<f64> = args
             .depths
             .split(',')
-            .map(|t| t.trim().parse::<f64>().with_context(|| format!("depth '{t}' is not a number")))
+            .map(|t| {
+                t.trim()
+                    .parse::<f64>()
+                    .with_context(|| format!("depth '{t}' is not a number"))
+            })
             .collect::<Result<_>>()?;
         DepthChoice::Given(d)
     };
@@ -110,7 +122,10 @@ pub fn options(args: &Args) -> Result<SolveOptions> {
         other => bail!("method '{other}' is not model or hfi"),
     };
     if !(args.lambda > 0.0 && args.lambda < 1.0) {
-        bail!("lambda {} must be in (0, 1): it is relative to λ_max of each pixel", args.lambda);
+        bail!(
+            "lambda {} must be in (0, 1): it is relative to λ_max of each pixel",
+            args.lambda
+        );
     }
     opts.lambda_rel = args.lambda;
     opts.thickness_patch = args.thickness.then_some(args.patch);
@@ -161,7 +176,10 @@ pub fn run(args: Args) -> Result<()> {
 }
 
 /// ZNCC of each truth layer against the slice at the nearest recovered depth.
-pub fn truth_scores(output: &SolveOutput, truth: &[(f64, lamina_solver::Plane)]) -> Vec<(f64, f64, f64)> {
+pub fn truth_scores(
+    output: &SolveOutput,
+    truth: &[(f64, lamina_solver::Plane)],
+) -> Vec<(f64, f64, f64)> {
     truth
         .iter()
         .filter_map(|(t, plane)| {
@@ -170,7 +188,9 @@ pub fn truth_scores(output: &SolveOutput, truth: &[(f64, lamina_solver::Plane)])
                 .iter()
                 .enumerate()
                 .min_by(|a, b| (a.1 - t).abs().total_cmp(&(b.1 - t).abs()))?;
-            plane.same_size(&output.slices[i]).then(|| (*t, output.depths[i], zncc(plane, &output.slices[i])))
+            plane
+                .same_size(&output.slices[i])
+                .then(|| (*t, output.depths[i], zncc(plane, &output.slices[i])))
         })
         .collect()
 }
@@ -186,7 +206,8 @@ fn write_results(
     // A results directory is complete when summary.json exists: remove a stale one first.
     let summary_path = out.join("summary.json");
     if summary_path.exists() {
-        std::fs::remove_file(&summary_path).with_context(|| format!("removing stale {}", summary_path.display()))?;
+        std::fs::remove_file(&summary_path)
+            .with_context(|| format!("removing stale {}", summary_path.display()))?;
     }
     for (i, s) in output.slices.iter().enumerate() {
         lamina_capture::write_slice(out, i, s)?;
@@ -216,8 +237,11 @@ fn write_results(
         "diagnostics": output.diagnostics,
         "software": format!("lamina {}", env!("CARGO_PKG_VERSION")),
     });
-    lamina_capture::write_atomic(&summary_path, serde_json::to_string_pretty(&summary)?.as_bytes())
-        .with_context(|| format!("writing {}", summary_path.display()))?;
+    lamina_capture::write_atomic(
+        &summary_path,
+        serde_json::to_string_pretty(&summary)?.as_bytes(),
+    )
+    .with_context(|| format!("writing {}", summary_path.display()))?;
     Ok(scores)
 }
 
@@ -232,10 +256,20 @@ fn print_summary(
     println!("capture   {}", dir.display());
     println!(
         "depths    {}",
-        output.depths.iter().map(|t| format!("T={t:.2}")).collect::<Vec<_>>().join("  ")
+        output
+            .depths
+            .iter()
+            .map(|t| format!("T={t:.2}"))
+            .collect::<Vec<_>>()
+            .join("  ")
     );
     for (i, (t, s)) in output.depths.iter().zip(&output.slices).enumerate() {
-        println!("slice {i}   T={t:<6.2} mean {:>9.4}  range [{:.4}, {:.4}]", s.mean(), s.min(), s.max());
+        println!(
+            "slice {i}   T={t:<6.2} mean {:>9.4}  range [{:.4}, {:.4}]",
+            s.mean(),
+            s.min(),
+            s.max()
+        );
     }
     if !truth.is_empty() {
         for (t, d, z) in scores {

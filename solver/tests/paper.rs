@@ -1,0 +1,65 @@
+//! The paper's §5.1 protocols at reduced size, with the acceptance bounds of the
+//! solver issue. These are the numbers `lamina reproduce` prints at full size.
+
+use lamina_solver::Medium;
+use lamina_solver::experiments::{
+    Stats, Table1Protocol, given_depths, layer_scores, simulate_textures, solve_capture, table1,
+};
+use lamina_solver::pattern::PhaseScheme;
+use lamina_solver::pipeline::{Method, SolveOptions};
+use lamina_solver::simulate::Noise;
+
+fn stats(rows: &[lamina_solver::experiments::SceneOutcome], layer: usize) -> Stats {
+    Stats::of(&rows.iter().map(|r| r.zncc[layer]).collect::<Vec<_>>())
+}
+
+/// Table 1 with the true depths given (full18, σ = 24, T = 5 and 15): the model
+/// inversion must beat the paper's 0.93 / 0.84 mean ZNCC (issue bound 0.98 / 0.86).
+#[test]
+fn table1_with_true_depths_beats_the_paper() {
+    let protocol = Table1Protocol {
+        scenes: 3,
+        size: 64,
+        ..Table1Protocol::default()
+    };
+    let opts = given_depths(&SolveOptions::default(), &protocol.depths);
+    let rows = table1(&protocol, &opts, &|_, _| {}).unwrap();
+    let (top, bottom) = (stats(&rows, 0), stats(&rows, 1));
+    eprintln!("table1 given depths, model: top {top:?} bottom {bottom:?}");
+    assert!(top.mean >= 0.98, "top {top:?}");
+    assert!(bottom.mean >= 0.86, "bottom {bottom:?}");
+}
+
+/// The 54-frame diagonal3 protocol at σ = 4 with noise 0.002: the model-based
+/// inversion reaches 0.95 / 0.65 and beats HFI + pseudo-inverse on both layers.
+#[test]
+fn model_inversion_beats_hfi_on_the_54_frame_protocol() {
+    let medium = Medium::new(0.9, 4.0);
+    let cap = simulate_textures(
+        &[(2, 5.0), (5, 15.0)],
+        96,
+        medium,
+        PhaseScheme::Diagonal3,
+        Noise::Gaussian {
+            relative_std: 0.002,
+        },
+        7,
+    )
+    .unwrap();
+    let model = solve_capture(&cap, &given_depths(&SolveOptions::default(), &[5.0, 15.0])).unwrap();
+    let hfi = solve_capture(
+        &cap,
+        &given_depths(
+            &SolveOptions {
+                method: Method::Hfi,
+                ..SolveOptions::default()
+            },
+            &[5.0, 15.0],
+        ),
+    )
+    .unwrap();
+    let (zm, zh) = (layer_scores(&cap, &model), layer_scores(&cap, &hfi));
+    eprintln!("diagonal3 σ=4: model {zm:?} hfi {zh:?}");
+    assert!(zm[0] >= 0.95 && zm[1] >= 0.65, "model {zm:?}");
+    assert!(zm[0] > zh[0] && zm[1] > zh[1], "model {zm:?} vs hfi {zh:?}");
+}
