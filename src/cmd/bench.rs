@@ -12,11 +12,16 @@
 //! - `+solve MB`: `VmHWM` after the solve minus `VmRSS` just before the first
 //!   frame is pushed, where the high-water mark is reset (`5` written to
 //!   `/proc/self/clear_refs`) right before the solve so that a larger peak of
-//!   the simulation cannot mask the solve's. The captured frames are resident
-//!   in the baseline and are handed (moved) to the pipeline one by one, as a
-//!   streaming capture would; `--method hfi` drops each after separation,
-//!   `--method model` keeps them. So `+solve` is the working memory the solve
-//!   needs beyond the capture itself.
+//!   the simulation cannot mask the solve's. The simulated frames stay resident
+//!   in the baseline; each is copied and the copy handed to the pipeline, as a
+//!   capture streaming off a rig or a disk would (`--method hfi` drops it after
+//!   separation, `--method model` keeps it). So `+solve` is what the solve adds
+//!   to a process that did not hold the capture: separation accumulators, direct
+//!   components, ratio matrices, lasso supports, kept frames, FFT workspaces and
+//!   caches, slices.
+//!
+//! The solve's `seconds` is the sum of the `push` calls and `finish` (the copies
+//! are not timed); all solves use `NoStore`, i.e. a cold ratio matrix.
 
 use std::collections::BTreeMap;
 use std::io::IsTerminal;
@@ -420,16 +425,22 @@ fn child_solve(case: &str, variant: &str, n: usize, opts: SolveOptions) -> Resul
     let SimulatedCapture { scene, frames } = capture;
     let frame_count = frames.len();
     let mut pipeline = Pipeline::new(scene.medium, opts)?;
-    let ((out, push_seconds), solve) = measured(|| {
-        let t0 = Instant::now();
-        // Frames are handed over one by one, as a capture streams in.
-        for (pattern, frame) in frames {
-            pipeline.push(pattern, frame)?;
+    let ((out, push_seconds, finish_seconds), solve) = measured(|| {
+        // Frames are handed over one by one, as a capture streams in. Each is
+        // copied first (untimed) so the simulated capture stays resident in the
+        // baseline and the pipeline's own copies count as the solve's memory.
+        let mut push_seconds = 0.0;
+        for (pattern, frame) in &frames {
+            let frame = frame.clone();
+            let t0 = Instant::now();
+            pipeline.push(*pattern, frame)?;
+            push_seconds += t0.elapsed().as_secs_f64();
         }
-        let push_seconds = t0.elapsed().as_secs_f64();
+        let t0 = Instant::now();
         let out = pipeline.finish(&NoStore, &|| false, &|_, _, _| {})?;
-        Ok((out, push_seconds))
+        Ok((out, push_seconds, t0.elapsed().as_secs_f64()))
     })?;
+    drop(frames);
     let sc = scores(&scene.layers, &out);
     let diag = &out.diagnostics;
     let num = |k: &str| diag.get(k).and_then(serde_json::Value::as_f64);
@@ -443,16 +454,26 @@ fn child_solve(case: &str, variant: &str, n: usize, opts: SolveOptions) -> Resul
         extra = format!("T={}  {extra}", depths_label(&out.depths));
     }
     if let Some(it) = num("model_iterations") {
-        extra.push_str(&format!("  {it} it"));
-    }
-    if let Some(s) = num("select_seconds")
-        && !given
-    {
-        extra.push_str(&format!("  select {s:.2}s"));
+        let res = num("model_relative_residual").unwrap_or(f64::NAN);
+        extra.push_str(&format!("  {it} it, residual {res:.4}"));
     }
     if let Some(pps) = num("lasso_pixels_per_second") {
         extra.push_str(&format!("  lasso {:.0}k px/s", pps / 1e3));
     }
+    // Where the time went: push (separation), then the stages of `finish`.
+    let mut stages = vec![format!("push {push_seconds:.2}")];
+    for (key, name) in [
+        ("ratio_seconds", "ratio"),
+        ("lasso_seconds", "lasso"),
+        ("select_seconds", "select"),
+        ("recover_seconds", "recover"),
+        ("model_seconds", "model"),
+    ] {
+        if let Some(v) = num(key).filter(|&v| v >= 0.005) {
+            stages.push(format!("{name} {v:.2}"));
+        }
+    }
+    extra.push_str(&format!("  [s: {}]", stages.join(", ")));
     let frame_mb = (n * n * 4 * frame_count) as f64 / (1 << 20) as f64;
     let sim_row = Row {
         case: case.into(),
@@ -473,13 +494,14 @@ fn child_solve(case: &str, variant: &str, n: usize, opts: SolveOptions) -> Resul
         case: case.into(),
         variant: variant.into(),
         size: n,
-        seconds: solve.seconds,
+        seconds: push_seconds + finish_seconds,
         peak_mb: solve.process_peak_mb,
         solve_peak_increase_mb: solve.increase_mb,
         extra,
         details: json!({
             "push_seconds": push_seconds,
-            "finish_seconds": solve.seconds - push_seconds,
+            "finish_seconds": finish_seconds,
+            "wall_seconds_with_frame_copies": solve.seconds,
             "rss_before_solve_mb": solve.rss_before_mb,
             "peak_reset": solve.peak_reset,
             "depths": out.depths,
@@ -668,7 +690,7 @@ fn print_table(rows: &[Row], machine: &serde_json::Value) {
         machine["loadavg"].as_str().unwrap_or("?")
     );
     println!(
-        "peak MB: VmHWM of the case's child process; +solve: peak RSS during the solve minus RSS before it (frames resident)."
+        "peak MB: VmHWM of the case's child process; +solve: peak RSS during the solve minus RSS before it (capture resident, the pipeline fed copies)."
     );
 }
 
