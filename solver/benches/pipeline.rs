@@ -72,7 +72,9 @@ fn separate(cap: &SimulatedCapture) -> Vec<Plane> {
 
 fn bench_ratio(c: &mut Criterion) {
     let mut g = c.benchmark_group("ratio");
-    g.sample_size(10).warm_up_time(Duration::from_millis(500));
+    g.sample_size(10)
+        .warm_up_time(Duration::from_millis(500))
+        .measurement_time(Duration::from_secs(16));
     let inputs = RatioInputs {
         medium: medium(),
         candidates: default_candidates(),
@@ -136,7 +138,7 @@ fn bench_stages(c: &mut Criterion) {
         ..SolveOptions::default()
     };
     let mut g = c.benchmark_group("solve");
-    g.sample_size(10);
+    g.sample_size(10).measurement_time(Duration::from_secs(8));
     g.throughput(Throughput::Elements((SIDE * SIDE) as u64));
     g.bench_function("hfi depths given 512x512", |b| {
         b.iter_batched(
