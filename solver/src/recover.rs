@@ -22,6 +22,8 @@ pub enum Recovery {
 
 /// Recover one slice per column of `a_selected` (m × k, rows = pitches in the
 /// order of `direct`) from the direct components `direct` (m planes).
+// The pixel index addresses m input planes and k output rows at once.
+#[allow(clippy::needless_range_loop)]
 pub fn recover_slices(
     a_selected: &DMatrix<f64>,
     direct: &[Plane],
