@@ -243,9 +243,9 @@ impl Default for ModelSelection {
             crop_px: 128,
             crop_border_px: 16,
             phases_per_pitch: 3,
-            fit_iterations: 150,
+            fit_iterations: 100,
             min_separation: 1.0,
-            refine_window: 3.0,
+            refine_window: 2.0,
             exact_misfit: 1e-6,
         }
     }
@@ -562,8 +562,11 @@ pub fn select_model(
     };
     let (t_lo, t_hi) = (candidates[0], candidates[n - 1]);
 
-    // One layer: golden search over the whole grid.
-    let (i1, j1) = ev.golden(n, |e, i| e.misfit(&[candidates[i]]))?;
+    // One layer: the best single depth by Eq. 12, refined locally.
+    let seed1 = (0..n).min_by(|&a, &b| scorer.residual(&[a]).total_cmp(&scorer.residual(&[b]))).expect("n > 0");
+    let idx1 = window(candidates[seed1], t_lo, t_hi);
+    let (b1, j1) = ev.golden(idx1.len(), |e, m| e.misfit(&[candidates[idx1[m]]]))?;
+    let i1 = idx1[b1];
     let mut best: Vec<(Vec<f64>, f64)> = vec![(vec![candidates[i1]], j1)];
 
     // Two layers: along the Eq. 12 valley, then depth by depth.

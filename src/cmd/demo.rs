@@ -14,6 +14,9 @@ pub struct Args {
     /// Projector grid WxH.
     #[arg(long, default_value = "256x256")]
     pub size: String,
+    /// Crop of the model-based depth search, px.
+    #[arg(long, default_value_t = 64)]
+    pub select_crop: usize,
     /// No progress bars.
     #[arg(long, short)]
     pub quiet: bool,
@@ -63,6 +66,8 @@ pub fn run(args: Args) -> Result<()> {
         iterations: None,
         sigma: None,
         q: None,
+        select_crop: args.select_crop,
+        select_iterations: lamina_solver::select::ModelSelection::default().fit_iterations,
         no_cache: false,
         quiet: args.quiet,
     })

@@ -58,6 +58,12 @@ pub struct Args {
     /// Override the medium's q (else the manifest's, else 0.9).
     #[arg(long)]
     pub q: Option<f64>,
+    /// Side of the central crop the model-based depth search fits, px (smaller is faster).
+    #[arg(long, default_value_t = lamina_solver::select::ModelSelection::default().crop_px)]
+    pub select_crop: usize,
+    /// Iteration cap of each model fit in the depth search.
+    #[arg(long, default_value_t = lamina_solver::select::ModelSelection::default().fit_iterations)]
+    pub select_iterations: usize,
     /// Do not read or write the ratio-matrix cache.
     #[arg(long)]
     pub no_cache: bool,
@@ -133,6 +139,11 @@ pub fn options(args: &Args) -> Result<SolveOptions> {
         opts.recovery = Recovery::NonNegative;
         opts.model.non_negative = true;
     }
+    if args.select_crop < 32 {
+        bail!("--select-crop {} is too small (at least 32 px)", args.select_crop);
+    }
+    opts.model_selection.crop_px = args.select_crop;
+    opts.model_selection.fit_iterations = args.select_iterations.max(1);
     if let Some(it) = args.iterations {
         opts.model.max_iterations = it;
     }
