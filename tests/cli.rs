@@ -1,0 +1,732 @@
+//! End-to-end tests of the `lamina` command line: `simulate` a small two-layer
+//! scene (64x64, σ = 4/px, diagonal3, layers at T = 5 and 15), `solve` it, and
+//! check what lands on disk — slices against the ground truth, the depth
+//! profile, the thickness map, summary.json — and how bad input is refused.
+
+mod common;
+
+use std::path::Path;
+
+use common::*;
+
+/// Simulate the default scene into `root/cap` and return that path.
+fn capture(root: &Path, extra: &[&str]) -> std::path::PathBuf {
+    let cap = root.join("cap");
+    simulate(&root.join("cache"), &cap, extra);
+    cap
+}
+
+// ---------------------------------------------------------------------------
+// 1–3: solving a simulated capture
+// ---------------------------------------------------------------------------
+
+#[test]
+fn hfi_at_given_depths_writes_complete_results_and_recovers_the_top_layer() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let cap = capture(tmp.path(), &[]);
+
+    // The capture itself: 18 pitches x 3 diagonal phases, truth for both layers.
+    let manifest = read_json(&cap.join("manifest.json"));
+    assert_eq!(manifest["format"], "lamina.capture/1");
+    assert_eq!(
+        (manifest["width"].as_u64(), manifest["height"].as_u64()),
+        (Some(64), Some(64))
+    );
+    assert_eq!(manifest["frames"].as_array().unwrap().len(), 54);
+    assert_eq!(
+        f64s(
+            &manifest["truth"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|t| t["depth_t"].clone())
+                .collect()
+        ),
+        [5.0, 15.0]
+    );
+    assert_eq!(manifest["medium"]["sigma_per_px"].as_f64(), Some(4.0));
+
+    let stdout = solve(&cache, &cap, &["--depths", "5,15", "--method", "hfi"]);
+    let results = cap.join("results");
+    assert_eq!(
+        names(&results),
+        [
+            "slice_0.png",
+            "slice_0.tiff",
+            "slice_1.png",
+            "slice_1.tiff",
+            "summary.json"
+        ],
+        "results/ holds exactly the slices and the summary (no temp files, no profile)"
+    );
+    for i in 0..2 {
+        let (w, h, _) = read_image(&results.join(format!("slice_{i}.tiff")));
+        assert_eq!((w, h), (64, 64));
+        let png = std::fs::read(results.join(format!("slice_{i}.png"))).unwrap();
+        assert!(
+            png.starts_with(b"\x89PNG\r\n\x1a\n"),
+            "slice_{i}.png is not a PNG"
+        );
+    }
+
+    let summary = read_json(&results.join("summary.json"));
+    assert_eq!(f64s(&summary["depths"]), [5.0, 15.0]);
+    assert_eq!(summary["method"], "hfi");
+    assert_eq!(summary["select"], "given");
+    assert_eq!(
+        summary["slices"],
+        serde_json::json!(["slice_0.tiff", "slice_1.tiff"])
+    );
+    assert!(summary["seconds"].as_f64().unwrap() >= 0.0);
+
+    // Our own ZNCC of the written slices against the truth files agrees with the
+    // summary's, and the top layer is recovered well.
+    let top = slice_vs_truth(&cap, &results, 0, 0);
+    let bottom = slice_vs_truth(&cap, &results, 1, 1);
+    eprintln!("hfi: ZNCC top {top:.4}, bottom {bottom:.4}");
+    assert!(
+        (top - summary_zncc(&summary, 5.0)).abs() < 1e-3,
+        "top {top} vs summary {summary}"
+    );
+    assert!(
+        (bottom - summary_zncc(&summary, 15.0)).abs() < 1e-3,
+        "bottom {bottom} vs summary {summary}"
+    );
+    // Measured 0.737 at 64x64 (the 32 px PSF disc spans half the grid); 0.908
+    // at 128x128, see below. A zero slice scores 0, a swapped one far less.
+    assert!(top >= 0.65, "hfi top-layer ZNCC {top} < 0.65");
+    // The slices are not swapped: each matches its own layer better than the other.
+    let top_vs_bottom_truth = slice_vs_truth(&cap, &results, 0, 1);
+    assert!(
+        top > top_vs_bottom_truth + 0.3,
+        "slice 0 matches layer 1 ({top_vs_bottom_truth}) about as well as layer 0 ({top})"
+    );
+    assert!(
+        stdout.contains("ZNCC"),
+        "solve prints the truth scores:\n{stdout}"
+    );
+}
+
+#[test]
+fn hfi_top_layer_zncc_reaches_0_85_at_128x128() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let cap = capture(tmp.path(), &["--size", "128x128"]);
+    solve(&cache, &cap, &["--depths", "5,15", "--method", "hfi"]);
+    let results = cap.join("results");
+    let (w, h, _) = read_image(&results.join("slice_0.tiff"));
+    assert_eq!((w, h), (128, 128));
+    let top = slice_vs_truth(&cap, &results, 0, 0);
+    eprintln!("hfi at 128x128: ZNCC top {top:.4}");
+    // Measured 0.908.
+    assert!(top >= 0.85, "hfi top-layer ZNCC {top} < 0.85 at 128x128");
+    assert!((top - summary_zncc(&read_json(&results.join("summary.json")), 5.0)).abs() < 1e-3);
+}
+
+#[test]
+fn model_method_recovers_the_bottom_layer_better_than_hfi() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let cap = capture(tmp.path(), &[]);
+    let (hfi_dir, model_dir) = (tmp.path().join("hfi"), tmp.path().join("model"));
+    let depths = ["--depths", "5,15"];
+    solve(
+        &cache,
+        &cap,
+        &[
+            &depths[..],
+            &["--method", "hfi", "--out", hfi_dir.to_str().unwrap()],
+        ]
+        .concat(),
+    );
+    solve(
+        &cache,
+        &cap,
+        &[
+            &depths[..],
+            &["--method", "model", "--out", model_dir.to_str().unwrap()],
+        ]
+        .concat(),
+    );
+    assert!(!cap.join("results").exists(), "--out was ignored");
+
+    let hfi = (
+        slice_vs_truth(&cap, &hfi_dir, 0, 0),
+        slice_vs_truth(&cap, &hfi_dir, 1, 1),
+    );
+    let model = (
+        slice_vs_truth(&cap, &model_dir, 0, 0),
+        slice_vs_truth(&cap, &model_dir, 1, 1),
+    );
+    eprintln!("hfi: {hfi:.4?}, model: {model:.4?}");
+    let summary = read_json(&model_dir.join("summary.json"));
+    assert_eq!(summary["method"], "model");
+    assert!((model.1 - summary_zncc(&summary, 15.0)).abs() < 1e-3);
+    assert!(
+        model.1 > hfi.1 + 0.05,
+        "model bottom ZNCC {} is not clearly above hfi's {}",
+        model.1,
+        hfi.1
+    );
+    assert!(model.1 >= 0.9, "model bottom-layer ZNCC {} < 0.9", model.1);
+    assert!(model.0 >= 0.9, "model top-layer ZNCC {} < 0.9", model.0);
+}
+
+#[test]
+fn paper_selection_writes_depth_profile_and_thickness() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let cap = capture(tmp.path(), &[]);
+    solve(
+        &cache,
+        &cap,
+        &["--select", "paper", "--method", "hfi", "--thickness"],
+    );
+    let results = cap.join("results");
+    let files = names(&results);
+    for f in [
+        "depth_profile.json",
+        "depth_profile.svg",
+        "thickness.tiff",
+        "thickness.png",
+        "summary.json",
+    ] {
+        assert!(
+            files.iter().any(|n| n == f),
+            "{f} missing from results/: {files:?}"
+        );
+    }
+
+    let profile = read_json(&results.join("depth_profile.json"));
+    let candidates = f64s(&profile["candidates"]);
+    assert_eq!(
+        candidates.len(),
+        381,
+        "default candidates are 1.01:20.01:0.05"
+    );
+    assert!((candidates[0] - 1.01).abs() < 1e-9 && (candidates[380] - 20.01).abs() < 1e-9);
+    assert_eq!(profile["score"].as_array().unwrap().len(), 381);
+    assert_eq!(profile["method"], "paper");
+    let selected = f64s(&profile["selected"]);
+    assert!(!selected.is_empty(), "no depth selected");
+    assert!(
+        selected
+            .iter()
+            .all(|t| candidates.iter().any(|c| (c - t).abs() < 1e-9)),
+        "selected {selected:?} off the grid"
+    );
+
+    let summary = read_json(&results.join("summary.json"));
+    let depths = f64s(&summary["depths"]);
+    assert_eq!(
+        depths, selected,
+        "the summary's depths are the selected ones"
+    );
+    assert_eq!(summary["select"], "paper");
+    assert_eq!(summary["slices"].as_array().unwrap().len(), depths.len());
+    for i in 0..depths.len() {
+        assert!(
+            files.contains(&format!("slice_{i}.tiff")) && files.contains(&format!("slice_{i}.png"))
+        );
+    }
+    eprintln!(
+        "paper selection: {selected:?}; truth_zncc {}",
+        summary["truth_zncc"]
+    );
+
+    let svg = std::fs::read_to_string(results.join("depth_profile.svg")).unwrap();
+    assert!(
+        svg.starts_with("<svg") || svg.starts_with("<?xml"),
+        "not an SVG: {}",
+        &svg[..svg.len().min(80)]
+    );
+    assert!(svg.trim_end().ends_with("</svg>"));
+    assert_eq!(
+        svg.matches(r#"class="selected-depth""#).count(),
+        selected.len()
+    );
+
+    let (w, h, t) = read_image(&results.join("thickness.tiff"));
+    assert_eq!((w, h), (64, 64));
+    assert!(t.iter().any(|v| v.is_finite()), "thickness map is all NaN");
+    let png = std::fs::read(results.join("thickness.png")).unwrap();
+    assert!(png.starts_with(b"\x89PNG\r\n\x1a\n"));
+}
+
+// ---------------------------------------------------------------------------
+// 4: bad input
+// ---------------------------------------------------------------------------
+
+/// Run `solve` on `cap` and check it fails cleanly, mentioning `needles`, and
+/// writes no results.
+fn solve_fails(cache: &Path, cap: &Path, extra: &[&str], needles: &[&str]) -> String {
+    let mut args = vec!["solve", cap.to_str().unwrap(), "-q"];
+    args.extend_from_slice(extra);
+    let out = run(cache, &args);
+    let line = assert_error(&out, &args.join(" "), needles);
+    assert!(
+        !cap.join("results").exists(),
+        "{}: a failed solve created results/",
+        args.join(" ")
+    );
+    line
+}
+
+#[test]
+fn unsupported_capture_format_is_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let cap = capture(tmp.path(), &[]);
+    edit_manifest(&cap, |m| m["format"] = "lamina.capture/9".into());
+    solve_fails(
+        &cache,
+        &cap,
+        &["--depths", "5,15", "--method", "hfi"],
+        &["unsupported capture format", "lamina.capture/9"],
+    );
+}
+
+#[test]
+fn missing_frame_file_is_named() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let cap = capture(tmp.path(), &[]);
+    let manifest = read_json(&cap.join("manifest.json"));
+    let file = manifest["frames"][20]["file"].as_str().unwrap().to_string();
+    std::fs::remove_file(cap.join(&file)).unwrap();
+    solve_fails(
+        &cache,
+        &cap,
+        &["--depths", "5,15", "--method", "hfi"],
+        &["missing", &file],
+    );
+}
+
+#[test]
+fn unknown_manifest_fields_are_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let pristine = capture(tmp.path(), &[]);
+
+    let top = tmp.path().join("top");
+    copy_dir(&pristine, &top);
+    edit_manifest(&top, |m| m["widht"] = 64.into());
+    solve_fails(
+        &cache,
+        &top,
+        &["--depths", "5,15", "--method", "hfi"],
+        &["manifest", "unknown field", "widht"],
+    );
+
+    let frame = tmp.path().join("frame");
+    copy_dir(&pristine, &frame);
+    edit_manifest(&frame, |m| m["frames"][3]["pitch"] = 4.into());
+    solve_fails(
+        &cache,
+        &frame,
+        &["--depths", "5,15", "--method", "hfi"],
+        &["manifest", "unknown field", "pitch"],
+    );
+
+    // Free-form metadata is the one place anything goes.
+    let meta = tmp.path().join("meta");
+    copy_dir(&pristine, &meta);
+    edit_manifest(&meta, |m| m["metadata"]["widht"] = 64.into());
+    solve(&cache, &meta, &["--depths", "5,15", "--method", "hfi"]);
+    assert!(meta.join("results/summary.json").exists());
+}
+
+#[test]
+fn bad_solve_options_are_refused_before_anything_is_written() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let cap = capture(tmp.path(), &[]);
+    let line = solve_fails(&cache, &cap, &["--depths", "0.5"], &["T = 0.5", "> 1"]);
+    assert!(line.contains("T"), "{line}");
+    solve_fails(&cache, &cap, &["--depths", "5,1"], &["T = 1", "> 1"]);
+    solve_fails(
+        &cache,
+        &cap,
+        &["--depths", "5,abc"],
+        &["depth 'abc' is not a number"],
+    );
+    solve_fails(
+        &cache,
+        &cap,
+        &["--method", "foo"],
+        &["method 'foo'", "model", "hfi"],
+    );
+    solve_fails(
+        &cache,
+        &cap,
+        &["--select", "foo"],
+        &["selection 'foo'", "model", "paper"],
+    );
+    solve_fails(&cache, &cap, &["--lambda", "2"], &["lambda 2", "(0, 1)"]);
+    solve_fails(&cache, &cap, &["--lambda", "0"], &["lambda 0", "(0, 1)"]);
+    solve_fails(
+        &cache,
+        &cap,
+        &["--candidates", "1:2"],
+        &["candidates '1:2'"],
+    );
+    // Nothing at all was added to the capture.
+    assert_eq!(names(&cap), ["frames", "manifest.json", "truth"]);
+}
+
+#[test]
+fn solve_of_a_missing_directory_fails_and_creates_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let missing = tmp.path().join("no-such-capture");
+    let out = run(
+        &cache,
+        &["solve", missing.to_str().unwrap(), "-q", "--depths", "5,15"],
+    );
+    assert_error(
+        &out,
+        "solve of a missing directory",
+        &["missing", "no-such-capture", "manifest.json"],
+    );
+    assert!(
+        !missing.exists(),
+        "solve created the missing capture directory"
+    );
+}
+
+#[test]
+fn bad_simulate_arguments_are_refused_before_anything_is_written() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let out_dir = tmp.path().join("cap");
+    let out = out_dir.to_str().unwrap();
+    let cases: &[(&[&str], &[&str])] = &[
+        (
+            &["--layer", "builtin:3:notanumber"],
+            &["depth 'notanumber'", "builtin:3:notanumber", "not a number"],
+        ),
+        (
+            &["--layer", "builtin:notanid:5"],
+            &["builtin texture 'notanid'"],
+        ),
+        (&["--layer", "builtin:3:0.5"], &["T = 0.5", "> 1"]),
+        // No T: "builtin" is taken as the file name and 3 as the depth.
+        (&["--layer", "builtin:3"], &["missing file", "builtin"]),
+        (&["--size", "3x3"], &["size 3x3", "8x8"]),
+        (&["--size", "64"], &["size '64' is not WxH"]),
+        (&["--noise", "laplace:1"], &["noise 'laplace:1'"]),
+        (&["--noise", "gaussian:-1"], &["noise 'gaussian:-1'"]),
+        (&["--format", "jpeg"], &["frame format 'jpeg'"]),
+        (&["--pitches", "1-5"], &["pitch 1 px"]),
+    ];
+    for (extra, needles) in cases {
+        let mut args = vec!["simulate", "--out", out, "-q"];
+        if !extra.contains(&"--size") {
+            args.extend_from_slice(&["--size", SIZE]);
+        }
+        args.extend_from_slice(extra);
+        let o = run(&cache, &args);
+        assert_error(&o, &args.join(" "), needles);
+        assert!(
+            !out_dir.exists(),
+            "{}: a failed simulate created its output directory",
+            args.join(" ")
+        );
+    }
+    // simulate refuses to overwrite an existing capture.
+    simulate(&cache, &out_dir, &[]);
+    let before = std::fs::read(out_dir.join("manifest.json")).unwrap();
+    let o = run(
+        &cache,
+        &[
+            "simulate", "--out", out, "-q", "--size", SIZE, "--sigma", "3",
+        ],
+    );
+    assert_error(&o, "simulate over a capture", &["already holds a capture"]);
+    assert_eq!(
+        std::fs::read(out_dir.join("manifest.json")).unwrap(),
+        before
+    );
+}
+
+// ---------------------------------------------------------------------------
+// 5: re-running and failing over earlier results
+// ---------------------------------------------------------------------------
+
+#[test]
+fn rerunning_solve_replaces_the_results() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let cap = capture(tmp.path(), &[]);
+    let results = cap.join("results");
+
+    solve(&cache, &cap, &["--depths", "5,15", "--method", "hfi"]);
+    let first_summary = read_json(&results.join("summary.json"));
+    let first_slice = std::fs::read(results.join("slice_1.tiff")).unwrap();
+
+    solve(&cache, &cap, &["--depths", "5,15", "--method", "model"]);
+    let second = read_json(&results.join("summary.json"));
+    assert_eq!(second["method"], "model");
+    assert_eq!(f64s(&second["depths"]), [5.0, 15.0]);
+    assert_ne!(
+        std::fs::read(results.join("slice_1.tiff")).unwrap(),
+        first_slice,
+        "slice_1.tiff was not rewritten"
+    );
+    // The files on disk are the second run's, as the summary says.
+    let bottom = slice_vs_truth(&cap, &results, 1, 1);
+    assert!((bottom - summary_zncc(&second, 15.0)).abs() < 1e-3);
+    assert!(
+        (bottom - summary_zncc(&first_summary, 15.0)).abs() > 1e-3,
+        "slice_1 still scores like the hfi run"
+    );
+    assert_eq!(
+        names(&results),
+        [
+            "slice_0.png",
+            "slice_0.tiff",
+            "slice_1.png",
+            "slice_1.tiff",
+            "summary.json"
+        ],
+        "no temp files are left behind"
+    );
+}
+
+#[test]
+#[ignore = "BUG: solve writes into an existing results/ without clearing it, so slices and \
+            depth_profile.* of an earlier run with more depths survive beside the new summary"]
+fn rerunning_solve_with_fewer_depths_leaves_no_stale_files() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let cap = capture(tmp.path(), &[]);
+    let results = cap.join("results");
+    solve(
+        &cache,
+        &cap,
+        &["--select", "paper", "--method", "hfi", "--thickness"],
+    );
+    solve(&cache, &cap, &["--depths", "4,6,15", "--method", "hfi"]);
+    assert!(results.join("slice_2.tiff").exists());
+    solve(&cache, &cap, &["--depths", "5,15", "--method", "hfi"]);
+    assert_eq!(
+        f64s(&read_json(&results.join("summary.json"))["depths"]),
+        [5.0, 15.0]
+    );
+    assert_eq!(
+        names(&results),
+        [
+            "slice_0.png",
+            "slice_0.tiff",
+            "slice_1.png",
+            "slice_1.tiff",
+            "summary.json"
+        ],
+        "results/ should hold only what the last run wrote"
+    );
+}
+
+#[test]
+fn a_failed_solve_leaves_earlier_results_untouched() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let cap = capture(tmp.path(), &[]);
+    let results = cap.join("results");
+    solve(&cache, &cap, &["--depths", "5,15", "--method", "hfi"]);
+    let snapshot = |dir: &Path| -> Vec<(String, Vec<u8>)> {
+        names(dir)
+            .into_iter()
+            .map(|n| (n.clone(), std::fs::read(dir.join(&n)).unwrap()))
+            .collect()
+    };
+    let before = snapshot(&results);
+    assert!(before.iter().any(|(n, _)| n == "summary.json"));
+
+    let cap_s = cap.to_str().unwrap();
+    // Refused at the options, at the solver's parameter check, and while reading frames.
+    for (args, needles) in [
+        (vec!["solve", cap_s, "-q", "--depths", "0.5"], vec!["> 1"]),
+        (
+            vec!["solve", cap_s, "-q", "--method", "foo"],
+            vec!["method 'foo'"],
+        ),
+        (
+            vec!["solve", cap_s, "-q", "--depths", "5,15", "--sigma=-1"],
+            vec!["sigma"],
+        ),
+    ] {
+        let out = run(&cache, &args);
+        assert_error(&out, &args.join(" "), &needles);
+        assert!(
+            snapshot(&results) == before,
+            "{}: the earlier results changed",
+            args.join(" ")
+        );
+    }
+    let manifest = read_json(&cap.join("manifest.json"));
+    let last = manifest["frames"].as_array().unwrap().last().unwrap()["file"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    std::fs::remove_file(cap.join(&last)).unwrap();
+    let out = run(
+        &cache,
+        &["solve", cap_s, "-q", "--depths", "5,15", "--method", "hfi"],
+    );
+    assert_error(&out, "solve with a missing frame", &[&last]);
+    assert!(
+        snapshot(&results) == before,
+        "a solve failing on a missing frame changed the earlier results"
+    );
+}
+
+// ---------------------------------------------------------------------------
+// 6: demo
+// ---------------------------------------------------------------------------
+
+/// Make `dir` look like an earlier demo: a simulated capture whose manifest
+/// carries the demo's note, with a marker file in its results/.
+fn fake_earlier_demo(cache: &Path, dir: &Path) {
+    simulate(cache, dir, &[]);
+    edit_manifest(dir, |m| m["metadata"]["note"] = "lamina demo".into());
+    std::fs::create_dir(dir.join("results")).unwrap();
+    std::fs::write(dir.join("results/marker"), b"from the earlier demo").unwrap();
+}
+
+#[test]
+#[ignore = "slow: the demo's automatic model-based selection takes ~110 s at 64x64 on 2 busy cores \
+            (80 s CPU; the ratio cache does not help) -- run with --ignored"]
+fn demo_runs_end_to_end_and_replaces_an_earlier_demo() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let dir = tmp.path().join("demo");
+    fake_earlier_demo(&cache, &dir);
+    let started = std::time::Instant::now();
+    let stdout = run_ok(
+        &cache,
+        &["demo", "--out", dir.to_str().unwrap(), "--size", SIZE, "-q"],
+    );
+    eprintln!("demo at {SIZE}: {:.1} s", started.elapsed().as_secs_f64());
+    assert!(stdout.contains("ZNCC"), "{stdout}");
+    let results = dir.join("results");
+    assert!(
+        !results.join("marker").exists(),
+        "the earlier demo was not replaced"
+    );
+
+    let manifest = read_json(&dir.join("manifest.json"));
+    assert_eq!(manifest["metadata"]["note"], "lamina demo");
+    assert_eq!(
+        manifest["metadata"]["noise"]["gaussian"]["relative_std"].as_f64(),
+        Some(0.002),
+        "{manifest}"
+    );
+    let files = names(&results);
+    for f in [
+        "summary.json",
+        "depth_profile.json",
+        "depth_profile.svg",
+        "thickness.tiff",
+        "thickness.png",
+    ] {
+        assert!(
+            files.iter().any(|n| n == f),
+            "{f} missing from the demo's results/: {files:?}"
+        );
+    }
+    let summary = read_json(&results.join("summary.json"));
+    assert_eq!(summary["method"], "model");
+    assert_eq!(summary["select"], "model");
+    // Measured: T = 4.91 and 15.41, ZNCC 0.999 and 0.966.
+    let depths = f64s(&summary["depths"]);
+    eprintln!(
+        "demo depths {depths:?}; truth_zncc {}",
+        summary["truth_zncc"]
+    );
+    assert_eq!(depths.len(), 2, "{depths:?}");
+    assert!(
+        (depths[0] - 5.0).abs() < 0.5 && (depths[1] - 15.0).abs() < 2.0,
+        "{depths:?}"
+    );
+    assert!(
+        summary_zncc(&summary, 5.0) > 0.95 && summary_zncc(&summary, 15.0) > 0.9,
+        "{}",
+        summary["truth_zncc"]
+    );
+    assert!((slice_vs_truth(&dir, &results, 0, 0) - summary_zncc(&summary, 5.0)).abs() < 1e-3);
+}
+
+#[test]
+#[ignore = "BUG: demo deletes the earlier demo directory before validating --size (and the rest), \
+            so `lamina demo --size 3x3` fails and leaves nothing"]
+fn demo_with_a_bad_size_keeps_an_earlier_demo() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let dir = tmp.path().join("demo");
+    fake_earlier_demo(&cache, &dir);
+    let before = names(&dir);
+    let out = run(
+        &cache,
+        &[
+            "demo",
+            "--out",
+            dir.to_str().unwrap(),
+            "--size",
+            "3x3",
+            "-q",
+        ],
+    );
+    assert_error(&out, "demo --size 3x3", &["size 3x3"]);
+    assert!(
+        dir.join("results/marker").exists(),
+        "a demo refused for its arguments deleted the earlier demo"
+    );
+    assert_eq!(names(&dir), before);
+}
+
+#[test]
+fn demo_refuses_an_existing_directory_that_is_not_a_demo() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+
+    // A plain directory with someone's files.
+    let plain = tmp.path().join("plain");
+    std::fs::create_dir(&plain).unwrap();
+    std::fs::write(plain.join("thesis.txt"), b"do not delete").unwrap();
+    let out = run(
+        &cache,
+        &[
+            "demo",
+            "--out",
+            plain.to_str().unwrap(),
+            "--size",
+            SIZE,
+            "-q",
+        ],
+    );
+    assert_error(
+        &out,
+        "demo over a plain directory",
+        &["plain", "not an earlier demo"],
+    );
+    assert_eq!(names(&plain), ["thesis.txt"]);
+    assert_eq!(
+        std::fs::read(plain.join("thesis.txt")).unwrap(),
+        b"do not delete"
+    );
+
+    // A capture made by `simulate` is not a demo either.
+    let cap = capture(tmp.path(), &[]);
+    let before = names(&cap);
+    let out = run(
+        &cache,
+        &["demo", "--out", cap.to_str().unwrap(), "--size", SIZE, "-q"],
+    );
+    assert_error(
+        &out,
+        "demo over a simulated capture",
+        &["not an earlier demo"],
+    );
+    assert_eq!(names(&cap), before);
+}
