@@ -98,6 +98,7 @@ fn hfi_at_given_depths_writes_complete_results_and_recovers_the_top_layer() {
     assert!(top >= 0.65, "hfi top-layer ZNCC {top} < 0.65");
     // The slices are not swapped: each matches its own layer better than the other.
     let top_vs_bottom_truth = slice_vs_truth(&cap, &results, 0, 1);
+    eprintln!("hfi: slice 0 vs the T=15 truth {top_vs_bottom_truth:.4}");
     assert!(
         top > top_vs_bottom_truth + 0.3,
         "slice 0 matches layer 1 ({top_vs_bottom_truth}) about as well as layer 0 ({top})"
@@ -169,8 +170,13 @@ fn model_method_recovers_the_bottom_layer_better_than_hfi() {
         model.1,
         hfi.1
     );
-    assert!(model.1 >= 0.9, "model bottom-layer ZNCC {} < 0.9", model.1);
-    assert!(model.0 >= 0.9, "model top-layer ZNCC {} < 0.9", model.0);
+    // Measured 0.954–0.959 (the model inversion is not bit-reproducible) against hfi's 0.219.
+    assert!(
+        model.1 >= 0.93,
+        "model bottom-layer ZNCC {} < 0.93",
+        model.1
+    );
+    assert!(model.0 >= 0.99, "model top-layer ZNCC {} < 0.99", model.0);
 }
 
 #[test]
@@ -618,8 +624,11 @@ fn demo_runs_end_to_end_and_replaces_an_earlier_demo() {
     let manifest = read_json(&dir.join("manifest.json"));
     assert_eq!(manifest["metadata"]["note"], "lamina demo");
     assert_eq!(
-        manifest["metadata"]["noise"]["gaussian"]["relative_std"].as_f64(),
-        Some(0.002),
+        (
+            manifest["metadata"]["noise"]["kind"].as_str(),
+            manifest["metadata"]["noise"]["relative_std"].as_f64()
+        ),
+        (Some("gaussian"), Some(0.002)),
         "{manifest}"
     );
     let files = names(&results);
