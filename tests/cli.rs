@@ -501,8 +501,6 @@ fn rerunning_solve_replaces_the_results() {
 }
 
 #[test]
-#[ignore = "BUG: solve writes into an existing results/ without clearing it, so slices and \
-            depth_profile.* of an earlier run with more depths survive beside the new summary"]
 fn rerunning_solve_with_fewer_depths_leaves_no_stale_files() {
     let tmp = tempfile::tempdir().unwrap();
     let cache = tmp.path().join("cache");
@@ -667,8 +665,6 @@ fn demo_runs_end_to_end_and_replaces_an_earlier_demo() {
 }
 
 #[test]
-#[ignore = "BUG: demo deletes the earlier demo directory before validating --size (and the rest), \
-            so `lamina demo --size 3x3` fails and leaves nothing"]
 fn demo_with_a_bad_size_keeps_an_earlier_demo() {
     let tmp = tempfile::tempdir().unwrap();
     let cache = tmp.path().join("cache");

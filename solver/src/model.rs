@@ -16,7 +16,7 @@
 //! single inverse FFT) and `1 + L` for the adjoint (one FFT of the residual shared
 //! by all layers), on a grid of `fast_len(W + 2r) × fast_len(H + 2r)`.
 //!
-//! ## Preconditioning (measured; none is the default)
+//! ## Preconditioning (measured; the frequency block is the default)
 //!
 //! Two preconditioners are implemented and selectable ([`Preconditioner`]):
 //!
@@ -27,15 +27,18 @@
 //!   an `L × L` Hermitian block per frequency, inverted by Cholesky.
 //! * `Jacobi`: the diagonal `Σ_f P_{i,f}(u)² Σ h_i²` per layer and pixel.
 //!
-//! Both *slow convergence down* here (64², noiseless, two layers at T = 5, 15,
-//! σ = 4, diagonal3, 30 iterations: none 0.977/0.907 ZNCC, Jacobi 0.913/0.693,
-//! frequency block 0.906/0.480). The pattern modulation couples frequencies
-//! strongly — diagonal shifts never move the checker along its anti-diagonal
-//! harmonic, so those couplings do not average out over the phases — and the
+//! What is fastest depends on the start. **From a zero start** both slow
+//! convergence down (64², noiseless, two layers at T = 5, 15, σ = 4, diagonal3,
+//! 30 iterations: none 0.977/0.907 ZNCC, Jacobi 0.913/0.693, frequency block
+//! 0.906/0.480): the pattern modulation couples frequencies strongly — diagonal
+//! shifts never move the checker along its anti-diagonal harmonic — and the
 //! Fourier-diagonal part underestimates the curvature of the deep layer's high
-//! frequencies by orders of magnitude; inverting it amplifies exactly the
-//! components the data do not determine. Plain CG (with early stopping acting as
-//! a regulariser) reaches the targets fastest, so it is the default.
+//! frequencies. **From the Eq. 17 solution**, which the pipeline always passes,
+//! the frequency block wins by far: on the same 64² scene, 60 iterations give
+//! 0.9997/0.973 against 0.974/0.424 without it; on the 256² noisy (0.002)
+//! capture 0.998/0.957 against 0.969/0.432. Eq. 17 already gets the coupled
+//! low-frequency part right, and what is left is the deep layer's
+//! high-frequency detail that the block inverse scales up. So it is the default.
 //!
 //! `l * h` (the blurred illumination `P`) is cached process-wide per domain size,
 //! pitch, reduced shift, depth and medium, bounded by [`ILLUMINATION_CACHE_BYTES`].
@@ -57,23 +60,27 @@ pub const ILLUMINATION_CACHE_BYTES: usize = 512 << 20;
 /// How [`invert`] preconditions its conjugate gradients.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum Preconditioner {
-    /// Plain CG on the normal equations (default: measured fastest, see the
+    /// Plain CG on the normal equations (fastest from a zero start, see the
     /// module documentation).
-    #[default]
     None,
     /// Diagonal of the normal operator, `Σ_f P_{i,f}(u)² Σ h_i²` (+ the
     /// regulariser's diagonal) per layer and pixel.
     Jacobi,
-    /// Per-frequency `L × L` blocks of the stationary normal operator.
+    /// Per-frequency `L × L` blocks of the stationary normal operator (default:
+    /// from the Eq. 17 start the pipeline uses, by far the fastest).
+    #[default]
     FrequencyBlock,
 }
 
 /// Options of [`invert`].
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ModelOptions {
-    /// Iteration cap (default 30: on the 256² two-layer diagonal3 benchmark with
-    /// noise 0.002, 20 / 30 / 60 iterations give ZNCC 0.94/0.73, 0.97/0.80 and
-    /// 0.99/0.91 at ~45 ms per iteration on 2 cores).
+    /// Iteration cap (default 60). Started from the Eq. 17 solution (as the
+    /// pipeline does) with the frequency-block preconditioner, the 256² two-layer
+    /// diagonal3 capture (σ = 4, noise 0.002) reaches ZNCC 0.986/0.697 after 30 and
+    /// 0.998/0.957 after 60 iterations; without the preconditioner 0.954/0.323 and
+    /// 0.969/0.432. (From a zero start the preconditioner does worse; see the module
+    /// documentation.)
     pub max_iterations: usize,
     /// Stop when the (preconditioned) gradient norm falls below this fraction of
     /// its initial value (default 1e-6: the well-determined low frequencies dominate
@@ -89,7 +96,7 @@ pub struct ModelOptions {
     /// Constrain the slices to be `≥ 0` (active-set projected CG with restarts).
     /// Default false.
     pub non_negative: bool,
-    /// The preconditioner (default [`Preconditioner::None`]).
+    /// The preconditioner (default [`Preconditioner::FrequencyBlock`]).
     pub preconditioner: Preconditioner,
     /// Leave the frame pixels within this many px of the edge out of the data
     /// term (default 0). The depth search fits crops of larger captures, whose
@@ -101,11 +108,11 @@ pub struct ModelOptions {
 impl Default for ModelOptions {
     fn default() -> Self {
         Self {
-            max_iterations: 30,
+            max_iterations: 60,
             tolerance: 1e-6,
             regularization: 1e-4,
             non_negative: false,
-            preconditioner: Preconditioner::None,
+            preconditioner: Preconditioner::FrequencyBlock,
             ignore_border_px: 0,
         }
     }

@@ -563,7 +563,9 @@ pub fn select_model(
     let (t_lo, t_hi) = (candidates[0], candidates[n - 1]);
 
     // One layer: the best single depth by Eq. 12, refined locally.
-    let seed1 = (0..n).min_by(|&a, &b| scorer.residual(&[a]).total_cmp(&scorer.residual(&[b]))).expect("n > 0");
+    let seed1 = (0..n)
+        .min_by(|&a, &b| scorer.residual(&[a]).total_cmp(&scorer.residual(&[b])))
+        .expect("n > 0");
     let idx1 = window(candidates[seed1], t_lo, t_hi);
     let (b1, j1) = ev.golden(idx1.len(), |e, m| e.misfit(&[candidates[idx1[m]]]))?;
     let i1 = idx1[b1];

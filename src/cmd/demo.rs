@@ -1,5 +1,7 @@
 //! `lamina demo`: simulate the built-in two-layer scene (T = 5 and 15, σ = 4/px,
-//! 54-frame diagonal3 protocol, noise 0.002) and solve it with the defaults.
+//! 54-frame diagonal3 protocol, noise 0.002, 96 × 96 px so that the automatic
+//! depth search fits the whole image in about a minute) and solve it with the
+//! defaults.
 
 use std::path::PathBuf;
 
@@ -12,10 +14,10 @@ pub struct Args {
     #[arg(long, default_value = "lamina-demo")]
     pub out: PathBuf,
     /// Projector grid WxH.
-    #[arg(long, default_value = "256x256")]
+    #[arg(long, default_value = "96x96")]
     pub size: String,
     /// Crop of the model-based depth search, px.
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = lamina_solver::select::ModelSelection::default().crop_px)]
     pub select_crop: usize,
     /// No progress bars.
     #[arg(long, short)]
@@ -24,6 +26,14 @@ pub struct Args {
 
 /// Run `lamina demo`.
 pub fn run(args: Args) -> Result<()> {
+    // Validate everything before an earlier demo is removed.
+    super::parse_size(&args.size)?;
+    if args.select_crop < 32 {
+        bail!(
+            "--select-crop {} is too small (at least 32 px)",
+            args.select_crop
+        );
+    }
     if args.out.exists() {
         let manifest = args.out.join(lamina_capture::MANIFEST_FILE);
         let is_demo = std::fs::read_to_string(&manifest)
@@ -64,6 +74,7 @@ pub fn run(args: Args) -> Result<()> {
         patch: lamina_solver::thickness::DEFAULT_PATCH,
         non_negative: false,
         iterations: None,
+        preconditioner: None,
         sigma: None,
         q: None,
         select_crop: args.select_crop,

@@ -50,6 +50,9 @@ pub struct Args {
     /// Seed of texture pairing and noise.
     #[arg(long, default_value_t = 2015)]
     pub seed: u64,
+    /// Which Table-1 runs: `given` (true depths), `auto` (automatic selection) or `all`.
+    #[arg(long, default_value = "all")]
+    pub runs: String,
     /// Print per-scene rows.
     #[arg(long)]
     pub verbose_rows: bool,
@@ -201,7 +204,14 @@ pub fn run(args: Args) -> Result<()> {
                     true,
                 ),
             ];
-            for (title, opts, paper) in runs {
+            if !["all", "given", "auto"].contains(&args.runs.as_str()) {
+                bail!("--runs '{}' is not all, given or auto", args.runs);
+            }
+            for (i, (title, opts, paper)) in runs.into_iter().enumerate() {
+                let automatic = i == 2;
+                if (args.runs == "given" && automatic) || (args.runs == "auto" && !automatic) {
+                    continue;
+                }
                 let bar = bars.counter(protocol.scenes as u64, "scenes");
                 let rows = table1(&protocol, &opts, &|d, _| bar.set_position(d as u64))?;
                 bar.finish_and_clear();

@@ -52,6 +52,9 @@ pub struct Args {
     /// Model-inversion iterations.
     #[arg(long)]
     pub iterations: Option<usize>,
+    /// Preconditioner of the model inversion: block (per-frequency blocks), jacobi or none.
+    #[arg(long)]
+    pub preconditioner: Option<String>,
     /// Override the medium's σ [1/px] (else the manifest's, else 4).
     #[arg(long)]
     pub sigma: Option<f64>,
@@ -140,10 +143,21 @@ pub fn options(args: &Args) -> Result<SolveOptions> {
         opts.model.non_negative = true;
     }
     if args.select_crop < 32 {
-        bail!("--select-crop {} is too small (at least 32 px)", args.select_crop);
+        bail!(
+            "--select-crop {} is too small (at least 32 px)",
+            args.select_crop
+        );
     }
     opts.model_selection.crop_px = args.select_crop;
     opts.model_selection.fit_iterations = args.select_iterations.max(1);
+    if let Some(p) = &args.preconditioner {
+        opts.model.preconditioner = match p.as_str() {
+            "block" => lamina_solver::model::Preconditioner::FrequencyBlock,
+            "jacobi" => lamina_solver::model::Preconditioner::Jacobi,
+            "none" => lamina_solver::model::Preconditioner::None,
+            other => bail!("preconditioner '{other}' is not block, jacobi or none"),
+        };
+    }
     if let Some(it) = args.iterations {
         opts.model.max_iterations = it;
     }
@@ -213,13 +227,64 @@ fn write_results(
     opts: &SolveOptions,
     elapsed: f64,
 ) -> Result<Vec<(f64, f64, f64)>> {
-    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    // A results directory is complete when summary.json exists: remove a stale one first.
-    let summary_path = out.join("summary.json");
-    if summary_path.exists() {
-        std::fs::remove_file(&summary_path)
-            .with_context(|| format!("removing stale {}", summary_path.display()))?;
+    // Everything is written into a staging directory beside `out`, which then
+    // replaces `out` in two renames: a failed solve leaves earlier results as they
+    // were, and no stale file of an earlier run (more slices, a thickness map)
+    // survives next to the new summary.
+    let staging = sibling(out, "partial");
+    if staging.exists() {
+        std::fs::remove_dir_all(&staging)
+            .with_context(|| format!("removing stale {}", staging.display()))?;
     }
+    std::fs::create_dir_all(&staging).with_context(|| format!("creating {}", staging.display()))?;
+    let written = write_results_into(&staging, output, truth, opts, elapsed);
+    if let Err(e) = written {
+        let _ = std::fs::remove_dir_all(&staging);
+        return Err(e);
+    }
+    let old = sibling(out, "old");
+    if old.exists() {
+        std::fs::remove_dir_all(&old)
+            .with_context(|| format!("removing stale {}", old.display()))?;
+    }
+    if out.exists() {
+        std::fs::rename(out, &old)
+            .with_context(|| format!("moving the earlier {} aside", out.display()))?;
+    }
+    std::fs::rename(&staging, out)
+        .with_context(|| format!("moving the new results to {}", out.display()))?;
+    if let Some(parent) = out.parent() {
+        if let Ok(d) = std::fs::File::open(if parent.as_os_str().is_empty() {
+            Path::new(".")
+        } else {
+            parent
+        }) {
+            let _ = d.sync_all();
+        }
+    }
+    if old.exists() {
+        std::fs::remove_dir_all(&old).with_context(|| format!("removing {}", old.display()))?;
+    }
+    written
+}
+
+/// `DIR/results` → `DIR/.results.<tag>`.
+fn sibling(out: &Path, tag: &str) -> PathBuf {
+    let name = out
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "results".into());
+    out.with_file_name(format!(".{name}.{tag}"))
+}
+
+fn write_results_into(
+    out: &Path,
+    output: &SolveOutput,
+    truth: &[(f64, lamina_solver::Plane)],
+    opts: &SolveOptions,
+    elapsed: f64,
+) -> Result<Vec<(f64, f64, f64)>> {
+    let summary_path = out.join("summary.json");
     for (i, s) in output.slices.iter().enumerate() {
         lamina_capture::write_slice(out, i, s)?;
     }
