@@ -1357,7 +1357,12 @@ mod tests {
     fn recovers_two_layers_with_true_depths() {
         let depths = [5.0, 15.0];
         let (truth, frames) = capture(64, 64, &depths);
-        let opts = ModelOptions::default();
+        // From a zero start plain CG is the faster choice (module docs); the
+        // default preconditioner is tested from the Eq. 17 start the pipeline uses.
+        let opts = ModelOptions {
+            preconditioner: Preconditioner::None,
+            ..ModelOptions::default()
+        };
         let fit = invert(
             &frames,
             &depths,

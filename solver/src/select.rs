@@ -487,6 +487,17 @@ impl Evaluator<'_> {
     }
 }
 
+/// Index of the candidate nearest to `t` (`candidates` non-empty).
+fn nearest_index(candidates: &[f64], t: f64) -> usize {
+    (0..candidates.len())
+        .min_by(|&a, &b| {
+            (candidates[a] - t)
+                .abs()
+                .total_cmp(&(candidates[b] - t).abs())
+        })
+        .expect("candidates are not empty")
+}
+
 /// Model-based selection of the informative depths (see [`ModelSelection`]).
 #[allow(clippy::too_many_arguments)]
 pub fn select_model(
@@ -633,15 +644,7 @@ pub fn select_model(
         let pair_idx: Vec<usize> = best[1]
             .0
             .iter()
-            .map(|&t| {
-                (0..n)
-                    .min_by(|&a, &b| {
-                        (candidates[a] - t)
-                            .abs()
-                            .total_cmp(&(candidates[b] - t).abs())
-                    })
-                    .expect("n>0")
-            })
+            .map(|&t| nearest_index(candidates, t))
             .collect();
         let third = (0..n)
             .filter(|&l| {
@@ -695,15 +698,7 @@ pub fn select_model(
     let chosen = best[k_best].0.clone();
     let chosen_idx: Vec<usize> = chosen
         .iter()
-        .map(|&t| {
-            (0..n)
-                .min_by(|&a, &b| {
-                    (candidates[a] - t)
-                        .abs()
-                        .total_cmp(&(candidates[b] - t).abs())
-                })
-                .expect("n>0")
-        })
+        .map(|&t| nearest_index(candidates, t))
         .collect();
     // The plotted score: Eq. 12 fit of the chosen set with one depth moved to T.
     let score: Vec<f64> = (0..n)

@@ -63,3 +63,35 @@ fn model_inversion_beats_hfi_on_the_54_frame_protocol() {
     assert!(zm[0] >= 0.95 && zm[1] >= 0.65, "model {zm:?}");
     assert!(zm[0] > zh[0] && zm[1] > zh[1], "model {zm:?} vs hfi {zh:?}");
 }
+
+/// From the Eq. 17 start the pipeline uses, the default frequency-block
+/// preconditioner converges much faster than plain CG (same iteration budget).
+#[test]
+fn frequency_block_preconditioner_wins_from_the_eq17_start() {
+    use lamina_solver::model::Preconditioner;
+    let medium = Medium::new(0.9, 4.0);
+    let cap = simulate_textures(
+        &[(2, 5.0), (5, 15.0)],
+        64,
+        medium,
+        PhaseScheme::Diagonal3,
+        Noise::None,
+        1,
+    )
+    .unwrap();
+    let run = |preconditioner| {
+        let mut opts = given_depths(&SolveOptions::default(), &[5.0, 15.0]);
+        opts.model.preconditioner = preconditioner;
+        layer_scores(&cap, &solve_capture(&cap, &opts).unwrap())
+    };
+    let (block, plain) = (
+        run(Preconditioner::FrequencyBlock),
+        run(Preconditioner::None),
+    );
+    eprintln!("60 iterations from Eq. 17: block {block:?}, plain {plain:?}");
+    assert!(block[1] >= 0.9, "block {block:?}");
+    assert!(
+        block[1] > plain[1] + 0.2,
+        "block {block:?} vs plain {plain:?}"
+    );
+}

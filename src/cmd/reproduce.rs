@@ -71,7 +71,7 @@ fn print_stats(label: &str, ours: Stats, paper: Option<(f64, f64, f64)>) {
     );
 }
 
-fn summarise(title: &str, rows: &[SceneOutcome], paper: bool, verbose: bool) {
+fn summarise(title: &str, rows: &[SceneOutcome], paper: bool, verbose: bool, automatic: bool) {
     println!("{title}");
     if verbose {
         for (i, r) in rows.iter().enumerate() {
@@ -106,11 +106,13 @@ fn summarise(title: &str, rows: &[SceneOutcome], paper: bool, verbose: bool) {
         Stats::of(&bottom),
         paper.then_some((0.92, 0.84, 0.67)),
     );
-    let found = rows.iter().filter(|r| r.found).count();
-    println!(
-        "  depths found   {found}/{} (both within 10%, nothing else selected)",
-        rows.len()
-    );
+    if automatic {
+        let found = rows.iter().filter(|r| r.found).count();
+        println!(
+            "  depths found   {found}/{} (both within 10%, nothing else selected)",
+            rows.len()
+        );
+    }
     println!(
         "  time per scene {:.2} s",
         rows.iter().map(|r| r.seconds).sum::<f64>() / rows.len().max(1) as f64
@@ -215,12 +217,12 @@ pub fn run(args: Args) -> Result<()> {
                 let bar = bars.counter(protocol.scenes as u64, "scenes");
                 let rows = table1(&protocol, &opts, &|d, _| bar.set_position(d as u64))?;
                 bar.finish_and_clear();
-                summarise(
-                    &format!("{title} (select {})", args.select),
-                    &rows,
-                    paper,
-                    args.verbose_rows,
-                );
+                let title = if automatic {
+                    format!("{title} (--select {})", args.select)
+                } else {
+                    title.to_string()
+                };
+                summarise(&title, &rows, paper, args.verbose_rows, automatic);
             }
         }
         Experiment::ThreeLayer => {
