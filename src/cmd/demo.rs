@@ -1,7 +1,6 @@
 //! `lamina demo`: simulate the built-in two-layer scene (T = 5 and 15, σ = 4/px,
 //! 54-frame diagonal3 protocol, noise 0.002, 96 × 96 px so that the automatic
-//! depth search fits the whole image in about a minute) and solve it with the
-//! defaults.
+//! depth search fits the whole image, uncropped) and solve it with the defaults.
 
 use std::path::PathBuf;
 
