@@ -626,6 +626,44 @@ pub fn select_model(
                 break;
             }
         }
+        // The model valley is curved and diagonal: depth-by-depth searches stall in
+        // it (measured: truth 1.2e-7 against 4.9e-7 where they stopped). A pattern
+        // search over joint moves, steep ones included, walks along it.
+        let directions: [(f64, f64); 8] = [
+            (0.0, 1.0),
+            (1.0, 0.0),
+            (1.0, 1.0),
+            (1.0, -1.0),
+            (0.15, 1.0),
+            (-0.15, 1.0),
+            (0.3, 1.0),
+            (-0.3, 1.0),
+        ];
+        for &step in &[1.0, 0.5, 0.25, 0.1] {
+            let mut moved = true;
+            let mut sweeps = 0;
+            while moved && sweeps < 6 {
+                moved = false;
+                sweeps += 1;
+                for &(a, b) in &directions {
+                    for sign in [-1.0, 1.0] {
+                        let trial = [
+                            candidates[nearest_index(candidates, pair[0] + sign * a * step)],
+                            candidates[nearest_index(candidates, pair[1] + sign * b * step)],
+                        ];
+                        if trial == pair || trial[1] - trial[0] < sep {
+                            continue;
+                        }
+                        let v = ev.misfit(&trial)?;
+                        if v < value {
+                            pair = trial;
+                            value = v;
+                            moved = true;
+                        }
+                    }
+                }
+            }
+        }
         best.push((pair.to_vec(), value));
     }
 
