@@ -412,19 +412,27 @@ impl Operator {
     /// `min ||M (F x − b)||²`; `M² = M`, so applying it in both the forward and
     /// the adjoint keeps the normal operator `Fᵀ M F`).
     fn mask_border(&self, frame: &mut [f32]) {
+        if self.ignore_border == 0 {
+            return;
+        }
+        let w = self.w;
+        for (y, row) in frame.chunks_mut(w).enumerate() {
+            self.mask_border_row(y, row);
+        }
+    }
+
+    /// [`Operator::mask_border`] for row `y` of a frame.
+    fn mask_border_row(&self, y: usize, row: &mut [f32]) {
         let b = self.ignore_border;
         if b == 0 {
             return;
         }
-        let (w, h) = (self.w, self.h);
-        for y in 0..h {
-            let row = &mut frame[y * w..(y + 1) * w];
-            if y < b || y + b >= h {
-                row.iter_mut().for_each(|v| *v = 0.0);
-            } else {
-                row[..b].iter_mut().for_each(|v| *v = 0.0);
-                row[w - b..].iter_mut().for_each(|v| *v = 0.0);
-            }
+        if y < b || y + b >= self.h {
+            row.iter_mut().for_each(|v| *v = 0.0);
+        } else {
+            let w = row.len();
+            row[..b].iter_mut().for_each(|v| *v = 0.0);
+            row[w - b..].iter_mut().for_each(|v| *v = 0.0);
         }
     }
 
@@ -432,19 +440,10 @@ impl Operator {
     fn adjoint_frame(&self, f: usize, y: &[f32], ws: &mut Workspace, acc: &mut [Vec<f32>]) {
         let gw = self.fft.width();
         let (r, pw) = (self.r, self.pw);
-        let b = self.ignore_border;
         for yy in 0..self.h {
             let dst = &mut ws.ygrid[(yy + r) * gw + r..(yy + r) * gw + r + self.w];
             dst.copy_from_slice(&y[yy * self.w..(yy + 1) * self.w]);
-            if b > 0 {
-                if yy < b || yy + b >= self.h {
-                    dst.iter_mut().for_each(|v| *v = 0.0);
-                } else {
-                    let w = self.w;
-                    dst[..b].iter_mut().for_each(|v| *v = 0.0);
-                    dst[w - b..].iter_mut().for_each(|v| *v = 0.0);
-                }
-            }
+            self.mask_border_row(yy, dst);
         }
         self.fft.forward_seq(&ws.ygrid, &mut ws.acc);
         for (i, acc_i) in acc.iter_mut().enumerate() {
