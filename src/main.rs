@@ -7,13 +7,21 @@
 //!
 //! This binary wires the library crates together:
 //! `lamina-solver` (pure numerics), `lamina-capture` (the `lamina.capture/1`
-//! directory format). Offline commands: `simulate` renders a capture of a
+//! directory format), `lamina-drivers` (device traits) and `lamina-mock-hw`
+//! (the simulated rig). `serve` is the acquisition daemon: the HTTP API
+//! (`api`), the lockstep sequencer and solver threads (`sequencer`), the job
+//! store (`store`). Offline commands: `simulate` renders a capture of a
 //! simulated scene, `solve` recovers slices from a capture, `reproduce` runs the
 //! paper's §5.1 experiments beside the paper's numbers.
 
+mod api;
 mod cache;
 mod cmd;
+mod config;
+mod daemon;
 mod progress;
+mod rig;
+mod sequencer;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -44,6 +52,13 @@ enum Command {
     Demo(cmd::demo::Args),
     /// Measure the solver's speed and memory on simulated captures and print the figures.
     Bench(cmd::bench::Args),
+    /// Run the acquisition daemon (HTTP API, sequencer, store); `--mock` for the simulated rig.
+    Serve(cmd::serve::Args),
+    /// Check a configuration file, or print the commented example.
+    Config {
+        #[command(subcommand)]
+        action: cmd::config::Action,
+    },
 }
 
 fn main() {
@@ -55,6 +70,8 @@ fn main() {
         Command::Reproduce(a) => cmd::reproduce::run(a),
         Command::Demo(a) => cmd::demo::run(a),
         Command::Bench(a) => cmd::bench::run(a),
+        Command::Serve(a) => cmd::serve::run(a),
+        Command::Config { action } => cmd::config::run(action),
     };
     if let Err(e) = result {
         // One line: the cause chain, then (for our own errors) what to do about it.

@@ -1,8 +1,11 @@
-//! The offline subcommands.
+//! The subcommands: offline ones (simulate, solve, reproduce, demo, bench),
+//! the daemon (serve) and its configuration check.
 
 pub mod bench;
+pub mod config;
 pub mod demo;
 pub mod reproduce;
+pub mod serve;
 pub mod simulate;
 pub mod solve;
 

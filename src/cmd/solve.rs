@@ -220,7 +220,7 @@ pub fn truth_scores(
         .collect()
 }
 
-fn write_results(
+pub fn write_results(
     out: &Path,
     output: &SolveOutput,
     truth: &[(f64, lamina_solver::Plane)],

@@ -1,0 +1,130 @@
+//! `GET /api/v1/captures/{id}/events`: the job's events as Server-Sent Events,
+//! replayable. Each event's SSE id is its store sequence number; a client
+//! that reconnects with `Last-Event-ID` (or `?after=N`) gets everything after
+//! it. The stream ends after the event that puts the job in a final state.
+//!
+//! Live delivery and replay are one loop: read what is new from the store,
+//! send it, then wait for the daemon's notification that this job has more.
+
+use std::convert::Infallible;
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::extract::{Path, Query, State};
+use axum::http::HeaderMap;
+use axum::response::sse::{Event as SseEvent, KeepAlive, Sse};
+use futures_util::stream::{self, Stream, StreamExt};
+use serde::Deserialize;
+use tokio::sync::broadcast;
+
+use super::error::ApiError;
+use super::{blocking, load};
+use crate::daemon::Daemon;
+use crate::store::{Event, JobId, JobState};
+
+/// Query of the events route.
+#[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct EventsQuery {
+    /// Replay events after this sequence number (like `Last-Event-ID`).
+    pub after: Option<u64>,
+}
+
+struct Cursor {
+    daemon: Arc<Daemon>,
+    id: JobId,
+    after: u64,
+    rx: broadcast::Receiver<String>,
+    finished: bool,
+}
+
+fn is_final(e: &Event) -> bool {
+    e.kind == "state"
+        && e.data["state"]
+            .as_str()
+            .and_then(|s| s.parse::<JobState>().ok())
+            .is_some_and(|s| s.is_terminal())
+}
+
+fn to_sse(e: &Event) -> Result<SseEvent, Infallible> {
+    let mut data = e.data.clone();
+    if let Some(obj) = data.as_object_mut() {
+        obj.insert("at".into(), e.at.clone().into());
+    }
+    Ok(SseEvent::default()
+        .id(e.seq.to_string())
+        .event(e.kind.clone())
+        .data(data.to_string()))
+}
+
+/// Stream a capture's events.
+#[utoipa::path(get, path = "/api/v1/captures/{id}/events",
+    params(("id" = String, Path), EventsQuery, ("Last-Event-ID" = Option<u64>, Header, description = "resume after this event")),
+    responses((status = 200, content_type = "text/event-stream", body = String), (status = 404, body = super::ErrorBody)))]
+pub async fn stream(
+    State(d): State<Arc<Daemon>>,
+    Path(id): Path<String>,
+    query: Result<Query<EventsQuery>, axum::extract::rejection::QueryRejection>,
+    headers: HeaderMap,
+) -> Result<Sse<impl Stream<Item = Result<SseEvent, Infallible>>>, ApiError> {
+    let Query(query) = query?;
+    // Subscribe before reading the backlog, so nothing falls in between.
+    let rx = d.notify.subscribe();
+    let record = load(&d, &id).await?;
+    let after = headers
+        .get("last-event-id")
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.trim().parse::<u64>().ok())
+        .or(query.after)
+        .unwrap_or(0);
+    let cursor = Cursor {
+        daemon: d,
+        id: record.id,
+        after,
+        rx,
+        finished: false,
+    };
+    let batches = stream::unfold(cursor, |mut c| async move {
+        loop {
+            if c.finished {
+                return None;
+            }
+            let (d, id, after) = (c.daemon.clone(), c.id.clone(), c.after);
+            let events = blocking(move || Ok(d.store.events_after(&id, after, 256)?))
+                .await
+                .unwrap_or_default();
+            if !events.is_empty() {
+                c.after = events.last().map_or(c.after, |e| e.seq);
+                let mut out = Vec::with_capacity(events.len());
+                for e in &events {
+                    out.push(to_sse(e));
+                    if is_final(e) {
+                        c.finished = true;
+                        break;
+                    }
+                }
+                return Some((stream::iter(out), c));
+            }
+            // Nothing new: if the job is already final (replay of a finished
+            // job past its last event), end; else wait for news.
+            let (d, id) = (c.daemon.clone(), c.id.clone());
+            let state = blocking(move || Ok(d.store.get(&id)?)).await.ok().flatten();
+            if state.is_none_or(|r| r.state.is_terminal()) {
+                return None;
+            }
+            loop {
+                match tokio::time::timeout(Duration::from_secs(5), c.rx.recv()).await {
+                    Ok(Ok(job)) if job == c.id.as_str() => break,
+                    Ok(Ok(_)) => continue,
+                    // Lagged: we may have missed our job's news; re-read.
+                    Ok(Err(broadcast::error::RecvError::Lagged(_))) => break,
+                    Ok(Err(broadcast::error::RecvError::Closed)) => return None,
+                    // Re-check now and then, whatever the notifications say.
+                    Err(_) => break,
+                }
+            }
+        }
+    })
+    .flatten();
+    Ok(Sse::new(batches).keep_alive(KeepAlive::new().interval(Duration::from_secs(15))))
+}

@@ -1,0 +1,619 @@
+//! The HTTP API under `/api/v1` (axum): captures (create, list, status,
+//! cancel, events as SSE, raw frames, slices, depth profile), devices,
+//! health, Prometheus metrics and the OpenAPI description.
+//!
+//! Handlers never touch devices and never block a tokio worker: store calls
+//! run in `spawn_blocking`, captures run on the sequencer thread. Every error
+//! is JSON `{"error": code, "message": …}` ([`error::ApiError`]).
+//!
+//! Auth: a bearer token is required on every mutating route, and on reads
+//! when `auth_reads` is set.
+
+pub mod error;
+mod events;
+mod metrics;
+
+use std::str::FromStr;
+use std::sync::Arc;
+
+use axum::extract::{DefaultBodyLimit, FromRequest, Path, Query, Request, State};
+use axum::http::{HeaderValue, StatusCode, header};
+use axum::middleware::{self, Next};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use serde::{Deserialize, Serialize};
+use utoipa::{IntoParams, OpenApi, ToSchema};
+
+use crate::daemon::{Daemon, Wake};
+use crate::sequencer::plan::{CaptureRequest, SolveRequest};
+use crate::store::{JobId, JobRecord, JobState};
+use error::{ApiError, ErrorBody};
+
+/// JSON body extractor whose rejections are [`ApiError`]s.
+#[derive(Debug, FromRequest)]
+#[from_request(via(axum::Json), rejection(ApiError))]
+pub struct ApiJson<T>(pub T);
+
+/// The router.
+pub fn router(daemon: Arc<Daemon>) -> Router {
+    let metrics = Arc::new(metrics::Exporter::new(&daemon));
+    let mutating = Router::new()
+        .route("/api/v1/captures", post(create_capture))
+        .route("/api/v1/captures/{id}/cancel", post(cancel_capture))
+        .route_layer(middleware::from_fn_with_state(daemon.clone(), require_token));
+    let mut reads = Router::new()
+        .route("/api/v1/captures", get(list_captures))
+        .route("/api/v1/captures/{id}", get(get_capture))
+        .route("/api/v1/captures/{id}/events", get(events::stream))
+        .route("/api/v1/captures/{id}/frames/{pitch}/{phase}", get(get_frame))
+        .route("/api/v1/captures/{id}/slices/{file}", get(get_slice))
+        .route("/api/v1/captures/{id}/depth-profile", get(get_depth_profile))
+        .route("/api/v1/devices", get(devices));
+    if daemon.config.server.auth_reads {
+        reads = reads.route_layer(middleware::from_fn_with_state(daemon.clone(), require_token));
+    }
+    let open = Router::new()
+        .route("/api/v1/healthz", get(healthz))
+        .route("/healthz", get(healthz))
+        .route("/api/v1/openapi.json", get(openapi))
+        .route(
+            "/api/v1/metrics",
+            get(move |State(d): State<Arc<Daemon>>| {
+                let m = metrics.clone();
+                async move { m.render(d).await }
+            }),
+        )
+        .route("/metrics", get(|| async { axum::response::Redirect::permanent("/api/v1/metrics") }));
+    Router::new()
+        .merge(mutating)
+        .merge(reads)
+        .merge(open)
+        .fallback(|| async { ApiError::not_found("no such route") })
+        .method_not_allowed_fallback(|| async {
+            ApiError::new(StatusCode::METHOD_NOT_ALLOWED, "method_not_allowed", "method not allowed on this route")
+        })
+        .layer(DefaultBodyLimit::max(daemon.config.server.max_body_bytes))
+        .layer(tower_http::trace::TraceLayer::new_for_http())
+        .with_state(daemon)
+}
+
+/// Compares in time independent of where the strings differ.
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    if a.len() != b.len() {
+        return false;
+    }
+    a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+async fn require_token(State(d): State<Arc<Daemon>>, req: Request, next: Next) -> Response {
+    let Some(want) = d.token.as_deref() else {
+        return next.run(req).await;
+    };
+    let got = req
+        .headers()
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "));
+    match got {
+        Some(t) if constant_time_eq(t.trim().as_bytes(), want.as_bytes()) => next.run(req).await,
+        other => {
+            let (code, message) = if other.is_none() {
+                ("missing_token", "this route needs `Authorization: Bearer <token>` (the token is in the config, LAMINA_TOKEN, or <data_dir>/token)")
+            } else {
+                ("wrong_token", "the bearer token is not the daemon's")
+            };
+            let mut r = ApiError::new(StatusCode::UNAUTHORIZED, code, message).into_response();
+            r.headers_mut()
+                .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+            r
+        }
+    }
+}
+
+async fn blocking<T: Send + 'static>(
+    f: impl FnOnce() -> Result<T, ApiError> + Send + 'static,
+) -> Result<T, ApiError> {
+    tokio::task::spawn_blocking(f)
+        .await
+        .map_err(|e| ApiError::internal(format!("worker failed: {e}")))?
+}
+
+fn parse_id(raw: &str) -> Result<JobId, ApiError> {
+    JobId::from_str(raw).map_err(|_| {
+        ApiError::new(
+            StatusCode::BAD_REQUEST,
+            "bad_job_id",
+            "a capture id is 1 to 64 characters of a-z, 0-9 and '-'",
+        )
+    })
+}
+
+/// Progress of a capture.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ProgressView {
+    /// Frames accepted so far.
+    pub frames_done: u32,
+    /// Frames in the plan.
+    pub frames_total: u32,
+    /// Current stage (`capture`, `ratio`, `select`, `model`…).
+    pub stage: Option<String>,
+    /// Work done in the stage.
+    pub stage_done: u64,
+    /// Work in the stage.
+    pub stage_total: u64,
+}
+
+/// Where a capture's data can be fetched.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Links {
+    /// This status.
+    pub status: String,
+    /// The SSE stream.
+    pub events: String,
+    /// Slices, once done (`.tiff` and `.png`).
+    pub slices: Vec<String>,
+    /// The depth profile, once done (when depths were selected).
+    pub depth_profile: Option<String>,
+}
+
+/// A capture's status.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct CaptureStatus {
+    /// Capture id.
+    pub id: String,
+    /// `queued`, `running`, `solving`, `done`, `failed`, `cancelled` or `interrupted`.
+    pub state: String,
+    /// Operator's label.
+    pub label: Option<String>,
+    /// When it was requested (RFC 3339).
+    pub created_at: String,
+    /// When it started.
+    pub started_at: Option<String>,
+    /// When it ended.
+    pub finished_at: Option<String>,
+    /// Progress.
+    pub progress: ProgressView,
+    /// Why it failed.
+    pub error: Option<ErrorBody>,
+    /// Stack re-takes so far.
+    pub retakes: u32,
+    /// Attempts (runs) so far.
+    pub attempts: u32,
+    /// The request as accepted.
+    #[schema(value_type = Object)]
+    pub request: serde_json::Value,
+    /// Result summary (depths, slice count, ZNCC against truth on the mock rig).
+    #[schema(value_type = Option<Object>)]
+    pub result: Option<serde_json::Value>,
+    /// Links.
+    pub links: Links,
+}
+
+fn status_of(d: &Daemon, r: JobRecord) -> CaptureStatus {
+    let id = r.id.to_string();
+    let base = format!("/api/v1/captures/{id}");
+    let mut result = None;
+    let mut slices = Vec::new();
+    let mut depth_profile = None;
+    if r.state == JobState::Done {
+        let results = d.store.capture_dir(&r.id).join("results");
+        if let Ok(text) = std::fs::read_to_string(results.join("summary.json")) {
+            if let Ok(v) = serde_json::from_str::<serde_json::Value>(&text) {
+                let n = v["slices"].as_array().map_or(0, Vec::len);
+                for i in 0..n {
+                    slices.push(format!("{base}/slices/{i}.tiff"));
+                    slices.push(format!("{base}/slices/{i}.png"));
+                }
+                result = Some(serde_json::json!({
+                    "depths": v["depths"],
+                    "truth_zncc": v["truth_zncc"],
+                    "seconds": v["seconds"],
+                }));
+            }
+        }
+        if results.join("depth_profile.json").exists() {
+            depth_profile = Some(format!("{base}/depth-profile"));
+        }
+    }
+    CaptureStatus {
+        id,
+        state: r.state.as_str().to_string(),
+        label: r.label,
+        created_at: r.created_at,
+        started_at: r.started_at,
+        finished_at: r.finished_at,
+        progress: ProgressView {
+            frames_done: r.progress.frames_done,
+            frames_total: r.progress.frames_total,
+            stage: r.progress.stage,
+            stage_done: r.progress.stage_done,
+            stage_total: r.progress.stage_total,
+        },
+        error: r.error.map(|e| ErrorBody {
+            error: e.code,
+            message: e.message,
+        }),
+        retakes: r.retakes,
+        attempts: r.attempts,
+        request: r.request,
+        result,
+        links: Links {
+            status: base.clone(),
+            events: format!("{base}/events"),
+            slices,
+            depth_profile,
+        },
+    }
+}
+
+/// Answer of `POST /captures`.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Created {
+    /// The new capture's id.
+    pub id: String,
+    /// `queued`.
+    pub state: String,
+    /// Status URL.
+    pub status: String,
+    /// Event stream URL.
+    pub events: String,
+}
+
+/// Start a capture.
+#[utoipa::path(post, path = "/api/v1/captures", request_body = CaptureRequest,
+    responses((status = 202, body = Created), (status = 400, body = ErrorBody), (status = 401, body = ErrorBody),
+              (status = 413, body = ErrorBody), (status = 415, body = ErrorBody), (status = 422, body = ErrorBody)),
+    security(("bearer" = [])))]
+async fn create_capture(
+    State(d): State<Arc<Daemon>>,
+    ApiJson(req): ApiJson<CaptureRequest>,
+) -> Result<(StatusCode, Json<Created>), ApiError> {
+    if d.shutting_down.load(std::sync::atomic::Ordering::SeqCst) {
+        return Err(ApiError::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "shutting_down",
+            "the daemon is shutting down; retry once it is back",
+        ));
+    }
+    let settings = req
+        .resolve(&d.config.capture, d.rig.resolution)
+        .map_err(|e| ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_request", format!("{}: {}", e.field, e.message)))?;
+    let request = serde_json::to_value(&req).map_err(|e| ApiError::internal(e.to_string()))?;
+    let d2 = d.clone();
+    let label = settings.label.clone();
+    let rec = blocking(move || Ok(d2.store.create_job(label.as_deref(), &request)?)).await?;
+    let _ = d.notify.send(rec.id.to_string());
+    d.wake(Wake::Job);
+    tracing::info!(job = %rec.id, frames = settings.frame_count(), "capture queued");
+    let id = rec.id.to_string();
+    Ok((
+        StatusCode::ACCEPTED,
+        Json(Created {
+            status: format!("/api/v1/captures/{id}"),
+            events: format!("/api/v1/captures/{id}/events"),
+            id,
+            state: rec.state.as_str().to_string(),
+        }),
+    ))
+}
+
+/// Paging of `GET /captures`.
+#[derive(Debug, Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct ListQuery {
+    /// Skip this many (newest first). Default 0.
+    #[serde(default)]
+    pub offset: u64,
+    /// At most this many, 1 to 500. Default 50.
+    pub limit: Option<u64>,
+    /// Only this state.
+    pub state: Option<String>,
+}
+
+/// A page of captures.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct CaptureList {
+    /// Captures on this page, newest first.
+    pub captures: Vec<CaptureStatus>,
+    /// Captures in all (matching the filter).
+    pub total: u64,
+    /// The offset of this page.
+    pub offset: u64,
+    /// The page size.
+    pub limit: u64,
+}
+
+/// List captures, newest first.
+#[utoipa::path(get, path = "/api/v1/captures", params(ListQuery),
+    responses((status = 200, body = CaptureList), (status = 400, body = ErrorBody)))]
+async fn list_captures(
+    State(d): State<Arc<Daemon>>,
+    q: Result<Query<ListQuery>, axum::extract::rejection::QueryRejection>,
+) -> Result<Json<CaptureList>, ApiError> {
+    let Query(q) = q?;
+    let limit = q.limit.unwrap_or(50);
+    if !(1..=500).contains(&limit) {
+        return Err(ApiError::new(StatusCode::BAD_REQUEST, "invalid_query", "limit must be 1 to 500"));
+    }
+    let state = match &q.state {
+        Some(s) => Some(JobState::from_str(s).map_err(|_| {
+            ApiError::new(StatusCode::BAD_REQUEST, "invalid_query", format!("unknown state '{s}'"))
+        })?),
+        None => None,
+    };
+    let offset = q.offset;
+    let d2 = d.clone();
+    let (records, total) = blocking(move || Ok(d2.store.list(offset, limit, state)?)).await?;
+    Ok(Json(CaptureList {
+        captures: records.into_iter().map(|r| status_of(&d, r)).collect(),
+        total,
+        offset,
+        limit,
+    }))
+}
+
+async fn load(d: &Arc<Daemon>, raw: &str) -> Result<JobRecord, ApiError> {
+    let id = parse_id(raw)?;
+    let d2 = d.clone();
+    let shown = id.clone();
+    blocking(move || d2.store.get(&id).map_err(ApiError::from))
+        .await?
+        .ok_or_else(|| ApiError::not_found(format!("no capture '{shown}'")))
+}
+
+/// A capture's state, progress, error and result links.
+#[utoipa::path(get, path = "/api/v1/captures/{id}", params(("id" = String, Path, description = "capture id")),
+    responses((status = 200, body = CaptureStatus), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody)))]
+async fn get_capture(
+    State(d): State<Arc<Daemon>>,
+    Path(id): Path<String>,
+) -> Result<Json<CaptureStatus>, ApiError> {
+    let r = load(&d, &id).await?;
+    Ok(Json(status_of(&d, r)))
+}
+
+/// Cancel a queued or running capture.
+#[utoipa::path(post, path = "/api/v1/captures/{id}/cancel", params(("id" = String, Path, description = "capture id")),
+    responses((status = 202, body = CaptureStatus), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)),
+    security(("bearer" = [])))]
+async fn cancel_capture(
+    State(d): State<Arc<Daemon>>,
+    Path(id): Path<String>,
+) -> Result<(StatusCode, Json<CaptureStatus>), ApiError> {
+    let r = load(&d, &id).await?;
+    match r.state {
+        JobState::Queued => {
+            let d2 = d.clone();
+            let id = r.id.clone();
+            let r = blocking(move || Ok(d2.transition(&id, JobState::Cancelled, None)?)).await?;
+            Ok((StatusCode::OK, Json(status_of(&d, r))))
+        }
+        JobState::Running | JobState::Solving => {
+            d.request_cancel(&r.id);
+            Ok((StatusCode::ACCEPTED, Json(status_of(&d, r))))
+        }
+        s => Err(ApiError::new(
+            StatusCode::CONFLICT,
+            "not_cancellable",
+            format!("capture {} is {} already", r.id, s.as_str()),
+        )),
+    }
+}
+
+async fn send_file(path: std::path::PathBuf, content_type: &'static str) -> Result<Response, ApiError> {
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    match tokio::fs::read(&path).await {
+        Ok(bytes) => Ok((
+            [
+                (header::CONTENT_TYPE, HeaderValue::from_static(content_type)),
+                (
+                    header::CONTENT_DISPOSITION,
+                    HeaderValue::from_str(&format!("inline; filename=\"{name}\""))
+                        .unwrap_or(HeaderValue::from_static("inline")),
+                ),
+            ],
+            bytes,
+        )
+            .into_response()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            Err(ApiError::not_found(format!("{name} does not exist (yet)")))
+        }
+        Err(e) => Err(ApiError::internal(format!("reading {name}: {e}"))),
+    }
+}
+
+/// One raw frame (16-bit TIFF) by pitch and phase number (0-based).
+#[utoipa::path(get, path = "/api/v1/captures/{id}/frames/{pitch}/{phase}",
+    params(("id" = String, Path), ("pitch" = u32, Path, description = "pitch, px"), ("phase" = u32, Path, description = "phase, 0-based")),
+    responses((status = 200, content_type = "image/tiff", body = Vec<u8>), (status = 404, body = ErrorBody)))]
+async fn get_frame(
+    State(d): State<Arc<Daemon>>,
+    p: Result<Path<(String, u32, u32)>, axum::extract::rejection::PathRejection>,
+) -> Result<Response, ApiError> {
+    let Path((id, pitch, phase)) = p?;
+    let r = load(&d, &id).await?;
+    let req: CaptureRequest = serde_json::from_value(r.request.clone())
+        .map_err(|e| ApiError::internal(format!("stored request: {e}")))?;
+    let phases = req.phases.unwrap_or(d.config.capture.phases);
+    let pitches = req.pitches.clone().unwrap_or_else(|| d.config.capture.pitches.clone());
+    if !pitches.contains(&pitch) || phase >= phases {
+        return Err(ApiError::not_found(format!(
+            "capture {id} has no frame at pitch {pitch}, phase {phase} (pitches {pitches:?}, phases 0-{})",
+            phases - 1
+        )));
+    }
+    let [sx, sy] = crate::sequencer::plan::phase_shifts(pitch, phases)[phase as usize];
+    let path = d
+        .store
+        .capture_dir(&r.id)
+        .join(format!("frames/p{pitch:02}_s{sx}_{sy}.tiff"));
+    send_file(path, "image/tiff").await
+}
+
+/// One recovered slice, `{i}.tiff` (32-bit float) or `{i}.png` (8-bit preview).
+#[utoipa::path(get, path = "/api/v1/captures/{id}/slices/{file}",
+    params(("id" = String, Path), ("file" = String, Path, description = "`0.tiff`, `0.png`, …")),
+    responses((status = 200, content_type = "image/tiff", body = Vec<u8>), (status = 404, body = ErrorBody)))]
+async fn get_slice(
+    State(d): State<Arc<Daemon>>,
+    Path((id, file)): Path<(String, String)>,
+) -> Result<Response, ApiError> {
+    let r = load(&d, &id).await?;
+    let (index, ext) = file
+        .split_once('.')
+        .and_then(|(i, e)| i.parse::<u32>().ok().map(|i| (i, e)))
+        .ok_or_else(|| ApiError::not_found(format!("'{file}' is not <index>.tiff or <index>.png")))?;
+    let ct = match ext {
+        "tiff" => "image/tiff",
+        "png" => "image/png",
+        _ => return Err(ApiError::not_found(format!("'{file}' is not <index>.tiff or <index>.png"))),
+    };
+    if r.state != JobState::Done {
+        return Err(ApiError::new(
+            StatusCode::CONFLICT,
+            "not_done",
+            format!("capture {} is {}; slices exist once it is done", r.id, r.state.as_str()),
+        ));
+    }
+    let path = d
+        .store
+        .capture_dir(&r.id)
+        .join(format!("results/slice_{index}.{ext}"));
+    send_file(path, ct).await
+}
+
+/// The depth profile (`depth_profile.json`: candidates, score, selected depths).
+#[utoipa::path(get, path = "/api/v1/captures/{id}/depth-profile", params(("id" = String, Path)),
+    responses((status = 200, content_type = "application/json", body = Object), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
+async fn get_depth_profile(
+    State(d): State<Arc<Daemon>>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let r = load(&d, &id).await?;
+    if r.state != JobState::Done {
+        return Err(ApiError::new(
+            StatusCode::CONFLICT,
+            "not_done",
+            format!("capture {} is {}; the profile exists once it is done", r.id, r.state.as_str()),
+        ));
+    }
+    let path = d.store.capture_dir(&r.id).join("results/depth_profile.json");
+    send_file(path, "application/json").await
+}
+
+/// One device of the rig.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct DeviceView {
+    /// `projector`, `camera`, …
+    pub role: String,
+    /// Backend.
+    pub backend: String,
+    /// Id.
+    pub id: String,
+    /// Vendor.
+    pub vendor: Option<String>,
+    /// Model.
+    pub model: Option<String>,
+    /// Serial number.
+    pub serial: Option<String>,
+    /// The capture holding it, if any.
+    pub leased_by: Option<String>,
+}
+
+/// The rig's devices.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct DeviceList {
+    /// `mock` or `real`.
+    pub rig: String,
+    /// Projector grid, px.
+    pub resolution: [u32; 2],
+    /// Devices.
+    pub devices: Vec<DeviceView>,
+}
+
+/// The rig's devices and who holds them.
+#[utoipa::path(get, path = "/api/v1/devices", responses((status = 200, body = DeviceList)))]
+async fn devices(State(d): State<Arc<Daemon>>) -> Json<DeviceList> {
+    let holder = |role: lamina_drivers::DeviceRole| match role {
+        lamina_drivers::DeviceRole::Projector => d.rig.projector.holder(),
+        lamina_drivers::DeviceRole::Camera => d.rig.camera.holder(),
+        _ => None,
+    };
+    Json(DeviceList {
+        rig: d.rig.kind.to_string(),
+        resolution: [d.rig.resolution.0, d.rig.resolution.1],
+        devices: d
+            .rig
+            .devices
+            .iter()
+            .map(|i| DeviceView {
+                role: i.role.as_str().to_string(),
+                backend: i.backend.clone(),
+                id: i.id.clone(),
+                vendor: i.vendor.clone(),
+                model: i.model.clone(),
+                serial: i.serial.clone(),
+                leased_by: holder(i.role),
+            })
+            .collect(),
+    })
+}
+
+/// Health.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Health {
+    /// `ok` or `degraded`.
+    pub status: String,
+    /// Whether the sequencer thread showed life in the last 30 s.
+    pub sequencer_alive: bool,
+    /// Software version.
+    pub version: String,
+}
+
+/// Liveness of the daemon and its sequencer.
+#[utoipa::path(get, path = "/api/v1/healthz", responses((status = 200, body = Health), (status = 503, body = Health)))]
+async fn healthz(State(d): State<Arc<Daemon>>) -> (StatusCode, Json<Health>) {
+    let alive = d.heartbeat.age() < std::time::Duration::from_secs(30);
+    (
+        if alive { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE },
+        Json(Health {
+            status: if alive { "ok" } else { "degraded" }.into(),
+            sequencer_alive: alive,
+            version: env!("CARGO_PKG_VERSION").into(),
+        }),
+    )
+}
+
+#[derive(OpenApi)]
+#[openapi(
+    info(title = "lamina", description = "Multi-frequency illumination capture daemon"),
+    paths(create_capture, list_captures, get_capture, cancel_capture, events::stream, get_frame, get_slice,
+          get_depth_profile, devices, healthz),
+    components(schemas(CaptureRequest, SolveRequest, Created, CaptureStatus, CaptureList, ProgressView, Links,
+                       ErrorBody, DeviceList, DeviceView, Health)),
+    modifiers(&BearerAuth)
+)]
+struct ApiDoc;
+
+struct BearerAuth;
+
+impl utoipa::Modify for BearerAuth {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
+        let components = openapi.components.get_or_insert_with(Default::default);
+        components.add_security_scheme(
+            "bearer",
+            SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
+        );
+    }
+}
+
+/// The OpenAPI description.
+pub fn openapi_doc() -> utoipa::openapi::OpenApi {
+    ApiDoc::openapi()
+}
+
+async fn openapi() -> Json<utoipa::openapi::OpenApi> {
+    Json(openapi_doc())
+}

@@ -1,0 +1,337 @@
+//! The daemon's configuration: one TOML file, `deny_unknown_fields` at every
+//! level, validated once at start (`lamina config check FILE`), with a
+//! commented example (`lamina config example`, kept in sync with this code by
+//! a test against `systemd/lamina.toml`).
+//!
+//! Precedence, highest first: command-line flags, environment
+//! (`LAMINA_TOKEN`, `STATE_DIRECTORY` from systemd), the file, built-in
+//! defaults. `lamina serve --mock` needs no file at all.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use serde::{Deserialize, Serialize};
+
+/// The whole file.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// HTTP server.
+    pub server: ServerConfig,
+    /// Where captures and the job index live.
+    pub store: StoreConfig,
+    /// Which devices make up the rig.
+    pub rig: RigConfig,
+    /// Defaults of a capture request.
+    pub capture: CaptureDefaults,
+    /// The scattering medium assumed when solving real captures.
+    pub medium: MediumConfig,
+}
+
+/// `[server]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ServerConfig {
+    /// Address and port to listen on.
+    pub listen: SocketAddr,
+    /// Bearer token for the API (prefer `token_file` or `LAMINA_TOKEN`).
+    pub token: Option<String>,
+    /// File holding the bearer token (first line).
+    pub token_file: Option<PathBuf>,
+    /// Also require the token on read-only routes.
+    pub auth_reads: bool,
+    /// Largest accepted request body, bytes.
+    pub max_body_bytes: usize,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        Self {
+            listen: SocketAddr::from(([127, 0, 0, 1], 7878)),
+            token: None,
+            token_file: None,
+            auth_reads: false,
+            max_body_bytes: 64 * 1024,
+        }
+    }
+}
+
+/// `[store]`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct StoreConfig {
+    /// Data directory (default: `$STATE_DIRECTORY`, else `~/.local/state/lamina`).
+    pub data_dir: Option<PathBuf>,
+    /// Put captures interrupted by a crash back in the queue at start.
+    pub requeue_interrupted: bool,
+}
+
+/// `[rig]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RigConfig {
+    /// Use the simulated rig (`mock-hw`) instead of real devices.
+    pub mock: bool,
+    /// Scene file of the simulated rig (TOML); the built-in two-layer scene if absent.
+    pub mock_scene: Option<PathBuf>,
+    /// Faults injected into the simulated rig, `KIND@FRAME`.
+    pub mock_faults: Vec<String>,
+    /// Projector selector (`backend[:key=value,…]`).
+    pub projector: Option<String>,
+    /// Camera selector.
+    pub camera: Option<String>,
+    /// How long a capture waits for the rig when another holds it, seconds.
+    pub lease_timeout_s: u64,
+}
+
+impl Default for RigConfig {
+    fn default() -> Self {
+        Self {
+            mock: false,
+            mock_scene: None,
+            mock_faults: Vec::new(),
+            projector: None,
+            camera: None,
+            lease_timeout_s: 3600,
+        }
+    }
+}
+
+/// `[capture]`: what a capture request gets for each field it leaves out.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CaptureDefaults {
+    /// Checker pitches, px.
+    pub pitches: Vec<u32>,
+    /// Phases per pitch (diagonal shifts of `round(k·p/phases)`).
+    pub phases: u32,
+    /// Exposure, µs.
+    pub exposure_us: u32,
+    /// Camera gain (linear).
+    pub gain: f64,
+    /// Take a dark frame (projector black) before the patterns.
+    pub dark_frame: bool,
+    /// Take a flat frame (projector white) before the patterns.
+    pub flat_frame: bool,
+    /// Time allowed for one frame beyond its exposure and readout, ms.
+    pub frame_timeout_ms: u64,
+    /// Re-takes of a pitch's stack allowed per capture before it fails.
+    pub max_retakes: u32,
+}
+
+impl Default for CaptureDefaults {
+    fn default() -> Self {
+        Self {
+            pitches: (3..=20).collect(),
+            phases: 3,
+            exposure_us: 10_000,
+            gain: 1.0,
+            dark_frame: false,
+            flat_frame: false,
+            frame_timeout_ms: 2_000,
+            max_retakes: 3,
+        }
+    }
+}
+
+/// `[medium]`: the PSF parameters used to solve captures of real objects
+/// (the mock rig records its scene's own medium instead).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MediumConfig {
+    /// Forward-scattering parameter q, in (−1, 1).
+    pub q: f64,
+    /// Extinction per projector pixel σ, 1/px.
+    pub sigma_per_px: f64,
+    /// Radius of the sampled PSF, px.
+    pub psf_radius_px: usize,
+}
+
+impl Default for MediumConfig {
+    fn default() -> Self {
+        let m = lamina_solver::Medium::default();
+        Self {
+            q: m.q,
+            sigma_per_px: m.sigma_per_px,
+            psf_radius_px: m.psf_radius_px,
+        }
+    }
+}
+
+impl MediumConfig {
+    /// As the solver's medium.
+    pub fn to_medium(&self) -> lamina_solver::Medium {
+        lamina_solver::Medium {
+            q: self.q,
+            sigma_per_px: self.sigma_per_px,
+            psf_radius_px: self.psf_radius_px,
+            ..lamina_solver::Medium::default()
+        }
+    }
+}
+
+/// The commented example config (`lamina config example`); also installed as
+/// `systemd/lamina.toml`.
+pub const EXAMPLE: &str = include_str!("../systemd/lamina.toml");
+
+impl Config {
+    /// Reads and validates `path`.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading config {}", path.display()))?;
+        Self::parse(&text).with_context(|| format!("config {}", path.display()))
+    }
+
+    /// Parses and validates TOML text.
+    pub fn parse(text: &str) -> Result<Self> {
+        let config: Config = toml::from_str(text).map_err(|e| anyhow::anyhow!("{}", e.message()))?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Checks every value once, so a bad file fails at start, not mid-scan.
+    pub fn validate(&self) -> Result<()> {
+        if self.server.token.is_some() && self.server.token_file.is_some() {
+            bail!("[server] has both token and token_file; keep one");
+        }
+        if let Some(t) = &self.server.token {
+            check_token(t).context("[server] token")?;
+        }
+        if self.server.max_body_bytes < 1024 {
+            bail!("[server] max_body_bytes must be at least 1024");
+        }
+        if !self.rig.mock && (self.rig.projector.is_none() || self.rig.camera.is_none()) {
+            bail!(
+                "[rig] needs projector and camera selectors, or mock = true for the simulated rig"
+            );
+        }
+        for s in self.rig.projector.iter().chain(&self.rig.camera) {
+            s.parse::<lamina_drivers::Selector>()
+                .map_err(|e| anyhow::anyhow!("[rig] {e}; {}", e.help()))?;
+        }
+        for f in &self.rig.mock_faults {
+            f.parse::<lamina_mock_hw::Fault>()
+                .map_err(|e| anyhow::anyhow!("[rig] mock_faults: {e}"))?;
+        }
+        let c = &self.capture;
+        crate::sequencer::plan::check_pitches(&c.pitches, c.phases)
+            .map_err(|e| anyhow::anyhow!("[capture] {}", e.message))?;
+        crate::sequencer::plan::check_exposure(c.exposure_us, c.gain)
+            .map_err(|e| anyhow::anyhow!("[capture] {}", e.message))?;
+        if c.frame_timeout_ms == 0 {
+            bail!("[capture] frame_timeout_ms must be positive");
+        }
+        self.medium
+            .to_medium()
+            .validate()
+            .map_err(|e| anyhow::anyhow!("[medium] {e}"))?;
+        Ok(())
+    }
+
+    /// The bearer token: `LAMINA_TOKEN`, else the config's token or token file.
+    pub fn token(&self) -> Result<Option<String>> {
+        if let Ok(t) = std::env::var("LAMINA_TOKEN") {
+            if !t.is_empty() {
+                check_token(&t).context("LAMINA_TOKEN")?;
+                return Ok(Some(t));
+            }
+        }
+        if let Some(t) = &self.server.token {
+            return Ok(Some(t.clone()));
+        }
+        if let Some(f) = &self.server.token_file {
+            let text = std::fs::read_to_string(f)
+                .with_context(|| format!("reading token file {}", f.display()))?;
+            let t = text.lines().next().unwrap_or("").trim().to_string();
+            check_token(&t).with_context(|| format!("token file {}", f.display()))?;
+            return Ok(Some(t));
+        }
+        Ok(None)
+    }
+}
+
+/// A token is 16 to 256 visible ASCII characters.
+pub fn check_token(t: &str) -> Result<()> {
+    if t.len() < 16 || t.len() > 256 || !t.chars().all(|c| c.is_ascii_graphic()) {
+        bail!("a token must be 16 to 256 visible ASCII characters");
+    }
+    Ok(())
+}
+
+/// The default data directory: `$STATE_DIRECTORY` (systemd), else
+/// `$XDG_STATE_HOME/lamina`, else `~/.local/state/lamina`.
+pub fn default_data_dir() -> PathBuf {
+    if let Some(d) = std::env::var_os("STATE_DIRECTORY").filter(|d| !d.is_empty()) {
+        // systemd may pass several, colon-separated; the first is ours.
+        let first = d.to_string_lossy().split(':').next().unwrap_or("").to_string();
+        return PathBuf::from(first);
+    }
+    if let Some(d) = std::env::var_os("XDG_STATE_HOME").filter(|d| !d.is_empty()) {
+        return PathBuf::from(d).join("lamina");
+    }
+    if let Some(h) = std::env::var_os("HOME").filter(|d| !d.is_empty()) {
+        return PathBuf::from(h).join(".local/state/lamina");
+    }
+    PathBuf::from("lamina-data")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_example_parses_and_matches_the_defaults_it_documents() {
+        let c = Config::parse(EXAMPLE).expect("example config is valid");
+        // The example spells out the defaults (bar the rig, which it sets to
+        // the mock so that it runs anywhere); a change of a default in the
+        // code must be mirrored there.
+        assert_eq!(c.server, ServerConfig::default());
+        assert_eq!(c.store, StoreConfig::default());
+        assert_eq!(c.capture, CaptureDefaults::default());
+        assert_eq!(c.medium, MediumConfig::default());
+        assert!(c.rig.mock);
+        assert_eq!(c.rig.lease_timeout_s, RigConfig::default().lease_timeout_s);
+    }
+
+    #[test]
+    fn every_field_of_the_code_appears_in_the_example() {
+        // Serialise a fully populated config and check every key is mentioned
+        // (commented out or not) in the example.
+        let mut c = Config::default();
+        c.server.token_file = Some("/etc/lamina/token".into());
+        c.store.data_dir = Some("/var/lib/lamina".into());
+        c.rig.mock_scene = Some("scene.toml".into());
+        c.rig.projector = Some("mock".into());
+        c.rig.camera = Some("mock".into());
+        let value = toml::Value::try_from(&c).unwrap();
+        for (section, table) in value.as_table().unwrap() {
+            assert!(EXAMPLE.contains(&format!("[{section}]")), "[{section}] missing");
+            for key in table.as_table().unwrap().keys() {
+                assert!(
+                    EXAMPLE.contains(&format!("{key} =")),
+                    "{section}.{key} is not documented in systemd/lamina.toml"
+                );
+            }
+        }
+        assert!(EXAMPLE.contains("token ="));
+    }
+
+    #[test]
+    fn unknown_and_bad_values_are_refused_with_the_reason() {
+        let cases = [
+            ("[server]\nlisten = \"127.0.0.1:1\"\nbogus = 1\n", "bogus"),
+            ("[rig]\nmock = true\n[capture]\npitches = [1]\n", "pitch"),
+            ("[rig]\nmock = true\n[capture]\nphases = 1\n", "phases"),
+            ("[rig]\nmock = true\n[capture]\nexposure_us = 0\n", "exposure"),
+            ("[rig]\nmock = true\nmock_faults = [\"melt@3\"]\n", "melt"),
+            ("[rig]\nprojector = \"mock\"\n", "camera"),
+            ("[rig]\nmock = true\n[server]\ntoken = \"short\"\n", "token"),
+            ("[rig]\nmock = true\n[medium]\nq = 1.5\n", "medium"),
+        ];
+        for (text, needle) in cases {
+            let e = format!("{:#}", Config::parse(text).unwrap_err());
+            assert!(e.contains(needle), "{text:?} → {e}");
+        }
+    }
+}

@@ -1,0 +1,236 @@
+//! The daemon's shared state: the store, the rig, the wake-up channel of the
+//! sequencer thread, live-event notification for SSE clients, cancellation
+//! flags, metrics and the sequencer's heartbeat (which gates the systemd
+//! watchdog).
+//!
+//! The store is the single source of truth: every state change and event is
+//! written there first, then announced on `notify` (a job id only). SSE
+//! clients read what is new from the store, so a live stream and a replay
+//! with `Last-Event-ID` are the same code and cannot disagree.
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use lamina_drivers::{Camera, DeviceInfo, Projector, Slot};
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::histogram::Histogram;
+use tokio::sync::broadcast;
+
+use crate::config::Config;
+use crate::store::{JobError, JobId, JobRecord, JobState, Store};
+
+/// The devices of the rig, each in a lease slot.
+pub struct Rig {
+    /// The projector.
+    pub projector: Slot<Box<dyn Projector>>,
+    /// The camera.
+    pub camera: Slot<Box<dyn Camera>>,
+    /// What they are.
+    pub devices: Vec<DeviceInfo>,
+    /// Projector grid, px.
+    pub resolution: (u32, u32),
+    /// The medium recorded with each capture and used to solve it.
+    pub medium: lamina_solver::Medium,
+    /// Ground truth of a simulated rig (depth, radiance); empty for real rigs.
+    pub truth: Vec<(f64, lamina_solver::Plane)>,
+    /// `mock` or `real`, for the manifest.
+    pub kind: &'static str,
+}
+
+impl std::fmt::Debug for Rig {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Rig")
+            .field("devices", &self.devices)
+            .field("resolution", &self.resolution)
+            .finish()
+    }
+}
+
+/// Messages to the sequencer thread.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Wake {
+    /// A job was queued.
+    Job,
+    /// Stop after the current step.
+    Shutdown,
+}
+
+/// Prometheus counters the sequencer updates.
+#[derive(Debug, Default)]
+pub struct Metrics {
+    /// Frames accepted.
+    pub frames: Counter,
+    /// Stack re-takes.
+    pub retakes: Counter,
+    /// Seconds from `show` to the frame grabbed.
+    pub frame_latency: FrameLatency,
+}
+
+/// Wrapper so `Metrics` can derive `Default`.
+#[derive(Debug)]
+pub struct FrameLatency(pub Histogram);
+
+impl Default for FrameLatency {
+    fn default() -> Self {
+        Self(Histogram::new(
+            [0.001, 0.005, 0.01, 0.015, 0.02, 0.03, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5].into_iter(),
+        ))
+    }
+}
+
+/// When the sequencer loop last proved it was alive.
+#[derive(Debug)]
+pub struct Heartbeat {
+    origin: Instant,
+    last_ms: AtomicU64,
+}
+
+impl Heartbeat {
+    fn new() -> Self {
+        Self {
+            origin: Instant::now(),
+            last_ms: AtomicU64::new(0),
+        }
+    }
+
+    /// Records a sign of life.
+    pub fn beat(&self) {
+        self.last_ms
+            .store(self.origin.elapsed().as_millis() as u64, Ordering::Relaxed);
+    }
+
+    /// Time since the last sign of life.
+    pub fn age(&self) -> std::time::Duration {
+        let now = self.origin.elapsed().as_millis() as u64;
+        std::time::Duration::from_millis(now.saturating_sub(self.last_ms.load(Ordering::Relaxed)))
+    }
+}
+
+/// Everything the API, the sequencer and the solver share.
+pub struct Daemon {
+    /// The validated configuration.
+    pub config: Config,
+    /// The job index.
+    pub store: Arc<Store>,
+    /// The rig.
+    pub rig: Rig,
+    /// The API token, if any.
+    pub token: Option<String>,
+    /// Wakes the sequencer.
+    wake: Mutex<std::sync::mpsc::Sender<Wake>>,
+    /// Announces that a job has new events (job id).
+    pub notify: broadcast::Sender<String>,
+    cancels: Mutex<HashMap<String, Arc<AtomicBool>>>,
+    /// Counters.
+    pub metrics: Metrics,
+    /// The sequencer's heartbeat.
+    pub heartbeat: Heartbeat,
+    /// Set once SIGTERM arrived.
+    pub shutting_down: AtomicBool,
+}
+
+impl std::fmt::Debug for Daemon {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Daemon").field("rig", &self.rig).finish()
+    }
+}
+
+impl Daemon {
+    /// Shared state, plus the receiving end of the sequencer's wake channel.
+    pub fn new(
+        config: Config,
+        store: Arc<Store>,
+        rig: Rig,
+        token: Option<String>,
+    ) -> (Arc<Self>, std::sync::mpsc::Receiver<Wake>) {
+        let (tx, rx) = std::sync::mpsc::channel();
+        let (notify, _) = broadcast::channel(1024);
+        let d = Arc::new(Self {
+            config,
+            store,
+            rig,
+            token,
+            wake: Mutex::new(tx),
+            notify,
+            cancels: Mutex::new(HashMap::new()),
+            metrics: Metrics::default(),
+            heartbeat: Heartbeat::new(),
+            shutting_down: AtomicBool::new(false),
+        });
+        d.heartbeat.beat();
+        (d, rx)
+    }
+
+    /// Wakes the sequencer.
+    pub fn wake(&self, w: Wake) {
+        let _ = self.wake.lock().expect("wake lock").send(w);
+    }
+
+    /// Writes an event and announces it.
+    pub fn event(&self, id: &JobId, kind: &str, data: serde_json::Value) {
+        match self.store.append_event(id, kind, &data) {
+            Ok(_) => {
+                let _ = self.notify.send(id.to_string());
+            }
+            Err(e) => tracing::error!(job = %id, "could not record event {kind}: {e}"),
+        }
+    }
+
+    /// Changes a job's state and announces it.
+    pub fn transition(
+        &self,
+        id: &JobId,
+        to: JobState,
+        error: Option<JobError>,
+    ) -> crate::store::Result<JobRecord> {
+        let r = self.store.transition(id, to, error);
+        let _ = self.notify.send(id.to_string());
+        r
+    }
+
+    /// The cancellation flag of a job (created on first use).
+    pub fn cancel_flag(&self, id: &JobId) -> Arc<AtomicBool> {
+        self.cancels
+            .lock()
+            .expect("cancel lock")
+            .entry(id.to_string())
+            .or_default()
+            .clone()
+    }
+
+    /// Asks a running job to stop.
+    pub fn request_cancel(&self, id: &JobId) {
+        self.cancel_flag(id).store(true, Ordering::SeqCst);
+    }
+
+    /// Sets every running job's cancellation flag (shutdown); the jobs end
+    /// `interrupted`, not `cancelled`, because `shutting_down` is set.
+    pub fn interrupt_all(&self) {
+        for flag in self.cancels.lock().expect("cancel lock").values() {
+            flag.store(true, Ordering::SeqCst);
+        }
+    }
+
+    /// The state a job stopped by its flag ends in: `interrupted` during
+    /// shutdown (it may be re-queued), else `cancelled`.
+    pub fn stopped_state(&self) -> (JobState, Option<JobError>) {
+        if self.shutting_down.load(Ordering::SeqCst) {
+            (
+                JobState::Interrupted,
+                Some(JobError {
+                    code: "interrupted".into(),
+                    message: "the daemon was stopped during this capture; run it again".into(),
+                }),
+            )
+        } else {
+            (JobState::Cancelled, None)
+        }
+    }
+
+    /// Forgets a finished job's flag.
+    pub fn forget_cancel(&self, id: &JobId) {
+        self.cancels.lock().expect("cancel lock").remove(id.as_str());
+    }
+}

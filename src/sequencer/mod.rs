@@ -1,0 +1,440 @@
+//! The sequencer: one OS thread that owns the rig while a capture runs, and
+//! drives it in lockstep — show a pattern, wait until it is on the mirror,
+//! trigger the exposure, grab the frame, verify it — stack by stack (one
+//! stack per pitch, the phases Eq. 6 separates together).
+//!
+//! A stack whose frame is lost, late or lagging is re-taken as a whole
+//! (bounded by `max_retakes` per capture), never stored with a gap. Verified
+//! frames are written at once (each atomically) and streamed into the
+//! solver's per-pitch separation, so the solve starts the moment the last
+//! frame lands. The manifest is written last: a capture directory without
+//! one is never complete. The solve itself runs on the solver thread
+//! ([`solve`]), so the rig is free for the next capture meanwhile.
+//!
+//! Every blocking device call has a timeout; grabs wait in short slices and
+//! check the job's cancellation flag in between.
+
+pub mod plan;
+pub mod solve;
+pub mod verify;
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant, SystemTime};
+
+use lamina_capture::{CaptureWriter, FrameEntry, FrameFormat, FrameKind};
+use lamina_drivers::{Camera, CameraConfig, DriverError, Frame, Pattern, TriggerMode};
+use lamina_solver::Plane;
+use lamina_solver::pipeline::Pipeline;
+use serde_json::json;
+
+use crate::daemon::{Daemon, Wake};
+use crate::store::{JobError, JobRecord, JobState};
+use plan::{CaptureRequest, CaptureSettings, PlannedKind};
+use verify::{Rejection, Verifier};
+
+/// How long `show` may take to put a pattern on the mirror.
+const SHOW_TIMEOUT: Duration = Duration::from_secs(5);
+/// Grabs wait in slices of this length, checking cancellation in between.
+const GRAB_SLICE: Duration = Duration::from_millis(100);
+
+/// Starts the sequencer thread.
+pub fn spawn(
+    daemon: Arc<Daemon>,
+    wake: std::sync::mpsc::Receiver<Wake>,
+    solver: solve::SolverHandle,
+) -> std::io::Result<std::thread::JoinHandle<()>> {
+    std::thread::Builder::new()
+        .name("lamina-sequencer".into())
+        .spawn(move || run_loop(&daemon, &wake, &solver))
+}
+
+fn run_loop(daemon: &Arc<Daemon>, wake: &std::sync::mpsc::Receiver<Wake>, solver: &solve::SolverHandle) {
+    loop {
+        daemon.heartbeat.beat();
+        loop {
+            if daemon.shutting_down.load(Ordering::SeqCst) {
+                return;
+            }
+            match daemon.store.next_queued() {
+                Ok(Some(job)) => run_job(daemon, job, solver),
+                Ok(None) => break,
+                Err(e) => {
+                    tracing::error!("reading the job queue: {e}");
+                    break;
+                }
+            }
+            daemon.heartbeat.beat();
+        }
+        match wake.recv_timeout(Duration::from_secs(1)) {
+            Ok(Wake::Job) | Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+            Ok(Wake::Shutdown) | Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => return,
+        }
+    }
+}
+
+/// Why a capture stopped early.
+enum Stop {
+    Cancelled,
+    Failed(JobError),
+}
+
+fn job_error(code: &str, message: impl Into<String>) -> Stop {
+    Stop::Failed(JobError {
+        code: code.to_string(),
+        message: message.into(),
+    })
+}
+
+fn driver_stop(e: DriverError) -> Stop {
+    match e {
+        DriverError::Cancelled => Stop::Cancelled,
+        e => job_error(e.code(), format!("{e}; {}", e.help())),
+    }
+}
+
+fn run_job(daemon: &Arc<Daemon>, job: JobRecord, solver: &solve::SolverHandle) {
+    let id = job.id.clone();
+    let span = tracing::info_span!("capture", job = %id);
+    let _enter = span.enter();
+    let cancel = daemon.cancel_flag(&id);
+    if let Err(e) = daemon.transition(&id, JobState::Running, None) {
+        tracing::error!("could not start: {e}");
+        return;
+    }
+    tracing::info!("capture started");
+    let outcome = serde_json::from_value::<CaptureRequest>(job.request.clone())
+        .map_err(|e| job_error("invalid_request", e.to_string()))
+        .and_then(|req| {
+            req.resolve(&daemon.config.capture, daemon.rig.resolution)
+                .map_err(|e| job_error("invalid_request", e.message))
+        })
+        .and_then(|settings| capture(daemon, &job, &settings, &cancel).map(|p| (settings, p)));
+    match outcome {
+        Ok((settings, pipeline)) => {
+            if let Err(e) = daemon.transition(&id, JobState::Solving, None) {
+                tracing::error!("could not enter solving: {e}");
+                return;
+            }
+            solver.submit(solve::SolveTask {
+                id: id.clone(),
+                dir: daemon.store.capture_dir(&id),
+                pipeline,
+                options: settings.solve,
+                cancel,
+            });
+        }
+        Err(Stop::Cancelled) => {
+            let (state, error) = daemon.stopped_state();
+            tracing::info!("capture stopped: {}", state.as_str());
+            let _ = daemon.transition(&id, state, error);
+            daemon.forget_cancel(&id);
+        }
+        Err(Stop::Failed(e)) => {
+            tracing::warn!(code = %e.code, "capture failed: {}", e.message);
+            let _ = daemon.transition(&id, JobState::Failed, Some(e));
+            daemon.forget_cancel(&id);
+        }
+    }
+}
+
+/// One accepted frame, waiting for its stack to complete.
+struct Taken {
+    planned: plan::PlannedFrame,
+    frame: Frame,
+    wall_ns: u64,
+    shown_index: u64,
+    shown_at_ns: u64,
+}
+
+fn wall_ns() -> u64 {
+    SystemTime::now()
+        .duration_since(SystemTime::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0)
+}
+
+fn frame_plane(f: &Frame) -> Plane {
+    Plane {
+        width: f.width as usize,
+        height: f.height as usize,
+        data: f.pixels.iter().map(|&v| f32::from(v)).collect(),
+    }
+}
+
+/// Grabs one frame within `timeout`, in slices, checking `cancel`.
+fn grab(
+    camera: &mut dyn Camera,
+    timeout: Duration,
+    cancel: &AtomicBool,
+) -> Result<Frame, DriverError> {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if cancel.load(Ordering::SeqCst) {
+            return Err(DriverError::Cancelled);
+        }
+        let left = deadline.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            return Err(DriverError::Timeout {
+                device: camera.info().display_name(),
+                operation: "grab",
+                after: timeout,
+            });
+        }
+        match camera.grab(left.min(GRAB_SLICE)) {
+            Err(DriverError::Timeout { .. }) => continue,
+            other => return other,
+        }
+    }
+}
+
+/// Runs the plan; returns the pipeline with every pattern frame pushed.
+fn capture(
+    daemon: &Arc<Daemon>,
+    job: &JobRecord,
+    settings: &CaptureSettings,
+    cancel: &Arc<AtomicBool>,
+) -> Result<Option<Pipeline>, Stop> {
+    let id = &job.id;
+    let rig = &daemon.rig;
+    let lease_timeout = Duration::from_secs(daemon.config.rig.lease_timeout_s);
+    let mut projector = rig
+        .projector
+        .acquire(id.as_str(), lease_timeout)
+        .map_err(driver_stop)?;
+    let mut camera = rig
+        .camera
+        .acquire(id.as_str(), lease_timeout)
+        .map_err(driver_stop)?;
+    let mode = camera
+        .configure(&CameraConfig {
+            exposure_us: settings.exposure_us,
+            gain: settings.gain,
+            bit_depth: 12,
+        })
+        .map_err(driver_stop)?;
+    if (mode.width, mode.height) != rig.resolution {
+        return Err(job_error(
+            "camera_size_mismatch",
+            Rejection::WrongSize {
+                got: (mode.width, mode.height),
+                want: rig.resolution,
+            }
+            .describe(),
+        ));
+    }
+    let dir = daemon
+        .store
+        .prepare_capture_dir(id)
+        .map_err(|e| job_error(e.code(), e.to_string()))?;
+    let mut writer = CaptureWriter::create(
+        &dir,
+        rig.resolution.0,
+        rig.resolution.1,
+        FrameFormat::Tiff16,
+    )
+    .map_err(|e| job_error(e.code(), e.to_string()))?;
+    let mut pipeline = match &settings.solve {
+        Some(opts) => Some(
+            Pipeline::new(rig.medium, opts.clone())
+                .map_err(|e| job_error(e.code(), e.to_string()))?,
+        ),
+        None => None,
+    };
+    projector.blank().map_err(driver_stop)?;
+    camera.start(TriggerMode::Software).map_err(driver_stop)?;
+    let frame_timeout = Duration::from_micros(u64::from(settings.exposure_us))
+        + Duration::from_millis(settings.frame_timeout_ms);
+    let total = settings.frame_count() as u32;
+    let mut verifier = Verifier::new();
+    let mut previous: Option<Pattern> = Some(Pattern::Black);
+    let mut retakes = 0u32;
+    let mut accepted = 0u32;
+    let mut dark: Option<Plane> = None;
+    let mut acquisition = Vec::new();
+    let stacks = settings.stacks();
+    for stack in &stacks {
+        'attempt: loop {
+            let mut taken: Vec<Taken> = Vec::with_capacity(stack.len());
+            let mut rejection: Option<String> = None;
+            for planned in stack {
+                if cancel.load(Ordering::SeqCst) {
+                    let _ = camera.stop();
+                    let _ = projector.blank();
+                    return Err(Stop::Cancelled);
+                }
+                daemon.heartbeat.beat();
+                let pattern = planned.pattern();
+                let span = tracing::debug_span!("frame", index = planned.index, pattern = %pattern.describe());
+                let _e = span.enter();
+                let started = Instant::now();
+                let shown = projector.show(&pattern, SHOW_TIMEOUT).map_err(driver_stop)?;
+                let result = camera
+                    .trigger()
+                    .and_then(|()| grab(&mut **camera, frame_timeout, cancel));
+                let frame = match result {
+                    Ok(f) => f,
+                    Err(DriverError::Cancelled) => {
+                        let _ = camera.stop();
+                        return Err(Stop::Cancelled);
+                    }
+                    Err(e) if e.is_transient() => {
+                        rejection = Some(e.to_string());
+                        previous = Some(pattern);
+                        break;
+                    }
+                    Err(e) => return Err(driver_stop(e)),
+                };
+                daemon
+                    .metrics
+                    .frame_latency
+                    .0
+                    .observe(started.elapsed().as_secs_f64());
+                let check = verifier.check(&frame, rig.resolution, &pattern, previous.as_ref());
+                previous = Some(pattern);
+                if let Err(r) = check {
+                    if !r.is_retryable() {
+                        return Err(job_error("frame_rejected", r.describe()));
+                    }
+                    rejection = Some(r.describe());
+                    break;
+                }
+                daemon.event(
+                    id,
+                    "frame",
+                    json!({
+                        "k": accepted + taken.len() as u32 + 1,
+                        "of": total,
+                        "index": planned.index,
+                        "kind": planned.kind,
+                        "pitch_px": planned.checker.map(|c| c.pitch_px),
+                        "phase": planned.phase,
+                        "frame_id": frame.frame_id,
+                    }),
+                );
+                taken.push(Taken {
+                    planned: planned.clone(),
+                    frame,
+                    wall_ns: wall_ns(),
+                    shown_index: shown.index,
+                    shown_at_ns: shown.at_ns,
+                });
+            }
+            if let Some(reason) = rejection {
+                retakes += 1;
+                daemon.metrics.retakes.inc();
+                let _ = daemon.store.add_retake(id, &reason);
+                let _ = daemon.notify.send(id.to_string());
+                tracing::warn!(retakes, "re-taking the stack: {reason}");
+                if retakes > settings.max_retakes {
+                    let _ = camera.stop();
+                    let _ = projector.blank();
+                    return Err(job_error(
+                        "too_many_retakes",
+                        format!(
+                            "gave up after {} re-takes; last reason: {reason}",
+                            settings.max_retakes
+                        ),
+                    ));
+                }
+                // Restart acquisition: frames still in flight belong to the
+                // discarded stack.
+                camera.stop().map_err(driver_stop)?;
+                camera.start(TriggerMode::Software).map_err(driver_stop)?;
+                verifier.resync();
+                continue 'attempt;
+            }
+            for t in taken {
+                let plane = frame_plane(&t.frame);
+                let (kind, pitch_px, shift_px) = match t.planned.kind {
+                    PlannedKind::Dark => (FrameKind::Dark, 0, [0, 0]),
+                    PlannedKind::Flat => (FrameKind::Flat, 0, [0, 0]),
+                    PlannedKind::Pattern => {
+                        let c = t.planned.checker.expect("pattern frames carry a checker");
+                        (FrameKind::Pattern, c.pitch_px, c.shift_px)
+                    }
+                };
+                let mut entry = FrameEntry::new(
+                    lamina_solver::pattern::CheckerPattern { pitch_px, shift_px },
+                    "",
+                );
+                entry.kind = kind;
+                entry.frame_id = Some(t.frame.frame_id);
+                entry.timestamp_ns = Some(t.wall_ns);
+                entry.exposure_us = Some(t.frame.exposure_us);
+                writer
+                    .add_frame_entry(entry, &plane)
+                    .map_err(|e| job_error(e.code(), e.to_string()))?;
+                acquisition.push(json!({
+                    "index": t.planned.index,
+                    "frame_id": t.frame.frame_id,
+                    "camera_timestamp_ns": t.frame.timestamp_ns,
+                    "shown_index": t.shown_index,
+                    "shown_at_ns": t.shown_at_ns,
+                }));
+                accepted += 1;
+                daemon.metrics.frames.inc();
+                match t.planned.kind {
+                    PlannedKind::Dark => dark = Some(plane),
+                    PlannedKind::Flat => {}
+                    PlannedKind::Pattern => {
+                        if let Some(p) = pipeline.as_mut() {
+                            let mut plane = plane;
+                            if let Some(d) = &dark {
+                                for (v, o) in plane.data.iter_mut().zip(&d.data) {
+                                    *v = (*v - o).max(0.0);
+                                }
+                            }
+                            p.push(t.planned.checker.expect("checker"), plane)
+                                .map_err(|e| job_error(e.code(), e.to_string()))?;
+                        }
+                    }
+                }
+            }
+            let _ = daemon.store.set_progress(
+                id,
+                &crate::store::Progress {
+                    frames_done: accepted,
+                    frames_total: total,
+                    stage: Some("capture".into()),
+                    stage_done: u64::from(accepted),
+                    stage_total: u64::from(total),
+                },
+            );
+            break;
+        }
+    }
+    camera.stop().map_err(driver_stop)?;
+    projector.blank().map_err(driver_stop)?;
+    drop(camera);
+    drop(projector);
+    writer.set_medium(rig.medium);
+    for (t, plane) in &rig.truth {
+        writer
+            .add_truth(*t, plane)
+            .map_err(|e| job_error(e.code(), e.to_string()))?;
+    }
+    writer.set_metadata(json!({
+        "software": format!("lamina {}", env!("CARGO_PKG_VERSION")),
+        "job": id.as_str(),
+        "label": settings.label,
+        "rig": { "kind": rig.kind, "devices": rig.devices },
+        "camera_mode": mode,
+        "settings": {
+            "pitches": settings.pitches,
+            "phases": settings.phases,
+            "exposure_us": settings.exposure_us,
+            "gain": settings.gain,
+            "dark_frame": settings.dark_frame,
+            "flat_frame": settings.flat_frame,
+            "request": job.request,
+        },
+        "retakes": retakes,
+        "acquisition": acquisition,
+    }));
+    writer
+        .finish()
+        .map_err(|e| job_error(e.code(), e.to_string()))?;
+    tracing::info!(frames = accepted, retakes, "capture complete");
+    Ok(pipeline)
+}
