@@ -54,6 +54,8 @@ enum Command {
     Bench(cmd::bench::Args),
     /// Run the acquisition daemon (HTTP API, sequencer, store); `--mock` for the simulated rig.
     Serve(cmd::serve::Args),
+    /// Start a capture on a running daemon, follow it, and download its results.
+    Capture(cmd::capture::Args),
     /// Check a configuration file, or print the commented example.
     Config {
         #[command(subcommand)]
@@ -71,6 +73,7 @@ fn main() {
         Command::Demo(a) => cmd::demo::run(a),
         Command::Bench(a) => cmd::bench::run(a),
         Command::Serve(a) => cmd::serve::run(a),
+        Command::Capture(a) => cmd::capture::run(a),
         Command::Config { action } => cmd::config::run(action),
     };
     if let Err(e) = result {

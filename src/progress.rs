@@ -63,6 +63,11 @@ impl StageBars {
     }
 }
 
+/// A counted bar on a terminal, hidden elsewhere or when `quiet`.
+pub fn counter_bar(quiet: bool, len: u64, message: &str) -> ProgressBar {
+    StageBars::new(quiet).counter(len, message)
+}
+
 fn style() -> ProgressStyle {
     ProgressStyle::with_template("{msg:>24} [{bar:40}] {pos}/{len} ({eta})")
         .expect("valid template")

@@ -1,0 +1,324 @@
+//! `lamina capture`: the command-line client of a running daemon. It starts a
+//! capture, follows its event stream (SSE) with a progress bar, and on
+//! `--out` downloads the slices, the depth profile and the result summary.
+//!
+//! The token comes from `--token`, `LAMINA_TOKEN`, or the `token` file a
+//! local daemon keeps in its data directory, in that order.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail};
+use clap::Args as ClapArgs;
+use serde_json::{Value, json};
+
+/// Arguments of `lamina capture`.
+#[derive(Debug, ClapArgs)]
+pub struct Args {
+    /// The daemon's base URL.
+    #[arg(long, default_value = "http://127.0.0.1:7878")]
+    pub server: String,
+    /// Bearer token (default: LAMINA_TOKEN, else the local daemon's token file).
+    #[arg(long)]
+    pub token: Option<String>,
+    /// Wait for the capture to finish, showing progress.
+    #[arg(long)]
+    pub wait: bool,
+    /// Download the results into this directory (implies --wait).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Label shown in listings.
+    #[arg(long)]
+    pub label: Option<String>,
+    /// Pitches, px (e.g. `3-20` or `4,8,16`; default: the daemon's).
+    #[arg(long)]
+    pub pitches: Option<String>,
+    /// Phases per pitch (default: the daemon's).
+    #[arg(long)]
+    pub phases: Option<u32>,
+    /// Exposure, µs (default: the daemon's).
+    #[arg(long)]
+    pub exposure_us: Option<u32>,
+    /// Camera gain (default: the daemon's).
+    #[arg(long)]
+    pub gain: Option<f64>,
+    /// Depths to recover, e.g. `5,15` (default: select them automatically).
+    #[arg(long)]
+    pub depths: Option<String>,
+    /// `model` or `hfi` (default: model).
+    #[arg(long)]
+    pub method: Option<String>,
+    /// Store the raw capture only; do not solve.
+    #[arg(long)]
+    pub no_solve: bool,
+    /// No progress bar.
+    #[arg(long, short)]
+    pub quiet: bool,
+}
+
+fn token(args: &Args) -> Option<String> {
+    if let Some(t) = &args.token {
+        return Some(t.clone());
+    }
+    if let Ok(t) = std::env::var("LAMINA_TOKEN") {
+        if !t.is_empty() {
+            return Some(t);
+        }
+    }
+    std::fs::read_to_string(crate::config::default_data_dir().join("token"))
+        .ok()
+        .map(|t| t.trim().to_string())
+        .filter(|t| !t.is_empty())
+}
+
+fn request_body(args: &Args) -> Result<Value> {
+    let mut body = json!({});
+    if let Some(p) = &args.pitches {
+        body["pitches"] = json!(super::parse_pitches(p)?);
+    }
+    if let Some(v) = args.phases {
+        body["phases"] = json!(v);
+    }
+    if let Some(v) = args.exposure_us {
+        body["exposure_us"] = json!(v);
+    }
+    if let Some(v) = args.gain {
+        body["gain"] = json!(v);
+    }
+    if let Some(v) = &args.label {
+        body["label"] = json!(v);
+    }
+    let mut solve = json!({});
+    if let Some(d) = &args.depths {
+        let d: Vec<f64> = d
+            .split(',')
+            .map(|t| {
+                t.trim()
+                    .parse::<f64>()
+                    .with_context(|| format!("depth '{t}' is not a number"))
+            })
+            .collect::<Result<_>>()?;
+        solve["depths"] = json!(d);
+    }
+    if let Some(m) = &args.method {
+        solve["method"] = json!(m);
+    }
+    if args.no_solve {
+        solve["skip"] = json!(true);
+    }
+    if solve.as_object().is_some_and(|o| !o.is_empty()) {
+        body["solve"] = solve;
+    }
+    Ok(body)
+}
+
+/// The message of a JSON error answer, or the status.
+fn api_error(resp: reqwest::blocking::Response) -> anyhow::Error {
+    let status = resp.status();
+    let text = resp.text().unwrap_or_default();
+    match serde_json::from_str::<Value>(&text) {
+        Ok(v) if v["error"].is_string() => anyhow::anyhow!(
+            "the daemon answered {status}: {} ({})",
+            v["message"].as_str().unwrap_or(""),
+            v["error"].as_str().unwrap_or("")
+        ),
+        _ => anyhow::anyhow!("the daemon answered {status}: {text}"),
+    }
+}
+
+/// Run `lamina capture`.
+pub fn run(args: Args) -> Result<()> {
+    let base = args.server.trim_end_matches('/').to_string();
+    let client = reqwest::blocking::Client::builder()
+        .connect_timeout(Duration::from_secs(5))
+        .timeout(None)
+        .build()?;
+    let token = token(&args);
+    let body = request_body(&args)?;
+    let mut req = client.post(format!("{base}/api/v1/captures")).json(&body);
+    if let Some(t) = &token {
+        req = req.bearer_auth(t);
+    }
+    let resp = req
+        .send()
+        .with_context(|| format!("cannot reach the daemon at {base} (is `lamina serve` running?)"))?;
+    if !resp.status().is_success() {
+        return Err(api_error(resp));
+    }
+    let created: Value = resp.json()?;
+    let id = created["id"]
+        .as_str()
+        .context("the daemon's answer has no id")?
+        .to_string();
+    println!("capture {id} queued");
+    if !args.wait && args.out.is_none() {
+        println!("status  {base}/api/v1/captures/{id}");
+        return Ok(());
+    }
+    let final_state = follow(&client, &base, &id, token.as_deref(), args.quiet)?;
+    let status: Value = get_json(&client, &format!("{base}/api/v1/captures/{id}"), token.as_deref())?;
+    if final_state != "done" {
+        let e = &status["error"];
+        bail!(
+            "capture {id} ended {final_state}: {} ({})",
+            e["message"].as_str().unwrap_or("no reason given"),
+            e["error"].as_str().unwrap_or("-")
+        );
+    }
+    if let Some(r) = status.get("result").filter(|r| !r.is_null()) {
+        println!("depths  {}", r["depths"]);
+        if let Some(z) = r["truth_zncc"].as_array() {
+            for s in z {
+                println!(
+                    "truth   T={} vs slice T={:.2}: ZNCC {:.4}",
+                    s["truth_depth"],
+                    s["slice_depth"].as_f64().unwrap_or(f64::NAN),
+                    s["zncc"].as_f64().unwrap_or(f64::NAN)
+                );
+            }
+        }
+    }
+    if let Some(out) = &args.out {
+        download(&client, &base, &status, token.as_deref(), out)?;
+        println!("results {}", out.display());
+    }
+    Ok(())
+}
+
+fn get_json(client: &reqwest::blocking::Client, url: &str, token: Option<&str>) -> Result<Value> {
+    let mut req = client.get(url).timeout(Duration::from_secs(30));
+    if let Some(t) = token {
+        req = req.bearer_auth(t);
+    }
+    let resp = req.send().with_context(|| format!("GET {url}"))?;
+    if !resp.status().is_success() {
+        return Err(api_error(resp));
+    }
+    Ok(resp.json()?)
+}
+
+/// Follows the SSE stream to a final state, reconnecting with
+/// `Last-Event-ID` if the connection drops. Returns the final state.
+fn follow(
+    client: &reqwest::blocking::Client,
+    base: &str,
+    id: &str,
+    token: Option<&str>,
+    quiet: bool,
+) -> Result<String> {
+    let bar = crate::progress::counter_bar(quiet, 0, "capture");
+    let mut last_id: Option<String> = None;
+    let mut failures = 0;
+    loop {
+        let mut req = client.get(format!("{base}/api/v1/captures/{id}/events"));
+        if let Some(t) = token {
+            req = req.bearer_auth(t);
+        }
+        if let Some(l) = &last_id {
+            req = req.header("Last-Event-ID", l);
+        }
+        let resp = match req.send() {
+            Ok(r) if r.status().is_success() => r,
+            Ok(r) => return Err(api_error(r)),
+            Err(e) if failures < 5 => {
+                failures += 1;
+                tracing::warn!("event stream: {e}; reconnecting");
+                std::thread::sleep(Duration::from_secs(1));
+                continue;
+            }
+            Err(e) => return Err(e).context("following the event stream"),
+        };
+        let (mut event, mut data) = (String::new(), String::new());
+        for line in BufReader::new(resp).lines() {
+            let Ok(line) = line else { break };
+            if line.is_empty() {
+                if let Some(state) = handle(&bar, &event, &data) {
+                    bar.finish_and_clear();
+                    return Ok(state);
+                }
+                event.clear();
+                data.clear();
+            } else if let Some(v) = line.strip_prefix("id:") {
+                last_id = Some(v.trim().to_string());
+            } else if let Some(v) = line.strip_prefix("event:") {
+                event = v.trim().to_string();
+            } else if let Some(v) = line.strip_prefix("data:") {
+                data.push_str(v.trim_start());
+            }
+        }
+        // The stream ended without a final state: check, then resume.
+        let status = get_json(client, &format!("{base}/api/v1/captures/{id}"), token)?;
+        let state = status["state"].as_str().unwrap_or("").to_string();
+        if matches!(state.as_str(), "done" | "failed" | "cancelled" | "interrupted") {
+            bar.finish_and_clear();
+            return Ok(state);
+        }
+    }
+}
+
+/// Updates the bar; returns the state when it is final.
+fn handle(bar: &indicatif::ProgressBar, event: &str, data: &str) -> Option<String> {
+    let v: Value = serde_json::from_str(data).ok()?;
+    match event {
+        "frame" => {
+            bar.set_length(v["of"].as_u64().unwrap_or(0));
+            bar.set_position(v["k"].as_u64().unwrap_or(0));
+            bar.set_message(format!("frame, pitch {}", v["pitch_px"]));
+        }
+        "retake" => bar.println(format!("re-take: {}", v["reason"].as_str().unwrap_or(""))),
+        "solve" => {
+            bar.set_length(v["total"].as_u64().unwrap_or(0));
+            bar.set_position(v["done"].as_u64().unwrap_or(0));
+            bar.set_message(format!("solve: {}", v["stage"].as_str().unwrap_or("")));
+        }
+        "state" => {
+            let s = v["state"].as_str().unwrap_or("").to_string();
+            if matches!(s.as_str(), "done" | "failed" | "cancelled" | "interrupted") {
+                return Some(s);
+            }
+            bar.set_message(s);
+        }
+        _ => {}
+    }
+    None
+}
+
+fn download(
+    client: &reqwest::blocking::Client,
+    base: &str,
+    status: &Value,
+    token: Option<&str>,
+    out: &Path,
+) -> Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let mut urls: Vec<String> = status["links"]["slices"]
+        .as_array()
+        .map(|a| a.iter().filter_map(|u| u.as_str().map(String::from)).collect())
+        .unwrap_or_default();
+    if let Some(p) = status["links"]["depth_profile"].as_str() {
+        urls.push(p.to_string());
+    }
+    for url in urls {
+        let name = match url.rsplit('/').next() {
+            Some("depth-profile") => "depth_profile.json".to_string(),
+            Some(n) => format!("slice_{n}"),
+            None => continue,
+        };
+        let mut req = client.get(format!("{base}{url}")).timeout(Duration::from_secs(60));
+        if let Some(t) = token {
+            req = req.bearer_auth(t);
+        }
+        let resp = req.send().with_context(|| format!("GET {url}"))?;
+        if !resp.status().is_success() {
+            return Err(api_error(resp));
+        }
+        let bytes = resp.bytes()?;
+        let path = out.join(&name);
+        lamina_capture::write_atomic(&path, &bytes)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    let summary = serde_json::to_string_pretty(status)?;
+    lamina_capture::write_atomic(&out.join("capture.json"), summary.as_bytes())?;
+    Ok(())
+}
