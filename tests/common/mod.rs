@@ -8,6 +8,8 @@ use std::process::{Command, Output};
 
 use serde_json::Value;
 
+pub mod daemon;
+
 /// The grid of every simulated test scene: small enough to keep the suite fast.
 pub const SIZE: &str = "64x64";
 

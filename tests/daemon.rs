@@ -1,0 +1,305 @@
+//! The daemon end to end over HTTP on loopback, on the simulated rig:
+//! capture → SSE → slices with ZNCC against the scene's ground truth, crash
+//! and restart, two captures at once, injected faults, bad input.
+
+mod common;
+
+use std::path::Path;
+
+use common::daemon::Served;
+use lamina_solver::metrics::zncc;
+use serde_json::Value;
+
+/// The built-in mock scene: texture 2 at T = 5, texture 5 at T = 15, 96².
+fn builtin_truth() -> Vec<(f64, lamina_solver::Plane)> {
+    vec![
+        (5.0, lamina_solver::textures::texture(2, 96, 96)),
+        (15.0, lamina_solver::textures::texture(5, 96, 96)),
+    ]
+}
+
+fn decode_tiff(bytes: &[u8]) -> lamina_solver::Plane {
+    lamina_capture::decode_plane(Path::new("slice.tiff"), bytes).expect("a valid TIFF slice")
+}
+
+/// Every file under `dir` that is not a temporary file must be complete:
+/// images decode, JSON parses. Returns how many were checked.
+fn check_every_file(dir: &Path) -> usize {
+    let mut n = 0;
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            let name = p.file_name().unwrap().to_string_lossy().into_owned();
+            if p.is_dir() {
+                stack.push(p);
+                continue;
+            }
+            if name.contains(".tmp") || name.starts_with("lamina.db") || name == "lock" {
+                continue;
+            }
+            let bytes = std::fs::read(&p).unwrap();
+            match p.extension().and_then(|x| x.to_str()) {
+                Some("tiff") | Some("png") => {
+                    lamina_capture::decode_plane(&p, &bytes)
+                        .unwrap_or_else(|e| panic!("{} is damaged: {e}", p.display()));
+                }
+                Some("json") => {
+                    serde_json::from_slice::<Value>(&bytes)
+                        .unwrap_or_else(|e| panic!("{} is damaged: {e}", p.display()));
+                }
+                _ => {}
+            }
+            n += 1;
+        }
+    }
+    n
+}
+
+#[test]
+fn capture_over_http_recovers_the_scene_like_lamina_solve() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let served = Served::start(&cache, &tmp.path().join("data"), &[]);
+    let id = served.start_capture(r#"{"label": "e2e", "solve": {"depths": [5, 15]}}"#);
+    let mut frames = Vec::new();
+    let mut states = Vec::new();
+    served.follow(&id, |kind, v| {
+        match kind {
+            "frame" => frames.push(v["k"].as_u64().unwrap()),
+            "state" => states.push(v["state"].as_str().unwrap().to_string()),
+            _ => {}
+        }
+        true
+    });
+    assert_eq!(frames, (1..=54).collect::<Vec<_>>(), "frame events 1..54 in order");
+    assert_eq!(states, ["queued", "running", "solving", "done"]);
+    let status = served.get_json(&format!("/api/v1/captures/{id}"));
+    assert_eq!(status["state"], "done", "{status}");
+    assert_eq!(status["progress"]["frames_done"], 54);
+
+    // Slices over HTTP against the scene's ground truth.
+    let truth = builtin_truth();
+    let mut scores = Vec::new();
+    for (i, (t, plane)) in truth.iter().enumerate() {
+        let (code, bytes) = served.get(&format!("/api/v1/captures/{id}/slices/{i}.tiff"));
+        assert_eq!(code, 200);
+        let slice = decode_tiff(&bytes);
+        let z = zncc(plane, &slice);
+        eprintln!("HTTP slice {i} (T = {t}): ZNCC {z:.4}");
+        scores.push(z);
+        let (code, png) = served.get(&format!("/api/v1/captures/{id}/slices/{i}.png"));
+        assert_eq!(code, 200);
+        assert_eq!(&png[1..4], b"PNG");
+    }
+    // The solver issue's bounds for the 54-frame protocol at σ = 4.
+    assert!(scores[0] >= 0.95 && scores[1] >= 0.65, "ZNCC {scores:?}");
+
+    // `lamina solve` on the stored capture gives the same slices.
+    let dir = served.data_dir.join("captures").join(&id);
+    let out = tmp.path().join("offline");
+    common::run_ok(
+        &cache,
+        &["solve", dir.to_str().unwrap(), "--depths", "5,15", "--out", out.to_str().unwrap(), "-q"],
+    );
+    for (i, (_, plane)) in truth.iter().enumerate() {
+        let offline = lamina_capture::read_plane(&out.join(format!("slice_{i}.tiff"))).unwrap();
+        let z = zncc(plane, &offline);
+        assert!((z - scores[i]).abs() < 1e-3, "slice {i}: HTTP {} vs solve {z}", scores[i]);
+    }
+    // Raw frames: 16-bit TIFFs, and the manifest records the acquisition.
+    let (code, bytes) = served.get(&format!("/api/v1/captures/{id}/frames/3/1"));
+    assert_eq!(code, 200);
+    let frame = lamina_capture::decode_plane(Path::new("f.tiff"), &bytes).unwrap();
+    assert_eq!((frame.width, frame.height), (96, 96));
+    assert!(frame.max() > 100.0 && frame.max() <= 4095.0, "12-bit counts");
+    let manifest: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap();
+    let ids: Vec<u64> = manifest["frames"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| f["frame_id"].as_u64().unwrap())
+        .collect();
+    assert!(ids.windows(2).all(|w| w[1] == w[0] + 1), "consecutive counters {ids:?}");
+    assert_eq!(manifest["metadata"]["rig"]["kind"], "mock");
+    assert!(check_every_file(&served.data_dir) > 54);
+}
+
+#[test]
+fn sigkill_mid_capture_leaves_an_interrupted_job_and_intact_files() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let data = tmp.path().join("data");
+    let mut served = Served::start(&cache, &data, &[]);
+    let body = r#"{"solve": {"skip": true}}"#;
+    let id = served.start_capture(body);
+    // Kill the daemon the moment frame 20 is reported.
+    served.follow(&id, |kind, v| !(kind == "frame" && v["k"].as_u64() >= Some(20)));
+    served.child.kill().unwrap();
+    served.child.wait().unwrap();
+    drop(served);
+
+    let served = Served::start(&cache, &data, &[]);
+    let status = served.get_json(&format!("/api/v1/captures/{id}"));
+    assert_eq!(status["state"], "interrupted", "{status}");
+    assert_eq!(status["error"]["error"], "interrupted");
+    let checked = check_every_file(&data);
+    assert!(checked >= 20, "only {checked} files checked");
+    // The partial attempt never looks complete.
+    assert!(!data.join("captures").join(&id).join("manifest.json").exists());
+
+    // The same capture again succeeds.
+    let again = served.start_capture(body);
+    let s = served.wait(&again);
+    assert_eq!(s["state"], "done", "{s}");
+    let dir = data.join("captures").join(&again);
+    let manifest: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["frames"].as_array().unwrap().len(), 54);
+    check_every_file(&data);
+}
+
+#[test]
+fn two_captures_at_once_run_one_after_the_other() {
+    let tmp = tempfile::tempdir().unwrap();
+    let served = Served::start(&tmp.path().join("cache"), &tmp.path().join("data"), &[]);
+    let body = r#"{"pitches": [3, 4, 5, 6], "solve": {"skip": true}}"#;
+    let (a, b) = std::thread::scope(|s| {
+        let ha = s.spawn(|| served.start_capture(body));
+        let hb = s.spawn(|| served.start_capture(body));
+        (ha.join().unwrap(), hb.join().unwrap())
+    });
+    let sa = served.wait(&a);
+    let sb = served.wait(&b);
+    assert_eq!((sa["state"].as_str(), sb["state"].as_str()), (Some("done"), Some("done")));
+    let span = |id: &str| {
+        let m: Value = serde_json::from_str(
+            &std::fs::read_to_string(served.data_dir.join("captures").join(id).join("manifest.json"))
+                .unwrap(),
+        )
+        .unwrap();
+        let ts: Vec<u64> = m["frames"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|f| f["timestamp_ns"].as_u64().unwrap())
+            .collect();
+        (*ts.iter().min().unwrap(), *ts.iter().max().unwrap())
+    };
+    let (a0, a1) = span(&a);
+    let (b0, b1) = span(&b);
+    assert!(a1 < b0 || b1 < a0, "interleaved: A {a0}..{a1}, B {b0}..{b1}");
+}
+
+#[test]
+fn injected_faults_end_in_a_retake_or_a_clear_failure() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    // Recoverable faults: each costs one re-take and the slices are still right.
+    let served = Served::start(
+        &cache,
+        &tmp.path().join("data1"),
+        &[
+            "--mock-fault", "stale@10",
+            "--mock-fault", "drop@20",
+            "--mock-fault", "ignore-trigger@30",
+        ],
+    );
+    let id = served.start_capture(r#"{"solve": {"depths": [5, 15]}}"#);
+    let s = served.wait(&id);
+    assert_eq!(s["state"], "done", "{s}");
+    assert!(s["retakes"].as_u64().unwrap() >= 3, "{s}");
+    let truth = builtin_truth();
+    let (_, bytes) = served.get(&format!("/api/v1/captures/{id}/slices/0.tiff"));
+    let z = zncc(&truth[0].1, &decode_tiff(&bytes));
+    assert!(z >= 0.95, "top slice after re-takes: ZNCC {z}");
+    drop(served);
+
+    // A disconnect cannot be re-taken: the job fails with the device's code
+    // and help, and the daemon keeps serving.
+    let served = Served::start(&cache, &tmp.path().join("data2"), &["--mock-fault", "disconnect@5"]);
+    let id = served.start_capture(r#"{"solve": {"skip": true}}"#);
+    let s = served.wait(&id);
+    assert_eq!(s["state"], "failed", "{s}");
+    assert_eq!(s["error"]["error"], "device_disconnected", "{s}");
+    assert!(s["error"]["message"].as_str().unwrap().contains("reconnect"), "{s}");
+    let health = served.get_json("/api/v1/healthz");
+    assert_eq!(health["status"], "ok");
+}
+
+#[test]
+fn bad_input_gets_a_json_4xx_and_writes_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let served = Served::start(&tmp.path().join("cache"), &tmp.path().join("data"), &[]);
+    let token = served.token.clone();
+    let cases: Vec<(&str, String, Option<&str>, u16)> = vec![
+        ("invalid JSON", "{".into(), Some(&token), 400),
+        ("unknown field", r#"{"pitchez": [3]}"#.into(), Some(&token), 422),
+        ("pitch 0", r#"{"pitches": [0]}"#.into(), Some(&token), 422),
+        ("pitch 1", r#"{"pitches": [1]}"#.into(), Some(&token), 422),
+        ("pitch 100000", r#"{"pitches": [100000]}"#.into(), Some(&token), 422),
+        ("one phase", r#"{"phases": 1}"#.into(), Some(&token), 422),
+        ("negative exposure", r#"{"exposure_us": -10}"#.into(), Some(&token), 422),
+        ("absurd exposure", r#"{"exposure_us": 4000000000}"#.into(), Some(&token), 422),
+        ("oversized body", format!(r#"{{"label": "{}"}}"#, "x".repeat(200_000)), Some(&token), 413),
+        ("missing token", "{}".into(), None, 401),
+        ("wrong token", "{}".into(), Some("0123456789abcdef0123456789abcdef"), 401),
+    ];
+    for (what, body, tok, want) in cases {
+        let (status, v) = served.post_raw("/api/v1/captures", &body, tok);
+        assert_eq!(status, want, "{what}: {v}");
+        assert!(v["error"].is_string() && v["message"].is_string(), "{what}: {v}");
+    }
+    for path in ["/api/v1/captures/..", "/api/v1/captures/a%2Fb", "/api/v1/captures/%2e%2e"] {
+        let (status, body) = served.get(path);
+        let v: Value = serde_json::from_slice(&body).unwrap();
+        assert!((400..500).contains(&status), "{path}: {status} {v}");
+        assert!(v["error"].is_string(), "{path}: {v}");
+    }
+    let (status, v) = served.post_raw("/api/v1/captures/../cancel", "", Some(&token));
+    assert!((400..500).contains(&status), "{v}");
+    let list = served.get_json("/api/v1/captures");
+    assert_eq!(list["total"], 0, "{list}");
+    let captures = served.data_dir.join("captures");
+    let written: Vec<_> = std::fs::read_dir(&captures)
+        .map(|d| d.filter_map(Result::ok).filter(|e| e.file_name() != ".partial").collect())
+        .unwrap_or_default();
+    assert!(written.is_empty(), "{written:?}");
+}
+
+#[test]
+fn openapi_metrics_devices_and_listing_answer() {
+    let tmp = tempfile::tempdir().unwrap();
+    let served = Served::start(&tmp.path().join("cache"), &tmp.path().join("data"), &[]);
+    let api = served.get_json("/api/v1/openapi.json");
+    for p in ["/api/v1/captures", "/api/v1/captures/{id}/events", "/api/v1/devices"] {
+        assert!(api["paths"][p].is_object(), "{p} missing from the OpenAPI description");
+    }
+    let devices = served.get_json("/api/v1/devices");
+    assert_eq!(devices["resolution"], serde_json::json!([96, 96]));
+    assert_eq!(devices["devices"].as_array().unwrap().len(), 2);
+    let id = served.start_capture(r#"{"pitches": [3, 4], "solve": {"skip": true}}"#);
+    served.wait(&id);
+    let (code, body) = served.get("/api/v1/metrics");
+    assert_eq!(code, 200);
+    let text = String::from_utf8(body).unwrap();
+    assert!(text.contains("lamina_captures{state=\"done\"} 1"), "{text}");
+    assert!(text.contains("lamina_frames_total 6"), "{text}");
+    assert!(text.contains("lamina_frame_latency_seconds_count 6"), "{text}");
+    let list = served.get_json("/api/v1/captures?limit=1");
+    assert_eq!(list["total"], 1);
+    assert_eq!(list["captures"][0]["id"], id.as_str());
+    // Replay: a client that reconnects after event N gets only what followed.
+    let all = served.follow(&id, |_, _| true);
+    let (seq, _, _) = &all[1];
+    let r = served
+        .http
+        .get(format!("{}/api/v1/captures/{id}/events", served.base))
+        .header("Last-Event-ID", seq.to_string())
+        .send()
+        .unwrap();
+    let text = r.text().unwrap();
+    let replayed = text.lines().filter(|l| l.starts_with("id:")).count();
+    assert_eq!(replayed, all.len() - 2, "{text}");
+}
