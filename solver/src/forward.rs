@@ -168,6 +168,34 @@ impl ForwardModel {
         self.render_layers(&grid, &layers)
     }
 
+    /// Eq. 19 under an arbitrary illumination image on the projector grid
+    /// (`W × H`, values usually in `[0, 1]`): a raster pattern. Outside the
+    /// grid the illumination is dark (a projector lights nothing beyond its
+    /// pixels), so within `2r` of the border this differs from [`render`]
+    /// of the same checker, whose pattern continues analytically.
+    ///
+    /// [`render`]: Self::render
+    pub fn render_illumination(&self, illumination: &Plane) -> Result<Plane> {
+        if illumination.width != self.width
+            || illumination.height != self.height
+            || illumination.data.len() != self.width * self.height
+        {
+            return Err(SolverError::SizeMismatch(format!(
+                "illumination {}x{} for a {}x{} projector grid",
+                illumination.width, illumination.height, self.width, self.height
+            )));
+        }
+        let layers: Vec<usize> = (0..self.layer_count()).collect();
+        let gw = self.fft.width();
+        let off = 2 * self.radius;
+        let mut grid = self.fft.grid_zeros();
+        for y in 0..self.height {
+            let src = &illumination.data[y * self.width..(y + 1) * self.width];
+            grid[(y + off) * gw + off..(y + off) * gw + off + self.width].copy_from_slice(src);
+        }
+        Ok(self.render_layers(&grid, &layers))
+    }
+
     /// Size of the domain padded by `2r`.
     fn pad4(&self) -> (usize, usize) {
         (self.width + 4 * self.radius, self.height + 4 * self.radius)
@@ -423,6 +451,31 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn illumination_raster_matches_the_checker_away_from_the_border() {
+        let sc = scene(40, 30, 3);
+        let model = ForwardModel::new(&sc).unwrap();
+        let pattern = CheckerPattern {
+            pitch_px: 4,
+            shift_px: [1, 2],
+        };
+        let raster = pattern.render(0, 0, 40, 30);
+        let a = model.render(&pattern);
+        let b = model.render_illumination(&raster).unwrap();
+        // Exact where the pattern within 2r is the same (the interior).
+        for y in 6..24 {
+            for x in 6..34 {
+                assert!(
+                    (a.get(x, y) - b.get(x, y)).abs() < 1e-5 * a.max(),
+                    "at {x},{y}"
+                );
+            }
+        }
+        // Darker at the border: no light from beyond the projector.
+        assert!(b.get(0, 0) < a.get(0, 0));
+        assert!(model.render_illumination(&Plane::zeros(39, 30)).is_err());
     }
 
     #[test]

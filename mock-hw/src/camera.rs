@@ -1,0 +1,242 @@
+//! [`MockCamera`]: exposes whatever the projector shows, through the sensor
+//! model, with the rig's timing and injected faults.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use lamina_drivers::{
+    Camera, CameraConfig, CameraMode, DeviceInfo, DeviceRole, DriverError, Frame, Result,
+    TriggerMode,
+};
+
+use crate::factory::info;
+use crate::rig::{CAMERA, Pending, Shared};
+
+/// Exposure range accepted by [`Camera::configure`], µs.
+pub const EXPOSURE_RANGE_US: std::ops::RangeInclusive<u32> = 1..=10_000_000;
+/// Gain range accepted by [`Camera::configure`].
+pub const GAIN_RANGE: std::ops::RangeInclusive<f64> = 0.1..=64.0;
+
+/// The simulated camera (from [`MockRig::camera`](crate::MockRig::camera)).
+///
+/// * [`TriggerMode::Software`]: each `trigger()` starts one exposure of the
+///   pattern on the mirror at that moment (or as soon as the sensor has read
+///   out the previous one); `grab` returns it once exposure + readout have
+///   elapsed.
+/// * [`TriggerMode::Hardware`]: exposures are started by the mock trigger
+///   controller's pulses (`fire`), after its configured delay; the line
+///   number is ignored. `trigger()` is then an `InvalidState`.
+/// * [`TriggerMode::FreeRun`]: modelled as one exposure started by each
+///   `grab` (frames nobody grabs are not counted).
+///
+/// Frames carry `frame_id` (per exposure, 0 for the first after open) and
+/// `timestamp_ns` = exposure start on the rig clock. Frames come out at the
+/// sensor's `adc_bits` (12 by default) whatever bit depth was asked for.
+#[derive(Debug)]
+pub struct MockCamera {
+    shared: Arc<Shared>,
+}
+
+impl MockCamera {
+    pub(crate) fn new(shared: Arc<Shared>) -> Self {
+        {
+            let mut st = shared.lock();
+            let cam = &mut st.camera;
+            cam.next_frame_id = 0;
+            cam.mode = None;
+            cam.queue.clear();
+            cam.config = CameraConfig::default();
+        }
+        Self { shared }
+    }
+
+    fn frame(&self, p: Pending) -> Frame {
+        let (w, h) = self.shared.scene.size();
+        let model = &self.shared.scene.camera;
+        Frame {
+            pixels: model.expose(&p.image, p.exposure_us, p.gain, p.frame_id),
+            width: w,
+            height: h,
+            bit_depth: model.adc_bits,
+            frame_id: p.frame_id,
+            timestamp_ns: p.start_ns,
+            exposure_us: p.exposure_us,
+        }
+    }
+
+    fn mode(&self) -> CameraMode {
+        let (width, height) = self.shared.scene.size();
+        let config = &self.shared.lock().camera.config;
+        CameraMode {
+            width,
+            height,
+            bit_depth: self.shared.scene.camera.adc_bits,
+            exposure_us: config.exposure_us,
+            gain: config.gain,
+        }
+    }
+}
+
+fn invalid(reason: String) -> DriverError {
+    DriverError::InvalidSetting {
+        device: CAMERA.into(),
+        reason,
+    }
+}
+
+fn timeout(after: Duration) -> DriverError {
+    DriverError::Timeout {
+        device: CAMERA.into(),
+        operation: "grab",
+        after,
+    }
+}
+
+impl Camera for MockCamera {
+    fn info(&self) -> DeviceInfo {
+        info(DeviceRole::Camera)
+    }
+
+    /// Validates (exposure 1..=10 000 000 µs, gain 0.1..=64, bit depth
+    /// 1..=16) and applies `config` to the next exposures.
+    fn configure(&mut self, config: &CameraConfig) -> Result<CameraMode> {
+        self.shared.lock().check_connected()?;
+        if !EXPOSURE_RANGE_US.contains(&config.exposure_us) {
+            return Err(invalid(format!(
+                "exposure {} µs is outside 1..=10000000 µs",
+                config.exposure_us
+            )));
+        }
+        if !GAIN_RANGE.contains(&config.gain) {
+            return Err(invalid(format!(
+                "gain {} is outside 0.1..=64",
+                config.gain
+            )));
+        }
+        if !(1..=16).contains(&config.bit_depth) {
+            return Err(invalid(format!(
+                "bit depth {} is outside 1..=16",
+                config.bit_depth
+            )));
+        }
+        self.shared.lock().camera.config = config.clone();
+        Ok(self.mode())
+    }
+
+    fn start(&mut self, trigger: TriggerMode) -> Result<()> {
+        let mut st = self.shared.lock();
+        st.check_connected()?;
+        st.camera.mode = Some(trigger);
+        st.camera.queue.clear();
+        drop(st);
+        self.shared.changed.notify_all();
+        Ok(())
+    }
+
+    fn trigger(&mut self) -> Result<()> {
+        let mut st = self.shared.lock();
+        st.check_connected()?;
+        match st.camera.mode {
+            Some(TriggerMode::Software) => {}
+            other => {
+                return Err(DriverError::InvalidState {
+                    device: CAMERA.into(),
+                    reason: format!(
+                        "trigger() needs acquisition started in software mode (mode: {other:?})"
+                    ),
+                });
+            }
+        }
+        let now = st.clock.now_ns();
+        st.request_exposure(&self.shared.scene, now)?;
+        drop(st);
+        self.shared.changed.notify_all();
+        Ok(())
+    }
+
+    /// Waits for the next frame. With `time_scale = 0` the timeout is
+    /// measured on the (virtual) rig clock: a frame that would be ready later
+    /// than `timeout` from now, or none at all, fails at once with
+    /// `Timeout` and the clock advances by `timeout`.
+    fn grab(&mut self, timeout: Duration) -> Result<Frame> {
+        let deadline = Instant::now().checked_add(timeout);
+        let mut st = self.shared.lock();
+        st.check_connected()?;
+        match st.camera.mode {
+            None => {
+                return Err(DriverError::InvalidState {
+                    device: CAMERA.into(),
+                    reason: "grab() before start()".into(),
+                });
+            }
+            Some(TriggerMode::FreeRun) => {
+                let now = st.clock.now_ns();
+                st.request_exposure(&self.shared.scene, now)?;
+            }
+            Some(_) => {}
+        }
+        loop {
+            st.check_connected()?;
+            if st.camera.mode.is_none() {
+                return Err(DriverError::InvalidState {
+                    device: CAMERA.into(),
+                    reason: "acquisition stopped during grab()".into(),
+                });
+            }
+            let next = st.camera.deliverable();
+            let now = st.clock.now_ns();
+            if st.clock.is_virtual() {
+                return match next {
+                    Some((i, ready))
+                        if u128::from(ready.saturating_sub(now)) <= timeout.as_nanos() =>
+                    {
+                        st.clock.advance_to(ready);
+                        let p = st.camera.queue.remove(i).expect("deliverable index");
+                        drop(st);
+                        Ok(self.frame(p))
+                    }
+                    _ => {
+                        let ns = timeout.as_nanos().min(u128::from(u64::MAX)) as u64;
+                        st.clock.advance(ns);
+                        Err(self::timeout(timeout))
+                    }
+                };
+            }
+            if let Some((i, ready)) = next {
+                if ready <= now {
+                    let p = st.camera.queue.remove(i).expect("deliverable index");
+                    drop(st);
+                    return Ok(self.frame(p));
+                }
+            }
+            let left = match deadline {
+                Some(d) => d.saturating_duration_since(Instant::now()),
+                None => Duration::MAX,
+            };
+            if left.is_zero() {
+                return Err(self::timeout(timeout));
+            }
+            let wait = match next {
+                // +1 µs so rounding never spins.
+                Some((_, ready)) => st.clock.real(ready - now) + Duration::from_micros(1),
+                None => left,
+            };
+            st = self
+                .shared
+                .changed
+                .wait_timeout(st, wait.min(left))
+                .unwrap_or_else(|p| p.into_inner())
+                .0;
+        }
+    }
+
+    fn stop(&mut self) -> Result<()> {
+        let mut st = self.shared.lock();
+        st.check_connected()?;
+        st.camera.mode = None;
+        st.camera.queue.clear();
+        drop(st);
+        self.shared.changed.notify_all();
+        Ok(())
+    }
+}

@@ -1,0 +1,260 @@
+//! The camera against the solver's forward model: exact without noise,
+//! right mean and variance with it, 12-bit clamp, counters and timestamps,
+//! configuration and modes.
+
+mod common;
+
+use common::*;
+use lamina_drivers::{CameraConfig, Pattern, TriggerMode};
+use lamina_solver::forward::ForwardModel;
+use lamina_solver::pattern::CheckerPattern;
+
+#[test]
+fn noiseless_frame_is_the_forward_model_in_adu() {
+    let rig = rig(false, "");
+    let model = ForwardModel::new(&rig.scene().solver_scene()).unwrap();
+    let (mut p, mut c) = open(&rig, 4_000);
+    for (pitch, s) in [(3, 0), (5, 2), (11, 7)] {
+        let f = shot(p.as_mut(), c.as_mut(), &checker(pitch, s));
+        let want = model.render(&CheckerPattern {
+            pitch_px: pitch,
+            shift_px: [s, s],
+        });
+        assert_eq!((f.width, f.height, f.bit_depth), (32, 24, 12));
+        assert_eq!(f.pixels, adu(&want, 4_000, 1.0), "pitch {pitch}");
+        assert_eq!(f.exposure_us, 4_000);
+    }
+    let white = shot(p.as_mut(), c.as_mut(), &Pattern::White);
+    assert_eq!(white.pixels, adu(&model.render_uniform(1.0), 4_000, 1.0));
+    let black = shot(p.as_mut(), c.as_mut(), &Pattern::Black);
+    assert!(black.pixels.iter().all(|&v| v == 0));
+    // A checker raster renders through the same pipeline (dark beyond the
+    // projector, so compare the interior, 2r = 16 px away from … a 32×24
+    // grid has none: compare with render_illumination instead).
+    let cp = CheckerPattern {
+        pitch_px: 4,
+        shift_px: [1, 1],
+    };
+    let raster: Vec<u8> = cp
+        .render(0, 0, 32, 24)
+        .data
+        .iter()
+        .map(|&v| (v * 255.0) as u8)
+        .collect();
+    let rp = Pattern::Raster {
+        width: 32,
+        height: 24,
+        pixels: raster.into(),
+    };
+    let f = shot(p.as_mut(), c.as_mut(), &rp);
+    let want = model
+        .render_illumination(&cp.render(0, 0, 32, 24))
+        .unwrap();
+    assert_eq!(f.pixels, adu(&want, 4_000, 1.0));
+    // A raster of the wrong size is refused.
+    let bad = Pattern::Raster {
+        width: 4,
+        height: 4,
+        pixels: vec![0u8; 16].into(),
+    };
+    assert_eq!(p.show(&bad, T).unwrap_err().code(), "invalid_device_setting");
+    assert_eq!(
+        p.show(&checker(0, 0), T).unwrap_err().code(),
+        "invalid_device_setting"
+    );
+}
+
+#[test]
+fn noisy_frames_have_the_model_mean_and_shot_plus_read_variance() {
+    let rig = rig(true, "");
+    let scene = rig.scene().clone();
+    let model = ForwardModel::new(&scene.solver_scene()).unwrap();
+    let exposure = 2_000;
+    let (mut p, mut c) = open(&rig, exposure);
+    let pattern = checker(4, 1);
+    p.show(&pattern, T).unwrap();
+    let n = 400usize;
+    let px = 32 * 24;
+    let (mut sum, mut sum2) = (vec![0f64; px], vec![0f64; px]);
+    for _ in 0..n {
+        c.trigger().unwrap();
+        let f = c.grab(T).unwrap();
+        for (i, &v) in f.pixels.iter().enumerate() {
+            sum[i] += f64::from(v);
+            sum2[i] += f64::from(v) * f64::from(v);
+        }
+    }
+    let radiance = model.render(&CheckerPattern {
+        pitch_px: 4,
+        shift_px: [1, 1],
+    });
+    let k = 4095.0 / scene.camera.full_well_e;
+    let read2 = scene.camera.read_noise_e.powi(2);
+    let mut ratio_sum = 0.0;
+    for i in 0..px {
+        let mu_e = f64::from(radiance.data[i]) * scene.camera.full_well_e * f64::from(exposure)
+            / scene.camera.reference_exposure_us;
+        let (mu, var) = (k * mu_e, k * k * (mu_e + read2) + 1.0 / 12.0);
+        let mean = sum[i] / n as f64;
+        let sample_var = (sum2[i] - n as f64 * mean * mean) / (n as f64 - 1.0);
+        let z = (mean - mu) / (var / n as f64).sqrt();
+        assert!(z.abs() < 5.5, "pixel {i}: mean {mean} vs {mu} (z = {z})");
+        ratio_sum += sample_var / var;
+    }
+    let ratio = ratio_sum / px as f64;
+    assert!((ratio - 1.0).abs() < 0.03, "variance ratio {ratio}");
+}
+
+#[test]
+fn bright_scenes_saturate_at_4095_never_above() {
+    let rig = rig(true, "");
+    let (mut p, mut c) = open(&rig, 10_000);
+    c.configure(&CameraConfig {
+        exposure_us: 10_000,
+        gain: 8.0,
+        bit_depth: 12,
+    })
+    .unwrap();
+    let f = shot(p.as_mut(), c.as_mut(), &Pattern::White);
+    assert_eq!(f.pixels.iter().max(), Some(&4095));
+    assert!(f.pixels.iter().filter(|&&v| v == 4095).count() > f.pixels.len() / 2);
+    c.configure(&CameraConfig {
+        exposure_us: 10_000_000,
+        gain: 64.0,
+        bit_depth: 16,
+    })
+    .unwrap();
+    let f = shot(p.as_mut(), c.as_mut(), &checker(3, 0));
+    assert!(f.pixels.iter().all(|&v| v <= 4095));
+    assert_eq!(f.bit_depth, 12);
+}
+
+#[test]
+fn counters_and_timestamps_are_monotone_one_per_exposure() {
+    let rig = rig(false, "");
+    let (mut p, mut c) = open(&rig, 1_000);
+    let mut last: Option<(u64, u64, u64)> = None;
+    for i in 0..12 {
+        let shown = p.show(&checker(3 + i as u32, i), T).unwrap();
+        assert_eq!(shown.index, i as u64);
+        c.trigger().unwrap();
+        let f = c.grab(T).unwrap();
+        assert_eq!(f.frame_id, i as u64);
+        if let Some((id, ts, at)) = last {
+            assert_eq!(f.frame_id, id + 1);
+            // Exposure 1 ms + readout 5 ms + projector latency 2 ms apart.
+            assert_eq!(f.timestamp_ns - ts, 8_000_000);
+            assert!(shown.at_ns > at);
+        }
+        assert!(f.timestamp_ns >= shown.at_ns);
+        last = Some((f.frame_id, f.timestamp_ns, shown.at_ns));
+    }
+    // Two triggers back to back: the second waits for the sensor.
+    c.trigger().unwrap();
+    c.trigger().unwrap();
+    let (a, b) = (c.grab(T).unwrap(), c.grab(T).unwrap());
+    assert_eq!(b.frame_id, a.frame_id + 1);
+    assert_eq!(b.timestamp_ns - a.timestamp_ns, 6_000_000);
+    assert!(rig.clock_ns() >= b.timestamp_ns + 6_000_000);
+    // Re-opening restarts the camera's counter.
+    let mut c2 = rig.camera();
+    c2.start(TriggerMode::Software).unwrap();
+    c2.trigger().unwrap();
+    assert_eq!(c2.grab(T).unwrap().frame_id, 0);
+    assert_eq!(rig.exposure_requests(), 15);
+}
+
+#[test]
+fn configuration_is_validated() {
+    let rig = rig(false, "");
+    let mut c = rig.camera();
+    for (exposure_us, gain, bit_depth) in [
+        (0, 1.0, 12),
+        (10_000_001, 1.0, 12),
+        (1000, 0.05, 12),
+        (1000, 64.5, 12),
+        (1000, f64::NAN, 12),
+        (1000, 1.0, 0),
+        (1000, 1.0, 17),
+    ] {
+        let err = c
+            .configure(&CameraConfig {
+                exposure_us,
+                gain,
+                bit_depth,
+            })
+            .unwrap_err();
+        assert_eq!(err.code(), "invalid_device_setting", "{err}");
+    }
+    let mode = c
+        .configure(&CameraConfig {
+            exposure_us: 1,
+            gain: 64.0,
+            bit_depth: 8,
+        })
+        .unwrap();
+    assert_eq!(
+        (mode.width, mode.height, mode.bit_depth, mode.exposure_us),
+        (32, 24, 12, 1)
+    );
+    assert_eq!(mode.gain, 64.0);
+    assert_eq!(c.grab(T).unwrap_err().code(), "device_invalid_state");
+    assert_eq!(c.trigger().unwrap_err().code(), "device_invalid_state");
+    c.start(TriggerMode::Hardware { line: 1 }).unwrap();
+    assert_eq!(c.trigger().unwrap_err().code(), "device_invalid_state");
+    c.stop().unwrap();
+    assert_eq!(c.grab(T).unwrap_err().code(), "device_invalid_state");
+}
+
+#[test]
+fn hardware_mode_exposes_on_trigger_pulses() {
+    let rig = rig(false, "");
+    let mut p = rig.projector();
+    let mut c = rig.camera();
+    let mut board = rig.trigger();
+    board
+        .configure(std::time::Duration::from_micros(500), std::time::Duration::from_micros(10))
+        .unwrap();
+    // Not in hardware mode: counted, but nothing exposes.
+    c.start(TriggerMode::Software).unwrap();
+    assert_eq!(board.fire(T).unwrap(), 1);
+    assert_eq!(c.grab(T).unwrap_err().code(), "device_timeout");
+    c.start(TriggerMode::Hardware { line: 0 }).unwrap();
+    let shown = p.show(&Pattern::White, T).unwrap();
+    assert_eq!(board.fire(T).unwrap(), 2);
+    let f = c.grab(T).unwrap();
+    assert_eq!(f.frame_id, 0);
+    assert_eq!(f.timestamp_ns, shown.at_ns + 500_000);
+    assert!(f.pixels.iter().any(|&v| v > 0));
+    assert_eq!(board.count().unwrap(), 2);
+}
+
+#[test]
+fn free_run_exposes_per_grab() {
+    let rig = rig(false, "");
+    let mut c = rig.camera();
+    c.start(TriggerMode::FreeRun).unwrap();
+    let a = c.grab(T).unwrap();
+    let b = c.grab(T).unwrap();
+    assert_eq!((a.frame_id, b.frame_id), (0, 1));
+    assert!(b.timestamp_ns > a.timestamp_ns);
+}
+
+#[test]
+fn scaled_real_time_delivers_and_times_out() {
+    let mut scene = scene(false);
+    scene.timing.time_scale = 0.01;
+    let rig = lamina_mock_hw::MockRig::new(scene, vec![]).unwrap();
+    let (mut p, mut c) = open(&rig, 10_000);
+    let started = std::time::Instant::now();
+    let f = shot(p.as_mut(), c.as_mut(), &Pattern::White);
+    assert_eq!(f.frame_id, 0);
+    // 17 ms of rig time at 1/100: well under a second of real time.
+    assert!(started.elapsed() < std::time::Duration::from_secs(1));
+    assert!(rig.clock_ns() >= f.timestamp_ns + 15_000_000);
+    // Nothing triggered: the grab waits its (real) timeout and fails.
+    let t0 = std::time::Instant::now();
+    let err = c.grab(std::time::Duration::from_millis(20)).unwrap_err();
+    assert_eq!(err.code(), "device_timeout");
+    assert!(t0.elapsed() >= std::time::Duration::from_millis(20));
+}
