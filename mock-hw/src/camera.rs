@@ -108,10 +108,7 @@ impl Camera for MockCamera {
             )));
         }
         if !GAIN_RANGE.contains(&config.gain) {
-            return Err(invalid(format!(
-                "gain {} is outside 0.1..=64",
-                config.gain
-            )));
+            return Err(invalid(format!("gain {} is outside 0.1..=64", config.gain)));
         }
         if !(1..=16).contains(&config.bit_depth) {
             return Err(invalid(format!(

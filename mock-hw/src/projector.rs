@@ -38,7 +38,8 @@ impl MockProjector {
             let image = st.render(pattern)?;
             if !fits(&st.clock, latency_ns, timeout) {
                 let real = st.clock.real(st.clock.sim_ns(timeout));
-                st.clock.advance(st.clock.sim_ns(timeout));
+                let ns = st.clock.sim_ns(timeout);
+                st.clock.advance(ns);
                 drop(st);
                 std::thread::sleep(real);
                 return Err(DriverError::Timeout {

@@ -58,10 +58,17 @@ impl Shared {
 
 #[derive(Clone, Debug, PartialEq, Eq, Hash)]
 enum PatternKey {
-    Checker { pitch: u32, shift: [i64; 2] },
+    Checker {
+        pitch: u32,
+        shift: [i64; 2],
+    },
     Black,
     White,
-    Raster { width: u32, height: u32, pixels: Arc<[u8]> },
+    Raster {
+        width: u32,
+        height: u32,
+        pixels: Arc<[u8]>,
+    },
 }
 
 /// One exposure waiting in the camera's output queue.
@@ -161,9 +168,7 @@ impl RigState {
                 height,
                 pixels,
             } => {
-                if (*width as usize, *height as usize) != (w, h)
-                    || pixels.len() != w * h
-                {
+                if (*width as usize, *height as usize) != (w, h) || pixels.len() != w * h {
                     return Err(DriverError::InvalidSetting {
                         device: PROJECTOR.into(),
                         reason: format!(
@@ -190,8 +195,9 @@ impl RigState {
             PatternKey::Black => Plane::zeros(w, h),
             PatternKey::White => self.model.render_uniform(1.0),
             PatternKey::Raster { pixels, .. } => {
-                let illum = Plane::from_vec(w, h, pixels.iter().map(|&v| f32::from(v) / 255.0).collect())
-                    .expect("size checked");
+                let illum =
+                    Plane::from_vec(w, h, pixels.iter().map(|&v| f32::from(v) / 255.0).collect())
+                        .expect("size checked");
                 self.model
                     .render_illumination(&illum)
                     .map_err(|e| DriverError::InvalidSetting {

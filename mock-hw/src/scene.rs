@@ -234,7 +234,10 @@ fn parse(text: &str, base: &Path, file: &Path) -> Result<MockScene, SceneError> 
         ..Medium::new(raw.medium.q, raw.medium.sigma_per_px)
     };
     if !(medium.q > -1.0 && medium.q < 1.0) {
-        return Err(invalid("medium.q", format!("{} must be in (-1, 1)", medium.q)));
+        return Err(invalid(
+            "medium.q",
+            format!("{} must be in (-1, 1)", medium.q),
+        ));
     }
     if !(medium.sigma_per_px.is_finite() && medium.sigma_per_px > 0.0) {
         return Err(invalid(

@@ -157,13 +157,22 @@ mod tests {
     fn noise_is_reproducible_per_frame() {
         let m = CameraModel::default();
         let img = Plane::filled(16, 16, 0.4);
-        assert_eq!(m.expose(&img, 10_000, 1.0, 3), m.expose(&img, 10_000, 1.0, 3));
-        assert_ne!(m.expose(&img, 10_000, 1.0, 3), m.expose(&img, 10_000, 1.0, 4));
+        assert_eq!(
+            m.expose(&img, 10_000, 1.0, 3),
+            m.expose(&img, 10_000, 1.0, 3)
+        );
+        assert_ne!(
+            m.expose(&img, 10_000, 1.0, 3),
+            m.expose(&img, 10_000, 1.0, 4)
+        );
         let other = CameraModel {
             seed: 2,
             ..CameraModel::default()
         };
-        assert_ne!(m.expose(&img, 10_000, 1.0, 3), other.expose(&img, 10_000, 1.0, 3));
+        assert_ne!(
+            m.expose(&img, 10_000, 1.0, 3),
+            other.expose(&img, 10_000, 1.0, 3)
+        );
     }
 
     #[test]

@@ -36,8 +36,10 @@ impl Default for StageModel {
 impl StageModel {
     /// Checks the ranges; on failure gives `(field, reason)`.
     pub fn validate(&self) -> Result<(), (&'static str, String)> {
-        for (field, [lo, hi]) in [("x_range_mm", self.x_range_mm), ("y_range_mm", self.y_range_mm)]
-        {
+        for (field, [lo, hi]) in [
+            ("x_range_mm", self.x_range_mm),
+            ("y_range_mm", self.y_range_mm),
+        ] {
             if !(lo.is_finite() && hi.is_finite() && lo <= 0.0 && 0.0 <= hi && lo < hi) {
                 return Err((
                     field,

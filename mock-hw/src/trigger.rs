@@ -4,9 +4,7 @@
 use std::sync::Arc;
 use std::time::Duration;
 
-use lamina_drivers::{
-    DeviceInfo, DeviceRole, DriverError, Result, TriggerController, TriggerMode,
-};
+use lamina_drivers::{DeviceInfo, DeviceRole, DriverError, Result, TriggerController, TriggerMode};
 
 use crate::factory::info;
 use crate::rig::{Shared, TRIGGER};
@@ -52,8 +50,7 @@ impl TriggerController for MockTrigger {
         let mut st = self.shared.lock();
         st.pulses += 1;
         let count = st.pulses;
-        if matches!(st.camera.mode, Some(TriggerMode::Hardware { .. })) && !st.camera.disconnected
-        {
+        if matches!(st.camera.mode, Some(TriggerMode::Hardware { .. })) && !st.camera.disconnected {
             let at = st.clock.now_ns() + st.pulse_delay_ns;
             // A disconnect fault firing here is seen by the camera's grab.
             let _ = st.request_exposure(&self.shared.scene, at);

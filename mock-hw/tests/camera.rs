@@ -28,9 +28,8 @@ fn noiseless_frame_is_the_forward_model_in_adu() {
     assert_eq!(white.pixels, adu(&model.render_uniform(1.0), 4_000, 1.0));
     let black = shot(p.as_mut(), c.as_mut(), &Pattern::Black);
     assert!(black.pixels.iter().all(|&v| v == 0));
-    // A checker raster renders through the same pipeline (dark beyond the
-    // projector, so compare the interior, 2r = 16 px away from … a 32×24
-    // grid has none: compare with render_illumination instead).
+    // A raster renders through the same pipeline, dark beyond the
+    // projector's pixels (so it matches render_illumination, not render).
     let cp = CheckerPattern {
         pitch_px: 4,
         shift_px: [1, 1],
@@ -47,9 +46,7 @@ fn noiseless_frame_is_the_forward_model_in_adu() {
         pixels: raster.into(),
     };
     let f = shot(p.as_mut(), c.as_mut(), &rp);
-    let want = model
-        .render_illumination(&cp.render(0, 0, 32, 24))
-        .unwrap();
+    let want = model.render_illumination(&cp.render(0, 0, 32, 24)).unwrap();
     assert_eq!(f.pixels, adu(&want, 4_000, 1.0));
     // A raster of the wrong size is refused.
     let bad = Pattern::Raster {
@@ -57,7 +54,10 @@ fn noiseless_frame_is_the_forward_model_in_adu() {
         height: 4,
         pixels: vec![0u8; 16].into(),
     };
-    assert_eq!(p.show(&bad, T).unwrap_err().code(), "invalid_device_setting");
+    assert_eq!(
+        p.show(&bad, T).unwrap_err().code(),
+        "invalid_device_setting"
+    );
     assert_eq!(
         p.show(&checker(0, 0), T).unwrap_err().code(),
         "invalid_device_setting"
@@ -124,7 +124,11 @@ fn bright_scenes_saturate_at_4095_never_above() {
         bit_depth: 16,
     })
     .unwrap();
-    let f = shot(p.as_mut(), c.as_mut(), &checker(3, 0));
+    p.show(&checker(3, 0), T).unwrap();
+    c.trigger().unwrap();
+    // A 10 s exposure does not fit a 1 s timeout; it fits 11 s.
+    assert_eq!(c.grab(T).unwrap_err().code(), "device_timeout");
+    let f = c.grab(std::time::Duration::from_secs(11)).unwrap();
     assert!(f.pixels.iter().all(|&v| v <= 4095));
     assert_eq!(f.bit_depth, 12);
 }
@@ -213,7 +217,10 @@ fn hardware_mode_exposes_on_trigger_pulses() {
     let mut c = rig.camera();
     let mut board = rig.trigger();
     board
-        .configure(std::time::Duration::from_micros(500), std::time::Duration::from_micros(10))
+        .configure(
+            std::time::Duration::from_micros(500),
+            std::time::Duration::from_micros(10),
+        )
         .unwrap();
     // Not in hardware mode: counted, but nothing exposes.
     c.start(TriggerMode::Software).unwrap();

@@ -15,7 +15,10 @@ fn the_stage_must_be_homed_and_stays_within_travel() {
     let p0 = s.position().unwrap();
     assert!(!p0.homed);
     assert_eq!(p0.xy_mm, StageModel::default().power_on_mm());
-    assert_eq!(s.move_to([10.0, 10.0]).unwrap_err().code(), "device_invalid_state");
+    assert_eq!(
+        s.move_to([10.0, 10.0]).unwrap_err().code(),
+        "device_invalid_state"
+    );
     let t0 = rig.clock_ns();
     let h = s.home().unwrap();
     assert!(h.homed);
@@ -26,7 +29,12 @@ fn the_stage_must_be_homed_and_stays_within_travel() {
     let m = s.move_to([100.0, 25.0]).unwrap();
     assert_eq!(m.xy_mm, [100.0, 25.0]);
     assert_eq!(rig.clock_ns() - t1, 2_000_000_000);
-    for bad in [[301.0, 0.0], [0.0, -0.1], [f64::NAN, 1.0], [1.0, f64::INFINITY]] {
+    for bad in [
+        [301.0, 0.0],
+        [0.0, -0.1],
+        [f64::NAN, 1.0],
+        [1.0, f64::INFINITY],
+    ] {
         assert_eq!(
             s.move_to(bad).unwrap_err().code(),
             "invalid_device_setting",
@@ -47,10 +55,7 @@ fn the_trigger_board_counts_pulses() {
     assert_eq!(t.fire(T).unwrap(), 2);
     assert_eq!(t.count().unwrap(), 2);
     assert!(t.configure(T, std::time::Duration::ZERO).is_err());
-    assert!(
-        t.configure(std::time::Duration::from_secs(11), T)
-            .is_err()
-    );
+    assert!(t.configure(std::time::Duration::from_secs(11), T).is_err());
 }
 
 #[test]
@@ -66,7 +71,10 @@ fn the_factory_lists_and_opens_by_selector() {
         let i = &list[0];
         assert_eq!((i.role, i.backend.as_str()), (role, "mock"));
         assert_eq!(i.vendor.as_deref(), Some("lamina"));
-        assert_eq!(i.model.as_deref(), Some(format!("mock {}", role.as_str()).as_str()));
+        assert_eq!(
+            i.model.as_deref(),
+            Some(format!("mock {}", role.as_str()).as_str())
+        );
     }
     assert_eq!(ProjectorFactory::backend(&f), "mock");
     let mock: Selector = "mock".parse().unwrap();
@@ -74,7 +82,10 @@ fn the_factory_lists_and_opens_by_selector() {
     assert_eq!(p.resolution(), (32, 24));
     assert_eq!(p.info().role, DeviceRole::Projector);
     let by_id: Selector = "mock:id=0".parse().unwrap();
-    assert_eq!(CameraFactory::open(&f, &by_id).unwrap().info().role, DeviceRole::Camera);
+    assert_eq!(
+        CameraFactory::open(&f, &by_id).unwrap().info().role,
+        DeviceRole::Camera
+    );
     let by_model: Selector = "mock:model=mock stage".parse().unwrap();
     assert!(StageFactory::open(&f, &by_model).is_ok());
     assert!(TriggerFactory::open(&f, &mock).is_ok());

@@ -17,7 +17,10 @@ fn drop_loses_the_frame_and_leaves_a_counter_gap() {
     let rig = rig(false, "drop@2");
     let (mut p, mut c) = open(&rig, 1_000);
     for i in 0..2 {
-        assert_eq!(shot(p.as_mut(), c.as_mut(), &checker(3, i)).frame_id, i as u64);
+        assert_eq!(
+            shot(p.as_mut(), c.as_mut(), &checker(3, i)).frame_id,
+            i as u64
+        );
     }
     p.show(&checker(4, 0), T).unwrap();
     c.trigger().unwrap();
@@ -107,7 +110,10 @@ fn ignored_trigger_exposes_nothing() {
     c.trigger().unwrap();
     assert_eq!(c.grab(T).unwrap_err().code(), "device_timeout");
     let f = shot(p.as_mut(), c.as_mut(), &checker(5, 0));
-    assert_eq!(f.frame_id, 1, "no counter increment for the ignored trigger");
+    assert_eq!(
+        f.frame_id, 1,
+        "no counter increment for the ignored trigger"
+    );
     assert_eq!(f.pixels, expected(&rig, &checker(5, 0)));
     assert_eq!(rig.exposure_requests(), 3);
 }

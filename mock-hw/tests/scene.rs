@@ -40,7 +40,10 @@ fn a_good_file_loads_png_and_builtin_layers() {
     std::fs::write(&path, GOOD).unwrap();
     let s = MockScene::from_toml_file(&path).unwrap();
     assert_eq!(s.size(), (40, 30));
-    assert_eq!((s.medium.q, s.medium.sigma_per_px, s.medium.psf_radius_px), (0.8, 3.0, 8));
+    assert_eq!(
+        (s.medium.q, s.medium.sigma_per_px, s.medium.psf_radius_px),
+        (0.8, 3.0, 8)
+    );
     let truth = s.truth();
     assert_eq!(truth.len(), 2);
     assert_eq!((truth[0].depth_t, truth[1].depth_t), (4.0, 12.0));
@@ -124,7 +127,10 @@ fn bad_files_name_the_problem() {
             &["unknown field", "lens"],
         ),
         (
-            GOOD.replace("[medium]\nq = 0.8\nsigma_per_px = 3.0\npsf_radius_px = 8\n", ""),
+            GOOD.replace(
+                "[medium]\nq = 0.8\nsigma_per_px = 3.0\npsf_radius_px = 8\n",
+                "",
+            ),
             "scene_syntax",
             &["missing field", "medium"],
         ),
