@@ -391,6 +391,11 @@ impl MockRig {
         self.shared.lock().requests
     }
 
+    /// How many distinct patterns have been rendered (and are cached).
+    pub fn rendered_patterns(&self) -> usize {
+        self.shared.lock().cache.len()
+    }
+
     /// The noiseless radiance at the camera under `pattern`: what a frame
     /// averages to, before the sensor model.
     pub fn render(&self, pattern: &Pattern) -> Result<Arc<Plane>> {

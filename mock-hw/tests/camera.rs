@@ -265,3 +265,78 @@ fn scaled_real_time_delivers_and_times_out() {
     assert_eq!(err.code(), "device_timeout");
     assert!(t0.elapsed() >= std::time::Duration::from_millis(20));
 }
+
+#[test]
+fn a_capture_renders_each_pattern_once() {
+    let rig = rig(false, "");
+    let (mut p, mut c) = open(&rig, 1_000);
+    let plan = lamina_solver::pattern::PhaseScheme::Diagonal3
+        .plan(&lamina_solver::pattern::default_pitches());
+    assert_eq!(plan.len(), 54);
+    let mut first = Vec::new();
+    for round in 0..2 {
+        for (i, cp) in plan.iter().enumerate() {
+            let pattern = Pattern::Checker {
+                pitch_px: cp.pitch_px,
+                shift_px: cp.shift_px,
+            };
+            let f = shot(p.as_mut(), c.as_mut(), &pattern);
+            if round == 0 {
+                first.push(f.pixels);
+            } else {
+                assert_eq!(f.pixels, first[i], "the same pattern, the same frame");
+            }
+        }
+    }
+    assert_eq!(rig.rendered_patterns(), 54);
+    // A shift by a whole period is the same pattern.
+    p.show(&checker(3, 6), T).unwrap();
+    p.show(&checker(3, 0), T).unwrap();
+    assert!(rig.rendered_patterns() <= 56);
+}
+
+#[test]
+fn the_builtin_rig_in_real_time_through_the_factory() {
+    use lamina_drivers::{CameraFactory, ProjectorFactory, Selector};
+    let rig = lamina_mock_hw::MockRig::builtin().unwrap();
+    assert_eq!(rig.scene().timing.time_scale, 1.0);
+    let f = lamina_mock_hw::MockFactory::new(rig.clone());
+    let sel: Selector = "mock".parse().unwrap();
+    let mut p = ProjectorFactory::open(&f, &sel).unwrap();
+    let mut c = CameraFactory::open(&f, &sel).unwrap();
+    assert_eq!(p.resolution(), (96, 96));
+    let mode = c.configure(&CameraConfig::default()).unwrap();
+    assert_eq!((mode.width, mode.height, mode.bit_depth), (96, 96, 12));
+    c.start(TriggerMode::Software).unwrap();
+    let pattern = checker(8, 0);
+    let shown = p.show(&pattern, T).unwrap();
+    c.trigger().unwrap();
+    let frame = c.grab(T).unwrap();
+    // Latency 2 ms, then exposure 10 ms + readout 5 ms, really waited.
+    assert!(shown.at_ns >= 2_000_000);
+    assert!(rig.clock_ns() >= frame.timestamp_ns + 15_000_000);
+    let want = adu(&rig.render(&pattern).unwrap(), 10_000, 1.0);
+    let mean = |v: &[u16]| v.iter().map(|&x| f64::from(x)).sum::<f64>() / v.len() as f64;
+    let (got, exp) = (mean(&frame.pixels), mean(&want));
+    assert!((got - exp).abs() < 0.01 * exp, "{got} vs {exp}");
+    assert_ne!(frame.pixels, want, "noise is on by default");
+}
+
+#[test]
+fn a_camera_on_another_thread_is_woken_by_a_hardware_pulse() {
+    let mut s = scene(false);
+    s.timing.time_scale = 0.001;
+    let rig = lamina_mock_hw::MockRig::new(s, vec![]).unwrap();
+    let mut c = rig.camera();
+    c.start(TriggerMode::Hardware { line: 0 }).unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    let grabber = std::thread::spawn(move || {
+        tx.send(()).unwrap();
+        c.grab(std::time::Duration::from_secs(30))
+    });
+    rx.recv().unwrap();
+    let mut board = rig.trigger();
+    assert_eq!(board.fire(T).unwrap(), 1);
+    let frame = grabber.join().unwrap().unwrap();
+    assert_eq!(frame.frame_id, 0);
+}
