@@ -14,6 +14,7 @@
 mod cache;
 mod cmd;
 mod progress;
+mod store;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};

@@ -1,0 +1,860 @@
+//! [`Store`]: the SQLite job index and the data directory it lives in.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{Read, Seek, Write};
+use std::path::{Path, PathBuf};
+use std::sync::{Mutex, MutexGuard};
+
+use rusqlite::{Connection, OptionalExtension, Transaction, TransactionBehavior, params};
+use serde_json::{Value, json};
+
+use super::clock::now_rfc3339;
+use super::error::{Result, StoreError};
+use super::{Event, JobError, JobId, JobRecord, JobState, OpenOptions, Progress, Recovery};
+
+/// The database file inside the data directory.
+pub const DB_FILE: &str = "lamina.db";
+/// The lock file inside the data directory.
+pub const LOCK_FILE: &str = "lock";
+/// The directory of capture directories inside the data directory.
+pub const CAPTURES_DIR: &str = "captures";
+/// The directory of moved-aside attempts inside [`CAPTURES_DIR`].
+pub const PARTIAL_DIR: &str = ".partial";
+
+/// Schema version this build writes (`PRAGMA user_version`).
+pub const SCHEMA_VERSION: i64 = 1;
+/// `PRAGMA application_id` of a lamina job database ("LMNA").
+const APPLICATION_ID: i64 = 0x4c4d_4e41;
+
+const SCHEMA_V1: &str = "
+CREATE TABLE jobs (
+    n           INTEGER PRIMARY KEY AUTOINCREMENT,
+    id          TEXT NOT NULL UNIQUE,
+    state       TEXT NOT NULL CHECK (state IN
+                  ('queued','running','solving','done','failed','cancelled','interrupted')),
+    label       TEXT,
+    request     TEXT NOT NULL,
+    created_at  TEXT NOT NULL,
+    started_at  TEXT,
+    finished_at TEXT,
+    progress    TEXT NOT NULL,
+    error       TEXT,
+    retakes     INTEGER NOT NULL DEFAULT 0,
+    attempts    INTEGER NOT NULL DEFAULT 0
+);
+CREATE INDEX jobs_by_state ON jobs (state, n);
+CREATE TABLE events (
+    seq  INTEGER PRIMARY KEY AUTOINCREMENT,
+    job  TEXT NOT NULL REFERENCES jobs (id),
+    kind TEXT NOT NULL,
+    data TEXT NOT NULL,
+    at   TEXT NOT NULL
+);
+CREATE INDEX events_by_job ON events (job, seq);
+";
+
+const JOB_COLUMNS: &str = "id, state, label, request, created_at, started_at, finished_at, \
+                           progress, error, retakes, attempts";
+
+/// The job index of one data directory. See the [module documentation](super).
+///
+/// Safe to share between threads (`Arc<Store>`): every call takes the
+/// connection's mutex for the duration of one short transaction. Calls block,
+/// so from async code use `tokio::task::spawn_blocking`.
+#[derive(Debug)]
+pub struct Store {
+    // Declared before `_lock` so the connection is closed before the lock is released.
+    conn: Mutex<Connection>,
+    /// Serialises moves into `captures/.partial/` (choosing a free name, then renaming).
+    fs: Mutex<()>,
+    data_dir: PathBuf,
+    db_path: PathBuf,
+    /// The open lock file; closing it (dropping the store) releases the lock.
+    _lock: File,
+}
+
+/// `rusqlite::Result` → [`StoreError`] naming the database.
+trait DbResult<T> {
+    fn db(self, path: &Path) -> Result<T>;
+}
+
+impl<T> DbResult<T> for rusqlite::Result<T> {
+    fn db(self, path: &Path) -> Result<T> {
+        self.map_err(|e| StoreError::db(path, e))
+    }
+}
+
+impl Store {
+    /// Open (creating if needed) the data directory `data_dir`.
+    ///
+    /// Creates the directories, takes the exclusive lock (a second daemon on the
+    /// same directory gets [`StoreError::Locked`]), creates or migrates the
+    /// schema (a database from a newer lamina is refused with
+    /// [`StoreError::NewerSchema`] and left untouched), then recovers from a
+    /// previous daemon that stopped: every job left `running` or `solving`
+    /// becomes `interrupted`, its capture directory is moved aside into
+    /// `captures/.partial/<id>-<attempt>`, and with
+    /// [`requeue_interrupted`](OpenOptions::requeue_interrupted) it is put back
+    /// to `queued`. Each change appends a `state` event.
+    pub fn open(data_dir: &Path, opts: OpenOptions) -> Result<(Store, Recovery)> {
+        let data_dir = data_dir.to_path_buf();
+        std::fs::create_dir_all(&data_dir).map_err(|e| StoreError::io(&data_dir, e))?;
+        let lock = take_lock(&data_dir)?;
+        for dir in [
+            data_dir.join(CAPTURES_DIR),
+            data_dir.join(CAPTURES_DIR).join(PARTIAL_DIR),
+        ] {
+            std::fs::create_dir_all(&dir).map_err(|e| StoreError::io(&dir, e))?;
+        }
+        let db_path = data_dir.join(DB_FILE);
+        let conn = open_db(&db_path)?;
+        let store = Store {
+            conn: Mutex::new(conn),
+            fs: Mutex::new(()),
+            data_dir,
+            db_path,
+            _lock: lock,
+        };
+        let recovery = store.recover(opts)?;
+        Ok((store, recovery))
+    }
+
+    /// The data directory.
+    pub fn data_dir(&self) -> &Path {
+        &self.data_dir
+    }
+
+    /// Create a `queued` job with a fresh id; appends a `state` event.
+    pub fn create_job(&self, label: Option<&str>, request: &Value) -> Result<JobRecord> {
+        let path = &self.db_path;
+        self.write(|tx| {
+            let now = now_rfc3339();
+            let progress = Progress::default();
+            // A clash of generated ids needs two jobs in one second with the same
+            // 24 random bits; retry rather than fail.
+            let mut id = JobId::generate();
+            while exists(tx, path, &id)? {
+                id = JobId::generate();
+            }
+            tx.execute(
+                "INSERT INTO jobs (id, state, label, request, created_at, progress) \
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
+                params![
+                    id.as_str(),
+                    JobState::Queued.as_str(),
+                    label,
+                    request.to_string(),
+                    now,
+                    to_json(&progress),
+                ],
+            )
+            .db(path)?;
+            insert_event(
+                tx,
+                path,
+                &id,
+                "state",
+                &json!({ "state": JobState::Queued, "from": null, "error": null }),
+            )?;
+            Ok(JobRecord {
+                id,
+                state: JobState::Queued,
+                label: label.map(str::to_owned),
+                request: request.clone(),
+                created_at: now,
+                started_at: None,
+                finished_at: None,
+                progress,
+                error: None,
+                retakes: 0,
+                attempts: 0,
+            })
+        })
+    }
+
+    /// The job `id`, or `None` if there is none.
+    pub fn get(&self, id: &JobId) -> Result<Option<JobRecord>> {
+        let conn = self.conn();
+        load(&conn, &self.db_path, id)
+    }
+
+    /// Up to `limit` jobs, newest first, skipping the `offset` newest, optionally
+    /// only those in `state`; and the total number of jobs matching the filter.
+    pub fn list(
+        &self,
+        offset: u64,
+        limit: u64,
+        state: Option<JobState>,
+    ) -> Result<(Vec<JobRecord>, u64)> {
+        let path = &self.db_path;
+        let conn = self.conn();
+        let filter = state.map(JobState::as_str);
+        let cond = if filter.is_some() {
+            "WHERE state = ?1"
+        } else {
+            "WHERE ?1 IS NULL"
+        };
+        let total: i64 = conn
+            .query_row(
+                &format!("SELECT COUNT(*) FROM jobs {cond}"),
+                [filter],
+                |r| r.get(0),
+            )
+            .db(path)?;
+        let mut stmt = conn
+            .prepare(&format!(
+                "SELECT {JOB_COLUMNS} FROM jobs {cond} ORDER BY n DESC LIMIT ?2 OFFSET ?3"
+            ))
+            .db(path)?;
+        let rows = stmt
+            .query_map(
+                params![filter, to_i64(limit), to_i64(offset)],
+                RawJob::from_row,
+            )
+            .db(path)?;
+        let mut jobs = Vec::new();
+        for raw in rows {
+            jobs.push(raw.db(path)?.decode(path)?);
+        }
+        Ok((jobs, total as u64))
+    }
+
+    /// The oldest `queued` job, if any: the one to run next.
+    pub fn next_queued(&self) -> Result<Option<JobRecord>> {
+        let path = &self.db_path;
+        let conn = self.conn();
+        conn.query_row(
+            &format!("SELECT {JOB_COLUMNS} FROM jobs WHERE state = ?1 ORDER BY n LIMIT 1"),
+            [JobState::Queued.as_str()],
+            RawJob::from_row,
+        )
+        .optional()
+        .db(path)?
+        .map(|raw| raw.decode(path))
+        .transpose()
+    }
+
+    /// Move job `id` to state `to`, recording `error` (replacing any earlier one;
+    /// `None` clears it), and append a `state` event `{state, from, error}`.
+    ///
+    /// Allowed: `queued → running | cancelled`; `running → solving | failed |
+    /// cancelled | interrupted`; `solving → done | failed | cancelled |
+    /// interrupted`; `interrupted → queued`. Anything else is
+    /// [`StoreError::InvalidTransition`] and changes nothing. Entering
+    /// `running` sets `started_at`, adds one to `attempts` and resets the
+    /// progress; entering `done`, `failed` or `cancelled` sets `finished_at`.
+    pub fn transition(
+        &self,
+        id: &JobId,
+        to: JobState,
+        error: Option<JobError>,
+    ) -> Result<JobRecord> {
+        let path = &self.db_path;
+        self.write(|tx| transition_in(tx, path, id, to, error, None))
+    }
+
+    /// Record the progress of job `id`. Appends no event: the daemon sends
+    /// (rate-limited) progress events itself with [`append_event`](Self::append_event).
+    pub fn set_progress(&self, id: &JobId, p: &Progress) -> Result<()> {
+        let path = &self.db_path;
+        let conn = self.conn();
+        let n = conn
+            .execute(
+                "UPDATE jobs SET progress = ?1 WHERE id = ?2",
+                params![to_json(p), id.as_str()],
+            )
+            .db(path)?;
+        if n == 0 {
+            return Err(StoreError::JobNotFound { id: id.clone() });
+        }
+        Ok(())
+    }
+
+    /// Count one retaken frame of job `id`; returns the new count and appends a
+    /// `retake` event `{reason, retakes}`.
+    pub fn add_retake(&self, id: &JobId, reason: &str) -> Result<u32> {
+        let path = &self.db_path;
+        self.write(|tx| {
+            let retakes: Option<u32> = tx
+                .query_row(
+                    "UPDATE jobs SET retakes = retakes + 1 WHERE id = ?1 RETURNING retakes",
+                    [id.as_str()],
+                    |r| r.get(0),
+                )
+                .optional()
+                .db(path)?;
+            let retakes = retakes.ok_or_else(|| StoreError::JobNotFound { id: id.clone() })?;
+            insert_event(
+                tx,
+                path,
+                id,
+                "retake",
+                &json!({ "reason": reason, "retakes": retakes }),
+            )?;
+            Ok(retakes)
+        })
+    }
+
+    /// Append an event of `kind` with `data` to job `id`'s log.
+    ///
+    /// Its `seq` is global over all jobs and strictly increasing (never reused,
+    /// even after deletions), so it can serve as the SSE event id.
+    pub fn append_event(&self, id: &JobId, kind: &str, data: &Value) -> Result<Event> {
+        let path = &self.db_path;
+        self.write(|tx| {
+            if !exists(tx, path, id)? {
+                return Err(StoreError::JobNotFound { id: id.clone() });
+            }
+            insert_event(tx, path, id, kind, data)
+        })
+    }
+
+    /// Up to `limit` events of job `id` with `seq > after_seq`, oldest first.
+    pub fn events_after(&self, id: &JobId, after_seq: u64, limit: u64) -> Result<Vec<Event>> {
+        let path = &self.db_path;
+        let conn = self.conn();
+        if !exists(&conn, path, id)? {
+            return Err(StoreError::JobNotFound { id: id.clone() });
+        }
+        let mut stmt = conn
+            .prepare(
+                "SELECT seq, kind, data, at FROM events \
+                 WHERE job = ?1 AND seq > ?2 ORDER BY seq LIMIT ?3",
+            )
+            .db(path)?;
+        let rows = stmt
+            .query_map(
+                params![id.as_str(), to_i64(after_seq), to_i64(limit)],
+                |r| {
+                    Ok((
+                        r.get::<_, i64>(0)?,
+                        r.get::<_, String>(1)?,
+                        r.get::<_, String>(2)?,
+                        r.get::<_, String>(3)?,
+                    ))
+                },
+            )
+            .db(path)?;
+        let mut events = Vec::new();
+        for row in rows {
+            let (seq, kind, data, at) = row.db(path)?;
+            events.push(Event {
+                seq: seq as u64,
+                job: id.clone(),
+                kind,
+                data: from_json(path, &data, "event data")?,
+                at,
+            });
+        }
+        Ok(events)
+    }
+
+    /// The number of jobs in each state; every state is present (zero if none).
+    pub fn counts_by_state(&self) -> Result<BTreeMap<JobState, u64>> {
+        let path = &self.db_path;
+        let conn = self.conn();
+        let mut counts: BTreeMap<JobState, u64> = JobState::ALL.iter().map(|s| (*s, 0)).collect();
+        let mut stmt = conn
+            .prepare("SELECT state, COUNT(*) FROM jobs GROUP BY state")
+            .db(path)?;
+        let rows = stmt
+            .query_map([], |r| Ok((r.get::<_, String>(0)?, r.get::<_, i64>(1)?)))
+            .db(path)?;
+        for row in rows {
+            let (state, n) = row.db(path)?;
+            counts.insert(parse_state(path, &state)?, n as u64);
+        }
+        Ok(counts)
+    }
+
+    /// `<data_dir>/captures/<id>`: where job `id`'s capture is (or will be).
+    pub fn capture_dir(&self, id: &JobId) -> PathBuf {
+        self.captures_root().join(id.as_str())
+    }
+
+    /// Make [`capture_dir`](Self::capture_dir) free for a new attempt of job
+    /// `id` and return it (it does not exist; `CaptureWriter::create` makes it).
+    ///
+    /// An existing directory is an earlier attempt's: it is moved to
+    /// `captures/.partial/<id>-<n>`, where `n` is that attempt's number (a
+    /// `-2`, `-3`… suffix is added if the name is taken). Call it either just
+    /// before or just after the `running` transition.
+    pub fn prepare_capture_dir(&self, id: &JobId) -> Result<PathBuf> {
+        let job = self
+            .get(id)?
+            .ok_or_else(|| StoreError::JobNotFound { id: id.clone() })?;
+        let dir = self.capture_dir(id);
+        let root = self.captures_root();
+        std::fs::create_dir_all(&root).map_err(|e| StoreError::io(&root, e))?;
+        // When running, `attempts` already counts the new attempt.
+        let earlier = if job.state == JobState::Running {
+            job.attempts.saturating_sub(1)
+        } else {
+            job.attempts
+        };
+        if let Some(moved) = self.move_aside(id, earlier)? {
+            tracing::info!(job = %id, to = %moved.display(), "moved an earlier attempt's capture aside");
+        }
+        Ok(dir)
+    }
+
+    /// The moved-aside attempts in `captures/.partial/`, sorted by name.
+    pub fn partial_dirs(&self) -> Result<Vec<PathBuf>> {
+        let root = self.partial_root();
+        let entries = match std::fs::read_dir(&root) {
+            Ok(e) => e,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+            Err(e) => return Err(StoreError::io(&root, e)),
+        };
+        let mut dirs = Vec::new();
+        for entry in entries {
+            let entry = entry.map_err(|e| StoreError::io(&root, e))?;
+            dirs.push(entry.path());
+        }
+        dirs.sort();
+        Ok(dirs)
+    }
+
+    fn captures_root(&self) -> PathBuf {
+        self.data_dir.join(CAPTURES_DIR)
+    }
+
+    fn partial_root(&self) -> PathBuf {
+        self.captures_root().join(PARTIAL_DIR)
+    }
+
+    pub(super) fn conn(&self) -> MutexGuard<'_, Connection> {
+        // A panic while holding the lock rolled back its transaction (dropping a
+        // `Transaction` rolls back), so the connection is still consistent.
+        self.conn.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Run `f` in one immediate transaction; commit if it returns `Ok`.
+    fn write<T>(&self, f: impl FnOnce(&Transaction<'_>) -> Result<T>) -> Result<T> {
+        let mut conn = self.conn();
+        let tx = conn
+            .transaction_with_behavior(TransactionBehavior::Immediate)
+            .db(&self.db_path)?;
+        let out = f(&tx)?;
+        tx.commit().db(&self.db_path)?;
+        Ok(out)
+    }
+
+    /// Move `captures/<id>` (if it exists) to `captures/.partial/<id>-<attempt>`
+    /// (or the first free `<id>-<attempt>-<k>`, k ≥ 2) and fsync both parents.
+    /// Returns the new path.
+    fn move_aside(&self, id: &JobId, attempt: u32) -> Result<Option<PathBuf>> {
+        let _guard = self.fs.lock().unwrap_or_else(|e| e.into_inner());
+        let from = self.capture_dir(id);
+        match std::fs::symlink_metadata(&from) {
+            Ok(_) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => return Err(StoreError::io(&from, e)),
+        }
+        let partial = self.partial_root();
+        std::fs::create_dir_all(&partial).map_err(|e| StoreError::io(&partial, e))?;
+        let base = format!("{id}-{}", attempt.max(1));
+        let mut to = partial.join(&base);
+        let mut k = 2u32;
+        loop {
+            match std::fs::symlink_metadata(&to) {
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => break,
+                Err(e) => return Err(StoreError::io(&to, e)),
+                Ok(_) => {
+                    to = partial.join(format!("{base}-{k}"));
+                    k += 1;
+                }
+            }
+        }
+        std::fs::rename(&from, &to).map_err(|e| StoreError::io(&from, e))?;
+        sync_dir(&self.captures_root())?;
+        sync_dir(&partial)?;
+        Ok(Some(to))
+    }
+
+    /// Mark jobs a stopped daemon left `running`/`solving` as `interrupted`,
+    /// move their capture directories aside, and requeue them if asked.
+    fn recover(&self, opts: OpenOptions) -> Result<Recovery> {
+        let path = &self.db_path;
+        let stale: Vec<JobRecord> = {
+            let conn = self.conn();
+            let mut stmt = conn
+                .prepare(&format!(
+                    "SELECT {JOB_COLUMNS} FROM jobs WHERE state IN (?1, ?2) ORDER BY n"
+                ))
+                .db(path)?;
+            let rows = stmt
+                .query_map(
+                    [JobState::Running.as_str(), JobState::Solving.as_str()],
+                    RawJob::from_row,
+                )
+                .db(path)?;
+            let mut jobs = Vec::new();
+            for raw in rows {
+                jobs.push(raw.db(path)?.decode(path)?);
+            }
+            jobs
+        };
+        if stale.is_empty() {
+            return Ok(Recovery::default());
+        }
+        // Move the directories first: if that fails, the database is unchanged
+        // and the next start tries again. A crash after a move but before the
+        // commit just finds no directory to move the next time.
+        let mut moved = Vec::with_capacity(stale.len());
+        for job in &stale {
+            let to = self.move_aside(&job.id, job.attempts)?;
+            if let Some(to) = &to {
+                tracing::warn!(job = %job.id, to = %to.display(), "moved an interrupted capture aside");
+            }
+            moved.push(to);
+        }
+        let data_dir = &self.data_dir;
+        self.write(|tx| {
+            let mut recovery = Recovery::default();
+            for (job, to) in stale.iter().zip(&moved) {
+                let during = if job.state == JobState::Solving {
+                    "while solving the capture"
+                } else {
+                    "during the capture"
+                };
+                let error = JobError::new(
+                    "interrupted",
+                    format!("the daemon stopped {during} (the job was {})", job.state),
+                );
+                let partial = to.as_ref().map(|p| {
+                    p.strip_prefix(data_dir)
+                        .unwrap_or(p)
+                        .to_string_lossy()
+                        .into_owned()
+                });
+                transition_in(
+                    tx,
+                    path,
+                    &job.id,
+                    JobState::Interrupted,
+                    Some(error),
+                    Some(("partial_dir", json!(partial))),
+                )?;
+                recovery.interrupted.push(job.id.clone());
+                if opts.requeue_interrupted {
+                    transition_in(tx, path, &job.id, JobState::Queued, None, None)?;
+                    recovery.requeued.push(job.id.clone());
+                }
+            }
+            Ok(recovery)
+        })
+    }
+}
+
+/// Open `<dir>/lock` and take an exclusive lock on it without waiting.
+fn take_lock(dir: &Path) -> Result<File> {
+    let path = dir.join(LOCK_FILE);
+    let mut file = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(&path)
+        .map_err(|e| StoreError::io(&path, e))?;
+    // Fully qualified: on Rust ≥ 1.89 the inherent `File::try_lock` would win,
+    // and our MSRV is 1.85. Both are `flock`/`LockFileEx` underneath.
+    match fs4::FileExt::try_lock(&file) {
+        Ok(()) => {}
+        Err(fs4::TryLockError::WouldBlock) => {
+            let mut text = String::new();
+            let holder = file
+                .read_to_string(&mut text)
+                .ok()
+                .map(|_| text.trim().to_owned())
+                .filter(|t| !t.is_empty() && t.len() < 200);
+            return Err(StoreError::Locked {
+                dir: dir.to_path_buf(),
+                holder,
+            });
+        }
+        Err(fs4::TryLockError::Error(e)) => return Err(StoreError::io(&path, e)),
+    }
+    // Record who holds it, for the other daemon's error message.
+    let stamp = format!("pid {} since {}\n", std::process::id(), now_rfc3339());
+    (|| {
+        file.set_len(0)?;
+        file.rewind()?;
+        file.write_all(stamp.as_bytes())
+    })()
+    .map_err(|e| StoreError::io(&path, e))?;
+    Ok(file)
+}
+
+/// Open the database, refuse a foreign or newer one, set WAL and
+/// `synchronous=FULL`, create or migrate the schema, and check integrity.
+fn open_db(path: &Path) -> Result<Connection> {
+    let mut conn = Connection::open(path).db(path)?;
+    conn.busy_timeout(std::time::Duration::from_secs(5))
+        .db(path)?;
+    // Read the header before writing anything, so a database we refuse is left
+    // exactly as it was.
+    let version: i64 = conn
+        .pragma_query_value(None, "user_version", |r| r.get(0))
+        .db(path)?;
+    let app_id: i64 = conn
+        .pragma_query_value(None, "application_id", |r| r.get(0))
+        .db(path)?;
+    if app_id != 0 && app_id != APPLICATION_ID {
+        return Err(StoreError::Corrupt {
+            path: path.to_path_buf(),
+            reason: format!("not a lamina job database (application_id {app_id:#x})"),
+        });
+    }
+    if version > SCHEMA_VERSION {
+        return Err(StoreError::NewerSchema {
+            path: path.to_path_buf(),
+            found: version,
+            supported: SCHEMA_VERSION,
+        });
+    }
+    let mode: String = conn
+        .pragma_update_and_check(None, "journal_mode", "WAL", |r| r.get(0))
+        .db(path)?;
+    if !mode.eq_ignore_ascii_case("wal") {
+        return Err(StoreError::Corrupt {
+            path: path.to_path_buf(),
+            reason: format!("cannot switch to WAL journaling (journal_mode stays {mode})"),
+        });
+    }
+    conn.pragma_update(None, "synchronous", "FULL").db(path)?;
+    conn.pragma_update(None, "foreign_keys", true).db(path)?;
+
+    if version == 0 {
+        let tables: i64 = conn
+            .query_row("SELECT COUNT(*) FROM sqlite_master", [], |r| r.get(0))
+            .db(path)?;
+        if tables != 0 {
+            return Err(StoreError::Corrupt {
+                path: path.to_path_buf(),
+                reason: "not a lamina job database (it has tables but no schema version)".into(),
+            });
+        }
+    }
+    migrate(&mut conn, path, version)?;
+
+    let check: String = conn
+        .query_row("PRAGMA quick_check", [], |r| r.get(0))
+        .db(path)?;
+    if check != "ok" {
+        return Err(StoreError::Corrupt {
+            path: path.to_path_buf(),
+            reason: format!("integrity check failed: {check}"),
+        });
+    }
+    Ok(conn)
+}
+
+/// Bring the schema from `from` to [`SCHEMA_VERSION`], one transaction per step.
+fn migrate(conn: &mut Connection, path: &Path, from: i64) -> Result<()> {
+    if from < 1 {
+        let tx = conn
+            .transaction_with_behavior(TransactionBehavior::Exclusive)
+            .db(path)?;
+        tx.execute_batch(SCHEMA_V1).db(path)?;
+        tx.pragma_update(None, "application_id", APPLICATION_ID)
+            .db(path)?;
+        tx.pragma_update(None, "user_version", 1).db(path)?;
+        tx.commit().db(path)?;
+    }
+    // Future steps: `if from < 2 { ... user_version = 2 }`.
+    Ok(())
+}
+
+/// The job `id` as stored.
+fn load(conn: &Connection, path: &Path, id: &JobId) -> Result<Option<JobRecord>> {
+    conn.query_row(
+        &format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = ?1"),
+        [id.as_str()],
+        RawJob::from_row,
+    )
+    .optional()
+    .db(path)?
+    .map(|raw| raw.decode(path))
+    .transpose()
+}
+
+fn exists(conn: &Connection, path: &Path, id: &JobId) -> Result<bool> {
+    conn.query_row(
+        "SELECT 1 FROM jobs WHERE id = ?1",
+        [id.as_str()],
+        |_| Ok(()),
+    )
+    .optional()
+    .db(path)
+    .map(|r| r.is_some())
+}
+
+/// The state change of [`Store::transition`] inside transaction `tx`; `extra`
+/// is one more field of the event's data.
+fn transition_in(
+    tx: &Transaction<'_>,
+    path: &Path,
+    id: &JobId,
+    to: JobState,
+    error: Option<JobError>,
+    extra: Option<(&str, Value)>,
+) -> Result<JobRecord> {
+    let mut job = load(tx, path, id)?.ok_or_else(|| StoreError::JobNotFound { id: id.clone() })?;
+    let from = job.state;
+    if !from.can_become(to) {
+        return Err(StoreError::InvalidTransition { from, to });
+    }
+    let now = now_rfc3339();
+    job.state = to;
+    job.error = error;
+    if to == JobState::Running {
+        job.started_at = Some(now.clone());
+        job.attempts += 1;
+        job.progress = Progress::default();
+    }
+    if to.is_terminal() {
+        job.finished_at = Some(now);
+    }
+    tx.execute(
+        "UPDATE jobs SET state = ?1, error = ?2, started_at = ?3, finished_at = ?4, \
+         attempts = ?5, progress = ?6 WHERE id = ?7",
+        params![
+            to.as_str(),
+            job.error.as_ref().map(to_json),
+            job.started_at,
+            job.finished_at,
+            job.attempts,
+            to_json(&job.progress),
+            id.as_str(),
+        ],
+    )
+    .db(path)?;
+    let mut data = json!({ "state": to, "from": from, "error": job.error });
+    if let Some((key, value)) = extra {
+        data[key] = value;
+    }
+    insert_event(tx, path, id, "state", &data)?;
+    Ok(job)
+}
+
+fn insert_event(
+    conn: &Connection,
+    path: &Path,
+    id: &JobId,
+    kind: &str,
+    data: &Value,
+) -> Result<Event> {
+    let at = now_rfc3339();
+    let seq: i64 = conn
+        .query_row(
+            "INSERT INTO events (job, kind, data, at) VALUES (?1, ?2, ?3, ?4) RETURNING seq",
+            params![id.as_str(), kind, data.to_string(), at],
+            |r| r.get(0),
+        )
+        .db(path)?;
+    Ok(Event {
+        seq: seq as u64,
+        job: id.clone(),
+        kind: kind.to_owned(),
+        data: data.clone(),
+        at,
+    })
+}
+
+/// A `jobs` row as SQLite returns it, before validation.
+struct RawJob {
+    id: String,
+    state: String,
+    label: Option<String>,
+    request: String,
+    created_at: String,
+    started_at: Option<String>,
+    finished_at: Option<String>,
+    progress: String,
+    error: Option<String>,
+    retakes: u32,
+    attempts: u32,
+}
+
+impl RawJob {
+    /// From a row selected with [`JOB_COLUMNS`].
+    fn from_row(r: &rusqlite::Row<'_>) -> rusqlite::Result<Self> {
+        Ok(Self {
+            id: r.get(0)?,
+            state: r.get(1)?,
+            label: r.get(2)?,
+            request: r.get(3)?,
+            created_at: r.get(4)?,
+            started_at: r.get(5)?,
+            finished_at: r.get(6)?,
+            progress: r.get(7)?,
+            error: r.get(8)?,
+            retakes: r.get(9)?,
+            attempts: r.get(10)?,
+        })
+    }
+
+    fn decode(self, path: &Path) -> Result<JobRecord> {
+        let id: JobId = self.id.parse().map_err(|_| StoreError::Corrupt {
+            path: path.to_path_buf(),
+            reason: format!("invalid job id {:?} in the jobs table", self.id),
+        })?;
+        Ok(JobRecord {
+            state: parse_state(path, &self.state)?,
+            label: self.label,
+            request: from_json(path, &self.request, "job request")?,
+            created_at: self.created_at,
+            started_at: self.started_at,
+            finished_at: self.finished_at,
+            progress: from_json(path, &self.progress, "job progress")?,
+            error: self
+                .error
+                .map(|e| from_json(path, &e, "job error"))
+                .transpose()?,
+            retakes: self.retakes,
+            attempts: self.attempts,
+            id,
+        })
+    }
+}
+
+fn parse_state(path: &Path, s: &str) -> Result<JobState> {
+    s.parse().map_err(|_| StoreError::Corrupt {
+        path: path.to_path_buf(),
+        reason: format!("unknown job state {s:?}"),
+    })
+}
+
+fn from_json<T: serde::de::DeserializeOwned>(path: &Path, text: &str, what: &str) -> Result<T> {
+    serde_json::from_str(text).map_err(|e| StoreError::Corrupt {
+        path: path.to_path_buf(),
+        reason: format!("unreadable {what}: {e}"),
+    })
+}
+
+fn to_json<T: serde::Serialize>(v: &T) -> String {
+    // Our types (plain structs of strings and numbers) always serialise.
+    serde_json::to_string(v).expect("serialising a store value")
+}
+
+/// SQLite integers are signed; clamp larger counts (an "unlimited" limit).
+fn to_i64(x: u64) -> i64 {
+    i64::try_from(x).unwrap_or(i64::MAX)
+}
+
+/// fsync a directory so a rename inside it is durable (no-op off Unix).
+fn sync_dir(dir: &Path) -> Result<()> {
+    #[cfg(unix)]
+    {
+        File::open(dir)
+            .and_then(|f| f.sync_all())
+            .map_err(|e| StoreError::io(dir, e))
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = dir;
+        Ok(())
+    }
+}

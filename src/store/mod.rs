@@ -1,0 +1,327 @@
+// Wired into `lamina serve` by the daemon change; remove then.
+#![allow(dead_code, unused_imports)]
+
+//! The daemon's crash-safe job store: the job index in SQLite and the layout of
+//! the data directory.
+//!
+//! [`Store`] owns the data directory of one running daemon. It records every
+//! job (its request, state, progress, error, retakes and attempts) and an
+//! append-only event log per job, and it hands out the directory each capture
+//! is written into. It does not write captures itself: the daemon writes each
+//! with `lamina_capture::CaptureWriter` into [`Store::prepare_capture_dir`],
+//! frames one by one and `manifest.json` last, so a capture directory without
+//! a manifest is never a complete capture.
+//!
+//! # Data directory layout
+//!
+//! ```text
+//! <data_dir>/lamina.db            job index (SQLite, WAL, synchronous=FULL)
+//! <data_dir>/lamina.db-wal, -shm  SQLite's write-ahead log (part of the database)
+//! <data_dir>/lock                 held with an exclusive file lock while a daemon runs;
+//!                                 holds the holder's pid for the error message
+//! <data_dir>/captures/<id>/       one lamina.capture/1 directory per job
+//!                                 (raw frames, manifest.json, results/)
+//! <data_dir>/captures/.partial/   unfinished attempts, moved aside as <id>-<attempt>
+//!                                 when interrupted or retried; never deleted
+//!                                 silently, kept for forensics
+//! ```
+//!
+//! # Job states
+//!
+//! ```text
+//!  create ─▶ queued ─────▶ running ─────▶ solving ─────▶ done
+//!              ▲ │           │ │ │          │ │ │
+//!              │ │           │ │ └─▶ failed ◀─┘ │ │
+//!              │ └───────────│─┴──▶ cancelled ◀─┘ │
+//!              │             ▼                    │
+//!              └──────── interrupted ◀────────────┘
+//! ```
+//!
+//! Allowed: `queued → running | cancelled`; `running → solving | failed |
+//! cancelled | interrupted`; `solving → done | failed | cancelled |
+//! interrupted`; `interrupted → queued`. `done`, `failed` and `cancelled` are
+//! terminal. Entering `running` starts an attempt (`attempts += 1`,
+//! `started_at`); entering a terminal state sets `finished_at`.
+//!
+//! # Crash safety
+//!
+//! Every change to the database is one SQLite transaction, and with WAL and
+//! `synchronous=FULL` a committed transaction survives a power cut. Directory
+//! moves are `rename`s followed by an fsync of both parent directories. When
+//! [`Store::open`] finds jobs left `running` or `solving` by a daemon that
+//! stopped, it marks them `interrupted` (error code `interrupted`), moves their
+//! unfinished capture directories aside into `captures/.partial/`, and, if
+//! asked, puts them back in the queue; each change is recorded as a `state`
+//! event.
+//!
+//! All timestamps are RFC 3339 UTC with milliseconds
+//! (`2026-03-01T14:05:09.042Z`).
+
+mod clock;
+mod error;
+mod index;
+#[cfg(test)]
+mod tests;
+
+use std::fmt;
+use std::str::FromStr;
+
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+pub use error::{Result, StoreError};
+pub use index::Store;
+
+/// The state of a job. See the [module documentation](self) for the diagram.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum JobState {
+    /// Waiting for the rig.
+    Queued,
+    /// Capturing frames.
+    Running,
+    /// The capture is complete; the solver is running.
+    Solving,
+    /// Solved; results are in the capture directory's `results/`.
+    Done,
+    /// Stopped by an error (see the job's `error`).
+    Failed,
+    /// Stopped on request.
+    Cancelled,
+    /// The daemon stopped while the job was running or solving; it can be
+    /// requeued.
+    Interrupted,
+}
+
+impl JobState {
+    /// Every state, in declaration order.
+    pub const ALL: [JobState; 7] = [
+        JobState::Queued,
+        JobState::Running,
+        JobState::Solving,
+        JobState::Done,
+        JobState::Failed,
+        JobState::Cancelled,
+        JobState::Interrupted,
+    ];
+
+    /// The names of [`ALL`](Self::ALL), as [`as_str`](Self::as_str) spells them.
+    pub const NAMES: [&'static str; 7] = [
+        "queued",
+        "running",
+        "solving",
+        "done",
+        "failed",
+        "cancelled",
+        "interrupted",
+    ];
+
+    /// The snake_case name (as in JSON and in the database).
+    pub fn as_str(self) -> &'static str {
+        Self::NAMES[self as usize]
+    }
+
+    /// `done`, `failed` or `cancelled`: the job will not change again.
+    pub fn is_terminal(self) -> bool {
+        matches!(self, Self::Done | Self::Failed | Self::Cancelled)
+    }
+
+    /// Whether the state machine allows `self → to`.
+    pub fn can_become(self, to: JobState) -> bool {
+        use JobState::*;
+        matches!(
+            (self, to),
+            (Queued, Running | Cancelled)
+                | (Running, Solving | Failed | Cancelled | Interrupted)
+                | (Solving, Done | Failed | Cancelled | Interrupted)
+                | (Interrupted, Queued)
+        )
+    }
+}
+
+impl fmt::Display for JobState {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl FromStr for JobState {
+    type Err = StoreError;
+
+    fn from_str(s: &str) -> Result<Self> {
+        Self::NAMES
+            .iter()
+            .position(|n| *n == s)
+            .map(|i| Self::ALL[i])
+            .ok_or_else(|| StoreError::BadJobState {
+                input: error::truncated(s),
+            })
+    }
+}
+
+/// A job id: 1 to 64 characters of `[a-z0-9-]`, so it is always a safe single
+/// path component and URL segment (`..`, `/`, `%2F` cannot occur).
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub struct JobId(String);
+
+impl JobId {
+    /// Longest accepted id.
+    pub const MAX_LEN: usize = 64;
+
+    /// A new id: `c` + UTC `yyyymmdd-hhmmss` + `-` + 6 random hex digits,
+    /// e.g. `c20260301-140509-3fa9c2`.
+    pub fn generate() -> JobId {
+        let r: u32 = rand::random();
+        JobId(format!(
+            "c{}-{:06x}",
+            clock::Utc::now().compact(),
+            r & 0xff_ffff
+        ))
+    }
+
+    /// The id as a string.
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+}
+
+impl fmt::Display for JobId {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl FromStr for JobId {
+    type Err = StoreError;
+
+    fn from_str(s: &str) -> Result<Self> {
+        let bad = |reason| StoreError::BadJobId {
+            input: error::truncated(s),
+            reason,
+        };
+        if s.is_empty() {
+            return Err(bad("it is empty"));
+        }
+        if s.len() > Self::MAX_LEN {
+            return Err(bad("it is longer than 64 characters"));
+        }
+        if !s
+            .bytes()
+            .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-')
+        {
+            return Err(bad(
+                "only lowercase letters a-z, digits 0-9 and '-' are allowed",
+            ));
+        }
+        Ok(JobId(s.to_owned()))
+    }
+}
+
+impl Serialize for JobId {
+    fn serialize<S: Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        s.serialize_str(&self.0)
+    }
+}
+
+impl<'de> Deserialize<'de> for JobId {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        s.parse().map_err(serde::de::Error::custom)
+    }
+}
+
+/// Why a job failed or was interrupted.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct JobError {
+    /// Stable snake_case code (e.g. `interrupted`, or a capture/driver error code).
+    pub code: String,
+    /// Human-readable message.
+    pub message: String,
+}
+
+impl JobError {
+    /// A `JobError` from a code and a message.
+    pub fn new(code: impl Into<String>, message: impl Into<String>) -> Self {
+        Self {
+            code: code.into(),
+            message: message.into(),
+        }
+    }
+}
+
+/// How far a job has got.
+#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct Progress {
+    /// Frames captured so far in this attempt.
+    pub frames_done: u32,
+    /// Frames the capture will have (54 for the standard pattern set).
+    pub frames_total: u32,
+    /// The current stage of the solve (free-form, e.g. `"slices"`), if any.
+    pub stage: Option<String>,
+    /// Units done in the current stage.
+    pub stage_done: u64,
+    /// Units in the current stage.
+    pub stage_total: u64,
+}
+
+/// A job as stored.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JobRecord {
+    /// Its id.
+    pub id: JobId,
+    /// Its current state.
+    pub state: JobState,
+    /// A free-form label given at creation.
+    pub label: Option<String>,
+    /// The request it was created with, as given.
+    pub request: serde_json::Value,
+    /// When it was created.
+    pub created_at: String,
+    /// When its latest attempt entered `running`.
+    pub started_at: Option<String>,
+    /// When it entered a terminal state.
+    pub finished_at: Option<String>,
+    /// Progress of the latest attempt.
+    pub progress: Progress,
+    /// Why it failed or was interrupted (set by the latest transition).
+    pub error: Option<JobError>,
+    /// Frames retaken (over all attempts).
+    pub retakes: u32,
+    /// Times it entered `running`.
+    pub attempts: u32,
+}
+
+/// One entry of a job's event log.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Event {
+    /// Global, strictly increasing sequence number (never reused; usable as
+    /// the SSE event id).
+    pub seq: u64,
+    /// The job it is about.
+    pub job: JobId,
+    /// What happened: `state`, `retake`, or a kind chosen by the daemon
+    /// (e.g. `progress`).
+    pub kind: String,
+    /// Details; for `state`: `{state, from, error}`.
+    pub data: serde_json::Value,
+    /// When it was appended.
+    pub at: String,
+}
+
+/// Options of [`Store::open`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct OpenOptions {
+    /// Put jobs that the previous daemon left running back in the queue
+    /// (otherwise they stay `interrupted` until requeued).
+    pub requeue_interrupted: bool,
+}
+
+/// What [`Store::open`] did about jobs a previous daemon left unfinished.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Recovery {
+    /// Jobs found `running` or `solving` and marked `interrupted`.
+    pub interrupted: Vec<JobId>,
+    /// Of those, the ones put back to `queued` (with
+    /// [`OpenOptions::requeue_interrupted`]).
+    pub requeued: Vec<JobId>,
+}
