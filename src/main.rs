@@ -22,6 +22,7 @@ mod daemon;
 mod progress;
 mod rig;
 mod sequencer;
+mod store;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};

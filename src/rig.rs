@@ -36,8 +36,8 @@ pub fn open(config: &Config) -> Result<Rig> {
     let devices = vec![projector.info(), camera.info()];
     let truth = rig
         .truth()
-        .into_iter()
-        .map(|l| (l.depth_t, l.radiance))
+        .iter()
+        .map(|l| (l.depth_t, l.radiance.clone()))
         .collect();
     Ok(Rig {
         projector: Slot::new(devices[0].display_name(), projector),

@@ -361,7 +361,7 @@ fn capture(
                 entry.kind = kind;
                 entry.frame_id = Some(t.frame.frame_id);
                 entry.timestamp_ns = Some(t.wall_ns);
-                entry.exposure_us = Some(t.frame.exposure_us);
+                entry.exposure_us = Some(f64::from(t.frame.exposure_us));
                 writer
                     .add_frame_entry(entry, &plane)
                     .map_err(|e| job_error(e.code(), e.to_string()))?;
