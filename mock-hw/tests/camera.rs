@@ -6,6 +6,7 @@ mod common;
 
 use common::*;
 use lamina_drivers::{CameraConfig, Pattern, TriggerMode};
+use lamina_mock_hw::CameraModel;
 use lamina_solver::forward::ForwardModel;
 use lamina_solver::pattern::CheckerPattern;
 
@@ -64,16 +65,21 @@ fn noiseless_frame_is_the_forward_model_in_adu() {
     );
 }
 
-#[test]
-fn noisy_frames_have_the_model_mean_and_shot_plus_read_variance() {
-    let rig = rig(true, "");
-    let scene = rig.scene().clone();
-    let model = ForwardModel::new(&scene.solver_scene()).unwrap();
-    let exposure = 2_000;
+/// Mean and variance over `n` frames of `pattern`, pixel by pixel, against
+/// the model: mean `k·μ_e`, variance `k²(μ_e [shot] + read²) + 1/12`.
+fn check_statistics(camera: CameraModel, exposure: u32, gain: f64, n: usize) {
+    let mut s = scene(true);
+    s.camera = camera.clone();
+    let rig = lamina_mock_hw::MockRig::new(s, vec![]).unwrap();
+    let model = ForwardModel::new(&rig.scene().solver_scene()).unwrap();
     let (mut p, mut c) = open(&rig, exposure);
-    let pattern = checker(4, 1);
-    p.show(&pattern, T).unwrap();
-    let n = 400usize;
+    c.configure(&CameraConfig {
+        exposure_us: exposure,
+        gain,
+        bit_depth: 12,
+    })
+    .unwrap();
+    p.show(&checker(4, 1), T).unwrap();
     let px = 32 * 24;
     let (mut sum, mut sum2) = (vec![0f64; px], vec![0f64; px]);
     for _ in 0..n {
@@ -88,21 +94,52 @@ fn noisy_frames_have_the_model_mean_and_shot_plus_read_variance() {
         pitch_px: 4,
         shift_px: [1, 1],
     });
-    let k = 4095.0 / scene.camera.full_well_e;
-    let read2 = scene.camera.read_noise_e.powi(2);
-    let mut ratio_sum = 0.0;
+    let k = gain * 4095.0 / camera.full_well_e;
+    let read2 = camera.read_noise_e.powi(2);
+    let (mut ratio_sum, mut used) = (0.0, 0);
     for i in 0..px {
-        let mu_e = f64::from(radiance.data[i]) * scene.camera.full_well_e * f64::from(exposure)
-            / scene.camera.reference_exposure_us;
-        let (mu, var) = (k * mu_e, k * k * (mu_e + read2) + 1.0 / 12.0);
+        let mu_e = f64::from(radiance.data[i]) * camera.full_well_e * f64::from(exposure)
+            / camera.reference_exposure_us;
+        let shot = if camera.shot_noise { mu_e } else { 0.0 };
+        let (mu, var) = (k * mu_e, k * k * (shot + read2) + 1.0 / 12.0);
+        // Only pixels well inside [0, 4095], where clamping cannot bias.
+        if mu < 6.0 * var.sqrt() || mu + 6.0 * var.sqrt() > 4095.0 {
+            continue;
+        }
+        used += 1;
         let mean = sum[i] / n as f64;
         let sample_var = (sum2[i] - n as f64 * mean * mean) / (n as f64 - 1.0);
         let z = (mean - mu) / (var / n as f64).sqrt();
         assert!(z.abs() < 5.5, "pixel {i}: mean {mean} vs {mu} (z = {z})");
         ratio_sum += sample_var / var;
     }
-    let ratio = ratio_sum / px as f64;
+    assert!(used > px / 4, "only {used} usable pixels");
+    let ratio = ratio_sum / used as f64;
     assert!((ratio - 1.0).abs() < 0.03, "variance ratio {ratio}");
+}
+
+#[test]
+fn noisy_frames_have_the_model_mean_and_shot_plus_read_variance() {
+    check_statistics(CameraModel::default(), 2_000, 1.0, 400);
+}
+
+#[test]
+fn read_noise_alone_has_its_variance() {
+    // Gain 16: 6.6 counts per electron, so 2 e⁻ of read noise is 13 counts RMS.
+    let camera = CameraModel {
+        shot_noise: false,
+        ..CameraModel::default()
+    };
+    check_statistics(camera, 300, 16.0, 400);
+}
+
+#[test]
+fn shot_noise_alone_has_its_variance() {
+    let camera = CameraModel {
+        read_noise_e: 0.0,
+        ..CameraModel::default()
+    };
+    check_statistics(camera, 500, 4.0, 400);
 }
 
 #[test]
