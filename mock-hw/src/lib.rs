@@ -9,7 +9,7 @@
 //! and read noise, 12-bit ADC), with device timing ([`Timing`]) and injected
 //! faults ([`Fault`]: dropped, stale, late frames, disconnects, ignored
 //! triggers, slow readout). [`MockFactory`] is the `mock` backend of all four
-//! roles.
+//! roles; [`MockConfig`] is how a configuration asks for a rig.
 //!
 //! ```
 //! use std::time::Duration;
@@ -72,6 +72,7 @@
 
 mod camera;
 mod clock;
+mod config;
 mod factory;
 mod fault;
 mod projector;
@@ -83,6 +84,7 @@ mod trigger;
 
 pub use camera::{EXPOSURE_RANGE_US, GAIN_RANGE, MockCamera};
 pub use clock::Timing;
+pub use config::MockConfig;
 pub use factory::{BACKEND, DEVICE_ID, MockFactory, info};
 pub use fault::{Fault, FaultKind, FaultParseError};
 pub use projector::MockProjector;
