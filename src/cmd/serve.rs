@@ -119,6 +119,14 @@ pub fn run(args: Args) -> Result<()> {
         if let Some(f) = &token_file {
             writeln!(out, "  token in {} (send it as `Authorization: Bearer …`)", f.display())?;
         }
+        let partial = daemon.store.partial_dirs().map(|v| v.len()).unwrap_or(0);
+        if partial > 0 {
+            writeln!(
+                out,
+                "  {partial} unfinished attempt(s) kept for inspection in {}",
+                daemon.store.data_dir().join("captures/.partial").display()
+            )?;
+        }
         if !recovery.interrupted.is_empty() {
             writeln!(out, "  {} capture(s) were interrupted by the last stop", recovery.interrupted.len())?;
         }
