@@ -105,7 +105,8 @@ fn capture_over_http_recovers_the_scene_like_lamina_solve() {
     for (i, (_, plane)) in truth.iter().enumerate() {
         let offline = lamina_capture::read_plane(&out.join(format!("slice_{i}.tiff"))).unwrap();
         let z = zncc(plane, &offline);
-        assert!((z - scores[i]).abs() < 1e-3, "slice {i}: HTTP {} vs solve {z}", scores[i]);
+        // The solve is deterministic: the same frames give the same slices.
+        assert!((z - scores[i]).abs() < 1e-9, "slice {i}: HTTP {} vs solve {z}", scores[i]);
     }
     // Raw frames: 16-bit TIFFs, and the manifest records the acquisition.
     let (code, bytes) = served.get(&format!("/api/v1/captures/{id}/frames/3/1"));
@@ -145,7 +146,9 @@ fn sigkill_mid_capture_leaves_an_interrupted_job_and_intact_files() {
     assert_eq!(status["state"], "interrupted", "{status}");
     assert_eq!(status["error"]["error"], "interrupted");
     let checked = check_every_file(&data);
-    assert!(checked >= 20, "only {checked} files checked");
+    // Frames are written stack by stack (3 at a time) once verified: at
+    // frame 20, the first 18 are on disk.
+    assert!(checked >= 18, "only {checked} files checked");
     // The partial attempt never looks complete.
     assert!(!data.join("captures").join(&id).join("manifest.json").exists());
 

@@ -513,6 +513,15 @@ impl Operator {
         vec![vec![0.0f32; self.pw * self.ph]; self.layers]
     }
 
+    /// Sums per-chunk accumulators in chunk order: the same capture gives the
+    /// same slices bit for bit, whatever the thread count or scheduling.
+    fn sum_in_order(&self, parts: Vec<Vec<Vec<f32>>>) -> Vec<Vec<f32>> {
+        parts
+            .into_iter()
+            .reduce(|a, b| self.reduce_acc(a, b))
+            .unwrap_or_else(|| self.zero_acc())
+    }
+
     fn reduce_acc(&self, mut a: Vec<Vec<f32>>, b: Vec<Vec<f32>>) -> Vec<Vec<f32>> {
         for (ai, bi) in a.iter_mut().zip(b) {
             ai.iter_mut().zip(bi).for_each(|(u, v)| *u += v);
@@ -522,39 +531,40 @@ impl Operator {
 
     /// `Σ_f F_fᵀ y_f`.
     fn adjoint(&self, ys: &[Vec<f32>]) -> Vec<Vec<f32>> {
-        let acc = ys
-            .par_iter()
+        let len = reduction_chunk(ys.len());
+        let parts: Vec<Vec<Vec<f32>>> = ys
+            .par_chunks(len)
             .enumerate()
-            .with_min_len(2)
-            .fold(
-                || (self.workspace(), self.zero_acc()),
-                |(mut ws, mut acc), (f, y)| {
-                    self.adjoint_frame(f, y, &mut ws, &mut acc);
-                    (ws, acc)
-                },
-            )
-            .map(|(_, acc)| acc)
-            .reduce(|| self.zero_acc(), |a, b| self.reduce_acc(a, b));
+            .map(|(c, chunk)| {
+                let (mut ws, mut acc) = (self.workspace(), self.zero_acc());
+                for (k, y) in chunk.iter().enumerate() {
+                    self.adjoint_frame(c * len + k, y, &mut ws, &mut acc);
+                }
+                acc
+            })
+            .collect();
+        let acc = self.sum_in_order(parts);
         acc.iter().map(|a| self.fold(a)).collect()
     }
 
     /// `q_f = F_f p` (written to `q`) and `Σ_f F_fᵀ q_f` (returned), fused per frame.
     fn normal(&self, p: &[Vec<f32>], q: &mut [Vec<f32>]) -> Vec<Vec<f32>> {
         let ppad: Vec<Vec<f32>> = p.iter().map(|pi| self.pad(pi)).collect();
-        let acc = q
-            .par_iter_mut()
+        let len = reduction_chunk(q.len());
+        let parts: Vec<Vec<Vec<f32>>> = q
+            .par_chunks_mut(len)
             .enumerate()
-            .with_min_len(2)
-            .fold(
-                || (self.workspace(), self.zero_acc()),
-                |(mut ws, mut acc), (f, qf)| {
+            .map(|(c, chunk)| {
+                let (mut ws, mut acc) = (self.workspace(), self.zero_acc());
+                for (k, qf) in chunk.iter_mut().enumerate() {
+                    let f = c * len + k;
                     self.forward_frame(f, &ppad, &mut ws, qf);
                     self.adjoint_frame(f, qf, &mut ws, &mut acc);
-                    (ws, acc)
-                },
-            )
-            .map(|(_, acc)| acc)
-            .reduce(|| self.zero_acc(), |a, b| self.reduce_acc(a, b));
+                }
+                acc
+            })
+            .collect();
+        let acc = self.sum_in_order(parts);
         acc.iter().map(|a| self.fold(a)).collect()
     }
 }
@@ -611,7 +621,8 @@ impl BlockPreconditioner {
         // the stationary average over an infinite domain, and positive semi-definite.
         let lag = 2 * r as i64;
         let side = (2 * lag + 1) as usize;
-        let mut by_pitch: HashMap<u32, Vec<usize>> = HashMap::new();
+        // A BTreeMap and an ordered reduction: deterministic sums.
+        let mut by_pitch: std::collections::BTreeMap<u32, Vec<usize>> = Default::default();
         for (f, p) in op.patterns.iter().enumerate() {
             by_pitch.entry(p.pitch_px).or_default().push(f);
         }
@@ -659,7 +670,9 @@ impl BlockPreconditioner {
                 }
                 acc
             })
-            .reduce(zero_c, |mut a, b| {
+            .collect::<Vec<_>>()
+            .into_iter()
+            .fold(zero_c(), |mut a, b| {
                 for (x, y) in a.iter_mut().zip(b) {
                     x.iter_mut().zip(y).for_each(|(u, v)| *u += v);
                 }
@@ -906,7 +919,20 @@ fn check_slices(slices: &[Plane], depths: &[f64], w: usize, h: usize, what: &str
 }
 
 fn norm2_frames(fr: &[Vec<f32>]) -> f64 {
-    fr.par_iter().map(|f| dot(f, f)).sum()
+    ordered_sum(fr.par_iter().map(|f| dot(f, f)).collect())
+}
+
+/// Frames per accumulator chunk of the adjoint: a fixed split (not rayon's
+/// adaptive one), so that floating-point sums happen in the same order on
+/// every run.
+fn reduction_chunk(frames: usize) -> usize {
+    const CHUNKS: usize = 8;
+    frames.div_ceil(CHUNKS).max(1)
+}
+
+/// Sum in index order (rayon's `sum` order depends on scheduling).
+fn ordered_sum(v: Vec<f64>) -> f64 {
+    v.iter().sum()
 }
 
 /// Fit the slices at `depths` to all frames at once (Eq. 19, least squares).
@@ -1128,16 +1154,18 @@ pub fn invert(
             if clamped {
                 // Exact residual of the projected slices.
                 let fx = op.forward(&x);
-                let r2: f64 = observed
-                    .par_iter()
-                    .zip(fx)
-                    .map(|(o, m)| {
-                        o.iter()
-                            .zip(m)
-                            .map(|(&a, b)| ((a - b) as f64).powi(2))
-                            .sum::<f64>()
-                    })
-                    .sum();
+                let r2 = ordered_sum(
+                    observed
+                        .par_iter()
+                        .zip(fx)
+                        .map(|(o, m)| {
+                            o.iter()
+                                .zip(m)
+                                .map(|(&a, b)| ((a - b) as f64).powi(2))
+                                .sum::<f64>()
+                        })
+                        .collect(),
+                );
                 if let Some(last) = history.last_mut() {
                     *last = r2.sqrt() / b_norm;
                 }
@@ -1183,7 +1211,9 @@ pub fn relative_misfit(
             }
             (num, den)
         })
-        .reduce(|| (0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
+        .collect::<Vec<_>>()
+        .into_iter()
+        .fold((0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
     Ok(if den > 0.0 { num / den } else { 0.0 })
 }
 
@@ -1420,6 +1450,40 @@ mod tests {
         .unwrap();
         assert!(fit3.slices.iter().all(|s| s.min() >= 0.0));
         assert!(zncc(&fit3.slices[0], &truth[0]) >= 0.95);
+    }
+
+    /// The same frames give the same slices bit for bit, whatever the number
+    /// of threads: sums are taken in a fixed order (a conservator re-solving
+    /// a capture must get the same picture).
+    #[test]
+    fn inversion_is_deterministic_across_thread_counts() {
+        let depths = [5.0, 15.0];
+        let (_, frames) = capture(40, 36, &depths);
+        let opts = ModelOptions {
+            max_iterations: 15,
+            ..ModelOptions::default()
+        };
+        let solve = |threads: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| {
+                    invert(&frames, &depths, &medium(), None, &opts, &|| false, &|_, _| {})
+                        .unwrap()
+                })
+        };
+        let one = solve(1);
+        for threads in [3, 5] {
+            let other = solve(threads);
+            assert_eq!(one.iterations, other.iterations);
+            for (a, b) in one.slices.iter().zip(&other.slices) {
+                assert!(
+                    a.data.iter().zip(&b.data).all(|(x, y)| x.to_bits() == y.to_bits()),
+                    "slices differ between 1 and {threads} threads"
+                );
+            }
+        }
     }
 
     #[test]
