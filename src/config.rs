@@ -185,7 +185,8 @@ impl Config {
 
     /// Parses and validates TOML text.
     pub fn parse(text: &str) -> Result<Self> {
-        let config: Config = toml::from_str(text).map_err(|e| anyhow::anyhow!("{}", e.message()))?;
+        let config: Config =
+            toml::from_str(text).map_err(|e| anyhow::anyhow!("{}", e.message()))?;
         config.validate()?;
         Ok(config)
     }
@@ -264,7 +265,12 @@ pub fn check_token(t: &str) -> Result<()> {
 pub fn default_data_dir() -> PathBuf {
     if let Some(d) = std::env::var_os("STATE_DIRECTORY").filter(|d| !d.is_empty()) {
         // systemd may pass several, colon-separated; the first is ours.
-        let first = d.to_string_lossy().split(':').next().unwrap_or("").to_string();
+        let first = d
+            .to_string_lossy()
+            .split(':')
+            .next()
+            .unwrap_or("")
+            .to_string();
         return PathBuf::from(first);
     }
     if let Some(d) = std::env::var_os("XDG_STATE_HOME").filter(|d| !d.is_empty()) {
@@ -306,7 +312,10 @@ mod tests {
         c.rig.camera = Some("mock".into());
         let value = toml::Value::try_from(&c).unwrap();
         for (section, table) in value.as_table().unwrap() {
-            assert!(EXAMPLE.contains(&format!("[{section}]")), "[{section}] missing");
+            assert!(
+                EXAMPLE.contains(&format!("[{section}]")),
+                "[{section}] missing"
+            );
             for key in table.as_table().unwrap().keys() {
                 assert!(
                     EXAMPLE.contains(&format!("{key} =")),
@@ -323,7 +332,10 @@ mod tests {
             ("[server]\nlisten = \"127.0.0.1:1\"\nbogus = 1\n", "bogus"),
             ("[rig]\nmock = true\n[capture]\npitches = [1]\n", "pitch"),
             ("[rig]\nmock = true\n[capture]\nphases = 1\n", "phases"),
-            ("[rig]\nmock = true\n[capture]\nexposure_us = 0\n", "exposure"),
+            (
+                "[rig]\nmock = true\n[capture]\nexposure_us = 0\n",
+                "exposure",
+            ),
             ("[rig]\nmock = true\nmock_faults = [\"melt@3\"]\n", "melt"),
             ("[rig]\nprojector = \"mock\"\n", "camera"),
             ("[rig]\nmock = true\n[server]\ntoken = \"short\"\n", "token"),

@@ -74,9 +74,9 @@ pub struct FrameLatency(pub Histogram);
 
 impl Default for FrameLatency {
     fn default() -> Self {
-        Self(Histogram::new(
-            [0.001, 0.005, 0.01, 0.015, 0.02, 0.03, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5].into_iter(),
-        ))
+        Self(Histogram::new([
+            0.001, 0.005, 0.01, 0.015, 0.02, 0.03, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5,
+        ]))
     }
 }
 
@@ -231,6 +231,9 @@ impl Daemon {
 
     /// Forgets a finished job's flag.
     pub fn forget_cancel(&self, id: &JobId) {
-        self.cancels.lock().expect("cancel lock").remove(id.as_str());
+        self.cancels
+            .lock()
+            .expect("cancel lock")
+            .remove(id.as_str());
     }
 }

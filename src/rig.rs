@@ -26,7 +26,10 @@ pub fn open(config: &Config) -> Result<Rig> {
         .rig
         .mock_faults
         .iter()
-        .map(|f| f.parse::<lamina_mock_hw::Fault>().map_err(|e| anyhow::anyhow!("{e}")))
+        .map(|f| {
+            f.parse::<lamina_mock_hw::Fault>()
+                .map_err(|e| anyhow::anyhow!("{e}"))
+        })
         .collect::<Result<Vec<_>>>()?;
     let medium = scene.medium;
     let rig = lamina_mock_hw::MockRig::new(scene, faults).context("building the simulated rig")?;

@@ -72,11 +72,19 @@ fn capture_over_http_recovers_the_scene_like_lamina_solve() {
         }
         true
     });
-    assert_eq!(frames, (1..=54).collect::<Vec<_>>(), "frame events 1..54 in order");
+    assert_eq!(
+        frames,
+        (1..=54).collect::<Vec<_>>(),
+        "frame events 1..54 in order"
+    );
     assert_eq!(states, ["queued", "running", "solving", "done"]);
     let status = served.get_json(&format!("/api/v1/captures/{id}"));
     assert_eq!(status["state"], "done", "{status}");
     assert_eq!(status["progress"]["frames_done"], 54);
+    assert_eq!(
+        status["retakes"], 0,
+        "a clean rig needs no re-take: {status}"
+    );
 
     // Slices over HTTP against the scene's ground truth.
     let truth = builtin_truth();
@@ -100,20 +108,35 @@ fn capture_over_http_recovers_the_scene_like_lamina_solve() {
     let out = tmp.path().join("offline");
     common::run_ok(
         &cache,
-        &["solve", dir.to_str().unwrap(), "--depths", "5,15", "--out", out.to_str().unwrap(), "-q"],
+        &[
+            "solve",
+            dir.to_str().unwrap(),
+            "--depths",
+            "5,15",
+            "--out",
+            out.to_str().unwrap(),
+            "-q",
+        ],
     );
     for (i, (_, plane)) in truth.iter().enumerate() {
         let offline = lamina_capture::read_plane(&out.join(format!("slice_{i}.tiff"))).unwrap();
         let z = zncc(plane, &offline);
         // The solve is deterministic: the same frames give the same slices.
-        assert!((z - scores[i]).abs() < 1e-9, "slice {i}: HTTP {} vs solve {z}", scores[i]);
+        assert!(
+            (z - scores[i]).abs() < 1e-9,
+            "slice {i}: HTTP {} vs solve {z}",
+            scores[i]
+        );
     }
     // Raw frames: 16-bit TIFFs, and the manifest records the acquisition.
     let (code, bytes) = served.get(&format!("/api/v1/captures/{id}/frames/3/1"));
     assert_eq!(code, 200);
     let frame = lamina_capture::decode_plane(Path::new("f.tiff"), &bytes).unwrap();
     assert_eq!((frame.width, frame.height), (96, 96));
-    assert!(frame.max() > 100.0 && frame.max() <= 4095.0, "12-bit counts");
+    assert!(
+        frame.max() > 100.0 && frame.max() <= 4095.0,
+        "12-bit counts"
+    );
     let manifest: Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap();
     let ids: Vec<u64> = manifest["frames"]
@@ -122,7 +145,10 @@ fn capture_over_http_recovers_the_scene_like_lamina_solve() {
         .iter()
         .map(|f| f["frame_id"].as_u64().unwrap())
         .collect();
-    assert!(ids.windows(2).all(|w| w[1] == w[0] + 1), "consecutive counters {ids:?}");
+    assert!(
+        ids.windows(2).all(|w| w[1] == w[0] + 1),
+        "consecutive counters {ids:?}"
+    );
     assert_eq!(manifest["metadata"]["rig"]["kind"], "mock");
     assert!(check_every_file(&served.data_dir) > 54);
 }
@@ -136,7 +162,9 @@ fn sigkill_mid_capture_leaves_an_interrupted_job_and_intact_files() {
     let body = r#"{"solve": {"skip": true}}"#;
     let id = served.start_capture(body);
     // Kill the daemon the moment frame 20 is reported.
-    served.follow(&id, |kind, v| !(kind == "frame" && v["k"].as_u64() >= Some(20)));
+    served.follow(&id, |kind, v| {
+        !(kind == "frame" && v["k"].as_u64() >= Some(20))
+    });
     served.child.kill().unwrap();
     served.child.wait().unwrap();
     drop(served);
@@ -150,7 +178,13 @@ fn sigkill_mid_capture_leaves_an_interrupted_job_and_intact_files() {
     // frame 20, the first 18 are on disk.
     assert!(checked >= 18, "only {checked} files checked");
     // The partial attempt never looks complete.
-    assert!(!data.join("captures").join(&id).join("manifest.json").exists());
+    assert!(
+        !data
+            .join("captures")
+            .join(&id)
+            .join("manifest.json")
+            .exists()
+    );
 
     // The same capture again succeeds.
     let again = served.start_capture(body);
@@ -175,11 +209,20 @@ fn two_captures_at_once_run_one_after_the_other() {
     });
     let sa = served.wait(&a);
     let sb = served.wait(&b);
-    assert_eq!((sa["state"].as_str(), sb["state"].as_str()), (Some("done"), Some("done")));
+    assert_eq!(
+        (sa["state"].as_str(), sb["state"].as_str()),
+        (Some("done"), Some("done"))
+    );
     let span = |id: &str| {
         let m: Value = serde_json::from_str(
-            &std::fs::read_to_string(served.data_dir.join("captures").join(id).join("manifest.json"))
-                .unwrap(),
+            &std::fs::read_to_string(
+                served
+                    .data_dir
+                    .join("captures")
+                    .join(id)
+                    .join("manifest.json"),
+            )
+            .unwrap(),
         )
         .unwrap();
         let ts: Vec<u64> = m["frames"]
@@ -192,7 +235,10 @@ fn two_captures_at_once_run_one_after_the_other() {
     };
     let (a0, a1) = span(&a);
     let (b0, b1) = span(&b);
-    assert!(a1 < b0 || b1 < a0, "interleaved: A {a0}..{a1}, B {b0}..{b1}");
+    assert!(
+        a1 < b0 || b1 < a0,
+        "interleaved: A {a0}..{a1}, B {b0}..{b1}"
+    );
 }
 
 #[test]
@@ -204,15 +250,31 @@ fn injected_faults_end_in_a_retake_or_a_clear_failure() {
         &cache,
         &tmp.path().join("data1"),
         &[
-            "--mock-fault", "stale@10",
-            "--mock-fault", "drop@20",
-            "--mock-fault", "ignore-trigger@30",
+            "--mock-fault",
+            "stale@10",
+            "--mock-fault",
+            "drop@20",
+            "--mock-fault",
+            "ignore-trigger@30",
         ],
     );
     let id = served.start_capture(r#"{"solve": {"depths": [5, 15]}}"#);
     let s = served.wait(&id);
     assert_eq!(s["state"], "done", "{s}");
-    assert!(s["retakes"].as_u64().unwrap() >= 3, "{s}");
+    let events = served.follow(&id, |_, _| true);
+    let reasons: Vec<String> = events
+        .iter()
+        .filter(|(_, k, _)| k == "retake")
+        .map(|(_, _, v)| v["reason"].as_str().unwrap().to_string())
+        .collect();
+    assert!(
+        reasons.iter().any(|r| r.contains("one-frame lag")),
+        "{reasons:?}"
+    );
+    assert!(
+        reasons.iter().any(|r| r.contains("timed out")),
+        "{reasons:?}"
+    );
     let truth = builtin_truth();
     let (_, bytes) = served.get(&format!("/api/v1/captures/{id}/slices/0.tiff"));
     let z = zncc(&truth[0].1, &decode_tiff(&bytes));
@@ -221,12 +283,22 @@ fn injected_faults_end_in_a_retake_or_a_clear_failure() {
 
     // A disconnect cannot be re-taken: the job fails with the device's code
     // and help, and the daemon keeps serving.
-    let served = Served::start(&cache, &tmp.path().join("data2"), &["--mock-fault", "disconnect@5"]);
+    let served = Served::start(
+        &cache,
+        &tmp.path().join("data2"),
+        &["--mock-fault", "disconnect@5"],
+    );
     let id = served.start_capture(r#"{"solve": {"skip": true}}"#);
     let s = served.wait(&id);
     assert_eq!(s["state"], "failed", "{s}");
     assert_eq!(s["error"]["error"], "device_disconnected", "{s}");
-    assert!(s["error"]["message"].as_str().unwrap().contains("reconnect"), "{s}");
+    assert!(
+        s["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("reconnect"),
+        "{s}"
+    );
     let health = served.get_json("/api/v1/healthz");
     assert_eq!(health["status"], "ok");
 }
@@ -238,23 +310,60 @@ fn bad_input_gets_a_json_4xx_and_writes_nothing() {
     let token = served.token.clone();
     let cases: Vec<(&str, String, Option<&str>, u16)> = vec![
         ("invalid JSON", "{".into(), Some(&token), 400),
-        ("unknown field", r#"{"pitchez": [3]}"#.into(), Some(&token), 422),
+        (
+            "unknown field",
+            r#"{"pitchez": [3]}"#.into(),
+            Some(&token),
+            422,
+        ),
         ("pitch 0", r#"{"pitches": [0]}"#.into(), Some(&token), 422),
         ("pitch 1", r#"{"pitches": [1]}"#.into(), Some(&token), 422),
-        ("pitch 100000", r#"{"pitches": [100000]}"#.into(), Some(&token), 422),
+        (
+            "pitch 100000",
+            r#"{"pitches": [100000]}"#.into(),
+            Some(&token),
+            422,
+        ),
         ("one phase", r#"{"phases": 1}"#.into(), Some(&token), 422),
-        ("negative exposure", r#"{"exposure_us": -10}"#.into(), Some(&token), 422),
-        ("absurd exposure", r#"{"exposure_us": 4000000000}"#.into(), Some(&token), 422),
-        ("oversized body", format!(r#"{{"label": "{}"}}"#, "x".repeat(200_000)), Some(&token), 413),
+        (
+            "negative exposure",
+            r#"{"exposure_us": -10}"#.into(),
+            Some(&token),
+            422,
+        ),
+        (
+            "absurd exposure",
+            r#"{"exposure_us": 4000000000}"#.into(),
+            Some(&token),
+            422,
+        ),
+        (
+            "oversized body",
+            format!(r#"{{"label": "{}"}}"#, "x".repeat(200_000)),
+            Some(&token),
+            413,
+        ),
         ("missing token", "{}".into(), None, 401),
-        ("wrong token", "{}".into(), Some("0123456789abcdef0123456789abcdef"), 401),
+        (
+            "wrong token",
+            "{}".into(),
+            Some("0123456789abcdef0123456789abcdef"),
+            401,
+        ),
     ];
     for (what, body, tok, want) in cases {
         let (status, v) = served.post_raw("/api/v1/captures", &body, tok);
         assert_eq!(status, want, "{what}: {v}");
-        assert!(v["error"].is_string() && v["message"].is_string(), "{what}: {v}");
+        assert!(
+            v["error"].is_string() && v["message"].is_string(),
+            "{what}: {v}"
+        );
     }
-    for path in ["/api/v1/captures/..", "/api/v1/captures/a%2Fb", "/api/v1/captures/%2e%2e"] {
+    for path in [
+        "/api/v1/captures/..",
+        "/api/v1/captures/a%2Fb",
+        "/api/v1/captures/%2e%2e",
+    ] {
         let (status, body) = served.get(path);
         let v: Value = serde_json::from_slice(&body).unwrap();
         assert!((400..500).contains(&status), "{path}: {status} {v}");
@@ -266,7 +375,11 @@ fn bad_input_gets_a_json_4xx_and_writes_nothing() {
     assert_eq!(list["total"], 0, "{list}");
     let captures = served.data_dir.join("captures");
     let written: Vec<_> = std::fs::read_dir(&captures)
-        .map(|d| d.filter_map(Result::ok).filter(|e| e.file_name() != ".partial").collect())
+        .map(|d| {
+            d.filter_map(Result::ok)
+                .filter(|e| e.file_name() != ".partial")
+                .collect()
+        })
         .unwrap_or_default();
     assert!(written.is_empty(), "{written:?}");
 }
@@ -276,8 +389,15 @@ fn openapi_metrics_devices_and_listing_answer() {
     let tmp = tempfile::tempdir().unwrap();
     let served = Served::start(&tmp.path().join("cache"), &tmp.path().join("data"), &[]);
     let api = served.get_json("/api/v1/openapi.json");
-    for p in ["/api/v1/captures", "/api/v1/captures/{id}/events", "/api/v1/devices"] {
-        assert!(api["paths"][p].is_object(), "{p} missing from the OpenAPI description");
+    for p in [
+        "/api/v1/captures",
+        "/api/v1/captures/{id}/events",
+        "/api/v1/devices",
+    ] {
+        assert!(
+            api["paths"][p].is_object(),
+            "{p} missing from the OpenAPI description"
+        );
     }
     let devices = served.get_json("/api/v1/devices");
     assert_eq!(devices["resolution"], serde_json::json!([96, 96]));
@@ -289,7 +409,10 @@ fn openapi_metrics_devices_and_listing_answer() {
     let text = String::from_utf8(body).unwrap();
     assert!(text.contains("lamina_captures{state=\"done\"} 1"), "{text}");
     assert!(text.contains("lamina_frames_total 6"), "{text}");
-    assert!(text.contains("lamina_frame_latency_seconds_count 6"), "{text}");
+    assert!(
+        text.contains("lamina_frame_latency_seconds_count 6"),
+        "{text}"
+    );
     let list = served.get_json("/api/v1/captures?limit=1");
     assert_eq!(list["total"], 1);
     assert_eq!(list["captures"][0]["id"], id.as_str());

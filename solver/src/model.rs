@@ -1469,8 +1469,16 @@ mod tests {
                 .build()
                 .unwrap()
                 .install(|| {
-                    invert(&frames, &depths, &medium(), None, &opts, &|| false, &|_, _| {})
-                        .unwrap()
+                    invert(
+                        &frames,
+                        &depths,
+                        &medium(),
+                        None,
+                        &opts,
+                        &|| false,
+                        &|_, _| {},
+                    )
+                    .unwrap()
                 })
         };
         let one = solve(1);
@@ -1479,7 +1487,10 @@ mod tests {
             assert_eq!(one.iterations, other.iterations);
             for (a, b) in one.slices.iter().zip(&other.slices) {
                 assert!(
-                    a.data.iter().zip(&b.data).all(|(x, y)| x.to_bits() == y.to_bits()),
+                    a.data
+                        .iter()
+                        .zip(&b.data)
+                        .all(|(x, y)| x.to_bits() == y.to_bits()),
                     "slices differ between 1 and {threads} threads"
                 );
             }

@@ -41,17 +41,29 @@ pub fn router(daemon: Arc<Daemon>) -> Router {
     let mutating = Router::new()
         .route("/api/v1/captures", post(create_capture))
         .route("/api/v1/captures/{id}/cancel", post(cancel_capture))
-        .route_layer(middleware::from_fn_with_state(daemon.clone(), require_token));
+        .route_layer(middleware::from_fn_with_state(
+            daemon.clone(),
+            require_token,
+        ));
     let mut reads = Router::new()
         .route("/api/v1/captures", get(list_captures))
         .route("/api/v1/captures/{id}", get(get_capture))
         .route("/api/v1/captures/{id}/events", get(events::stream))
-        .route("/api/v1/captures/{id}/frames/{pitch}/{phase}", get(get_frame))
+        .route(
+            "/api/v1/captures/{id}/frames/{pitch}/{phase}",
+            get(get_frame),
+        )
         .route("/api/v1/captures/{id}/slices/{file}", get(get_slice))
-        .route("/api/v1/captures/{id}/depth-profile", get(get_depth_profile))
+        .route(
+            "/api/v1/captures/{id}/depth-profile",
+            get(get_depth_profile),
+        )
         .route("/api/v1/devices", get(devices));
     if daemon.config.server.auth_reads {
-        reads = reads.route_layer(middleware::from_fn_with_state(daemon.clone(), require_token));
+        reads = reads.route_layer(middleware::from_fn_with_state(
+            daemon.clone(),
+            require_token,
+        ));
     }
     let open = Router::new()
         .route("/api/v1/healthz", get(healthz))
@@ -64,14 +76,21 @@ pub fn router(daemon: Arc<Daemon>) -> Router {
                 async move { m.render(d).await }
             }),
         )
-        .route("/metrics", get(|| async { axum::response::Redirect::permanent("/api/v1/metrics") }));
+        .route(
+            "/metrics",
+            get(|| async { axum::response::Redirect::permanent("/api/v1/metrics") }),
+        );
     Router::new()
         .merge(mutating)
         .merge(reads)
         .merge(open)
         .fallback(|| async { ApiError::not_found("no such route") })
         .method_not_allowed_fallback(|| async {
-            ApiError::new(StatusCode::METHOD_NOT_ALLOWED, "method_not_allowed", "method not allowed on this route")
+            ApiError::new(
+                StatusCode::METHOD_NOT_ALLOWED,
+                "method_not_allowed",
+                "method not allowed on this route",
+            )
         })
         .layer(DefaultBodyLimit::max(daemon.config.server.max_body_bytes))
         .layer(tower_http::trace::TraceLayer::new_for_http())
@@ -99,7 +118,10 @@ async fn require_token(State(d): State<Arc<Daemon>>, req: Request, next: Next) -
         Some(t) if constant_time_eq(t.trim().as_bytes(), want.as_bytes()) => next.run(req).await,
         other => {
             let (code, message) = if other.is_none() {
-                ("missing_token", "this route needs `Authorization: Bearer <token>` (the token is in the config, LAMINA_TOKEN, or <data_dir>/token)")
+                (
+                    "missing_token",
+                    "this route needs `Authorization: Bearer <token>` (the token is in the config, LAMINA_TOKEN, or <data_dir>/token)",
+                )
             } else {
                 ("wrong_token", "the bearer token is not the daemon's")
             };
@@ -278,7 +300,13 @@ async fn create_capture(
     }
     let settings = req
         .resolve(&d.config.capture, d.rig.resolution)
-        .map_err(|e| ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_request", format!("{}: {}", e.field, e.message)))?;
+        .map_err(|e| {
+            ApiError::new(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "invalid_request",
+                format!("{}: {}", e.field, e.message),
+            )
+        })?;
     let request = serde_json::to_value(&req).map_err(|e| ApiError::internal(e.to_string()))?;
     let d2 = d.clone();
     let label = settings.label.clone();
@@ -334,11 +362,19 @@ async fn list_captures(
     let Query(q) = q?;
     let limit = q.limit.unwrap_or(50);
     if !(1..=500).contains(&limit) {
-        return Err(ApiError::new(StatusCode::BAD_REQUEST, "invalid_query", "limit must be 1 to 500"));
+        return Err(ApiError::new(
+            StatusCode::BAD_REQUEST,
+            "invalid_query",
+            "limit must be 1 to 500",
+        ));
     }
     let state = match &q.state {
         Some(s) => Some(JobState::from_str(s).map_err(|_| {
-            ApiError::new(StatusCode::BAD_REQUEST, "invalid_query", format!("unknown state '{s}'"))
+            ApiError::new(
+                StatusCode::BAD_REQUEST,
+                "invalid_query",
+                format!("unknown state '{s}'"),
+            )
         })?),
         None => None,
     };
@@ -401,8 +437,14 @@ async fn cancel_capture(
     }
 }
 
-async fn send_file(path: std::path::PathBuf, content_type: &'static str) -> Result<Response, ApiError> {
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+async fn send_file(
+    path: std::path::PathBuf,
+    content_type: &'static str,
+) -> Result<Response, ApiError> {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     match tokio::fs::read(&path).await {
         Ok(bytes) => Ok((
             [
@@ -436,7 +478,10 @@ async fn get_frame(
     let req: CaptureRequest = serde_json::from_value(r.request.clone())
         .map_err(|e| ApiError::internal(format!("stored request: {e}")))?;
     let phases = req.phases.unwrap_or(d.config.capture.phases);
-    let pitches = req.pitches.clone().unwrap_or_else(|| d.config.capture.pitches.clone());
+    let pitches = req
+        .pitches
+        .clone()
+        .unwrap_or_else(|| d.config.capture.pitches.clone());
     if !pitches.contains(&pitch) || phase >= phases {
         return Err(ApiError::not_found(format!(
             "capture {id} has no frame at pitch {pitch}, phase {phase} (pitches {pitches:?}, phases 0-{})",
@@ -463,17 +508,27 @@ async fn get_slice(
     let (index, ext) = file
         .split_once('.')
         .and_then(|(i, e)| i.parse::<u32>().ok().map(|i| (i, e)))
-        .ok_or_else(|| ApiError::not_found(format!("'{file}' is not <index>.tiff or <index>.png")))?;
+        .ok_or_else(|| {
+            ApiError::not_found(format!("'{file}' is not <index>.tiff or <index>.png"))
+        })?;
     let ct = match ext {
         "tiff" => "image/tiff",
         "png" => "image/png",
-        _ => return Err(ApiError::not_found(format!("'{file}' is not <index>.tiff or <index>.png"))),
+        _ => {
+            return Err(ApiError::not_found(format!(
+                "'{file}' is not <index>.tiff or <index>.png"
+            )));
+        }
     };
     if r.state != JobState::Done {
         return Err(ApiError::new(
             StatusCode::CONFLICT,
             "not_done",
-            format!("capture {} is {}; slices exist once it is done", r.id, r.state.as_str()),
+            format!(
+                "capture {} is {}; slices exist once it is done",
+                r.id,
+                r.state.as_str()
+            ),
         ));
     }
     let path = d
@@ -495,10 +550,17 @@ async fn get_depth_profile(
         return Err(ApiError::new(
             StatusCode::CONFLICT,
             "not_done",
-            format!("capture {} is {}; the profile exists once it is done", r.id, r.state.as_str()),
+            format!(
+                "capture {} is {}; the profile exists once it is done",
+                r.id,
+                r.state.as_str()
+            ),
         ));
     }
-    let path = d.store.capture_dir(&r.id).join("results/depth_profile.json");
+    let path = d
+        .store
+        .capture_dir(&r.id)
+        .join("results/depth_profile.json");
     send_file(path, "application/json").await
 }
 
@@ -576,7 +638,11 @@ pub struct Health {
 async fn healthz(State(d): State<Arc<Daemon>>) -> (StatusCode, Json<Health>) {
     let alive = d.heartbeat.age() < std::time::Duration::from_secs(30);
     (
-        if alive { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE },
+        if alive {
+            StatusCode::OK
+        } else {
+            StatusCode::SERVICE_UNAVAILABLE
+        },
         Json(Health {
             status: if alive { "ok" } else { "degraded" }.into(),
             sequencer_alive: alive,

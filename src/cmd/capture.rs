@@ -140,9 +140,9 @@ pub fn run(args: Args) -> Result<()> {
     if let Some(t) = &token {
         req = req.bearer_auth(t);
     }
-    let resp = req
-        .send()
-        .with_context(|| format!("cannot reach the daemon at {base} (is `lamina serve` running?)"))?;
+    let resp = req.send().with_context(|| {
+        format!("cannot reach the daemon at {base} (is `lamina serve` running?)")
+    })?;
     if !resp.status().is_success() {
         return Err(api_error(resp));
     }
@@ -157,7 +157,11 @@ pub fn run(args: Args) -> Result<()> {
         return Ok(());
     }
     let final_state = follow(&client, &base, &id, token.as_deref(), args.quiet)?;
-    let status: Value = get_json(&client, &format!("{base}/api/v1/captures/{id}"), token.as_deref())?;
+    let status: Value = get_json(
+        &client,
+        &format!("{base}/api/v1/captures/{id}"),
+        token.as_deref(),
+    )?;
     if final_state != "done" {
         let e = &status["error"];
         bail!(
@@ -250,7 +254,10 @@ fn follow(
         // The stream ended without a final state: check, then resume.
         let status = get_json(client, &format!("{base}/api/v1/captures/{id}"), token)?;
         let state = status["state"].as_str().unwrap_or("").to_string();
-        if matches!(state.as_str(), "done" | "failed" | "cancelled" | "interrupted") {
+        if matches!(
+            state.as_str(),
+            "done" | "failed" | "cancelled" | "interrupted"
+        ) {
             bar.finish_and_clear();
             return Ok(state);
         }
@@ -294,7 +301,11 @@ fn download(
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let mut urls: Vec<String> = status["links"]["slices"]
         .as_array()
-        .map(|a| a.iter().filter_map(|u| u.as_str().map(String::from)).collect())
+        .map(|a| {
+            a.iter()
+                .filter_map(|u| u.as_str().map(String::from))
+                .collect()
+        })
         .unwrap_or_default();
     if let Some(p) = status["links"]["depth_profile"].as_str() {
         urls.push(p.to_string());
@@ -305,7 +316,9 @@ fn download(
             Some(n) => format!("slice_{n}"),
             None => continue,
         };
-        let mut req = client.get(format!("{base}{url}")).timeout(Duration::from_secs(60));
+        let mut req = client
+            .get(format!("{base}{url}"))
+            .timeout(Duration::from_secs(60));
         if let Some(t) = token {
             req = req.bearer_auth(t);
         }

@@ -55,7 +55,10 @@ pub fn run(args: Args) -> Result<()> {
     if args.mock_scene.is_some() {
         config.rig.mock_scene = args.mock_scene.clone();
     }
-    config.rig.mock_faults.extend(args.mock_fault.iter().cloned());
+    config
+        .rig
+        .mock_faults
+        .extend(args.mock_fault.iter().cloned());
     if let Some(l) = args.listen {
         config.server.listen = l;
     }
@@ -113,11 +116,19 @@ pub fn run(args: Args) -> Result<()> {
     let sequencer_thread = crate::sequencer::spawn(daemon.clone(), wake_rx, solver)?;
     {
         let mut out = std::io::stdout().lock();
-        writeln!(out, "lamina {} serving on http://{local}", env!("CARGO_PKG_VERSION"))?;
+        writeln!(
+            out,
+            "lamina {} serving on http://{local}",
+            env!("CARGO_PKG_VERSION")
+        )?;
         writeln!(out, "  {rig_desc}")?;
         writeln!(out, "  data dir {}", data_dir.display())?;
         if let Some(f) = &token_file {
-            writeln!(out, "  token in {} (send it as `Authorization: Bearer …`)", f.display())?;
+            writeln!(
+                out,
+                "  token in {} (send it as `Authorization: Bearer …`)",
+                f.display()
+            )?;
         }
         let partial = daemon.store.partial_dirs().map(|v| v.len()).unwrap_or(0);
         if partial > 0 {
@@ -128,7 +139,11 @@ pub fn run(args: Args) -> Result<()> {
             )?;
         }
         if !recovery.interrupted.is_empty() {
-            writeln!(out, "  {} capture(s) were interrupted by the last stop", recovery.interrupted.len())?;
+            writeln!(
+                out,
+                "  {} capture(s) were interrupted by the last stop",
+                recovery.interrupted.len()
+            )?;
         }
         out.flush()?;
     }
@@ -165,7 +180,10 @@ async fn watchdog(d: Arc<Daemon>) {
         if d.heartbeat.age() < Duration::from_micros(usec) {
             let _ = sd_notify::notify(false, &[sd_notify::NotifyState::Watchdog]);
         } else {
-            tracing::error!("the sequencer has shown no life for {:?}; withholding the watchdog ping", d.heartbeat.age());
+            tracing::error!(
+                "the sequencer has shown no life for {:?}; withholding the watchdog ping",
+                d.heartbeat.age()
+            );
         }
     }
 }

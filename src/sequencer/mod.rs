@@ -49,7 +49,11 @@ pub fn spawn(
         .spawn(move || run_loop(&daemon, &wake, &solver))
 }
 
-fn run_loop(daemon: &Arc<Daemon>, wake: &std::sync::mpsc::Receiver<Wake>, solver: &solve::SolverHandle) {
+fn run_loop(
+    daemon: &Arc<Daemon>,
+    wake: &std::sync::mpsc::Receiver<Wake>,
+    solver: &solve::SolverHandle,
+) {
     loop {
         daemon.heartbeat.beat();
         loop {
@@ -268,7 +272,9 @@ fn capture(
                 let span = tracing::debug_span!("frame", index = planned.index, pattern = %pattern.describe());
                 let _e = span.enter();
                 let started = Instant::now();
-                let shown = projector.show(&pattern, SHOW_TIMEOUT).map_err(driver_stop)?;
+                let shown = projector
+                    .show(&pattern, SHOW_TIMEOUT)
+                    .map_err(driver_stop)?;
                 let result = camera
                     .trigger()
                     .and_then(|()| grab(&mut **camera, frame_timeout, cancel));

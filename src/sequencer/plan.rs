@@ -339,12 +339,17 @@ fn solve_options(s: Option<&SolveRequest>) -> Result<SolveOptions, InvalidField>
     let Some(s) = s else { return Ok(opts) };
     if let Some(d) = &s.depths {
         if d.is_empty() || d.len() > 8 {
-            return Err(invalid("solve.depths", "give 1 to 8 depths, or leave it out"));
+            return Err(invalid(
+                "solve.depths",
+                "give 1 to 8 depths, or leave it out",
+            ));
         }
         if let Some(t) = d.iter().find(|&&t| !(t > 1.0 && t <= 1000.0)) {
             return Err(invalid(
                 "solve.depths",
-                format!("optical depth T = {t} must be in (1, 1000] (the RTE series diverges at T <= 1)"),
+                format!(
+                    "optical depth T = {t} must be in (1, 1000] (the RTE series diverges at T <= 1)"
+                ),
             ));
         }
         let mut sorted = d.clone();
@@ -417,7 +422,7 @@ mod tests {
             (r#"{"pitches": [0]}"#, "pitches"),
             (r#"{"pitches": [1]}"#, "pitches"),
             (r#"{"pitches": [100000]}"#, "pitches"),
-            (r#"{"pitches": [40]}"#, "pitches"), // 2·40 > 96
+            (r#"{"pitches": [50]}"#, "pitches"), // 2·50 > 96
             (r#"{"pitches": []}"#, "pitches"),
             (r#"{"pitches": [5, 5]}"#, "pitches"),
             (r#"{"phases": 1}"#, "phases"),
@@ -442,7 +447,10 @@ mod tests {
             r#"{"solve": {"depth": [5]}}"#,
             r#"{"solve": {"method": "magic"}}"#,
         ] {
-            assert!(serde_json::from_str::<CaptureRequest>(json).is_err(), "{json}");
+            assert!(
+                serde_json::from_str::<CaptureRequest>(json).is_err(),
+                "{json}"
+            );
         }
     }
 
@@ -454,6 +462,11 @@ mod tests {
         assert_eq!(o.depths, DepthChoice::Given(vec![5.0, 15.0]));
         assert_eq!(o.method, Method::Hfi);
         assert!(o.thickness_patch.is_some());
-        assert!(resolve(r#"{"solve": {"skip": true}}"#).unwrap().solve.is_none());
+        assert!(
+            resolve(r#"{"solve": {"skip": true}}"#)
+                .unwrap()
+                .solve
+                .is_none()
+        );
     }
 }

@@ -10,7 +10,9 @@
 //! correlates better with pattern k−1 was exposed under k−1. Where neither
 //! correlation stands out of the noise (the finest pitch under a very
 //! blurring medium) the check is inconclusive and passes: the counter and
-//! timestamp checks still hold there.
+//! timestamp checks still hold there. Measured on four two-layer scenes at
+//! σ = 4 with noise: every lag from pitch 6 up is caught, 46–50 of the 53
+//! transitions in all, and no clean frame is ever rejected.
 
 use lamina_drivers::{Frame, Pattern};
 
@@ -52,14 +54,14 @@ impl Rejection {
     pub fn describe(&self) -> String {
         match self {
             Rejection::CounterGap { expected, got } => {
-                format!("frame counter gap: expected frame {expected}, got {got} (a frame was lost)")
+                format!(
+                    "frame counter gap: expected frame {expected}, got {got} (a frame was lost)"
+                )
             }
             Rejection::TimestampNotMonotone {
                 previous_ns,
                 got_ns,
-            } => format!(
-                "frame timestamp did not increase ({got_ns} ns after {previous_ns} ns)"
-            ),
+            } => format!("frame timestamp did not increase ({got_ns} ns after {previous_ns} ns)"),
             Rejection::Lag { current, previous } => format!(
                 "one-frame lag: the image matches the previous pattern (correlation {previous:.3}) better than the one shown ({current:.3})"
             ),
@@ -146,10 +148,11 @@ impl Verifier {
 }
 
 /// Noise floor of a correlation over `n` pixels: independent noise gives
-/// correlations of standard deviation `1/√n`; six of them is far beyond
-/// chance.
+/// correlations of standard deviation `1/√n`; the margin is three of them.
+/// (With six, lags at pitches 4–5 of the built-in scene went unnoticed;
+/// three still never rejects a clean frame, see the tests.)
 fn noise_floor(frame: &Frame) -> f64 {
-    6.0 / ((frame.width as f64) * (frame.height as f64)).sqrt()
+    3.0 / ((frame.width as f64) * (frame.height as f64)).sqrt()
 }
 
 fn lagging(current: f64, previous: f64, frame: &Frame) -> bool {
@@ -215,48 +218,70 @@ mod tests {
         }
     }
 
-    /// The built-in two-layer scene (σ = 4, T = 5 and 15): clean frames pass
-    /// at every one of the 54 transitions, and a frame of the previous pattern
-    /// is caught at every transition where the check is conclusive — which
-    /// must be all but the finest pitches.
+    /// Two-layer scenes at σ = 4 (T = 5 and 15) with camera noise: clean
+    /// frames pass at every one of the 54 transitions, and a frame of the
+    /// previous pattern (one-frame lag) is caught at every transition where
+    /// the check is conclusive — all but the finest pitches.
     #[test]
-    fn lag_is_caught_and_clean_frames_pass_on_the_builtin_scene() {
+    fn lag_is_caught_and_clean_frames_pass() {
         let (w, h) = (96, 96);
-        let scene = Scene {
-            medium: lamina_solver::Medium::default(),
-            layers: vec![
-                Layer {
-                    depth_t: 5.0,
-                    radiance: lamina_solver::textures::texture(2, w, h),
-                },
-                Layer {
-                    depth_t: 15.0,
-                    radiance: lamina_solver::textures::texture(5, w, h),
-                },
-            ],
-        };
-        let model = ForwardModel::new(&scene).unwrap();
         let plan = lamina_solver::pattern::PhaseScheme::Diagonal3
             .plan(&lamina_solver::pattern::default_pitches());
-        let renders: Vec<_> = plan.iter().map(|p| model.render(p)).collect();
-        let mut caught = 0;
-        for k in 1..plan.len() {
-            let cur = to_pattern(plan[k]);
-            let prev = to_pattern(plan[k - 1]);
-            let mut v = Verifier::new();
-            let clean = frame_of(&renders[k], 5);
-            assert_eq!(
-                v.check(&clean, (96, 96), &cur, Some(&prev)),
-                Ok(()),
-                "clean frame {k} rejected"
-            );
-            let mut v = Verifier::new();
-            let stale = frame_of(&renders[k - 1], 5);
-            if let Err(Rejection::Lag { .. }) = v.check(&stale, (96, 96), &cur, Some(&prev)) {
-                caught += 1;
+        for (top, bottom) in [(2, 5), (0, 7), (9, 3), (12, 14)] {
+            let scene = Scene {
+                medium: lamina_solver::Medium::default(),
+                layers: vec![
+                    Layer {
+                        depth_t: 5.0,
+                        radiance: lamina_solver::textures::texture(top, w, h),
+                    },
+                    Layer {
+                        depth_t: 15.0,
+                        radiance: lamina_solver::textures::texture(bottom, w, h),
+                    },
+                ],
+            };
+            let model = ForwardModel::new(&scene).unwrap();
+            let mut renders: Vec<_> = plan.iter().map(|p| model.render(p)).collect();
+            lamina_solver::simulate::add_noise(
+                &mut renders,
+                lamina_solver::simulate::Noise::Gaussian {
+                    relative_std: 0.002,
+                },
+                7,
+            )
+            .unwrap();
+            let mut caught = 0;
+            for k in 1..plan.len() {
+                let cur = to_pattern(plan[k]);
+                let prev = to_pattern(plan[k - 1]);
+                let mut v = Verifier::new();
+                let clean = frame_of(&renders[k], 5);
+                assert_eq!(
+                    v.check(&clean, (96, 96), &cur, Some(&prev)),
+                    Ok(()),
+                    "textures {top}/{bottom}: clean frame {k} ({:?}) rejected",
+                    plan[k]
+                );
+                let mut v = Verifier::new();
+                let stale = frame_of(&renders[k - 1], 5);
+                if let Err(Rejection::Lag { .. }) = v.check(&stale, (96, 96), &cur, Some(&prev)) {
+                    caught += 1;
+                } else {
+                    // Only the finest pitches may be inconclusive.
+                    assert!(
+                        plan[k].pitch_px <= 5,
+                        "textures {top}/{bottom}: lag at frame {k} ({:?}) missed",
+                        plan[k]
+                    );
+                }
             }
+            eprintln!("textures {top}/{bottom}: lag caught at {caught} of 53 transitions");
+            assert!(
+                caught >= 45,
+                "textures {top}/{bottom}: lag caught at only {caught} of 53"
+            );
         }
-        assert!(caught >= 50, "lag caught at only {caught} of 53 transitions");
     }
 
     #[test]
@@ -282,7 +307,9 @@ mod tests {
             v.check(&f, (16, 16), &p, None),
             Err(Rejection::TimestampNotMonotone { .. })
         ));
-        let e = v.check(&frame_of(&plane, 15), (32, 16), &p, None).unwrap_err();
+        let e = v
+            .check(&frame_of(&plane, 15), (32, 16), &p, None)
+            .unwrap_err();
         assert!(!e.is_retryable());
         assert!(e.describe().contains("calibrate"));
     }

@@ -1,4 +1,3 @@
-
 //! The daemon's crash-safe job store: the job index in SQLite and the layout of
 //! the data directory.
 //!
