@@ -31,6 +31,11 @@ pub fn open(config: &Config) -> Result<Rig> {
                 .map_err(|e| anyhow::anyhow!("{e}"))
         })
         .collect::<Result<Vec<_>>>()?;
+    mock(scene, faults)
+}
+
+/// The simulated rig of `scene` with `faults`.
+pub fn mock(scene: lamina_mock_hw::MockScene, faults: Vec<lamina_mock_hw::Fault>) -> Result<Rig> {
     let medium = scene.medium;
     let rig = lamina_mock_hw::MockRig::new(scene, faults).context("building the simulated rig")?;
     let projector = rig.projector();

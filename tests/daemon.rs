@@ -429,3 +429,104 @@ fn openapi_metrics_devices_and_listing_answer() {
     let replayed = text.lines().filter(|l| l.starts_with("id:")).count();
     assert_eq!(replayed, all.len() - 2, "{text}");
 }
+
+#[test]
+fn the_capture_client_follows_and_downloads_the_results() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let served = Served::start(&cache, &tmp.path().join("data"), &[]);
+    let out = tmp.path().join("results");
+    let stdout = common::run_ok(
+        &cache,
+        &[
+            "capture",
+            "--server",
+            &served.base,
+            "--token",
+            &served.token,
+            "--wait",
+            "--out",
+            out.to_str().unwrap(),
+            "--depths",
+            "5,15",
+            "--label",
+            "client",
+            "-q",
+        ],
+    );
+    assert!(stdout.contains("ZNCC"), "{stdout}");
+    let truth = builtin_truth();
+    for (i, (_, plane)) in truth.iter().enumerate() {
+        let slice = lamina_capture::read_plane(&out.join(format!("slice_{i}.tiff"))).unwrap();
+        let z = zncc(plane, &slice);
+        assert!(
+            z >= if i == 0 { 0.95 } else { 0.65 },
+            "downloaded slice {i}: ZNCC {z}"
+        );
+        assert!(out.join(format!("slice_{i}.png")).exists());
+    }
+    let status: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("capture.json")).unwrap()).unwrap();
+    assert_eq!(status["label"], "client");
+
+    // A wrong token is one clear line and a non-zero exit.
+    let o = common::run(
+        &cache,
+        &[
+            "capture",
+            "--server",
+            &served.base,
+            "--token",
+            "0123456789abcdef0123456789abcdef",
+        ],
+    );
+    common::assert_error(&o, "wrong token", &["401", "wrong_token"]);
+    // No daemon at all: says so.
+    let o = common::run(
+        &cache,
+        &["capture", "--server", "http://127.0.0.1:9", "--token", "x"],
+    );
+    common::assert_error(&o, "no daemon", &["cannot reach the daemon"]);
+}
+
+#[test]
+fn serve_refuses_a_busy_data_dir_and_bad_config_with_one_line() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let data = tmp.path().join("data");
+    let _served = Served::start(&cache, &data, &[]);
+    let o = common::run(
+        &cache,
+        &[
+            "serve",
+            "--mock",
+            "--listen",
+            "127.0.0.1:0",
+            "--data-dir",
+            data.to_str().unwrap(),
+        ],
+    );
+    common::assert_error(&o, "second daemon", &["in use by another lamina daemon"]);
+    let o = common::run(&cache, &["serve"]);
+    common::assert_error(&o, "no rig", &["--mock"]);
+    let o = common::run(
+        &cache,
+        &[
+            "serve",
+            "--mock",
+            "--mock-fault",
+            "melt@3",
+            "--data-dir",
+            tmp.path().join("d2").to_str().unwrap(),
+        ],
+    );
+    common::assert_error(&o, "bad fault", &["melt"]);
+    let bad = tmp.path().join("bad.toml");
+    std::fs::write(&bad, "[capture]\nphases = 1\n[rig]\nmock = true\n").unwrap();
+    let o = common::run(&cache, &["config", "check", bad.to_str().unwrap()]);
+    common::assert_error(&o, "bad config", &["phases"]);
+    let example = tmp.path().join("example.toml");
+    std::fs::write(&example, common::run_ok(&cache, &["config", "example"])).unwrap();
+    let ok = common::run_ok(&cache, &["config", "check", example.to_str().unwrap()]);
+    assert!(ok.contains(": ok"), "{ok}");
+}

@@ -49,7 +49,14 @@ use serde_json::json;
 use crate::cache::DiskRatioStore;
 
 /// The case names `--only` accepts.
-const CASES: [&str; 5] = ["lasso", "solve-hfi", "solve-model", "select-model", "ratio"];
+const CASES: [&str; 6] = [
+    "lasso",
+    "solve-hfi",
+    "solve-model",
+    "select-model",
+    "ratio",
+    "capture",
+];
 
 /// Arguments of `lamina bench`.
 #[derive(Debug, clap::Args)]
@@ -60,7 +67,9 @@ pub struct Args {
     /// Smaller large cases (N = 256).
     #[arg(long)]
     pub quick: bool,
-    /// Run one case only: lasso, solve-hfi, solve-model, select-model or ratio.
+    /// Run one case only: lasso, solve-hfi, solve-model, select-model, ratio or
+    /// capture (the daemon: capture overhead on the mock rig, with and without
+    /// 200 HTTP clients, and last-frame-to-slices latency).
     #[arg(long, value_name = "NAME")]
     pub only: Option<String>,
     /// Print one JSON object instead of a table.
@@ -158,6 +167,16 @@ pub fn run(args: Args) -> Result<()> {
         name: "ratio",
         case: "ratio",
         size: 0,
+    });
+    jobs.push(Job {
+        name: "capture-overhead",
+        case: "capture",
+        size: 96,
+    });
+    jobs.push(Job {
+        name: "capture-latency",
+        case: "capture",
+        size: n,
     });
     jobs.retain(|j| args.only.as_deref().is_none_or(|o| o == j.case));
 
@@ -326,8 +345,26 @@ fn run_child(job: &str, n: usize) -> Result<Vec<Row>> {
             },
         ),
         "ratio" => child_ratio(),
+        "capture-overhead" => Ok(capture_rows(super::bench_capture::overhead()?)),
+        "capture-latency" => Ok(capture_rows(super::bench_capture::latency(n)?)),
         other => bail!("unknown benchmark job '{other}'"),
     }
+}
+
+fn capture_rows(figures: Vec<super::bench_capture::Figure>) -> Vec<Row> {
+    figures
+        .into_iter()
+        .map(|f| Row {
+            case: "capture".into(),
+            variant: f.variant,
+            size: f.size,
+            seconds: f.seconds,
+            peak_mb: status_kb("VmHWM").map(mb),
+            solve_peak_increase_mb: None,
+            extra: f.extra,
+            details: f.details,
+        })
+        .collect()
 }
 
 /// A field of `/proc/self/status` in kB (`VmHWM`, `VmRSS`).

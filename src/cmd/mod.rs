@@ -2,6 +2,7 @@
 //! the daemon (serve) and its configuration check.
 
 pub mod bench;
+pub mod bench_capture;
 pub mod capture;
 pub mod config;
 pub mod demo;

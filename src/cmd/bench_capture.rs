@@ -1,0 +1,300 @@
+//! The daemon's figures for `lamina bench --only capture` (not a test):
+//!
+//! - **capture overhead**: wall time of a 54-frame capture on the simulated
+//!   rig with 10 ms exposure and 5 ms readout (projector latency 0), divided
+//!   by 54 × 15 ms — unloaded, and with 200 HTTP clients (100 polling the
+//!   status every 10 ms, 100 following the event stream) during the capture;
+//! - **latency** from the last frame grabbed to the slices written, for a
+//!   1024 × 1024 projector grid (depths given), with `--method hfi` and
+//!   `--method model`.
+//!
+//! Everything runs in this process: a store in a temporary directory, the
+//! sequencer and solver threads, and (loaded case) the HTTP API on loopback.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use serde_json::{Value, json};
+
+use crate::config::Config;
+use crate::daemon::{Daemon, Wake};
+use crate::store::{JobState, OpenOptions, Store};
+
+/// One figure.
+#[derive(Debug)]
+pub struct Figure {
+    /// What was measured.
+    pub variant: String,
+    /// Grid side, px.
+    pub size: usize,
+    /// Seconds.
+    pub seconds: f64,
+    /// Human summary.
+    pub extra: String,
+    /// Machine-readable details.
+    pub details: Value,
+}
+
+struct Running {
+    daemon: Arc<Daemon>,
+    _dir: tempfile::TempDir,
+}
+
+fn start(size: u32) -> Result<Running> {
+    let dir = tempfile::tempdir()?;
+    let mut scene = lamina_mock_hw::MockScene::builtin(size, size);
+    scene.timing.projector_latency_us = 0;
+    scene.timing.readout_us = 5_000;
+    scene.timing.time_scale = 1.0;
+    let mut config = Config::default();
+    config.rig.mock = true;
+    config.capture.exposure_us = 10_000;
+    let (store, _) = Store::open(
+        dir.path(),
+        OpenOptions {
+            requeue_interrupted: false,
+        },
+    )
+    .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let rig = crate::rig::mock(scene, Vec::new())?;
+    let (daemon, wake) = Daemon::new(
+        config,
+        Arc::new(store),
+        rig,
+        Some("bench-token-0123456789".into()),
+    );
+    let (solver, _) = crate::sequencer::solve::spawn(daemon.clone())?;
+    crate::sequencer::spawn(daemon.clone(), wake, solver)?;
+    Ok(Running { daemon, _dir: dir })
+}
+
+fn wait_final(d: &Daemon, id: &crate::store::JobId, limit: Duration) -> Result<()> {
+    let t = Instant::now();
+    loop {
+        let r = d.store.get(id)?.context("job vanished")?;
+        if r.state.is_terminal() {
+            if r.state != JobState::Done {
+                bail!("capture ended {}: {:?}", r.state.as_str(), r.error);
+            }
+            return Ok(());
+        }
+        if t.elapsed() > limit {
+            bail!("capture did not finish in {limit:?}");
+        }
+        // A benchmark poll, not synchronisation under test.
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Seconds since midnight of an RFC 3339 UTC time (the events' `at`).
+fn day_seconds(at: &str) -> f64 {
+    let t = at
+        .split('T')
+        .nth(1)
+        .unwrap_or("0:0:0Z")
+        .trim_end_matches('Z');
+    let mut parts = t.split(':').map(|p| p.parse::<f64>().unwrap_or(0.0));
+    let (h, m, s) = (
+        parts.next().unwrap_or(0.0),
+        parts.next().unwrap_or(0.0),
+        parts.next().unwrap_or(0.0),
+    );
+    h * 3600.0 + m * 60.0 + s
+}
+
+/// A job's state changes with their times (seconds of the day).
+type States = Vec<(String, f64)>;
+
+/// Times of a job's events: the state changes, the last frame event, and the
+/// number of re-takes.
+fn timeline(d: &Daemon, id: &crate::store::JobId) -> Result<(States, f64, u64)> {
+    let events = d.store.events_after(id, 0, 100_000)?;
+    let mut states = Vec::new();
+    let mut last_frame = f64::NAN;
+    let mut retakes = 0;
+    for e in &events {
+        match e.kind.as_str() {
+            "state" => states.push((
+                e.data["state"].as_str().unwrap_or("").to_string(),
+                day_seconds(&e.at),
+            )),
+            "frame" => last_frame = day_seconds(&e.at),
+            "retake" => retakes += 1,
+            _ => {}
+        }
+    }
+    Ok((states, last_frame, retakes))
+}
+
+fn state_at(states: &[(String, f64)], name: &str) -> f64 {
+    states
+        .iter()
+        .find(|(s, _)| s == name)
+        .map_or(f64::NAN, |(_, t)| *t)
+}
+
+/// Frame timestamps (wall, ns) from the manifest: first and last.
+fn frame_span(d: &Daemon, id: &crate::store::JobId) -> Result<(u64, u64, usize)> {
+    let m = lamina_capture::CaptureDir::open(&d.store.capture_dir(id))?.manifest;
+    let ts: Vec<u64> = m.frames.iter().filter_map(|f| f.timestamp_ns).collect();
+    Ok((
+        *ts.iter().min().context("no frames")?,
+        *ts.iter().max().context("no frames")?,
+        ts.len(),
+    ))
+}
+
+fn one_capture(r: &Running, request: Value) -> Result<(crate::store::JobId, f64, f64, u64)> {
+    let d = &r.daemon;
+    let job = d.store.create_job(None, &request)?;
+    d.wake(Wake::Job);
+    wait_final(d, &job.id, Duration::from_secs(3600))?;
+    let (states, _, retakes) = timeline(d, &job.id)?;
+    let wall = state_at(&states, "solving") - state_at(&states, "running");
+    let (first, last, n) = frame_span(d, &job.id)?;
+    // First to last frame spans n − 1 frame periods.
+    let loop_wall = (last - first) as f64 * 1e-9 * n as f64 / (n - 1) as f64;
+    Ok((job.id, wall, loop_wall, retakes))
+}
+
+/// Capture overhead, unloaded and with 200 clients.
+pub fn overhead() -> Result<Vec<Figure>> {
+    let ideal = 54.0 * 0.015;
+    let r = start(96)?;
+    let skip = json!({"solve": {"skip": true}});
+    // Warm the mock's render cache (the first capture renders each pattern).
+    one_capture(&r, skip.clone())?;
+    let mut out = Vec::new();
+    let mut unloaded = Vec::new();
+    for _ in 0..3 {
+        unloaded.push(one_capture(&r, skip.clone())?);
+    }
+    let best = unloaded.iter().map(|u| u.1).fold(f64::INFINITY, f64::min);
+    let best_loop = unloaded.iter().map(|u| u.2).fold(f64::INFINITY, f64::min);
+    out.push(Figure {
+        variant: "54-frame capture, 10 ms exposure + 5 ms readout, unloaded".into(),
+        size: 96,
+        seconds: best,
+        extra: format!(
+            "overhead {:.3} (running→stored), {:.3} (first→last frame); ideal {ideal:.2} s",
+            best / ideal,
+            best_loop / ideal
+        ),
+        details: json!({"ratio": best / ideal, "frame_loop_ratio": best_loop / ideal,
+                        "runs": unloaded.iter().map(|u| u.1).collect::<Vec<_>>()}),
+    });
+
+    // The same with 200 HTTP clients during the capture.
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    let listener = runtime.block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))?;
+    let addr = listener.local_addr()?;
+    let app = crate::api::router(r.daemon.clone());
+    runtime.spawn(async move { axum::serve(listener, app).await });
+    let base = format!("http://{addr}");
+    let job = r.daemon.store.create_job(None, &skip)?;
+    let id = job.id.to_string();
+    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let answers = Arc::new(std::sync::Mutex::new(Vec::<(u64, u64)>::new()));
+    let ready = Arc::new(std::sync::Barrier::new(201));
+    let mut clients = Vec::new();
+    for c in 0..200 {
+        let (base, id, stop, answers, ready) = (
+            base.clone(),
+            id.clone(),
+            stop.clone(),
+            answers.clone(),
+            ready.clone(),
+        );
+        clients.push(std::thread::spawn(move || {
+            let http = reqwest::blocking::Client::new();
+            let (mut ok, mut failed) = (0u64, 0u64);
+            ready.wait();
+            if c % 2 == 0 {
+                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    match http.get(format!("{base}/api/v1/captures/{id}")).send() {
+                        Ok(r) if r.status().is_success() => ok += 1,
+                        _ => failed += 1,
+                    }
+                    std::thread::sleep(Duration::from_millis(10));
+                }
+            } else {
+                match http
+                    .get(format!("{base}/api/v1/captures/{id}/events"))
+                    .send()
+                {
+                    Ok(r) if r.status().is_success() => {
+                        let text = r.text().unwrap_or_default();
+                        ok += text.lines().filter(|l| l.starts_with("id:")).count() as u64;
+                    }
+                    _ => failed += 1,
+                }
+            }
+            answers.lock().expect("answers").push((ok, failed));
+        }));
+    }
+    ready.wait();
+    std::thread::sleep(Duration::from_millis(300));
+    r.daemon.wake(Wake::Job);
+    wait_final(&r.daemon, &job.id, Duration::from_secs(600))?;
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    for c in clients {
+        let _ = c.join();
+    }
+    let (states, _, retakes) = timeline(&r.daemon, &job.id)?;
+    let wall = state_at(&states, "solving") - state_at(&states, "running");
+    let (first, last, n) = frame_span(&r.daemon, &job.id)?;
+    let loop_wall = (last - first) as f64 * 1e-9 * n as f64 / (n - 1) as f64;
+    let answers = answers.lock().expect("answers").clone();
+    let served = answers.iter().filter(|(ok, _)| *ok > 0).count();
+    let total_ok: u64 = answers.iter().map(|a| a.0).sum();
+    let total_failed: u64 = answers.iter().map(|a| a.1).sum();
+    out.push(Figure {
+        variant: "the same with 200 clients (100 polling status every 10 ms, 100 on SSE)".into(),
+        size: 96,
+        seconds: wall,
+        extra: format!(
+            "{:+.1}% vs unloaded (frame loop {:+.1}%); {served}/200 clients answered, {total_ok} answers, {total_failed} errors, {retakes} re-takes",
+            100.0 * (wall / best - 1.0),
+            100.0 * (loop_wall / best_loop - 1.0)
+        ),
+        details: json!({"ratio_to_unloaded": wall / best, "frame_loop_ratio_to_unloaded": loop_wall / best_loop,
+                        "clients_answered": served, "answers": total_ok, "errors": total_failed, "retakes": retakes}),
+    });
+    Ok(out)
+}
+
+/// Last frame → slices written at `n × n`.
+pub fn latency(n: usize) -> Result<Vec<Figure>> {
+    let r = start(n as u32)?;
+    let mut out = Vec::new();
+    for method in ["hfi", "model"] {
+        let request = json!({"solve": {"depths": [5.0, 15.0], "method": method}});
+        let (id, _, _, _) = one_capture(&r, request)?;
+        let (states, last_frame, _) = timeline(&r.daemon, &id)?;
+        let latency = state_at(&states, "done") - last_frame;
+        let summary: Value = serde_json::from_str(&std::fs::read_to_string(
+            r.daemon.store.capture_dir(&id).join("results/summary.json"),
+        )?)?;
+        let zncc: Vec<f64> = summary["truth_zncc"]
+            .as_array()
+            .map(|a| a.iter().filter_map(|z| z["zncc"].as_f64()).collect())
+            .unwrap_or_default();
+        out.push(Figure {
+            variant: format!("last frame → slices written, depths given, --method {method}"),
+            size: n,
+            seconds: latency,
+            extra: format!(
+                "ZNCC {}",
+                zncc.iter()
+                    .map(|z| format!("{z:.3}"))
+                    .collect::<Vec<_>>()
+                    .join("/")
+            ),
+            details: json!({"zncc": zncc}),
+        });
+    }
+    Ok(out)
+}
