@@ -231,14 +231,14 @@ fn capture(
         .store
         .prepare_capture_dir(id)
         .map_err(|e| job_error(e.code(), e.to_string()))?;
-    let mut writer = CaptureWriter::create(
+    let writer = CaptureWriter::create(
         &dir,
         rig.resolution.0,
         rig.resolution.1,
         FrameFormat::Tiff16,
     )
     .map_err(|e| job_error(e.code(), e.to_string()))?;
-    let mut pipeline = match &settings.solve {
+    let pipeline = match &settings.solve {
         Some(opts) => Some(
             Pipeline::new(rig.medium, opts.clone())
                 .map_err(|e| job_error(e.code(), e.to_string()))?,
@@ -254,14 +254,22 @@ fn capture(
     let mut previous: Option<Pattern> = Some(Pattern::Black);
     let mut retakes = 0u32;
     let mut accepted = 0u32;
-    let mut dark: Option<Plane> = None;
-    let mut acquisition = Vec::new();
+    let recorder =
+        Recorder::spawn(daemon.clone(), id.clone(), writer, pipeline, total).map_err(|e| {
+            job_error(
+                "internal_error",
+                format!("starting the recorder thread: {e}"),
+            )
+        })?;
     let stacks = settings.stacks();
     for stack in &stacks {
         'attempt: loop {
             let mut taken: Vec<Taken> = Vec::with_capacity(stack.len());
             let mut rejection: Option<String> = None;
             for planned in stack {
+                if recorder.failed() {
+                    break;
+                }
                 if cancel.load(Ordering::SeqCst) {
                     let _ = camera.stop();
                     let _ = projector.blank();
@@ -305,8 +313,7 @@ fn capture(
                     rejection = Some(r.describe());
                     break;
                 }
-                daemon.event(
-                    id,
+                recorder.send(Record::Event(
                     "frame",
                     json!({
                         "k": accepted + taken.len() as u32 + 1,
@@ -317,7 +324,7 @@ fn capture(
                         "phase": planned.phase,
                         "frame_id": frame.frame_id,
                     }),
-                );
+                ));
                 taken.push(Taken {
                     planned: planned.clone(),
                     frame,
@@ -329,8 +336,7 @@ fn capture(
             if let Some(reason) = rejection {
                 retakes += 1;
                 daemon.metrics.retakes.inc();
-                let _ = daemon.store.add_retake(id, &reason);
-                let _ = daemon.notify.send(id.to_string());
+                recorder.send(Record::Retake(reason.clone()));
                 tracing::warn!(retakes, "re-taking the stack: {reason}");
                 if retakes > settings.max_retakes {
                     let _ = camera.stop();
@@ -350,63 +356,8 @@ fn capture(
                 verifier.resync();
                 continue 'attempt;
             }
-            for t in taken {
-                let plane = frame_plane(&t.frame);
-                let (kind, pitch_px, shift_px) = match t.planned.kind {
-                    PlannedKind::Dark => (FrameKind::Dark, 0, [0, 0]),
-                    PlannedKind::Flat => (FrameKind::Flat, 0, [0, 0]),
-                    PlannedKind::Pattern => {
-                        let c = t.planned.checker.expect("pattern frames carry a checker");
-                        (FrameKind::Pattern, c.pitch_px, c.shift_px)
-                    }
-                };
-                let mut entry = FrameEntry::new(
-                    lamina_solver::pattern::CheckerPattern { pitch_px, shift_px },
-                    "",
-                );
-                entry.kind = kind;
-                entry.frame_id = Some(t.frame.frame_id);
-                entry.timestamp_ns = Some(t.wall_ns);
-                entry.exposure_us = Some(f64::from(t.frame.exposure_us));
-                writer
-                    .add_frame_entry(entry, &plane)
-                    .map_err(|e| job_error(e.code(), e.to_string()))?;
-                acquisition.push(json!({
-                    "index": t.planned.index,
-                    "frame_id": t.frame.frame_id,
-                    "camera_timestamp_ns": t.frame.timestamp_ns,
-                    "shown_index": t.shown_index,
-                    "shown_at_ns": t.shown_at_ns,
-                }));
-                accepted += 1;
-                daemon.metrics.frames.inc();
-                match t.planned.kind {
-                    PlannedKind::Dark => dark = Some(plane),
-                    PlannedKind::Flat => {}
-                    PlannedKind::Pattern => {
-                        if let Some(p) = pipeline.as_mut() {
-                            let mut plane = plane;
-                            if let Some(d) = &dark {
-                                for (v, o) in plane.data.iter_mut().zip(&d.data) {
-                                    *v = (*v - o).max(0.0);
-                                }
-                            }
-                            p.push(t.planned.checker.expect("checker"), plane)
-                                .map_err(|e| job_error(e.code(), e.to_string()))?;
-                        }
-                    }
-                }
-            }
-            let _ = daemon.store.set_progress(
-                id,
-                &crate::store::Progress {
-                    frames_done: accepted,
-                    frames_total: total,
-                    stage: Some("capture".into()),
-                    stage_done: u64::from(accepted),
-                    stage_total: u64::from(total),
-                },
-            );
+            accepted += taken.len() as u32;
+            recorder.send(Record::Stack(taken));
             break;
         }
     }
@@ -414,6 +365,19 @@ fn capture(
     projector.blank().map_err(driver_stop)?;
     drop(camera);
     drop(projector);
+    // Every frame is on disk once the recorder has drained.
+    let Recorded {
+        mut writer,
+        pipeline,
+        acquisition,
+        accepted: written,
+    } = recorder.finish()?;
+    if written != accepted {
+        return Err(job_error(
+            "internal_error",
+            format!("{written} frames written of {accepted} accepted"),
+        ));
+    }
     writer.set_medium(rig.medium);
     for (t, plane) in &rig.truth {
         writer
@@ -443,4 +407,166 @@ fn capture(
         .map_err(|e| job_error(e.code(), e.to_string()))?;
     tracing::info!(frames = accepted, retakes, "capture complete");
     Ok(pipeline)
+}
+
+/// What the sequencer hands to the recorder thread.
+enum Record {
+    /// An event to store and announce.
+    Event(&'static str, serde_json::Value),
+    /// A stack was re-taken for this reason.
+    Retake(String),
+    /// A verified stack: write its frames and stream them into the pipeline.
+    Stack(Vec<Taken>),
+}
+
+/// What the recorder owned, handed back when it has drained.
+struct Recorded {
+    writer: CaptureWriter,
+    pipeline: Option<Pipeline>,
+    acquisition: Vec<serde_json::Value>,
+    accepted: u32,
+}
+
+/// The recorder thread of one capture: it writes verified frames (each file
+/// atomically), streams them into the per-pitch separation (Eq. 6), and
+/// records events and progress in the store — everything that touches the
+/// disk or the store, so the sequencer thread only drives the devices and
+/// the frame rate does not depend on fsync latency or on how many HTTP
+/// clients are reading the store.
+struct Recorder {
+    tx: std::sync::mpsc::Sender<Record>,
+    handle: std::thread::JoinHandle<Result<Recorded, Stop>>,
+    failed: Arc<AtomicBool>,
+}
+
+impl Recorder {
+    fn spawn(
+        daemon: Arc<Daemon>,
+        id: crate::store::JobId,
+        writer: CaptureWriter,
+        pipeline: Option<Pipeline>,
+        total: u32,
+    ) -> std::io::Result<Self> {
+        let (tx, rx) = std::sync::mpsc::channel::<Record>();
+        let failed = Arc::new(AtomicBool::new(false));
+        let flag = failed.clone();
+        let handle = std::thread::Builder::new()
+            .name("lamina-recorder".into())
+            .spawn(move || {
+                let mut rec = Recorded {
+                    writer,
+                    pipeline,
+                    acquisition: Vec::new(),
+                    accepted: 0,
+                };
+                let mut dark: Option<Plane> = None;
+                let mut error: Option<Stop> = None;
+                for msg in rx {
+                    match msg {
+                        Record::Event(kind, data) => daemon.event(&id, kind, data),
+                        Record::Retake(reason) => {
+                            let _ = daemon.store.add_retake(&id, &reason);
+                            let _ = daemon.notify.send(id.to_string());
+                        }
+                        Record::Stack(taken) if error.is_none() => {
+                            if let Err(e) = record_stack(&daemon, &mut rec, &mut dark, taken) {
+                                flag.store(true, Ordering::SeqCst);
+                                error = Some(e);
+                                continue;
+                            }
+                            let _ = daemon.store.set_progress(
+                                &id,
+                                &crate::store::Progress {
+                                    frames_done: rec.accepted,
+                                    frames_total: total,
+                                    stage: Some("capture".into()),
+                                    stage_done: u64::from(rec.accepted),
+                                    stage_total: u64::from(total),
+                                },
+                            );
+                        }
+                        Record::Stack(_) => {}
+                    }
+                }
+                match error {
+                    Some(e) => Err(e),
+                    None => Ok(rec),
+                }
+            })?;
+        Ok(Self { tx, handle, failed })
+    }
+
+    fn send(&self, r: Record) {
+        // The thread only ends when this sender is dropped.
+        let _ = self.tx.send(r);
+    }
+
+    /// Whether writing failed (the capture must stop).
+    fn failed(&self) -> bool {
+        self.failed.load(Ordering::SeqCst)
+    }
+
+    /// Waits until everything sent is on disk.
+    fn finish(self) -> Result<Recorded, Stop> {
+        drop(self.tx);
+        self.handle
+            .join()
+            .map_err(|_| job_error("internal_error", "the recorder thread panicked"))?
+    }
+}
+
+fn record_stack(
+    daemon: &Daemon,
+    rec: &mut Recorded,
+    dark: &mut Option<Plane>,
+    taken: Vec<Taken>,
+) -> Result<(), Stop> {
+    for t in taken {
+        let plane = frame_plane(&t.frame);
+        let (kind, pitch_px, shift_px) = match t.planned.kind {
+            PlannedKind::Dark => (FrameKind::Dark, 0, [0, 0]),
+            PlannedKind::Flat => (FrameKind::Flat, 0, [0, 0]),
+            PlannedKind::Pattern => {
+                let c = t.planned.checker.expect("pattern frames carry a checker");
+                (FrameKind::Pattern, c.pitch_px, c.shift_px)
+            }
+        };
+        let mut entry = FrameEntry::new(
+            lamina_solver::pattern::CheckerPattern { pitch_px, shift_px },
+            "",
+        );
+        entry.kind = kind;
+        entry.frame_id = Some(t.frame.frame_id);
+        entry.timestamp_ns = Some(t.wall_ns);
+        entry.exposure_us = Some(f64::from(t.frame.exposure_us));
+        rec.writer
+            .add_frame_entry(entry, &plane)
+            .map_err(|e| job_error(e.code(), e.to_string()))?;
+        rec.acquisition.push(json!({
+            "index": t.planned.index,
+            "frame_id": t.frame.frame_id,
+            "camera_timestamp_ns": t.frame.timestamp_ns,
+            "shown_index": t.shown_index,
+            "shown_at_ns": t.shown_at_ns,
+        }));
+        rec.accepted += 1;
+        daemon.metrics.frames.inc();
+        match t.planned.kind {
+            PlannedKind::Dark => *dark = Some(plane),
+            PlannedKind::Flat => {}
+            PlannedKind::Pattern => {
+                if let Some(p) = rec.pipeline.as_mut() {
+                    let mut plane = plane;
+                    if let Some(d) = dark.as_ref() {
+                        for (v, o) in plane.data.iter_mut().zip(&d.data) {
+                            *v = (*v - o).max(0.0);
+                        }
+                    }
+                    p.push(t.planned.checker.expect("checker"), plane)
+                        .map_err(|e| job_error(e.code(), e.to_string()))?;
+                }
+            }
+        }
+    }
+    Ok(())
 }
