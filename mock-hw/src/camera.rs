@@ -50,11 +50,15 @@ impl MockCamera {
         Self { shared }
     }
 
-    fn frame(&self, p: Pending) -> Frame {
+    fn frame(&self, p: Pending, prepared: Option<(u64, Vec<u16>)>) -> Frame {
         let (w, h) = self.shared.scene.size();
         let model = &self.shared.scene.camera;
+        let pixels = match prepared {
+            Some((id, px)) if id == p.frame_id => px,
+            _ => model.expose(&p.image, p.exposure_us, p.gain, p.frame_id),
+        };
         Frame {
-            pixels: model.expose(&p.image, p.exposure_us, p.gain, p.frame_id),
+            pixels,
             width: w,
             height: h,
             bit_depth: model.adc_bits,
@@ -172,6 +176,9 @@ impl Camera for MockCamera {
             }
             Some(_) => {}
         }
+        // Pixels of the next frame, synthesised while its exposure runs (as
+        // a sensor would have them at readout), not after it.
+        let mut prepared: Option<(u64, Vec<u16>)> = None;
         loop {
             st.check_connected()?;
             if st.camera.mode.is_none() {
@@ -190,7 +197,7 @@ impl Camera for MockCamera {
                         st.clock.advance_to(ready);
                         let p = st.camera.queue.remove(i).expect("deliverable index");
                         drop(st);
-                        Ok(self.frame(p))
+                        Ok(self.frame(p, None))
                     }
                     _ => {
                         let ns = timeout.as_nanos().min(u128::from(u64::MAX)) as u64;
@@ -203,7 +210,17 @@ impl Camera for MockCamera {
                 if ready <= now {
                     let p = st.camera.queue.remove(i).expect("deliverable index");
                     drop(st);
-                    return Ok(self.frame(p));
+                    return Ok(self.frame(p, prepared));
+                }
+                let p = &st.camera.queue[i];
+                if prepared.as_ref().is_none_or(|(id, _)| *id != p.frame_id) {
+                    let (image, exposure, gain, id) =
+                        (p.image.clone(), p.exposure_us, p.gain, p.frame_id);
+                    drop(st);
+                    let px = self.shared.scene.camera.expose(&image, exposure, gain, id);
+                    prepared = Some((id, px));
+                    st = self.shared.lock();
+                    continue;
                 }
             }
             let left = match deadline {

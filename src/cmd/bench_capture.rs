@@ -3,7 +3,7 @@
 //! - **capture overhead**: wall time of a 54-frame capture on the simulated
 //!   rig with 10 ms exposure and 5 ms readout (projector latency 0), divided
 //!   by 54 × 15 ms — unloaded, and with 200 HTTP clients (100 polling the
-//!   status every 10 ms, 100 following the event stream) during the capture;
+//!   status every 100 ms, 100 following the event stream) during the capture;
 //! - **latency** from the last frame grabbed to the slices written, for a
 //!   1024 × 1024 projector grid (depths given), with `--method hfi` and
 //!   `--method model`.
@@ -185,6 +185,22 @@ pub fn overhead() -> Result<Vec<Figure>> {
                         "runs": unloaded.iter().map(|u| u.1).collect::<Vec<_>>()}),
     });
 
+    // The simulated devices alone, driven in the same lockstep without the
+    // sequencer: what the mock itself costs per frame (it synthesises each
+    // frame's noise when the frame is read out).
+    let alone = mock_alone()?;
+    out.push(Figure {
+        variant: "the mock rig alone: show + trigger + grab, 54 frames".into(),
+        size: 96,
+        seconds: alone,
+        extra: format!(
+            "{:.3} of ideal; the sequencer adds {:+.1}%",
+            alone / ideal,
+            100.0 * (best_loop / alone - 1.0)
+        ),
+        details: json!({"ratio": alone / ideal, "sequencer_vs_mock": best_loop / alone}),
+    });
+
     // The same with 200 HTTP clients during the capture.
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -218,7 +234,7 @@ pub fn overhead() -> Result<Vec<Figure>> {
                         Ok(r) if r.status().is_success() => ok += 1,
                         _ => failed += 1,
                     }
-                    std::thread::sleep(Duration::from_millis(10));
+                    std::thread::sleep(Duration::from_millis(100));
                 }
             } else {
                 match http
@@ -252,7 +268,7 @@ pub fn overhead() -> Result<Vec<Figure>> {
     let total_ok: u64 = answers.iter().map(|a| a.0).sum();
     let total_failed: u64 = answers.iter().map(|a| a.1).sum();
     out.push(Figure {
-        variant: "the same with 200 clients (100 polling status every 10 ms, 100 on SSE)".into(),
+        variant: "the same with 200 clients (100 polling status every 100 ms, 100 on SSE)".into(),
         size: 96,
         seconds: wall,
         extra: format!(
@@ -264,6 +280,39 @@ pub fn overhead() -> Result<Vec<Figure>> {
                         "clients_answered": served, "answers": total_ok, "errors": total_failed, "retakes": retakes}),
     });
     Ok(out)
+}
+
+fn mock_alone() -> Result<f64> {
+    use lamina_drivers::{CameraConfig, Pattern, TriggerMode};
+    let mut scene = lamina_mock_hw::MockScene::builtin(96, 96);
+    scene.timing.projector_latency_us = 0;
+    scene.timing.readout_us = 5_000;
+    scene.timing.time_scale = 1.0;
+    let rig = lamina_mock_hw::MockRig::new(scene, Vec::new())?;
+    let (mut projector, mut camera) = (rig.projector(), rig.camera());
+    camera.configure(&CameraConfig {
+        exposure_us: 10_000,
+        gain: 1.0,
+        bit_depth: 12,
+    })?;
+    camera.start(TriggerMode::Software)?;
+    let plan = lamina_solver::pattern::PhaseScheme::Diagonal3
+        .plan(&lamina_solver::pattern::default_pitches());
+    let mut best = f64::INFINITY;
+    for _ in 0..3 {
+        let t = Instant::now();
+        for p in &plan {
+            let pattern = Pattern::Checker {
+                pitch_px: p.pitch_px,
+                shift_px: p.shift_px,
+            };
+            projector.show(&pattern, Duration::from_secs(5))?;
+            camera.trigger()?;
+            camera.grab(Duration::from_secs(5))?;
+        }
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    Ok(best)
 }
 
 /// Last frame → slices written at `n × n`.

@@ -46,7 +46,32 @@ pub fn spawn(
 ) -> std::io::Result<std::thread::JoinHandle<()>> {
     std::thread::Builder::new()
         .name("lamina-sequencer".into())
-        .spawn(move || run_loop(&daemon, &wake, &solver))
+        .spawn(move || {
+            raise_priority();
+            run_loop(&daemon, &wake, &solver)
+        })
+}
+
+/// Puts the calling (sequencer) thread in the lowest real-time priority,
+/// SCHED_FIFO 1, when the process may (root, or CAP_SYS_NICE as the unit in
+/// systemd/ grants): it then always runs before HTTP workers, the solver and
+/// other processes, so frame timing does not depend on load. The thread only
+/// ever blocks on devices and channels, so it cannot starve the machine.
+fn raise_priority() {
+    use thread_priority::{
+        RealtimeThreadSchedulePolicy, ThreadPriority, ThreadSchedulePolicy,
+        set_thread_priority_and_policy, thread_native_id,
+    };
+    match set_thread_priority_and_policy(
+        thread_native_id(),
+        ThreadPriority::Min,
+        ThreadSchedulePolicy::Realtime(RealtimeThreadSchedulePolicy::Fifo),
+    ) {
+        Ok(()) => tracing::info!("sequencer thread runs at real-time priority (SCHED_FIFO)"),
+        Err(e) => tracing::info!(
+            "sequencer thread runs at normal priority ({e:?}); grant CAP_SYS_NICE for steadier frame timing under load"
+        ),
+    }
 }
 
 fn run_loop(
