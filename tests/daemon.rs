@@ -530,3 +530,115 @@ fn serve_refuses_a_busy_data_dir_and_bad_config_with_one_line() {
     let ok = common::run_ok(&cache, &["config", "check", example.to_str().unwrap()]);
     assert!(ok.contains(": ok"), "{ok}");
 }
+
+#[test]
+fn two_hundred_clients_polling_and_streaming_all_get_answers() {
+    let tmp = tempfile::tempdir().unwrap();
+    let served = Served::start(&tmp.path().join("cache"), &tmp.path().join("data"), &[]);
+    let id = served.start_capture(r#"{"solve": {"skip": true}}"#);
+    let (base, id2) = (served.base.clone(), id.clone());
+    let results: Vec<(u64, u64)> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..200)
+            .map(|c| {
+                let (base, id) = (base.clone(), id2.clone());
+                s.spawn(move || {
+                    let http = reqwest::blocking::Client::builder()
+                        .timeout(std::time::Duration::from_secs(120))
+                        .build()
+                        .unwrap();
+                    let (mut ok, mut failed) = (0u64, 0u64);
+                    if c % 2 == 0 {
+                        // Poll the status until the capture is final.
+                        loop {
+                            match http.get(format!("{base}/api/v1/captures/{id}")).send() {
+                                Ok(r) if r.status().is_success() => {
+                                    ok += 1;
+                                    let v: Value = r.json().unwrap();
+                                    if v["state"] == "done" {
+                                        break;
+                                    }
+                                }
+                                _ => failed += 1,
+                            }
+                            if failed > 100 {
+                                break;
+                            }
+                        }
+                    } else {
+                        match http
+                            .get(format!("{base}/api/v1/captures/{id}/events"))
+                            .send()
+                        {
+                            Ok(r) if r.status().is_success() => {
+                                let text = r.text().unwrap();
+                                ok = text
+                                    .lines()
+                                    .filter(|l| l.starts_with("event: frame"))
+                                    .count() as u64;
+                                assert!(
+                                    text.contains("\"done\""),
+                                    "stream ended early: {}",
+                                    &text[text.len().saturating_sub(600)..]
+                                );
+                            }
+                            _ => failed += 1,
+                        }
+                    }
+                    (ok, failed)
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    let s = served.get_json(&format!("/api/v1/captures/{id}"));
+    assert_eq!(s["state"], "done", "{s}");
+    assert_eq!(s["retakes"], 0, "the load cost a re-take: {s}");
+    for (c, (ok, failed)) in results.iter().enumerate() {
+        assert_eq!(*failed, 0, "client {c} got errors");
+        assert!(*ok > 0, "client {c} got no answer");
+        if c % 2 == 1 {
+            assert_eq!(*ok, 54, "SSE client {c} saw {ok} frame events");
+        }
+    }
+}
+
+#[test]
+fn cancel_and_sigterm_end_a_capture_as_asked() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let data = tmp.path().join("data");
+    let mut served = Served::start(&cache, &data, &[]);
+    let token = served.token.clone();
+    // Cancel: the operator asked, so the job ends `cancelled`.
+    let id = served.start_capture(r#"{"solve": {"skip": true}}"#);
+    served.follow(&id, |kind, v| {
+        !(kind == "frame" && v["k"].as_u64() >= Some(5))
+    });
+    let (status, v) = served.post_raw(&format!("/api/v1/captures/{id}/cancel"), "", Some(&token));
+    assert_eq!(status, 202, "{v}");
+    let s = served.wait(&id);
+    assert_eq!(s["state"], "cancelled", "{s}");
+    let (status, v) = served.post_raw(&format!("/api/v1/captures/{id}/cancel"), "", Some(&token));
+    assert_eq!(status, 409, "{v}");
+    assert_eq!(v["error"], "not_cancellable");
+
+    // SIGTERM: the daemon was stopped, so the job ends `interrupted`, and the
+    // daemon exits cleanly.
+    let id = served.start_capture(r#"{"solve": {"skip": true}}"#);
+    served.follow(&id, |kind, v| {
+        !(kind == "frame" && v["k"].as_u64() >= Some(5))
+    });
+    let pid = served.child.id().to_string();
+    let killed = std::process::Command::new("kill")
+        .args(["-TERM", &pid])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    let exit = served.child.wait().unwrap();
+    assert!(exit.success(), "daemon exited {exit}: {}", served.stderr());
+    drop(served);
+    let served = Served::start(&cache, &data, &[]);
+    let s = served.get_json(&format!("/api/v1/captures/{id}"));
+    assert_eq!(s["state"], "interrupted", "{s}");
+    assert_eq!(s["error"]["error"], "interrupted");
+}

@@ -89,10 +89,18 @@ pub async fn stream(
             if c.finished {
                 return None;
             }
+            // Read the state before the events: a job is final only after
+            // its last event is stored (same transaction), so if it was
+            // final before this read, the read saw everything.
             let (d, id, after) = (c.daemon.clone(), c.id.clone(), c.after);
-            let events = blocking(move || Ok(d.store.events_after(&id, after, 256)?))
-                .await
-                .unwrap_or_default();
+            let read = blocking(move || {
+                let final_before = d.store.get(&id)?.is_none_or(|r| r.state.is_terminal());
+                Ok((final_before, d.store.events_after(&id, after, 256)?))
+            })
+            .await;
+            let Ok((final_before, events)) = read else {
+                return None;
+            };
             if !events.is_empty() {
                 c.after = events.last().map_or(c.after, |e| e.seq);
                 let mut out = Vec::with_capacity(events.len());
@@ -105,11 +113,7 @@ pub async fn stream(
                 }
                 return Some((stream::iter(out), c));
             }
-            // Nothing new: if the job is already final (replay of a finished
-            // job past its last event), end; else wait for news.
-            let (d, id) = (c.daemon.clone(), c.id.clone());
-            let state = blocking(move || Ok(d.store.get(&id)?)).await.ok().flatten();
-            if state.is_none_or(|r| r.state.is_terminal()) {
+            if final_before {
                 return None;
             }
             loop {
