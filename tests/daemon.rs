@@ -642,3 +642,52 @@ fn cancel_and_sigterm_end_a_capture_as_asked() {
     assert_eq!(s["state"], "interrupted", "{s}");
     assert_eq!(s["error"]["error"], "interrupted");
 }
+
+/// systemd's notify protocol, with a datagram socket standing in for systemd:
+/// READY=1 once the API listens, WATCHDOG=1 pings while the sequencer lives,
+/// STOPPING=1 on SIGTERM.
+#[test]
+fn talks_to_systemd_ready_watchdog_stopping() {
+    use std::os::unix::net::UnixDatagram;
+    let tmp = tempfile::tempdir().unwrap();
+    let sock_path = tmp.path().join("notify.sock");
+    let sock = UnixDatagram::bind(&sock_path).unwrap();
+    sock.set_read_timeout(Some(std::time::Duration::from_secs(30)))
+        .unwrap();
+    let mut served = Served::start_with_env(
+        &tmp.path().join("cache"),
+        &tmp.path().join("data"),
+        &[],
+        &[
+            ("NOTIFY_SOCKET", sock_path.to_str().unwrap()),
+            ("WATCHDOG_USEC", "400000"),
+            ("WATCHDOG_PID", "$$"),
+        ],
+    );
+    let mut buf = [0u8; 1024];
+    let mut recv = || {
+        let n = sock.recv(&mut buf).expect("a notification within 30 s");
+        String::from_utf8_lossy(&buf[..n]).into_owned()
+    };
+    assert!(recv().contains("READY=1"));
+    let mut pings = 0;
+    while pings < 3 {
+        let m = recv();
+        assert!(m.contains("WATCHDOG=1"), "unexpected {m:?}");
+        pings += 1;
+    }
+    let pid = served.child.id().to_string();
+    std::process::Command::new("kill")
+        .args(["-TERM", &pid])
+        .status()
+        .unwrap();
+    let mut stopping = false;
+    for _ in 0..20 {
+        if recv().contains("STOPPING=1") {
+            stopping = true;
+            break;
+        }
+    }
+    assert!(stopping, "no STOPPING=1");
+    assert!(served.child.wait().unwrap().success());
+}

@@ -27,10 +27,34 @@ impl Served {
     /// Starts `lamina serve --mock --listen 127.0.0.1:0 --data-dir DATA EXTRA…`
     /// and waits for its "serving on" line.
     pub fn start(cache: &Path, data_dir: &Path, extra: &[&str]) -> Self {
-        let mut child = super::lamina(cache)
+        Self::start_with_env(cache, data_dir, extra, &[])
+    }
+
+    /// [`start`](Self::start) with extra environment variables.
+    pub fn start_with_env(
+        cache: &Path,
+        data_dir: &Path,
+        extra: &[&str],
+        env: &[(&str, &str)],
+    ) -> Self {
+        // `WATCHDOG_PID=$$` asks for the daemon's own pid, as systemd sets
+        // it: a shell exports its pid and execs the daemon in its place.
+        let own_pid = env.iter().any(|(k, v)| *k == "WATCHDOG_PID" && *v == "$$");
+        let mut cmd = super::lamina(cache);
+        if own_pid {
+            let program = cmd.get_program().to_owned();
+            cmd = std::process::Command::new("sh");
+            cmd.args(["-c", "WATCHDOG_PID=$$ exec \"$0\" \"$@\""])
+                .arg(program)
+                .env("LAMINA_CACHE_DIR", cache)
+                .env_remove("LAMINA_LOG")
+                .env_remove("RUST_LOG");
+        }
+        let mut child = cmd
             .args(["serve", "--mock", "--listen", "127.0.0.1:0", "--data-dir"])
             .arg(data_dir)
             .args(extra)
+            .envs(env.iter().copied().filter(|(k, _)| *k != "WATCHDOG_PID"))
             .env_remove("LAMINA_TOKEN")
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
