@@ -691,3 +691,51 @@ fn talks_to_systemd_ready_watchdog_stopping() {
     assert!(stopping, "no STOPPING=1");
     assert!(served.child.wait().unwrap().success());
 }
+
+/// The unit file passes `systemd-analyze verify` (with ExecStart pointed at
+/// the built binary) and `security` rates its exposure at most "OK".
+#[test]
+fn the_systemd_unit_verifies() {
+    let tmp = tempfile::tempdir().unwrap();
+    let unit = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/systemd/lamina.service"
+    ))
+    .unwrap()
+    .replace("/usr/local/bin/lamina", env!("CARGO_BIN_EXE_lamina"));
+    let path = tmp.path().join("lamina.service");
+    std::fs::write(&path, unit).unwrap();
+    let out = std::process::Command::new("systemd-analyze")
+        .arg("verify")
+        .arg(&path)
+        .output()
+        .expect("systemd-analyze (package systemd; scripts/test installs it)");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    // Only complaints about this sandbox's missing users/groups are tolerated.
+    let problems: Vec<&str> = stderr
+        .lines()
+        .filter(|l| !l.trim().is_empty())
+        .filter(|l| !l.contains("Failed to resolve") && !l.contains("user") && !l.contains("group"))
+        .collect();
+    assert!(
+        out.status.success() && problems.is_empty(),
+        "verify: {stderr}"
+    );
+    let out = std::process::Command::new("systemd-analyze")
+        .args(["security", "--offline=true"])
+        .arg(&path)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    let level = text
+        .lines()
+        .find(|l| l.contains("Overall exposure level"))
+        .unwrap_or_else(|| panic!("no exposure level in {text}"));
+    let score: f64 = level
+        .split(':')
+        .nth(1)
+        .and_then(|r| r.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("cannot read {level}"));
+    assert!(score <= 3.0, "exposure {score} > 3.0: {level}");
+}
