@@ -34,6 +34,24 @@ pub fn read_plane(path: &Path) -> Result<Plane> {
     decode_plane(path, &bytes)
 }
 
+/// Read a grayscale image as a relative radiance slice of `width × height`:
+/// resampled bilinearly when its size differs, and scaled to `[0, 1]` by its
+/// maximum (a constant image is left as it is). This is how `lamina simulate`
+/// and the mock rig's scene files turn pictures into layers.
+pub fn read_radiance(path: &Path, width: usize, height: usize) -> Result<Plane> {
+    let plane = read_plane(path)?;
+    let (mn, mx) = (plane.min(), plane.max());
+    let mut p = if plane.width == width && plane.height == height {
+        plane
+    } else {
+        plane.resize_bilinear(width, height)
+    };
+    if mx > 0.0 && mx > mn {
+        p.scale(1.0 / mx);
+    }
+    Ok(p)
+}
+
 /// Decode the bytes of a PNG or TIFF file; `path` is only used in errors.
 pub fn decode_plane(path: &Path, bytes: &[u8]) -> Result<Plane> {
     if bytes.starts_with(PNG_MAGIC) {

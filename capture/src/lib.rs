@@ -67,8 +67,8 @@ pub use atomic::write_atomic;
 pub use capture::{CaptureDir, CaptureWriter, FrameFormat, MANIFEST_FILE};
 pub use error::{CaptureError, Result};
 pub use image_io::{
-    decode_plane, quantize_u16, read_plane, robust_range, write_png_u8_preview, write_png_u16,
-    write_tiff_f32, write_tiff_u16,
+    decode_plane, quantize_u16, read_plane, read_radiance, robust_range, write_png_u8_preview,
+    write_png_u16, write_tiff_f32, write_tiff_u16,
 };
 pub use manifest::{FrameEntry, FrameKind, Manifest, TruthEntry};
 pub use results::{

@@ -337,16 +337,5 @@ fn load_image(
     if !image.is_file() {
         return Err(bad("no such file".into()));
     }
-    let plane = lamina_capture::read_plane(&image).map_err(|e| bad(e.to_string()))?;
-    let (mn, mx) = (plane.min(), plane.max());
-    let mut p = if plane.width == w && plane.height == h {
-        plane
-    } else {
-        plane.resize_bilinear(w, h)
-    };
-    // Images are relative radiance: scaled to [0, 1] by the file's maximum.
-    if mx > 0.0 && mx > mn {
-        p.scale(1.0 / mx);
-    }
-    Ok(p)
+    lamina_capture::read_radiance(&image, w, h).map_err(|e| bad(e.to_string()))
 }

@@ -465,6 +465,22 @@ async fn send_file(
     }
 }
 
+/// 409 unless the capture is done (its results exist only then).
+fn require_done(r: &JobRecord, what: &str) -> Result<(), ApiError> {
+    if r.state == JobState::Done {
+        return Ok(());
+    }
+    Err(ApiError::new(
+        StatusCode::CONFLICT,
+        "not_done",
+        format!(
+            "capture {} is {}; {what} once it is done",
+            r.id,
+            r.state.as_str()
+        ),
+    ))
+}
+
 /// One raw frame (16-bit TIFF) by pitch and phase number (0-based).
 #[utoipa::path(get, path = "/api/v1/captures/{id}/frames/{pitch}/{phase}",
     params(("id" = String, Path), ("pitch" = u32, Path, description = "pitch, px"), ("phase" = u32, Path, description = "phase, 0-based")),
@@ -520,17 +536,7 @@ async fn get_slice(
             )));
         }
     };
-    if r.state != JobState::Done {
-        return Err(ApiError::new(
-            StatusCode::CONFLICT,
-            "not_done",
-            format!(
-                "capture {} is {}; slices exist once it is done",
-                r.id,
-                r.state.as_str()
-            ),
-        ));
-    }
+    require_done(&r, "slices exist")?;
     let path = d
         .store
         .capture_dir(&r.id)
@@ -546,17 +552,7 @@ async fn get_depth_profile(
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
     let r = load(&d, &id).await?;
-    if r.state != JobState::Done {
-        return Err(ApiError::new(
-            StatusCode::CONFLICT,
-            "not_done",
-            format!(
-                "capture {} is {}; the profile exists once it is done",
-                r.id,
-                r.state.as_str()
-            ),
-        ));
-    }
+    require_done(&r, "the depth profile exists")?;
     let path = d
         .store
         .capture_dir(&r.id)

@@ -78,19 +78,8 @@ fn load_layer(spec: &str, w: usize, h: usize) -> Result<(String, Layer)> {
             .with_context(|| format!("builtin texture '{id}' is not a number 0-14"))?;
         texture(id, w, h)
     } else {
-        let plane = lamina_capture::read_plane(std::path::Path::new(source))
-            .with_context(|| format!("reading layer image {source}"))?;
-        let (mn, mx) = (plane.min(), plane.max());
-        let mut p = if plane.width == w && plane.height == h {
-            plane
-        } else {
-            plane.resize_bilinear(w, h)
-        };
-        // Images are taken as relative radiance: scale to [0, 1] by the file's maximum.
-        if mx > 0.0 && mx > mn {
-            p.scale(1.0 / mx);
-        }
-        p
+        lamina_capture::read_radiance(std::path::Path::new(source), w, h)
+            .with_context(|| format!("reading layer image {source}"))?
     };
     Ok((source.to_string(), Layer { depth_t, radiance }))
 }
