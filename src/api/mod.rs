@@ -380,9 +380,17 @@ async fn list_captures(
     };
     let offset = q.offset;
     let d2 = d.clone();
-    let (records, total) = blocking(move || Ok(d2.store.list(offset, limit, state)?)).await?;
+    // Statuses read each done capture's summary.json: off the async workers.
+    let (captures, total) = blocking(move || {
+        let (records, total) = d2.store.list(offset, limit, state)?;
+        Ok((
+            records.into_iter().map(|r| status_of(&d2, r)).collect(),
+            total,
+        ))
+    })
+    .await?;
     Ok(Json(CaptureList {
-        captures: records.into_iter().map(|r| status_of(&d, r)).collect(),
+        captures,
         total,
         offset,
         limit,
@@ -406,7 +414,13 @@ async fn get_capture(
     Path(id): Path<String>,
 ) -> Result<Json<CaptureStatus>, ApiError> {
     let r = load(&d, &id).await?;
-    Ok(Json(status_of(&d, r)))
+    Ok(Json(status(&d, r).await?))
+}
+
+/// [`status_of`] on a blocking thread (it reads the result summary).
+async fn status(d: &Arc<Daemon>, r: JobRecord) -> Result<CaptureStatus, ApiError> {
+    let d = d.clone();
+    blocking(move || Ok(status_of(&d, r))).await
 }
 
 /// Cancel a queued or running capture.
@@ -423,11 +437,11 @@ async fn cancel_capture(
             let d2 = d.clone();
             let id = r.id.clone();
             let r = blocking(move || Ok(d2.transition(&id, JobState::Cancelled, None)?)).await?;
-            Ok((StatusCode::OK, Json(status_of(&d, r))))
+            Ok((StatusCode::OK, Json(status(&d, r).await?)))
         }
         JobState::Running | JobState::Solving => {
             d.request_cancel(&r.id);
-            Ok((StatusCode::ACCEPTED, Json(status_of(&d, r))))
+            Ok((StatusCode::ACCEPTED, Json(status(&d, r).await?)))
         }
         s => Err(ApiError::new(
             StatusCode::CONFLICT,
