@@ -81,6 +81,13 @@ pub struct RigConfig {
     pub projector: Option<String>,
     /// Camera selector.
     pub camera: Option<String>,
+    /// Trigger-controller selector. When set, the camera is started in
+    /// hardware-trigger mode and the controller fires each exposure.
+    pub trigger: Option<String>,
+    /// The camera input line the trigger controller is wired to.
+    pub trigger_line: u8,
+    /// XY stage selector (unattended scans).
+    pub stage: Option<String>,
     /// How long a capture waits for the rig when another holds it, seconds.
     pub lease_timeout_s: u64,
 }
@@ -93,6 +100,9 @@ impl Default for RigConfig {
             mock_faults: Vec::new(),
             projector: None,
             camera: None,
+            trigger: None,
+            trigger_line: 0,
+            stage: None,
             lease_timeout_s: 3600,
         }
     }
@@ -207,7 +217,14 @@ impl Config {
                 "[rig] needs projector and camera selectors, or mock = true for the simulated rig"
             );
         }
-        for s in self.rig.projector.iter().chain(&self.rig.camera) {
+        for s in self
+            .rig
+            .projector
+            .iter()
+            .chain(&self.rig.camera)
+            .chain(&self.rig.trigger)
+            .chain(&self.rig.stage)
+        {
             s.parse::<lamina_drivers::Selector>()
                 .map_err(|e| anyhow::anyhow!("[rig] {e}; {}", e.help()))?;
         }
@@ -310,6 +327,8 @@ mod tests {
         c.rig.mock_scene = Some("scene.toml".into());
         c.rig.projector = Some("mock".into());
         c.rig.camera = Some("mock".into());
+        c.rig.trigger = Some("mock".into());
+        c.rig.stage = Some("mock".into());
         let value = toml::Value::try_from(&c).unwrap();
         for (section, table) in value.as_table().unwrap() {
             assert!(

@@ -13,7 +13,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
-use lamina_drivers::{Camera, DeviceInfo, Projector, Slot};
+use lamina_drivers::{Camera, DeviceInfo, Projector, Slot, Stage, TriggerController};
 use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::histogram::Histogram;
 use tokio::sync::broadcast;
@@ -27,6 +27,12 @@ pub struct Rig {
     pub projector: Slot<Box<dyn Projector>>,
     /// The camera.
     pub camera: Slot<Box<dyn Camera>>,
+    /// The trigger controller wired to the camera's input, if the rig has one.
+    pub trigger: Option<Slot<Box<dyn TriggerController>>>,
+    /// The camera input line the trigger controller drives.
+    pub trigger_line: u8,
+    /// The XY stage, if the rig has one (unattended scans).
+    pub stage: Option<Slot<Box<dyn Stage>>>,
     /// What they are.
     pub devices: Vec<DeviceInfo>,
     /// Projector grid, px.
@@ -37,6 +43,9 @@ pub struct Rig {
     pub truth: Vec<(f64, lamina_solver::Plane)>,
     /// `mock` or `real`, for the manifest.
     pub kind: &'static str,
+    /// The simulation behind a mock rig (its scene and shared device state);
+    /// `None` for real rigs.
+    pub sim: Option<lamina_mock_hw::MockRig>,
 }
 
 impl std::fmt::Debug for Rig {

@@ -19,6 +19,7 @@ mod cache;
 mod cmd;
 mod config;
 mod daemon;
+mod devices;
 mod progress;
 mod rig;
 mod sequencer;
@@ -57,6 +58,8 @@ enum Command {
     Serve(cmd::serve::Args),
     /// Start a capture on a running daemon, follow it, and download its results.
     Capture(cmd::capture::Args),
+    /// List the devices every compiled-in backend sees, and what cannot be opened and why.
+    Devices(cmd::devices::Args),
     /// Check a configuration file, or print the commented example.
     Config {
         #[command(subcommand)]
@@ -75,6 +78,7 @@ fn main() {
         Command::Bench(a) => cmd::bench::run(a),
         Command::Serve(a) => cmd::serve::run(a),
         Command::Capture(a) => cmd::capture::run(a),
+        Command::Devices(a) => cmd::devices::run(a),
         Command::Config { action } => cmd::config::run(action),
     };
     if let Err(e) = result {

@@ -19,6 +19,7 @@
 //! caller.
 
 mod camera;
+mod discovery;
 mod error;
 mod info;
 mod lease;
@@ -27,6 +28,7 @@ mod stage;
 mod trigger;
 
 pub use camera::{Camera, CameraConfig, CameraFactory, CameraMode, Frame, TriggerMode};
+pub use discovery::{Discovery, Unusable};
 pub use error::{DriverError, Result};
 pub use info::{DeviceInfo, DeviceRole, Selector};
 pub use lease::{Lease, Slot};

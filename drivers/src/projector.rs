@@ -15,6 +15,12 @@ pub trait ProjectorFactory: Send + Sync {
     fn backend(&self) -> &'static str;
     /// The projectors this backend can see now.
     fn list(&self) -> Result<Vec<DeviceInfo>>;
+    /// What this backend sees, including devices it cannot open and why.
+    /// The default wraps [`list`](Self::list); backends that can tell a
+    /// device they may not open (permission, busy) override it.
+    fn discover(&self) -> crate::Discovery {
+        crate::Discovery::from_list(crate::DeviceRole::Projector, self.backend(), self.list())
+    }
     /// Opens the projector `selector` names.
     fn open(&self, selector: &Selector) -> Result<Box<dyn Projector>>;
 }

@@ -12,6 +12,12 @@ pub trait TriggerFactory: Send + Sync {
     fn backend(&self) -> &'static str;
     /// The controllers this backend can see now.
     fn list(&self) -> Result<Vec<DeviceInfo>>;
+    /// What this backend sees, including devices it cannot open and why.
+    /// The default wraps [`list`](Self::list); backends that can tell a
+    /// device they may not open (permission, busy) override it.
+    fn discover(&self) -> crate::Discovery {
+        crate::Discovery::from_list(crate::DeviceRole::Trigger, self.backend(), self.list())
+    }
     /// Opens the controller `selector` names.
     fn open(&self, selector: &Selector) -> Result<Box<dyn TriggerController>>;
 }

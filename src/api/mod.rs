@@ -602,17 +602,37 @@ pub struct DeviceList {
     pub resolution: [u32; 2],
     /// Devices.
     pub devices: Vec<DeviceView>,
+    /// What every compiled-in backend sees now, and what it cannot open and
+    /// why (one entry per role and backend, as `lamina devices` prints).
+    #[schema(value_type = Vec<Object>)]
+    pub discovered: Vec<lamina_drivers::Discovery>,
 }
 
 /// The rig's devices and who holds them.
 #[utoipa::path(get, path = "/api/v1/devices", responses((status = 200, body = DeviceList)))]
-async fn devices(State(d): State<Arc<Daemon>>) -> Json<DeviceList> {
-    let holder = |role: lamina_drivers::DeviceRole| match role {
-        lamina_drivers::DeviceRole::Projector => d.rig.projector.holder(),
-        lamina_drivers::DeviceRole::Camera => d.rig.camera.holder(),
-        _ => None,
+async fn devices(State(d): State<Arc<Daemon>>) -> Result<Json<DeviceList>, ApiError> {
+    use lamina_drivers::DeviceRole;
+    let holder = |role: DeviceRole| match role {
+        DeviceRole::Projector => d.rig.projector.holder(),
+        DeviceRole::Camera => d.rig.camera.holder(),
+        DeviceRole::Trigger => d.rig.trigger.as_ref().and_then(|s| s.holder()),
+        DeviceRole::Stage => d.rig.stage.as_ref().and_then(|s| s.holder()),
     };
-    Json(DeviceList {
+    // Discovery may scan a network or a bus: off the async workers, bounded.
+    let discovered = tokio::time::timeout(
+        DISCOVERY_TIMEOUT,
+        tokio::task::spawn_blocking(|| crate::devices::Backends::built_in().discover()),
+    )
+    .await
+    .map_err(|_| {
+        ApiError::new(
+            StatusCode::GATEWAY_TIMEOUT,
+            "discovery_timeout",
+            format!("device discovery took longer than {DISCOVERY_TIMEOUT:?}"),
+        )
+    })?
+    .map_err(|e| ApiError::internal(format!("device discovery panicked: {e}")))?;
+    Ok(Json(DeviceList {
         rig: d.rig.kind.to_string(),
         resolution: [d.rig.resolution.0, d.rig.resolution.1],
         devices: d
@@ -629,8 +649,12 @@ async fn devices(State(d): State<Arc<Daemon>>) -> Json<DeviceList> {
                 leased_by: holder(i.role),
             })
             .collect(),
-    })
+        discovered,
+    }))
 }
+
+/// How long `GET /api/v1/devices` waits for the backends' discovery.
+const DISCOVERY_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(15);
 
 /// Health.
 #[derive(Debug, Serialize, ToSchema)]

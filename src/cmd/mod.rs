@@ -6,6 +6,7 @@ pub mod bench_capture;
 pub mod capture;
 pub mod config;
 pub mod demo;
+pub mod devices;
 pub mod reproduce;
 pub mod serve;
 pub mod simulate;

@@ -235,6 +235,21 @@ fn capture(
         .camera
         .acquire(id.as_str(), lease_timeout)
         .map_err(driver_stop)?;
+    let mut trigger = match &rig.trigger {
+        Some(slot) => Some(
+            slot.acquire(id.as_str(), lease_timeout)
+                .map_err(driver_stop)?,
+        ),
+        None => None,
+    };
+    // With a trigger controller the camera waits for its pulse on the wired
+    // input line; without one, each exposure is a software trigger.
+    let trigger_mode = match trigger {
+        Some(_) => TriggerMode::Hardware {
+            line: rig.trigger_line,
+        },
+        None => TriggerMode::Software,
+    };
     let mode = camera
         .configure(&CameraConfig {
             exposure_us: settings.exposure_us,
@@ -271,7 +286,7 @@ fn capture(
         None => None,
     };
     projector.blank().map_err(driver_stop)?;
-    camera.start(TriggerMode::Software).map_err(driver_stop)?;
+    camera.start(trigger_mode).map_err(driver_stop)?;
     let frame_timeout = Duration::from_micros(u64::from(settings.exposure_us))
         + Duration::from_millis(settings.frame_timeout_ms);
     let total = settings.frame_count() as u32;
@@ -308,9 +323,11 @@ fn capture(
                 let shown = projector
                     .show(&pattern, SHOW_TIMEOUT)
                     .map_err(driver_stop)?;
-                let result = camera
-                    .trigger()
-                    .and_then(|()| grab(&mut **camera, frame_timeout, cancel));
+                let fired = match trigger.as_mut() {
+                    Some(board) => board.fire(SHOW_TIMEOUT).map(|_| ()),
+                    None => camera.trigger(),
+                };
+                let result = fired.and_then(|()| grab(&mut **camera, frame_timeout, cancel));
                 let frame = match result {
                     Ok(f) => f,
                     Err(DriverError::Cancelled) => {
@@ -377,7 +394,7 @@ fn capture(
                 // Restart acquisition: frames still in flight belong to the
                 // discarded stack.
                 camera.stop().map_err(driver_stop)?;
-                camera.start(TriggerMode::Software).map_err(driver_stop)?;
+                camera.start(trigger_mode).map_err(driver_stop)?;
                 verifier.resync();
                 continue 'attempt;
             }
@@ -388,6 +405,7 @@ fn capture(
     }
     camera.stop().map_err(driver_stop)?;
     projector.blank().map_err(driver_stop)?;
+    drop(trigger);
     drop(camera);
     drop(projector);
     // Every frame is on disk once the recorder has drained.
