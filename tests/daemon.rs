@@ -402,6 +402,20 @@ fn openapi_metrics_devices_and_listing_answer() {
     let devices = served.get_json("/api/v1/devices");
     assert_eq!(devices["resolution"], serde_json::json!([96, 96]));
     assert_eq!(devices["devices"].as_array().unwrap().len(), 2);
+    // Discovery covers every backend lamina knows, built in or not; one that
+    // is not built in says which feature builds it.
+    let discovered = devices["discovered"].as_array().unwrap();
+    for backend in [
+        "aravis", "v4l", "kms", "x11", "dlpc350", "dlpc900", "serial",
+    ] {
+        let d = discovered
+            .iter()
+            .find(|d| d["backend"] == backend)
+            .unwrap_or_else(|| panic!("{backend} missing from {devices}"));
+        for u in d["unusable"].as_array().unwrap() {
+            assert!(!u["help"].as_str().unwrap().is_empty(), "{u}");
+        }
+    }
     let id = served.start_capture(r#"{"pitches": [3, 4], "solve": {"skip": true}}"#);
     served.wait(&id);
     let (code, body) = served.get("/api/v1/metrics");
@@ -738,4 +752,47 @@ fn the_systemd_unit_verifies() {
         .and_then(|v| v.parse().ok())
         .unwrap_or_else(|| panic!("cannot read {level}"));
     assert!(score <= 3.0, "exposure {score} > 3.0: {level}");
+}
+
+#[test]
+fn a_trigger_controller_fires_each_exposure_of_a_hardware_triggered_camera() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = tmp.path().join("rig.toml");
+    std::fs::write(
+        &config,
+        "[rig]\nmock = true\ntrigger = \"mock\"\ntrigger_line = 1\nstage = \"mock\"\n",
+    )
+    .unwrap();
+    let served = Served::start(
+        &tmp.path().join("cache"),
+        &tmp.path().join("data"),
+        &["--config", config.to_str().unwrap()],
+    );
+    let devices = served.get_json("/api/v1/devices");
+    let roles: Vec<&str> = devices["devices"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|d| d["role"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        roles,
+        ["projector", "camera", "trigger", "stage"],
+        "{devices}"
+    );
+    // A camera in hardware-trigger mode exposes only on the board's pulses:
+    // without them every grab would time out and the capture would fail.
+    let id = served.start_capture(r#"{"pitches": [3, 7, 12], "solve": {"skip": true}}"#);
+    let status = served.wait(&id);
+    assert_eq!(status["state"], "done", "{status}");
+    assert_eq!(status["retakes"], 0, "{status}");
+    let dir = served.data_dir.join("captures").join(&id);
+    let manifest: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["frames"].as_array().unwrap().len(), 9);
+    let rig_devices = manifest["metadata"]["rig"]["devices"].as_array().unwrap();
+    assert!(
+        rig_devices.iter().any(|d| d["role"] == "trigger"),
+        "{rig_devices:?}"
+    );
 }
