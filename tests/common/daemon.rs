@@ -37,6 +37,21 @@ impl Served {
         extra: &[&str],
         env: &[(&str, &str)],
     ) -> Self {
+        Self::launch(cache, data_dir, &[&["--mock"], extra].concat(), env)
+    }
+
+    /// `lamina serve --config CONFIG` on whatever rig the file names (real
+    /// devices, or the simulated rig when it says `mock = true`).
+    pub fn start_with_config(cache: &Path, data_dir: &Path, config: &Path) -> Self {
+        Self::launch(
+            cache,
+            data_dir,
+            &["--config", config.to_str().expect("UTF-8 path")],
+            &[],
+        )
+    }
+
+    fn launch(cache: &Path, data_dir: &Path, extra: &[&str], env: &[(&str, &str)]) -> Self {
         // `WATCHDOG_PID=$$` asks for the daemon's own pid, as systemd sets
         // it: a shell exports its pid and execs the daemon in its place.
         let own_pid = env.iter().any(|(k, v)| *k == "WATCHDOG_PID" && *v == "$$");
@@ -51,7 +66,7 @@ impl Served {
                 .env_remove("RUST_LOG");
         }
         let mut child = cmd
-            .args(["serve", "--mock", "--listen", "127.0.0.1:0", "--data-dir"])
+            .args(["serve", "--listen", "127.0.0.1:0", "--data-dir"])
             .arg(data_dir)
             .args(extra)
             .envs(env.iter().copied().filter(|(k, _)| *k != "WATCHDOG_PID"))
