@@ -18,6 +18,7 @@
 //! parallelise rows and columns with rayon on large grids; the `_seq` variants never
 //! do, for callers that already run many transforms in parallel.
 
+use std::ops::Range;
 use std::sync::Arc;
 
 use rayon::prelude::*;
@@ -93,6 +94,14 @@ impl Spectrum {
         multiply_conj_accumulate(&mut self.data, &a.data, &b.data);
     }
 
+    /// `self = a ∘ conj(b)` (one pass instead of a copy and a product).
+    pub fn set_mul_conj(&mut self, a: &Spectrum, b: &Spectrum) {
+        debug_assert!(self.data.len() == a.data.len() && a.data.len() == b.data.len());
+        for ((c, &x), &y) in self.data.iter_mut().zip(&a.data).zip(&b.data) {
+            *c = x * y.conj();
+        }
+    }
+
     /// `self ∘= b`.
     pub fn mul_assign(&mut self, b: &Spectrum) {
         multiply_in_place(&mut self.data, &b.data);
@@ -161,6 +170,28 @@ impl std::fmt::Debug for Fft2d {
 /// Number of rows (or columns) one rayon task handles, for `len`-sample lines.
 fn lines_per_task(len: usize) -> usize {
     (8192 / len.max(1)).max(1)
+}
+
+thread_local! {
+    /// The half-spectrum row buffer of the calling thread, reused across
+    /// transforms: allocating it per call (hundreds of kB) cost page faults and
+    /// zeroing on every FFT of the model inversion (~10% of its time).
+    static ROWS: std::cell::RefCell<Vec<Complex32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// Runs `f` with the calling thread's row buffer, `len` long (contents
+/// unspecified).
+fn with_rows<R>(len: usize, f: impl FnOnce(&mut [Complex32]) -> R) -> R {
+    ROWS.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut buf) => {
+            if buf.len() < len {
+                buf.resize(len, Complex32::new(0.0, 0.0));
+            }
+            f(&mut buf[..len])
+        }
+        // Re-entered from a nested transform on the same thread: a fresh buffer.
+        Err(_) => f(&mut vec![Complex32::new(0.0, 0.0); len]),
+    })
 }
 
 impl Fft2d {
@@ -277,12 +308,57 @@ impl Fft2d {
         self.inverse(&mut s, grid);
     }
 
+    /// Forward transform of a grid whose rows outside `nonzero_rows` are all
+    /// zero (they are not read), on the calling thread: the row transforms of
+    /// the zero rows are skipped.
+    pub fn forward_seq_rows(&self, input: &[f32], out: &mut Spectrum, nonzero_rows: Range<usize>) {
+        self.forward_impl_rows(input, out, false, nonzero_rows);
+    }
+
+    /// Normalised inverse transform that writes only the rows in `rows` of
+    /// `out` (the others are left as they were), on the calling thread.
+    pub fn inverse_seq_rows(&self, spec: &mut Spectrum, out: &mut [f32], rows: Range<usize>) {
+        self.inverse_impl_rows(spec, out, false, rows);
+    }
+
     fn forward_impl(&self, input: &[f32], out: &mut Spectrum, par: bool) {
+        self.forward_impl_rows(input, out, par, 0..self.height);
+    }
+
+    fn forward_impl_rows(
+        &self,
+        input: &[f32],
+        out: &mut Spectrum,
+        par: bool,
+        nonzero: Range<usize>,
+    ) {
         let (w, h, b) = (self.width, self.height, self.bins);
         assert_eq!(input.len(), w * h, "input is not {w}x{h}");
         assert_eq!((out.bins, out.height), (b, h), "spectrum of the wrong size");
-        // Rows: real -> complex into a row-major (H x bins) buffer.
-        let mut rows = vec![Complex32::new(0.0, 0.0); h * b];
+        assert!(
+            nonzero.start <= nonzero.end && nonzero.end <= h,
+            "row range outside the grid"
+        );
+        with_rows(h * b, |rows| {
+            self.forward_with(input, out, par, nonzero, rows)
+        });
+    }
+
+    fn forward_with(
+        &self,
+        input: &[f32],
+        out: &mut Spectrum,
+        par: bool,
+        nonzero: Range<usize>,
+        rows: &mut [Complex32],
+    ) {
+        let (w, h, b) = (self.width, self.height, self.bins);
+        // Rows: real -> complex into a row-major (H x bins) buffer; zero rows
+        // have a zero transform.
+        rows[..nonzero.start * b].fill(Complex32::new(0.0, 0.0));
+        rows[nonzero.end * b..].fill(Complex32::new(0.0, 0.0));
+        let input = &input[nonzero.start * w..nonzero.end * w];
+        let live = &mut rows[nonzero.start * b..nonzero.end * b];
         let row_job = |scratch: &mut (Vec<f32>, Vec<Complex32>),
                        (src, dst): (&[f32], &mut [Complex32])| {
             for (s, d) in src.chunks_exact(w).zip(dst.chunks_exact_mut(b)) {
@@ -298,14 +374,14 @@ impl Fft2d {
         if par {
             input
                 .par_chunks(w * g)
-                .zip(rows.par_chunks_mut(b * g))
+                .zip(live.par_chunks_mut(b * g))
                 .for_each_init(init, row_job);
         } else {
             let mut sc = init();
-            row_job(&mut sc, (input, &mut rows));
+            row_job(&mut sc, (input, live));
         }
         // Transpose to bin-major and transform the columns.
-        transpose(&rows, h, b, &mut out.data, par);
+        transpose(rows, h, b, &mut out.data, par);
         let scratch_len = self.col_fwd.get_inplace_scratch_len();
         let col_job = |scratch: &mut Vec<Complex32>, chunk: &mut [Complex32]| {
             self.col_fwd.process_with_scratch(chunk, scratch);
@@ -321,7 +397,21 @@ impl Fft2d {
     }
 
     fn inverse_impl(&self, spec: &mut Spectrum, out: &mut [f32], par: bool) {
+        self.inverse_impl_rows(spec, out, par, 0..self.height);
+    }
+
+    fn inverse_impl_rows(
+        &self,
+        spec: &mut Spectrum,
+        out: &mut [f32],
+        par: bool,
+        wanted: Range<usize>,
+    ) {
         let (w, h, b) = (self.width, self.height, self.bins);
+        assert!(
+            wanted.start <= wanted.end && wanted.end <= h,
+            "row range outside the grid"
+        );
         assert_eq!(out.len(), w * h, "output is not {w}x{h}");
         assert_eq!(
             (spec.bins, spec.height),
@@ -340,9 +430,24 @@ impl Fft2d {
             let mut sc = init();
             col_job(&mut sc, &mut spec.data);
         }
-        let mut rows = vec![Complex32::new(0.0, 0.0); h * b];
-        transpose(&spec.data, b, h, &mut rows, par);
-        let norm = 1.0 / (w * h) as f32;
+        with_rows(h * b, |rows| {
+            transpose(&spec.data, b, h, rows, par);
+            self.inverse_rows_with(rows, out, par, wanted);
+        });
+    }
+
+    /// The row (complex → real) half of the inverse, for the `wanted` rows.
+    fn inverse_rows_with(
+        &self,
+        rows: &mut [Complex32],
+        out: &mut [f32],
+        par: bool,
+        wanted: Range<usize>,
+    ) {
+        let (w, b) = (self.width, self.bins);
+        let rows = &mut rows[wanted.start * b..wanted.end * b];
+        let out = &mut out[wanted.start * w..wanted.end * w];
+        let norm = 1.0 / (w * self.height) as f32;
         let even = w % 2 == 0;
         let row_job = |scratch: &mut Vec<Complex32>, (src, dst): (&mut [Complex32], &mut [f32])| {
             for (s, d) in src.chunks_exact_mut(b).zip(dst.chunks_exact_mut(w)) {
@@ -363,7 +468,7 @@ impl Fft2d {
                 .for_each_init(init, row_job);
         } else {
             let mut sc = init();
-            row_job(&mut sc, (&mut rows, out));
+            row_job(&mut sc, (rows, out));
         }
     }
 }
@@ -459,6 +564,41 @@ mod tests {
             let mut back2 = fft.grid_zeros();
             fft.inverse_seq(&mut s2, &mut back2);
             assert!(back.iter().zip(&back2).all(|(a, b)| (a - b).abs() < 1e-6));
+        }
+    }
+
+    #[test]
+    fn row_ranged_transforms_equal_the_full_ones() {
+        let (w, h) = (20, 17);
+        let fft = Fft2d::new(w, h);
+        let mut grid = vec![0.0f32; w * h];
+        for (i, v) in grid.iter_mut().enumerate().skip(4 * w).take(9 * w) {
+            *v = ((i * 37 % 101) as f32 / 50.0) - 1.0;
+        }
+        let mut full = fft.spectrum_zeros();
+        fft.forward_seq(&grid, &mut full);
+        // A dirty spectrum: the ranged transform must overwrite every value.
+        let mut ranged = Spectrum {
+            data: vec![Complex32::new(7.0, -3.0); full.data.len()],
+            ..fft.spectrum_zeros()
+        };
+        fft.forward_seq_rows(&grid, &mut ranged, 4..13);
+        assert_eq!(full.data, ranged.data);
+        // The ranged inverse writes exactly the asked rows.
+        let mut back_full = vec![0.0f32; w * h];
+        fft.inverse_seq(&mut full.clone(), &mut back_full);
+        let mut back = vec![9.0f32; w * h];
+        fft.inverse_seq_rows(&mut full, &mut back, 6..11);
+        for y in 0..h {
+            for x in 0..w {
+                let i = y * w + x;
+                if (6..11).contains(&y) {
+                    assert_eq!(back[i], back_full[i]);
+                    assert!((back[i] - grid[i]).abs() < 1e-5);
+                } else {
+                    assert_eq!(back[i], 9.0);
+                }
+            }
         }
     }
 

@@ -399,8 +399,10 @@ impl Operator {
             self.fft.forward_seq(&ws.qgrid, &mut ws.tmp);
             ws.acc.mul_acc(&ws.tmp, ks);
         }
-        self.fft.inverse_seq(&mut ws.acc, &mut ws.ogrid);
         let r = self.r;
+        // Only the domain's rows are kept.
+        self.fft
+            .inverse_seq_rows(&mut ws.acc, &mut ws.ogrid, r..r + self.h);
         for y in 0..self.h {
             out[y * self.w..(y + 1) * self.w]
                 .copy_from_slice(&ws.ogrid[(y + r) * gw + r..(y + r) * gw + r + self.w]);
@@ -445,10 +447,11 @@ impl Operator {
             dst.copy_from_slice(&y[yy * self.w..(yy + 1) * self.w]);
             self.mask_border_row(yy, dst);
         }
-        self.fft.forward_seq(&ws.ygrid, &mut ws.acc);
+        // The residual grid is zero outside the domain's rows.
+        self.fft
+            .forward_seq_rows(&ws.ygrid, &mut ws.acc, r..r + self.h);
         for (i, acc_i) in acc.iter_mut().enumerate() {
-            ws.tmp.data.copy_from_slice(&ws.acc.data);
-            ws.tmp.mul_conj_assign(&self.kspec[i]);
+            ws.tmp.set_mul_conj(&ws.acc, &self.kspec[i]);
             self.fft.inverse_seq(&mut ws.tmp, &mut ws.ogrid);
             let p = &self.illum[f][i];
             for yy in 0..self.ph {
