@@ -46,6 +46,9 @@ impl Backends {
         // One line per backend crate, behind its feature:
         // #[cfg(feature = "aravis")]
         // b.cameras.push(Box::new(lamina_driver_aravis::AravisFactory::new()));
+        #[cfg(feature = "v4l")]
+        b.cameras
+            .push(Box::new(lamina_driver_v4l::V4lFactory::new()));
         #[cfg(feature = "serial")]
         b.triggers
             .push(Box::new(lamina_driver_serial::SerialTriggerFactory::new()));
