@@ -60,6 +60,14 @@
 //! - `Hardware`: `device_unsupported`. V4L2 has no standard trigger control;
 //!   use a GenICam camera (aravis backend) for hardware triggering.
 //!
+//! # Testing
+//! `tests/fake.rs` drives [`V4lCamera`] over fake [`VideoDevice`]s (format
+//! substitution, padded rows, short `bytesused`, sequence gaps and wrap,
+//! corrupt buffers, end-of-frame timestamps, silence). `tests/shim.rs`
+//! builds `shim/fake_v4l.c` with `cc` and re-runs itself under
+//! `LD_PRELOAD`, so the real [`V4l2Device`] and the unchanged `v4l` crate
+//! stream from a memory-backed `/dev/video0` (no kernel module needed).
+//!
 //! # Threads
 //! [`V4lCamera`] is `Send`, not `Sync`: one thread owns it. Every wait is a
 //! `poll` with the caller's timeout; nothing blocks without a bound.
