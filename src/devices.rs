@@ -46,6 +46,8 @@ impl Backends {
         // One line per backend crate, behind its feature:
         // #[cfg(feature = "aravis")]
         // b.cameras.push(Box::new(lamina_driver_aravis::AravisFactory::new()));
+        #[cfg(feature = "dlp-usb")]
+        b.projectors.extend(lamina_driver_dlp::usb::factories());
         b.note_missing();
         b
     }

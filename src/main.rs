@@ -60,6 +60,9 @@ enum Command {
     Capture(cmd::capture::Args),
     /// List the devices every compiled-in backend sees, and what cannot be opened and why.
     Devices(cmd::devices::Args),
+    /// TI DLP tools: `replay` resends a recorded USB capture (a replay, not a protocol).
+    #[cfg(feature = "dlp-usb")]
+    Dlp(cmd::dlp::Args),
     /// Check a configuration file, or print the commented example.
     Config {
         #[command(subcommand)]
@@ -79,6 +82,8 @@ fn main() {
         Command::Serve(a) => cmd::serve::run(a),
         Command::Capture(a) => cmd::capture::run(a),
         Command::Devices(a) => cmd::devices::run(a),
+        #[cfg(feature = "dlp-usb")]
+        Command::Dlp(a) => cmd::dlp::run(a),
         Command::Config { action } => cmd::config::run(action),
     };
     if let Err(e) = result {

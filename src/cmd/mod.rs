@@ -7,6 +7,8 @@ pub mod capture;
 pub mod config;
 pub mod demo;
 pub mod devices;
+#[cfg(feature = "dlp-usb")]
+pub mod dlp;
 pub mod reproduce;
 pub mod serve;
 pub mod simulate;

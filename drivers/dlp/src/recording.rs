@@ -26,7 +26,7 @@
 use std::collections::HashMap;
 use std::io::Cursor;
 
-use pcap_file::DataLink;
+pub use pcap_file::DataLink;
 use pcap_file::pcapng::{Block, PcapNgReader};
 
 /// What kind of OUT transfer, with its addressing.
@@ -382,6 +382,36 @@ fn note_device(out: &mut Recording, bus: u16, address: u16, vendor_id: u16, prod
 /// Builders of USBPcap and usbmon packets, for writing synthetic captures in
 /// tests (the inverse of the parsers above, kept next to them).
 pub mod synth {
+    use std::borrow::Cow;
+    use std::time::Duration;
+
+    use pcap_file::DataLink;
+    use pcap_file::pcapng::PcapNgWriter;
+    use pcap_file::pcapng::blocks::enhanced_packet::EnhancedPacketBlock;
+    use pcap_file::pcapng::blocks::interface_description::InterfaceDescriptionBlock;
+
+    /// A pcapng file with one interface of `linktype` holding `packets`.
+    pub fn pcapng(linktype: DataLink, packets: &[Vec<u8>]) -> Vec<u8> {
+        let mut w = PcapNgWriter::new(Vec::new()).expect("writing to memory");
+        w.write_pcapng_block(InterfaceDescriptionBlock {
+            linktype,
+            snaplen: 65535,
+            options: vec![],
+        })
+        .expect("writing to memory");
+        for (i, p) in packets.iter().enumerate() {
+            w.write_pcapng_block(EnhancedPacketBlock {
+                interface_id: 0,
+                timestamp: Duration::from_millis(i as u64),
+                original_len: p.len() as u32,
+                data: Cow::Borrowed(p),
+                options: vec![],
+            })
+            .expect("writing to memory");
+        }
+        w.into_inner()
+    }
+
     /// A USBPcap packet: header (27 bytes, or 28 with `stage` for control)
     /// followed by `data`.
     pub fn usbpcap(

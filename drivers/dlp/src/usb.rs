@@ -72,11 +72,13 @@ pub struct RusbTransport {
     ep_in: u8,
     ep_out: u8,
     name: String,
+    id: String,
 }
 
 impl RusbTransport {
     /// Opens `device`, finds the interface with an interrupt IN and OUT
-    /// endpoint, detaches the kernel driver from it and claims it.
+    /// endpoint, detaches the kernel driver from it and claims it. `name`
+    /// appears in errors.
     pub fn open(device: &Device<Context>, name: String) -> Result<Self> {
         let err = |op, e| usb_error(&name, op, e, Duration::ZERO);
         let config = device
@@ -121,7 +123,13 @@ impl RusbTransport {
             ep_in,
             ep_out,
             name,
+            id: usb_id(device),
         })
+    }
+
+    /// The device's `BBB-DDD` id.
+    pub fn id(&self) -> &str {
+        &self.id
     }
 }
 
@@ -225,7 +233,8 @@ impl DlpFactory {
         for device in self.devices()? {
             let info = device_info(self.controller, usb_id(&device));
             if selector.matches(&info) {
-                let transport = RusbTransport::open(&device, info.display_name())?;
+                let transport =
+                    RusbTransport::open(&device, format!("{}:{}", info.backend, info.id))?;
                 return Ok(Dlpc::new(transport, self.controller, timeout));
             }
         }
@@ -272,7 +281,7 @@ impl ProjectorFactory for DlpFactory {
 
     fn open(&self, selector: &Selector) -> Result<Box<dyn Projector>> {
         let dlpc = self.open_session(selector)?;
-        let info = device_info(self.controller, dlpc.transport().name().to_string());
+        let info = device_info(self.controller, dlpc.transport().id().to_string());
         Ok(Box::new(DlpProjector::new(
             dlpc,
             info,
@@ -280,6 +289,14 @@ impl ProjectorFactory for DlpFactory {
             ShowTiming::default(),
         )))
     }
+}
+
+/// The `dlpc350` and `dlpc900` factories, for the daemon's backend registry.
+pub fn factories() -> Vec<Box<dyn ProjectorFactory>> {
+    vec![
+        Box::new(DlpFactory::new(Controller::Dlpc350)),
+        Box::new(DlpFactory::new(Controller::Dlpc900)),
+    ]
 }
 
 /// Resends recorded OUT transfers to one device (`lamina dlp replay`).
