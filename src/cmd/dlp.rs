@@ -61,8 +61,11 @@ pub fn run(args: Args) -> Result<()> {
     }
 }
 
+/// A replay target: vendor id, product id, and optionally (bus, address).
+type Target = (u16, u16, Option<(u8, u8)>);
+
 /// `VID:PID[@BBB-DDD]`.
-fn parse_device(s: &str) -> Result<(u16, u16, Option<(u8, u8)>)> {
+fn parse_device(s: &str) -> Result<Target> {
     let bad = || format!("--device '{s}' is not VID:PID[@BBB-DDD] in hex, e.g. 0451:c900");
     let (ids, at) = match s.split_once('@') {
         Some((ids, at)) => (ids, Some(at)),

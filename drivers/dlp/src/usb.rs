@@ -189,19 +189,19 @@ impl DlpFactory {
         Self { controller }
     }
 
-    fn context(&self) -> Result<Context> {
-        Context::new().map_err(|e| {
-            usb_error(
-                self.controller.backend(),
-                "initialise libusb",
-                e,
-                Duration::ZERO,
-            )
-        })
-    }
-
+    /// The matching devices. A host where libusb cannot start (no USB
+    /// subsystem, no `/dev/bus/usb`) has none, rather than an error.
     fn devices(&self) -> Result<Vec<Device<Context>>> {
-        let ctx = self.context()?;
+        let ctx = match Context::new() {
+            Ok(ctx) => ctx,
+            Err(e) => {
+                tracing::debug!(
+                    backend = self.controller.backend(),
+                    "libusb unavailable: {e}"
+                );
+                return Ok(Vec::new());
+            }
+        };
         let list = ctx.devices().map_err(|e| {
             usb_error(
                 self.controller.backend(),
