@@ -52,6 +52,8 @@ impl Backends {
         #[cfg(feature = "serial")]
         b.triggers
             .push(Box::new(lamina_driver_serial::SerialTriggerFactory::new()));
+        #[cfg(feature = "dlp-usb")]
+        b.projectors.extend(lamina_driver_dlp::usb::factories());
         b.note_missing();
         b
     }
