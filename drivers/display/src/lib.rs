@@ -3,6 +3,8 @@
 
 pub mod clock;
 pub mod gamma;
+#[cfg(any(feature = "kms", feature = "x11"))]
+mod poll;
 pub mod render;
 
 #[cfg(feature = "kms")]

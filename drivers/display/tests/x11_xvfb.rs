@@ -159,3 +159,132 @@ fn every_capture_pattern_is_on_screen_exactly_before_the_trigger() {
         (times[53] - times[0]) / 1_000_000
     );
 }
+
+#[test]
+fn black_white_and_raster_levels_reach_the_screen_unchanged() {
+    let (w, h) = (64u32, 48u32);
+    let x = Xvfb::start(w, h);
+    let mut projector = x.open();
+    let shooter = x.client();
+    // Every 8-bit level, so a gamma ramp or dithering would show.
+    let levels: Vec<u8> = (0..w * h).map(|i| (i * 7 % 256) as u8).collect();
+    let raster = Pattern::Raster {
+        width: w,
+        height: h,
+        pixels: levels.into(),
+    };
+    for pattern in [Pattern::White, raster, Pattern::Black] {
+        projector.show(&pattern, Duration::from_secs(5)).unwrap();
+        let shot = screenshot(&shooter, w as u16, h as u16);
+        let (bad, first) = mismatches(&shot, &pattern, w);
+        assert_eq!(bad, 0, "{}: {bad} pixels differ, first {first:?}", pattern.describe());
+    }
+    projector.show(&Pattern::White, Duration::from_secs(5)).unwrap();
+    projector.blank().unwrap();
+    let shot = screenshot(&shooter, w as u16, h as u16);
+    assert_eq!(mismatches(&shot, &Pattern::Black, w).0, 0, "blank leaves white on screen");
+}
+
+#[test]
+fn a_show_the_server_does_not_complete_times_out_and_the_next_one_works() {
+    let (w, h) = (64u32, 48u32);
+    let x = Xvfb::start(w, h);
+    let mut projector = x.open();
+    let other = x.client();
+    let first = Pattern::Checker {
+        pitch_px: 4,
+        shift_px: [0, 0],
+    };
+    let before = projector.show(&first, Duration::from_secs(5)).unwrap();
+    // Another client grabs the server: it stops serving us, so our present
+    // (small enough to sit in the socket buffer) never completes.
+    other.grab_server().unwrap();
+    other.get_input_focus().unwrap().reply().unwrap();
+    let e = projector
+        .show(&Pattern::White, Duration::from_millis(300))
+        .unwrap_err();
+    assert_eq!(e.code(), "device_timeout", "{e}");
+    assert!(e.is_transient());
+    other.ungrab_server().unwrap();
+    other.flush().unwrap();
+    // The projector recovers: the late completion is skipped, the next
+    // pattern is shown and timed after the first.
+    let second = Pattern::Checker {
+        pitch_px: 5,
+        shift_px: [2, 2],
+    };
+    let after = projector.show(&second, Duration::from_secs(5)).unwrap();
+    assert!(after.at_ns > before.at_ns);
+    let shot = screenshot(&other, w as u16, h as u16);
+    let (bad, first_bad) = mismatches(&shot, &second, w);
+    assert_eq!(bad, 0, "{bad} pixels differ after recovery, first {first_bad:?}");
+}
+
+#[test]
+fn a_server_that_stops_reading_cannot_hang_show() {
+    // A 640×480 frame (1.2 MB) does not fit in the socket buffer, so with
+    // the server grabbed by another client the upload itself stalls.
+    let x = Xvfb::start(640, 480);
+    let mut projector = x.open();
+    let other = x.client();
+    other.grab_server().unwrap();
+    other.get_input_focus().unwrap().reply().unwrap();
+    let e = projector
+        .show(&Pattern::White, Duration::from_millis(300))
+        .unwrap_err();
+    assert_eq!(e.code(), "device_timeout", "{e}");
+    other.ungrab_server().unwrap();
+    other.flush().unwrap();
+    // A half-written request leaves the connection unusable: said so.
+    let e = projector
+        .show(&Pattern::Black, Duration::from_secs(1))
+        .unwrap_err();
+    assert_eq!(e.code(), "device_disconnected", "{e}");
+    assert!(e.to_string().contains("reopen"), "{e}");
+}
+
+#[test]
+fn a_display_without_a_server_is_a_clear_error() {
+    // Find a display number nobody serves.
+    let n = (4000..5000)
+        .find(|n| !std::path::Path::new(&format!("/tmp/.X11-unix/X{n}")).exists())
+        .unwrap();
+    let f = X11Factory::with_default_display(None);
+    let e = f
+        .open(&format!("x11:display=:{n}").parse().unwrap())
+        .err()
+        .unwrap();
+    assert_eq!(e.code(), "device_disconnected", "{e}");
+    let msg = e.to_string();
+    assert!(msg.contains(&format!(":{n}")) && msg.contains("no X server"), "{msg}");
+    // No display at all: the error says where to set one.
+    let e = f.open(&"x11".parse().unwrap()).err().unwrap();
+    assert_eq!(e.code(), "bad_selector");
+    assert!(e.to_string().contains("DISPLAY"), "{e}");
+    // Discovery reports the backend unusable with the same reason.
+    let d = f.discover();
+    assert!(d.devices.is_empty());
+    assert_eq!(d.unusable[0].error, "bad_selector");
+}
+
+#[test]
+fn outputs_are_listed_and_found_by_name() {
+    let x = Xvfb::start(320, 240);
+    let f = X11Factory::with_default_display(Some(x.display.clone()));
+    let listed = f.list().unwrap();
+    assert_eq!(listed.len(), 1, "{listed:?}");
+    let d = &listed[0];
+    assert_eq!(d.backend, "x11");
+    assert_eq!(d.id, format!("{}/screen", x.display));
+    assert_eq!(d.model.as_deref(), Some("320x240+0+0"));
+    // The listed id opens the same output.
+    let p = f
+        .open(&format!("x11:id={}", d.id).parse().unwrap())
+        .unwrap();
+    assert_eq!(p.info().id, d.id);
+    assert_eq!(p.resolution(), (320, 240));
+    drop(p);
+    let e = f.open(&x.selector(",output=HDMI-9")).err().unwrap();
+    assert_eq!(e.code(), "device_not_found", "{e}");
+    assert!(e.to_string().contains("HDMI-9"));
+}

@@ -54,7 +54,8 @@ use x11rb::rust_connection::{DefaultStream, RustConnection};
 
 use crate::render;
 use outputs::{OutputState, choose_output};
-use stream::{DeadlineStream, wait_ready};
+use crate::poll::wait_ready;
+use stream::DeadlineStream;
 
 /// Backend name, as in selectors (`x11:display=:0,output=DVI-I-1`).
 pub const BACKEND: &str = "x11";

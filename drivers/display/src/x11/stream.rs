@@ -13,11 +13,13 @@
 use std::cell::Cell;
 use std::io::{self, IoSlice};
 use std::os::fd::{AsFd, BorrowedFd};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
-use rustix::event::{PollFd, PollFlags};
+use rustix::event::PollFlags;
 use x11rb::rust_connection::{DefaultStream, PollMode, Stream};
 use x11rb::utils::RawFdContainer;
+
+use crate::poll::wait_ready;
 
 /// The X11 socket with a per-operation deadline. `Send`, not `Sync` (the
 /// deadline is a `Cell`): one thread owns the connection.
@@ -39,30 +41,6 @@ impl DeadlineStream {
     /// Sets the deadline of the blocking waits that follow.
     pub(crate) fn set_deadline(&self, deadline: Instant) {
         self.deadline.set(deadline);
-    }
-}
-
-/// Waits until `fd` is ready for `flags` or `deadline` passes; `Ok(false)`
-/// on timeout. Retries on `EINTR`.
-pub(crate) fn wait_ready(fd: BorrowedFd<'_>, flags: PollFlags, deadline: Instant) -> io::Result<bool> {
-    loop {
-        let left = deadline.saturating_duration_since(Instant::now());
-        if left.is_zero() {
-            return Ok(false);
-        }
-        // Round up so a sub-millisecond remainder still waits.
-        let left = left.max(Duration::from_micros(1));
-        let timeout = rustix::time::Timespec {
-            tv_sec: left.as_secs() as i64,
-            tv_nsec: i64::from(left.subsec_nanos()),
-        };
-        let mut fds = [PollFd::from_borrowed_fd(fd, flags)];
-        match rustix::event::poll(&mut fds, Some(&timeout)) {
-            Ok(0) => continue,
-            Ok(_) => return Ok(true),
-            Err(rustix::io::Errno::INTR) => continue,
-            Err(e) => return Err(e.into()),
-        }
     }
 }
 
@@ -112,6 +90,7 @@ impl AsFd for DeadlineStream {
 mod tests {
     use super::*;
     use std::os::unix::net::UnixStream;
+    use std::time::Duration;
 
     #[test]
     fn a_silent_peer_times_out_instead_of_hanging() {
