@@ -46,6 +46,12 @@ impl Backends {
         // One line per backend crate, behind its feature:
         // #[cfg(feature = "aravis")]
         // b.cameras.push(Box::new(lamina_driver_aravis::AravisFactory::new()));
+        #[cfg(feature = "kms")]
+        b.projectors
+            .push(Box::new(lamina_driver_display::KmsFactory::new()));
+        #[cfg(feature = "x11")]
+        b.projectors
+            .push(Box::new(lamina_driver_display::X11Factory::new()));
         b.note_missing();
         b
     }

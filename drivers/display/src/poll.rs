@@ -8,7 +8,11 @@ use rustix::event::{PollFd, PollFlags};
 
 /// Waits until `fd` is ready for `flags` or `deadline` passes; `Ok(false)`
 /// on timeout. Retries on `EINTR`.
-pub(crate) fn wait_ready(fd: BorrowedFd<'_>, flags: PollFlags, deadline: Instant) -> io::Result<bool> {
+pub(crate) fn wait_ready(
+    fd: BorrowedFd<'_>,
+    flags: PollFlags,
+    deadline: Instant,
+) -> io::Result<bool> {
     loop {
         let left = deadline.saturating_duration_since(Instant::now());
         if left.is_zero() {
@@ -27,4 +31,3 @@ pub(crate) fn wait_ready(fd: BorrowedFd<'_>, flags: PollFlags, deadline: Instant
         }
     }
 }
-

@@ -39,7 +39,11 @@ pub fn render_xrgb8888(pattern: &Pattern, width: u32, height: u32, stride: usize
 
     match pattern {
         Pattern::Black | Pattern::White => {
-            let v = if matches!(pattern, Pattern::White) { 255 } else { 0 };
+            let v = if matches!(pattern, Pattern::White) {
+                255
+            } else {
+                0
+            };
             for row in out.chunks_mut(stride).take(height as usize) {
                 fill_gray(&mut row[..row_bytes], v);
             }
@@ -50,7 +54,9 @@ pub fn render_xrgb8888(pattern: &Pattern, width: u32, height: u32, stride: usize
             let p = i64::from((*pitch_px).max(1));
             let mut rows: [Option<Vec<u8>>; 2] = [None, None];
             for (y, row) in out.chunks_mut(stride).take(height as usize).enumerate() {
-                let parity = (i64::from(y as u32) - shift_px[1]).div_euclid(p).rem_euclid(2) as usize;
+                let parity = (i64::from(y as u32) - shift_px[1])
+                    .div_euclid(p)
+                    .rem_euclid(2) as usize;
                 let template = rows[parity].get_or_insert_with(|| {
                     let mut t = vec![0u8; row_bytes];
                     for x in 0..width {

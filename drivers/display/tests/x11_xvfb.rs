@@ -27,7 +27,15 @@ struct Xvfb {
 impl Xvfb {
     fn start(width: u32, height: u32) -> Self {
         let mut child = Command::new("Xvfb")
-            .args(["-displayfd", "1", "-nolisten", "tcp", "-noreset", "-screen", "0"])
+            .args([
+                "-displayfd",
+                "1",
+                "-nolisten",
+                "tcp",
+                "-noreset",
+                "-screen",
+                "0",
+            ])
             .arg(format!("{width}x{height}x24"))
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
@@ -56,7 +64,9 @@ impl Xvfb {
     }
 
     fn selector(&self, extra: &str) -> Selector {
-        format!("x11:display={}{extra}", self.display).parse().unwrap()
+        format!("x11:display={}{extra}", self.display)
+            .parse()
+            .unwrap()
     }
 
     fn open(&self) -> Box<dyn Projector> {
@@ -89,7 +99,10 @@ fn screenshot(conn: &RustConnection, w: u16, h: u16) -> Vec<[u8; 3]> {
     assert_eq!(img.depth, 24);
     assert_eq!(img.data.len(), usize::from(w) * usize::from(h) * 4);
     // 32-bit pixels 0x00RRGGBB in the server's (little-endian) order.
-    img.data.chunks_exact(4).map(|p| [p[2], p[1], p[0]]).collect()
+    img.data
+        .chunks_exact(4)
+        .map(|p| [p[2], p[1], p[0]])
+        .collect()
 }
 
 /// How many pixels differ from the pattern, and the first that does.
@@ -144,12 +157,22 @@ fn every_capture_pattern_is_on_screen_exactly_before_the_trigger() {
             shown.at_ns
         );
         if let Some(&prev) = times.last() {
-            assert!(shown.at_ns > prev, "{}: time went from {prev} to {}", pattern.describe(), shown.at_ns);
+            assert!(
+                shown.at_ns > prev,
+                "{}: time went from {prev} to {}",
+                pattern.describe(),
+                shown.at_ns
+            );
         }
         times.push(shown.at_ns);
         let shot = screenshot(&shooter, w as u16, h as u16);
         let (bad, first) = mismatches(&shot, pattern, w);
-        assert_eq!(bad, 0, "{}: {bad} pixels differ, first {first:?}", pattern.describe());
+        assert_eq!(
+            bad,
+            0,
+            "{}: {bad} pixels differ, first {first:?}",
+            pattern.describe()
+        );
     }
     let gaps: Vec<u64> = times.windows(2).map(|t| (t[1] - t[0]) / 1000).collect();
     eprintln!(
@@ -177,12 +200,23 @@ fn black_white_and_raster_levels_reach_the_screen_unchanged() {
         projector.show(&pattern, Duration::from_secs(5)).unwrap();
         let shot = screenshot(&shooter, w as u16, h as u16);
         let (bad, first) = mismatches(&shot, &pattern, w);
-        assert_eq!(bad, 0, "{}: {bad} pixels differ, first {first:?}", pattern.describe());
+        assert_eq!(
+            bad,
+            0,
+            "{}: {bad} pixels differ, first {first:?}",
+            pattern.describe()
+        );
     }
-    projector.show(&Pattern::White, Duration::from_secs(5)).unwrap();
+    projector
+        .show(&Pattern::White, Duration::from_secs(5))
+        .unwrap();
     projector.blank().unwrap();
     let shot = screenshot(&shooter, w as u16, h as u16);
-    assert_eq!(mismatches(&shot, &Pattern::Black, w).0, 0, "blank leaves white on screen");
+    assert_eq!(
+        mismatches(&shot, &Pattern::Black, w).0,
+        0,
+        "blank leaves white on screen"
+    );
 }
 
 #[test]
@@ -217,7 +251,10 @@ fn a_show_the_server_does_not_complete_times_out_and_the_next_one_works() {
     assert!(after.at_ns > before.at_ns);
     let shot = screenshot(&other, w as u16, h as u16);
     let (bad, first_bad) = mismatches(&shot, &second, w);
-    assert_eq!(bad, 0, "{bad} pixels differ after recovery, first {first_bad:?}");
+    assert_eq!(
+        bad, 0,
+        "{bad} pixels differ after recovery, first {first_bad:?}"
+    );
 }
 
 #[test]
@@ -256,7 +293,10 @@ fn a_display_without_a_server_is_a_clear_error() {
         .unwrap();
     assert_eq!(e.code(), "device_disconnected", "{e}");
     let msg = e.to_string();
-    assert!(msg.contains(&format!(":{n}")) && msg.contains("no X server"), "{msg}");
+    assert!(
+        msg.contains(&format!(":{n}")) && msg.contains("no X server"),
+        "{msg}"
+    );
     // No display at all: the error says where to set one.
     let e = f.open(&"x11".parse().unwrap()).err().unwrap();
     assert_eq!(e.code(), "bad_selector");

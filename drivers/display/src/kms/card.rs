@@ -85,8 +85,11 @@ pub trait KmsCard: Send {
     /// A new XRGB8888 framebuffer of `width`×`height` (a dumb buffer).
     fn create_framebuffer(&mut self, width: u32, height: u32) -> io::Result<Framebuffer>;
     /// Maps `fb` and lets `draw` write its pixels (`pitch`-strided rows).
-    fn write_framebuffer(&mut self, fb: &Framebuffer, draw: &mut dyn FnMut(&mut [u8]))
-    -> io::Result<()>;
+    fn write_framebuffer(
+        &mut self,
+        fb: &Framebuffer,
+        draw: &mut dyn FnMut(&mut [u8]),
+    ) -> io::Result<()>;
     /// Frees `fb` and its dumb buffer.
     fn destroy_framebuffer(&mut self, fb: &Framebuffer) -> io::Result<()>;
     /// Modesets: `crtc` scans out `fb` to `connector` in `mode` (the

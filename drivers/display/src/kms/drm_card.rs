@@ -72,7 +72,12 @@ impl DrmCard {
 
 impl KmsCard for DrmCard {
     fn driver(&mut self) -> io::Result<String> {
-        Ok(self.card.get_driver()?.name().to_string_lossy().into_owned())
+        Ok(self
+            .card
+            .get_driver()?
+            .name()
+            .to_string_lossy()
+            .into_owned())
     }
 
     fn monotonic_timestamps(&mut self) -> io::Result<bool> {
@@ -223,15 +228,15 @@ impl KmsCard for DrmCard {
         let events = self.card.receive_events()?;
         Ok(Some(
             events
-            .filter_map(|e| match e {
-                Event::PageFlip(f) => Some(FlipEvent {
-                    crtc: u32::from(f.crtc),
-                    sequence: f.frame,
-                    time: f.duration,
-                }),
-                _ => None,
-            })
-            .collect(),
+                .filter_map(|e| match e {
+                    Event::PageFlip(f) => Some(FlipEvent {
+                        crtc: u32::from(f.crtc),
+                        sequence: f.frame,
+                        time: f.duration,
+                    }),
+                    _ => None,
+                })
+                .collect(),
         ))
     }
 }

@@ -261,8 +261,7 @@ pub(crate) fn choose_mode(
         })?,
         None => best(modes.iter().collect()).ok_or_else(|| DriverError::Unsupported {
             device: device.to_string(),
-            what: "a connector without modes (no EDID read: check the cable, or give mode=)"
-                .into(),
+            what: "a connector without modes (no EDID read: check the cable, or give mode=)".into(),
         })?,
     };
     Ok(chosen)
@@ -295,10 +294,12 @@ impl ProjectorFactory for KmsFactory {
             selector.get("connector").map(str::to_string),
         );
         if let Some(id) = selector.get("id") {
-            let (c, n) = id.rsplit_once(':').ok_or_else(|| DriverError::BadSelector {
-                selector: selector.to_string(),
-                reason: "a kms id is `card:connector`, e.g. `/dev/dri/card0:HDMI-A-1`".into(),
-            })?;
+            let (c, n) = id
+                .rsplit_once(':')
+                .ok_or_else(|| DriverError::BadSelector {
+                    selector: selector.to_string(),
+                    reason: "a kms id is `card:connector`, e.g. `/dev/dri/card0:HDMI-A-1`".into(),
+                })?;
             card.get_or_insert_with(|| c.into());
             connector.get_or_insert_with(|| n.to_string());
         }
@@ -396,10 +397,13 @@ impl KmsProjector {
             });
         }
         let mode = choose_mode(&connector.modes, mode, &device)?;
-        let &crtc = connector.crtcs.first().ok_or_else(|| DriverError::Unsupported {
-            device: device.clone(),
-            what: "a connector no CRTC can drive (all in use?)".into(),
-        })?;
+        let &crtc = connector
+            .crtcs
+            .first()
+            .ok_or_else(|| DriverError::Unsupported {
+                device: device.clone(),
+                what: "a connector no CRTC can drive (all in use?)".into(),
+            })?;
         let driver = card.driver().map_err(io_err)?;
         let saved_gamma = set_identity_gamma(card.as_mut(), crtc, &device)?;
         let (w, h) = (u32::from(mode.width), u32::from(mode.height));

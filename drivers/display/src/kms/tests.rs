@@ -42,7 +42,10 @@ impl Script {
     fn new() -> Self {
         Self {
             driver: "vkms".into(),
-            connectors: vec![connector(33, "HDMI-A-1", false), connector(34, "DVI-D-1", true)],
+            connectors: vec![
+                connector(33, "HDMI-A-1", false),
+                connector(34, "DVI-D-1", true),
+            ],
             monotonic: true,
             gamma: [Vec::new(), Vec::new(), Vec::new()],
             gamma_sticks: true,
@@ -151,7 +154,11 @@ impl KmsCard for ScriptedCard {
     ) -> io::Result<()> {
         let mut s = self.0.lock().unwrap();
         assert_ne!(s.scanout, Some(fb.id), "drawing into the buffer on screen");
-        assert_ne!(s.queued, Some(fb.id), "drawing into a buffer a flip may latch");
+        assert_ne!(
+            s.queued,
+            Some(fb.id),
+            "drawing into a buffer a flip may latch"
+        );
         draw(&mut s.fbs.get_mut(&fb.id).unwrap().1);
         Ok(())
     }
@@ -259,12 +266,22 @@ fn the_native_mode_wins_then_the_largest_then_the_fastest() {
     let e = choose_mode(&no_edid, Some((1920, 1080, None)), "d").unwrap_err();
     assert_eq!(e.code(), "invalid_device_setting");
     assert!(e.to_string().contains("1024x768@75"), "{e}");
-    assert_eq!(choose_mode(&[], None, "d").unwrap_err().code(), "device_unsupported");
+    assert_eq!(
+        choose_mode(&[], None, "d").unwrap_err().code(),
+        "device_unsupported"
+    );
     let s: Selector = "kms:mode=1024x768@60".parse().unwrap();
-    assert_eq!(parse_mode(&s, "1024x768@60").unwrap(), (1024, 768, Some(60)));
+    assert_eq!(
+        parse_mode(&s, "1024x768@60").unwrap(),
+        (1024, 768, Some(60))
+    );
     assert_eq!(parse_mode(&s, "1024x768").unwrap(), (1024, 768, None));
     for bad in ["1024", "x768", "1024x768@", "axb"] {
-        assert_eq!(parse_mode(&s, bad).unwrap_err().code(), "bad_selector", "{bad}");
+        assert_eq!(
+            parse_mode(&s, bad).unwrap_err().code(),
+            "bad_selector",
+            "{bad}"
+        );
     }
 }
 
@@ -293,7 +310,10 @@ fn open_modesets_the_native_mode_in_black_with_identity_gamma() {
     }
     drop(p);
     let s = shared.lock().unwrap();
-    assert_eq!(s.gamma[0], curve, "the operator's ramp is restored on close");
+    assert_eq!(
+        s.gamma[0], curve,
+        "the operator's ramp is restored on close"
+    );
     assert!(s.fbs.is_empty(), "framebuffers freed");
 }
 
@@ -327,7 +347,11 @@ fn each_show_draws_the_back_buffer_flips_and_reports_the_latch_time() {
         assert!(shown.at_ns > last);
         last = shown.at_ns;
         let (w, h, screen) = s.screen();
-        assert!(screen == expected_screen(&pattern, w, h), "{}", pattern.describe());
+        assert!(
+            screen == expected_screen(&pattern, w, h),
+            "{}",
+            pattern.describe()
+        );
         fronts.push(s.scanout.unwrap());
     }
     // Double-buffered: the two buffers alternate on screen.
@@ -400,7 +424,10 @@ fn another_drm_master_is_reported_as_busy() {
     let e = KmsProjector::open(card, "/dev/dri/card0", c, None).unwrap_err();
     assert_eq!(e.code(), "device_busy");
     assert!(e.to_string().contains("DRM master"), "{e}");
-    assert!(shared.lock().unwrap().fbs.is_empty(), "buffers freed on failure");
+    assert!(
+        shared.lock().unwrap().fbs.is_empty(),
+        "buffers freed on failure"
+    );
 }
 
 #[test]
@@ -441,7 +468,10 @@ fn discovery_lists_connected_connectors_with_their_modes() {
     let listed = f.list().unwrap();
     assert_eq!(listed.len(), 1, "{listed:?}");
     let d = &listed[0];
-    assert_eq!(d.id, format!("{}:DVI-D-1", dir.path().join("card1").display()));
+    assert_eq!(
+        d.id,
+        format!("{}:DVI-D-1", dir.path().join("card1").display())
+    );
     assert_eq!(d.vendor.as_deref(), Some("vkms"));
     assert_eq!(
         d.model.as_deref(),
@@ -449,7 +479,9 @@ fn discovery_lists_connected_connectors_with_their_modes() {
     );
     assert!(f.discover().unusable.is_empty());
     // The listed id opens that connector.
-    let p = f.open(&format!("kms:id={}", d.id).parse().unwrap()).unwrap();
+    let p = f
+        .open(&format!("kms:id={}", d.id).parse().unwrap())
+        .unwrap();
     assert_eq!(p.info().id, d.id);
 }
 
@@ -464,11 +496,18 @@ fn connectors_are_chosen_by_name_or_as_the_first_connected() {
     assert_eq!(p.resolution(), (800, 600));
     let card1 = dir.path().join("card1");
     let e = f
-        .open(&format!("kms:card={},connector=HDMI-A-1", card1.display()).parse().unwrap())
+        .open(
+            &format!("kms:card={},connector=HDMI-A-1", card1.display())
+                .parse()
+                .unwrap(),
+        )
         .err()
         .unwrap();
     assert_eq!(e.code(), "device_disconnected", "{e}");
-    let e = f.open(&"kms:connector=DP-9".parse().unwrap()).err().unwrap();
+    let e = f
+        .open(&"kms:connector=DP-9".parse().unwrap())
+        .err()
+        .unwrap();
     assert_eq!(e.code(), "device_not_found", "{e}");
 }
 
@@ -478,12 +517,18 @@ fn a_card_we_may_not_open_is_permission_denied_with_the_video_group() {
     let d = f.discover();
     assert!(d.devices.is_empty());
     assert_eq!(d.unusable.len(), 1);
-    assert_eq!(d.unusable[0].what, dir.path().join("card1").display().to_string());
+    assert_eq!(
+        d.unusable[0].what,
+        dir.path().join("card1").display().to_string()
+    );
     assert_eq!(d.unusable[0].error, "device_permission_denied");
     assert!(d.unusable[0].message.contains("video group"));
     assert!(d.unusable[0].help.contains("udev rule"));
     // Opening says so too, rather than "not found".
-    let e = f.open(&"kms:connector=DVI-D-1".parse().unwrap()).err().unwrap();
+    let e = f
+        .open(&"kms:connector=DVI-D-1".parse().unwrap())
+        .err()
+        .unwrap();
     assert_eq!(e.code(), "device_permission_denied", "{e}");
 }
 

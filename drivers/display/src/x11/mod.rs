@@ -40,21 +40,21 @@ use lamina_drivers::{
 use rustix::event::PollFlags;
 use x11rb::connection::{Connection, RequestConnection};
 use x11rb::errors::{ConnectError, ConnectionError, ReplyError, ReplyOrIdError};
+use x11rb::protocol::Event;
 use x11rb::protocol::present::{self, CompleteKind, CompleteMode, CompleteNotifyEvent};
 use x11rb::protocol::randr;
-use x11rb::wrapper::ConnectionExt as _;
 use x11rb::protocol::xproto::{
     self, ConfigureWindowAux, ConnectionExt as _, CreateGCAux, CreateWindowAux, EventMask,
     ImageFormat, ImageOrder, Rectangle, StackMode, VisualClass, WindowClass,
 };
-use x11rb::protocol::Event;
 use x11rb::reexports::x11rb_protocol::parse_display::{self, ConnectAddress};
 use x11rb::reexports::x11rb_protocol::xauth;
 use x11rb::rust_connection::{DefaultStream, RustConnection};
+use x11rb::wrapper::ConnectionExt as _;
 
+use crate::poll::wait_ready;
 use crate::render;
 use outputs::{OutputState, choose_output};
-use crate::poll::wait_ready;
 use stream::DeadlineStream;
 
 /// Backend name, as in selectors (`x11:display=:0,output=DVI-I-1`).
@@ -101,10 +101,12 @@ impl X11Factory {
             selector.get("output").map(str::to_string),
         );
         if let Some(id) = selector.get("id") {
-            let (d, o) = id.rsplit_once('/').ok_or_else(|| DriverError::BadSelector {
-                selector: selector.to_string(),
-                reason: "an x11 id is `display/output`, e.g. `:0/DVI-I-1`".into(),
-            })?;
+            let (d, o) = id
+                .rsplit_once('/')
+                .ok_or_else(|| DriverError::BadSelector {
+                    selector: selector.to_string(),
+                    reason: "an x11 id is `display/output`, e.g. `:0/DVI-I-1`".into(),
+                })?;
             display.get_or_insert_with(|| d.to_string());
             output.get_or_insert_with(|| o.to_string());
         }
@@ -131,7 +133,9 @@ impl X11Factory {
         for o in &outputs {
             match o.usable(&device) {
                 Ok(()) => devices.push(output_info(display, o)),
-                Err(e) if o.connected => unusable.push(Unusable::new(format!("{display}/{}", o.name), &e)),
+                Err(e) if o.connected => {
+                    unusable.push(Unusable::new(format!("{display}/{}", o.name), &e))
+                }
                 Err(_) => {}
             }
         }
@@ -211,7 +215,7 @@ fn connect(display: &str, deadline: Instant) -> Result<(Conn, usize)> {
         let stream = match addr {
             ConnectAddress::Hostname(host, port) => connect_tcp(host, port, deadline),
             ConnectAddress::Socket(path) => {
-                UnixStream::connect(path).and_then(DefaultStream::from_unix_stream)
+                connect_unix(&path).and_then(DefaultStream::from_unix_stream)
             }
             _ => continue,
         };
@@ -228,34 +232,33 @@ fn connect(display: &str, deadline: Instant) -> Result<(Conn, usize)> {
             .flatten()
             .unwrap_or_default();
         let stream = DeadlineStream::new(stream, deadline);
-        let conn = RustConnection::connect_to_stream_with_auth_info(
-            stream, screen, auth_name, auth_data,
-        )
-        .map_err(|e| match e {
-            ConnectError::SetupAuthenticate(_) | ConnectError::SetupFailed(_) => {
-                DriverError::PermissionDenied {
-                    device: format!(
-                        "{device} (the server refused us: {e}; give the service the \
+        let conn =
+            RustConnection::connect_to_stream_with_auth_info(stream, screen, auth_name, auth_data)
+                .map_err(|e| match e {
+                    ConnectError::SetupAuthenticate(_) | ConnectError::SetupFailed(_) => {
+                        DriverError::PermissionDenied {
+                            device: format!(
+                                "{device} (the server refused us: {e}; give the service the \
                          display's XAUTHORITY cookie or allow it with `xhost +si:localuser:lamina`)"
-                    ),
-                }
-            }
-            ConnectError::IoError(io) if io.kind() == std::io::ErrorKind::TimedOut => {
-                DriverError::Timeout {
-                    device: device.clone(),
-                    operation: "connect",
-                    after: OPEN_TIMEOUT,
-                }
-            }
-            ConnectError::InvalidScreen => DriverError::NotFound {
-                role: "projector",
-                selector: format!("x11:display={display} (no such screen)"),
-            },
-            other => DriverError::Disconnected {
-                device: device.clone(),
-                reason: format!("X11 connection setup failed: {other}"),
-            },
-        })?;
+                            ),
+                        }
+                    }
+                    ConnectError::IoError(io) if io.kind() == std::io::ErrorKind::TimedOut => {
+                        DriverError::Timeout {
+                            device: device.clone(),
+                            operation: "connect",
+                            after: OPEN_TIMEOUT,
+                        }
+                    }
+                    ConnectError::InvalidScreen => DriverError::NotFound {
+                        role: "projector",
+                        selector: format!("x11:display={display} (no such screen)"),
+                    },
+                    other => DriverError::Disconnected {
+                        device: device.clone(),
+                        reason: format!("X11 connection setup failed: {other}"),
+                    },
+                })?;
         return Ok((conn, screen));
     }
     Err(DriverError::Disconnected {
@@ -265,6 +268,15 @@ fn connect(display: &str, deadline: Instant) -> Result<(Conn, usize)> {
             failure.map(|e| format!(": {e}")).unwrap_or_default()
         ),
     })
+}
+
+/// The server's abstract socket first (Linux X servers listen on both; it
+/// stays reachable from a service with `PrivateTmp=yes`, which hides
+/// `/tmp/.X11-unix`), then the socket file.
+fn connect_unix(path: &str) -> std::io::Result<UnixStream> {
+    use std::os::linux::net::SocketAddrExt;
+    let abstract_addr = std::os::unix::net::SocketAddr::from_abstract_name(path.as_bytes())?;
+    UnixStream::connect_addr(&abstract_addr).or_else(|_| UnixStream::connect(path))
 }
 
 fn connect_tcp(
@@ -291,7 +303,10 @@ fn reply_error(device: &str, e: ReplyError) -> DriverError {
         ReplyError::ConnectionError(e) => connection_error(device, e, "request", OPEN_TIMEOUT),
         ReplyError::X11Error(e) => DriverError::Protocol {
             device: device.to_string(),
-            reason: format!("X error {:?} (request {}.{})", e.error_kind, e.major_opcode, e.minor_opcode),
+            reason: format!(
+                "X error {:?} (request {}.{})",
+                e.error_kind, e.major_opcode, e.minor_opcode
+            ),
         },
     }
 }
@@ -401,7 +416,11 @@ fn check_visual(conn: &Conn, screen: usize, device: &str) -> Result<bool> {
     }
     match setup.pixmap_formats.iter().find(|f| f.depth == 24) {
         Some(f) if f.bits_per_pixel == 32 => {}
-        _ => return Err(unsupported("a 24-bit pixmap format other than 32 bits per pixel".into())),
+        _ => {
+            return Err(unsupported(
+                "a 24-bit pixmap format other than 32 bits per pixel".into(),
+            ));
+        }
     }
     Ok(setup.image_byte_order == ImageOrder::MSB_FIRST)
 }
@@ -426,9 +445,36 @@ impl X11Projector {
             "X Present"
         );
 
+        // A compositing manager redirects even override-redirect windows
+        // into an offscreen pixmap: Present would then complete when the
+        // pixmap is updated, before the compositor puts it on screen.
+        let cm = format!("_NET_WM_CM_S{screen}");
+        let cm_atom = conn
+            .intern_atom(false, cm.as_bytes())
+            .map_err(cx)?
+            .reply()
+            .map_err(rq)?
+            .atom;
+        let owner = conn
+            .get_selection_owner(cm_atom)
+            .map_err(cx)?
+            .reply()
+            .map_err(rq)?
+            .owner;
+        let x_display = display;
+        if owner != x11rb::NONE {
+            tracing::warn!(
+                "a compositing manager runs on {x_display}: shown-at times may precede the \
+                 pattern on screen; stop it or have it unredirect fullscreen windows"
+            );
+        }
+
         let outputs = outputs::query(&conn, root).map_err(rq)?;
         let chosen = choose_output(&outputs, output, selector, &device)?;
-        let crtc = chosen.crtc.clone().expect("choose_output returns active outputs");
+        let crtc = chosen
+            .crtc
+            .clone()
+            .expect("choose_output returns active outputs");
         outputs::check_transform(&conn, &crtc, &chosen.name, &device)?;
         let saved_gamma = outputs::set_identity_gamma(&conn, crtc.id, &chosen.name, &device)?;
 
@@ -472,15 +518,19 @@ impl X11Projector {
         )
         .map_err(cx)?;
         conn.map_window(window).map_err(cx)?;
-        conn.configure_window(window, &ConfigureWindowAux::new().stack_mode(StackMode::ABOVE))
-            .map_err(cx)?;
+        conn.configure_window(
+            window,
+            &ConfigureWindowAux::new().stack_mode(StackMode::ABOVE),
+        )
+        .map_err(cx)?;
         let gc = new_id(&conn, &device)?;
         conn.create_gc(gc, window, &CreateGCAux::new().graphics_exposures(0))
             .map_err(cx)?;
         let mut pixmaps = [0; 2];
         for p in &mut pixmaps {
             *p = new_id(&conn, &device)?;
-            conn.create_pixmap(24, *p, window, size.0, size.1).map_err(cx)?;
+            conn.create_pixmap(24, *p, window, size.0, size.1)
+                .map_err(cx)?;
         }
         conn.prefetch_maximum_request_bytes();
         // One round trip: every request above is processed (and any error
@@ -494,8 +544,14 @@ impl X11Projector {
                 });
             }
         }
-        let x_display = display;
-        tracing::info!(x_display, output = %chosen.name, width = size.0, height = size.1, "x11 projector open");
+
+        tracing::info!(
+            x_display,
+            output = %chosen.name,
+            width = size.0,
+            height = size.1,
+            "x11 projector open"
+        );
 
         let info = output_info(display, chosen);
         let mut p = Self {
@@ -515,7 +571,7 @@ impl X11Projector {
             msb_first,
             saved_gamma,
             broken: None,
-            timeout: OPEN_TIMEOUT,
+            timeout: BLANK_TIMEOUT,
         };
         p.present(&Pattern::Black, Instant::now() + BLANK_TIMEOUT)?;
         Ok(p)
@@ -676,13 +732,22 @@ impl X11Projector {
         for (i, chunk) in self.image.chunks(rows * stride).enumerate() {
             let y = (i * rows) as i16;
             let n = (chunk.len() / stride) as u16;
-            self.conn
-                .put_image(ImageFormat::Z_PIXMAP, pixmap, self.gc, w, n, 0, y, 0, 24, chunk)?;
+            self.conn.put_image(
+                ImageFormat::Z_PIXMAP,
+                pixmap,
+                self.gc,
+                w,
+                n,
+                0,
+                y,
+                0,
+                24,
+                chunk,
+            )?;
         }
         // Scans run for hours without input: keep the screen saver and
         // DPMS from blanking the projector.
-        self.conn
-            .force_screen_saver(xproto::ScreenSaver::RESET)?;
+        self.conn.force_screen_saver(xproto::ScreenSaver::RESET)?;
         let target_msc = self.last_msc.map_or(0, |m| m + 1);
         present::pixmap(
             &self.conn,

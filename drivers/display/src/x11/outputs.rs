@@ -145,19 +145,16 @@ pub(crate) fn choose_output<'a>(
     device: &str,
 ) -> Result<&'a OutputState> {
     let chosen = match want {
-        Some(name) => outputs
-            .iter()
-            .find(|o| o.name == name)
-            .ok_or_else(|| {
-                tracing::warn!(
-                    available = ?outputs.iter().map(|o| &o.name).collect::<Vec<_>>(),
-                    "no X output named {name}"
-                );
-                DriverError::NotFound {
-                    role: "projector",
-                    selector: selector.to_string(),
-                }
-            })?,
+        Some(name) => outputs.iter().find(|o| o.name == name).ok_or_else(|| {
+            tracing::warn!(
+                available = ?outputs.iter().map(|o| &o.name).collect::<Vec<_>>(),
+                "no X output named {name}"
+            );
+            DriverError::NotFound {
+                role: "projector",
+                selector: selector.to_string(),
+            }
+        })?,
         None => {
             let active: Vec<&OutputState> = outputs
                 .iter()
@@ -206,7 +203,12 @@ pub(crate) fn check_transform(
         // Servers without transform support cannot be scaling either.
         Err(ReplyError::X11Error(_)) => return Ok(()),
         Err(ReplyError::ConnectionError(e)) => {
-            return Err(super::connection_error(device, e, "open", super::OPEN_TIMEOUT));
+            return Err(super::connection_error(
+                device,
+                e,
+                "open",
+                super::OPEN_TIMEOUT,
+            ));
         }
     };
     const ONE: i32 = 1 << 16;
@@ -306,7 +308,10 @@ mod tests {
             output("DVI-I-1", true, Some((1024, 768))),
         ];
         let s = sel("x11:output=DVI-I-1");
-        assert_eq!(choose_output(&outs, Some("DVI-I-1"), &s, "d").unwrap().name, "DVI-I-1");
+        assert_eq!(
+            choose_output(&outs, Some("DVI-I-1"), &s, "d").unwrap().name,
+            "DVI-I-1"
+        );
         let e = choose_output(&outs, Some("HDMI-9"), &sel("x11:output=HDMI-9"), "d").unwrap_err();
         assert_eq!(e.code(), "device_not_found");
         assert!(e.to_string().contains("HDMI-9"));
@@ -314,8 +319,14 @@ mod tests {
 
     #[test]
     fn without_a_name_exactly_one_active_output_is_needed() {
-        let one = [output("DVI-I-1", true, Some((1024, 768))), output("VGA-1", false, None)];
-        assert_eq!(choose_output(&one, None, &sel("x11"), "d").unwrap().name, "DVI-I-1");
+        let one = [
+            output("DVI-I-1", true, Some((1024, 768))),
+            output("VGA-1", false, None),
+        ];
+        assert_eq!(
+            choose_output(&one, None, &sel("x11"), "d").unwrap().name,
+            "DVI-I-1"
+        );
         let two = [
             output("eDP-1", true, Some((1024, 768))),
             output("DVI-I-1", true, Some((1024, 768))),
@@ -325,7 +336,9 @@ mod tests {
         assert!(e.to_string().contains("eDP-1, DVI-I-1"), "{e}");
         let none = [output("VGA-1", false, None)];
         assert_eq!(
-            choose_output(&none, None, &sel("x11"), "d").unwrap_err().code(),
+            choose_output(&none, None, &sel("x11"), "d")
+                .unwrap_err()
+                .code(),
             "device_not_found"
         );
     }
