@@ -54,6 +54,12 @@ impl Backends {
             .push(Box::new(lamina_driver_serial::SerialTriggerFactory::new()));
         #[cfg(feature = "dlp-usb")]
         b.projectors.extend(lamina_driver_dlp::usb::factories());
+        #[cfg(feature = "kms")]
+        b.projectors
+            .push(Box::new(lamina_driver_display::KmsFactory::new()));
+        #[cfg(feature = "x11")]
+        b.projectors
+            .push(Box::new(lamina_driver_display::X11Factory::new()));
         b.note_missing();
         b
     }
