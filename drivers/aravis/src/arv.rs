@@ -21,6 +21,13 @@ pub(crate) static ARAVIS_LOCK: Mutex<()> = Mutex::new(());
 /// bound of every control call.
 pub(crate) const CONTROL_TIMEOUT_MS: u64 = 500;
 
+/// How long the GigE Vision stream waits for a frame's missing packets, µs
+/// (Aravis's default is 100 ms, which a loaded host overruns).
+const FRAME_RETENTION_US: u32 = 500_000;
+
+/// The smallest stream socket buffer, bytes.
+const MIN_SOCKET_BUFFER: usize = 1 << 20;
+
 /// One device in Aravis's list.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct ListedDevice {
@@ -235,13 +242,24 @@ impl Transport for ArvTransport {
             .camera
             .create_stream()
             .map_err(|e| map_glib("creating the stream", &e))?;
-        if let Some(gv) = stream.downcast_ref::<GvStream>() {
-            gv.set_socket_buffer(GvStreamSocketBuffer::Auto);
-        }
         let payload = self
             .camera
             .payload()
             .map_err(|e| map_glib("PayloadSize", &e))? as usize;
+        if let Some(gv) = stream.downcast_ref::<GvStream>() {
+            // `Auto` sizes the socket buffer to one payload, which for small
+            // frames holds fewer packets (with the kernel's per-packet
+            // overhead) than one frame has: the trailer is lost. A fixed
+            // size of several frames, at least MIN_SOCKET_BUFFER, holds a
+            // whole burst; the kernel caps it at net.core.rmem_max.
+            gv.set_socket_buffer(GvStreamSocketBuffer::Fixed);
+            gv.set_socket_buffer_size(
+                i32::try_from((4 * payload).max(MIN_SOCKET_BUFFER)).unwrap_or(i32::MAX),
+            );
+            // Keep an unfinished frame (waiting for resent packets) up to
+            // FRAME_RETENTION_US before giving it up as incomplete.
+            gv.set_frame_retention(FRAME_RETENTION_US);
+        }
         for _ in 0..buffers.max(1) {
             stream.push_buffer(aravis::Buffer::new_allocate(payload));
         }

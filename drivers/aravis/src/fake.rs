@@ -179,7 +179,7 @@ impl FakeGigeCamera {
         // The closure holds a reference on the GObject; `shutdown` frees the
         // closure (and so the reference) before our own reference drops.
         let (gv_ref, loss, count) = (
-            std::sync::Mutex::new(gv.clone()),
+            std::sync::Mutex::new((gv.clone(), options.lost_packet_ratio)),
             base_loss.clone(),
             sent.clone(),
         );
@@ -191,12 +191,16 @@ impl FakeGigeCamera {
                 // set here applies to this frame.
                 let n = count.fetch_add(1, Ordering::SeqCst);
                 let dropped = drops.contains(&n) || dark_from.is_some_and(|d| n >= d);
-                let gv = gv_ref.lock().unwrap_or_else(|p| p.into_inner());
-                gv.set_gvsp_lost_ratio(if dropped {
+                let ratio = if dropped {
                     1.0
                 } else {
                     f64::from_bits(loss.load(Ordering::SeqCst))
-                });
+                };
+                let mut gv = gv_ref.lock().unwrap_or_else(|p| p.into_inner());
+                if gv.1 != ratio {
+                    gv.0.set_gvsp_lost_ratio(ratio);
+                    gv.1 = ratio;
+                }
                 drop(gv);
                 let pixels = fill(req);
                 write_pixels(req.pixel_format, &pixels, out);

@@ -79,17 +79,18 @@ unsafe extern "C" fn fill_trampoline(
         return;
     }
     // SAFETY: `data` is the `Box<Box<FillFn>>` that `install_fill` leaked
-    // and that `clear_fill` frees only after the fake stopped calling us;
-    // the buffer is the fake's, alive for the duration of this call, and
-    // its data pointer spans `size` bytes.
+    // and that `clear_fill` frees only after the fake stopped calling us.
+    // The buffer is the fake's, alive for the duration of this call; the
+    // fake calls us only after checking the buffer holds the payload of the
+    // current width, height and pixel format, which is the byte count we
+    // lend out. (`arv_buffer_get_data`'s size is the *received* size, still
+    // 0 while the fake fills, so it cannot be used.)
     unsafe {
         let callback = &*(data as *const Box<FillFn>);
-        let mut size = 0usize;
-        let bytes = aravis_sys::arv_buffer_get_data(buffer, &mut size);
+        let bytes = aravis_sys::arv_buffer_get_data(buffer, std::ptr::null_mut());
         if bytes.is_null() {
             return;
         }
-        let slice = std::slice::from_raw_parts_mut(bytes, size);
         let request = FillRequest {
             width: u32::try_from(aravis_sys::arv_buffer_get_image_width(buffer)).unwrap_or(0),
             height: u32::try_from(aravis_sys::arv_buffer_get_image_height(buffer)).unwrap_or(0),
@@ -98,6 +99,10 @@ unsafe extern "C" fn fill_trampoline(
             gain_raw,
             pixel_format: pixel_format as u32,
         };
+        // PFNC: bits per pixel in bits 16..24.
+        let bits = ((request.pixel_format >> 16) & 0xff) as usize;
+        let len = request.width as usize * request.height as usize * bits / 8;
+        let slice = std::slice::from_raw_parts_mut(bytes, len);
         let _ = std::panic::catch_unwind(AssertUnwindSafe(|| callback(&request, slice)));
     }
 }

@@ -33,8 +33,8 @@
 //! * Use jumbo frames: set the NIC's MTU to 9000 (`ip link set eth1 mtu
 //!   9000`); Aravis then negotiates the largest packet size that passes.
 //! * Give the stream socket room: raise `net.core.rmem_max` (e.g.
-//!   `sysctl -w net.core.rmem_max=33554432`); the driver sizes the socket
-//!   buffer automatically (`socket-buffer = auto`) up to that limit.
+//!   `sysctl -w net.core.rmem_max=33554432`); the driver asks for a socket
+//!   buffer of four frames (at least 1 MiB), which the kernel caps there.
 //! * Dedicate a NIC to the camera and keep it off busy switches: lost
 //!   packets that resends cannot recover show up as incomplete frames
 //!   (a `device_protocol_error`, and the capture re-takes the stack).
@@ -44,6 +44,10 @@
 //!   receiver loses frames when run as root; the driver turns it off for
 //!   loopback addresses (the option `PACKET_SOCKET_DISABLED`) and uses a
 //!   normal UDP socket. `packet_socket=off` forces the same elsewhere.
+//! * **Socket buffer.** Aravis's `auto` socket buffer is one payload: for
+//!   small frames that is fewer packets than a frame has once the kernel's
+//!   per-packet overhead is counted, and the trailer is lost (every frame
+//!   then ends incomplete). The driver uses a fixed size instead.
 //! * **Frame counters** are 16-bit on GigE Vision 1.x and wrap (65535 → 1,
 //!   or → 0 on cameras that do not reserve 0). [`genicam::FrameIdUnwrapper`]
 //!   turns them into the 64-bit `Frame::frame_id` in which consecutive frames
