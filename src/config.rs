@@ -77,6 +77,11 @@ pub struct RigConfig {
     pub mock_scene: Option<PathBuf>,
     /// Faults injected into the simulated rig, `KIND@FRAME`.
     pub mock_faults: Vec<String>,
+    /// The simulated rig's camera: `mock` (the mock camera), or `aravis-fake`
+    /// (the aravis backend against Aravis's fake GigE Vision camera on
+    /// 127.0.0.1, its frames rendered from the scene; needs the `aravis`
+    /// feature, and supports only `drop` faults).
+    pub mock_camera: String,
     /// Projector selector (`backend[:key=value,…]`).
     pub projector: Option<String>,
     /// Camera selector.
@@ -98,6 +103,7 @@ impl Default for RigConfig {
             mock: false,
             mock_scene: None,
             mock_faults: Vec::new(),
+            mock_camera: MOCK_CAMERAS[0].to_string(),
             projector: None,
             camera: None,
             trigger: None,
@@ -107,6 +113,9 @@ impl Default for RigConfig {
         }
     }
 }
+
+/// The values of `[rig] mock_camera`.
+pub const MOCK_CAMERAS: [&str; 2] = ["mock", "aravis-fake"];
 
 /// `[capture]`: what a capture request gets for each field it leaves out.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -232,6 +241,7 @@ impl Config {
             f.parse::<lamina_mock_hw::Fault>()
                 .map_err(|e| anyhow::anyhow!("[rig] mock_faults: {e}"))?;
         }
+        self.validate_mock_camera()?;
         let c = &self.capture;
         crate::sequencer::plan::check_pitches(&c.pitches, c.phases)
             .map_err(|e| anyhow::anyhow!("[capture] {}", e.message))?;
@@ -244,6 +254,41 @@ impl Config {
             .to_medium()
             .validate()
             .map_err(|e| anyhow::anyhow!("[medium] {e}"))?;
+        Ok(())
+    }
+
+    /// `[rig] mock_camera`: a known value, built in, and compatible with the
+    /// rest of the simulated rig.
+    fn validate_mock_camera(&self) -> Result<()> {
+        let camera = self.rig.mock_camera.as_str();
+        if !MOCK_CAMERAS.contains(&camera) {
+            bail!(
+                "[rig] mock_camera = '{camera}': expected one of {}",
+                MOCK_CAMERAS.join(", ")
+            );
+        }
+        if camera != "aravis-fake" {
+            return Ok(());
+        }
+        if !cfg!(feature = "aravis") {
+            bail!(
+                "[rig] mock_camera = 'aravis-fake' needs the aravis backend: rebuild with `cargo build --release --features aravis` (and libaravis-dev installed)"
+            );
+        }
+        if self.rig.trigger.is_some() {
+            bail!(
+                "[rig] mock_camera = 'aravis-fake' takes software triggers only; remove [rig] trigger"
+            );
+        }
+        for f in &self.rig.mock_faults {
+            if let Ok(fault) = f.parse::<lamina_mock_hw::Fault>()
+                && fault.kind != lamina_mock_hw::FaultKind::Drop
+            {
+                bail!(
+                    "[rig] mock_faults: '{f}': the aravis-fake camera supports only drop faults (the frame's packets are all lost)"
+                );
+            }
+        }
         Ok(())
     }
 
@@ -359,6 +404,18 @@ mod tests {
             ("[rig]\nprojector = \"mock\"\n", "camera"),
             ("[rig]\nmock = true\n[server]\ntoken = \"short\"\n", "token"),
             ("[rig]\nmock = true\n[medium]\nq = 1.5\n", "medium"),
+            (
+                "[rig]\nmock = true\nmock_camera = \"webcam\"\n",
+                "mock_camera",
+            ),
+            (
+                "[rig]\nmock = true\nmock_camera = \"aravis-fake\"\nmock_faults = [\"stale@3\"]\n",
+                if cfg!(feature = "aravis") {
+                    "only drop faults"
+                } else {
+                    "--features aravis"
+                },
+            ),
         ];
         for (text, needle) in cases {
             let e = format!("{:#}", Config::parse(text).unwrap_err());

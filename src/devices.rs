@@ -44,8 +44,9 @@ impl Backends {
         #[allow(unused_mut)]
         let mut b = Self::default();
         // One line per backend crate, behind its feature:
-        // #[cfg(feature = "aravis")]
-        // b.cameras.push(Box::new(lamina_driver_aravis::AravisFactory::new()));
+        #[cfg(feature = "aravis")]
+        b.cameras
+            .push(Box::new(lamina_driver_aravis::AravisFactory::new()));
         b.note_missing();
         b
     }

@@ -108,8 +108,18 @@ fn open_mock(config: &Config) -> Result<Rig> {
             );
         }
     }
-    let mut rig = mock(scene, faults)?;
+    let aravis_fake = config.rig.mock_camera == "aravis-fake";
+    // The aravis fake drops frames itself; the mock rig then sees no faults.
+    let (rig_faults, camera_faults) = if aravis_fake {
+        (Vec::new(), faults)
+    } else {
+        (faults, Vec::new())
+    };
+    let mut rig = mock(scene, rig_faults)?;
     let sim = rig.sim.take().expect("a mock rig keeps its simulation");
+    if aravis_fake {
+        attach_aravis_fake(&mut rig, &sim, &camera_faults)?;
+    }
     if config.rig.trigger.is_some() {
         let board = sim.trigger();
         rig.devices.push(board.info());
@@ -151,4 +161,120 @@ pub fn mock(scene: lamina_mock_hw::MockScene, faults: Vec<lamina_mock_hw::Fault>
         kind: "mock",
         sim: Some(rig),
     })
+}
+
+/// Replaces the mock rig's camera with the aravis backend talking to an
+/// in-process fake GigE Vision camera on 127.0.0.1, whose frames are the
+/// scene under the pattern the mock projector shows (through the mock
+/// sensor model); `drop` faults lose a frame's packets.
+///
+/// The projector is wrapped so each pattern is recorded once `show` has
+/// returned: the sequencer only triggers after that, and the fake fills a
+/// frame on a later tick of its own thread than the trigger's
+/// acknowledgement, so every frame shows its own pattern (no lag).
+#[cfg(feature = "aravis")]
+fn attach_aravis_fake(
+    rig: &mut Rig,
+    sim: &lamina_mock_hw::MockRig,
+    faults: &[lamina_mock_hw::Fault],
+) -> Result<()> {
+    use std::sync::{Arc, Mutex};
+
+    use lamina_driver_aravis::fake::{FakeGigeCamera, FakeOptions, FillRequest};
+    use lamina_drivers::{Camera, Pattern};
+
+    let (width, height) = sim.scene().size();
+    let shown = Arc::new(Mutex::new(Pattern::Black));
+    let projector = sim.projector();
+    let tracking: Box<dyn lamina_drivers::Projector> = Box::new(TrackingProjector {
+        inner: projector,
+        shown: shown.clone(),
+    });
+    let adc_bits = u32::from(sim.scene().camera.adc_bits);
+    let render = sim.clone();
+    let fill = move |r: &FillRequest| -> Vec<u16> {
+        let pattern = shown.lock().unwrap_or_else(|p| p.into_inner()).clone();
+        let counts = render
+            .expose(&pattern, r.exposure_us, f64::from(r.gain_raw), r.frame_id)
+            .unwrap_or_else(|e| {
+                tracing::error!("rendering a fake camera frame: {e}");
+                vec![0; (r.width * r.height) as usize]
+            });
+        // The sensor's counts in the full range of the format set.
+        let bits = (r.pixel_format >> 16) & 0xff;
+        counts
+            .into_iter()
+            .map(|c| {
+                if bits >= adc_bits {
+                    c << (bits - adc_bits).min(15)
+                } else {
+                    c >> (adc_bits - bits)
+                }
+            })
+            .collect()
+    };
+    let fake = FakeGigeCamera::start(
+        FakeOptions {
+            serial: "LAMINA-SIM".into(),
+            width,
+            height,
+            drop_frames: faults.iter().map(|f| f.at_frame).collect(),
+            ..FakeOptions::default()
+        },
+        fill,
+    )
+    .map_err(|e| anyhow::anyhow!("starting the fake GigE camera: {e} ({})", e.help()))?;
+    let camera = fake
+        .into_camera()
+        .map_err(|e| anyhow::anyhow!("opening the fake GigE camera: {e} ({})", e.help()))?;
+    let info = camera.info();
+    tracing::info!(camera = %info.display_name(), "simulated rig with the aravis camera backend against the fake GigE camera on 127.0.0.1");
+    rig.devices[1] = info.clone();
+    rig.camera = Slot::new(info.display_name(), Box::new(camera));
+    rig.projector = Slot::new(rig.devices[0].display_name(), tracking);
+    Ok(())
+}
+
+#[cfg(not(feature = "aravis"))]
+fn attach_aravis_fake(
+    _rig: &mut Rig,
+    _sim: &lamina_mock_hw::MockRig,
+    _faults: &[lamina_mock_hw::Fault],
+) -> Result<()> {
+    bail!("[rig] mock_camera = 'aravis-fake' needs a lamina built with --features aravis")
+}
+
+/// A projector that records the pattern on the mirror once `show` (or
+/// `blank`) returned: what the fake camera renders.
+#[cfg(feature = "aravis")]
+struct TrackingProjector {
+    inner: Box<dyn lamina_drivers::Projector>,
+    shown: std::sync::Arc<std::sync::Mutex<lamina_drivers::Pattern>>,
+}
+
+#[cfg(feature = "aravis")]
+impl lamina_drivers::Projector for TrackingProjector {
+    fn info(&self) -> lamina_drivers::DeviceInfo {
+        self.inner.info()
+    }
+
+    fn resolution(&self) -> (u32, u32) {
+        self.inner.resolution()
+    }
+
+    fn show(
+        &mut self,
+        pattern: &lamina_drivers::Pattern,
+        timeout: std::time::Duration,
+    ) -> lamina_drivers::Result<lamina_drivers::Shown> {
+        let shown = self.inner.show(pattern, timeout)?;
+        *self.shown.lock().unwrap_or_else(|p| p.into_inner()) = pattern.clone();
+        Ok(shown)
+    }
+
+    fn blank(&mut self) -> lamina_drivers::Result<()> {
+        self.inner.blank()?;
+        *self.shown.lock().unwrap_or_else(|p| p.into_inner()) = lamina_drivers::Pattern::Black;
+        Ok(())
+    }
 }

@@ -76,6 +76,7 @@ mod config;
 mod factory;
 mod fault;
 mod projector;
+mod render;
 mod rig;
 mod scene;
 mod sensor;

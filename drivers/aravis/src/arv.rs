@@ -69,11 +69,9 @@ pub(crate) fn map_glib(what: &str, e: &aravis::glib::Error) -> TransportError {
             DeviceError::ProtocolErrorAccessDenied => {
                 TransportError::PermissionDenied { reason: message }
             }
-            DeviceError::FeatureNotFound | DeviceError::WrongFeature => {
-                TransportError::NoFeature {
-                    feature: what.into(),
-                }
-            }
+            DeviceError::FeatureNotFound | DeviceError::WrongFeature => TransportError::NoFeature {
+                feature: what.into(),
+            },
             DeviceError::InvalidParameter | DeviceError::ProtocolErrorInvalidParameter => {
                 TransportError::Rejected {
                     feature: what.into(),
@@ -208,7 +206,9 @@ impl Transport for ArvTransport {
     }
 
     fn get_float(&mut self, feature: &str) -> TransportResult<f64> {
-        self.camera.float(feature).map_err(|e| map_glib(feature, &e))
+        self.camera
+            .float(feature)
+            .map_err(|e| map_glib(feature, &e))
     }
 
     fn set_float(&mut self, feature: &str, value: f64) -> TransportResult<()> {

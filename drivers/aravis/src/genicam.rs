@@ -268,7 +268,10 @@ impl<T: Transport> GenicamCamera<T> {
         }
         let exposure_us = self.set_exposure(config.exposure_us)?;
         let gain = self.set_gain(config.gain)?;
-        let width = self.transport.get_integer("Width").map_err(|e| self.err(e))?;
+        let width = self
+            .transport
+            .get_integer("Width")
+            .map_err(|e| self.err(e))?;
         let height = self
             .transport
             .get_integer("Height")
@@ -334,10 +337,7 @@ impl<T: Transport> GenicamCamera<T> {
         self.transport
             .set_float(feature, want)
             .map_err(|e| self.err(e))?;
-        let got = self
-            .transport
-            .get_float(feature)
-            .map_err(|e| self.err(e))?;
+        let got = self.transport.get_float(feature).map_err(|e| self.err(e))?;
         Ok(got.round().clamp(0.0, f64::from(u32::MAX)) as u32)
     }
 

@@ -139,7 +139,12 @@ fn parse_roi(s: &str) -> Option<(i64, i64, i64, i64)> {
     let (size, rest) = s.split_once('+')?;
     let (x, y) = rest.split_once('+')?;
     let (w, h) = size.split_once('x')?;
-    Some((x.parse().ok()?, y.parse().ok()?, w.parse().ok()?, h.parse().ok()?))
+    Some((
+        x.parse().ok()?,
+        y.parse().ok()?,
+        w.parse().ok()?,
+        h.parse().ok()?,
+    ))
 }
 
 /// The options `selector` asks for.
@@ -246,8 +251,8 @@ impl AravisFactory {
         }
         let (options, packet_socket) = options_of(selector)?;
         let generic = ["id", "serial", "vendor", "model"];
-        let by_address_only = selector.get("ip").is_some()
-            && !generic.iter().any(|k| selector.get(k).is_some());
+        let by_address_only =
+            selector.get("ip").is_some() && !generic.iter().any(|k| selector.get(k).is_some());
         if let (true, Some(ip)) = (by_address_only, selector.get("ip")) {
             // Straight to the address: works without discovery (routed
             // cameras, loopback).

@@ -73,7 +73,10 @@ fn software_triggers_grab_what_was_drawn_at_trigger_time_across_the_counter_wrap
         level.store(want, Ordering::SeqCst);
         cam.trigger().unwrap();
         let f = cam.grab(GRAB).unwrap();
-        assert_eq!(f.pixels[0], want, "frame {k} shows the level set before its trigger");
+        assert_eq!(
+            f.pixels[0], want,
+            "frame {k} shows the level set before its trigger"
+        );
         assert_eq!(f.pixels[5], want + 5);
         assert_eq!((f.width, f.height, f.bit_depth), (32, 24, 16));
         if let Some(l) = last {
@@ -81,7 +84,10 @@ fn software_triggers_grab_what_was_drawn_at_trigger_time_across_the_counter_wrap
         }
         last = Some(f.frame_id);
     }
-    assert!(last.unwrap() > 65_535, "the counter crossed the 16-bit wrap");
+    assert!(
+        last.unwrap() > 65_535,
+        "the counter crossed the 16-bit wrap"
+    );
     let stats = cam.stats().unwrap();
     assert_eq!((stats.complete, stats.incomplete, stats.lost), (300, 0, 0));
     cam.stop().unwrap();
@@ -112,7 +118,12 @@ fn a_dropped_frame_times_out_and_shows_as_a_counter_gap() {
     cam.trigger().unwrap();
     let f = cam.grab(GRAB).unwrap();
     assert_eq!(f.bit_depth, 8);
-    assert_eq!(f.frame_id, ids[2] + 2, "the lost frame leaves a gap: {ids:?} then {}", f.frame_id);
+    assert_eq!(
+        f.frame_id,
+        ids[2] + 2,
+        "the lost frame leaves a gap: {ids:?} then {}",
+        f.frame_id
+    );
     assert_eq!(cam.stats().unwrap().lost, 1);
 }
 
