@@ -108,9 +108,31 @@ fn a_full_capture_through_the_fake_gige_camera_recovers_the_scene() {
     let _turn = turn();
     let tmp = tempfile::tempdir().unwrap();
     let served = serve(tmp.path(), "data", &[]);
+    // The rig's camera is the aravis one, and aravis discovery sees the
+    // fake (held by this daemon, so listed, not probed).
     let devices = served.get_json("/api/v1/devices");
-    let text = devices.to_string();
-    assert!(text.contains("LAMINA-SIM"), "the fake is listed: {text}");
+    let camera = devices["devices"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|d| d["role"] == "camera")
+        .unwrap();
+    assert_eq!(camera["backend"], "aravis", "{devices}");
+    assert_eq!(camera["serial"], "LAMINA-SIM", "{devices}");
+    let aravis = devices["discovered"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|d| d["backend"] == "aravis")
+        .unwrap();
+    assert!(
+        aravis["devices"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|d| d["serial"] == "LAMINA-SIM"),
+        "{aravis}"
+    );
     let started = Instant::now();
     let id = served.start_capture(r#"{"label": "gige", "solve": {"depths": [5, 15]}}"#);
     let mut frames = Vec::new();

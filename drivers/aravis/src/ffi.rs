@@ -97,7 +97,7 @@ unsafe extern "C" fn fill_trampoline(
             frame_id: aravis_sys::arv_buffer_get_frame_id(buffer),
             exposure_us,
             gain_raw,
-            pixel_format: pixel_format as u32,
+            pixel_format,
         };
         // PFNC: bits per pixel in bits 16..24.
         let bits = ((request.pixel_format >> 16) & 0xff) as usize;

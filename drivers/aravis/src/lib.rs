@@ -96,8 +96,9 @@ pub const BACKEND: &str = "aravis";
 /// How long opening a camera may take (GenICam XML download included).
 const OPEN_TIMEOUT: Duration = Duration::from_secs(10);
 
-/// Aravis ids of the cameras this process has open (discovery does not
-/// probe those: it would fight our own worker for the device).
+/// Names (Aravis ids, serials, addresses) of the cameras this process has
+/// open: discovery does not probe those, it would fight our own worker for
+/// the device.
 static OPEN: Mutex<BTreeSet<String>> = Mutex::new(BTreeSet::new());
 
 /// Lists and opens GenICam cameras through Aravis.
@@ -236,7 +237,10 @@ impl AravisFactory {
             serial: some(serial),
             ..provisional
         };
-        let held = [Held::new(&aravis_id), Held::new(&info.id)];
+        let mut names = vec![aravis_id, info.id.clone()];
+        names.extend(info.serial.clone());
+        names.extend(listed.map(|d| d.address.clone()).filter(|a| !a.is_empty()));
+        let held: Vec<Held> = names.iter().map(|n| Held::new(n)).collect();
         Ok(camera.with_info(info).with_companion(Box::new(held)))
     }
 
@@ -296,7 +300,10 @@ impl CameraFactory for AravisFactory {
         let held: BTreeSet<String> = OPEN.lock().unwrap_or_else(|p| p.into_inner()).clone();
         for d in arv::list_devices() {
             let info = info_of(&d);
-            if held.contains(&d.id) {
+            let ours = [&d.id, &d.serial, &d.address, &d.physical_id]
+                .into_iter()
+                .any(|k| !k.is_empty() && held.contains(k));
+            if ours {
                 discovery.devices.push(info);
                 continue;
             }
