@@ -60,6 +60,9 @@ impl Backends {
         #[cfg(feature = "x11")]
         b.projectors
             .push(Box::new(lamina_driver_display::X11Factory::new()));
+        #[cfg(feature = "aravis")]
+        b.cameras
+            .push(Box::new(lamina_driver_aravis::AravisFactory::new()));
         b.note_missing();
         b
     }
