@@ -51,11 +51,13 @@ impl MockCamera {
     }
 
     fn frame(&self, p: Pending, prepared: Option<(u64, Vec<u16>)>) -> Frame {
-        let (w, h) = self.shared.scene.size();
+        let (w, h) = self.shared.scene.camera_size();
         let model = &self.shared.scene.camera;
         let pixels = match prepared {
             Some((id, px)) if id == p.frame_id => px,
-            _ => model.expose(&p.image, p.exposure_us, p.gain, p.frame_id),
+            _ => self
+                .shared
+                .sensor_frame(&p.image, p.drift, p.exposure_us, p.gain, p.frame_id),
         };
         Frame {
             pixels,
@@ -69,7 +71,7 @@ impl MockCamera {
     }
 
     fn mode(&self) -> CameraMode {
-        let (width, height) = self.shared.scene.size();
+        let (width, height) = self.shared.scene.camera_size();
         let config = &self.shared.lock().camera.config;
         CameraMode {
             width,
@@ -214,10 +216,10 @@ impl Camera for MockCamera {
                 }
                 let p = &st.camera.queue[i];
                 if prepared.as_ref().is_none_or(|(id, _)| *id != p.frame_id) {
-                    let (image, exposure, gain, id) =
-                        (p.image.clone(), p.exposure_us, p.gain, p.frame_id);
+                    let (image, exposure, gain, id, drift) =
+                        (p.image.clone(), p.exposure_us, p.gain, p.frame_id, p.drift);
                     drop(st);
-                    let px = self.shared.scene.camera.expose(&image, exposure, gain, id);
+                    let px = self.shared.sensor_frame(&image, drift, exposure, gain, id);
                     prepared = Some((id, px));
                     st = self.shared.lock();
                     continue;

@@ -65,11 +65,16 @@
 //! time_scale = 0.1
 //! [stage]             # optional, see StageModel
 //! speed_mm_s = 50.0
+//! [alignment]         # optional, see Alignment: camera size and misalignment
+//! camera_width = 120
+//! camera_height = 120
+//! rotation_deg = 0.7
 //! ```
 //! Unknown keys are errors everywhere; [`SceneError`] names the file and the
 //! field. `mock-hw/scenes/two-layer.toml` is a commented example with every
 //! key.
 
+mod alignment;
 mod camera;
 mod clock;
 mod config;
@@ -82,13 +87,14 @@ mod sensor;
 mod stage;
 mod trigger;
 
+pub use alignment::Alignment;
 pub use camera::{EXPOSURE_RANGE_US, GAIN_RANGE, MockCamera};
 pub use clock::Timing;
 pub use config::MockConfig;
 pub use factory::{BACKEND, DEVICE_ID, MockFactory, info};
 pub use fault::{Fault, FaultKind, FaultParseError};
 pub use projector::MockProjector;
-pub use rig::MockRig;
+pub use rig::{MockRig, MockTarget};
 pub use scene::{BUILTIN_SIZE, MAX_SIZE, MockScene, SceneError};
 pub use sensor::CameraModel;
 pub use stage::{MockStage, StageModel};

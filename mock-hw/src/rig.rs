@@ -54,6 +54,40 @@ impl Shared {
         // while holding the lock leaves nothing half-done: ignore poisoning.
         self.state.lock().unwrap_or_else(|p| p.into_inner())
     }
+
+    /// The counts of one exposure of `image` (radiance on the projector
+    /// grid): seen through the camera's alignment with `drift` (camera
+    /// resolution), then through the sensor model.
+    pub(crate) fn sensor_frame(
+        &self,
+        image: &Plane,
+        drift: [f64; 2],
+        exposure_us: u32,
+        gain: f64,
+        frame_id: u64,
+    ) -> Vec<u16> {
+        let scene = &self.scene;
+        if scene.alignment.is_identity(scene.size()) && drift == [0.0, 0.0] {
+            return scene.camera.expose(image, exposure_us, gain, frame_id);
+        }
+        let view = scene.alignment.camera_view(image, drift);
+        scene.camera.expose(&view, exposure_us, gain, frame_id)
+    }
+}
+
+/// What the mock camera looks at.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub enum MockTarget {
+    /// The scene's layered object (through the forward model).
+    #[default]
+    Scene,
+    /// A flat matte white target of this albedo (0..=1), as for
+    /// calibration: the radiance is the projector's illumination times the
+    /// albedo, with no subsurface scattering.
+    WhiteSurface {
+        /// Reflectance, 0..=1.
+        albedo: f32,
+    },
 }
 
 #[derive(Clone, Debug, PartialEq, Eq, Hash)]
@@ -80,6 +114,8 @@ pub(crate) struct Pending {
     pub(crate) image: Arc<Plane>,
     pub(crate) exposure_us: u32,
     pub(crate) gain: f64,
+    /// Misalignment drift at the exposure's start, projector px.
+    pub(crate) drift: [f64; 2],
     /// Held back by a `timeout` fault until a later exposure is queued.
     held: bool,
 }
@@ -128,6 +164,10 @@ pub(crate) struct RigState {
     pub(crate) stage: StageState,
     pub(crate) pulses: u64,
     pub(crate) pulse_delay_ns: u64,
+    /// Drift injected on top of the scene's `[alignment]`, projector px.
+    injected_drift: [f64; 2],
+    target: MockTarget,
+    gamma: f64,
 }
 
 impl RigState {
@@ -187,6 +227,25 @@ impl RigState {
         if let Some(img) = self.cache.get(&key) {
             return Ok(Arc::clone(img));
         }
+        if let MockTarget::WhiteSurface { albedo } = self.target {
+            let illum = |x: usize, y: usize| -> f32 {
+                match &key {
+                    PatternKey::Checker { pitch, shift } => Pattern::Checker {
+                        pitch_px: *pitch,
+                        shift_px: *shift,
+                    }
+                    .level(x as u32, y as u32),
+                    PatternKey::Black => 0.0,
+                    PatternKey::White => 1.0,
+                    PatternKey::Raster { pixels, .. } => {
+                        (f32::from(pixels[y * w + x]) / 255.0).powf(self.gamma as f32)
+                    }
+                }
+            };
+            let img = Arc::new(Plane::from_fn(w, h, |x, y| albedo * illum(x, y)));
+            self.cache.insert(key, Arc::clone(&img));
+            return Ok(img);
+        }
         let img = match &key {
             PatternKey::Checker { pitch, shift } => self.model.render(&CheckerPattern {
                 pitch_px: *pitch,
@@ -195,9 +254,13 @@ impl RigState {
             PatternKey::Black => Plane::zeros(w, h),
             PatternKey::White => self.model.render_uniform(1.0),
             PatternKey::Raster { pixels, .. } => {
-                let illum =
-                    Plane::from_vec(w, h, pixels.iter().map(|&v| f32::from(v) / 255.0).collect())
-                        .expect("size checked");
+                let g = self.gamma as f32;
+                let illum = Plane::from_vec(
+                    w,
+                    h,
+                    pixels.iter().map(|&v| (f32::from(v) / 255.0).powf(g)).collect(),
+                )
+                .expect("size checked");
                 self.model
                     .render_illumination(&illum)
                     .map_err(|e| DriverError::InvalidSetting {
@@ -263,6 +326,8 @@ impl RigState {
         } else {
             Arc::clone(&self.current)
         };
+        let drift = scene.alignment.drift_at(start, self.injected_drift);
+        let cam = &mut self.camera;
         cam.queue.push_back(Pending {
             frame_id,
             start_ns: start,
@@ -270,6 +335,7 @@ impl RigState {
             image,
             exposure_us,
             gain: cam.config.gain,
+            drift,
             held,
         });
         Ok(())
@@ -301,6 +367,9 @@ impl MockRig {
         if let Err((f, r)) = scene.stage.validate() {
             return Err(invalid(&format!("stage.{f}"), r));
         }
+        if let Err((f, r)) = scene.alignment.validate() {
+            return Err(invalid(&format!("alignment.{f}"), r));
+        }
         let model = ForwardModel::new(&scene.solver_scene())?;
         let (w, h) = (model.width(), model.height());
         let black = Arc::new(Plane::zeros(w, h));
@@ -328,6 +397,9 @@ impl MockRig {
             stage,
             pulses: 0,
             pulse_delay_ns: 0,
+            injected_drift: [0.0, 0.0],
+            target: MockTarget::Scene,
+            gamma: scene.projector_gamma,
         };
         Ok(Self {
             shared: Arc::new(Shared {
@@ -394,6 +466,54 @@ impl MockRig {
     /// How many distinct patterns have been rendered (and are cached).
     pub fn rendered_patterns(&self) -> usize {
         self.shared.lock().cache.len()
+    }
+
+    /// Camera size, px (see [`crate::Alignment`]).
+    pub fn camera_size(&self) -> (u32, u32) {
+        self.shared.scene.camera_size()
+    }
+
+    /// Puts `target` in front of the rig (as an operator swaps the painting
+    /// for a white calibration target); later exposures see it.
+    pub fn set_target(&self, target: MockTarget) {
+        let mut st = self.shared.lock();
+        if st.target != target {
+            st.target = target;
+            st.cache.clear();
+        }
+    }
+
+    /// What the camera looks at now.
+    pub fn target(&self) -> MockTarget {
+        self.shared.lock().target
+    }
+
+    /// Moves the camera by `shift` projector px on top of the scene's
+    /// alignment and any earlier injection (a knock on the rig); later
+    /// exposures see it.
+    pub fn inject_drift(&self, shift: [f64; 2]) {
+        let mut st = self.shared.lock();
+        st.injected_drift[0] += shift[0];
+        st.injected_drift[1] += shift[1];
+    }
+
+    /// The drift now (time-based plus injected), projector px.
+    pub fn drift_now(&self) -> [f64; 2] {
+        let st = self.shared.lock();
+        self.shared
+            .scene
+            .alignment
+            .drift_at(st.clock.now_ns(), st.injected_drift)
+    }
+
+    /// The ground-truth mapping now: the projector coordinate camera
+    /// coordinate `(x, y)` sees (pixel centres at `i + 0.5`).
+    pub fn camera_to_projector(&self, x: f64, y: f64) -> [f64; 2] {
+        let drift = self.drift_now();
+        let scene = &self.shared.scene;
+        scene
+            .alignment
+            .camera_to_projector(scene.size(), x, y, drift)
     }
 
     /// The noiseless radiance at the camera under `pattern`: what a frame

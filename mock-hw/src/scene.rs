@@ -9,6 +9,7 @@ use lamina_solver::textures::{TEXTURE_COUNT, texture};
 use lamina_solver::{Medium, Plane, SolverError};
 use serde::Deserialize;
 
+use crate::alignment::Alignment;
 use crate::clock::Timing;
 use crate::sensor::CameraModel;
 use crate::stage::StageModel;
@@ -112,6 +113,10 @@ pub struct MockScene {
     pub timing: Timing,
     /// The XY stage.
     pub stage: StageModel,
+    /// Camera resolution and misalignment behind the beam splitter.
+    pub alignment: Alignment,
+    /// Projector gamma: a raster level `v` emits `(v/255)^gamma` (1 = linear).
+    pub projector_gamma: f64,
 }
 
 #[derive(Deserialize)]
@@ -128,6 +133,8 @@ struct SceneFile {
     timing: Timing,
     #[serde(default)]
     stage: StageModel,
+    #[serde(default)]
+    alignment: Alignment,
 }
 
 #[derive(Deserialize)]
@@ -144,6 +151,8 @@ struct MediumFile {
 struct ProjectorFile {
     width: u32,
     height: u32,
+    #[serde(default)]
+    gamma: Option<f64>,
 }
 
 #[derive(Deserialize)]
@@ -177,7 +186,15 @@ impl MockScene {
             camera: CameraModel::default(),
             timing: Timing::default(),
             stage: StageModel::default(),
+            alignment: Alignment::default(),
+            projector_gamma: 1.0,
         }
+    }
+
+    /// Camera size `(width, height)`: the projector's unless `[alignment]`
+    /// says otherwise.
+    pub fn camera_size(&self) -> (u32, u32) {
+        self.alignment.camera_size(self.size())
     }
 
     /// Reads a scene TOML file; layer images are relative to its folder.
@@ -198,7 +215,7 @@ impl MockScene {
         parse(text, base, &base.join("<inline scene>"))
     }
 
-    /// Projector (and camera) size `(width, height)`; `(0, 0)` without layers.
+    /// Projector size `(width, height)`; `(0, 0)` without layers.
     pub fn size(&self) -> (u32, u32) {
         self.layers.first().map_or((0, 0), |l| {
             (l.radiance.width as u32, l.radiance.height as u32)
@@ -253,7 +270,15 @@ fn parse(text: &str, base: &Path, file: &Path) -> Result<MockScene, SceneError> 
     }
     let (w, h) = raw
         .projector
+        .as_ref()
         .map_or((BUILTIN_SIZE, BUILTIN_SIZE), |p| (p.width, p.height));
+    let projector_gamma = raw.projector.as_ref().and_then(|p| p.gamma).unwrap_or(1.0);
+    if !(projector_gamma.is_finite() && (0.2..=5.0).contains(&projector_gamma)) {
+        return Err(invalid(
+            "projector.gamma",
+            format!("{projector_gamma} must be in 0.2..=5"),
+        ));
+    }
     for (field, v) in [("projector.width", w), ("projector.height", h)] {
         if v == 0 || v > MAX_SIZE {
             return Err(invalid(field, format!("{v} must be in 1..={MAX_SIZE}")));
@@ -291,12 +316,17 @@ fn parse(text: &str, base: &Path, file: &Path) -> Result<MockScene, SceneError> 
     if let Err((field, reason)) = raw.stage.validate() {
         return Err(invalid(&format!("stage.{field}"), reason));
     }
+    if let Err((field, reason)) = raw.alignment.validate() {
+        return Err(invalid(&format!("alignment.{field}"), reason));
+    }
     Ok(MockScene {
         medium,
         layers,
         camera: raw.camera,
         timing: raw.timing,
         stage: raw.stage,
+        alignment: raw.alignment,
+        projector_gamma,
     })
 }
 

@@ -17,6 +17,15 @@ use serde::{Deserialize, Serialize};
 /// noise adds a Gaussian of `read_noise_e` electrons. The ADC gives
 /// `round(e · gain · (2^adc_bits − 1) / full_well_e)`, clamped to
 /// `[0, 2^adc_bits − 1]`.
+///
+/// Fixed-pattern noise and vignetting (all off by default): the pixel at
+/// `(x, y)` of a `W × H` frame collects
+/// `e · v(x, y) · (1 + prnu · g(x, y)) + dark_e + dsnu_e · o(x, y)` (clamped
+/// at 0) before shot and read noise, with `v = 1 − vignetting · ρ²`, `ρ` the
+/// distance from the frame centre over the half-diagonal, and `g`, `o`
+/// fixed standard-normal values per pixel drawn from `seed` (the same in
+/// every frame: that is what makes them fixed-pattern, and what dark and
+/// flat fields remove).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CameraModel {
@@ -32,6 +41,14 @@ pub struct CameraModel {
     pub seed: u64,
     /// Whether photon shot noise is simulated.
     pub shot_noise: bool,
+    /// Pixel-to-pixel gain non-uniformity (PRNU), relative standard deviation.
+    pub prnu: f64,
+    /// Mean dark offset, electrons.
+    pub dark_e: f64,
+    /// Pixel-to-pixel dark offset non-uniformity (DSNU), electrons RMS.
+    pub dsnu_e: f64,
+    /// Relative fall-off of the light at the frame's corners (0 = none).
+    pub vignetting: f64,
 }
 
 impl Default for CameraModel {
@@ -43,6 +60,10 @@ impl Default for CameraModel {
             reference_exposure_us: 10_000.0,
             seed: 1,
             shot_noise: true,
+            prnu: 0.0,
+            dark_e: 0.0,
+            dsnu_e: 0.0,
+            vignetting: 0.0,
         }
     }
 }
@@ -80,7 +101,36 @@ impl CameraModel {
                 format!("{} must be a positive number", self.reference_exposure_us),
             ));
         }
+        for (name, v, max) in [
+            ("prnu", self.prnu, 0.5),
+            ("dark_e", self.dark_e, self.full_well_e),
+            ("dsnu_e", self.dsnu_e, self.full_well_e),
+            ("vignetting", self.vignetting, 0.95),
+        ] {
+            if !(v.is_finite() && v >= 0.0 && v <= max) {
+                return Err((name, format!("{v} must be in 0..={max}")));
+            }
+        }
         Ok(())
+    }
+
+    /// Whether fixed-pattern noise or vignetting is simulated.
+    pub fn has_fixed_pattern(&self) -> bool {
+        self.prnu > 0.0 || self.dark_e > 0.0 || self.dsnu_e > 0.0 || self.vignetting > 0.0
+    }
+
+    /// The fixed per-pixel `(gain, offset electrons)` of pixel `(x, y)` in a
+    /// `width × height` frame (see the type's docs).
+    pub fn fixed_pattern(&self, x: usize, y: usize, width: usize, height: usize) -> (f64, f64) {
+        let (cx, cy) = (width as f64 / 2.0, height as f64 / 2.0);
+        let r2 = ((x as f64 + 0.5 - cx).powi(2) + (y as f64 + 0.5 - cy).powi(2))
+            / (cx * cx + cy * cy).max(1e-9);
+        let v = 1.0 - self.vignetting * r2;
+        let (g, o) = normal_pair(self.seed, (y * width + x) as u64);
+        (
+            v * (1.0 + self.prnu * g).max(0.0),
+            (self.dark_e + self.dsnu_e * o).max(0.0),
+        )
     }
 
     /// The largest count, `2^adc_bits − 1`.
@@ -114,11 +164,18 @@ impl CameraModel {
             .then(|| Normal::new(0.0, self.read_noise_e).expect("validated read noise"));
         let k = self.adu_per_electron(gain);
         let max = f64::from(self.max_adu());
+        let fixed = self.has_fixed_pattern();
+        let (w, h) = (image.width, image.height);
         image
             .data
             .iter()
-            .map(|&radiance| {
-                let mean = self.mean_electrons(radiance, exposure_us);
+            .enumerate()
+            .map(|(i, &radiance)| {
+                let mut mean = self.mean_electrons(radiance, exposure_us);
+                if fixed {
+                    let (g, o) = self.fixed_pattern(i % w.max(1), i / w.max(1), w, h);
+                    mean = mean * g + o;
+                }
                 let mut e = if self.shot_noise && mean > 0.0 {
                     // Poisson handles every finite mean; for huge ones the
                     // Gaussian limit is exact enough and cheaper.
@@ -137,6 +194,24 @@ impl CameraModel {
             })
             .collect()
     }
+}
+
+/// Two standard-normal values fixed by `(seed, index)` (SplitMix64 then
+/// Box–Muller): cheap, stateless and the same on every call.
+fn normal_pair(seed: u64, index: u64) -> (f64, f64) {
+    let mix = |mut z: u64| {
+        z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    };
+    let a = mix(seed ^ mix(index.wrapping_mul(2)));
+    let b = mix(seed ^ mix(index.wrapping_mul(2) + 1));
+    let u1 = ((a >> 11) as f64 + 0.5) / (1u64 << 53) as f64;
+    let u2 = (b >> 11) as f64 / (1u64 << 53) as f64;
+    let r = (-2.0 * u1.ln()).sqrt();
+    let t = std::f64::consts::TAU * u2;
+    (r * t.cos(), r * t.sin())
 }
 
 #[cfg(test)]
@@ -173,6 +248,25 @@ mod tests {
             m.expose(&img, 10_000, 1.0, 3),
             other.expose(&img, 10_000, 1.0, 3)
         );
+    }
+
+    #[test]
+    fn fixed_pattern_is_fixed_and_vignetting_darkens_corners() {
+        let m = CameraModel {
+            prnu: 0.02,
+            dsnu_e: 20.0,
+            dark_e: 50.0,
+            vignetting: 0.3,
+            ..CameraModel::noiseless()
+        };
+        let img = Plane::filled(32, 24, 0.5);
+        let a = m.expose(&img, 10_000, 1.0, 0);
+        assert_eq!(a, m.expose(&img, 10_000, 1.0, 7));
+        let (centre, corner) = (a[12 * 32 + 16], a[0]);
+        assert!(f64::from(corner) < 0.8 * f64::from(centre), "{corner} vs {centre}");
+        let dark = m.expose(&Plane::zeros(32, 24), 10_000, 1.0, 0);
+        assert!(dark.iter().any(|&v| v != dark[0]), "DSNU varies");
+        assert!(CameraModel { vignetting: 1.5, ..m }.validate().is_err());
     }
 
     #[test]
