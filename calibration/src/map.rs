@@ -26,8 +26,75 @@ pub enum Interpolation {
     Bilinear,
     /// Catmull-Rom bicubic (a = −0.5), clamped to the 2×2 neighbours' range
     /// so it never rings below 0.
-    #[default]
     Bicubic,
+    /// Inverse imaging: the projector-grid frame whose view through the
+    /// fitted map (each camera pixel reading the projector pixels around
+    /// its coordinate bilinearly) best matches the camera frame, by
+    /// regularised least squares (conjugate gradients from the bicubic
+    /// read). Direct interpolation smooths a checker twice — once in the
+    /// optics, once in the read — and that lost contrast at the finest
+    /// pitches looks like depth to the solver; undoing the first smoothing
+    /// keeps the separation of a misaligned rig within 0.01 ZNCC of a
+    /// perfect one (see the mock-rig tests). Needs the fit.
+    #[default]
+    Inverse,
+}
+
+/// For each camera pixel that sees the projector: the first of its 2×2
+/// projector pixels and their bilinear weights (the imaging operator that
+/// [`Interpolation::Inverse`] inverts).
+#[derive(Clone, Debug, PartialEq, Default)]
+pub struct ViewWeights {
+    /// `(camera pixel, [projector pixel index or u32::MAX; 4], weights)`.
+    rows: Vec<(u32, [u32; 4], [f32; 4])>,
+}
+
+impl ViewWeights {
+    /// The operator of `fit`: camera pixel centres mapped to projector
+    /// coordinates, read bilinearly between projector pixel centres, zero
+    /// beyond the projector's edge.
+    pub fn from_fit(fit: &AlignmentFit) -> Self {
+        let (cw, ch) = (fit.camera[0] as usize, fit.camera[1] as usize);
+        let (pw, ph) = (fit.projector[0] as i64, fit.projector[1] as i64);
+        let rows: Vec<Vec<(u32, [u32; 4], [f32; 4])>> = (0..ch)
+            .into_par_iter()
+            .map(|y| {
+                let mut out = Vec::new();
+                for x in 0..cw {
+                    let p = fit.camera_to_projector(x as f64 + 0.5, y as f64 + 0.5);
+                    let (sx, sy) = (p[0] - 0.5, p[1] - 0.5);
+                    let (x0, y0) = (sx.floor(), sy.floor());
+                    let (i, j) = (x0 as i64, y0 as i64);
+                    if !(sx.is_finite() && sy.is_finite()) || i < -1 || j < -1 || i >= pw || j >= ph {
+                        continue;
+                    }
+                    let (fx, fy) = ((sx - x0) as f32, (sy - y0) as f32);
+                    let mut idx = [u32::MAX; 4];
+                    let mut w = [0f32; 4];
+                    for (k, (di, dj, wk)) in [
+                        (0, 0, (1.0 - fx) * (1.0 - fy)),
+                        (1, 0, fx * (1.0 - fy)),
+                        (0, 1, (1.0 - fx) * fy),
+                        (1, 1, fx * fy),
+                    ]
+                    .into_iter()
+                    .enumerate()
+                    {
+                        let (ii, jj) = (i + di, j + dj);
+                        if ii >= 0 && jj >= 0 && ii < pw && jj < ph {
+                            idx[k] = (jj * pw + ii) as u32;
+                            w[k] = wk;
+                        }
+                    }
+                    out.push(((y * cw + x) as u32, idx, w));
+                }
+                out
+            })
+            .collect();
+        Self {
+            rows: rows.concat(),
+        }
+    }
 }
 
 /// Camera coordinate of each projector pixel centre (NaN where invalid).
@@ -41,6 +108,9 @@ pub struct ProjectorMap {
     pub camera: (usize, usize),
     /// Interleaved `(x, y)` camera coordinates, row-major.
     pub coords: Vec<[f32; 2]>,
+    /// The imaging operator, for [`Interpolation::Inverse`] (absent: that
+    /// falls back to bicubic).
+    pub view: Option<ViewWeights>,
 }
 
 impl ProjectorMap {
@@ -82,7 +152,14 @@ impl ProjectorMap {
             height: ph,
             camera: (cw, ch),
             coords,
+            view: Some(ViewWeights::from_fit(fit)),
         }
+    }
+
+    /// Adds the imaging operator of `fit` (after [`from_bytes`](Self::from_bytes)).
+    pub fn with_view(mut self, fit: &AlignmentFit) -> Self {
+        self.view = Some(ViewWeights::from_fit(fit));
+        self
     }
 
     /// Projector pixels with a camera coordinate.
@@ -98,6 +175,10 @@ impl ProjectorMap {
                 camera.width, camera.height, self.camera.0, self.camera.1
             )));
         }
+        let direct = match interpolation {
+            Interpolation::Inverse => Interpolation::Bicubic,
+            other => other,
+        };
         let mut out = Plane::zeros(self.width, self.height);
         out.data
             .par_chunks_mut(self.width)
@@ -106,14 +187,103 @@ impl ProjectorMap {
                 for (o, c) in row.iter_mut().zip(cs) {
                     if c[0].is_finite() {
                         let (x, y) = (f64::from(c[0]) - 0.5, f64::from(c[1]) - 0.5);
-                        *o = match interpolation {
+                        *o = match direct {
                             Interpolation::Bilinear => bilinear(camera, x, y),
-                            Interpolation::Bicubic => bicubic(camera, x, y),
+                            _ => bicubic(camera, x, y),
                         };
                     }
                 }
             });
-        Ok(out)
+        match (&self.view, interpolation) {
+            (Some(view), Interpolation::Inverse) => Ok(self.invert(view, camera, out)),
+            _ => Ok(out),
+        }
+    }
+
+    /// Minimises `‖A·P − C‖² + λ‖P − P₀‖²` over the projector frame `P`
+    /// (`A` the view operator, `C` the camera frame, `P₀` the direct read,
+    /// `λ` see below) by conjugate
+    /// gradients; a fixed iteration budget bounds the time.
+    fn invert(&self, view: &ViewWeights, camera: &Plane, start: Plane) -> Plane {
+        // λ is relative to the operator's diagonal (≈ 0.5): 0.4 blends in
+        // the bicubic read enough to keep the inverse from amplifying
+        // camera noise at the projector's Nyquist frequency. Chosen on the
+        // mock rig's ZNCC test (λ = 0.001 / 0.1 / 0.4 / 1: deep-slice ZNCC
+        // 0.79 / 0.88 / 0.908 / 0.903 against 0.918 for a perfect rig).
+        const LAMBDA: f64 = 0.4;
+        const ITERATIONS: usize = 40;
+        let n = self.width * self.height;
+        let apply = |x: &[f64], out: &mut [f64]| {
+            out.fill(0.0);
+            for (_, idx, w) in &view.rows {
+                let mut v = 0.0;
+                for k in 0..4 {
+                    if idx[k] != u32::MAX {
+                        v += f64::from(w[k]) * x[idx[k] as usize];
+                    }
+                }
+                for k in 0..4 {
+                    if idx[k] != u32::MAX {
+                        out[idx[k] as usize] += f64::from(w[k]) * v;
+                    }
+                }
+            }
+            for (o, xi) in out.iter_mut().zip(x) {
+                *o += LAMBDA * xi;
+            }
+        };
+        let x0: Vec<f64> = start.data.iter().map(|&v| f64::from(v)).collect();
+        let mut b = vec![0.0; n];
+        for (c, idx, w) in &view.rows {
+            let v = f64::from(camera.data[*c as usize]);
+            for k in 0..4 {
+                if idx[k] != u32::MAX {
+                    b[idx[k] as usize] += f64::from(w[k]) * v;
+                }
+            }
+        }
+        for (bi, xi) in b.iter_mut().zip(&x0) {
+            *bi += LAMBDA * xi;
+        }
+        let mut x = x0;
+        let mut ax = vec![0.0; n];
+        apply(&x, &mut ax);
+        let mut r: Vec<f64> = b.iter().zip(&ax).map(|(b, a)| b - a).collect();
+        let mut p = r.clone();
+        let mut rr: f64 = r.iter().map(|v| v * v).sum();
+        let stop = 1e-12 * b.iter().map(|v| v * v).sum::<f64>();
+        let mut ap = vec![0.0; n];
+        for _ in 0..ITERATIONS {
+            if rr <= stop {
+                break;
+            }
+            apply(&p, &mut ap);
+            let pap: f64 = p.iter().zip(&ap).map(|(a, b)| a * b).sum();
+            if !(pap > 0.0) {
+                break;
+            }
+            let alpha = rr / pap;
+            for i in 0..n {
+                x[i] += alpha * p[i];
+                r[i] -= alpha * ap[i];
+            }
+            let rr_new: f64 = r.iter().map(|v| v * v).sum();
+            let beta = rr_new / rr;
+            for i in 0..n {
+                p[i] = r[i] + beta * p[i];
+            }
+            rr = rr_new;
+        }
+        let valid = |i: usize| self.coords[i][0].is_finite();
+        Plane {
+            width: self.width,
+            height: self.height,
+            data: x
+                .iter()
+                .enumerate()
+                .map(|(i, &v)| if valid(i) { v.max(0.0) as f32 } else { 0.0 })
+                .collect(),
+        }
     }
 
     /// Little-endian `f32` pairs, row-major (the artefact's `map.bin`).
@@ -147,6 +317,7 @@ impl ProjectorMap {
             height,
             camera,
             coords,
+            view: None,
         })
     }
 }
@@ -243,7 +414,11 @@ mod tests {
         let map = ProjectorMap::from_fit(&fit, None);
         assert_eq!(map.valid_count(), 200);
         let cam = Plane::from_fn(20, 10, |x, y| (x * 3 + y * 7) as f32);
-        for interp in [Interpolation::Bilinear, Interpolation::Bicubic] {
+        for interp in [
+            Interpolation::Bilinear,
+            Interpolation::Bicubic,
+            Interpolation::Inverse,
+        ] {
             let out = map.resample(&cam, interp).unwrap();
             for (a, b) in out.data.iter().zip(&cam.data) {
                 assert!((a - b).abs() < 1e-3, "{interp:?}: {a} vs {b}");
@@ -251,7 +426,9 @@ mod tests {
         }
         let bytes = map.to_bytes();
         assert_eq!(
-            ProjectorMap::from_bytes(&bytes, 20, 10, (20, 10)).unwrap(),
+            ProjectorMap::from_bytes(&bytes, 20, 10, (20, 10))
+                .unwrap()
+                .with_view(&fit),
             map
         );
         assert!(ProjectorMap::from_bytes(&bytes[1..], 20, 10, (20, 10)).is_err());

@@ -362,9 +362,16 @@ impl CodeSet {
                 let phase = im.atan2(re).rem_euclid(std::f64::consts::TAU);
                 let fine = phase / std::f64::consts::TAU * period;
                 let x = fine + period * ((coarse - fine) / period).round();
-                if (x - coarse).abs() > 1.5 * cell || x < 0.0 || x > f64::from(size) {
+                if (x - coarse).abs() > 1.5 * cell {
                     valid[i] = false;
                     stats.inconsistent += 1;
+                    continue;
+                }
+                // Within a pixel of the projector's edge the light falls
+                // off and the phase no longer follows the position.
+                if x < EDGE_PX || x > f64::from(size) - EDGE_PX {
+                    valid[i] = false;
+                    stats.edge += 1;
                     continue;
                 }
                 coords[a][i] = x as f32;
@@ -432,7 +439,13 @@ pub struct DecodeStats {
     pub low_contrast: usize,
     /// Dropped: phase and Gray code disagree (a decoding error).
     pub inconsistent: usize,
+    /// Dropped: within [`EDGE_PX`] of the projector's edge.
+    pub edge: usize,
 }
+
+/// Decoded coordinates closer than this to the projector's edge are
+/// dropped (the fit extrapolates the last pixel from the inside).
+pub const EDGE_PX: f64 = 1.0;
 
 /// A projector coordinate per camera pixel (NaN where masked).
 #[derive(Clone, Debug)]

@@ -192,29 +192,40 @@ fn calibrated_capture_solves_like_a_perfect_rig() {
     let z_perfect = solve(capture(&perfect, &plan), &plan, &truth);
 
     let mut scene = MockScene::builtin(pw, ph);
-    scene.alignment = misaligned((160, 120));
+    // At this small size the 3.4 px shift is large: widen the camera's
+    // field so it still sees every projector pixel, as an operator would.
+    scene.alignment = Alignment {
+        fov_margin: 0.1,
+        ..misaligned((160, 120))
+    };
     let rig = rig_of(scene);
     rig.set_target(MockTarget::WhiteSurface { albedo: 0.8 });
     let (_, a) = with_rig(&rig, 10_000, |r| {
         procedure::run_align(r, CodeOptions::default(), &FitOptions::default()).unwrap()
     });
     eprintln!("128x96 alignment residuals: {:?}", a.residuals);
+    assert_eq!(a.map.valid_count(), (pw * ph) as usize, "the camera sees every projector pixel");
     rig.set_target(MockTarget::Scene);
     let raw = capture(&rig, &plan);
     assert_eq!((raw[0].width, raw[0].height), (160, 120));
-    let on_grid = |map: ProjectorMap| {
+    let on_grid = |map: ProjectorMap, interpolation| {
         let c = CaptureCorrection {
             field: None,
             map: Some(map),
-            interpolation: Interpolation::Bicubic,
+            interpolation,
         };
         raw.iter()
             .map(|f| c.to_projector_grid(f.clone()).unwrap())
             .collect::<Vec<_>>()
     };
-    let z_cal = solve(on_grid(a.map.clone()), &plan, &truth);
+    let z_cal = solve(on_grid(a.map.clone(), Interpolation::Inverse), &plan, &truth);
+    let z_bicubic = solve(on_grid(a.map.clone(), Interpolation::Bicubic), &plan, &truth);
+    let z_bilinear = solve(on_grid(a.map.clone(), Interpolation::Bilinear), &plan, &truth);
     let nominal = ProjectorMap::from_fit(&AlignmentFit::nominal((160, 120), (pw, ph)), None);
-    let z_uncal = solve(on_grid(nominal), &plan, &truth);
+    let z_uncal = solve(on_grid(nominal, Interpolation::Bicubic), &plan, &truth);
+    eprintln!(
+        "calibrated with a direct read instead of the inverse: bicubic {z_bicubic:.4?}, bilinear {z_bilinear:.4?}"
+    );
     eprintln!(
         "slice ZNCC (T=5, T=15): perfect {z_perfect:.4?}, calibrated {z_cal:.4?}, uncalibrated {z_uncal:.4?}"
     );
