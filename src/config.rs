@@ -27,6 +27,46 @@ pub struct Config {
     pub capture: CaptureDefaults,
     /// The scattering medium assumed when solving real captures.
     pub medium: MediumConfig,
+    /// Rig calibration (alignment, fields, drift).
+    pub calibration: CalibrationConfig,
+}
+
+/// When captures need an alignment.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RequireCalibration {
+    /// When the camera's resolution differs from the projector's (or a mock
+    /// rig is misaligned).
+    #[default]
+    Auto,
+    /// Always.
+    Always,
+    /// Never (captures of an unaligned camera use the plain resize).
+    Never,
+}
+
+/// `[calibration]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CalibrationConfig {
+    /// `auto`, `always` or `never`: when a capture without a valid
+    /// alignment is refused (unless the request sets `allow_uncalibrated`).
+    pub require: RequireCalibration,
+    /// Drift over this many projector px fails the drift check.
+    pub drift_threshold_px: f64,
+    /// How camera frames are resampled onto the projector grid:
+    /// `inverse` (default), `bicubic` or `bilinear`.
+    pub interpolation: lamina_calibration::Interpolation,
+}
+
+impl Default for CalibrationConfig {
+    fn default() -> Self {
+        Self {
+            require: RequireCalibration::Auto,
+            drift_threshold_px: lamina_calibration::DEFAULT_THRESHOLD_PX,
+            interpolation: lamina_calibration::Interpolation::Inverse,
+        }
+    }
 }
 
 /// `[server]`.
@@ -209,6 +249,11 @@ impl Config {
         if let Some(t) = &self.server.token {
             check_token(t).context("[server] token")?;
         }
+        if !(self.calibration.drift_threshold_px > 0.0
+            && self.calibration.drift_threshold_px <= 100.0)
+        {
+            bail!("[calibration] drift_threshold_px must be in (0, 100] projector px");
+        }
         if self.server.max_body_bytes < 1024 {
             bail!("[server] max_body_bytes must be at least 1024");
         }
@@ -313,6 +358,7 @@ mod tests {
         assert_eq!(c.store, StoreConfig::default());
         assert_eq!(c.capture, CaptureDefaults::default());
         assert_eq!(c.medium, MediumConfig::default());
+        assert_eq!(c.calibration, CalibrationConfig::default());
         assert!(c.rig.mock);
         assert_eq!(c.rig.lease_timeout_s, RigConfig::default().lease_timeout_s);
     }

@@ -37,6 +37,8 @@ pub struct Rig {
     pub devices: Vec<DeviceInfo>,
     /// Projector grid, px.
     pub resolution: (u32, u32),
+    /// Camera frame size, px.
+    pub camera_resolution: (u32, u32),
     /// The medium recorded with each capture and used to solve it.
     pub medium: lamina_solver::Medium,
     /// Ground truth of a simulated rig (depth, radiance); empty for real rigs.
@@ -125,6 +127,8 @@ pub struct Daemon {
     pub store: Arc<Store>,
     /// The rig.
     pub rig: Rig,
+    /// Its calibrations.
+    pub calibrations: crate::calibration::Calibrations,
     /// The API token, if any.
     pub token: Option<String>,
     /// Wakes the sequencer.
@@ -156,10 +160,16 @@ impl Daemon {
     ) -> (Arc<Self>, std::sync::mpsc::Receiver<Wake>) {
         let (tx, rx) = std::sync::mpsc::channel();
         let (notify, _) = broadcast::channel(1024);
+        let calibrations = crate::calibration::Calibrations::open(
+            store.data_dir(),
+            &rig,
+            config.calibration.clone(),
+        );
         let d = Arc::new(Self {
             config,
             store,
             rig,
+            calibrations,
             token,
             wake: Mutex::new(tx),
             notify,

@@ -16,6 +16,7 @@
 
 mod api;
 mod cache;
+mod calibration;
 mod cmd;
 mod config;
 mod daemon;
@@ -58,6 +59,8 @@ enum Command {
     Serve(cmd::serve::Args),
     /// Start a capture on a running daemon, follow it, and download its results.
     Capture(cmd::capture::Args),
+    /// Calibrate the rig of a running daemon (align, field, response, drift) or list calibrations.
+    Calibrate(cmd::calibrate::Args),
     /// List the devices every compiled-in backend sees, and what cannot be opened and why.
     Devices(cmd::devices::Args),
     /// Check a configuration file, or print the commented example.
@@ -78,6 +81,7 @@ fn main() {
         Command::Bench(a) => cmd::bench::run(a),
         Command::Serve(a) => cmd::serve::run(a),
         Command::Capture(a) => cmd::capture::run(a),
+        Command::Calibrate(a) => cmd::calibrate::run(a),
         Command::Devices(a) => cmd::devices::run(a),
         Command::Config { action } => cmd::config::run(action),
     };

@@ -57,6 +57,12 @@ pub fn open(config: &Config) -> Result<Rig> {
         None => None,
     };
     let resolution = projector.resolution();
+    // The camera's frame size, from its default mode.
+    let mut camera = camera;
+    let camera_resolution = camera
+        .configure(&lamina_drivers::CameraConfig::default())
+        .map(|m| (m.width, m.height))
+        .map_err(|e| opened("camera", &camera_sel, e))?;
     let mut devices = vec![projector.info(), camera.info()];
     devices.extend(trigger.as_ref().map(|t| t.info()));
     devices.extend(stage.as_ref().map(|s| s.info()));
@@ -68,6 +74,7 @@ pub fn open(config: &Config) -> Result<Rig> {
         stage: stage.map(|s| Slot::new(s.info().display_name(), s)),
         devices,
         resolution,
+        camera_resolution,
         medium: config.medium.to_medium(),
         truth: Vec::new(),
         kind: "real",
@@ -132,6 +139,7 @@ pub fn mock(scene: lamina_mock_hw::MockScene, faults: Vec<lamina_mock_hw::Fault>
     let projector = rig.projector();
     let camera = rig.camera();
     let resolution = projector.resolution();
+    let camera_resolution = rig.camera_size();
     let devices = vec![projector.info(), camera.info()];
     let truth = rig
         .truth()
@@ -146,6 +154,7 @@ pub fn mock(scene: lamina_mock_hw::MockScene, faults: Vec<lamina_mock_hw::Fault>
         stage: None,
         devices,
         resolution,
+        camera_resolution,
         medium,
         truth,
         kind: "mock",

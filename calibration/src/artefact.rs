@@ -311,10 +311,17 @@ impl Artefact {
 
     /// The projector map of an alignment artefact in `dir`.
     pub fn projector_map(&self, dir: &Path) -> Result<ProjectorMap> {
-        let al = self.alignment.as_ref().ok_or_else(|| CalibrationError::Corrupt {
-            path: dir.to_path_buf(),
-            reason: format!("{} is a {} artefact, not an alignment", self.id, self.kind.as_str()),
-        })?;
+        let al = self
+            .alignment
+            .as_ref()
+            .ok_or_else(|| CalibrationError::Corrupt {
+                path: dir.to_path_buf(),
+                reason: format!(
+                    "{} is a {} artefact, not an alignment",
+                    self.id,
+                    self.kind.as_str()
+                ),
+            })?;
         let bytes = self.file(dir, MAP_FILE)?;
         ProjectorMap::from_bytes(
             &bytes,
@@ -332,7 +339,11 @@ impl Artefact {
     pub fn field_correction(&self, dir: &Path) -> Result<FieldCorrection> {
         let stats = self.field.ok_or_else(|| CalibrationError::Corrupt {
             path: dir.to_path_buf(),
-            reason: format!("{} is a {} artefact, not a field", self.id, self.kind.as_str()),
+            reason: format!(
+                "{} is a {} artefact, not a field",
+                self.id,
+                self.kind.as_str()
+            ),
         })?;
         let bytes = self.file(dir, FIELD_FILE)?;
         FieldCorrection::from_bytes(

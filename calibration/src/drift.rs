@@ -62,7 +62,12 @@ impl DriftCheck {
     }
 
     /// Compares the frames (in [`patterns`](Self::patterns) order) with `fit`.
-    pub fn measure(&self, fit: &AlignmentFit, frames: &[Plane], threshold_px: f64) -> Result<DriftReport> {
+    pub fn measure(
+        &self,
+        fit: &AlignmentFit,
+        frames: &[Plane],
+        threshold_px: f64,
+    ) -> Result<DriftReport> {
         if frames.len() != self.kinds.len() {
             return Err(CalibrationError::InvalidParameter(format!(
                 "{} frames for a drift check of {} patterns",
@@ -79,7 +84,12 @@ impl DriftCheck {
         }
         let o = self.set.options;
         let (white, black) = (&frames[0], &frames[1]);
-        let contrast: Vec<f32> = white.data.iter().zip(&black.data).map(|(w, b)| w - b).collect();
+        let contrast: Vec<f32> = white
+            .data
+            .iter()
+            .zip(&black.data)
+            .map(|(w, b)| w - b)
+            .collect();
         let bright = percentile(&contrast, 0.99).max(f32::MIN_POSITIVE);
         let period = f64::from(o.period_px);
         let margin = period / 4.0;
@@ -121,7 +131,9 @@ impl DriftCheck {
                         ok = false;
                         break;
                     }
-                    let measured = im.atan2(re).rem_euclid(std::f64::consts::TAU) / std::f64::consts::TAU * period;
+                    let measured = im.atan2(re).rem_euclid(std::f64::consts::TAU)
+                        / std::f64::consts::TAU
+                        * period;
                     let diff = measured - p[a];
                     d[a] = diff - period * (diff / period).round();
                 }
@@ -154,7 +166,9 @@ impl DriftCheck {
                 atb[1] += b * d[1];
             }
             let inv = ata.try_inverse().ok_or_else(|| {
-                CalibrationError::NotEnoughData("the drift check's decoded area is degenerate".into())
+                CalibrationError::NotEnoughData(
+                    "the drift check's decoded area is degenerate".into(),
+                )
             })?;
             for a in 0..2 {
                 let s = inv * atb[a];
@@ -188,7 +202,10 @@ impl DriftCheck {
             let fy = coef[1][0] + coef[1][1] * u + coef[1][2] * v;
             drift = drift.max(fx.hypot(fy));
         }
-        let mags: Vec<f32> = samples.iter().map(|(_, d)| d[0].hypot(d[1]) as f32).collect();
+        let mags: Vec<f32> = samples
+            .iter()
+            .map(|(_, d)| d[0].hypot(d[1]) as f32)
+            .collect();
         let n = samples.len() as f64;
         let mean = samples
             .iter()

@@ -46,9 +46,9 @@ pub struct FieldCorrection {
 }
 
 fn mean_of(frames: &[Plane], what: &str) -> Result<Plane> {
-    let first = frames.first().ok_or_else(|| {
-        CalibrationError::NotEnoughData(format!("no {what} frames"))
-    })?;
+    let first = frames
+        .first()
+        .ok_or_else(|| CalibrationError::NotEnoughData(format!("no {what} frames")))?;
     let mut acc = Plane::zeros(first.width, first.height);
     for f in frames {
         if !f.same_size(first) {
@@ -72,7 +72,12 @@ impl FieldCorrection {
                 "dark and flat frames differ in size".into(),
             ));
         }
-        let signal: Vec<f32> = flat.data.iter().zip(&dark.data).map(|(f, d)| f - d).collect();
+        let signal: Vec<f32> = flat
+            .data
+            .iter()
+            .zip(&dark.data)
+            .map(|(f, d)| f - d)
+            .collect();
         let median = percentile(&signal, 0.5);
         if !(median > 0.0) {
             return Err(CalibrationError::NotEnoughData(
@@ -117,7 +122,12 @@ impl FieldCorrection {
                 frame.width, frame.height, self.dark.width, self.dark.height
             )));
         }
-        for ((v, d), g) in frame.data.iter_mut().zip(&self.dark.data).zip(&self.gain.data) {
+        for ((v, d), g) in frame
+            .data
+            .iter_mut()
+            .zip(&self.dark.data)
+            .zip(&self.gain.data)
+        {
             *v = ((*v - d) * g).max(0.0);
         }
         Ok(())
@@ -135,7 +145,12 @@ impl FieldCorrection {
     }
 
     /// Reads [`to_bytes`](Self::to_bytes) back.
-    pub fn from_bytes(bytes: &[u8], width: usize, height: usize, stats: FieldStats) -> Result<Self> {
+    pub fn from_bytes(
+        bytes: &[u8],
+        width: usize,
+        height: usize,
+        stats: FieldStats,
+    ) -> Result<Self> {
         let n = width * height;
         if bytes.len() != n * 8 {
             return Err(CalibrationError::InvalidParameter(format!(
@@ -170,7 +185,9 @@ mod tests {
             (1.0 - 0.3 * r2) * (1.0 + 0.02 * ((x + 2 * y) % 3) as f32)
         });
         let see = |radiance: f32| {
-            Plane::from_fn(w, h, |x, y| dark.get(x, y) + 1000.0 * radiance * gain.get(x, y))
+            Plane::from_fn(w, h, |x, y| {
+                dark.get(x, y) + 1000.0 * radiance * gain.get(x, y)
+            })
         };
         let fc = FieldCorrection::from_frames(&[see(0.0)], &[see(1.0)], 0.1).unwrap();
         let mut img = see(0.5);
@@ -180,8 +197,7 @@ mod tests {
             assert!((v - m).abs() < 1e-2 * m, "{v} vs {m}");
         }
         assert!(fc.stats.flat_p01_relative < 0.9);
-        let back =
-            FieldCorrection::from_bytes(&fc.to_bytes(), w, h, fc.stats).unwrap();
+        let back = FieldCorrection::from_bytes(&fc.to_bytes(), w, h, fc.stats).unwrap();
         assert_eq!(back, fc);
         assert!(FieldCorrection::from_frames(&[see(0.0)], &[see(0.0)], 0.1).is_err());
     }

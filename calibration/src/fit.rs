@@ -263,7 +263,9 @@ pub fn homography_dlt(src: &[[f64; 2]], dst: &[[f64; 2]]) -> Result<[f64; 9]> {
         .map(|(i, _)| i)
         .expect("9 eigenvalues");
     let hv = eig.eigenvectors.column(k);
-    let hn = Matrix3::new(hv[0], hv[1], hv[2], hv[3], hv[4], hv[5], hv[6], hv[7], hv[8]);
+    let hn = Matrix3::new(
+        hv[0], hv[1], hv[2], hv[3], hv[4], hv[5], hv[6], hv[7], hv[8],
+    );
     let tp_inv = tp
         .try_inverse()
         .ok_or_else(|| CalibrationError::FitFailed("degenerate projector points".into()))?;
@@ -294,12 +296,12 @@ fn hartley(p: &[[f64; 2]]) -> Matrix3<f64> {
     let (mx, my) = p
         .iter()
         .fold((0.0, 0.0), |(a, b), q| (a + q[0] / n, b + q[1] / n));
-    let d = p
-        .iter()
-        .map(|q| (q[0] - mx).hypot(q[1] - my))
-        .sum::<f64>()
-        / n;
-    let s = if d > 0.0 { std::f64::consts::SQRT_2 / d } else { 1.0 };
+    let d = p.iter().map(|q| (q[0] - mx).hypot(q[1] - my)).sum::<f64>() / n;
+    let s = if d > 0.0 {
+        std::f64::consts::SQRT_2 / d
+    } else {
+        1.0
+    };
     Matrix3::new(s, 0.0, -s * mx, 0.0, s, -s * my, 0.0, 0.0, 1.0)
 }
 

@@ -62,7 +62,7 @@ pub use error::{CalibrationError, Result};
 pub use field::{FieldCorrection, FieldStats};
 pub use fit::{AlignmentFit, FitOptions, ResidualStats};
 pub use map::{Interpolation, ProjectorMap};
-pub use patterns::{CodeOptions, CodePattern, CodeSet, Decoded, DecodeStats};
+pub use patterns::{CodeOptions, CodePattern, CodeSet, DecodeStats, Decoded};
 pub use response::{ResponseLimits, ResponseReport};
 
 use lamina_drivers::{Frame, Pattern};

@@ -65,7 +65,8 @@ impl ViewWeights {
                     let (sx, sy) = (p[0] - 0.5, p[1] - 0.5);
                     let (x0, y0) = (sx.floor(), sy.floor());
                     let (i, j) = (x0 as i64, y0 as i64);
-                    if !(sx.is_finite() && sy.is_finite()) || i < -1 || j < -1 || i >= pw || j >= ph {
+                    if !(sx.is_finite() && sy.is_finite()) || i < -1 || j < -1 || i >= pw || j >= ph
+                    {
                         continue;
                     }
                     let (fx, fy) = ((sx - x0) as f32, (sy - y0) as f32);
@@ -123,30 +124,27 @@ impl ProjectorMap {
         let (cw, ch) = (fit.camera[0] as usize, fit.camera[1] as usize);
         let support = decoded.map(|d| dilate(d, 2));
         let mut coords = vec![[f32::NAN; 2]; pw * ph];
-        coords
-            .par_chunks_mut(pw)
-            .enumerate()
-            .for_each(|(y, row)| {
-                for (x, out) in row.iter_mut().enumerate() {
-                    let Some(c) = fit.projector_to_camera(x as f64 + 0.5, y as f64 + 0.5) else {
-                        continue;
-                    };
-                    let inside = c[0] >= 0.5
-                        && c[1] >= 0.5
-                        && c[0] <= cw as f64 - 0.5
-                        && c[1] <= ch as f64 - 0.5;
-                    if !inside {
-                        continue;
-                    }
-                    if let Some(s) = &support {
-                        let (i, j) = (c[0] as usize, c[1] as usize);
-                        if !s[j.min(ch - 1) * cw + i.min(cw - 1)] {
-                            continue;
-                        }
-                    }
-                    *out = [c[0] as f32, c[1] as f32];
+        coords.par_chunks_mut(pw).enumerate().for_each(|(y, row)| {
+            for (x, out) in row.iter_mut().enumerate() {
+                let Some(c) = fit.projector_to_camera(x as f64 + 0.5, y as f64 + 0.5) else {
+                    continue;
+                };
+                let inside = c[0] >= 0.5
+                    && c[1] >= 0.5
+                    && c[0] <= cw as f64 - 0.5
+                    && c[1] <= ch as f64 - 0.5;
+                if !inside {
+                    continue;
                 }
-            });
+                if let Some(s) = &support {
+                    let (i, j) = (c[0] as usize, c[1] as usize);
+                    if !s[j.min(ch - 1) * cw + i.min(cw - 1)] {
+                        continue;
+                    }
+                }
+                *out = [c[0] as f32, c[1] as f32];
+            }
+        });
         Self {
             width: pw,
             height: ph,
@@ -311,7 +309,10 @@ impl ProjectorMap {
             )));
         }
         let f = |b: &[u8]| f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
-        let coords = bytes.chunks_exact(8).map(|c| [f(&c[..4]), f(&c[4..])]).collect();
+        let coords = bytes
+            .chunks_exact(8)
+            .map(|c| [f(&c[..4]), f(&c[4..])])
+            .collect();
         Ok(Self {
             width,
             height,
@@ -383,10 +384,7 @@ fn catmull_rom(t: f32) -> [f32; 4] {
 pub fn bicubic(p: &Plane, x: f64, y: f64) -> f32 {
     let (w, h) = (p.width as isize, p.height as isize);
     let (x0, y0) = (x.floor(), y.floor());
-    let (wx, wy) = (
-        catmull_rom((x - x0) as f32),
-        catmull_rom((y - y0) as f32),
-    );
+    let (wx, wy) = (catmull_rom((x - x0) as f32), catmull_rom((y - y0) as f32));
     let (i, j) = (x0 as isize, y0 as isize);
     let at = |i: isize, j: isize| p.data[(j.clamp(0, h - 1) * w + i.clamp(0, w - 1)) as usize];
     let mut v = 0.0f32;
@@ -432,7 +430,10 @@ mod tests {
             map
         );
         assert!(ProjectorMap::from_bytes(&bytes[1..], 20, 10, (20, 10)).is_err());
-        assert!(map.resample(&Plane::zeros(21, 10), Interpolation::Bicubic).is_err());
+        assert!(
+            map.resample(&Plane::zeros(21, 10), Interpolation::Bicubic)
+                .is_err()
+        );
     }
 
     #[test]

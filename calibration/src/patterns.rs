@@ -242,7 +242,8 @@ impl CodeSet {
                 fill_axis(&mut pixels, w, h, axis, level);
             }
             CodeKind::Phase { axis, step } => {
-                let level = |i: u32| to_u8(phase_level(f64::from(i) + 0.5, o.period_px, step, o.steps));
+                let level =
+                    |i: u32| to_u8(phase_level(f64::from(i) + 0.5, o.period_px, step, o.steps));
                 fill_axis(&mut pixels, w, h, axis, level);
             }
         }
@@ -407,7 +408,11 @@ fn fill_axis(pixels: &mut [u8], w: u32, h: u32, axis: Axis, level: impl Fn(u32) 
             }
         }
         Axis::Y => {
-            for (y, r) in pixels.chunks_exact_mut(w as usize).enumerate().take(h as usize) {
+            for (y, r) in pixels
+                .chunks_exact_mut(w as usize)
+                .enumerate()
+                .take(h as usize)
+            {
                 r.fill(level(y as u32));
             }
         }

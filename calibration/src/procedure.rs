@@ -109,7 +109,11 @@ impl Rig<'_> {
 }
 
 /// Projects the alignment sequence and fits the map.
-pub fn run_align(rig: &mut Rig<'_>, code: CodeOptions, fit: &FitOptions) -> Result<(CodeSet, Alignment)> {
+pub fn run_align(
+    rig: &mut Rig<'_>,
+    code: CodeOptions,
+    fit: &FitOptions,
+) -> Result<(CodeSet, Alignment)> {
     let (w, h) = rig.projector.resolution();
     let set = CodeSet::new(w, h, code)?;
     let patterns: Vec<Pattern> = set.patterns().map(|p| raster(&p, w, h)).collect();
@@ -137,7 +141,9 @@ pub fn run_response(
 ) -> Result<ResponseReport> {
     let (w, h) = rig.projector.resolution();
     let levels = levels.clamp(3, 256);
-    let ramp: Vec<f64> = (0..levels).map(|k| k as f64 / (levels - 1) as f64).collect();
+    let ramp: Vec<f64> = (0..levels)
+        .map(|k| k as f64 / (levels - 1) as f64)
+        .collect();
     let uniform = |v: f64| Pattern::Raster {
         width: w,
         height: h,

@@ -74,7 +74,11 @@ fn line_through_zero(xy: &[(f64, f64)]) -> (f64, f64) {
     let sxy: f64 = xy.iter().map(|(x, y)| x * y).sum();
     let sxx: f64 = xy.iter().map(|(x, _)| x * x).sum();
     let k = if sxx > 0.0 { sxy / sxx } else { 0.0 };
-    let full = xy.iter().map(|(_, y)| y.abs()).fold(0.0, f64::max).max(1e-12);
+    let full = xy
+        .iter()
+        .map(|(_, y)| y.abs())
+        .fold(0.0, f64::max)
+        .max(1e-12);
     let rms = (xy.iter().map(|(x, y)| (y - k * x).powi(2)).sum::<f64>() / xy.len().max(1) as f64)
         .sqrt()
         / full;
@@ -178,10 +182,22 @@ mod tests {
                 saturated_fraction: 0.0,
             })
             .collect();
-        let r = analyse(ramp(1.0), cam.clone(), 4000, 0.0, &ResponseLimits::default());
+        let r = analyse(
+            ramp(1.0),
+            cam.clone(),
+            4000,
+            0.0,
+            &ResponseLimits::default(),
+        );
         assert!((r.projector_gamma - 1.0).abs() < 1e-9);
         assert!(r.warnings.is_empty(), "{:?}", r.warnings);
-        let r = analyse(ramp(2.2), cam.clone(), 4000, 0.0, &ResponseLimits::default());
+        let r = analyse(
+            ramp(2.2),
+            cam.clone(),
+            4000,
+            0.0,
+            &ResponseLimits::default(),
+        );
         assert!((r.projector_gamma - 2.2).abs() < 1e-6);
         assert!(r.warnings.iter().any(|w| w.contains("gamma")));
         let r = analyse(ramp(1.0), cam, 4000, 0.2, &ResponseLimits::default());

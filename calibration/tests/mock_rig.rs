@@ -111,7 +111,10 @@ fn recovered_map_matches_the_ground_truth_at_full_size() {
             continue;
         }
         let p = rig.camera_to_projector(f64::from(c[0]), f64::from(c[1]));
-        let want = [(k % pw as usize) as f64 + 0.5, (k / pw as usize) as f64 + 0.5];
+        let want = [
+            (k % pw as usize) as f64 + 0.5,
+            (k / pw as usize) as f64 + 0.5,
+        ];
         let e = (p[0] - want[0]).hypot(p[1] - want[1]);
         se2 += e * e;
         n2 += 1;
@@ -125,7 +128,10 @@ fn recovered_map_matches_the_ground_truth_at_full_size() {
     assert!(a.decoded.stats.valid > 800_000, "{:?}", a.decoded.stats);
     assert!(rms < 0.1, "map RMS error {rms} px");
     assert!(rms2 < 0.1, "projector map RMS error {rms2} px");
-    assert!(n2 as f64 > 0.99 * f64::from(pw * ph), "projector covered: {n2}");
+    assert!(
+        n2 as f64 > 0.99 * f64::from(pw * ph),
+        "projector covered: {n2}"
+    );
     // Without the residual field the homography alone cannot absorb k1.
     assert!(a.residuals.homography_rms_px > 3.0 * a.residuals.rms_px);
 }
@@ -167,7 +173,9 @@ fn solve(frames: Vec<Plane>, plan: &[CheckerPattern], truth: &[Layer]) -> Vec<f6
     for (c, f) in plan.iter().zip(frames) {
         p.push(*c, f).unwrap();
     }
-    let out = p.finish(&lamina_solver::ratio::NoStore, &|| false, &|_, _, _| {}).unwrap();
+    let out = p
+        .finish(&lamina_solver::ratio::NoStore, &|| false, &|_, _, _| {})
+        .unwrap();
     out.slices
         .iter()
         .zip(truth)
@@ -204,7 +212,11 @@ fn calibrated_capture_solves_like_a_perfect_rig() {
         procedure::run_align(r, CodeOptions::default(), &FitOptions::default()).unwrap()
     });
     eprintln!("128x96 alignment residuals: {:?}", a.residuals);
-    assert_eq!(a.map.valid_count(), (pw * ph) as usize, "the camera sees every projector pixel");
+    assert_eq!(
+        a.map.valid_count(),
+        (pw * ph) as usize,
+        "the camera sees every projector pixel"
+    );
     rig.set_target(MockTarget::Scene);
     let raw = capture(&rig, &plan);
     assert_eq!((raw[0].width, raw[0].height), (160, 120));
@@ -218,9 +230,21 @@ fn calibrated_capture_solves_like_a_perfect_rig() {
             .map(|f| c.to_projector_grid(f.clone()).unwrap())
             .collect::<Vec<_>>()
     };
-    let z_cal = solve(on_grid(a.map.clone(), Interpolation::Inverse), &plan, &truth);
-    let z_bicubic = solve(on_grid(a.map.clone(), Interpolation::Bicubic), &plan, &truth);
-    let z_bilinear = solve(on_grid(a.map.clone(), Interpolation::Bilinear), &plan, &truth);
+    let z_cal = solve(
+        on_grid(a.map.clone(), Interpolation::Inverse),
+        &plan,
+        &truth,
+    );
+    let z_bicubic = solve(
+        on_grid(a.map.clone(), Interpolation::Bicubic),
+        &plan,
+        &truth,
+    );
+    let z_bilinear = solve(
+        on_grid(a.map.clone(), Interpolation::Bilinear),
+        &plan,
+        &truth,
+    );
     let nominal = ProjectorMap::from_fit(&AlignmentFit::nominal((160, 120), (pw, ph)), None);
     let z_uncal = solve(on_grid(nominal, Interpolation::Bicubic), &plan, &truth);
     eprintln!(
@@ -261,8 +285,7 @@ fn drift_check_trips_at_half_a_pixel_not_at_a_tenth() {
     });
     let check = |rig: &MockRig| {
         with_rig(rig, 10_000, |r| {
-            procedure::run_drift(r, &a.fit, code, lamina_calibration::DEFAULT_THRESHOLD_PX)
-                .unwrap()
+            procedure::run_drift(r, &a.fit, code, lamina_calibration::DEFAULT_THRESHOLD_PX).unwrap()
         })
     };
     let none = check(&rig);

@@ -75,7 +75,10 @@ impl Default for Alignment {
 impl Alignment {
     /// Checks the ranges; on failure gives `(field, reason)`.
     pub fn validate(&self) -> Result<(), (&'static str, String)> {
-        for (f, v) in [("camera_width", self.camera_width), ("camera_height", self.camera_height)] {
+        for (f, v) in [
+            ("camera_width", self.camera_width),
+            ("camera_height", self.camera_height),
+        ] {
             if let Some(v) = v
                 && !(1..=crate::MAX_SIZE).contains(&v)
             {
@@ -83,22 +86,39 @@ impl Alignment {
             }
         }
         if !(self.rotation_deg.is_finite() && self.rotation_deg.abs() <= 45.0) {
-            return Err(("rotation_deg", format!("{} must be in -45..=45", self.rotation_deg)));
+            return Err((
+                "rotation_deg",
+                format!("{} must be in -45..=45", self.rotation_deg),
+            ));
         }
         if !(self.scale.is_finite() && (0.5..=2.0).contains(&self.scale)) {
             return Err(("scale", format!("{} must be in 0.5..=2", self.scale)));
         }
-        if !self.shift_px.iter().all(|v| v.is_finite() && v.abs() <= 1000.0) {
+        if !self
+            .shift_px
+            .iter()
+            .all(|v| v.is_finite() && v.abs() <= 1000.0)
+        {
             return Err(("shift_px", "each must be a number in -1000..=1000".into()));
         }
         if !(self.k1.is_finite() && self.k1.abs() <= 0.3) {
             return Err(("k1", format!("{} must be in -0.3..=0.3", self.k1)));
         }
         if !(self.fov_margin.is_finite() && (0.0..=1.0).contains(&self.fov_margin)) {
-            return Err(("fov_margin", format!("{} must be in 0..=1", self.fov_margin)));
+            return Err((
+                "fov_margin",
+                format!("{} must be in 0..=1", self.fov_margin),
+            ));
         }
-        if !self.drift_px_per_hour.iter().all(|v| v.is_finite() && v.abs() <= 1000.0) {
-            return Err(("drift_px_per_hour", "each must be a number in -1000..=1000".into()));
+        if !self
+            .drift_px_per_hour
+            .iter()
+            .all(|v| v.is_finite() && v.abs() <= 1000.0)
+        {
+            return Err((
+                "drift_px_per_hour",
+                "each must be a number in -1000..=1000".into(),
+            ));
         }
         Ok(())
     }
@@ -134,7 +154,13 @@ impl Alignment {
 
     /// The ground truth: projector coordinate seen at camera coordinate
     /// `(x, y)` with `drift` added to the shift (see the module docs).
-    pub fn camera_to_projector(&self, projector: (u32, u32), x: f64, y: f64, drift: [f64; 2]) -> [f64; 2] {
+    pub fn camera_to_projector(
+        &self,
+        projector: (u32, u32),
+        x: f64,
+        y: f64,
+        drift: [f64; 2],
+    ) -> [f64; 2] {
         let (cw, ch) = self.camera_size(projector);
         let (cw, ch) = (f64::from(cw), f64::from(ch));
         let (pw, ph) = (f64::from(projector.0), f64::from(projector.1));
@@ -157,12 +183,16 @@ impl Alignment {
         let (cw, ch) = self.camera_size(projector);
         let (cw, ch) = (cw as usize, ch as usize);
         let mut out = Plane::zeros(cw, ch);
-        out.data.par_chunks_mut(cw).enumerate().for_each(|(y, row)| {
-            for (x, v) in row.iter_mut().enumerate() {
-                let p = self.camera_to_projector(projector, x as f64 + 0.5, y as f64 + 0.5, drift);
-                *v = sample_zero_outside(radiance, p[0] - 0.5, p[1] - 0.5);
-            }
-        });
+        out.data
+            .par_chunks_mut(cw)
+            .enumerate()
+            .for_each(|(y, row)| {
+                for (x, v) in row.iter_mut().enumerate() {
+                    let p =
+                        self.camera_to_projector(projector, x as f64 + 0.5, y as f64 + 0.5, drift);
+                    *v = sample_zero_outside(radiance, p[0] - 0.5, p[1] - 0.5);
+                }
+            });
         out
     }
 }
@@ -215,10 +245,19 @@ mod tests {
         assert_eq!(p, [53.0, 23.0]);
         let p = a.camera_to_projector((100, 50), 110.0, 50.0, [0.25, 0.0]);
         assert!((p[0] - 58.25).abs() < 1e-9);
-        let rot = Alignment { rotation_deg: 90.0, ..a.clone() };
+        let rot = Alignment {
+            rotation_deg: 90.0,
+            ..a.clone()
+        };
         let p = rot.camera_to_projector((100, 50), 110.0, 50.0, [0.0, 0.0]);
-        assert!((p[0] - 53.0).abs() < 1e-9 && (p[1] - 28.0).abs() < 1e-9, "{p:?}");
-        let barrel = Alignment { k1: -0.1, ..a.clone() };
+        assert!(
+            (p[0] - 53.0).abs() < 1e-9 && (p[1] - 28.0).abs() < 1e-9,
+            "{p:?}"
+        );
+        let barrel = Alignment {
+            k1: -0.1,
+            ..a.clone()
+        };
         let corner = barrel.camera_to_projector((100, 50), 200.0, 100.0, [0.0, 0.0]);
         // At the corner |d| = 1: the offset from the centre shrinks by 10 %.
         assert!((corner[0] - (53.0 + 50.0 * 0.9)).abs() < 1e-9, "{corner:?}");

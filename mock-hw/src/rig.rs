@@ -258,7 +258,10 @@ impl RigState {
                 let illum = Plane::from_vec(
                     w,
                     h,
-                    pixels.iter().map(|&v| (f32::from(v) / 255.0).powf(g)).collect(),
+                    pixels
+                        .iter()
+                        .map(|&v| (f32::from(v) / 255.0).powf(g))
+                        .collect(),
                 )
                 .expect("size checked");
                 self.model

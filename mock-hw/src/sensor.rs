@@ -263,10 +263,20 @@ mod tests {
         let a = m.expose(&img, 10_000, 1.0, 0);
         assert_eq!(a, m.expose(&img, 10_000, 1.0, 7));
         let (centre, corner) = (a[12 * 32 + 16], a[0]);
-        assert!(f64::from(corner) < 0.8 * f64::from(centre), "{corner} vs {centre}");
+        assert!(
+            f64::from(corner) < 0.8 * f64::from(centre),
+            "{corner} vs {centre}"
+        );
         let dark = m.expose(&Plane::zeros(32, 24), 10_000, 1.0, 0);
         assert!(dark.iter().any(|&v| v != dark[0]), "DSNU varies");
-        assert!(CameraModel { vignetting: 1.5, ..m }.validate().is_err());
+        assert!(
+            CameraModel {
+                vignetting: 1.5,
+                ..m
+            }
+            .validate()
+            .is_err()
+        );
     }
 
     #[test]

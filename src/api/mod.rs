@@ -41,6 +41,7 @@ pub fn router(daemon: Arc<Daemon>) -> Router {
     let mutating = Router::new()
         .route("/api/v1/captures", post(create_capture))
         .route("/api/v1/captures/{id}/cancel", post(cancel_capture))
+        .route("/api/v1/calibrations", post(run_calibration))
         .route_layer(middleware::from_fn_with_state(
             daemon.clone(),
             require_token,
@@ -58,7 +59,8 @@ pub fn router(daemon: Arc<Daemon>) -> Router {
             "/api/v1/captures/{id}/depth-profile",
             get(get_depth_profile),
         )
-        .route("/api/v1/devices", get(devices));
+        .route("/api/v1/devices", get(devices))
+        .route("/api/v1/calibrations", get(list_calibrations));
     if daemon.config.server.auth_reads {
         reads = reads.route_layer(middleware::from_fn_with_state(
             daemon.clone(),
@@ -307,6 +309,13 @@ async fn create_capture(
                 format!("{}: {}", e.field, e.message),
             )
         })?;
+    if let Err(f) = d.calibrations.for_capture(settings.allow_uncalibrated) {
+        return Err(ApiError::new(
+            StatusCode::from_u16(f.status).unwrap_or(StatusCode::CONFLICT),
+            &f.code,
+            f.message,
+        ));
+    }
     let request = serde_json::to_value(&req).map_err(|e| ApiError::internal(e.to_string()))?;
     let d2 = d.clone();
     let label = settings.label.clone();
@@ -324,6 +333,79 @@ async fn create_capture(
             state: rec.state.as_str().to_string(),
         }),
     ))
+}
+
+/// The calibration artefacts under the data directory, newest first.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct CalibrationList {
+    /// Whether captures on this rig need an alignment.
+    pub alignment_required: bool,
+    /// Whether one is current.
+    pub alignment_current: bool,
+    /// Each artefact (`calibration.json` less the fit's coefficients, plus
+    /// `current`), or `{dir, usable: false, error}` for one that is corrupt
+    /// or belongs to another rig.
+    #[schema(value_type = Vec<Object>)]
+    pub calibrations: Vec<serde_json::Value>,
+}
+
+/// List calibration artefacts.
+#[utoipa::path(get, path = "/api/v1/calibrations", responses((status = 200, body = CalibrationList)))]
+async fn list_calibrations(
+    State(d): State<Arc<Daemon>>,
+) -> Result<Json<CalibrationList>, ApiError> {
+    let d2 = d.clone();
+    let calibrations = blocking(move || Ok(d2.calibrations.list())).await?;
+    Ok(Json(CalibrationList {
+        alignment_required: d.calibrations.needs_alignment(),
+        alignment_current: d.calibrations.has_alignment(),
+        calibrations,
+    }))
+}
+
+/// Run a calibration on the rig (waits for it; the rig is leased meanwhile).
+#[utoipa::path(post, path = "/api/v1/calibrations", request_body = crate::calibration::CalibrationRequest,
+    responses((status = 201, body = Object), (status = 409, body = ErrorBody), (status = 422, body = ErrorBody)),
+    security(("bearer" = [])))]
+async fn run_calibration(
+    State(d): State<Arc<Daemon>>,
+    ApiJson(req): ApiJson<crate::calibration::CalibrationRequest>,
+) -> Result<(StatusCode, Json<serde_json::Value>), ApiError> {
+    let exposure = req.exposure_us.unwrap_or(d.config.capture.exposure_us);
+    crate::sequencer::plan::check_exposure(exposure, d.config.capture.gain).map_err(|e| {
+        ApiError::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid_request",
+            format!("{}: {}", e.field, e.message),
+        )
+    })?;
+    let d2 = d.clone();
+    let artefact = blocking(move || {
+        let created = crate::store::now_rfc3339();
+        d2.calibrations
+            .run(
+                &d2.rig,
+                &req,
+                exposure,
+                d2.config.capture.gain,
+                std::time::Duration::from_secs(d2.config.rig.lease_timeout_s.min(60)),
+                &created,
+            )
+            .map_err(|f| {
+                ApiError::new(
+                    StatusCode::from_u16(f.status).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR),
+                    &f.code,
+                    f.message,
+                )
+            })
+    })
+    .await?;
+    tracing::info!(id = %artefact.id, "calibration stored");
+    let mut v = serde_json::to_value(&artefact).map_err(|e| ApiError::internal(e.to_string()))?;
+    if let Some(al) = v.get_mut("alignment").and_then(|x| x.as_object_mut()) {
+        al.remove("fit");
+    }
+    Ok((StatusCode::CREATED, Json(v)))
 }
 
 /// Paging of `GET /captures`.
@@ -689,9 +771,10 @@ async fn healthz(State(d): State<Arc<Daemon>>) -> (StatusCode, Json<Health>) {
 #[openapi(
     info(title = "lamina", description = "Multi-frequency illumination capture daemon"),
     paths(create_capture, list_captures, get_capture, cancel_capture, events::stream, get_frame, get_slice,
-          get_depth_profile, devices, healthz),
+          get_depth_profile, devices, healthz, list_calibrations, run_calibration),
     components(schemas(CaptureRequest, SolveRequest, Created, CaptureStatus, CaptureList, ProgressView, Links,
-                       ErrorBody, DeviceList, DeviceView, Health)),
+                       ErrorBody, DeviceList, DeviceView, Health, CalibrationList,
+                       crate::calibration::CalibrationRequest)),
     modifiers(&BearerAuth)
 )]
 struct ApiDoc;

@@ -57,10 +57,18 @@ pub struct Args {
     pub quiet: bool,
 }
 
-fn token(args: &Args) -> Option<String> {
-    if let Some(t) = &args.token {
+pub(crate) fn token_from(explicit: Option<&String>) -> Option<String> {
+    if let Some(t) = explicit {
         return Some(t.clone());
     }
+    token_fallback()
+}
+
+fn token(args: &Args) -> Option<String> {
+    token_from(args.token.as_ref())
+}
+
+fn token_fallback() -> Option<String> {
     if let Ok(t) = std::env::var("LAMINA_TOKEN") {
         if !t.is_empty() {
             return Some(t);
@@ -114,7 +122,7 @@ fn request_body(args: &Args) -> Result<Value> {
 }
 
 /// The message of a JSON error answer, or the status.
-fn api_error(resp: reqwest::blocking::Response) -> anyhow::Error {
+pub(crate) fn api_error(resp: reqwest::blocking::Response) -> anyhow::Error {
     let status = resp.status();
     let text = resp.text().unwrap_or_default();
     match serde_json::from_str::<Value>(&text) {

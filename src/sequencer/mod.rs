@@ -257,7 +257,13 @@ fn capture(
             bit_depth: 12,
         })
         .map_err(driver_stop)?;
-    if (mode.width, mode.height) != rig.resolution {
+    // Camera frames go onto the projector grid (field-corrected and
+    // resampled with the current calibration) before verification.
+    let grid = daemon
+        .calibrations
+        .for_capture(settings.allow_uncalibrated)
+        .map_err(|f| job_error(&f.code, f.message))?;
+    if !grid.active && (mode.width, mode.height) != rig.resolution {
         return Err(job_error(
             "camera_size_mismatch",
             Rejection::WrongSize {
@@ -266,6 +272,9 @@ fn capture(
             }
             .describe(),
         ));
+    }
+    if settings.drift_check {
+        drift_check(daemon, &mut **projector, &mut **camera, settings)?;
     }
     let dir = daemon
         .store
@@ -328,7 +337,7 @@ fn capture(
                     None => camera.trigger(),
                 };
                 let result = fired.and_then(|()| grab(&mut **camera, frame_timeout, cancel));
-                let frame = match result {
+                let frame = match result.and_then(|f| on_projector_grid(&grid, f)) {
                     Ok(f) => f,
                     Err(DriverError::Cancelled) => {
                         let _ = camera.stop();
@@ -444,12 +453,78 @@ fn capture(
         },
         "retakes": retakes,
         "acquisition": acquisition,
+        "calibration": grid.record,
     }));
     writer
         .finish()
         .map_err(|e| job_error(e.code(), e.to_string()))?;
     tracing::info!(frames = accepted, retakes, "capture complete");
     Ok(pipeline)
+}
+
+/// A camera frame on the projector grid: dark/flat-corrected and resampled
+/// with the current calibration (unchanged when there is none to apply).
+/// Counts stay `u16` at the camera's bit depth, so verification and the
+/// recorder see a frame like any other.
+fn on_projector_grid(
+    grid: &crate::calibration::ForCapture,
+    frame: Frame,
+) -> Result<Frame, DriverError> {
+    if !grid.active {
+        return Ok(frame);
+    }
+    let plane = grid
+        .correction
+        .to_projector_grid(lamina_calibration::frame_plane(&frame))
+        .map_err(|e| DriverError::InvalidSetting {
+            device: "calibration".into(),
+            reason: e.to_string(),
+        })?;
+    let max = f32::from(((1u32 << frame.bit_depth.min(16)) - 1) as u16);
+    Ok(Frame {
+        pixels: plane
+            .data
+            .iter()
+            .map(|v| v.round().clamp(0.0, max) as u16)
+            .collect(),
+        width: plane.width as u32,
+        height: plane.height as u32,
+        ..frame
+    })
+}
+
+/// The drift check of a capture that asks for one (before unattended
+/// scans): fails the capture when the rig moved over the threshold.
+fn drift_check(
+    daemon: &Daemon,
+    projector: &mut dyn lamina_drivers::Projector,
+    camera: &mut dyn Camera,
+    settings: &CaptureSettings,
+) -> Result<(), Stop> {
+    let never = || false;
+    let mut cal = lamina_calibration::procedure::Rig {
+        projector,
+        camera,
+        trigger: None,
+        trigger_line: 0,
+        timeout: Duration::from_micros(u64::from(settings.exposure_us)) + Duration::from_secs(5),
+        cancel: &never,
+    };
+    let report = daemon
+        .calibrations
+        .drift(&mut cal)
+        .map_err(|f| job_error(&f.code, f.message))?;
+    tracing::info!(drift_px = report.drift_px, "drift check");
+    if report.exceeded {
+        return Err(job_error(
+            "calibration_drift",
+            format!(
+                "the rig drifted {:.2} projector px since its alignment (threshold {:.2} px): run `lamina calibrate align` again",
+                report.drift_px, report.threshold_px
+            ),
+        ));
+    }
+    Ok(())
 }
 
 /// What the sequencer hands to the recorder thread.

@@ -65,6 +65,14 @@ pub struct CaptureRequest {
     /// How to solve the capture once its frames are in.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub solve: Option<SolveRequest>,
+    /// Capture even though the rig needs an alignment and has none (the
+    /// camera frame is then stretched onto the projector grid).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub allow_uncalibrated: Option<bool>,
+    /// Run the drift check first and fail if the rig moved more than
+    /// `[calibration] drift_threshold_px` since its alignment.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub drift_check: Option<bool>,
 }
 
 /// Solve options of a capture (the `lamina solve` flags of the same names).
@@ -156,6 +164,10 @@ pub struct CaptureSettings {
     pub frame_timeout_ms: u64,
     /// Stack re-takes allowed.
     pub max_retakes: u32,
+    /// Capture without a needed alignment.
+    pub allow_uncalibrated: bool,
+    /// Drift check before the patterns.
+    pub drift_check: bool,
 }
 
 impl CaptureSettings {
@@ -330,6 +342,8 @@ impl CaptureRequest {
             solve,
             frame_timeout_ms: defaults.frame_timeout_ms,
             max_retakes: defaults.max_retakes,
+            allow_uncalibrated: self.allow_uncalibrated.unwrap_or(false),
+            drift_check: self.drift_check.unwrap_or(false),
         })
     }
 }

@@ -65,6 +65,7 @@ use std::str::FromStr;
 
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
+pub(crate) use clock::now_rfc3339;
 pub use error::{Result, StoreError};
 pub use index::Store;
 

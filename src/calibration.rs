@@ -1,0 +1,471 @@
+//! The daemon's calibrations: the artefacts under `<data_dir>/calibrations/`
+//! (see `lamina_calibration::artefact`), the current alignment and field
+//! that captures apply, running a calibration on the leased rig
+//! (`POST /api/v1/calibrations`), and the rule that refuses a capture on a
+//! rig that needs an alignment and has none.
+//!
+//! At start the newest artefact of each kind that loads and matches this
+//! rig (kind, devices, camera and projector resolution) becomes current;
+//! the others are listed with the reason they were rejected. A calibration
+//! runs on the calling (blocking) thread with the rig leased, so it never
+//! overlaps a capture; on the mock rig the white target is put in front of
+//! it for the duration, as an operator would.
+
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use lamina_calibration::procedure::{self, Rig as CalRig};
+use lamina_calibration::{
+    Artefact, ArtefactKind, CalibrationError, CaptureCorrection, CodeOptions, FieldCorrection,
+    FitOptions, ProjectorMap, ResponseLimits, RigIdentity,
+};
+use lamina_drivers::CameraConfig;
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use crate::config::{CalibrationConfig, RequireCalibration};
+use crate::daemon::Rig;
+
+/// Data-directory folder of the artefacts.
+pub const DIR: &str = "calibrations";
+
+/// `POST /api/v1/calibrations`.
+#[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CalibrationRequest {
+    /// `align`, `field`, `response` or `drift`.
+    #[schema(value_type = String)]
+    pub kind: ArtefactKind,
+    /// Camera exposure, µs (default: the capture default).
+    #[serde(default)]
+    pub exposure_us: Option<u32>,
+    /// Frames averaged per dark and flat (field; default 16).
+    #[serde(default)]
+    pub frames: Option<usize>,
+}
+
+/// A failed calibration: stable code, message, HTTP status class.
+#[derive(Debug)]
+pub struct Failure {
+    /// 409 (rig busy, drift), 422 (bad request / no data), 500.
+    pub status: u16,
+    /// Stable code.
+    pub code: String,
+    /// What happened and what to do.
+    pub message: String,
+}
+
+impl From<CalibrationError> for Failure {
+    fn from(e: CalibrationError) -> Self {
+        let status = match &e {
+            CalibrationError::InvalidParameter(_) => 422,
+            CalibrationError::NotEnoughData(_) | CalibrationError::FitFailed(_) => 422,
+            CalibrationError::Mismatch { .. } => 409,
+            CalibrationError::Device(_) => 503,
+            _ => 500,
+        };
+        Self {
+            status,
+            code: e.code().into(),
+            message: format!("{e}; {}", e.help()),
+        }
+    }
+}
+
+struct Loaded<T> {
+    artefact: Artefact,
+    data: Arc<T>,
+}
+
+#[derive(Default)]
+struct Current {
+    align: Option<Loaded<ProjectorMap>>,
+    field: Option<Loaded<FieldCorrection>>,
+}
+
+/// The calibrations of this daemon's rig.
+pub struct Calibrations {
+    root: PathBuf,
+    identity: RigIdentity,
+    config: CalibrationConfig,
+    needs_alignment: bool,
+    current: Mutex<Current>,
+}
+
+impl std::fmt::Debug for Calibrations {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Calibrations")
+            .field("root", &self.root)
+            .finish()
+    }
+}
+
+/// What a capture applies, and what its manifest records.
+#[derive(Debug, Clone)]
+pub struct ForCapture {
+    /// Field correction and resampling.
+    pub correction: CaptureCorrection,
+    /// `calibration` in the manifest.
+    pub record: serde_json::Value,
+    /// Whether the frames need converting at all.
+    pub active: bool,
+}
+
+/// The identity the artefacts of `rig` must carry.
+pub fn identity(rig: &Rig) -> RigIdentity {
+    RigIdentity {
+        kind: rig.kind.into(),
+        devices: rig
+            .devices
+            .iter()
+            .take(2)
+            .map(|d| format!("{}:{}", d.backend, d.id))
+            .collect(),
+        camera: [rig.camera_resolution.0, rig.camera_resolution.1],
+        projector: [rig.resolution.0, rig.resolution.1],
+    }
+}
+
+impl Calibrations {
+    /// Loads the current artefacts for `rig` from `<data_dir>/calibrations`.
+    pub fn open(data_dir: &std::path::Path, rig: &Rig, config: CalibrationConfig) -> Self {
+        let identity = identity(rig);
+        let misaligned_mock = rig
+            .sim
+            .as_ref()
+            .is_some_and(|s| !s.scene().alignment.is_identity(rig.resolution));
+        let needs_alignment = match config.require {
+            RequireCalibration::Always => true,
+            RequireCalibration::Never => false,
+            RequireCalibration::Auto => rig.camera_resolution != rig.resolution || misaligned_mock,
+        };
+        let c = Self {
+            root: data_dir.join(DIR),
+            identity,
+            config,
+            needs_alignment,
+            current: Mutex::new(Current::default()),
+        };
+        let mut cur = Current::default();
+        for (dir, a) in lamina_calibration::artefact::list(&c.root) {
+            let a = match a.and_then(|a| a.check_rig(&c.identity).map(|()| a)) {
+                Ok(a) => a,
+                Err(e) => {
+                    tracing::warn!(dir = %dir.display(), code = e.code(), "calibration not used: {e}");
+                    continue;
+                }
+            };
+            match a.kind {
+                ArtefactKind::Align if cur.align.is_none() => match c.load_map(&a, &dir) {
+                    Ok(m) => cur.align = Some(m),
+                    Err(e) => tracing::warn!(id = %a.id, "alignment not used: {e}"),
+                },
+                ArtefactKind::Field if cur.field.is_none() => match a.field_correction(&dir) {
+                    Ok(f) => {
+                        cur.field = Some(Loaded {
+                            artefact: a,
+                            data: Arc::new(f),
+                        })
+                    }
+                    Err(e) => tracing::warn!(id = %a.id, "field calibration not used: {e}"),
+                },
+                _ => {}
+            }
+        }
+        if let Some(a) = &cur.align {
+            tracing::info!(id = %a.artefact.id, "alignment loaded");
+        } else if c.needs_alignment {
+            tracing::warn!(
+                "this rig needs an alignment and has none: captures are refused until `lamina calibrate align` (or allow_uncalibrated)"
+            );
+        }
+        *c.current.lock().expect("calibration lock") = cur;
+        c
+    }
+
+    fn load_map(
+        &self,
+        a: &Artefact,
+        dir: &std::path::Path,
+    ) -> Result<Loaded<ProjectorMap>, CalibrationError> {
+        let fit = &a.alignment.as_ref().expect("align artefacts carry one").fit;
+        let map = a.projector_map(dir)?.with_view(fit);
+        Ok(Loaded {
+            artefact: a.clone(),
+            data: Arc::new(map),
+        })
+    }
+
+    /// Whether captures need an alignment.
+    pub fn needs_alignment(&self) -> bool {
+        self.needs_alignment
+    }
+
+    /// Whether an alignment is current.
+    pub fn has_alignment(&self) -> bool {
+        self.current
+            .lock()
+            .expect("calibration lock")
+            .align
+            .is_some()
+    }
+
+    /// Every artefact on disk, newest first: its JSON (with `current`), or
+    /// the directory and why it cannot be used.
+    pub fn list(&self) -> Vec<serde_json::Value> {
+        let cur = self.current.lock().expect("calibration lock");
+        let current_ids: Vec<&str> = [
+            cur.align.as_ref().map(|l| l.artefact.id.as_str()),
+            cur.field.as_ref().map(|l| l.artefact.id.as_str()),
+        ]
+        .into_iter()
+        .flatten()
+        .collect();
+        lamina_calibration::artefact::list(&self.root)
+            .into_iter()
+            .map(
+                |(dir, a)| match a.and_then(|a| a.check_rig(&self.identity).map(|()| a)) {
+                    Ok(a) => {
+                        let mut v = serde_json::to_value(&a).unwrap_or_default();
+                        if let Some(al) = v.get_mut("alignment").and_then(|x| x.as_object_mut()) {
+                            al.remove("fit");
+                        }
+                        v["current"] = current_ids.contains(&a.id.as_str()).into();
+                        v
+                    }
+                    Err(e) => serde_json::json!({
+                        "dir": dir.file_name().map(|n| n.to_string_lossy().to_string()),
+                        "usable": false,
+                        "error": { "error": e.code(), "message": format!("{e}; {}", e.help()) },
+                    }),
+                },
+            )
+            .collect()
+    }
+
+    /// What a capture applies; `Err` when the rig needs an alignment, none
+    /// is current, and the request does not allow that.
+    pub fn for_capture(&self, allow_uncalibrated: bool) -> Result<ForCapture, Failure> {
+        let cur = self.current.lock().expect("calibration lock");
+        if cur.align.is_none() && self.needs_alignment && !allow_uncalibrated {
+            return Err(Failure {
+                status: 409,
+                code: "calibration_required".into(),
+                message: format!(
+                    "this rig needs an alignment (camera {}x{}, projector {}x{}) and has no valid one: run `lamina calibrate align`, or set \"allow_uncalibrated\": true to capture without it",
+                    self.identity.camera[0],
+                    self.identity.camera[1],
+                    self.identity.projector[0],
+                    self.identity.projector[1]
+                ),
+            });
+        }
+        let mut correction = CaptureCorrection {
+            interpolation: self.config.interpolation,
+            ..CaptureCorrection::default()
+        };
+        let mut record = serde_json::json!({});
+        if let Some(a) = &cur.align {
+            correction.map = Some((*a.data).clone());
+            let al = a.artefact.alignment.as_ref().expect("align");
+            record["align"] = serde_json::json!({
+                "id": a.artefact.id,
+                "created": a.artefact.created,
+                "residuals": al.residuals,
+                "interpolation": self.config.interpolation,
+            });
+        } else if self.identity.camera != self.identity.projector {
+            // No alignment allowed: the camera frame stretched onto the grid.
+            let nominal = lamina_calibration::AlignmentFit::nominal(
+                (self.identity.camera[0], self.identity.camera[1]),
+                (self.identity.projector[0], self.identity.projector[1]),
+            );
+            correction.map = Some(ProjectorMap::from_fit(&nominal, None));
+            correction.interpolation = lamina_calibration::Interpolation::Bicubic;
+            record["align"] =
+                serde_json::json!({"id": null, "uncalibrated": true, "nominal_resize": true});
+        } else {
+            record["align"] = serde_json::json!({"id": null, "uncalibrated": self.needs_alignment});
+        }
+        if let Some(f) = &cur.field {
+            correction.field = Some((*f.data).clone());
+            record["field"] = serde_json::json!({
+                "id": f.artefact.id,
+                "created": f.artefact.created,
+                "dark": { "frames": f.data.stats.dark_frames, "mean_adu": f.data.stats.dark_mean_adu, "std_adu": f.data.stats.dark_std_adu },
+                "flat": { "frames": f.data.stats.flat_frames, "p01_relative": f.data.stats.flat_p01_relative, "p99_relative": f.data.stats.flat_p99_relative },
+            });
+        } else {
+            record["field"] = serde_json::Value::Null;
+        }
+        let active = correction.map.is_some() || correction.field.is_some();
+        Ok(ForCapture {
+            correction,
+            record,
+            active,
+        })
+    }
+
+    /// Runs one calibration on the leased rig and stores its artefact;
+    /// an alignment or field becomes current. `exposure_us`/`gain` from
+    /// the request or the capture defaults.
+    pub fn run(
+        &self,
+        rig: &Rig,
+        req: &CalibrationRequest,
+        exposure_us: u32,
+        gain: f64,
+        lease_timeout: Duration,
+        created: &str,
+    ) -> Result<Artefact, Failure> {
+        let owner = format!("calibration {}", req.kind.as_str());
+        let busy = |e: lamina_drivers::DriverError| Failure {
+            status: 409,
+            code: e.code().into(),
+            message: format!("{e}; {}", e.help()),
+        };
+        let mut projector = rig.projector.acquire(&owner, lease_timeout).map_err(busy)?;
+        let mut camera = rig.camera.acquire(&owner, lease_timeout).map_err(busy)?;
+        let mut trigger = match &rig.trigger {
+            Some(s) => Some(s.acquire(&owner, lease_timeout).map_err(busy)?),
+            None => None,
+        };
+        camera
+            .configure(&CameraConfig {
+                exposure_us,
+                gain,
+                bit_depth: 12,
+            })
+            .map_err(|e| Failure::from(CalibrationError::from(e)))?;
+        // On the mock rig, the white target goes in front for align, field
+        // and response (the drift check looks at whatever is there).
+        let swap = rig.sim.as_ref().filter(|_| req.kind != ArtefactKind::Drift);
+        if let Some(sim) = swap {
+            sim.set_target(lamina_mock_hw::MockTarget::WhiteSurface { albedo: 0.8 });
+        }
+        let never = || false;
+        let mut cal = CalRig {
+            projector: &mut **projector,
+            camera: &mut **camera,
+            trigger: trigger
+                .as_mut()
+                .map(|t| &mut ***t as &mut dyn lamina_drivers::TriggerController),
+            trigger_line: rig.trigger_line,
+            timeout: Duration::from_micros(u64::from(exposure_us)) + Duration::from_secs(5),
+            cancel: &never,
+        };
+        let outcome = self.measure(&mut cal, req, exposure_us, gain, created);
+        if let Some(sim) = swap {
+            sim.set_target(lamina_mock_hw::MockTarget::Scene);
+        }
+        outcome
+    }
+
+    fn measure(
+        &self,
+        cal: &mut CalRig<'_>,
+        req: &CalibrationRequest,
+        exposure_us: u32,
+        gain: f64,
+        created: &str,
+    ) -> Result<Artefact, Failure> {
+        let software = format!("lamina {}", env!("CARGO_PKG_VERSION"));
+        let mut artefact = Artefact::new(req.kind, created, &software, self.identity.clone());
+        match req.kind {
+            ArtefactKind::Align => {
+                let code = CodeOptions::default();
+                let fit_options = FitOptions::default();
+                let (_, a) = procedure::run_align(cal, code, &fit_options)?;
+                artefact.alignment = Some(lamina_calibration::artefact::AlignmentRecord {
+                    code,
+                    fit_options,
+                    fit: a.fit.clone(),
+                    residuals: a.residuals,
+                    decode: a.decoded.stats,
+                    projector_pixels_valid: a.map.valid_count(),
+                    interpolation: self.config.interpolation,
+                });
+                let bytes = a.map.to_bytes();
+                artefact.save(
+                    &self.root,
+                    &[(lamina_calibration::artefact::MAP_FILE, &bytes)],
+                )?;
+                let dir = self.root.join(&artefact.id);
+                let loaded = self.load_map(&artefact, &dir)?;
+                self.current.lock().expect("calibration lock").align = Some(loaded);
+            }
+            ArtefactKind::Field => {
+                let n = req.frames.unwrap_or(16).clamp(1, 256);
+                let mut f = procedure::run_field(cal, n)?;
+                f.stats.dark_frames = n;
+                f.stats.flat_frames = n;
+                artefact.field = Some(f.stats);
+                let bytes = f.to_bytes();
+                artefact.save(
+                    &self.root,
+                    &[(lamina_calibration::artefact::FIELD_FILE, &bytes)],
+                )?;
+                self.current.lock().expect("calibration lock").field = Some(Loaded {
+                    artefact: artefact.clone(),
+                    data: Arc::new(f),
+                });
+            }
+            ArtefactKind::Response => {
+                let exposures: Vec<u32> = [0.25, 0.5, 1.0, 2.0]
+                    .iter()
+                    .map(|k| ((f64::from(exposure_us) * k) as u32).max(1))
+                    .collect();
+                let r = procedure::run_response(
+                    cal,
+                    11,
+                    &exposures,
+                    exposure_us,
+                    gain,
+                    &ResponseLimits::default(),
+                )?;
+                for w in &r.warnings {
+                    tracing::warn!("calibrate response: {w}");
+                }
+                artefact.response = Some(r);
+                artefact.save(&self.root, &[])?;
+            }
+            ArtefactKind::Drift => {
+                let report = self.drift(cal)?;
+                artefact.against = self
+                    .current
+                    .lock()
+                    .expect("calibration lock")
+                    .align
+                    .as_ref()
+                    .map(|a| a.artefact.id.clone());
+                artefact.drift = Some(report);
+                artefact.save(&self.root, &[])?;
+                if report.exceeded {
+                    tracing::error!(drift_px = report.drift_px, "rig drift over the threshold");
+                }
+            }
+        }
+        Ok(artefact)
+    }
+
+    /// The drift check against the current alignment.
+    pub fn drift(&self, cal: &mut CalRig<'_>) -> Result<lamina_calibration::DriftReport, Failure> {
+        let (fit, code) = {
+            let cur = self.current.lock().expect("calibration lock");
+            let a = cur.align.as_ref().ok_or_else(|| Failure {
+                status: 409,
+                code: "calibration_required".into(),
+                message: "the drift check compares with the current alignment, and there is none: run `lamina calibrate align` first".into(),
+            })?;
+            let al = a.artefact.alignment.as_ref().expect("align");
+            (al.fit.clone(), al.code)
+        };
+        Ok(procedure::run_drift(
+            cal,
+            &fit,
+            code,
+            self.config.drift_threshold_px,
+        )?)
+    }
+}

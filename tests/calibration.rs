@@ -1,0 +1,182 @@
+//! Calibration through the daemon over HTTP, on a misaligned mock rig whose
+//! camera has another resolution than its projector: a capture is refused
+//! until the rig is aligned (or the request overrides), `POST
+//! /api/v1/calibrations` aligns it, captures record the calibration, the
+//! artefact survives a restart, and a corrupt or mismatched one is rejected
+//! with a clear error.
+
+mod common;
+
+use common::daemon::Served;
+use serde_json::Value;
+
+const SCENE: &str = r#"
+[medium]
+q = 0.9
+sigma_per_px = 4.0
+psf_radius_px = 8
+[projector]
+width = 96
+height = 72
+[[layer]]
+image = "builtin:2"
+depth_t = 5.0
+[timing]
+time_scale = 0.0
+[alignment]
+camera_width = 120
+camera_height = 90
+rotation_deg = 0.7
+scale = 1.03
+shift_px = [3.4, -2.1]
+k1 = -0.05
+fov_margin = 0.15
+"#;
+
+fn post(served: &Served, path: &str, body: &str) -> (u16, Value) {
+    served.post_raw(path, body, Some(&served.token))
+}
+
+#[test]
+fn align_capture_restart_and_reject_bad_artefacts() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let data = tmp.path().join("data");
+    let scene = tmp.path().join("scene.toml");
+    std::fs::write(&scene, SCENE).unwrap();
+    let scene_arg = scene.to_str().unwrap();
+    let capture = r#"{"pitches": [4, 8], "solve": {"skip": true}}"#;
+    let served = Served::start(&cache, &data, &["--mock-scene", scene_arg]);
+
+    // No alignment yet: refused with a clear JSON error.
+    let list = served.get_json("/api/v1/calibrations");
+    assert_eq!(list["alignment_required"], true, "{list}");
+    assert_eq!(list["alignment_current"], false);
+    let (code, err) = post(&served, "/api/v1/captures", capture);
+    eprintln!("uncalibrated capture: {code} {err}");
+    assert_eq!(code, 409);
+    assert_eq!(err["error"], "calibration_required");
+    assert!(
+        err["message"]
+            .as_str()
+            .unwrap()
+            .contains("lamina calibrate align")
+    );
+    // … unless the request overrides it explicitly.
+    let (code, v) = post(
+        &served,
+        "/api/v1/captures",
+        r#"{"pitches": [4, 8], "solve": {"skip": true}, "allow_uncalibrated": true}"#,
+    );
+    assert_eq!(code, 202, "{v}");
+    let done = served.wait(v["id"].as_str().unwrap());
+    assert_eq!(done["state"], "done", "{done}");
+
+    // Align, then field.
+    let (code, al) = post(&served, "/api/v1/calibrations", r#"{"kind": "align"}"#);
+    assert_eq!(code, 201, "{al}");
+    let align_id = al["id"].as_str().unwrap().to_string();
+    let res = &al["alignment"]["residuals"];
+    eprintln!("alignment {align_id}: residuals {res}");
+    assert!(res["rms_px"].as_f64().unwrap() < 0.1, "{res}");
+    assert_eq!(al["rig"]["camera"], serde_json::json!([120, 90]));
+    assert_eq!(al["rig"]["projector"], serde_json::json!([96, 72]));
+    assert_eq!(al["format"], "lamina.calibration/1");
+    assert!(al["software"].as_str().unwrap().starts_with("lamina "));
+    let (code, fl) = post(
+        &served,
+        "/api/v1/calibrations",
+        r#"{"kind": "field", "frames": 4}"#,
+    );
+    assert_eq!(code, 201, "{fl}");
+    let (code, dr) = post(&served, "/api/v1/calibrations", r#"{"kind": "drift"}"#);
+    assert_eq!(code, 201, "{dr}");
+    eprintln!("drift right after aligning: {}", dr["drift"]);
+    assert_eq!(dr["drift"]["exceeded"], false);
+    assert_eq!(dr["against"], align_id.as_str());
+
+    // A capture now runs, on the projector grid, and records both.
+    let (code, v) = post(&served, "/api/v1/captures", capture);
+    assert_eq!(code, 202, "{v}");
+    let id = v["id"].as_str().unwrap().to_string();
+    let done = served.wait(&id);
+    assert_eq!(done["state"], "done", "{done}");
+    let manifest: Value = serde_json::from_slice(
+        &std::fs::read(data.join("captures").join(&id).join("manifest.json")).unwrap(),
+    )
+    .unwrap();
+    let text = manifest.to_string();
+    assert!(text.contains(&align_id), "manifest names the alignment");
+    assert!(
+        text.contains(fl["id"].as_str().unwrap()),
+        "manifest names the field"
+    );
+    assert!(text.contains("rms_px"), "manifest records the residuals");
+    let (code, frame) = served.get(&format!("/api/v1/captures/{id}/frames/4/0"));
+    assert_eq!(code, 200);
+    let img = lamina_capture::decode_plane(std::path::Path::new("frame.tiff"), &frame)
+        .expect("a TIFF frame");
+    assert_eq!(
+        (img.width, img.height),
+        (96, 72),
+        "frames are on the projector grid"
+    );
+    drop(served);
+
+    // Restart: the artefacts are still there and current.
+    let served = Served::start(&cache, &data, &["--mock-scene", scene_arg]);
+    let list = served.get_json("/api/v1/calibrations");
+    assert_eq!(list["alignment_current"], true, "{list}");
+    let current: Vec<&str> = list["calibrations"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|c| c["current"] == true)
+        .map(|c| c["id"].as_str().unwrap())
+        .collect();
+    assert!(current.contains(&align_id.as_str()), "{list}");
+    let (code, v) = post(&served, "/api/v1/captures", capture);
+    assert_eq!(code, 202, "{v}");
+    drop(served);
+
+    // Corrupt the map, and make the field claim another camera.
+    let root = data.join("calibrations");
+    let map = root.join(&align_id).join("map.bin");
+    let mut bytes = std::fs::read(&map).unwrap();
+    bytes[100] ^= 0xff;
+    std::fs::write(&map, bytes).unwrap();
+    let field_json = root
+        .join(fl["id"].as_str().unwrap())
+        .join("calibration.json");
+    let mut f: Value = serde_json::from_slice(&std::fs::read(&field_json).unwrap()).unwrap();
+    f["rig"]["camera"] = serde_json::json!([1280, 1024]);
+    std::fs::write(&field_json, serde_json::to_vec(&f).unwrap()).unwrap();
+    let served = Served::start(&cache, &data, &["--mock-scene", scene_arg]);
+    let list = served.get_json("/api/v1/calibrations");
+    eprintln!("after damage: {list}");
+    assert_eq!(list["alignment_current"], false, "{list}");
+    let errors: Vec<&Value> = list["calibrations"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|c| c["usable"] == false)
+        .collect();
+    let codes: Vec<&str> = errors
+        .iter()
+        .map(|c| c["error"]["error"].as_str().unwrap())
+        .collect();
+    assert!(codes.contains(&"calibration_corrupt"), "{codes:?}");
+    assert!(codes.contains(&"calibration_mismatch"), "{codes:?}");
+    assert!(
+        errors.iter().any(|c| c["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("1280x1024")),
+        "the mismatch says what differs"
+    );
+    let (code, err) = post(&served, "/api/v1/captures", capture);
+    assert_eq!(
+        (code, err["error"].as_str()),
+        (409, Some("calibration_required"))
+    );
+}
