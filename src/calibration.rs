@@ -397,9 +397,7 @@ impl Calibrations {
             }
             ArtefactKind::Field => {
                 let n = req.frames.unwrap_or(16).clamp(1, 256);
-                let mut f = procedure::run_field(cal, n)?;
-                f.stats.dark_frames = n;
-                f.stats.flat_frames = n;
+                let f = procedure::run_field(cal, n)?;
                 artefact.field = Some(f.stats);
                 let bytes = f.to_bytes();
                 artefact.save(

@@ -124,8 +124,12 @@ pub fn run_align(
 
 /// Averages `frames` dark (black) and flat (white) frames.
 pub fn run_field(rig: &mut Rig<'_>, frames: usize) -> Result<FieldCorrection> {
-    let planes = rig.capture(&[Pattern::Black, Pattern::White], frames.max(1))?;
-    FieldCorrection::from_frames(&planes[..1], &planes[1..], 0.1)
+    let frames = frames.max(1);
+    let planes = rig.capture(&[Pattern::Black, Pattern::White], frames)?;
+    let mut f = FieldCorrection::from_frames(&planes[..1], &planes[1..], 0.1)?;
+    f.stats.dark_frames = frames;
+    f.stats.flat_frames = frames;
+    Ok(f)
 }
 
 /// The projector ramp (`levels` uniform levels at the configured

@@ -73,6 +73,8 @@ fn the_example_scene_is_the_builtin_scene() {
     assert_eq!(s.camera, b.camera);
     assert_eq!(s.timing, b.timing);
     assert_eq!(s.stage, b.stage);
+    assert_eq!(s.alignment, b.alignment);
+    assert_eq!(s.projector_gamma, b.projector_gamma);
     for (a, b) in s.layers.iter().zip(&b.layers) {
         assert_eq!(a.depth_t, b.depth_t);
         assert_eq!(a.radiance, b.radiance);
