@@ -503,10 +503,12 @@ mod tests {
             })
             .collect();
         let d = set.decode(&frames).unwrap();
-        assert_eq!(d.stats.valid, 64 * 40);
+        // The outermost ring lies within EDGE_PX of the projector's edge.
+        assert_eq!(d.stats.valid, 62 * 38);
+        assert_eq!(d.stats.edge, 64 * 40 - 62 * 38);
         let mut worst = 0f32;
-        for y in 0..40 {
-            for x in 0..64 {
+        for y in 1..39 {
+            for x in 1..63 {
                 let i = y * 64 + x;
                 worst = worst.max((d.x[i] - (x as f32 + 0.5)).abs());
                 worst = worst.max((d.y[i] - (y as f32 + 0.5)).abs());
