@@ -126,9 +126,10 @@ impl AlignmentFit {
         powers(v, self.degree, &mut pv);
         let (mut rx, mut ry) = (0.0, 0.0);
         let mut k = 0;
-        for j in 0..=self.degree as usize {
-            for i in 0..=(self.degree as usize - j) {
-                let b = pu[i] * pv[j];
+        let d = self.degree as usize;
+        for (j, vj) in pv.iter().enumerate().take(d + 1) {
+            for ui in pu.iter().take(d - j + 1) {
+                let b = ui * vj;
                 rx += self.residual_x[k] * b;
                 ry += self.residual_y[k] * b;
                 k += 1;

@@ -40,13 +40,16 @@ pub enum Interpolation {
     Inverse,
 }
 
+/// One camera pixel's row of the view operator.
+type ViewRow = (u32, [u32; 4], [f32; 4]);
+
 /// For each camera pixel that sees the projector: the first of its 2×2
 /// projector pixels and their bilinear weights (the imaging operator that
 /// [`Interpolation::Inverse`] inverts).
 #[derive(Clone, Debug, PartialEq, Default)]
 pub struct ViewWeights {
     /// `(camera pixel, [projector pixel index or u32::MAX; 4], weights)`.
-    rows: Vec<(u32, [u32; 4], [f32; 4])>,
+    rows: Vec<ViewRow>,
 }
 
 impl ViewWeights {
@@ -56,7 +59,7 @@ impl ViewWeights {
     pub fn from_fit(fit: &AlignmentFit) -> Self {
         let (cw, ch) = (fit.camera[0] as usize, fit.camera[1] as usize);
         let (pw, ph) = (fit.projector[0] as i64, fit.projector[1] as i64);
-        let rows: Vec<Vec<(u32, [u32; 4], [f32; 4])>> = (0..ch)
+        let rows: Vec<Vec<ViewRow>> = (0..ch)
             .into_par_iter()
             .map(|y| {
                 let mut out = Vec::new();
