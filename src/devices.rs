@@ -46,6 +46,20 @@ impl Backends {
         // One line per backend crate, behind its feature:
         // #[cfg(feature = "aravis")]
         // b.cameras.push(Box::new(lamina_driver_aravis::AravisFactory::new()));
+        #[cfg(feature = "v4l")]
+        b.cameras
+            .push(Box::new(lamina_driver_v4l::V4lFactory::new()));
+        #[cfg(feature = "serial")]
+        b.triggers
+            .push(Box::new(lamina_driver_serial::SerialTriggerFactory::new()));
+        #[cfg(feature = "dlp-usb")]
+        b.projectors.extend(lamina_driver_dlp::usb::factories());
+        #[cfg(feature = "kms")]
+        b.projectors
+            .push(Box::new(lamina_driver_display::KmsFactory::new()));
+        #[cfg(feature = "x11")]
+        b.projectors
+            .push(Box::new(lamina_driver_display::X11Factory::new()));
         b.note_missing();
         b
     }
