@@ -128,6 +128,8 @@ pub struct RigConfig {
     pub camera: Option<String>,
     /// Trigger-controller selector. When set, the camera is started in
     /// hardware-trigger mode and the controller fires each exposure.
+    /// `projector`: a DLP controller's TRIG_OUT_1 is wired to the camera and
+    /// each pattern, shown once, fires its exposure (no trigger controller).
     pub trigger: Option<String>,
     /// The camera input line the trigger controller is wired to.
     pub trigger_line: u8,
@@ -135,7 +137,56 @@ pub struct RigConfig {
     pub stage: Option<String>,
     /// How long a capture waits for the rig when another holds it, seconds.
     pub lease_timeout_s: u64,
+    /// The simulated rig's projector: `mock`, or a DLP controller selector
+    /// (`dlpc350`, `dlpc900[:id=…]`) driven over USB with `[rig.dlp]` while
+    /// the simulated camera renders the scene under the same patterns —
+    /// bring-up of a projector before the camera is there (needs the
+    /// `dlp-usb` feature).
+    pub mock_projector: String,
+    /// `[rig.dlp]`: a DLPC350/DLPC900 projector's stored patterns and timing.
+    pub dlp: DlpConfig,
 }
+
+/// `[rig.dlp]`: how a DLPC350 or DLPC900 projector (`projector = "dlpc350"`
+/// or `"dlpc900"`) shows the capture patterns stored in its flash.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DlpConfig {
+    /// The pattern map `lamina dlp patterns` wrote (`dlp-patterns.toml`),
+    /// whose images are uploaded to the flash. Without it the projector can
+    /// show black only, and captures are refused.
+    pub patterns: Option<PathBuf>,
+    /// Exposure of each pattern, µs. The camera's exposure must fit in it.
+    pub exposure_us: u32,
+    /// Pattern period, µs (≥ exposure; on the DLPC350 equal to it or at
+    /// least 230 µs longer).
+    pub period_us: u32,
+    /// TRIG_OUT_1 active low.
+    pub trigger_out_invert: bool,
+    /// TRIG_OUT_1 rising-edge delay, µs (DLPC350: −20.05..=2.787).
+    pub trigger_out_rising_delay_us: f64,
+    /// TRIG_OUT_1 falling-edge delay, µs.
+    pub trigger_out_falling_delay_us: f64,
+}
+
+impl Default for DlpConfig {
+    fn default() -> Self {
+        Self {
+            patterns: None,
+            exposure_us: 16_667,
+            period_us: 16_667,
+            trigger_out_invert: false,
+            trigger_out_rising_delay_us: 0.0,
+            trigger_out_falling_delay_us: 0.0,
+        }
+    }
+}
+
+/// The DLP projector backends `[rig.dlp]` applies to.
+pub const DLP_BACKENDS: [&str; 2] = ["dlpc350", "dlpc900"];
+
+/// `[rig] trigger` when the projector's trigger output paces the camera.
+pub const TRIGGER_FROM_PROJECTOR: &str = "projector";
 
 impl Default for RigConfig {
     fn default() -> Self {
@@ -150,6 +201,8 @@ impl Default for RigConfig {
             trigger_line: 0,
             stage: None,
             lease_timeout_s: 3600,
+            mock_projector: "mock".into(),
+            dlp: DlpConfig::default(),
         }
     }
 }
@@ -287,6 +340,7 @@ impl Config {
                 .map_err(|e| anyhow::anyhow!("[rig] mock_faults: {e}"))?;
         }
         self.validate_mock_camera()?;
+        self.validate_dlp()?;
         let c = &self.capture;
         crate::sequencer::plan::check_pitches(&c.pitches, c.phases)
             .map_err(|e| anyhow::anyhow!("[capture] {}", e.message))?;
@@ -333,6 +387,92 @@ impl Config {
                     "[rig] mock_faults: '{f}': the aravis-fake camera supports only drop faults (the frame's packets are all lost)"
                 );
             }
+        }
+        Ok(())
+    }
+
+    /// The DLP projector's backend (`dlpc350`/`dlpc900`) when the rig has one.
+    pub fn dlp_backend(&self) -> Option<&str> {
+        let sel = if self.rig.mock {
+            Some(self.rig.mock_projector.as_str())
+        } else {
+            self.rig.projector.as_deref()
+        }?;
+        let backend = sel.split(':').next().unwrap_or_default();
+        DLP_BACKENDS.iter().copied().find(|b| *b == backend)
+    }
+
+    /// Whether the projector's TRIG_OUT_1 fires the camera.
+    pub fn projector_paces_camera(&self) -> bool {
+        self.rig.trigger.as_deref() == Some(TRIGGER_FROM_PROJECTOR)
+    }
+
+    /// `[rig] mock_projector`, `trigger = "projector"` and `[rig.dlp]`.
+    fn validate_dlp(&self) -> Result<()> {
+        let mock_projector = self.rig.mock_projector.as_str();
+        if mock_projector != "mock" {
+            if !self.rig.mock {
+                bail!(
+                    "[rig] mock_projector applies to the simulated rig (mock = true); for a real rig set projector"
+                );
+            }
+            let sel: lamina_drivers::Selector = mock_projector
+                .parse()
+                .map_err(|e| anyhow::anyhow!("[rig] mock_projector: {e}"))?;
+            if !DLP_BACKENDS.contains(&sel.backend.as_str()) {
+                bail!(
+                    "[rig] mock_projector = '{mock_projector}': expected mock, or a DLP controller ({})",
+                    DLP_BACKENDS.join(", ")
+                );
+            }
+            if !cfg!(feature = "dlp-usb") {
+                bail!(
+                    "[rig] mock_projector = '{mock_projector}' needs the DLP USB backend: rebuild with `cargo build --release --features dlp-usb`"
+                );
+            }
+            if self.rig.mock_camera != "mock" {
+                bail!("[rig] mock_projector needs mock_camera = 'mock'");
+            }
+        }
+        let dlp = self.dlp_backend();
+        if self.projector_paces_camera() {
+            if dlp.is_none() {
+                bail!(
+                    "[rig] trigger = 'projector' needs a DLP projector (dlpc350 or dlpc900) whose TRIG_OUT_1 is wired to the camera's line {}",
+                    self.rig.trigger_line
+                );
+            }
+        }
+        let d = &self.rig.dlp;
+        if d.exposure_us == 0 || d.period_us < d.exposure_us {
+            bail!(
+                "[rig.dlp] exposure_us must be positive and period_us at least exposure_us (got {} and {})",
+                d.exposure_us,
+                d.period_us
+            );
+        }
+        if let Some(path) = &d.patterns {
+            if dlp.is_none() {
+                bail!(
+                    "[rig.dlp] patterns is set but the projector is not a DLP controller ({})",
+                    DLP_BACKENDS.join(", ")
+                );
+            }
+            #[cfg(feature = "dlp-usb")]
+            {
+                let map = lamina_driver_dlp::PatternMap::load(path)
+                    .map_err(|e| anyhow::anyhow!("[rig.dlp] patterns: {e}"))?;
+                if Some(map.controller.backend()) != dlp {
+                    bail!(
+                        "[rig.dlp] patterns {} is for a {}, but the projector is a {}",
+                        path.display(),
+                        map.controller.backend(),
+                        dlp.unwrap_or_default()
+                    );
+                }
+            }
+            #[cfg(not(feature = "dlp-usb"))]
+            let _ = path;
         }
         Ok(())
     }
@@ -406,6 +546,8 @@ mod tests {
         assert_eq!(c.calibration, CalibrationConfig::default());
         assert!(c.rig.mock);
         assert_eq!(c.rig.lease_timeout_s, RigConfig::default().lease_timeout_s);
+        assert_eq!(c.rig.mock_projector, RigConfig::default().mock_projector);
+        assert_eq!(c.rig.dlp, DlpConfig::default());
     }
 
     #[test]
@@ -420,18 +562,25 @@ mod tests {
         c.rig.camera = Some("mock".into());
         c.rig.trigger = Some("mock".into());
         c.rig.stage = Some("mock".into());
+        c.rig.dlp.patterns = Some("dlp-patterns.toml".into());
         let value = toml::Value::try_from(&c).unwrap();
-        for (section, table) in value.as_table().unwrap() {
+        fn check(section: &str, table: &toml::Table) {
             assert!(
                 EXAMPLE.contains(&format!("[{section}]")),
                 "[{section}] missing"
             );
-            for key in table.as_table().unwrap().keys() {
-                assert!(
-                    EXAMPLE.contains(&format!("{key} =")),
-                    "{section}.{key} is not documented in systemd/lamina.toml"
-                );
+            for (key, value) in table {
+                match value.as_table() {
+                    Some(sub) => check(&format!("{section}.{key}"), sub),
+                    None => assert!(
+                        EXAMPLE.contains(&format!("{key} =")),
+                        "{section}.{key} is not documented in systemd/lamina.toml"
+                    ),
+                }
             }
+        }
+        for (section, table) in value.as_table().unwrap() {
+            check(section, table.as_table().unwrap());
         }
         assert!(EXAMPLE.contains("token ="));
     }
@@ -447,6 +596,23 @@ mod tests {
                 "exposure",
             ),
             ("[rig]\nmock = true\nmock_faults = [\"melt@3\"]\n", "melt"),
+            (
+                "[rig]\nmock = true\nmock_projector = \"kms\"\n",
+                "mock_projector = 'kms': expected mock, or a DLP controller",
+            ),
+            (
+                "[rig]\nprojector = \"kms\"\ncamera = \"v4l\"\ntrigger = \"projector\"\n",
+                "trigger = 'projector' needs a DLP projector",
+            ),
+            (
+                "[rig]\nprojector = \"dlpc350\"\ncamera = \"v4l\"\n[rig.dlp]\nexposure_us = 2000\nperiod_us = 1000\n",
+                "period_us at least exposure_us",
+            ),
+            (
+                "[rig]\nprojector = \"kms\"\ncamera = \"v4l\"\n[rig.dlp]\npatterns = \"p.toml\"\n",
+                "the projector is not a DLP controller",
+            ),
+            ("[rig]\nmock = true\n[rig.dlp]\nbogus = 1\n", "bogus"),
             ("[rig]\nprojector = \"mock\"\n", "camera"),
             ("[rig]\nmock = true\n[server]\ntoken = \"short\"\n", "token"),
             ("[rig]\nmock = true\n[medium]\nq = 1.5\n", "medium"),

@@ -31,6 +31,10 @@ pub struct Rig {
     pub trigger: Option<Slot<Box<dyn TriggerController>>>,
     /// The camera input line the trigger controller drives.
     pub trigger_line: u8,
+    /// The projector's trigger output fires the camera (`[rig] trigger =
+    /// "projector"`): the camera runs in hardware-trigger mode on
+    /// `trigger_line` and each `show` is its trigger.
+    pub projector_paces_camera: bool,
     /// The XY stage, if the rig has one (unattended scans).
     pub stage: Option<Slot<Box<dyn Stage>>>,
     /// What they are.

@@ -63,7 +63,7 @@ enum Command {
     Calibrate(cmd::calibrate::Args),
     /// List the devices every compiled-in backend sees, and what cannot be opened and why.
     Devices(cmd::devices::Args),
-    /// TI DLP tools: `replay` resends a recorded USB capture (a replay, not a protocol).
+    /// TI DLP tools: `patterns` renders the flash images of the capture patterns, `replay` resends a recorded USB capture.
     #[cfg(feature = "dlp-usb")]
     Dlp(cmd::dlp::Args),
     /// Check a configuration file, or print the commented example.

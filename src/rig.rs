@@ -1,6 +1,7 @@
 //! Opens the rig the configuration names: the simulated one (`mock-hw`) or
 //! real devices through the backend factories of [`crate::devices`], each in
-//! a lease slot.
+//! a lease slot. A DLPC350/DLPC900 projector is opened here rather than by
+//! its bare factory, with the stored-pattern map and timing of `[rig.dlp]`.
 
 use anyhow::{Context, Result, bail};
 use lamina_drivers::{Selector, Slot};
@@ -34,13 +35,19 @@ pub fn open(config: &Config) -> Result<Rig> {
     let opened = |role: &str, sel: &Selector, e: lamina_drivers::DriverError| {
         anyhow::anyhow!("opening {role} '{sel}': {e} ({})", e.help())
     };
-    let projector = backends
-        .open_projector(&projector_sel)
-        .map_err(|e| opened("projector", &projector_sel, e))?;
+    let projector = if cfg!(feature = "dlp-usb") && config.dlp_backend().is_some() {
+        open_dlp(&projector_sel, config)?
+    } else {
+        backends
+            .open_projector(&projector_sel)
+            .map_err(|e| opened("projector", &projector_sel, e))?
+    };
+    let paces = config.projector_paces_camera();
     let camera = backends
         .open_camera(&camera_sel)
         .map_err(|e| opened("camera", &camera_sel, e))?;
     let trigger = match selector("trigger", &config.rig.trigger)? {
+        Some(_) if paces => None,
         Some(sel) => Some(
             backends
                 .open_trigger(&sel)
@@ -71,6 +78,7 @@ pub fn open(config: &Config) -> Result<Rig> {
         camera: Slot::new(camera.info().display_name(), camera),
         trigger: trigger.map(|t| Slot::new(t.info().display_name(), t)),
         trigger_line: config.rig.trigger_line,
+        projector_paces_camera: paces,
         stage: stage.map(|s| Slot::new(s.info().display_name(), s)),
         devices,
         resolution,
@@ -109,6 +117,7 @@ fn open_mock(config: &Config) -> Result<Rig> {
     ] {
         if let Some(s) = sel
             && s != "mock"
+            && !(what == "trigger" && s == crate::config::TRIGGER_FROM_PROJECTOR)
         {
             bail!(
                 "[rig] mock = true but {what} = '{s}': the simulated rig's devices are all 'mock' (set mock = false for real devices)"
@@ -127,7 +136,29 @@ fn open_mock(config: &Config) -> Result<Rig> {
     if aravis_fake {
         attach_aravis_fake(&mut rig, &sim, &camera_faults)?;
     }
-    if config.rig.trigger.is_some() {
+    let paces = config.projector_paces_camera();
+    if config.rig.mock_projector != "mock" {
+        let sel: Selector = config
+            .rig
+            .mock_projector
+            .parse()
+            .map_err(|e| anyhow::anyhow!("[rig] mock_projector: {e}"))?;
+        let device = open_dlp(&sel, config)?;
+        let info = device.info();
+        tracing::info!(projector = %info.display_name(), "simulated rig with a real projector: patterns go to it and to the simulation");
+        rig.devices[0] = info.clone();
+        rig.projector = Slot::new(
+            info.display_name(),
+            Box::new(MirroredProjector {
+                device,
+                sim: sim.projector(),
+                trigger_wire: paces.then(|| sim.trigger()),
+            }),
+        );
+        rig.projector_paces_camera = paces;
+        rig.trigger_line = config.rig.trigger_line;
+    }
+    if config.rig.trigger.is_some() && !paces {
         let board = sim.trigger();
         rig.devices.push(board.info());
         rig.trigger = Some(Slot::new(board.info().display_name(), board));
@@ -161,6 +192,7 @@ pub fn mock(scene: lamina_mock_hw::MockScene, faults: Vec<lamina_mock_hw::Fault>
         camera: Slot::new(devices[1].display_name(), camera),
         trigger: None,
         trigger_line: 0,
+        projector_paces_camera: false,
         stage: None,
         devices,
         resolution,
@@ -281,9 +313,118 @@ impl lamina_drivers::Projector for TrackingProjector {
         Ok(shown)
     }
 
+    fn can_show(&self, pattern: &lamina_drivers::Pattern) -> bool {
+        self.inner.can_show(pattern)
+    }
+
     fn blank(&mut self) -> lamina_drivers::Result<()> {
         self.inner.blank()?;
         *self.shown.lock().unwrap_or_else(|p| p.into_inner()) = lamina_drivers::Pattern::Black;
         Ok(())
+    }
+}
+
+/// Opens a DLPC350/DLPC900 with the stored patterns and timing of
+/// `[rig.dlp]`.
+#[cfg(feature = "dlp-usb")]
+fn open_dlp(selector: &Selector, config: &Config) -> Result<Box<dyn lamina_drivers::Projector>> {
+    use lamina_driver_dlp::projector::device_info;
+    use lamina_driver_dlp::usb::DlpFactory;
+    use lamina_driver_dlp::{Controller, DlpProjector, PatternMap, ShowTiming, TriggerOut};
+
+    let controller = match selector.backend.as_str() {
+        "dlpc350" => Controller::Dlpc350,
+        "dlpc900" => Controller::Dlpc900,
+        other => bail!("'{other}' is not a DLP controller backend (dlpc350, dlpc900)"),
+    };
+    let d = &config.rig.dlp;
+    let map = match &d.patterns {
+        Some(path) => {
+            PatternMap::load(path).map_err(|e| anyhow::anyhow!("[rig.dlp] patterns: {e}"))?
+        }
+        None => {
+            tracing::warn!(
+                "[rig.dlp] patterns is not set: the {} can show black only, so captures will be refused; write the map with `lamina dlp patterns`",
+                controller.backend()
+            );
+            PatternMap::assign(controller, controller.resolution(), &[])
+                .map_err(|e| anyhow::anyhow!("{e}"))?
+        }
+    };
+    let timing = ShowTiming {
+        exposure_us: d.exposure_us,
+        period_us: d.period_us,
+        trigger_out: TriggerOut {
+            invert: d.trigger_out_invert,
+            rising_delay_us: d.trigger_out_rising_delay_us,
+            falling_delay_us: d.trigger_out_falling_delay_us,
+        },
+        paces_camera: config.projector_paces_camera(),
+    };
+    let failed = |e: lamina_drivers::DriverError| {
+        anyhow::anyhow!("opening projector '{selector}': {e} ({})", e.help())
+    };
+    let dlpc = DlpFactory::new(controller)
+        .open_session(selector)
+        .map_err(failed)?;
+    let info = device_info(controller, dlpc.transport().id().to_string());
+    tracing::info!(
+        projector = %info.display_name(),
+        stored = map.entries.len(),
+        paces_camera = timing.paces_camera,
+        "DLP projector showing stored patterns"
+    );
+    Ok(Box::new(
+        DlpProjector::from_map(dlpc, info, &map, timing).map_err(failed)?,
+    ))
+}
+
+#[cfg(not(feature = "dlp-usb"))]
+fn open_dlp(selector: &Selector, _config: &Config) -> Result<Box<dyn lamina_drivers::Projector>> {
+    bail!(
+        "projector '{selector}' needs the DLP USB backend: rebuild with `cargo build --release --features dlp-usb`"
+    )
+}
+
+/// A real projector in a simulated rig: each pattern goes to the device and
+/// to the simulation (which the simulated camera renders); the projector
+/// grid is the simulated scene's (its top-left corner on the device). When
+/// the projector paces the camera, the wire from its trigger output to the
+/// camera is simulated too: each shown pattern fires the simulated camera.
+struct MirroredProjector {
+    device: Box<dyn lamina_drivers::Projector>,
+    sim: Box<dyn lamina_drivers::Projector>,
+    trigger_wire: Option<Box<dyn lamina_drivers::TriggerController>>,
+}
+
+impl lamina_drivers::Projector for MirroredProjector {
+    fn info(&self) -> lamina_drivers::DeviceInfo {
+        self.device.info()
+    }
+
+    fn resolution(&self) -> (u32, u32) {
+        self.sim.resolution()
+    }
+
+    fn show(
+        &mut self,
+        pattern: &lamina_drivers::Pattern,
+        timeout: std::time::Duration,
+    ) -> lamina_drivers::Result<lamina_drivers::Shown> {
+        let shown = self.device.show(pattern, timeout)?;
+        self.sim.show(pattern, timeout)?;
+        if let Some(wire) = self.trigger_wire.as_mut() {
+            wire.fire(timeout)?;
+        }
+        Ok(shown)
+    }
+
+    fn blank(&mut self) -> lamina_drivers::Result<()> {
+        self.device.blank()?;
+        self.sim.blank()
+    }
+
+    fn can_show(&self, pattern: &lamina_drivers::Pattern) -> bool {
+        self.device.can_show(pattern)
     }
 }

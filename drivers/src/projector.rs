@@ -116,6 +116,14 @@ pub trait Projector: Send {
     fn show(&mut self, pattern: &Pattern, timeout: Duration) -> Result<Shown>;
     /// Switches all pixels off.
     fn blank(&mut self) -> Result<()>;
+    /// Whether this projector can show `pattern` at all. A capture checks
+    /// its whole plan with this before the first frame, so a projector that
+    /// shows only a stored set (a DLP controller over USB) fails the
+    /// capture up front rather than half-way. Default: every pattern.
+    fn can_show(&self, pattern: &Pattern) -> bool {
+        let _ = pattern;
+        true
+    }
 }
 
 #[cfg(test)]

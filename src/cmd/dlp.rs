@@ -1,8 +1,13 @@
-//! `lamina dlp replay FILE.pcapng`: resends, in order, the host→device USB
-//! transfers of a capture recorded from TI's own tool (the DLP
-//! LightCommander has no published USB protocol). A replay of a recording,
-//! not a protocol implementation: the payloads are not interpreted and the
-//! device's replies are not checked. Built with the `dlp-usb` feature.
+//! `lamina dlp`: TI DLP tools, built with the `dlp-usb` feature.
+//! - `patterns --controller dlpc350 --out DIR`: renders the capture
+//!   patterns as 1-bit planes of 24-bit BMPs to store in a DLPC350/DLPC900's
+//!   flash, and writes the map (`dlp-patterns.toml`) `[rig.dlp] patterns`
+//!   names.
+//! - `replay FILE.pcapng`: resends, in order, the host→device USB transfers
+//!   of a capture recorded from TI's own tool (the DLP LightCommander has no
+//!   published USB protocol). A replay of a recording, not a protocol
+//!   implementation: the payloads are not interpreted and the device's
+//!   replies are not checked.
 
 use std::path::PathBuf;
 use std::time::Duration;
@@ -31,6 +36,36 @@ enum Action {
     /// protocol: nothing is interpreted, replies are not checked, and only
     /// what the recording did can be done.
     Replay(ReplayArgs),
+    /// Render the capture patterns into images for a DLPC350/DLPC900's flash.
+    ///
+    /// Over USB these controllers show only patterns stored in their flash.
+    /// This writes every checker a capture with these pitches and phases
+    /// shows, and white (flat frames), as 1-bit planes packed 24 to a 24-bit
+    /// BMP (plane 0–7 green, 8–15 red, 16–23 blue), and the map
+    /// `dlp-patterns.toml`. Upload `image-NN.bmp` as flash image NN with
+    /// TI's GUI, then set `[rig.dlp] patterns` to the map.
+    Patterns(PatternsArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct PatternsArgs {
+    /// The controller: dlpc350 (LightCrafter 4500) or dlpc900 (6500/9000).
+    #[arg(long)]
+    controller: String,
+    /// Output directory.
+    #[arg(long)]
+    out: PathBuf,
+    /// DMD size WxH (default: the controller's evaluation module, 912x1140
+    /// for the DLPC350 and 1920x1080 for the DLPC900; 2560x1600 for a
+    /// LightCrafter 9000).
+    #[arg(long)]
+    size: Option<String>,
+    /// Pitches, px (e.g. `3-20` or `4,8,16`).
+    #[arg(long, default_value = "3-20")]
+    pitches: String,
+    /// Phases per pitch (diagonal shifts of round(k·p/phases), as captures use).
+    #[arg(long, default_value_t = 3)]
+    phases: u32,
 }
 
 #[derive(Debug, clap::Args)]
@@ -58,7 +93,59 @@ struct ReplayArgs {
 pub fn run(args: Args) -> Result<()> {
     match args.action {
         Action::Replay(a) => replay(a),
+        Action::Patterns(a) => patterns(a),
     }
+}
+
+/// `lamina dlp patterns`.
+fn patterns(args: PatternsArgs) -> Result<()> {
+    use lamina_driver_dlp::{Controller, PatternMap};
+    use lamina_drivers::Pattern;
+
+    let controller = match args.controller.as_str() {
+        "dlpc350" => Controller::Dlpc350,
+        "dlpc900" => Controller::Dlpc900,
+        other => bail!("--controller '{other}': expected dlpc350 or dlpc900"),
+    };
+    let size = match &args.size {
+        Some(s) => {
+            let (w, h) = super::parse_size(s)?;
+            (u32::try_from(w)?, u32::try_from(h)?)
+        }
+        None => controller.resolution(),
+    };
+    let pitches = super::parse_pitches(&args.pitches)?;
+    crate::sequencer::plan::check_pitches(&pitches, args.phases)
+        .map_err(|e| anyhow::anyhow!("--{}: {}", e.field, e.message))?;
+    let mut wanted = vec![Pattern::White];
+    for &p in &pitches {
+        for shift_px in crate::sequencer::plan::phase_shifts(p, args.phases) {
+            wanted.push(Pattern::Checker {
+                pitch_px: p,
+                shift_px,
+            });
+        }
+    }
+    let map = PatternMap::assign(controller, size, &wanted)?;
+    let written = map.save(&args.out)?;
+    println!(
+        "{} patterns ({} pitches × {} phases, and white) in {} flash images of {}x{} for the {}:",
+        map.entries.len(),
+        pitches.len(),
+        args.phases,
+        map.image_count(),
+        size.0,
+        size.1,
+        controller.model()
+    );
+    for path in &written {
+        println!("  {}", path.display());
+    }
+    println!(
+        "Upload image-NN.bmp as flash image NN with TI's GUI, then set in the config:\n  [rig.dlp]\n  patterns = \"{}\"",
+        args.out.join(lamina_driver_dlp::stored::MAP_FILE).display()
+    );
+    Ok(())
 }
 
 /// A replay target: vendor id, product id, and optionally (bus, address).

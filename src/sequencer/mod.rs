@@ -244,12 +244,41 @@ fn capture(
     };
     // With a trigger controller the camera waits for its pulse on the wired
     // input line; without one, each exposure is a software trigger.
-    let trigger_mode = match trigger {
-        Some(_) => TriggerMode::Hardware {
+    // A projector that paces the camera fires it from its own trigger
+    // output, pattern by pattern.
+    let trigger_mode = if trigger.is_some() || rig.projector_paces_camera {
+        TriggerMode::Hardware {
             line: rig.trigger_line,
-        },
-        None => TriggerMode::Software,
+        }
+    } else {
+        TriggerMode::Software
     };
+    // A projector that shows only a stored set must hold every pattern of
+    // the plan: refuse now, before the first frame.
+    let stacks = settings.stacks();
+    let missing: Vec<String> = stacks
+        .iter()
+        .flatten()
+        .map(|planned| planned.pattern())
+        .filter(|p| !projector.can_show(p))
+        .map(|p| p.describe())
+        .collect();
+    if !missing.is_empty() {
+        return Err(job_error(
+            "pattern_not_stored",
+            format!(
+                "the projector cannot show {} of this capture's patterns ({}{}); store them (for a DLP controller: `lamina dlp patterns`, upload the images, set [rig.dlp] patterns) or capture fewer pitches",
+                missing.len(),
+                missing
+                    .iter()
+                    .take(4)
+                    .cloned()
+                    .collect::<Vec<_>>()
+                    .join(", "),
+                if missing.len() > 4 { ", …" } else { "" }
+            ),
+        ));
+    }
     let mode = camera
         .configure(&CameraConfig {
             exposure_us: settings.exposure_us,
@@ -310,7 +339,6 @@ fn capture(
                 format!("starting the recorder thread: {e}"),
             )
         })?;
-    let stacks = settings.stacks();
     for stack in &stacks {
         'attempt: loop {
             let mut taken: Vec<Taken> = Vec::with_capacity(stack.len());
@@ -334,6 +362,9 @@ fn capture(
                     .map_err(driver_stop)?;
                 let fired = match trigger.as_mut() {
                     Some(board) => board.fire(SHOW_TIMEOUT).map(|_| ()),
+                    // `show` ran the pattern once: its TRIG_OUT_1 pulse was
+                    // the trigger.
+                    None if rig.projector_paces_camera => Ok(()),
                     None => camera.trigger(),
                 };
                 let result = fired.and_then(|()| grab(&mut **camera, frame_timeout, cancel));

@@ -21,6 +21,8 @@ pub struct Served {
     /// The HTTP client.
     pub http: reqwest::blocking::Client,
     stderr: std::sync::Arc<std::sync::Mutex<String>>,
+    /// Started under a wrapper in its own process group: drop kills the group.
+    group: bool,
 }
 
 impl Served {
@@ -51,7 +53,30 @@ impl Served {
         )
     }
 
+    /// [`start_with_config`](Self::start_with_config) with the daemon run by
+    /// `wrapper…` (e.g. `umockdev-run --device … --`), in its own process
+    /// group so that dropping kills the wrapper and the daemon.
+    pub fn start_wrapped(cache: &Path, data_dir: &Path, config: &Path, wrapper: &[String]) -> Self {
+        Self::launch_as(
+            cache,
+            data_dir,
+            &["--config", config.to_str().expect("UTF-8 path")],
+            &[],
+            wrapper,
+        )
+    }
+
     fn launch(cache: &Path, data_dir: &Path, extra: &[&str], env: &[(&str, &str)]) -> Self {
+        Self::launch_as(cache, data_dir, extra, env, &[])
+    }
+
+    fn launch_as(
+        cache: &Path,
+        data_dir: &Path,
+        extra: &[&str],
+        env: &[(&str, &str)],
+        wrapper: &[String],
+    ) -> Self {
         // `WATCHDOG_PID=$$` asks for the daemon's own pid, as systemd sets
         // it: a shell exports its pid and execs the daemon in its place.
         let own_pid = env.iter().any(|(k, v)| *k == "WATCHDOG_PID" && *v == "$$");
@@ -64,6 +89,17 @@ impl Served {
                 .env("LAMINA_CACHE_DIR", cache)
                 .env_remove("LAMINA_LOG")
                 .env_remove("RUST_LOG");
+        }
+        if let Some((program, args)) = wrapper.split_first() {
+            use std::os::unix::process::CommandExt;
+            let lamina = cmd.get_program().to_owned();
+            cmd = std::process::Command::new(program);
+            cmd.args(args)
+                .arg(lamina)
+                .env("LAMINA_CACHE_DIR", cache)
+                .env_remove("LAMINA_LOG")
+                .env_remove("RUST_LOG")
+                .process_group(0);
         }
         let mut child = cmd
             .args(["serve", "--listen", "127.0.0.1:0", "--data-dir"])
@@ -117,6 +153,7 @@ impl Served {
                 .build()
                 .unwrap(),
             stderr,
+            group: !wrapper.is_empty(),
         }
     }
 
@@ -226,6 +263,11 @@ impl Served {
 
 impl Drop for Served {
     fn drop(&mut self) {
+        if self.group {
+            let _ = std::process::Command::new("kill")
+                .args(["-KILL", "--", &format!("-{}", self.child.id())])
+                .status();
+        }
         let _ = self.child.kill();
         let _ = self.child.wait();
     }

@@ -21,6 +21,8 @@
 //!   [`Dlpc::start`]/[`pause`](Dlpc::pause)/[`stop`](Dlpc::stop),
 //!   [`Dlpc::status`].
 //! - [`projector`] — [`DlpProjector`], the lamina `Projector`.
+//! - [`stored`] — [`PatternMap`]: which flash image and bit plane holds each
+//!   pattern, and the 24-bit BMPs to upload.
 //! - [`recording`] — USBPcap/usbmon pcapng captures → host→device transfers.
 //! - `usb` (feature `usb`) — the rusb transport, the `dlpc350`/`dlpc900`
 //!   factories, and the replayer.
@@ -43,9 +45,11 @@
 //!   `kms` or `x11` backend (in video mode, or in video-pattern mode set up
 //!   here with [`PatternSource::VideoPort`]).
 //!
-//! The projector opened by the factory knows no stored patterns yet (the
-//! config has no table for them); the rig passes them to
-//! [`DlpProjector::new`].
+//! Which pattern is where is the operator's [`PatternMap`] ([`stored`]):
+//! `lamina dlp patterns` renders the images to upload with TI's GUI and
+//! writes the map; `[rig.dlp] patterns` names it, and the rig builds the
+//! projector with [`DlpProjector::from_map`]. The bare factory `open` knows
+//! no stored patterns (black only).
 //!
 //! # The LightCommander: replay, not protocol
 //! The DLP LightCommander has no public USB protocol and no published
@@ -97,6 +101,7 @@ pub mod codec;
 pub mod controller;
 pub mod projector;
 pub mod recording;
+pub mod stored;
 pub mod transport;
 #[cfg(feature = "usb")]
 pub mod usb;
@@ -104,4 +109,5 @@ pub mod usb;
 pub use codec::{Controller, Leds, Status};
 pub use controller::{Dlpc, PatternSequence, PatternSource, SequenceEntry, TriggerOut};
 pub use projector::{DlpProjector, ShowTiming, StoredPattern};
+pub use stored::PatternMap;
 pub use transport::{ScriptedTransport, Step, Transport};

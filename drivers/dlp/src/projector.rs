@@ -23,6 +23,7 @@ use lamina_drivers::{DeviceInfo, DeviceRole, DriverError, Pattern, Projector, Re
 
 use crate::codec::Leds;
 use crate::controller::{Dlpc, PatternSequence, PatternSource, SequenceEntry, TriggerOut};
+use crate::stored::PatternMap;
 use crate::transport::Transport;
 
 /// Where one lamina pattern lives in the controller's flash.
@@ -43,6 +44,13 @@ pub struct ShowTiming {
     pub period_us: u32,
     /// TRIG_OUT_1 to the camera.
     pub trigger_out: TriggerOut,
+    /// The projector paces the camera: each `show` runs its pattern
+    /// **once** — one exposure, one TRIG_OUT_1 pulse, which the camera (in
+    /// hardware-trigger mode on the wired line) takes as its trigger; black
+    /// (a dark frame, or blanking) too. When false the pattern repeats until
+    /// the next `show`, and the camera is triggered some other way
+    /// (software, or a trigger controller).
+    pub paces_camera: bool,
 }
 
 impl Default for ShowTiming {
@@ -51,6 +59,7 @@ impl Default for ShowTiming {
             exposure_us: 16_667,
             period_us: 16_667,
             trigger_out: TriggerOut::default(),
+            paces_camera: false,
         }
     }
 }
@@ -63,6 +72,7 @@ pub struct DlpProjector<T> {
     info: DeviceInfo,
     stored: Vec<(Pattern, StoredPattern)>,
     timing: ShowTiming,
+    resolution: (u32, u32),
     shown: u64,
     opened: Instant,
 }
@@ -76,14 +86,41 @@ impl<T: Transport> DlpProjector<T> {
         stored: Vec<(Pattern, StoredPattern)>,
         timing: ShowTiming,
     ) -> Self {
+        let resolution = dlpc.controller().resolution();
         Self {
             dlpc,
             info,
             stored,
             timing,
+            resolution,
             shown: 0,
             opened: Instant::now(),
         }
+    }
+
+    /// A projector over `dlpc` that shows the patterns of `map` (written by
+    /// `lamina dlp patterns` and uploaded to the flash), at the map's DMD
+    /// size. Fails if the map is for the other controller.
+    pub fn from_map(
+        dlpc: Dlpc<T>,
+        info: DeviceInfo,
+        map: &PatternMap,
+        timing: ShowTiming,
+    ) -> Result<Self> {
+        if map.controller != dlpc.controller() {
+            return Err(DriverError::InvalidSetting {
+                device: info.display_name(),
+                reason: format!(
+                    "the pattern map is for a {} but this projector is a {}; write one for it with `lamina dlp patterns --controller {}`",
+                    map.controller.backend(),
+                    dlpc.controller().backend(),
+                    dlpc.controller().backend()
+                ),
+            });
+        }
+        let mut p = Self::new(dlpc, info, map.entries.clone(), timing);
+        p.resolution = (map.width, map.height);
+        Ok(p)
     }
 
     /// The controller session, for the rig's sequence control (configure a
@@ -92,6 +129,8 @@ impl<T: Transport> DlpProjector<T> {
         &mut self.dlpc
     }
 
+    /// Programs and starts a one-pattern sequence: repeated, or run once
+    /// when the projector paces the camera.
     fn show_entry(&mut self, entry: SequenceEntry, timeout: Duration, what: &str) -> Result<()> {
         let start = Instant::now();
         let sequence = PatternSequence {
@@ -99,7 +138,7 @@ impl<T: Transport> DlpProjector<T> {
             entries: vec![entry],
             exposure_us: self.timing.exposure_us,
             period_us: self.timing.period_us,
-            repeat: true,
+            repeat: !self.timing.paces_camera,
             trigger_out: self.timing.trigger_out,
         };
         self.dlpc.configure(&sequence)?;
@@ -114,7 +153,8 @@ impl<T: Transport> DlpProjector<T> {
                 ),
             });
         }
-        if !status.sequencer_running() {
+        // A pattern shown once may already have finished its exposure.
+        if !self.timing.paces_camera && !status.sequencer_running() {
             return Err(DriverError::Protocol {
                 device: self.info.display_name(),
                 reason: format!(
@@ -140,7 +180,11 @@ impl<T: Transport> Projector for DlpProjector<T> {
     }
 
     fn resolution(&self) -> (u32, u32) {
-        self.dlpc.controller().resolution()
+        self.resolution
+    }
+
+    fn can_show(&self, pattern: &Pattern) -> bool {
+        *pattern == Pattern::Black || self.stored.iter().any(|(p, _)| p == pattern)
     }
 
     fn show(&mut self, pattern: &Pattern, timeout: Duration) -> Result<Shown> {
@@ -315,6 +359,64 @@ mod tests {
         assert!(text.contains("checker p=9 s=(1,0)"), "{text}");
         assert!(text.contains("stored: checker p=8 s=(0,0)"), "{text}");
         assert!(p.controller().transport().written.is_empty());
+    }
+
+    #[test]
+    fn pacing_runs_each_pattern_once_and_repeats_otherwise() {
+        let checker = Pattern::Checker {
+            pitch_px: 8,
+            shift_px: [0, 0],
+        };
+        for paces_camera in [false, true] {
+            let mut p = projector();
+            p.timing.paces_camera = paces_camera;
+            p.show(&checker, Duration::from_secs(5)).unwrap();
+            p.show(&Pattern::Black, Duration::from_secs(5)).unwrap();
+            let configs: Vec<_> = p
+                .controller()
+                .transport()
+                .written
+                .iter()
+                .filter(|r| r[4..6] == [0x31, 0x1A])
+                .map(|r| r[6..10].to_vec())
+                .collect();
+            // One entry, repeat flag, TRIG_OUT_2 every pattern, one image.
+            let repeat = u8::from(!paces_camera);
+            assert_eq!(
+                configs,
+                vec![vec![0, repeat, 0, 0]; 2],
+                "paces {paces_camera}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_map_opens_at_its_size_and_only_on_its_controller() {
+        let checker = Pattern::Checker {
+            pitch_px: 5,
+            shift_px: [2, 2],
+        };
+        let map = PatternMap::assign(Controller::Dlpc350, (640, 480), &[checker.clone()]).unwrap();
+        let dlpc = |c| Dlpc::new(Healthy::default(), c, Duration::from_millis(20));
+        let p = DlpProjector::from_map(
+            dlpc(Controller::Dlpc350),
+            device_info(Controller::Dlpc350, "001-002".into()),
+            &map,
+            ShowTiming::default(),
+        )
+        .unwrap();
+        assert_eq!(p.resolution(), (640, 480));
+        assert!(p.can_show(&checker) && p.can_show(&Pattern::Black));
+        assert!(!p.can_show(&Pattern::White));
+        let e = DlpProjector::from_map(
+            dlpc(Controller::Dlpc900),
+            device_info(Controller::Dlpc900, "001-003".into()),
+            &map,
+            ShowTiming::default(),
+        )
+        .unwrap_err();
+        assert_eq!(e.code(), "invalid_device_setting");
+        assert!(e.to_string().contains("--controller dlpc900"), "{e}");
     }
 
     #[test]
