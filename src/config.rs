@@ -435,13 +435,11 @@ impl Config {
             }
         }
         let dlp = self.dlp_backend();
-        if self.projector_paces_camera() {
-            if dlp.is_none() {
-                bail!(
-                    "[rig] trigger = 'projector' needs a DLP projector (dlpc350 or dlpc900) whose TRIG_OUT_1 is wired to the camera's line {}",
-                    self.rig.trigger_line
-                );
-            }
+        if self.projector_paces_camera() && dlp.is_none() {
+            bail!(
+                "[rig] trigger = 'projector' needs a DLP projector (dlpc350 or dlpc900) whose TRIG_OUT_1 is wired to the camera's line {}",
+                self.rig.trigger_line
+            );
         }
         let d = &self.rig.dlp;
         if d.exposure_us == 0 || d.period_us < d.exposure_us {

@@ -81,6 +81,9 @@ fn ioctl_script(urbs: &[(bool, Vec<u8>)]) -> String {
     s
 }
 
+/// Width, height, pixels.
+type Image = (usize, usize, Vec<f32>);
+
 fn checker(p: u32, s: i64) -> Pattern {
     Pattern::Checker {
         pitch_px: p,
@@ -259,7 +262,7 @@ fn capture_through_dlpc350(paced: bool) {
     // patterns (the texture and the blur only scale it).
     let frames = manifest["frames"].as_array().unwrap();
     assert_eq!(frames.len(), 7);
-    let checkers: Vec<(Pattern, (usize, usize, Vec<f32>))> = frames
+    let checkers: Vec<(Pattern, Image)> = frames
         .iter()
         .filter(|f| f["pitch_px"].as_u64().unwrap_or(0) > 0)
         .map(|f| {

@@ -396,7 +396,12 @@ mod tests {
             pitch_px: 5,
             shift_px: [2, 2],
         };
-        let map = PatternMap::assign(Controller::Dlpc350, (640, 480), &[checker.clone()]).unwrap();
+        let map = PatternMap::assign(
+            Controller::Dlpc350,
+            (640, 480),
+            std::slice::from_ref(&checker),
+        )
+        .unwrap();
         let dlpc = |c| Dlpc::new(Healthy::default(), c, Duration::from_millis(20));
         let p = DlpProjector::from_map(
             dlpc(Controller::Dlpc350),
