@@ -16,10 +16,45 @@ fn main() {
         .unwrap_or(PhaseScheme::Diagonal3);
     let iters: usize = a.get(4).map(|s| s.parse().unwrap()).unwrap_or(40);
     let medium = Medium::new(0.9, sigma);
-    let cap =
-        simulate_textures(&[(2, 5.0), (5, 15.0)], size, medium, scheme, Noise::None, 1).unwrap();
+    // LAMINA_TEXTURES=TOP,BOTTOM (default 2,5); LAMINA_PHASES=N keeps the
+    // first N frames of each pitch (as the model selection does).
+    let (top, bottom) = std::env::var("LAMINA_TEXTURES")
+        .ok()
+        .and_then(|v| {
+            let (a, b) = v.split_once(',')?;
+            Some((a.parse().ok()?, b.parse().ok()?))
+        })
+        .unwrap_or((2, 5));
+    let mut cap = simulate_textures(
+        &[(top, 5.0), (bottom, 15.0)],
+        size,
+        medium,
+        scheme,
+        Noise::None,
+        1,
+    )
+    .unwrap();
+    if let Some(n) = std::env::var("LAMINA_PHASES")
+        .ok()
+        .and_then(|v| v.parse::<usize>().ok())
+    {
+        let mut seen: std::collections::BTreeMap<u32, usize> = Default::default();
+        cap.frames.retain(|(p, _)| {
+            let k = seen.entry(p.pitch_px).or_default();
+            *k += 1;
+            *k <= n
+        });
+    }
     let opts = ModelOptions {
         max_iterations: iters,
+        regularization: std::env::var("LAMINA_REG")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(ModelOptions::default().regularization),
+        tolerance: std::env::var("LAMINA_TOL")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(ModelOptions::default().tolerance),
         ..ModelOptions::default()
     };
     let pairs: Vec<(f64, f64)> = match a.get(5) {

@@ -234,6 +234,15 @@ pub struct ModelSelection {
     pub refine_window: f64,
     /// Misfit below which a model is taken as exact (no further layer is tried).
     pub exact_misfit: f64,
+    /// Gradient penalty `μ` of the fits ([`ModelOptions::regularization`]),
+    /// default 0. The slices' default penalty (1e-4) biases the misfit
+    /// landscape: measured on a Table-1 scene (textures 14/7, noise-free),
+    /// it put the misfit minimum at T = (4.56, 13.71), 7.8e-6, below the
+    /// truth (5, 15), 9.7e-6; without it the truth fits to 1.3e-9 and
+    /// (4.56, 13.71) to 1.1e-6. The fits stop early (tolerance, iteration
+    /// cap), which regularises them enough for the search.
+    #[serde(default)]
+    pub fit_regularization: f64,
 }
 
 impl Default for ModelSelection {
@@ -247,6 +256,7 @@ impl Default for ModelSelection {
             min_separation: 1.0,
             refine_window: 2.0,
             exact_misfit: 1e-6,
+            fit_regularization: 0.0,
         }
     }
 }
@@ -553,6 +563,7 @@ pub fn select_model(
         model_opts: ModelOptions {
             max_iterations: opts.fit_iterations,
             ignore_border_px,
+            regularization: opts.fit_regularization,
             ..ModelOptions::default()
         },
         memo: Vec::new(),
