@@ -175,9 +175,10 @@ impl Transport for RusbTransport {
 /// Lists and opens the DLPC350 or the DLPC900 as a lamina projector.
 ///
 /// Selector keys: `id=BBB-DDD` (bus-address, as listed), `timeout_ms=N`
-/// (per transfer, default 500). The projector opened here knows no stored
-/// patterns yet: `show` refuses everything but black until the rig gives it
-/// the stored set ([`DlpProjector::new`]).
+/// (per transfer, default 500). The projector [`open`](ProjectorFactory::open)
+/// returns knows no stored patterns (`show` refuses everything but black);
+/// the rig opens a [`session`](Self::open_session) and builds the projector
+/// with the `[rig.dlp]` map ([`DlpProjector::from_map`]).
 #[derive(Debug)]
 pub struct DlpFactory {
     controller: Controller,
