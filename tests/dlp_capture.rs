@@ -224,6 +224,15 @@ fn capture_through_dlpc350(paced: bool) {
         "{devices}"
     );
 
+    // Paced by the projector, the camera exposure must fit in the pattern's
+    // (16 667 µs by default): refused before any USB transfer.
+    if paced {
+        let long = served.start_capture(
+            r#"{"pitches":[4,8],"phases":3,"exposure_us":20000,"solve":{"skip":true}}"#,
+        );
+        let state = served.wait(&long);
+        assert_eq!(state["error"]["error"], "exposure_too_long", "{state}");
+    }
     // Pitch 12 is not stored: refused before any frame or USB transfer (the
     // script has none for it, and the next capture's would then be off).
     let refused = served.start_capture(r#"{"pitches":[4,12],"phases":3,"solve":{"skip":true}}"#);

@@ -253,6 +253,18 @@ fn capture(
     } else {
         TriggerMode::Software
     };
+    // Paced by the projector, an exposure longer than the pattern's would
+    // integrate whatever follows it.
+    let pattern_exposure_us = daemon.config.rig.dlp.exposure_us;
+    if rig.projector_paces_camera && settings.exposure_us > pattern_exposure_us {
+        return Err(job_error(
+            "exposure_too_long",
+            format!(
+                "the camera exposure ({} µs) is longer than the projector's pattern exposure ([rig.dlp] exposure_us = {pattern_exposure_us} µs) that triggers it; shorten exposure_us or lengthen the pattern's",
+                settings.exposure_us
+            ),
+        ));
+    }
     // A projector that shows only a stored set must hold every pattern of
     // the plan: refuse now, before the first frame.
     let stacks = settings.stacks();
