@@ -332,10 +332,11 @@ fn open_dlp(selector: &Selector, config: &Config) -> Result<Box<dyn lamina_drive
     use lamina_driver_dlp::usb::DlpFactory;
     use lamina_driver_dlp::{Controller, DlpProjector, PatternMap, ShowTiming, TriggerOut};
 
-    let controller = match selector.backend.as_str() {
-        "dlpc350" => Controller::Dlpc350,
-        "dlpc900" => Controller::Dlpc900,
-        other => bail!("'{other}' is not a DLP controller backend (dlpc350, dlpc900)"),
+    let Some(controller) = Controller::from_backend(&selector.backend) else {
+        bail!(
+            "'{}' is not a DLP controller backend (dlpc350, dlpc900)",
+            selector.backend
+        );
     };
     let d = &config.rig.dlp;
     let map = match &d.patterns {

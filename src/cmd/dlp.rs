@@ -102,10 +102,11 @@ fn patterns(args: PatternsArgs) -> Result<()> {
     use lamina_driver_dlp::{Controller, PatternMap};
     use lamina_drivers::Pattern;
 
-    let controller = match args.controller.as_str() {
-        "dlpc350" => Controller::Dlpc350,
-        "dlpc900" => Controller::Dlpc900,
-        other => bail!("--controller '{other}': expected dlpc350 or dlpc900"),
+    let Some(controller) = Controller::from_backend(&args.controller) else {
+        bail!(
+            "--controller '{}': expected dlpc350 or dlpc900",
+            args.controller
+        );
     };
     let size = match &args.size {
         Some(s) => {

@@ -90,6 +90,15 @@ impl Controller {
         }
     }
 
+    /// Both controllers.
+    pub const ALL: [Controller; 2] = [Controller::Dlpc350, Controller::Dlpc900];
+
+    /// The controller whose [`backend`](Self::backend) name is `name`
+    /// (`dlpc350`, `dlpc900`).
+    pub fn from_backend(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|c| c.backend() == name)
+    }
+
     /// Native DMD resolution of the usual evaluation module: DLP4500
     /// (912×1140, diamond pixels) for the DLPC350, DLP6500 (1920×1080) for
     /// the DLPC900.

@@ -238,14 +238,11 @@ impl PatternMap {
                 file.format
             )));
         }
-        let controller = match file.controller.as_str() {
-            "dlpc350" => Controller::Dlpc350,
-            "dlpc900" => Controller::Dlpc900,
-            other => {
-                return Err(invalid(format!(
-                    "controller '{other}' is neither dlpc350 nor dlpc900"
-                )));
-            }
+        let Some(controller) = Controller::from_backend(&file.controller) else {
+            return Err(invalid(format!(
+                "controller '{}' is neither dlpc350 nor dlpc900",
+                file.controller
+            )));
         };
         if file.width == 0 || file.height == 0 {
             return Err(invalid("width and height must be positive".into()));
