@@ -40,6 +40,25 @@
 //! low-frequency part right, and what is left is the deep layer's
 //! high-frequency detail that the block inverse scales up. So it is the default.
 //!
+//! ## Regularisation and stopping (measured; the defaults)
+//!
+//! The gradient penalty `μ` sets how fast the deep layer converges as much as
+//! how much noise it lets through. Two-layer diagonal3 captures (noise 0.002),
+//! from the Eq. 17 start, frequency block (ZNCC top / bottom):
+//!
+//! | σ, size | μ = 1e-4, 60 iterations | μ = 1e-3, stall stop |
+//! | --- | --- | --- |
+//! | 4, 256² | 0.998 / 0.957 | 0.9997 / 0.991 after 30 |
+//! | 2, 128² | 0.942 / 0.294 | 0.9991 / 0.973 after 55 |
+//! | 8, 128² | 0.9998 / 0.993 | 0.9998 / 0.958 after 24 |
+//!
+//! With μ = 1e-3 the 256² σ = 4 fit is at 0.998 / 0.962 after 20 iterations;
+//! with μ = 1e-4 it needs about 90 for 0.997 on the deep layer. The larger
+//! penalty costs a little at σ = 8, where the PSFs are sharp enough that the
+//! deep layer's detail is well determined. The fit stops when the residual has
+//! stalled at the noise floor ([`ModelOptions::stall_tolerance`]), so broad
+//! PSFs (σ = 2) get the iterations they need and sharp ones stop early.
+//!
 //! `l * h` (the blurred illumination `P`) is cached process-wide per domain size,
 //! pitch, reduced shift, depth and medium, bounded by [`ILLUMINATION_CACHE_BYTES`].
 
@@ -75,22 +94,30 @@ pub enum Preconditioner {
 /// Options of [`invert`].
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ModelOptions {
-    /// Iteration cap (default 60). Started from the Eq. 17 solution (as the
-    /// pipeline does) with the frequency-block preconditioner, the 256² two-layer
-    /// diagonal3 capture (σ = 4, noise 0.002) reaches ZNCC 0.986/0.697 after 30 and
-    /// 0.998/0.957 after 60 iterations; without the preconditioner 0.954/0.323 and
-    /// 0.969/0.432. (From a zero start the preconditioner does worse; see the module
-    /// documentation.)
+    /// Iteration cap (default 60; the stall stop usually ends the fit first).
+    /// Started from the Eq. 17 solution (as the pipeline does) with the
+    /// frequency-block preconditioner and the default μ, the 256² two-layer
+    /// diagonal3 capture (σ = 4, noise 0.002) reaches ZNCC 0.998/0.962 after 20
+    /// and 0.9997/0.991 after 30 iterations (see the module documentation for
+    /// other σ and for μ = 1e-4).
     pub max_iterations: usize,
     /// Stop when the (preconditioned) gradient norm falls below this fraction of
     /// its initial value (default 1e-6: the well-determined low frequencies dominate
     /// the gradient, so a looser value stops long before the deep layer converges;
     /// 1e-3 stopped after 8 iterations at 0.84/0.56 ZNCC in the 64² test).
     pub tolerance: f64,
+    /// Stop when the relative residual has fallen by less than this fraction of
+    /// itself per iteration, averaged over the last 3 iterations (default 2e-3:
+    /// the data misfit has reached the noise floor). `0` disables it. Measured
+    /// on the two-layer diagonal3 captures (noise 0.002): at σ = 4 (256²) it
+    /// stops after about 30 iterations, at σ = 2 (128²) after about 55, where
+    /// the deep layer needs them.
+    pub stall_tolerance: f64,
     /// Weight `μ` of the gradient penalty, dimensionless: `λ = μ · c₀` with `c₀` the
     /// data term's mean curvature at zero frequency (`≈ Σ_f mean(P_{i,f}²)` for
-    /// unit-sum kernels). Default `1e-4`: barely visible on the top layer, it keeps
-    /// the noise in the frequencies the deep PSF erases from being amplified.
+    /// unit-sum kernels). Default `1e-3`: it keeps the noise in the frequencies the
+    /// deep PSF erases from being amplified, and it makes the deep layer converge
+    /// in a third of the iterations `1e-4` needs (module documentation).
     /// `0` disables it.
     pub regularization: f64,
     /// Constrain the slices to be `≥ 0` (active-set projected CG with restarts).
@@ -110,7 +137,8 @@ impl Default for ModelOptions {
         Self {
             max_iterations: 60,
             tolerance: 1e-6,
-            regularization: 1e-4,
+            stall_tolerance: 2e-3,
+            regularization: 1e-3,
             non_negative: false,
             preconditioner: Preconditioner::FrequencyBlock,
             ignore_border_px: 0,
@@ -269,6 +297,16 @@ struct Operator {
     src_y: Vec<usize>,
     /// Frame pixels this close to the edge are left out of the data term.
     ignore_border: usize,
+    /// Per-task buffers kept between calls: allocating them afresh (several MB
+    /// per task) cost page faults and zeroing on every iteration (~7% of the
+    /// inversion's time, measured at 256²).
+    pool: Mutex<Vec<ChunkBuffers>>,
+}
+
+/// One task's workspace and adjoint accumulator, reused across calls.
+struct ChunkBuffers {
+    ws: Workspace,
+    acc: Vec<Vec<f32>>,
 }
 
 fn reflect_table(n: usize, pad: usize) -> Vec<usize> {
@@ -342,6 +380,7 @@ impl Operator {
             src_x: reflect_table(w, r),
             src_y: reflect_table(h, r),
             ignore_border,
+            pool: Mutex::new(Vec::new()),
         })
     }
 
@@ -512,63 +551,82 @@ impl Operator {
         out
     }
 
+    /// Buffers for one task, with a zeroed accumulator.
+    fn take_buffers(&self) -> ChunkBuffers {
+        let mut b = self.take_raw_buffers();
+        b.acc.iter_mut().for_each(|a| a.fill(0.0));
+        b
+    }
+
+    /// Buffers for one task, contents unspecified.
+    fn take_raw_buffers(&self) -> ChunkBuffers {
+        let reused = self.pool.lock().expect("buffer pool poisoned").pop();
+        reused.unwrap_or_else(|| ChunkBuffers {
+            ws: self.workspace(),
+            acc: self.zero_acc(),
+        })
+    }
+
+    fn put_buffers(&self, bufs: impl IntoIterator<Item = ChunkBuffers>) {
+        self.pool.lock().expect("buffer pool poisoned").extend(bufs);
+    }
+
+    /// Sums the tasks' accumulators in task order (the same capture gives the
+    /// same slices bit for bit, whatever the thread count or scheduling), folds
+    /// the sum onto the domain and returns the buffers to the pool.
+    fn reduce_and_fold(&self, mut parts: Vec<ChunkBuffers>) -> Vec<Vec<f32>> {
+        let Some((first, rest)) = parts.split_first_mut() else {
+            return vec![vec![0.0; self.w * self.h]; self.layers];
+        };
+        for b in rest.iter() {
+            for (ai, bi) in first.acc.iter_mut().zip(&b.acc) {
+                ai.iter_mut().zip(bi).for_each(|(u, v)| *u += v);
+            }
+        }
+        let out = first.acc.iter().map(|a| self.fold(a)).collect();
+        self.put_buffers(parts);
+        out
+    }
+
     fn zero_acc(&self) -> Vec<Vec<f32>> {
         vec![vec![0.0f32; self.pw * self.ph]; self.layers]
-    }
-
-    /// Sums per-chunk accumulators in chunk order: the same capture gives the
-    /// same slices bit for bit, whatever the thread count or scheduling.
-    fn sum_in_order(&self, parts: Vec<Vec<Vec<f32>>>) -> Vec<Vec<f32>> {
-        parts
-            .into_iter()
-            .reduce(|a, b| self.reduce_acc(a, b))
-            .unwrap_or_else(|| self.zero_acc())
-    }
-
-    fn reduce_acc(&self, mut a: Vec<Vec<f32>>, b: Vec<Vec<f32>>) -> Vec<Vec<f32>> {
-        for (ai, bi) in a.iter_mut().zip(b) {
-            ai.iter_mut().zip(bi).for_each(|(u, v)| *u += v);
-        }
-        a
     }
 
     /// `Σ_f F_fᵀ y_f`.
     fn adjoint(&self, ys: &[Vec<f32>]) -> Vec<Vec<f32>> {
         let len = reduction_chunk(ys.len());
-        let parts: Vec<Vec<Vec<f32>>> = ys
+        let parts: Vec<ChunkBuffers> = ys
             .par_chunks(len)
             .enumerate()
             .map(|(c, chunk)| {
-                let (mut ws, mut acc) = (self.workspace(), self.zero_acc());
+                let mut b = self.take_buffers();
                 for (k, y) in chunk.iter().enumerate() {
-                    self.adjoint_frame(c * len + k, y, &mut ws, &mut acc);
+                    self.adjoint_frame(c * len + k, y, &mut b.ws, &mut b.acc);
                 }
-                acc
+                b
             })
             .collect();
-        let acc = self.sum_in_order(parts);
-        acc.iter().map(|a| self.fold(a)).collect()
+        self.reduce_and_fold(parts)
     }
 
     /// `q_f = F_f p` (written to `q`) and `Σ_f F_fᵀ q_f` (returned), fused per frame.
     fn normal(&self, p: &[Vec<f32>], q: &mut [Vec<f32>]) -> Vec<Vec<f32>> {
         let ppad: Vec<Vec<f32>> = p.iter().map(|pi| self.pad(pi)).collect();
         let len = reduction_chunk(q.len());
-        let parts: Vec<Vec<Vec<f32>>> = q
+        let parts: Vec<ChunkBuffers> = q
             .par_chunks_mut(len)
             .enumerate()
             .map(|(c, chunk)| {
-                let (mut ws, mut acc) = (self.workspace(), self.zero_acc());
+                let mut b = self.take_buffers();
                 for (k, qf) in chunk.iter_mut().enumerate() {
                     let f = c * len + k;
-                    self.forward_frame(f, &ppad, &mut ws, qf);
-                    self.adjoint_frame(f, qf, &mut ws, &mut acc);
+                    self.forward_frame(f, &ppad, &mut b.ws, qf);
+                    self.adjoint_frame(f, qf, &mut b.ws, &mut b.acc);
                 }
-                acc
+                b
             })
             .collect();
-        let acc = self.sum_in_order(parts);
-        acc.iter().map(|a| self.fold(a)).collect()
+        self.reduce_and_fold(parts)
     }
 }
 
@@ -759,41 +817,47 @@ impl BlockPreconditioner {
         let (w, h) = (op.w, op.h);
         let gw = fft.width();
         let l = self.layers;
-        let specs: Vec<Spectrum> = s
-            .par_iter()
-            .map(|si| {
-                let mut grid = fft.grid_zeros();
-                for y in 0..h {
-                    grid[y * gw..y * gw + w].copy_from_slice(&si[y * w..(y + 1) * w]);
-                }
-                let mut sp = fft.spectrum_zeros();
-                fft.forward(&grid, &mut sp);
-                sp
-            })
+        // The operator's pooled buffers: one per layer (qgrid in, acc its
+        // spectrum, tmp the preconditioned spectrum, ogrid out).
+        let mut bufs: Vec<ChunkBuffers> = (0..l).map(|_| op.take_raw_buffers()).collect();
+        bufs.par_iter_mut().zip(s).for_each(|(b, si)| {
+            let grid = &mut b.ws.qgrid;
+            grid.fill(0.0);
+            for y in 0..h {
+                grid[y * gw..y * gw + w].copy_from_slice(&si[y * w..(y + 1) * w]);
+            }
+            fft.forward(grid, &mut b.ws.acc);
+        });
+        let mut outs: Vec<Spectrum> = bufs
+            .iter_mut()
+            .map(|b| std::mem::replace(&mut b.ws.tmp, Spectrum::zeros(0, 0)))
             .collect();
-        let mut outs = vec![fft.spectrum_zeros(); l];
-        let n = specs[0].data.len();
+        let n = outs[0].data.len();
         for b in 0..n {
             let blk = &self.inverse[b * l * l..(b + 1) * l * l];
             for (i, o) in outs.iter_mut().enumerate() {
                 let mut acc = Complex32::new(0.0, 0.0);
-                for (j, sj) in specs.iter().enumerate() {
-                    acc += blk[i * l + j] * sj.data[b];
+                for (j, sj) in bufs.iter().enumerate() {
+                    acc += blk[i * l + j] * sj.ws.acc.data[b];
                 }
                 o.data[b] = acc;
             }
         }
-        outs.into_par_iter()
-            .map(|mut o| {
-                let mut grid = fft.grid_zeros();
-                fft.inverse(&mut o, &mut grid);
+        let z = bufs
+            .par_iter_mut()
+            .zip(outs)
+            .map(|(b, mut o)| {
+                fft.inverse(&mut o, &mut b.ws.ogrid);
+                b.ws.tmp = o;
                 let mut z = Vec::with_capacity(w * h);
                 for y in 0..h {
-                    z.extend_from_slice(&grid[y * gw..y * gw + w]);
+                    z.extend_from_slice(&b.ws.ogrid[y * gw..y * gw + w]);
                 }
                 z
             })
-            .collect()
+            .collect();
+        op.put_buffers(bufs);
+        z
     }
 }
 
@@ -936,6 +1000,21 @@ fn reduction_chunk(frames: usize) -> usize {
 /// Sum in index order (rayon's `sum` order depends on scheduling).
 fn ordered_sum(v: Vec<f64>) -> f64 {
     v.iter().sum()
+}
+
+/// Iterations over which [`ModelOptions::stall_tolerance`] averages the
+/// residual's decrease.
+const STALL_WINDOW: usize = 3;
+
+/// Whether the relative residual fell by less than `tolerance` per iteration,
+/// relative to its value, over the last [`STALL_WINDOW`] iterations.
+fn stalled(history: &[f64], tolerance: f64) -> bool {
+    if tolerance <= 0.0 || history.len() <= STALL_WINDOW {
+        return false;
+    }
+    let now = history[history.len() - 1];
+    let before = history[history.len() - 1 - STALL_WINDOW];
+    now > 0.0 && (before - now) / (STALL_WINDOW as f64 * now) < tolerance
 }
 
 /// Fit the slices at `depths` to all frames at once (Eq. 19, least squares).
@@ -1135,6 +1214,9 @@ pub fn invert(
             progress(iterations, rr);
             let g0 = gamma0.unwrap_or(0.0);
             if g0 > 0.0 && (gamma / g0).sqrt() < opts.tolerance {
+                break;
+            }
+            if stalled(&history, opts.stall_tolerance) {
                 break;
             }
             if inner >= restart {
@@ -1453,6 +1535,63 @@ mod tests {
         .unwrap();
         assert!(fit3.slices.iter().all(|s| s.min() >= 0.0));
         assert!(zncc(&fit3.slices[0], &truth[0]) >= 0.95);
+    }
+
+    #[test]
+    fn stall_rule_compares_the_last_three_iterations() {
+        // 1% per iteration over the last three: not stalled at 2e-3.
+        let falling = [1.0, 0.5, 1.03 * 1.03 * 1.03, 1.03 * 1.03, 1.03, 1.0];
+        assert!(!stalled(&falling, 2e-3));
+        // 0.1% per iteration: stalled.
+        let flat = [1.0, 1.003, 1.002, 1.001, 1.0];
+        assert!(stalled(&flat, 2e-3));
+        assert!(!stalled(&flat, 0.0), "0 disables the rule");
+        assert!(!stalled(&flat[..3], 2e-3), "too short a history");
+        // A residual that rises (numerical noise at the floor) is stalled.
+        assert!(stalled(&[1.0, 0.99, 0.99, 0.99, 0.995], 2e-3));
+    }
+
+    /// The stall stop ends the fit at the noise floor: well before the cap,
+    /// with the residual a long run reaches.
+    #[test]
+    fn inversion_stops_when_the_residual_stalls() {
+        let depths = [5.0, 15.0];
+        let (_, frames) = capture_noisy(48, 48, &depths, 0.002);
+        let run = |opts: &ModelOptions| {
+            invert(
+                &frames,
+                &depths,
+                &medium(),
+                None,
+                opts,
+                &|| false,
+                &|_, _| {},
+            )
+            .unwrap()
+        };
+        let long = ModelOptions {
+            max_iterations: 150,
+            preconditioner: Preconditioner::None,
+            stall_tolerance: 0.0,
+            ..ModelOptions::default()
+        };
+        let full = run(&long);
+        let stopped = run(&ModelOptions {
+            stall_tolerance: 2e-3,
+            ..long
+        });
+        eprintln!(
+            "stall stop after {} iterations, residual {:.4e} vs {:.4e} after {}",
+            stopped.iterations, stopped.relative_residual, full.relative_residual, full.iterations
+        );
+        assert!(stopped.iterations + 20 < full.iterations, "never stalled");
+        assert!(
+            stopped.relative_residual <= 1.05 * full.relative_residual,
+            "stopped early: {} vs {}",
+            stopped.relative_residual,
+            full.relative_residual
+        );
+        assert!(stalled(&stopped.residual_history, 2e-3));
     }
 
     /// The same frames give the same slices bit for bit, whatever the number

@@ -235,7 +235,7 @@ pub struct ModelSelection {
     /// Misfit below which a model is taken as exact (no further layer is tried).
     pub exact_misfit: f64,
     /// Gradient penalty `μ` of the fits ([`ModelOptions::regularization`]),
-    /// default 0. The slices' default penalty (1e-4) biases the misfit
+    /// default 0. A penalty of 1e-4 (the slices' default then) biases the misfit
     /// landscape: measured on a Table-1 scene (textures 14/7, noise-free),
     /// it put the misfit minimum at T = (4.56, 13.71), 7.8e-6, below the
     /// truth (5, 15), 9.7e-6; without it the truth fits to 1.3e-9 and
@@ -564,6 +564,9 @@ pub fn select_model(
             max_iterations: opts.fit_iterations,
             ignore_border_px,
             regularization: opts.fit_regularization,
+            // The search was validated (Table 1, 20/20) with fits that run to
+            // the tolerance or the cap; a stall stop would change its misfits.
+            stall_tolerance: 0.0,
             ..ModelOptions::default()
         },
         memo: Vec::new(),

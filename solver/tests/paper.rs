@@ -64,6 +64,32 @@ fn model_inversion_beats_hfi_on_the_54_frame_protocol() {
     assert!(zm[0] > zh[0] && zm[1] > zh[1], "model {zm:?} vs hfi {zh:?}");
 }
 
+/// The 54-frame protocol at σ = 2 (broad PSFs), where the deep layer needs
+/// the most iterations: the default regularisation and stall stop reach the
+/// same bounds (before the μ = 1e-3 default, 60 iterations gave 0.94 / 0.29 at
+/// 128²).
+#[test]
+fn model_inversion_holds_at_sigma_2() {
+    let cap = simulate_textures(
+        &[(2, 5.0), (5, 15.0)],
+        96,
+        Medium::new(0.9, 2.0),
+        PhaseScheme::Diagonal3,
+        Noise::Gaussian {
+            relative_std: 0.002,
+        },
+        1,
+    )
+    .unwrap();
+    let out = solve_capture(&cap, &given_depths(&SolveOptions::default(), &[5.0, 15.0])).unwrap();
+    let z = layer_scores(&cap, &out);
+    eprintln!(
+        "diagonal3 σ=2: model {z:?} after {} iterations",
+        out.diagnostics["model_iterations"]
+    );
+    assert!(z[0] >= 0.95 && z[1] >= 0.65, "model {z:?}");
+}
+
 /// From the Eq. 17 start the pipeline uses, the default frequency-block
 /// preconditioner converges much faster than plain CG (same iteration budget).
 #[test]
@@ -82,6 +108,8 @@ fn frequency_block_preconditioner_wins_from_the_eq17_start() {
     let run = |preconditioner| {
         let mut opts = given_depths(&SolveOptions::default(), &[5.0, 15.0]);
         opts.model.preconditioner = preconditioner;
+        // The same budget for both: no stop on a stalled residual.
+        opts.model.stall_tolerance = 0.0;
         layer_scores(&cap, &solve_capture(&cap, &opts).unwrap())
     };
     let (block, plain) = (
