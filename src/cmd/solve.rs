@@ -49,7 +49,8 @@ pub struct Args {
     /// Non-negative Eq. 17 (and model inversion).
     #[arg(long)]
     pub non_negative: bool,
-    /// Model-inversion iterations.
+    /// Cap on the model-inversion iterations (default 60; the fit stops earlier
+    /// once its residual has stalled at the noise floor).
     #[arg(long)]
     pub iterations: Option<usize>,
     /// Preconditioner of the model inversion: block (per-frequency blocks), jacobi or none.
