@@ -297,16 +297,13 @@ struct Operator {
     src_y: Vec<usize>,
     /// Frame pixels this close to the edge are left out of the data term.
     ignore_border: usize,
-    /// Per-task buffers kept between calls: allocating them afresh (several MB
-    /// per task) cost page faults and zeroing on every iteration (~7% of the
-    /// inversion's time, measured at 256²).
-    pool: Mutex<Vec<ChunkBuffers>>,
-}
-
-/// One task's workspace and adjoint accumulator, reused across calls.
-struct ChunkBuffers {
-    ws: Workspace,
-    acc: Vec<Vec<f32>>,
+    /// Buffers kept between calls: allocating them afresh (several MB per
+    /// task) cost page faults and zeroing on every iteration (~7% of the
+    /// inversion's time, measured at 256²). Workspaces go back to the pool when
+    /// their task ends, so there are about as many as threads; accumulators
+    /// live until the ordered reduction, one per frame chunk.
+    workspaces: Mutex<Vec<Workspace>>,
+    accumulators: Mutex<Vec<Vec<Vec<f32>>>>,
 }
 
 fn reflect_table(n: usize, pad: usize) -> Vec<usize> {
@@ -380,7 +377,8 @@ impl Operator {
             src_x: reflect_table(w, r),
             src_y: reflect_table(h, r),
             ignore_border,
-            pool: Mutex::new(Vec::new()),
+            workspaces: Mutex::new(Vec::new()),
+            accumulators: Mutex::new(Vec::new()),
         })
     }
 
@@ -551,40 +549,52 @@ impl Operator {
         out
     }
 
-    /// Buffers for one task, with a zeroed accumulator.
-    fn take_buffers(&self) -> ChunkBuffers {
-        let mut b = self.take_raw_buffers();
-        b.acc.iter_mut().for_each(|a| a.fill(0.0));
-        b
+    /// A workspace from the pool (contents unspecified).
+    fn take_workspace(&self) -> Workspace {
+        let reused = self.workspaces.lock().expect("buffer pool poisoned").pop();
+        reused.unwrap_or_else(|| self.workspace())
     }
 
-    /// Buffers for one task, contents unspecified.
-    fn take_raw_buffers(&self) -> ChunkBuffers {
-        let reused = self.pool.lock().expect("buffer pool poisoned").pop();
-        reused.unwrap_or_else(|| ChunkBuffers {
-            ws: self.workspace(),
-            acc: self.zero_acc(),
-        })
+    fn put_workspaces(&self, ws: impl IntoIterator<Item = Workspace>) {
+        self.workspaces
+            .lock()
+            .expect("buffer pool poisoned")
+            .extend(ws);
     }
 
-    fn put_buffers(&self, bufs: impl IntoIterator<Item = ChunkBuffers>) {
-        self.pool.lock().expect("buffer pool poisoned").extend(bufs);
+    /// A zeroed accumulator from the pool.
+    fn take_acc(&self) -> Vec<Vec<f32>> {
+        let reused = self
+            .accumulators
+            .lock()
+            .expect("buffer pool poisoned")
+            .pop();
+        match reused {
+            Some(mut acc) => {
+                acc.iter_mut().for_each(|a| a.fill(0.0));
+                acc
+            }
+            None => self.zero_acc(),
+        }
     }
 
     /// Sums the tasks' accumulators in task order (the same capture gives the
     /// same slices bit for bit, whatever the thread count or scheduling), folds
-    /// the sum onto the domain and returns the buffers to the pool.
-    fn reduce_and_fold(&self, mut parts: Vec<ChunkBuffers>) -> Vec<Vec<f32>> {
+    /// the sum onto the domain and returns the accumulators to the pool.
+    fn reduce_and_fold(&self, mut parts: Vec<Vec<Vec<f32>>>) -> Vec<Vec<f32>> {
         let Some((first, rest)) = parts.split_first_mut() else {
             return vec![vec![0.0; self.w * self.h]; self.layers];
         };
         for b in rest.iter() {
-            for (ai, bi) in first.acc.iter_mut().zip(&b.acc) {
+            for (ai, bi) in first.iter_mut().zip(b) {
                 ai.iter_mut().zip(bi).for_each(|(u, v)| *u += v);
             }
         }
-        let out = first.acc.iter().map(|a| self.fold(a)).collect();
-        self.put_buffers(parts);
+        let out = first.iter().map(|a| self.fold(a)).collect();
+        self.accumulators
+            .lock()
+            .expect("buffer pool poisoned")
+            .extend(parts);
         out
     }
 
@@ -595,15 +605,16 @@ impl Operator {
     /// `Σ_f F_fᵀ y_f`.
     fn adjoint(&self, ys: &[Vec<f32>]) -> Vec<Vec<f32>> {
         let len = reduction_chunk(ys.len());
-        let parts: Vec<ChunkBuffers> = ys
+        let parts: Vec<Vec<Vec<f32>>> = ys
             .par_chunks(len)
             .enumerate()
             .map(|(c, chunk)| {
-                let mut b = self.take_buffers();
+                let (mut ws, mut acc) = (self.take_workspace(), self.take_acc());
                 for (k, y) in chunk.iter().enumerate() {
-                    self.adjoint_frame(c * len + k, y, &mut b.ws, &mut b.acc);
+                    self.adjoint_frame(c * len + k, y, &mut ws, &mut acc);
                 }
-                b
+                self.put_workspaces([ws]);
+                acc
             })
             .collect();
         self.reduce_and_fold(parts)
@@ -613,17 +624,18 @@ impl Operator {
     fn normal(&self, p: &[Vec<f32>], q: &mut [Vec<f32>]) -> Vec<Vec<f32>> {
         let ppad: Vec<Vec<f32>> = p.iter().map(|pi| self.pad(pi)).collect();
         let len = reduction_chunk(q.len());
-        let parts: Vec<ChunkBuffers> = q
+        let parts: Vec<Vec<Vec<f32>>> = q
             .par_chunks_mut(len)
             .enumerate()
             .map(|(c, chunk)| {
-                let mut b = self.take_buffers();
+                let (mut ws, mut acc) = (self.take_workspace(), self.take_acc());
                 for (k, qf) in chunk.iter_mut().enumerate() {
                     let f = c * len + k;
-                    self.forward_frame(f, &ppad, &mut b.ws, qf);
-                    self.adjoint_frame(f, qf, &mut b.ws, &mut b.acc);
+                    self.forward_frame(f, &ppad, &mut ws, qf);
+                    self.adjoint_frame(f, qf, &mut ws, &mut acc);
                 }
-                b
+                self.put_workspaces([ws]);
+                acc
             })
             .collect();
         self.reduce_and_fold(parts)
@@ -819,18 +831,18 @@ impl BlockPreconditioner {
         let l = self.layers;
         // The operator's pooled buffers: one per layer (qgrid in, acc its
         // spectrum, tmp the preconditioned spectrum, ogrid out).
-        let mut bufs: Vec<ChunkBuffers> = (0..l).map(|_| op.take_raw_buffers()).collect();
+        let mut bufs: Vec<Workspace> = (0..l).map(|_| op.take_workspace()).collect();
         bufs.par_iter_mut().zip(s).for_each(|(b, si)| {
-            let grid = &mut b.ws.qgrid;
+            let grid = &mut b.qgrid;
             grid.fill(0.0);
             for y in 0..h {
                 grid[y * gw..y * gw + w].copy_from_slice(&si[y * w..(y + 1) * w]);
             }
-            fft.forward(grid, &mut b.ws.acc);
+            fft.forward(grid, &mut b.acc);
         });
         let mut outs: Vec<Spectrum> = bufs
             .iter_mut()
-            .map(|b| std::mem::replace(&mut b.ws.tmp, Spectrum::zeros(0, 0)))
+            .map(|b| std::mem::replace(&mut b.tmp, Spectrum::zeros(0, 0)))
             .collect();
         let n = outs[0].data.len();
         for b in 0..n {
@@ -838,7 +850,7 @@ impl BlockPreconditioner {
             for (i, o) in outs.iter_mut().enumerate() {
                 let mut acc = Complex32::new(0.0, 0.0);
                 for (j, sj) in bufs.iter().enumerate() {
-                    acc += blk[i * l + j] * sj.ws.acc.data[b];
+                    acc += blk[i * l + j] * sj.acc.data[b];
                 }
                 o.data[b] = acc;
             }
@@ -847,16 +859,16 @@ impl BlockPreconditioner {
             .par_iter_mut()
             .zip(outs)
             .map(|(b, mut o)| {
-                fft.inverse(&mut o, &mut b.ws.ogrid);
-                b.ws.tmp = o;
+                fft.inverse(&mut o, &mut b.ogrid);
+                b.tmp = o;
                 let mut z = Vec::with_capacity(w * h);
                 for y in 0..h {
-                    z.extend_from_slice(&b.ws.ogrid[y * gw..y * gw + w]);
+                    z.extend_from_slice(&b.ogrid[y * gw..y * gw + w]);
                 }
                 z
             })
             .collect();
-        op.put_buffers(bufs);
+        op.put_workspaces(bufs);
         z
     }
 }
