@@ -321,6 +321,86 @@ impl Fft2d {
         self.inverse_impl_rows(spec, out, false, rows);
     }
 
+    /// Forward transform of a grid produced row by row, on the calling thread:
+    /// `fill(y, row)` writes row `y` (all `W` samples) for each `y` in
+    /// `nonzero_rows`; the other rows are zero. Producing the rows straight
+    /// into the transform's input saves a pass over a whole grid per transform
+    /// (the model inversion's products `P · x`).
+    pub fn forward_seq_rows_with(
+        &self,
+        out: &mut Spectrum,
+        nonzero_rows: Range<usize>,
+        mut fill: impl FnMut(usize, &mut [f32]),
+    ) {
+        let (w, h, b) = (self.width, self.height, self.bins);
+        assert_eq!((out.bins, out.height), (b, h), "spectrum of the wrong size");
+        assert!(
+            nonzero_rows.start <= nonzero_rows.end && nonzero_rows.end <= h,
+            "row range outside the grid"
+        );
+        with_rows(h * b, |rows| {
+            rows[..nonzero_rows.start * b].fill(Complex32::new(0.0, 0.0));
+            rows[nonzero_rows.end * b..].fill(Complex32::new(0.0, 0.0));
+            let mut line = vec![0.0f32; w];
+            let mut scratch = self.r2c.make_scratch_vec();
+            for y in nonzero_rows {
+                fill(y, &mut line);
+                // Lengths are right by construction; realfft cannot fail here.
+                let _ = self.r2c.process_with_scratch(
+                    &mut line,
+                    &mut rows[y * b..(y + 1) * b],
+                    &mut scratch,
+                );
+            }
+            transpose(rows, h, b, &mut out.data, false);
+        });
+        let mut scratch = vec![Complex32::new(0.0, 0.0); self.col_fwd.get_inplace_scratch_len()];
+        self.col_fwd
+            .process_with_scratch(&mut out.data, &mut scratch);
+    }
+
+    /// Normalised inverse transform consumed row by row, on the calling
+    /// thread: `sink(y, row, norm)` receives row `y` for each `y` in `rows`,
+    /// *unnormalised*, with the factor `norm` that normalises it (the caller
+    /// folds it into its own pass). `spec` holds garbage afterwards.
+    pub fn inverse_seq_rows_with(
+        &self,
+        spec: &mut Spectrum,
+        rows: Range<usize>,
+        mut sink: impl FnMut(usize, &[f32], f32),
+    ) {
+        let (w, h, b) = (self.width, self.height, self.bins);
+        assert!(
+            rows.start <= rows.end && rows.end <= h,
+            "row range outside the grid"
+        );
+        assert_eq!(
+            (spec.bins, spec.height),
+            (b, h),
+            "spectrum of the wrong size"
+        );
+        let mut scratch = vec![Complex32::new(0.0, 0.0); self.col_inv.get_inplace_scratch_len()];
+        self.col_inv
+            .process_with_scratch(&mut spec.data, &mut scratch);
+        let norm = 1.0 / (w * h) as f32;
+        let even = w % 2 == 0;
+        with_rows(h * b, |buf| {
+            transpose(&spec.data, b, h, buf, false);
+            let mut line = vec![0.0f32; w];
+            let mut scratch = self.c2r.make_scratch_vec();
+            for y in rows {
+                let s = &mut buf[y * b..(y + 1) * b];
+                // The DC (and Nyquist) bins of a real row are real; drop rounding noise.
+                s[0].im = 0.0;
+                if even {
+                    s[b - 1].im = 0.0;
+                }
+                let _ = self.c2r.process_with_scratch(s, &mut line, &mut scratch);
+                sink(y, &line, norm);
+            }
+        });
+    }
+
     fn forward_impl(&self, input: &[f32], out: &mut Spectrum, par: bool) {
         self.forward_impl_rows(input, out, par, 0..self.height);
     }
@@ -600,6 +680,40 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn row_producing_and_consuming_transforms_equal_the_grid_ones() {
+        let (w, h) = (20, 17);
+        let fft = Fft2d::new(w, h);
+        let mut grid = vec![0.0f32; w * h];
+        for (i, v) in grid.iter_mut().enumerate().skip(3 * w).take(10 * w) {
+            *v = ((i * 53 % 97) as f32 / 40.0) - 1.2;
+        }
+        let mut full = fft.spectrum_zeros();
+        fft.forward_seq(&grid, &mut full);
+        let mut produced = Spectrum {
+            data: vec![Complex32::new(5.0, 1.0); full.data.len()],
+            ..fft.spectrum_zeros()
+        };
+        let mut asked = Vec::new();
+        fft.forward_seq_rows_with(&mut produced, 3..13, |y, row| {
+            asked.push(y);
+            row.copy_from_slice(&grid[y * w..(y + 1) * w]);
+        });
+        assert_eq!(asked, (3..13).collect::<Vec<_>>());
+        assert_eq!(full.data, produced.data);
+        let mut back = fft.grid_zeros();
+        fft.inverse_seq(&mut full.clone(), &mut back);
+        let mut seen = Vec::new();
+        fft.inverse_seq_rows_with(&mut full, 5..9, |y, row, norm| {
+            seen.push(y);
+            for (x, &v) in row.iter().enumerate() {
+                assert!((v * norm - back[y * w + x]).abs() < 1e-6, "row {y} col {x}");
+                assert!((v * norm - grid[y * w + x]).abs() < 1e-5);
+            }
+        });
+        assert_eq!(seen, vec![5, 6, 7, 8]);
     }
 
     #[test]

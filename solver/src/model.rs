@@ -264,14 +264,9 @@ fn blurred_illumination(
 // ---------------------------------------------------------------------------
 // The linear operator.
 
-/// Per-task buffers of the operator.
+/// Per-task buffers of the operator: spectra (the grids are produced and
+/// consumed row by row inside the transforms).
 struct Workspace {
-    /// Input grid: the padded domain at the top-left, zeros elsewhere.
-    qgrid: Vec<f32>,
-    /// Residual grid: the domain at offset `(r, r)`, zeros elsewhere.
-    ygrid: Vec<f32>,
-    /// Output of inverse transforms.
-    ogrid: Vec<f32>,
     acc: Spectrum,
     tmp: Spectrum,
 }
@@ -388,9 +383,6 @@ impl Operator {
 
     fn workspace(&self) -> Workspace {
         Workspace {
-            qgrid: self.fft.grid_zeros(),
-            ygrid: self.fft.grid_zeros(),
-            ogrid: self.fft.grid_zeros(),
             acc: self.fft.spectrum_zeros(),
             tmp: self.fft.spectrum_zeros(),
         }
@@ -421,30 +413,31 @@ impl Operator {
 
     /// `out = F_f x` (the padded slices `xpad`), on the domain.
     fn forward_frame(&self, f: usize, xpad: &[Vec<f32>], ws: &mut Workspace, out: &mut [f32]) {
-        let gw = self.fft.width();
         let pw = self.pw;
         ws.acc.clear();
         for ((p, xi), ks) in self.illum[f].iter().zip(xpad).zip(&self.kspec) {
-            for y in 0..self.ph {
-                let dst = &mut ws.qgrid[y * gw..y * gw + pw];
-                let a = &p[y * pw..(y + 1) * pw];
-                let b = &xi[y * pw..(y + 1) * pw];
-                for ((d, &u), &v) in dst.iter_mut().zip(a).zip(b) {
-                    *d = u * v;
-                }
-            }
-            self.fft.forward_seq(&ws.qgrid, &mut ws.tmp);
+            // The product P · x is formed straight into the transform's rows.
+            self.fft
+                .forward_seq_rows_with(&mut ws.tmp, 0..self.ph, |y, row| {
+                    let a = &p[y * pw..(y + 1) * pw];
+                    let b = &xi[y * pw..(y + 1) * pw];
+                    for ((d, &u), &v) in row.iter_mut().zip(a).zip(b) {
+                        *d = u * v;
+                    }
+                    row[pw..].fill(0.0);
+                });
             ws.acc.mul_acc(&ws.tmp, ks);
         }
-        let r = self.r;
+        let (r, w) = (self.r, self.w);
         // Only the domain's rows are kept.
         self.fft
-            .inverse_seq_rows(&mut ws.acc, &mut ws.ogrid, r..r + self.h);
-        for y in 0..self.h {
-            out[y * self.w..(y + 1) * self.w]
-                .copy_from_slice(&ws.ogrid[(y + r) * gw + r..(y + r) * gw + r + self.w]);
-        }
-        self.mask_border(out);
+            .inverse_seq_rows_with(&mut ws.acc, r..r + self.h, |y, row, norm| {
+                let dst = &mut out[(y - r) * w..(y - r + 1) * w];
+                for (d, &v) in dst.iter_mut().zip(&row[r..r + w]) {
+                    *d = v * norm;
+                }
+                self.mask_border_row(y - r, dst);
+            });
     }
 
     /// Zero the frame pixels left out of the data term (the mask `M` of
@@ -477,28 +470,27 @@ impl Operator {
 
     /// `acc_i += (F_{i,f})ᵀ y` before folding (on the padded domain).
     fn adjoint_frame(&self, f: usize, y: &[f32], ws: &mut Workspace, acc: &mut [Vec<f32>]) {
-        let gw = self.fft.width();
-        let (r, pw) = (self.r, self.pw);
-        for yy in 0..self.h {
-            let dst = &mut ws.ygrid[(yy + r) * gw + r..(yy + r) * gw + r + self.w];
-            dst.copy_from_slice(&y[yy * self.w..(yy + 1) * self.w]);
-            self.mask_border_row(yy, dst);
-        }
-        // The residual grid is zero outside the domain's rows.
+        let (r, w, pw) = (self.r, self.w, self.pw);
+        // The residual grid: the (masked) frame at offset (r, r), zero elsewhere;
+        // rows outside the domain are zero and not transformed.
         self.fft
-            .forward_seq_rows(&ws.ygrid, &mut ws.acc, r..r + self.h);
+            .forward_seq_rows_with(&mut ws.acc, r..r + self.h, |yy, row| {
+                row.fill(0.0);
+                let dst = &mut row[r..r + w];
+                dst.copy_from_slice(&y[(yy - r) * w..(yy - r + 1) * w]);
+                self.mask_border_row(yy - r, dst);
+            });
         for (i, acc_i) in acc.iter_mut().enumerate() {
             ws.tmp.set_mul_conj(&ws.acc, &self.kspec[i]);
-            self.fft.inverse_seq(&mut ws.tmp, &mut ws.ogrid);
             let p = &self.illum[f][i];
-            for yy in 0..self.ph {
-                let src = &ws.ogrid[yy * gw..yy * gw + pw];
-                let a = &p[yy * pw..(yy + 1) * pw];
-                let dst = &mut acc_i[yy * pw..(yy + 1) * pw];
-                for ((d, &u), &v) in dst.iter_mut().zip(a).zip(src) {
-                    *d += u * v;
-                }
-            }
+            self.fft
+                .inverse_seq_rows_with(&mut ws.tmp, 0..self.ph, |yy, row, norm| {
+                    let a = &p[yy * pw..(yy + 1) * pw];
+                    let dst = &mut acc_i[yy * pw..(yy + 1) * pw];
+                    for ((d, &u), &v) in dst.iter_mut().zip(a).zip(&row[..pw]) {
+                        *d += u * (v * norm);
+                    }
+                });
         }
     }
 
@@ -827,18 +819,15 @@ impl BlockPreconditioner {
     fn apply(&self, op: &Operator, s: &[Vec<f32>]) -> Vec<Vec<f32>> {
         let fft = &op.fft;
         let (w, h) = (op.w, op.h);
-        let gw = fft.width();
         let l = self.layers;
-        // The operator's pooled buffers: one per layer (qgrid in, acc its
-        // spectrum, tmp the preconditioned spectrum, ogrid out).
+        // The operator's pooled workspaces, one per layer: `acc` holds the
+        // gradient's spectrum, `tmp` the preconditioned one.
         let mut bufs: Vec<Workspace> = (0..l).map(|_| op.take_workspace()).collect();
         bufs.par_iter_mut().zip(s).for_each(|(b, si)| {
-            let grid = &mut b.qgrid;
-            grid.fill(0.0);
-            for y in 0..h {
-                grid[y * gw..y * gw + w].copy_from_slice(&si[y * w..(y + 1) * w]);
-            }
-            fft.forward(grid, &mut b.acc);
+            fft.forward_seq_rows_with(&mut b.acc, 0..h, |y, row| {
+                row[..w].copy_from_slice(&si[y * w..(y + 1) * w]);
+                row[w..].fill(0.0);
+            });
         });
         let mut outs: Vec<Spectrum> = bufs
             .iter_mut()
@@ -859,12 +848,13 @@ impl BlockPreconditioner {
             .par_iter_mut()
             .zip(outs)
             .map(|(b, mut o)| {
-                fft.inverse(&mut o, &mut b.ogrid);
+                let mut z = vec![0.0f32; w * h];
+                fft.inverse_seq_rows_with(&mut o, 0..h, |y, row, norm| {
+                    for (d, &v) in z[y * w..(y + 1) * w].iter_mut().zip(&row[..w]) {
+                        *d = v * norm;
+                    }
+                });
                 b.tmp = o;
-                let mut z = Vec::with_capacity(w * h);
-                for y in 0..h {
-                    z.extend_from_slice(&b.ogrid[y * gw..y * gw + w]);
-                }
                 z
             })
             .collect();
