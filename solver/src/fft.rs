@@ -312,13 +312,33 @@ impl Fft2d {
     /// zero (they are not read), on the calling thread: the row transforms of
     /// the zero rows are skipped.
     pub fn forward_seq_rows(&self, input: &[f32], out: &mut Spectrum, nonzero_rows: Range<usize>) {
-        self.forward_impl_rows(input, out, false, nonzero_rows);
+        let w = self.width;
+        assert_eq!(
+            input.len(),
+            w * self.height,
+            "input is not {w}x{}",
+            self.height
+        );
+        self.forward_seq_rows_with(out, nonzero_rows, |y, row| {
+            row.copy_from_slice(&input[y * w..(y + 1) * w]);
+        });
     }
 
     /// Normalised inverse transform that writes only the rows in `rows` of
     /// `out` (the others are left as they were), on the calling thread.
     pub fn inverse_seq_rows(&self, spec: &mut Spectrum, out: &mut [f32], rows: Range<usize>) {
-        self.inverse_impl_rows(spec, out, false, rows);
+        let w = self.width;
+        assert_eq!(
+            out.len(),
+            w * self.height,
+            "output is not {w}x{}",
+            self.height
+        );
+        self.inverse_seq_rows_with(spec, rows, |y, row, norm| {
+            for (d, &v) in out[y * w..(y + 1) * w].iter_mut().zip(row) {
+                *d = v * norm;
+            }
+        });
     }
 
     /// Forward transform of a grid produced row by row, on the calling thread:
@@ -402,43 +422,15 @@ impl Fft2d {
     }
 
     fn forward_impl(&self, input: &[f32], out: &mut Spectrum, par: bool) {
-        self.forward_impl_rows(input, out, par, 0..self.height);
-    }
-
-    fn forward_impl_rows(
-        &self,
-        input: &[f32],
-        out: &mut Spectrum,
-        par: bool,
-        nonzero: Range<usize>,
-    ) {
         let (w, h, b) = (self.width, self.height, self.bins);
         assert_eq!(input.len(), w * h, "input is not {w}x{h}");
         assert_eq!((out.bins, out.height), (b, h), "spectrum of the wrong size");
-        assert!(
-            nonzero.start <= nonzero.end && nonzero.end <= h,
-            "row range outside the grid"
-        );
-        with_rows(h * b, |rows| {
-            self.forward_with(input, out, par, nonzero, rows)
-        });
+        with_rows(h * b, |rows| self.forward_with(input, out, par, rows));
     }
 
-    fn forward_with(
-        &self,
-        input: &[f32],
-        out: &mut Spectrum,
-        par: bool,
-        nonzero: Range<usize>,
-        rows: &mut [Complex32],
-    ) {
+    fn forward_with(&self, input: &[f32], out: &mut Spectrum, par: bool, rows: &mut [Complex32]) {
         let (w, h, b) = (self.width, self.height, self.bins);
-        // Rows: real -> complex into a row-major (H x bins) buffer; zero rows
-        // have a zero transform.
-        rows[..nonzero.start * b].fill(Complex32::new(0.0, 0.0));
-        rows[nonzero.end * b..].fill(Complex32::new(0.0, 0.0));
-        let input = &input[nonzero.start * w..nonzero.end * w];
-        let live = &mut rows[nonzero.start * b..nonzero.end * b];
+        // Rows: real -> complex into a row-major (H x bins) buffer.
         let row_job = |scratch: &mut (Vec<f32>, Vec<Complex32>),
                        (src, dst): (&[f32], &mut [Complex32])| {
             for (s, d) in src.chunks_exact(w).zip(dst.chunks_exact_mut(b)) {
@@ -454,11 +446,11 @@ impl Fft2d {
         if par {
             input
                 .par_chunks(w * g)
-                .zip(live.par_chunks_mut(b * g))
+                .zip(rows.par_chunks_mut(b * g))
                 .for_each_init(init, row_job);
         } else {
             let mut sc = init();
-            row_job(&mut sc, (input, live));
+            row_job(&mut sc, (input, rows));
         }
         // Transpose to bin-major and transform the columns.
         transpose(rows, h, b, &mut out.data, par);
@@ -477,21 +469,7 @@ impl Fft2d {
     }
 
     fn inverse_impl(&self, spec: &mut Spectrum, out: &mut [f32], par: bool) {
-        self.inverse_impl_rows(spec, out, par, 0..self.height);
-    }
-
-    fn inverse_impl_rows(
-        &self,
-        spec: &mut Spectrum,
-        out: &mut [f32],
-        par: bool,
-        wanted: Range<usize>,
-    ) {
         let (w, h, b) = (self.width, self.height, self.bins);
-        assert!(
-            wanted.start <= wanted.end && wanted.end <= h,
-            "row range outside the grid"
-        );
         assert_eq!(out.len(), w * h, "output is not {w}x{h}");
         assert_eq!(
             (spec.bins, spec.height),
@@ -512,21 +490,13 @@ impl Fft2d {
         }
         with_rows(h * b, |rows| {
             transpose(&spec.data, b, h, rows, par);
-            self.inverse_rows_with(rows, out, par, wanted);
+            self.inverse_rows_with(rows, out, par);
         });
     }
 
-    /// The row (complex → real) half of the inverse, for the `wanted` rows.
-    fn inverse_rows_with(
-        &self,
-        rows: &mut [Complex32],
-        out: &mut [f32],
-        par: bool,
-        wanted: Range<usize>,
-    ) {
+    /// The row (complex → real) half of the inverse.
+    fn inverse_rows_with(&self, rows: &mut [Complex32], out: &mut [f32], par: bool) {
         let (w, b) = (self.width, self.bins);
-        let rows = &mut rows[wanted.start * b..wanted.end * b];
-        let out = &mut out[wanted.start * w..wanted.end * w];
         let norm = 1.0 / (w * self.height) as f32;
         let even = w % 2 == 0;
         let row_job = |scratch: &mut Vec<Complex32>, (src, dst): (&mut [Complex32], &mut [f32])| {
