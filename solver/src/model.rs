@@ -157,6 +157,10 @@ pub struct ModelFit {
     pub relative_residual: f64,
     /// The relative residual before the first and after every iteration.
     pub residual_history: Vec<f64>,
+    /// The whole objective at the end, relative to `‖L‖²`:
+    /// `(‖model − L‖² + λ Σ_i ‖∇R_i‖²) / ‖L‖²` (the squared relative residual
+    /// when there is no gradient penalty).
+    pub relative_objective: f64,
 }
 
 // ---------------------------------------------------------------------------
@@ -638,6 +642,24 @@ impl Operator {
 // Regulariser: forward differences inside the domain (Neumann boundary).
 
 /// `Dᵀ D x` for the forward-difference gradient, added scaled by `lambda` to `out`.
+/// `Σ ‖∇x‖²` over the 4-neighbour edges (`xᵀ 𝓛 x` for the graph Laplacian
+/// [`add_gradient_penalty`] applies).
+fn gradient_energy(x: &[f32], w: usize, h: usize) -> f64 {
+    let mut s = 0.0f64;
+    for y in 0..h {
+        let row = &x[y * w..(y + 1) * w];
+        for xx in 0..w {
+            if xx + 1 < w {
+                s += ((row[xx + 1] - row[xx]) as f64).powi(2);
+            }
+            if y + 1 < h {
+                s += ((x[(y + 1) * w + xx] - row[xx]) as f64).powi(2);
+            }
+        }
+    }
+    s
+}
+
 fn add_gradient_penalty(x: &[f32], w: usize, h: usize, lambda: f32, out: &mut [f32]) {
     for y in 0..h {
         for xx in 0..w {
@@ -1261,7 +1283,14 @@ pub fn invert(
         break;
     }
     let relative_residual = *history.last().unwrap_or(&0.0);
+    let penalty: f64 = if lambda > 0.0 && b_norm > 0.0 {
+        x.iter().map(|xi| gradient_energy(xi, w, h)).sum::<f64>() * lambda as f64
+            / (b_norm * b_norm)
+    } else {
+        0.0
+    };
     Ok(ModelFit {
+        relative_objective: relative_residual * relative_residual + penalty,
         slices: x
             .into_iter()
             .map(|d| Plane::from_vec(w, h, d))
@@ -1280,28 +1309,51 @@ pub fn relative_misfit(
     medium: &Medium,
     slices: &[Plane],
 ) -> Result<f64> {
+    relative_misfit_inside(frames, depths, medium, slices, 0)
+}
+
+/// [`relative_misfit`] over the frame pixels more than `ignore_border_px` from
+/// the edge (as [`ModelOptions::ignore_border_px`] fits them).
+pub fn relative_misfit_inside(
+    frames: &[(CheckerPattern, Plane)],
+    depths: &[f64],
+    medium: &Medium,
+    slices: &[Plane],
+    ignore_border_px: usize,
+) -> Result<f64> {
     let (w, h) = check_frames(frames)?;
     check_slices(slices, depths, w, h, "slice")?;
     let patterns: Vec<CheckerPattern> = frames.iter().map(|(p, _)| *p).collect();
-    let op = Operator::new(&patterns, depths, medium, w, h, 0)?;
+    let op = Operator::new(&patterns, depths, medium, w, h, ignore_border_px)?;
     let x: Vec<Vec<f32>> = slices.iter().map(|s| s.data.clone()).collect();
     let fx = op.forward(&x);
-    let (num, den) = frames
-        .par_iter()
-        .zip(fx)
-        .map(|((_, o), m)| {
-            let mut num = 0.0f64;
-            let mut den = 0.0f64;
-            for (&a, b) in o.data.iter().zip(m) {
-                num += ((a - b) as f64).powi(2);
-                den += (a as f64).powi(2);
-            }
-            (num, den)
-        })
-        .collect::<Vec<_>>()
-        .into_iter()
-        .fold((0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
+    let (num, den) = ordered_pair_sum(
+        frames
+            .par_iter()
+            .zip(fx)
+            .map(|((_, o), m)| {
+                let mut num = 0.0f64;
+                let mut den = 0.0f64;
+                for (y, (orow, mrow)) in o.data.chunks(w).zip(m.chunks(w)).enumerate() {
+                    let (mut orow, mut mrow) = (orow.to_vec(), mrow.to_vec());
+                    op.mask_border_row(y, &mut orow);
+                    op.mask_border_row(y, &mut mrow);
+                    for (&a, &b) in orow.iter().zip(&mrow) {
+                        num += ((a - b) as f64).powi(2);
+                        den += (a as f64).powi(2);
+                    }
+                }
+                (num, den)
+            })
+            .collect(),
+    );
     Ok(if den > 0.0 { num / den } else { 0.0 })
+}
+
+/// Sum of pairs in order (deterministic whatever the thread count).
+fn ordered_pair_sum(v: Vec<(f64, f64)>) -> (f64, f64) {
+    v.into_iter()
+        .fold((0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1))
 }
 
 #[cfg(test)]

@@ -202,19 +202,35 @@ use crate::recover::{Recovery, recover_slices};
 
 /// Options of the model-based depth search.
 ///
-/// The search runs in two stages. **Stage 1** scores every set of one or two
-/// candidates (and three on a coarser grid) by how well the span of their ratio
-/// columns explains the direct components of all pixels (the Eq. 12 residual,
-/// computed in `O(1)` per set from the `m × m` second-moment matrix of `D`). That
-/// landscape is a long flat valley (a shallower top layer trades against a
-/// shallower bottom one), so it only supplies the valley. **Stage 2** searches
-/// along the valley and then depth by depth (discrete golden-section searches on
-/// the candidate grid) on the residual of the full image-formation model (Eq. 19)
-/// fitted to the raw frames of a central crop, each fit started from the Eq. 17
-/// solution and run to convergence: converged, the model residual has a sharp
-/// minimum at the true depths where the Eq. 12 residual does not. The number of
-/// layers is chosen by the Bayesian information criterion, and no further layer
-/// is tried once a model fits to [`ModelSelection::exact_misfit`].
+/// **Stage 1** scores every set of one or two candidates (and three, with a
+/// pair fixed) by how well the span of their ratio columns explains the direct
+/// components of all pixels (the Eq. 12 residual, computed in `O(1)` per set
+/// from the `m × m` second-moment matrix of `D`). That landscape is a long flat
+/// valley (a shallower top layer trades against a shallower bottom one), so it
+/// only supplies starting points. **Stage 2** scores depth sets by the residual
+/// of the full image-formation model (Eq. 19) fitted to the raw frames of a
+/// central crop: one depth by a golden-section search, a pair along the Eq. 12
+/// valley and then by a pattern search over joint moves (steep ones included:
+/// the model's valley is curved and diagonal), a third depth near its Eq. 12
+/// seed. The number of layers is chosen by the Bayesian information criterion,
+/// and no further layer is tried once a model fits to
+/// [`ModelSelection::exact_misfit`].
+///
+/// **Two regimes.** The fits of the search carry a gradient penalty
+/// ([`ModelSelection::fit_regularization`]) and stop at the noise floor, and
+/// each starts from the fit of the nearest set already scored: on noisy
+/// captures the unpenalised fits do not converge in any affordable number of
+/// iterations, and their residuals then measure convergence, not depth
+/// (measured on a 128² diagonal3 capture, σ = 4, noise 0.002, 100 iterations:
+/// the wrong single depth T = 8.11 fitted better than (5, 15), and the search
+/// returned it). On noise-free data the penalty is what is left of the
+/// residual, and a spurious third depth absorbs it (a Table-1 scene: the pair
+/// (4.71, 14.16) at 4.0e-6, the triple (4.56, 13.16, 16.16) at 9.6e-7). So the
+/// best pair is refitted without the penalty: when that fit falls below
+/// [`ModelSelection::exact_regime_ratio`] of the penalised misfit (2.5e-7
+/// against 4.0e-6 there; on the noisy capture 1.9e-4 against 1.0e-5), the data
+/// are fitted exactly and the pair is refined, the third depth tried and the
+/// layers counted with unpenalised fits run to convergence.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ModelSelection {
     /// Largest number of layers considered (1 to 3).
@@ -226,23 +242,64 @@ pub struct ModelSelection {
     pub crop_border_px: usize,
     /// Phases per pitch used for the fits (the first ones of each pitch).
     pub phases_per_pitch: usize,
-    /// CG iterations of each model fit.
+    /// Iteration cap of each model fit (the penalised fits usually stop at
+    /// the noise floor long before).
     pub fit_iterations: usize,
     /// Depths of one set are at least this far apart.
     pub min_separation: f64,
-    /// Half-width in `T` of the local refinement of each depth.
+    /// Half-width in `T` of the golden-section refinement of a single depth
+    /// and of the third depth.
     pub refine_window: f64,
     /// Misfit below which a model is taken as exact (no further layer is tried).
     pub exact_misfit: f64,
-    /// Gradient penalty `μ` of the fits ([`ModelOptions::regularization`]),
-    /// default 0. A penalty of 1e-4 (the slices' default then) biases the misfit
-    /// landscape: measured on a Table-1 scene (textures 14/7, noise-free),
-    /// it put the misfit minimum at T = (4.56, 13.71), 7.8e-6, below the
-    /// truth (5, 15), 9.7e-6; without it the truth fits to 1.3e-9 and
-    /// (4.56, 13.71) to 1.1e-6. The fits stop early (tolerance, iteration
-    /// cap), which regularises them enough for the search.
-    #[serde(default)]
+    /// Gradient penalty `μ` of the search's fits ([`ModelOptions::regularization`]),
+    /// default 1e-3 (the slices' default).
+    #[serde(default = "default_fit_regularization")]
     pub fit_regularization: f64,
+    /// Stall stop of the search's fits ([`ModelOptions::stall_tolerance`]),
+    /// default 2e-3.
+    #[serde(default = "default_fit_stall_tolerance")]
+    pub fit_stall_tolerance: f64,
+    /// The exact regime (see above) is entered when the unpenalised refit of the
+    /// best pair reaches below this fraction of its penalised misfit (default 0.5).
+    #[serde(default = "default_exact_regime_ratio")]
+    pub exact_regime_ratio: f64,
+    /// Step sizes in `T` of the pattern search over a pair (default 1, 0.35);
+    /// steps below 0.5 move along the axes and diagonals only.
+    #[serde(default = "default_pattern_steps")]
+    pub pattern_steps: Vec<f64>,
+    /// Step sizes of the pair's refinement in the exact regime (default 0.5, 0.2).
+    #[serde(default = "default_exact_pattern_steps")]
+    pub exact_pattern_steps: Vec<f64>,
+    /// The third depth is refined only when adding it at its Eq. 12 seed
+    /// already lowers the pair's misfit by this fraction (default 0.05; the
+    /// information criterion asks for about 20% with the default crop).
+    #[serde(default = "default_third_layer_gain")]
+    pub third_layer_gain: f64,
+}
+
+fn default_fit_regularization() -> f64 {
+    1e-3
+}
+
+fn default_fit_stall_tolerance() -> f64 {
+    2e-3
+}
+
+fn default_exact_regime_ratio() -> f64 {
+    0.5
+}
+
+fn default_pattern_steps() -> Vec<f64> {
+    vec![1.0, 0.35]
+}
+
+fn default_exact_pattern_steps() -> Vec<f64> {
+    vec![0.5, 0.2]
+}
+
+fn default_third_layer_gain() -> f64 {
+    0.05
 }
 
 impl Default for ModelSelection {
@@ -256,7 +313,12 @@ impl Default for ModelSelection {
             min_separation: 1.0,
             refine_window: 2.0,
             exact_misfit: 1e-6,
-            fit_regularization: 0.0,
+            fit_regularization: default_fit_regularization(),
+            fit_stall_tolerance: default_fit_stall_tolerance(),
+            exact_regime_ratio: default_exact_regime_ratio(),
+            pattern_steps: default_pattern_steps(),
+            exact_pattern_steps: default_exact_pattern_steps(),
+            third_layer_gain: default_third_layer_gain(),
         }
     }
 }
@@ -268,6 +330,9 @@ pub struct Evaluation {
     pub depths: Vec<f64>,
     /// Relative residual `||model − frames||² / ||frames||²` on the crop.
     pub misfit: f64,
+    /// Gradient penalty `μ` of the fit (0 in the exact regime).
+    #[serde(default)]
+    pub regularization: f64,
 }
 
 /// What the model-based search decided, and how.
@@ -402,14 +467,17 @@ fn selection_data(
     (sub, direct_crop)
 }
 
-/// Model fits with memo and trace.
+/// Model fits with memo, warm starts and trace.
 struct Evaluator<'a> {
     frames: Vec<(CheckerPattern, Plane)>,
     direct: Vec<Plane>,
     pitches: Vec<PitchShifts>,
     medium: Medium,
     model_opts: ModelOptions,
-    memo: Vec<(Vec<f64>, f64)>,
+    /// Sets scored with the current fit settings: depths, misfit, fitted slices.
+    scored: Vec<(Vec<f64>, f64, Vec<Plane>)>,
+    /// Fits made with earlier settings: starting points only.
+    seeds: Vec<(Vec<f64>, Vec<Plane>)>,
     trace: Vec<Evaluation>,
     cancel: &'a (dyn Fn() -> bool + Sync),
     progress: &'a (dyn Fn(u64, u64) + Sync),
@@ -417,24 +485,56 @@ struct Evaluator<'a> {
 }
 
 impl Evaluator<'_> {
+    /// Change the fit settings; earlier scores no longer compare, and their
+    /// slices only serve as starting points.
+    fn set_fit_options(&mut self, opts: ModelOptions) {
+        self.model_opts = opts;
+        self.seeds
+            .extend(self.scored.drain(..).map(|(d, _, slices)| (d, slices)));
+    }
+
+    /// Relative residual of the model fitted at `depths`. The fit starts from the
+    /// slices of the nearest set already scored (same size, every depth within 1),
+    /// else from the Eq. 17 solution.
     fn misfit(&mut self, depths: &[f64]) -> Result<f64> {
         if (self.cancel)() {
             return Err(SolverError::Cancelled);
         }
         let mut key: Vec<f64> = depths.iter().map(|t| (t * 1e6).round() / 1e6).collect();
         key.sort_by(f64::total_cmp);
-        if let Some((_, v)) = self.memo.iter().find(|(k, _)| *k == key) {
+        if let Some((_, v, _)) = self.scored.iter().find(|(k, _, _)| *k == key) {
             return Ok(*v);
         }
-        let a = ratio_matrix(
-            &RatioInputs {
-                medium: self.medium,
-                candidates: key.clone(),
-                pitches: self.pitches.clone(),
-            },
-            &crate::ratio::NoStore,
-        )?;
-        let init = recover_slices(&a, &self.direct, Recovery::LeastSquares)?;
+        let nearest = |sets: &mut dyn Iterator<Item = (&Vec<f64>, &Vec<Plane>)>| {
+            sets.filter(|(d, _)| d.len() == key.len())
+                .map(|(d, slices)| {
+                    let dist = d
+                        .iter()
+                        .zip(&key)
+                        .map(|(a, b)| (a - b).abs())
+                        .fold(0.0, f64::max);
+                    (dist, slices)
+                })
+                .filter(|(dist, _)| *dist <= 1.0)
+                .min_by(|a, b| a.0.total_cmp(&b.0))
+                .map(|(_, slices)| slices.clone())
+        };
+        let near = nearest(&mut self.scored.iter().map(|(d, _, s)| (d, s)))
+            .or_else(|| nearest(&mut self.seeds.iter().map(|(d, s)| (d, s))));
+        let init = match near {
+            Some(slices) => slices,
+            None => {
+                let a = ratio_matrix(
+                    &RatioInputs {
+                        medium: self.medium,
+                        candidates: key.clone(),
+                        pitches: self.pitches.clone(),
+                    },
+                    &crate::ratio::NoStore,
+                )?;
+                recover_slices(&a, &self.direct, Recovery::LeastSquares)?
+            }
+        };
         let fit = invert(
             &self.frames,
             &key,
@@ -445,10 +545,11 @@ impl Evaluator<'_> {
             &|_, _| {},
         )?;
         let misfit = fit.relative_residual * fit.relative_residual;
-        self.memo.push((key.clone(), misfit));
+        self.scored.push((key.clone(), misfit, fit.slices));
         self.trace.push(Evaluation {
             depths: key,
             misfit,
+            regularization: self.model_opts.regularization,
         });
         self.budget = self.budget.max(self.trace.len() as u64 + 1);
         (self.progress)(self.trace.len() as u64, self.budget);
@@ -494,6 +595,67 @@ impl Evaluator<'_> {
             .into_iter()
             .min_by(|x, y| x.1.total_cmp(&y.1))
             .expect("evaluated"))
+    }
+
+    /// Pattern search of a pair on the candidate grid from `(pair, value)`: at each
+    /// step size, joint moves are tried until none helps, and a move that helps
+    /// is repeated along its direction.
+    fn pattern_search(
+        &mut self,
+        candidates: &[f64],
+        min_separation: f64,
+        steps: &[f64],
+        mut pair: [f64; 2],
+        mut value: f64,
+    ) -> Result<([f64; 2], f64)> {
+        // The model's valley is curved and diagonal: depth-by-depth searches stall
+        // in it (measured: truth 1.2e-7 against 4.9e-7 where they stopped).
+        // Steep joint moves walk along it.
+        const DIRECTIONS: [(f64, f64); 8] = [
+            (0.0, 1.0),
+            (1.0, 0.0),
+            (1.0, 1.0),
+            (1.0, -1.0),
+            (0.15, 1.0),
+            (-0.15, 1.0),
+            (0.3, 1.0),
+            (-0.3, 1.0),
+        ];
+        for &step in steps {
+            // Fine steps only refine: the axes and the diagonals.
+            let directions = if step < 0.5 {
+                &DIRECTIONS[..4]
+            } else {
+                &DIRECTIONS[..]
+            };
+            let mut moved = true;
+            let mut sweeps = 0;
+            while moved && sweeps < 6 {
+                moved = false;
+                sweeps += 1;
+                for &(a, b) in directions {
+                    for sign in [-1.0, 1.0] {
+                        loop {
+                            let trial = [
+                                candidates[nearest_index(candidates, pair[0] + sign * a * step)],
+                                candidates[nearest_index(candidates, pair[1] + sign * b * step)],
+                            ];
+                            if trial == pair || trial[1] - trial[0] < min_separation {
+                                break;
+                            }
+                            let v = self.misfit(&trial)?;
+                            if v >= value {
+                                break;
+                            }
+                            pair = trial;
+                            value = v;
+                            moved = true;
+                        }
+                    }
+                }
+            }
+        }
+        Ok((pair, value))
     }
 }
 
@@ -555,25 +717,31 @@ pub fn select_model(
     };
     let pixels = direct_crop[0].len() as f64;
     let n_meas = pixels * sub_frames.len() as f64;
+    let penalised = ModelOptions {
+        max_iterations: opts.fit_iterations,
+        ignore_border_px,
+        regularization: opts.fit_regularization,
+        stall_tolerance: opts.fit_stall_tolerance,
+        ..ModelOptions::default()
+    };
+    // The exact regime's fits: no penalty, run to the tolerance or the cap.
+    let exact = ModelOptions {
+        regularization: 0.0,
+        stall_tolerance: 0.0,
+        ..penalised
+    };
     let mut ev = Evaluator {
         frames: sub_frames,
         direct: direct_crop,
         pitches,
         medium: *medium,
-        model_opts: ModelOptions {
-            max_iterations: opts.fit_iterations,
-            ignore_border_px,
-            regularization: opts.fit_regularization,
-            // The search was validated (Table 1, 20/20) with fits that run to
-            // the tolerance or the cap; a stall stop would change its misfits.
-            stall_tolerance: 0.0,
-            ..ModelOptions::default()
-        },
-        memo: Vec::new(),
+        model_opts: penalised,
+        scored: Vec::new(),
+        seeds: Vec::new(),
         trace: Vec::new(),
         cancel,
         progress,
-        budget: 40 * max_layers as u64,
+        budget: 30 * max_layers as u64,
     };
     // Indices within `window` of `t`, optionally bounded.
     let window = |t: f64, lo: f64, hi: f64| -> Vec<usize> {
@@ -596,7 +764,7 @@ pub fn select_model(
     let i1 = idx1[b1];
     let mut best: Vec<(Vec<f64>, f64)> = vec![(vec![candidates[i1]], j1)];
 
-    // Two layers: along the Eq. 12 valley, then depth by depth.
+    // Two layers: along the Eq. 12 valley, then a pattern search.
     if max_layers >= 2 && j1 > opts.exact_misfit {
         let valley: Vec<(usize, usize)> = (0..n)
             .filter_map(|i| {
@@ -607,76 +775,31 @@ pub fn select_model(
                     .map(|(j, _)| (i, j))
             })
             .collect();
-        let (k, _) = ev.golden(valley.len(), |e, k| {
+        let (k, value) = ev.golden(valley.len(), |e, k| {
             let (i, j) = valley[k];
             e.misfit(&[candidates[i], candidates[j]])
         })?;
-        let mut pair = [candidates[valley[k].0], candidates[valley[k].1]];
-        let mut value = ev.misfit(&pair)?;
-        for _round in 0..2 {
-            let before = pair;
-            for layer in [1usize, 0] {
-                let (lo, hi) = if layer == 0 {
-                    (t_lo, pair[1] - sep)
-                } else {
-                    (pair[0] + sep, t_hi)
-                };
-                let idx = window(pair[layer], lo, hi);
-                if idx.is_empty() {
-                    continue;
-                }
-                let fixed = pair;
-                let (b, v) = ev.golden(idx.len(), |e, m| {
-                    let mut trial = fixed;
-                    trial[layer] = candidates[idx[m]];
-                    e.misfit(&trial)
-                })?;
-                if v <= value {
-                    pair[layer] = candidates[idx[b]];
-                    value = v;
-                }
-            }
-            if pair == before {
-                break;
-            }
-        }
-        // The model valley is curved and diagonal: depth-by-depth searches stall in
-        // it (measured: truth 1.2e-7 against 4.9e-7 where they stopped). A pattern
-        // search over joint moves, steep ones included, walks along it.
-        let directions: [(f64, f64); 8] = [
-            (0.0, 1.0),
-            (1.0, 0.0),
-            (1.0, 1.0),
-            (1.0, -1.0),
-            (0.15, 1.0),
-            (-0.15, 1.0),
-            (0.3, 1.0),
-            (-0.3, 1.0),
-        ];
-        for &step in &[1.0, 0.5, 0.25, 0.1] {
-            let mut moved = true;
-            let mut sweeps = 0;
-            while moved && sweeps < 6 {
-                moved = false;
-                sweeps += 1;
-                for &(a, b) in &directions {
-                    for sign in [-1.0, 1.0] {
-                        let trial = [
-                            candidates[nearest_index(candidates, pair[0] + sign * a * step)],
-                            candidates[nearest_index(candidates, pair[1] + sign * b * step)],
-                        ];
-                        if trial == pair || trial[1] - trial[0] < sep {
-                            continue;
-                        }
-                        let v = ev.misfit(&trial)?;
-                        if v < value {
-                            pair = trial;
-                            value = v;
-                            moved = true;
-                        }
-                    }
-                }
-            }
+        let start = [candidates[valley[k].0], candidates[valley[k].1]];
+        let (mut pair, mut value) =
+            ev.pattern_search(candidates, sep, &opts.pattern_steps, start, value)?;
+        // The regime test: the best pair fitted without the penalty.
+        let penalised_value = value;
+        ev.set_fit_options(exact);
+        let exact_value = ev.misfit(&pair)?;
+        if exact_value < opts.exact_regime_ratio * penalised_value {
+            (pair, value) = ev.pattern_search(
+                candidates,
+                sep,
+                &opts.exact_pattern_steps,
+                pair,
+                exact_value,
+            )?;
+            // The single depth's misfit in the same terms.
+            best[0].1 = ev.misfit(&best[0].0)?;
+        } else {
+            ev.set_fit_options(penalised);
+            // Scored again with the penalised fits (a memo hit, no new fit).
+            value = ev.misfit(&pair)?;
         }
         best.push((pair.to_vec(), value));
     }
@@ -687,7 +810,8 @@ pub fn select_model(
         prev.1 > opts.exact_misfit && bic(next.0.len(), next.1) < bic(prev.0.len(), prev.1)
     };
 
-    // Three layers: the best pair plus the best third depth by Eq. 12, refined.
+    // Three layers: the best pair plus the best third depth by Eq. 12, refined
+    // when it helps at all.
     if max_layers >= 3
         && best.len() == 2
         && accept(&best[0], &best[1])
@@ -713,30 +837,32 @@ pub fn select_model(
             let mut set = vec![best[1].0[0], best[1].0[1], candidates[l]];
             set.sort_by(f64::total_cmp);
             let mut value = ev.misfit(&set)?;
-            for layer in 0..3 {
-                let lo = if layer == 0 {
-                    t_lo
-                } else {
-                    set[layer - 1] + sep
-                };
-                let hi = if layer == 2 {
-                    t_hi
-                } else {
-                    set[layer + 1] - sep
-                };
-                let idx = window(set[layer], lo, hi);
-                if idx.is_empty() {
-                    continue;
-                }
-                let fixed = set.clone();
-                let (b, v) = ev.golden(idx.len(), |e, m| {
-                    let mut trial = fixed.clone();
-                    trial[layer] = candidates[idx[m]];
-                    e.misfit(&trial)
-                })?;
-                if v <= value {
-                    set[layer] = candidates[idx[b]];
-                    value = v;
+            if value < best[1].1 * (1.0 - opts.third_layer_gain) {
+                for layer in 0..3 {
+                    let lo = if layer == 0 {
+                        t_lo
+                    } else {
+                        set[layer - 1] + sep
+                    };
+                    let hi = if layer == 2 {
+                        t_hi
+                    } else {
+                        set[layer + 1] - sep
+                    };
+                    let idx = window(set[layer], lo, hi);
+                    if idx.is_empty() {
+                        continue;
+                    }
+                    let fixed = set.clone();
+                    let (b, v) = ev.golden(idx.len(), |e, m| {
+                        let mut trial = fixed.clone();
+                        trial[layer] = candidates[idx[m]];
+                        e.misfit(&trial)
+                    })?;
+                    if v <= value {
+                        set[layer] = candidates[idx[b]];
+                        value = v;
+                    }
                 }
             }
             best.push((set, value));

@@ -123,3 +123,108 @@ fn frequency_block_preconditioner_wins_from_the_eq17_start() {
         "block {block:?} vs plain {plain:?}"
     );
 }
+
+/// The depth sets the model-based search scored, with the penalty of each fit.
+fn selection_fits(out: &lamina_solver::pipeline::SolveOutput) -> Vec<(Vec<f64>, f64, f64)> {
+    out.diagnostics["selection_fits"]
+        .as_array()
+        .expect("the model-based selection ran")
+        .iter()
+        .map(|e| {
+            let depths = e["depths"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap())
+                .collect();
+            (
+                depths,
+                e["misfit"].as_f64().unwrap(),
+                e["regularization"].as_f64().unwrap(),
+            )
+        })
+        .collect()
+}
+
+/// Automatic selection on a noise-free Table-1 scene: both depths within 10%
+/// and nothing else. The penalised search's residual floor is the penalty, so
+/// the unpenalised refit of its pair must drop far below it and send the
+/// search into the exact regime (the chosen pair is scored without penalty).
+#[test]
+fn model_selection_finds_both_depths_on_a_noise_free_table1_scene() {
+    let protocol = Table1Protocol {
+        scenes: 1,
+        size: 64,
+        ..Table1Protocol::default()
+    };
+    let opts = SolveOptions {
+        method: Method::Hfi,
+        ..SolveOptions::default()
+    };
+    let (top, bottom) = lamina_solver::experiments::texture_pairs(1, protocol.seed)[0];
+    let cap = simulate_textures(
+        &[(top, 5.0), (bottom, 15.0)],
+        protocol.size,
+        protocol.medium,
+        protocol.scheme,
+        protocol.noise,
+        protocol.seed,
+    )
+    .unwrap();
+    let out = solve_capture(&cap, &opts).unwrap();
+    let fits = selection_fits(&out);
+    eprintln!(
+        "noise-free table1 scene: {:?} after {} fits",
+        out.depths,
+        fits.len()
+    );
+    assert!(
+        lamina_solver::experiments::depths_found(&protocol.depths, &out.depths),
+        "selected {:?}",
+        out.depths
+    );
+    let chosen = fits
+        .iter()
+        .rev()
+        .find(|(d, _, _)| *d == out.depths)
+        .expect("the chosen pair was fitted");
+    assert_eq!(chosen.2, 0.0, "the chosen pair was scored with a penalty");
+    assert!(chosen.1 < 1e-6, "exact regime misfit {}", chosen.1);
+}
+
+/// Automatic selection on the noisy 54-frame diagonal3 protocol (σ = 4, noise
+/// 0.002). With unpenalised fits the search returned one depth (T = 8.11) here;
+/// the penalised fits find both, and the regime test keeps them (an
+/// unpenalised fit cannot get below the noise floor).
+#[test]
+fn model_selection_finds_both_depths_on_a_noisy_diagonal3_capture() {
+    let cap = simulate_textures(
+        &[(2, 5.0), (5, 15.0)],
+        96,
+        Medium::new(0.9, 4.0),
+        PhaseScheme::Diagonal3,
+        Noise::Gaussian {
+            relative_std: 0.002,
+        },
+        1,
+    )
+    .unwrap();
+    let opts = SolveOptions {
+        method: Method::Hfi,
+        ..SolveOptions::default()
+    };
+    let out = solve_capture(&cap, &opts).unwrap();
+    let fits = selection_fits(&out);
+    eprintln!(
+        "noisy diagonal3: {:?} after {} fits",
+        out.depths,
+        fits.len()
+    );
+    assert!(
+        lamina_solver::experiments::depths_found(&[5.0, 15.0], &out.depths),
+        "selected {:?}",
+        out.depths
+    );
+    let unpenalised = fits.iter().filter(|f| f.2 == 0.0).count();
+    assert_eq!(unpenalised, 1, "only the regime test runs unpenalised");
+}

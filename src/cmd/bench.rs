@@ -141,6 +141,11 @@ pub fn run(args: Args) -> Result<()> {
             size: n,
         },
         Job {
+            name: "solve-hfi-auto",
+            case: "solve-hfi",
+            size: n,
+        },
+        Job {
             name: "solve-model",
             case: "solve-model",
             size: 256,
@@ -319,6 +324,17 @@ fn run_child(job: &str, n: usize) -> Result<Vec<Row>> {
             SolveOptions {
                 depths: DepthChoice::Auto,
                 select: SelectMethod::Paper,
+                method: Method::Hfi,
+                ..SolveOptions::default()
+            },
+        ),
+        "solve-hfi-auto" => child_solve(
+            "solve-hfi",
+            "--method hfi, default (model-based) selection",
+            n,
+            SolveOptions {
+                depths: DepthChoice::Auto,
+                select: SelectMethod::Model,
                 method: Method::Hfi,
                 ..SolveOptions::default()
             },

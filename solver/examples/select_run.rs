@@ -1,0 +1,133 @@
+//! Developer tool: the model-based depth search on simulated captures, with its
+//! knobs from the environment.
+//! `cargo run --release -p lamina-solver --example select_run -- SCENE…`
+//! SCENE: `d3:SEED` (128² diagonal3, σ = 4, noise 0.002, T = 5, 15, textures 2/5,
+//! as `lamina simulate --seed SEED`), `d3s:SIGMA:SEED`, or `t1:K` (Table-1 scene K).
+//! Env (the [`ModelSelection`] fields): LAMINA_SEL_MU, LAMINA_SEL_STALL, LAMINA_SEL_CAP,
+//! LAMINA_SEL_CROP, LAMINA_SEL_RATIO, LAMINA_SEL_GAIN, LAMINA_SEL_STEPS=1,0.35,
+//! LAMINA_SEL_EXACT_STEPS; LAMINA_SEL_TRACE=1 prints every fit.
+//!
+//! [`ModelSelection`]: lamina_solver::select::ModelSelection
+use lamina_solver::Medium;
+use lamina_solver::experiments::{
+    SimulatedCapture, depths_found, layer_scores, simulate_textures, solve_capture, texture_pairs,
+};
+use lamina_solver::pattern::PhaseScheme;
+use lamina_solver::pipeline::{DepthChoice, Method, SolveOptions};
+use lamina_solver::simulate::Noise;
+
+fn env<T: std::str::FromStr>(k: &str) -> Option<T> {
+    std::env::var(k).ok().and_then(|v| v.parse().ok())
+}
+
+fn scene(spec: &str) -> SimulatedCapture {
+    let parts: Vec<&str> = spec.split(':').collect();
+    match parts[0] {
+        "d3" | "d3s" => {
+            let (sigma, seed) = if parts[0] == "d3" {
+                (4.0, parts[1].parse().unwrap())
+            } else {
+                (parts[1].parse().unwrap(), parts[2].parse().unwrap())
+            };
+            simulate_textures(
+                &[(2, 5.0), (5, 15.0)],
+                128,
+                Medium::new(0.9, sigma),
+                PhaseScheme::Diagonal3,
+                Noise::Gaussian {
+                    relative_std: 0.002,
+                },
+                seed,
+            )
+            .unwrap()
+        }
+        _ => {
+            let k: usize = parts[1].parse().unwrap();
+            let (top, bottom) = texture_pairs(20, 2015)[k];
+            simulate_textures(
+                &[(top, 5.0), (bottom, 15.0)],
+                96,
+                Medium::new(0.9, 24.0),
+                PhaseScheme::Full18,
+                Noise::None,
+                2015 + k as u64,
+            )
+            .unwrap()
+        }
+    }
+}
+
+fn main() {
+    let mut opts = SolveOptions {
+        depths: DepthChoice::Auto,
+        method: Method::Hfi,
+        ..SolveOptions::default()
+    };
+    let ms = &mut opts.model_selection;
+    if let Some(v) = env("LAMINA_SEL_MU") {
+        ms.fit_regularization = v;
+    }
+    if let Some(v) = env("LAMINA_SEL_STALL") {
+        ms.fit_stall_tolerance = v;
+    }
+    if let Some(v) = env("LAMINA_SEL_CAP") {
+        ms.fit_iterations = v;
+    }
+    if let Some(v) = env("LAMINA_SEL_CROP") {
+        ms.crop_px = v;
+    }
+    if let Some(v) = env("LAMINA_SEL_RATIO") {
+        ms.exact_regime_ratio = v;
+    }
+    if let Ok(v) = std::env::var("LAMINA_SEL_EXACT_STEPS") {
+        ms.exact_pattern_steps = v.split(',').map(|x| x.parse().unwrap()).collect();
+    }
+    if let Some(v) = env("LAMINA_SEL_GAIN") {
+        ms.third_layer_gain = v;
+    }
+    if let Ok(v) = std::env::var("LAMINA_SEL_STEPS") {
+        ms.pattern_steps = v.split(',').map(|x| x.parse().unwrap()).collect();
+    }
+    let (mut found, mut total, mut secs) = (0, 0, 0.0);
+    for spec in std::env::args().skip(1) {
+        let cap = scene(&spec);
+        let started = std::time::Instant::now();
+        let out = solve_capture(&cap, &opts).unwrap();
+        let s = started.elapsed().as_secs_f64();
+        let fits = out
+            .diagnostics
+            .get("selection_fits")
+            .and_then(|v| v.as_array())
+            .map(|a| a.len())
+            .unwrap_or(0);
+        let ok = depths_found(&[5.0, 15.0], &out.depths);
+        let z = layer_scores(&cap, &out);
+        println!(
+            "{spec:8} {} depths {:?}  fits {fits:3}  {s:6.1} s  zncc {z:.3?}",
+            if ok { "ok  " } else { "MISS" },
+            out.depths
+        );
+        if std::env::var("LAMINA_SEL_TRACE").is_ok() {
+            for (i, e) in out.diagnostics["selection_fits"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .enumerate()
+            {
+                println!(
+                    "  {i:3} {} {:.5e}",
+                    e["depths"],
+                    e["misfit"].as_f64().unwrap()
+                );
+            }
+            println!(
+                "  by layer count {}",
+                out.diagnostics["selection_by_layer_count"]
+            );
+        }
+        found += ok as usize;
+        total += 1;
+        secs += s;
+    }
+    println!("found {found}/{total}, {secs:.0} s");
+}
