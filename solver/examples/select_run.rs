@@ -2,7 +2,7 @@
 //! knobs from the environment.
 //! `cargo run --release -p lamina-solver --example select_run -- SCENE…`
 //! SCENE: `d3:SEED` (128² diagonal3, σ = 4, noise 0.002, T = 5, 15, textures 2/5,
-//! as `lamina simulate --seed SEED`), `d3s:SIGMA:SEED`, or `t1:K` (Table-1 scene K).
+//! as `lamina simulate --seed SEED`), `d3s:SIGMA:SEED`, `t1:K` (Table-1 scene K) or `t1s:SIZE:K`.
 //! Env (the [`ModelSelection`] fields): LAMINA_SEL_MU, LAMINA_SEL_STALL, LAMINA_SEL_CAP,
 //! LAMINA_SEL_CROP, LAMINA_SEL_RATIO, LAMINA_SEL_GAIN, LAMINA_SEL_STEPS=1,0.35,
 //! LAMINA_SEL_EXACT_STEPS; LAMINA_SEL_TRACE=1 prints every fit.
@@ -42,11 +42,15 @@ fn scene(spec: &str) -> SimulatedCapture {
             .unwrap()
         }
         _ => {
-            let k: usize = parts[1].parse().unwrap();
+            let (size, k): (usize, usize) = if parts[0] == "t1s" {
+                (parts[1].parse().unwrap(), parts[2].parse().unwrap())
+            } else {
+                (96, parts[1].parse().unwrap())
+            };
             let (top, bottom) = texture_pairs(20, 2015)[k];
             simulate_textures(
                 &[(top, 5.0), (bottom, 15.0)],
-                96,
+                size,
                 Medium::new(0.9, 24.0),
                 PhaseScheme::Full18,
                 Noise::None,
@@ -82,6 +86,7 @@ fn main() {
     if let Ok(v) = std::env::var("LAMINA_SEL_EXACT_STEPS") {
         ms.exact_pattern_steps = v.split(',').map(|x| x.parse().unwrap()).collect();
     }
+    ms.exact_warm_start = std::env::var("LAMINA_SEL_EXACT_WARM").is_ok();
     if let Some(v) = env("LAMINA_SEL_GAIN") {
         ms.third_layer_gain = v;
     }

@@ -1648,6 +1648,65 @@ mod tests {
         assert!(stalled(&stopped.residual_history, 2e-3));
     }
 
+    /// The reported residual agrees with an independent evaluation of the
+    /// forward model at the fitted slices (with and without a border band), and
+    /// the objective adds the gradient penalty to it.
+    #[test]
+    fn reported_residual_and_objective_match_an_independent_evaluation() {
+        let depths = [5.0, 15.0];
+        let (_, frames) = capture_noisy(48, 48, &depths, 0.002);
+        for (mu, border) in [(0.0, 0), (1e-3, 0), (1e-3, 6)] {
+            let fit = invert(
+                &frames,
+                &depths,
+                &medium(),
+                None,
+                &ModelOptions {
+                    max_iterations: 8,
+                    regularization: mu,
+                    ignore_border_px: border,
+                    ..ModelOptions::default()
+                },
+                &|| false,
+                &|_, _| {},
+            )
+            .unwrap();
+            let misfit =
+                relative_misfit_inside(&frames, &depths, &medium(), &fit.slices, border).unwrap();
+            let reported = fit.relative_residual.powi(2);
+            assert!(
+                (misfit - reported).abs() <= 1e-3 * reported,
+                "μ {mu}, border {border}: reported {reported:.6e}, evaluated {misfit:.6e}"
+            );
+            if mu == 0.0 {
+                assert_eq!(fit.relative_objective, reported);
+            } else {
+                assert!(
+                    fit.relative_objective > 1.01 * reported,
+                    "penalty missing: {} vs {reported}",
+                    fit.relative_objective
+                );
+            }
+        }
+        // The border band is left out: the inside misfit differs from the whole one.
+        let fit = invert(
+            &frames,
+            &depths,
+            &medium(),
+            None,
+            &ModelOptions {
+                max_iterations: 8,
+                ..ModelOptions::default()
+            },
+            &|| false,
+            &|_, _| {},
+        )
+        .unwrap();
+        let whole = relative_misfit(&frames, &depths, &medium(), &fit.slices).unwrap();
+        let inside = relative_misfit_inside(&frames, &depths, &medium(), &fit.slices, 6).unwrap();
+        assert!((whole - inside).abs() > 1e-3 * whole, "{whole} vs {inside}");
+    }
+
     /// The same frames give the same slices bit for bit, whatever the number
     /// of threads: sums are taken in a fixed order (a conservator re-solving
     /// a capture must get the same picture).

@@ -230,7 +230,11 @@ use crate::recover::{Recovery, recover_slices};
 /// [`ModelSelection::exact_regime_ratio`] of the penalised misfit (2.5e-7
 /// against 4.0e-6 there; on the noisy capture 1.9e-4 against 1.0e-5), the data
 /// are fitted exactly and the pair is refined, the third depth tried and the
-/// layers counted with unpenalised fits run to convergence.
+/// layers counted with unpenalised fits run to convergence, each from its
+/// Eq. 17 start and with every joint move at every step size: that landscape's
+/// minimum is sharp and its valley narrow, and warm-started fits or axis-only
+/// fine steps stopped short in it (a 64² Table-1 scene: (4.46, 13.71), where
+/// the truth fits to below 1e-8).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ModelSelection {
     /// Largest number of layers considered (1 to 3).
@@ -271,6 +275,9 @@ pub struct ModelSelection {
     /// Step sizes of the pair's refinement in the exact regime (default 0.5, 0.2).
     #[serde(default = "default_exact_pattern_steps")]
     pub exact_pattern_steps: Vec<f64>,
+    /// Warm starts in the exact regime too (default false, see above).
+    #[serde(default)]
+    pub exact_warm_start: bool,
     /// The third depth is refined only when adding it at its Eq. 12 seed
     /// already lowers the pair's misfit by this fraction (default 0.05; the
     /// information criterion asks for about 20% with the default crop).
@@ -319,6 +326,7 @@ impl Default for ModelSelection {
             pattern_steps: default_pattern_steps(),
             exact_pattern_steps: default_exact_pattern_steps(),
             third_layer_gain: default_third_layer_gain(),
+            exact_warm_start: false,
         }
     }
 }
@@ -478,6 +486,8 @@ struct Evaluator<'a> {
     scored: Vec<(Vec<f64>, f64, Vec<Plane>)>,
     /// Fits made with earlier settings: starting points only.
     seeds: Vec<(Vec<f64>, Vec<Plane>)>,
+    /// Start fits from the nearest fitted set (else always from Eq. 17).
+    warm_start: bool,
     trace: Vec<Evaluation>,
     cancel: &'a (dyn Fn() -> bool + Sync),
     progress: &'a (dyn Fn(u64, u64) + Sync),
@@ -519,8 +529,12 @@ impl Evaluator<'_> {
                 .min_by(|a, b| a.0.total_cmp(&b.0))
                 .map(|(_, slices)| slices.clone())
         };
-        let near = nearest(&mut self.scored.iter().map(|(d, _, s)| (d, s)))
-            .or_else(|| nearest(&mut self.seeds.iter().map(|(d, s)| (d, s))));
+        let near = if self.warm_start {
+            nearest(&mut self.scored.iter().map(|(d, _, s)| (d, s)))
+                .or_else(|| nearest(&mut self.seeds.iter().map(|(d, s)| (d, s))))
+        } else {
+            None
+        };
         let init = match near {
             Some(slices) => slices,
             None => {
@@ -605,6 +619,7 @@ impl Evaluator<'_> {
         candidates: &[f64],
         min_separation: f64,
         steps: &[f64],
+        steep_fine_steps: bool,
         mut pair: [f64; 2],
         mut value: f64,
     ) -> Result<([f64; 2], f64)> {
@@ -623,7 +638,7 @@ impl Evaluator<'_> {
         ];
         for &step in steps {
             // Fine steps only refine: the axes and the diagonals.
-            let directions = if step < 0.5 {
+            let directions = if step < 0.5 && !steep_fine_steps {
                 &DIRECTIONS[..4]
             } else {
                 &DIRECTIONS[..]
@@ -738,6 +753,7 @@ pub fn select_model(
         model_opts: penalised,
         scored: Vec::new(),
         seeds: Vec::new(),
+        warm_start: true,
         trace: Vec::new(),
         cancel,
         progress,
@@ -781,16 +797,18 @@ pub fn select_model(
         })?;
         let start = [candidates[valley[k].0], candidates[valley[k].1]];
         let (mut pair, mut value) =
-            ev.pattern_search(candidates, sep, &opts.pattern_steps, start, value)?;
+            ev.pattern_search(candidates, sep, &opts.pattern_steps, false, start, value)?;
         // The regime test: the best pair fitted without the penalty.
         let penalised_value = value;
         ev.set_fit_options(exact);
         let exact_value = ev.misfit(&pair)?;
         if exact_value < opts.exact_regime_ratio * penalised_value {
+            ev.warm_start = opts.exact_warm_start;
             (pair, value) = ev.pattern_search(
                 candidates,
                 sep,
                 &opts.exact_pattern_steps,
+                true,
                 pair,
                 exact_value,
             )?;
