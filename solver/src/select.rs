@@ -816,9 +816,7 @@ pub fn select_model(
             best[0].1 = ev.misfit(&best[0].0)?;
         } else {
             ev.set_fit_options(penalised);
-            // Scored again with the penalised fits (from its own fitted slices:
-            // a few iterations).
-            value = ev.misfit(&pair)?;
+            value = penalised_value;
         }
         best.push((pair.to_vec(), value));
     }
