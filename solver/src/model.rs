@@ -1334,11 +1334,12 @@ pub fn relative_misfit_inside(
             .map(|((_, o), m)| {
                 let mut num = 0.0f64;
                 let mut den = 0.0f64;
+                let band = ignore_border_px;
                 for (y, (orow, mrow)) in o.data.chunks(w).zip(m.chunks(w)).enumerate() {
-                    let (mut orow, mut mrow) = (orow.to_vec(), mrow.to_vec());
-                    op.mask_border_row(y, &mut orow);
-                    op.mask_border_row(y, &mut mrow);
-                    for (&a, &b) in orow.iter().zip(&mrow) {
+                    if y < band || y + band >= h {
+                        continue;
+                    }
+                    for (&a, &b) in orow[band..w - band].iter().zip(&mrow[band..w - band]) {
                         num += ((a - b) as f64).powi(2);
                         den += (a as f64).powi(2);
                     }
@@ -1655,8 +1656,8 @@ mod tests {
     fn reported_residual_and_objective_match_an_independent_evaluation() {
         let depths = [5.0, 15.0];
         let (_, frames) = capture_noisy(48, 48, &depths, 0.002);
-        for (mu, border) in [(0.0, 0), (1e-3, 0), (1e-3, 6)] {
-            let fit = invert(
+        let fit_with = |mu: f64, border: usize| {
+            invert(
                 &frames,
                 &depths,
                 &medium(),
@@ -1670,7 +1671,10 @@ mod tests {
                 &|| false,
                 &|_, _| {},
             )
-            .unwrap();
+            .unwrap()
+        };
+        for (mu, border) in [(0.0, 0), (1e-3, 0), (1e-3, 6)] {
+            let fit = fit_with(mu, border);
             let misfit =
                 relative_misfit_inside(&frames, &depths, &medium(), &fit.slices, border).unwrap();
             let reported = fit.relative_residual.powi(2);
@@ -1689,19 +1693,7 @@ mod tests {
             }
         }
         // The border band is left out: the inside misfit differs from the whole one.
-        let fit = invert(
-            &frames,
-            &depths,
-            &medium(),
-            None,
-            &ModelOptions {
-                max_iterations: 8,
-                ..ModelOptions::default()
-            },
-            &|| false,
-            &|_, _| {},
-        )
-        .unwrap();
+        let fit = fit_with(1e-3, 0);
         let whole = relative_misfit(&frames, &depths, &medium(), &fit.slices).unwrap();
         let inside = relative_misfit_inside(&frames, &depths, &medium(), &fit.slices, 6).unwrap();
         assert!((whole - inside).abs() > 1e-3 * whole, "{whole} vs {inside}");
