@@ -2,9 +2,10 @@
 //! knobs from the environment.
 //! `cargo run --release -p lamina-solver --example select_run -- SCENE…`
 //! SCENE: `d3:SEED` (128² diagonal3, σ = 4, noise 0.002, T = 5, 15, textures 2/5,
-//! as `lamina simulate --seed SEED`), `d3s:SIGMA:SEED`, `t1:K` (Table-1 scene K) or `t1s:SIZE:K`.
+//! as `lamina simulate --seed SEED`), `d3s:SIGMA:SEED`, `d3z:SIZE:SEED` (σ = 4), `t1:K` (Table-1 scene K), `t1s:SIZE:K`, or one layer at T:
+//! `s1:T` (noise-free, as Table 1) or `n1:T` (as `d3`).
 //! Env (the [`ModelSelection`] fields): LAMINA_SEL_MU, LAMINA_SEL_STALL, LAMINA_SEL_CAP,
-//! LAMINA_SEL_CROP, LAMINA_SEL_RATIO, LAMINA_SEL_GAIN, LAMINA_SEL_STEPS=1,0.35,
+//! LAMINA_SEL_CROP, LAMINA_SEL_PHASES, LAMINA_SEL_PITCH_STRIDE, LAMINA_SEL_RATIO, LAMINA_SEL_GAIN, LAMINA_SEL_STEPS=1,0.35,
 //! LAMINA_SEL_EXACT_STEPS; LAMINA_SEL_TRACE=1 prints every fit.
 //!
 //! [`ModelSelection`]: lamina_solver::select::ModelSelection
@@ -23,21 +24,45 @@ fn env<T: std::str::FromStr>(k: &str) -> Option<T> {
 fn scene(spec: &str) -> SimulatedCapture {
     let parts: Vec<&str> = spec.split(':').collect();
     match parts[0] {
-        "d3" | "d3s" => {
-            let (sigma, seed) = if parts[0] == "d3" {
-                (4.0, parts[1].parse().unwrap())
-            } else {
-                (parts[1].parse().unwrap(), parts[2].parse().unwrap())
+        "d3" | "d3s" | "d3z" => {
+            let (sigma, size, seed) = match parts[0] {
+                "d3" => (4.0, 128, parts[1].parse().unwrap()),
+                "d3s" => (parts[1].parse().unwrap(), 128, parts[2].parse().unwrap()),
+                _ => (4.0, parts[1].parse().unwrap(), parts[2].parse().unwrap()),
             };
             simulate_textures(
                 &[(2, 5.0), (5, 15.0)],
-                128,
+                size,
                 Medium::new(0.9, sigma),
                 PhaseScheme::Diagonal3,
                 Noise::Gaussian {
                     relative_std: 0.002,
                 },
                 seed,
+            )
+            .unwrap()
+        }
+        // One layer: noise-free Table-1 style, or a noisy diagonal3 capture.
+        "s1" | "n1" => {
+            let t: f64 = parts[1].parse().unwrap();
+            let noisy = parts[0] == "n1";
+            simulate_textures(
+                &[(2, t)],
+                if noisy { 128 } else { 96 },
+                Medium::new(0.9, if noisy { 4.0 } else { 24.0 }),
+                if noisy {
+                    PhaseScheme::Diagonal3
+                } else {
+                    PhaseScheme::Full18
+                },
+                if noisy {
+                    Noise::Gaussian {
+                        relative_std: 0.002,
+                    }
+                } else {
+                    Noise::None
+                },
+                7,
             )
             .unwrap()
         }
@@ -80,6 +105,12 @@ fn main() {
     if let Some(v) = env("LAMINA_SEL_CROP") {
         ms.crop_px = v;
     }
+    if let Some(v) = env("LAMINA_SEL_PHASES") {
+        ms.phases_per_pitch = v;
+    }
+    if let Some(v) = env("LAMINA_SEL_PITCH_STRIDE") {
+        ms.pitch_stride = v;
+    }
     if let Some(v) = env("LAMINA_SEL_RATIO") {
         ms.exact_regime_ratio = v;
     }
@@ -105,7 +136,8 @@ fn main() {
             .and_then(|v| v.as_array())
             .map(|a| a.len())
             .unwrap_or(0);
-        let ok = depths_found(&[5.0, 15.0], &out.depths);
+        let truth: Vec<f64> = cap.scene.layers.iter().map(|l| l.depth_t).collect();
+        let ok = depths_found(&truth, &out.depths);
         let z = layer_scores(&cap, &out);
         println!(
             "{spec:8} {} depths {:?}  fits {fits:3}  {s:6.1} s  zncc {z:.3?}",

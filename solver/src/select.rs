@@ -246,6 +246,15 @@ pub struct ModelSelection {
     pub crop_border_px: usize,
     /// Phases per pitch used for the fits (the first ones of each pitch).
     pub phases_per_pitch: usize,
+    /// Every this many-th pitch of the capture is used for the fits (default 3:
+    /// of the 18 default pitches 3, 6, …, 18), but never fewer than six pitches
+    /// when the capture has them. The cost of a fit is proportional to its
+    /// frames; on the 1024² diagonal3 capture of the benchmark the search took
+    /// 20.9 s with every pitch, 11.6 s with every other one and 8.8 s with every
+    /// third, with the same depths found (within 0.1) on it and on 128²
+    /// diagonal3 (σ = 4, 8) and 96² Table-1 scenes.
+    #[serde(default = "default_pitch_stride")]
+    pub pitch_stride: usize,
     /// Iteration cap of each model fit (the penalised fits usually stop at
     /// the noise floor long before).
     pub fit_iterations: usize,
@@ -254,6 +263,18 @@ pub struct ModelSelection {
     /// Half-width in `T` of the golden-section refinement of a single depth
     /// and of the third depth.
     pub refine_window: f64,
+    /// The golden-section searches that supply starting points (the single
+    /// depth, the pair along the Eq. 12 valley) stop when their bracket is this
+    /// narrow in `T` (default 0.5). The single depth is then searched to the
+    /// candidate step around its best point only when it may decide the layer
+    /// count: always in the exact regime, and in the penalised one when the
+    /// best pair does not fit below [`Self::single_refine_ratio`] of its misfit.
+    #[serde(default = "default_coarse_search_t")]
+    pub coarse_search_t: f64,
+    /// See [`Self::coarse_search_t`] (default 0.3; a noisy two-layer capture
+    /// measured 0.07–0.12, spurious second layers fit within a few % of one).
+    #[serde(default = "default_single_refine_ratio")]
+    pub single_refine_ratio: f64,
     /// Misfit below which a model is taken as exact (no further layer is tried).
     pub exact_misfit: f64,
     /// Gradient penalty `μ` of the search's fits ([`ModelOptions::regularization`]),
@@ -280,10 +301,25 @@ pub struct ModelSelection {
     pub exact_warm_start: bool,
     /// The third depth is refined only when adding it at its Eq. 12 seed
     /// already lowers the pair's misfit by this fraction (default 0.05; the
-    /// information criterion asks for about 20% with the default crop).
+    /// information criterion asks for about 50% with the default crop and frames).
     #[serde(default = "default_third_layer_gain")]
     pub third_layer_gain: f64,
 }
+
+fn default_coarse_search_t() -> f64 {
+    0.5
+}
+
+fn default_single_refine_ratio() -> f64 {
+    0.3
+}
+
+fn default_pitch_stride() -> usize {
+    3
+}
+
+/// [`ModelSelection::pitch_stride`] never leaves fewer pitches than this.
+const MIN_SELECTION_PITCHES: usize = 6;
 
 fn default_fit_regularization() -> f64 {
     1e-3
@@ -316,9 +352,12 @@ impl Default for ModelSelection {
             crop_px: 128,
             crop_border_px: 16,
             phases_per_pitch: 3,
+            pitch_stride: default_pitch_stride(),
             fit_iterations: 100,
             min_separation: 1.0,
             refine_window: 2.0,
+            coarse_search_t: default_coarse_search_t(),
+            single_refine_ratio: default_single_refine_ratio(),
             exact_misfit: 1e-6,
             fit_regularization: default_fit_regularization(),
             fit_stall_tolerance: default_fit_stall_tolerance(),
@@ -454,9 +493,15 @@ fn selection_data(
     let side_w = opts.crop_px.min(w);
     let side_h = opts.crop_px.min(h);
     let (x0, y0) = ((w - side_w) / 2, (h - side_h) / 2);
+    let pitches: std::collections::BTreeSet<u32> = frames.iter().map(|(p, _)| p.pitch_px).collect();
+    let stride = opts
+        .pitch_stride
+        .min(pitches.len() / MIN_SELECTION_PITCHES)
+        .max(1);
+    let kept: std::collections::BTreeSet<u32> = pitches.into_iter().step_by(stride).collect();
     let mut per_pitch: std::collections::BTreeMap<u32, usize> = Default::default();
     let mut sub = Vec::new();
-    for (pat, frame) in frames {
+    for (pat, frame) in frames.iter().filter(|(p, _)| kept.contains(&p.pitch_px)) {
         let n = per_pitch.entry(pat.pitch_px).or_default();
         if *n < opts.phases_per_pitch.max(2) {
             *n += 1;
@@ -468,11 +513,22 @@ fn selection_data(
             sub.push((shifted, frame.crop(x0, y0, side_w, side_h)));
         }
     }
+    // `direct` is in ascending pitch order, like `pitches`.
     let direct_crop = direct
         .iter()
+        .step_by(stride)
         .map(|d| d.crop(x0, y0, side_w, side_h))
         .collect();
     (sub, direct_crop)
+}
+
+/// One model fit of the search.
+struct Scored {
+    /// Penalty and stall tolerance of the fit.
+    settings: (f64, f64),
+    depths: Vec<f64>,
+    misfit: f64,
+    slices: Vec<Plane>,
 }
 
 /// Model fits with memo, warm starts and trace.
@@ -482,10 +538,9 @@ struct Evaluator<'a> {
     pitches: Vec<PitchShifts>,
     medium: Medium,
     model_opts: ModelOptions,
-    /// Sets scored with the current fit settings: depths, misfit, fitted slices.
-    scored: Vec<(Vec<f64>, f64, Vec<Plane>)>,
-    /// Fits made with earlier settings: starting points only.
-    seeds: Vec<(Vec<f64>, Vec<Plane>)>,
+    /// Every fit made: its fit settings (penalty, stall tolerance), depths,
+    /// misfit and fitted slices.
+    scored: Vec<Scored>,
     /// Start fits from the nearest fitted set (else always from Eq. 17).
     warm_start: bool,
     trace: Vec<Evaluation>,
@@ -495,12 +550,17 @@ struct Evaluator<'a> {
 }
 
 impl Evaluator<'_> {
-    /// Change the fit settings; earlier scores no longer compare, and their
-    /// slices only serve as starting points.
+    /// Change the fit settings: only the fits made with the same settings are
+    /// scores; the others serve as starting points.
     fn set_fit_options(&mut self, opts: ModelOptions) {
         self.model_opts = opts;
-        self.seeds
-            .extend(self.scored.drain(..).map(|(d, _, slices)| (d, slices)));
+    }
+
+    fn settings(&self) -> (f64, f64) {
+        (
+            self.model_opts.regularization,
+            self.model_opts.stall_tolerance,
+        )
     }
 
     /// Relative residual of the model fitted at `depths`. The fit starts from the
@@ -512,8 +572,13 @@ impl Evaluator<'_> {
         }
         let mut key: Vec<f64> = depths.iter().map(|t| (t * 1e6).round() / 1e6).collect();
         key.sort_by(f64::total_cmp);
-        if let Some((_, v, _)) = self.scored.iter().find(|(k, _, _)| *k == key) {
-            return Ok(*v);
+        let settings = self.settings();
+        if let Some(done) = self
+            .scored
+            .iter()
+            .find(|done| done.settings == settings && done.depths == key)
+        {
+            return Ok(done.misfit);
         }
         let nearest = |sets: &mut dyn Iterator<Item = (&Vec<f64>, &Vec<Plane>)>| {
             sets.filter(|(d, _)| d.len() == key.len())
@@ -530,8 +595,9 @@ impl Evaluator<'_> {
                 .map(|(_, slices)| slices.clone())
         };
         let near = if self.warm_start {
-            nearest(&mut self.scored.iter().map(|(d, _, s)| (d, s)))
-                .or_else(|| nearest(&mut self.seeds.iter().map(|(d, s)| (d, s))))
+            let same = self.scored.iter().filter(|d| d.settings == settings);
+            nearest(&mut same.map(|d| (&d.depths, &d.slices)))
+                .or_else(|| nearest(&mut self.scored.iter().map(|d| (&d.depths, &d.slices))))
         } else {
             None
         };
@@ -559,7 +625,12 @@ impl Evaluator<'_> {
             &|_, _| {},
         )?;
         let misfit = fit.relative_residual * fit.relative_residual;
-        self.scored.push((key.clone(), misfit, fit.slices));
+        self.scored.push(Scored {
+            settings,
+            depths: key.clone(),
+            misfit,
+            slices: fit.slices,
+        });
         self.trace.push(Evaluation {
             depths: key,
             misfit,
@@ -570,11 +641,13 @@ impl Evaluator<'_> {
         Ok(misfit)
     }
 
-    /// Discrete golden-section search of `f(values[i])` over `values` (assumed
-    /// unimodal); returns the best index seen and its value.
+    /// Discrete golden-section search of `f(i)` over `0..len` (assumed unimodal);
+    /// returns the best index seen and its value. It stops when the bracket is
+    /// `stop` indices wide; a bracket of 3 or fewer is evaluated in full.
     fn golden(
         &mut self,
         len: usize,
+        stop: usize,
         mut f: impl FnMut(&mut Self, usize) -> Result<f64>,
     ) -> Result<(usize, f64)> {
         if len == 0 {
@@ -591,7 +664,7 @@ impl Evaluator<'_> {
         };
         let (mut lo, mut hi) = (0usize, len - 1);
         const INV_PHI: f64 = 0.618_033_988_75;
-        while hi - lo > 3 {
+        while hi - lo > stop.max(3) {
             let span = (hi - lo) as f64;
             let a = lo + (span * (1.0 - INV_PHI)).round() as usize;
             let b = lo + (span * INV_PHI).round() as usize;
@@ -602,8 +675,12 @@ impl Evaluator<'_> {
                 lo = a
             }
         }
-        for i in lo..=hi {
-            eval(self, i, &mut seen)?;
+        if stop <= 3 {
+            for i in lo..=hi {
+                eval(self, i, &mut seen)?;
+            }
+        } else if seen.is_empty() {
+            eval(self, (lo + hi) / 2, &mut seen)?;
         }
         Ok(seen
             .into_iter()
@@ -752,7 +829,6 @@ pub fn select_model(
         medium: *medium,
         model_opts: penalised,
         scored: Vec::new(),
-        seeds: Vec::new(),
         warm_start: true,
         trace: Vec::new(),
         cancel,
@@ -775,12 +851,22 @@ pub fn select_model(
     let seed1 = (0..n)
         .min_by(|&a, &b| scorer.residual(&[a]).total_cmp(&scorer.residual(&[b])))
         .expect("n > 0");
+    // Golden-section brackets in candidate indices.
+    let grid_step = if n > 1 {
+        (candidates[n - 1] - candidates[0]) / (n - 1) as f64
+    } else {
+        1.0
+    };
+    let coarse_stop = (opts.coarse_search_t / grid_step).round() as usize;
     let idx1 = window(candidates[seed1], t_lo, t_hi);
-    let (b1, j1) = ev.golden(idx1.len(), |e, m| e.misfit(&[candidates[idx1[m]]]))?;
+    let (b1, j1) = ev.golden(idx1.len(), coarse_stop, |e, m| {
+        e.misfit(&[candidates[idx1[m]]])
+    })?;
     let i1 = idx1[b1];
     let mut best: Vec<(Vec<f64>, f64)> = vec![(vec![candidates[i1]], j1)];
 
     // Two layers: along the Eq. 12 valley, then a pattern search.
+    let mut exact_regime = false;
     if max_layers >= 2 && j1 > opts.exact_misfit {
         let valley: Vec<(usize, usize)> = (0..n)
             .filter_map(|i| {
@@ -791,7 +877,7 @@ pub fn select_model(
                     .map(|(j, _)| (i, j))
             })
             .collect();
-        let (k, value) = ev.golden(valley.len(), |e, k| {
+        let (k, value) = ev.golden(valley.len(), coarse_stop, |e, k| {
             let (i, j) = valley[k];
             e.misfit(&[candidates[i], candidates[j]])
         })?;
@@ -803,6 +889,7 @@ pub fn select_model(
         ev.set_fit_options(exact);
         let exact_value = ev.misfit(&pair)?;
         if exact_value < opts.exact_regime_ratio * penalised_value {
+            exact_regime = true;
             ev.warm_start = opts.exact_warm_start;
             (pair, value) = ev.pattern_search(
                 candidates,
@@ -819,6 +906,20 @@ pub fn select_model(
             value = penalised_value;
         }
         best.push((pair.to_vec(), value));
+    }
+
+    // The single depth to the candidate step, when it may decide the layer count.
+    if coarse_stop > 3
+        && (best.len() < 2 || exact_regime || best[1].1 > opts.single_refine_ratio * best[0].1)
+    {
+        let centre = best[0].0[0];
+        let idx: Vec<usize> = (0..n)
+            .filter(|&i| (candidates[i] - centre).abs() <= opts.coarse_search_t)
+            .collect();
+        let (b, v) = ev.golden(idx.len(), 0, |e, m| e.misfit(&[candidates[idx[m]]]))?;
+        if v < best[0].1 {
+            best[0] = (vec![candidates[idx[b]]], v);
+        }
     }
 
     // Number of layers by BIC: N ln(J_k) + k P ln N (N measurements, P unknowns per layer).
@@ -871,7 +972,7 @@ pub fn select_model(
                         continue;
                     }
                     let fixed = set.clone();
-                    let (b, v) = ev.golden(idx.len(), |e, m| {
+                    let (b, v) = ev.golden(idx.len(), 0, |e, m| {
                         let mut trial = fixed.clone();
                         trial[layer] = candidates[idx[m]];
                         e.misfit(&trial)
@@ -927,4 +1028,97 @@ pub fn select_model(
         trace: ev.trace,
         by_layer_count,
     })
+}
+
+#[cfg(test)]
+mod model_selection_tests {
+    use super::*;
+
+    /// Frames of `pitches` × 3 phases whose value is the pitch, and one direct
+    /// plane per pitch holding it too.
+    fn capture(pitches: &[u32]) -> (Vec<(CheckerPattern, Plane)>, Vec<Plane>) {
+        let frames = pitches
+            .iter()
+            .flat_map(|&p| {
+                (0..3).map(move |k| {
+                    let s = (k * p as i64) / 3;
+                    (
+                        CheckerPattern {
+                            pitch_px: p,
+                            shift_px: [s, s],
+                        },
+                        Plane::filled(40, 30, p as f32),
+                    )
+                })
+            })
+            .collect();
+        let direct = pitches
+            .iter()
+            .map(|&p| Plane::filled(40, 30, p as f32))
+            .collect();
+        (frames, direct)
+    }
+
+    #[test]
+    fn selection_data_keeps_every_third_pitch_and_its_direct_plane() {
+        let pitches: Vec<u32> = (3..=20).collect();
+        let (frames, direct) = capture(&pitches);
+        let opts = ModelSelection {
+            crop_px: 16,
+            ..ModelSelection::default()
+        };
+        let (sub, direct_crop) = selection_data(&frames, &direct, &opts);
+        let kept: Vec<u32> = direct_crop.iter().map(|d| d.get(0, 0) as u32).collect();
+        assert_eq!(kept, vec![3, 6, 9, 12, 15, 18]);
+        assert_eq!(sub.len(), 18);
+        for (pat, frame) in &sub {
+            assert!(kept.contains(&pat.pitch_px));
+            assert_eq!(frame.get(0, 0), pat.pitch_px as f32);
+            assert_eq!((frame.width, frame.height), (16, 16));
+        }
+        // The patterns move with the crop (origin at (12, 7)).
+        assert_eq!(sub[1].0.shift_px, [1 - 12, 1 - 7]);
+    }
+
+    #[test]
+    fn selection_data_keeps_six_pitches_when_the_capture_has_few() {
+        let (frames, direct) = capture(&[3, 5, 7, 9, 11, 13, 15, 17]);
+        let (sub, direct_crop) = selection_data(&frames, &direct, &ModelSelection::default());
+        assert_eq!(direct_crop.len(), 8);
+        assert_eq!(sub.len(), 24);
+        let (frames, direct) = capture(&(3..=14).collect::<Vec<_>>());
+        let (_, direct_crop) = selection_data(&frames, &direct, &ModelSelection::default());
+        let kept: Vec<u32> = direct_crop.iter().map(|d| d.get(0, 0) as u32).collect();
+        assert_eq!(kept, vec![3, 5, 7, 9, 11, 13]);
+    }
+
+    #[test]
+    fn golden_search_stops_at_its_bracket_or_searches_to_the_step() {
+        let (cancel, progress) = (|| false, |_: u64, _: u64| {});
+        let mut ev = Evaluator {
+            frames: Vec::new(),
+            direct: Vec::new(),
+            pitches: Vec::new(),
+            medium: Medium::new(0.9, 4.0),
+            model_opts: ModelOptions::default(),
+            scored: Vec::new(),
+            warm_start: true,
+            trace: Vec::new(),
+            cancel: &cancel,
+            progress: &progress,
+            budget: 0,
+        };
+        let calls = std::cell::Cell::new(0);
+        let bowl = |_: &mut Evaluator, i: usize| {
+            calls.set(calls.get() + 1);
+            Ok((i as f64 - 37.0).powi(2))
+        };
+        let (fine, value) = ev.golden(81, 0, bowl).unwrap();
+        assert_eq!((fine, value), (37, 0.0));
+        let fine_calls = calls.replace(0);
+        let (coarse, _) = ev.golden(81, 10, bowl).unwrap();
+        assert!(coarse.abs_diff(37) <= 5, "coarse search ended at {coarse}");
+        let calls = calls.get();
+        assert!(calls < fine_calls, "{calls} calls against {fine_calls}");
+    }
 }
