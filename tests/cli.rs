@@ -377,6 +377,12 @@ fn bad_solve_options_are_refused_before_anything_is_written() {
         &["--candidates", "1:2"],
         &["candidates '1:2'"],
     );
+    solve_fails(
+        &cache,
+        &cap,
+        &["--select-pitch-stride", "0"],
+        &["--select-pitch-stride", "at least 1"],
+    );
     // Nothing at all was added to the capture.
     assert_eq!(names(&cap), ["frames", "manifest.json", "truth"]);
 }

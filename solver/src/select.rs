@@ -209,10 +209,12 @@ use crate::recover::{Recovery, recover_slices};
 /// valley (a shallower top layer trades against a shallower bottom one), so it
 /// only supplies starting points. **Stage 2** scores depth sets by the residual
 /// of the full image-formation model (Eq. 19) fitted to the raw frames of a
-/// central crop: one depth by a golden-section search, a pair along the Eq. 12
-/// valley and then by a pattern search over joint moves (steep ones included:
-/// the model's valley is curved and diagonal), a third depth near its Eq. 12
-/// seed. The number of layers is chosen by the Bayesian information criterion,
+/// central crop (of every third pitch, [`ModelSelection::pitch_stride`]): one
+/// depth by a golden-section search, a pair along the Eq. 12 valley and then by
+/// a pattern search over joint moves (steep ones included: the model's valley
+/// is curved and diagonal), a third depth near its Eq. 12 seed. The first two
+/// searches only supply starting points and stop at a bracket of 0.5 in `T`
+/// ([`ModelSelection::coarse_search_t`]). The number of layers is chosen by the Bayesian information criterion,
 /// and no further layer is tried once a model fits to
 /// [`ModelSelection::exact_misfit`].
 ///

@@ -78,6 +78,7 @@ pub fn run(args: Args) -> Result<()> {
         q: None,
         select_crop: args.select_crop,
         select_iterations: lamina_solver::select::ModelSelection::default().fit_iterations,
+        select_pitch_stride: lamina_solver::select::ModelSelection::default().pitch_stride,
         no_cache: false,
         quiet: args.quiet,
     })

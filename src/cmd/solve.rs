@@ -68,6 +68,10 @@ pub struct Args {
     /// Iteration cap of each model fit in the depth search.
     #[arg(long, default_value_t = lamina_solver::select::ModelSelection::default().fit_iterations)]
     pub select_iterations: usize,
+    /// The model-based depth search fits every N-th pitch (1: all, slower; never
+    /// fewer than six pitches).
+    #[arg(long, default_value_t = lamina_solver::select::ModelSelection::default().pitch_stride)]
+    pub select_pitch_stride: usize,
     /// Do not read or write the ratio-matrix cache.
     #[arg(long)]
     pub no_cache: bool,
@@ -151,6 +155,10 @@ pub fn options(args: &Args) -> Result<SolveOptions> {
     }
     opts.model_selection.crop_px = args.select_crop;
     opts.model_selection.fit_iterations = args.select_iterations.max(1);
+    if args.select_pitch_stride == 0 {
+        bail!("--select-pitch-stride must be at least 1");
+    }
+    opts.model_selection.pitch_stride = args.select_pitch_stride;
     if let Some(p) = &args.preconditioner {
         opts.model.preconditioner = match p.as_str() {
             "block" => lamina_solver::model::Preconditioner::FrequencyBlock,
