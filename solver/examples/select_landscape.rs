@@ -1,7 +1,7 @@
 //! Developer tool: the model-fit misfit and objective of depth pairs, as the
 //! model-based depth search sees them.
 //! `cargo run --release -p lamina-solver --example select_landscape -- d3|t1:K MU T1S T2S [CAP] [STALL]`
-//! (`T1S`, `T2S`: comma lists; `d3`: 128² diagonal3 σ = 4 noise 0.002;
+//! (`T1S`, `T2S`: comma lists; `d3`: 128² diagonal3 σ = 4 noise 0.002, `d3n:NOISE` other noise;
 //! `t1:K`: Table-1 scene K).
 use std::collections::BTreeMap;
 
@@ -26,16 +26,18 @@ fn main() {
     let t2s = list(&a[4]);
     let cap_it: usize = a.get(5).map(|v| v.parse().unwrap()).unwrap_or(100);
     let stall: f64 = a.get(6).map(|v| v.parse().unwrap()).unwrap_or(0.0);
-    let (cap, medium) = if kind == "d3" {
+    let (cap, medium) = if kind == "d3" || kind.starts_with("d3n:") {
         let m = Medium::new(0.9, 4.0);
+        let relative_std = kind
+            .strip_prefix("d3n:")
+            .map(|v| v.parse().unwrap())
+            .unwrap_or(0.002);
         let c = simulate_textures(
             &[(2, 5.0), (5, 15.0)],
             128,
             m,
             PhaseScheme::Diagonal3,
-            Noise::Gaussian {
-                relative_std: 0.002,
-            },
+            Noise::Gaussian { relative_std },
             1,
         )
         .unwrap();

@@ -2,7 +2,7 @@
 //! knobs from the environment.
 //! `cargo run --release -p lamina-solver --example select_run -- SCENE…`
 //! SCENE: `d3:SEED` (128² diagonal3, σ = 4, noise 0.002, T = 5, 15, textures 2/5,
-//! as `lamina simulate --seed SEED`), `d3s:SIGMA:SEED`, `d3z:SIZE:SEED` (σ = 4), `t1:K` (Table-1 scene K), `t1s:SIZE:K`, or one layer at T:
+//! as `lamina simulate --seed SEED`), `d3s:SIGMA:SEED`, `d3z:SIZE:SEED` (σ = 4), `d3n:NOISE:SEED`, `t1:K` (Table-1 scene K), `t1s:SIZE:K`, or one layer at T:
 //! `s1:T` (noise-free, as Table 1) or `n1:T` (as `d3`).
 //! Env (the [`ModelSelection`] fields): LAMINA_SEL_MU, LAMINA_SEL_STALL, LAMINA_SEL_CAP,
 //! LAMINA_SEL_CROP, LAMINA_SEL_PHASES, LAMINA_SEL_PITCH_STRIDE, LAMINA_SEL_RATIO, LAMINA_SEL_GAIN, LAMINA_SEL_STEPS=1,0.35,
@@ -24,20 +24,24 @@ fn env<T: std::str::FromStr>(k: &str) -> Option<T> {
 fn scene(spec: &str) -> SimulatedCapture {
     let parts: Vec<&str> = spec.split(':').collect();
     match parts[0] {
-        "d3" | "d3s" | "d3z" => {
+        "d3" | "d3s" | "d3z" | "d3n" => {
             let (sigma, size, seed) = match parts[0] {
                 "d3" => (4.0, 128, parts[1].parse().unwrap()),
                 "d3s" => (parts[1].parse().unwrap(), 128, parts[2].parse().unwrap()),
+                "d3n" => (4.0, 128, parts[2].parse().unwrap()),
                 _ => (4.0, parts[1].parse().unwrap(), parts[2].parse().unwrap()),
+            };
+            let relative_std = if parts[0] == "d3n" {
+                parts[1].parse().unwrap()
+            } else {
+                0.002
             };
             simulate_textures(
                 &[(2, 5.0), (5, 15.0)],
                 size,
                 Medium::new(0.9, sigma),
                 PhaseScheme::Diagonal3,
-                Noise::Gaussian {
-                    relative_std: 0.002,
-                },
+                Noise::Gaussian { relative_std },
                 seed,
             )
             .unwrap()
