@@ -2,11 +2,13 @@
 //! knobs from the environment.
 //! `cargo run --release -p lamina-solver --example select_run -- SCENE…`
 //! SCENE: `d3:SEED` (128² diagonal3, σ = 4, noise 0.002, T = 5, 15, textures 2/5,
-//! as `lamina simulate --seed SEED`), `d3s:SIGMA:SEED`, `d3z:SIZE:SEED` (σ = 4), `d3n:NOISE:SEED`, `t1:K` (Table-1 scene K), `t1s:SIZE:K`, or one layer at T:
+//! as `lamina simulate --seed SEED`), `d3s:SIGMA:SEED`, `d3z:SIZE:SEED` (σ = 4), `d3n:NOISE:SEED`, `d3g:SIZE:NOISE:SEED`, `t1:K` (Table-1 scene K), `t1s:SIZE:K`, or one layer at T:
 //! `s1:T` (noise-free, as Table 1) or `n1:T` (as `d3`).
 //! Env (the [`ModelSelection`] fields): LAMINA_SEL_MU, LAMINA_SEL_STALL, LAMINA_SEL_CAP,
 //! LAMINA_SEL_CROP, LAMINA_SEL_PHASES, LAMINA_SEL_PITCH_STRIDE, LAMINA_SEL_RATIO, LAMINA_SEL_GAIN, LAMINA_SEL_STEPS=1,0.35,
-//! LAMINA_SEL_EXACT_STEPS; LAMINA_SEL_TRACE=1 prints every fit.
+//! LAMINA_SEL_EXACT_STEPS, LAMINA_SEL_EXACT_WARM, LAMINA_SEL_COLD (no warm starts),
+//! LAMINA_SEL_NOISY (careful-pass threshold);
+//! LAMINA_SEL_TRACE=1 prints every fit.
 //!
 //! [`ModelSelection`]: lamina_solver::select::ModelSelection
 use lamina_solver::Medium;
@@ -24,17 +26,18 @@ fn env<T: std::str::FromStr>(k: &str) -> Option<T> {
 fn scene(spec: &str) -> SimulatedCapture {
     let parts: Vec<&str> = spec.split(':').collect();
     match parts[0] {
-        "d3" | "d3s" | "d3z" | "d3n" => {
+        "d3" | "d3s" | "d3z" | "d3n" | "d3g" => {
             let (sigma, size, seed) = match parts[0] {
                 "d3" => (4.0, 128, parts[1].parse().unwrap()),
                 "d3s" => (parts[1].parse().unwrap(), 128, parts[2].parse().unwrap()),
                 "d3n" => (4.0, 128, parts[2].parse().unwrap()),
+                "d3g" => (4.0, parts[1].parse().unwrap(), parts[3].parse().unwrap()),
                 _ => (4.0, parts[1].parse().unwrap(), parts[2].parse().unwrap()),
             };
-            let relative_std = if parts[0] == "d3n" {
-                parts[1].parse().unwrap()
-            } else {
-                0.002
+            let relative_std = match parts[0] {
+                "d3n" => parts[1].parse().unwrap(),
+                "d3g" => parts[2].parse().unwrap(),
+                _ => 0.002,
             };
             simulate_textures(
                 &[(2, 5.0), (5, 15.0)],
@@ -115,6 +118,9 @@ fn main() {
     if let Some(v) = env("LAMINA_SEL_PITCH_STRIDE") {
         ms.pitch_stride = v;
     }
+    if let Some(v) = env("LAMINA_SEL_NOISY") {
+        ms.noisy_misfit = v;
+    }
     if let Some(v) = env("LAMINA_SEL_RATIO") {
         ms.exact_regime_ratio = v;
     }
@@ -122,6 +128,7 @@ fn main() {
         ms.exact_pattern_steps = v.split(',').map(|x| x.parse().unwrap()).collect();
     }
     ms.exact_warm_start = std::env::var("LAMINA_SEL_EXACT_WARM").is_ok();
+    ms.warm_start = std::env::var("LAMINA_SEL_COLD").is_err();
     if let Some(v) = env("LAMINA_SEL_GAIN") {
         ms.third_layer_gain = v;
     }
@@ -142,11 +149,13 @@ fn main() {
             .unwrap_or(0);
         let truth: Vec<f64> = cap.scene.layers.iter().map(|l| l.depth_t).collect();
         let ok = depths_found(&truth, &out.depths);
+        let careful = out.diagnostics["selection_careful_pass"] == true;
         let z = layer_scores(&cap, &out);
         println!(
-            "{spec:8} {} depths {:?}  fits {fits:3}  {s:6.1} s  zncc {z:.3?}",
+            "{spec:8} {} depths {:?}  fits {fits:3}{}  {s:6.1} s  zncc {z:.3?}",
             if ok { "ok  " } else { "MISS" },
-            out.depths
+            out.depths,
+            if careful { " (careful)" } else { "" }
         );
         if std::env::var("LAMINA_SEL_TRACE").is_ok() {
             for (i, e) in out.diagnostics["selection_fits"]

@@ -310,6 +310,7 @@ impl Pipeline {
                         "selection_by_layer_count".into(),
                         serde_json::to_value(&sel.by_layer_count).unwrap_or_default(),
                     );
+                    diag.insert("selection_careful_pass".into(), sel.careful_pass.into());
                     let score = sel.score_name.clone();
                     (sel.profile.selected_depths(), Some(sel.profile), score)
                 }

@@ -301,11 +301,38 @@ pub struct ModelSelection {
     /// Warm starts in the exact regime too (default false, see above).
     #[serde(default)]
     pub exact_warm_start: bool,
+    /// Warm starts in the penalised search (default true, see above).
+    #[serde(default = "default_true")]
+    pub warm_start: bool,
+    /// When the best pair's misfit stays above this (default 1e-4, a relative
+    /// residual of 1%), the capture is noisy: the model residuals of depth pairs
+    /// then differ by about 1%, no more than the spread of warm-started,
+    /// stall-stopped fits on a subset of the pitches, and the search is run
+    /// again with every pitch, cold starts and [`Self::careful_stall_tolerance`]
+    /// (96² diagonal3, σ = 4, noise 0.01: T = 7.86 alone in 5 s, then
+    /// 4.56 / 13.66 in 37 s).
+    #[serde(default = "default_noisy_misfit")]
+    pub noisy_misfit: f64,
+    /// Stall stop of the careful pass's fits (default 2e-4).
+    #[serde(default = "default_careful_stall_tolerance")]
+    pub careful_stall_tolerance: f64,
     /// The third depth is refined only when adding it at its Eq. 12 seed
     /// already lowers the pair's misfit by this fraction (default 0.05; the
     /// information criterion asks for about 50% with the default crop and frames).
     #[serde(default = "default_third_layer_gain")]
     pub third_layer_gain: f64,
+}
+
+fn default_noisy_misfit() -> f64 {
+    1e-4
+}
+
+fn default_careful_stall_tolerance() -> f64 {
+    2e-4
+}
+
+fn default_true() -> bool {
+    true
 }
 
 fn default_coarse_search_t() -> f64 {
@@ -368,6 +395,9 @@ impl Default for ModelSelection {
             exact_pattern_steps: default_exact_pattern_steps(),
             third_layer_gain: default_third_layer_gain(),
             exact_warm_start: false,
+            warm_start: true,
+            noisy_misfit: default_noisy_misfit(),
+            careful_stall_tolerance: default_careful_stall_tolerance(),
         }
     }
 }
@@ -382,6 +412,9 @@ pub struct Evaluation {
     /// Gradient penalty `μ` of the fit (0 in the exact regime).
     #[serde(default)]
     pub regularization: f64,
+    /// Frames the fit used ([`ModelSelection::pitch_stride`]).
+    #[serde(default)]
+    pub frames: usize,
 }
 
 /// What the model-based search decided, and how.
@@ -395,6 +428,8 @@ pub struct ModelSelectionResult {
     pub trace: Vec<Evaluation>,
     /// The best set found for each number of layers, with its criterion.
     pub by_layer_count: Vec<LayerCountFit>,
+    /// Whether this is the careful pass's result ([`ModelSelection::noisy_misfit`]).
+    pub careful_pass: bool,
 }
 
 /// The best depth set of one size.
@@ -637,6 +672,7 @@ impl Evaluator<'_> {
             depths: key,
             misfit,
             regularization: self.model_opts.regularization,
+            frames: self.frames.len(),
         });
         self.budget = self.budget.max(self.trace.len() as u64 + 1);
         (self.progress)(self.trace.len() as u64, self.budget);
@@ -786,6 +822,53 @@ pub fn select_model(
             "ratio matrix does not match candidates and pitches".into(),
         ));
     }
+    let fast = search(
+        frames, direct, a_full, candidates, medium, opts, cancel, progress,
+    )?;
+    let noisy = fast
+        .by_layer_count
+        .get(1)
+        .is_some_and(|pair| pair.misfit > opts.noisy_misfit);
+    let careful_opts = ModelSelection {
+        pitch_stride: 1,
+        warm_start: false,
+        fit_stall_tolerance: opts.careful_stall_tolerance,
+        ..opts.clone()
+    };
+    if !noisy || careful_opts == *opts {
+        return Ok(fast);
+    }
+    // The careful pass: every pitch, cold starts, fits run closer to convergence.
+    let done = fast.trace.len() as u64;
+    let mut careful = search(
+        frames,
+        direct,
+        a_full,
+        candidates,
+        medium,
+        &careful_opts,
+        cancel,
+        &|d, t| progress(done + d, done + t),
+    )?;
+    careful.careful_pass = true;
+    let mut trace = fast.trace;
+    trace.append(&mut careful.trace);
+    careful.trace = trace;
+    Ok(careful)
+}
+
+/// One pass of the model-based search with `opts` (see [`select_model`]).
+#[allow(clippy::too_many_arguments)]
+fn search(
+    frames: &[(CheckerPattern, Plane)],
+    direct: &[Plane],
+    a_full: &DMatrix<f64>,
+    candidates: &[f64],
+    medium: &Medium,
+    opts: &ModelSelection,
+    cancel: &(dyn Fn() -> bool + Sync),
+    progress: &(dyn Fn(u64, u64) + Sync),
+) -> Result<ModelSelectionResult> {
     let n = candidates.len();
     let max_layers = opts.max_layers.clamp(1, 3);
     let sep = opts.min_separation;
@@ -831,7 +914,7 @@ pub fn select_model(
         medium: *medium,
         model_opts: penalised,
         scored: Vec::new(),
-        warm_start: true,
+        warm_start: opts.warm_start,
         trace: Vec::new(),
         cancel,
         progress,
@@ -1029,6 +1112,7 @@ pub fn select_model(
         score_name: "-log10 Eq. 12 residual with one selected depth moved to T".into(),
         trace: ev.trace,
         by_layer_count,
+        careful_pass: false,
     })
 }
 

@@ -227,4 +227,45 @@ fn model_selection_finds_both_depths_on_a_noisy_diagonal3_capture() {
     );
     let unpenalised = fits.iter().filter(|f| f.2 == 0.0).count();
     assert_eq!(unpenalised, 1, "only the regime test runs unpenalised");
+    assert_eq!(out.diagnostics["selection_careful_pass"], false);
+}
+
+/// At a frame noise of 1% the residuals of depth pairs differ by about 1%, and
+/// the fast pass (a third of the pitches, warm starts) returns one depth; the
+/// pair's misfit above `noisy_misfit` sends the search into its careful pass
+/// (every pitch, cold starts), which finds both layers.
+#[test]
+fn model_selection_takes_a_careful_pass_on_a_very_noisy_capture() {
+    let cap = simulate_textures(
+        &[(2, 5.0), (5, 15.0)],
+        96,
+        Medium::new(0.9, 4.0),
+        PhaseScheme::Diagonal3,
+        Noise::Gaussian { relative_std: 0.01 },
+        1,
+    )
+    .unwrap();
+    let opts = SolveOptions {
+        method: Method::Hfi,
+        ..SolveOptions::default()
+    };
+    let out = solve_capture(&cap, &opts).unwrap();
+    eprintln!("very noisy diagonal3: {:?}", out.depths);
+    assert!(
+        lamina_solver::experiments::depths_found(&[5.0, 15.0], &out.depths),
+        "selected {:?}",
+        out.depths
+    );
+    assert_eq!(out.diagnostics["selection_careful_pass"], true);
+    let frames: Vec<u64> = out.diagnostics["selection_fits"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| f["frames"].as_u64().unwrap())
+        .collect();
+    // The fast pass on every third pitch, then the careful one on all 54 frames.
+    assert_eq!(frames.first(), Some(&18));
+    assert_eq!(frames.last(), Some(&54));
+    let switch = frames.iter().position(|&f| f == 54).unwrap();
+    assert!(frames[switch..].iter().all(|&f| f == 54));
 }
