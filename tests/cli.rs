@@ -604,20 +604,18 @@ fn fake_earlier_demo(cache: &Path, dir: &Path) {
     std::fs::write(dir.join("results/marker"), b"from the earlier demo").unwrap();
 }
 
+/// The demo at its default size (96 × 96), as a new user runs it (about 11 s
+/// of release time on 2 cores). At 64 × 64 the automatic selection misses the
+/// deep layer (T = 4.01 / 12.36), see the README's known failures.
 #[test]
-#[ignore = "slow: the demo's automatic model-based selection takes ~110 s at 64x64 on 2 busy cores \
-            (80 s CPU; the ratio cache does not help) -- run with --ignored"]
 fn demo_runs_end_to_end_and_replaces_an_earlier_demo() {
     let tmp = tempfile::tempdir().unwrap();
     let cache = tmp.path().join("cache");
     let dir = tmp.path().join("demo");
     fake_earlier_demo(&cache, &dir);
     let started = std::time::Instant::now();
-    let stdout = run_ok(
-        &cache,
-        &["demo", "--out", dir.to_str().unwrap(), "--size", SIZE, "-q"],
-    );
-    eprintln!("demo at {SIZE}: {:.1} s", started.elapsed().as_secs_f64());
+    let stdout = run_ok(&cache, &["demo", "--out", dir.to_str().unwrap(), "-q"]);
+    eprintln!("demo: {:.1} s", started.elapsed().as_secs_f64());
     assert!(stdout.contains("ZNCC"), "{stdout}");
     let results = dir.join("results");
     assert!(
@@ -651,7 +649,7 @@ fn demo_runs_end_to_end_and_replaces_an_earlier_demo() {
     let summary = read_json(&results.join("summary.json"));
     assert_eq!(summary["method"], "model");
     assert_eq!(summary["select"], "model");
-    // Measured: T = 4.91 and 15.41, ZNCC 0.999 and 0.966.
+    // Measured: T = 4.91 and 15.01, ZNCC 0.9995 and 0.948.
     let depths = f64s(&summary["depths"]);
     eprintln!(
         "demo depths {depths:?}; truth_zncc {}",
