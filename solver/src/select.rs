@@ -822,9 +822,15 @@ pub fn select_model(
             "ratio matrix does not match candidates and pitches".into(),
         ));
     }
-    let fast = search(
-        frames, direct, a_full, candidates, medium, opts, cancel, progress,
-    )?;
+    let input = SearchInput {
+        frames,
+        direct,
+        a_full,
+        candidates,
+        medium,
+        cancel,
+    };
+    let fast = search(input, opts, progress)?;
     let noisy = fast
         .by_layer_count
         .get(1)
@@ -840,16 +846,7 @@ pub fn select_model(
     }
     // The careful pass: every pitch, cold starts, fits run closer to convergence.
     let done = fast.trace.len() as u64;
-    let mut careful = search(
-        frames,
-        direct,
-        a_full,
-        candidates,
-        medium,
-        &careful_opts,
-        cancel,
-        &|d, t| progress(done + d, done + t),
-    )?;
+    let mut careful = search(input, &careful_opts, &|d, t| progress(done + d, done + t))?;
     careful.careful_pass = true;
     let mut trace = fast.trace;
     trace.append(&mut careful.trace);
@@ -857,18 +854,31 @@ pub fn select_model(
     Ok(careful)
 }
 
+/// What every pass of the model-based search reads.
+#[derive(Clone, Copy)]
+struct SearchInput<'a> {
+    frames: &'a [(CheckerPattern, Plane)],
+    direct: &'a [Plane],
+    a_full: &'a DMatrix<f64>,
+    candidates: &'a [f64],
+    medium: &'a Medium,
+    cancel: &'a (dyn Fn() -> bool + Sync),
+}
+
 /// One pass of the model-based search with `opts` (see [`select_model`]).
-#[allow(clippy::too_many_arguments)]
 fn search(
-    frames: &[(CheckerPattern, Plane)],
-    direct: &[Plane],
-    a_full: &DMatrix<f64>,
-    candidates: &[f64],
-    medium: &Medium,
+    input: SearchInput<'_>,
     opts: &ModelSelection,
-    cancel: &(dyn Fn() -> bool + Sync),
     progress: &(dyn Fn(u64, u64) + Sync),
 ) -> Result<ModelSelectionResult> {
+    let SearchInput {
+        frames,
+        direct,
+        a_full,
+        candidates,
+        medium,
+        cancel,
+    } = input;
     let n = candidates.len();
     let max_layers = opts.max_layers.clamp(1, 3);
     let sep = opts.min_separation;
