@@ -214,9 +214,10 @@ use crate::recover::{Recovery, recover_slices};
 /// a pattern search over joint moves (steep ones included: the model's valley
 /// is curved and diagonal), a third depth near its Eq. 12 seed. The first two
 /// searches only supply starting points and stop at a bracket of 0.5 in `T`
-/// ([`ModelSelection::coarse_search_t`]). The number of layers is chosen by the Bayesian information criterion,
-/// and no further layer is tried once a model fits to
-/// [`ModelSelection::exact_misfit`].
+/// ([`ModelSelection::coarse_search_t`]). The number of layers is chosen by
+/// the Bayesian information criterion, and no further layer is tried once a
+/// model fits to [`ModelSelection::exact_misfit`]. A very noisy capture gets a
+/// second, careful pass ([`ModelSelection::noisy_misfit`]).
 ///
 /// **Two regimes.** The fits of the search carry a gradient penalty
 /// ([`ModelSelection::fit_regularization`]) and stop at the noise floor, and
