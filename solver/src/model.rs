@@ -130,7 +130,23 @@ pub struct ModelOptions {
     /// edges the mirror padding does not model; ignoring a band keeps that model
     /// error out of the residual.
     pub ignore_border_px: usize,
+    /// Warm-up (default 3): before the fit to all frames, the same fit to the
+    /// frames of every N-th pitch (ascending from the finest, never fewer than
+    /// [`MIN_WARM_UP_PITCHES`]), whose result starts the full fit. `1` turns
+    /// it off; `0` is an error. The iterations a fit needs hardly depend on how
+    /// many frames it fits, and most of them go into the deep layer's detail,
+    /// which a third of the pitches already pins down, so the full fit then
+    /// stalls within a few iterations. Measured on the 256² two-layer
+    /// diagonal3 capture (σ = 4, noise 0.002): 31 warm-up iterations on 18
+    /// frames and 3 on all 54 in 0.94 s, ZNCC 0.9998/0.993, against 30
+    /// iterations on 54 frames in 1.70 s, 0.9997/0.991, at the same final
+    /// residual (module documentation).
+    pub warm_up_pitch_stride: usize,
 }
+
+/// Fewest pitches a warm-up ([`ModelOptions::warm_up_pitch_stride`]) keeps;
+/// a capture with fewer than twice as many gets none.
+pub const MIN_WARM_UP_PITCHES: usize = 6;
 
 impl Default for ModelOptions {
     fn default() -> Self {
@@ -142,6 +158,7 @@ impl Default for ModelOptions {
             non_negative: false,
             preconditioner: Preconditioner::FrequencyBlock,
             ignore_border_px: 0,
+            warm_up_pitch_stride: 3,
         }
     }
 }
@@ -151,11 +168,15 @@ impl Default for ModelOptions {
 pub struct ModelFit {
     /// One slice per depth, on the projector grid.
     pub slices: Vec<Plane>,
-    /// Iterations run.
+    /// Iterations run on all frames.
     pub iterations: usize,
+    /// Iterations of the warm-up on a subset of the pitches
+    /// ([`ModelOptions::warm_up_pitch_stride`]; 0 when there was none).
+    pub warm_up_iterations: usize,
     /// `‖model − L‖ / ‖L‖` over all frames at the end.
     pub relative_residual: f64,
-    /// The relative residual before the first and after every iteration.
+    /// The relative residual on all frames before the first and after every
+    /// iteration (the warm-up's are not in it).
     pub residual_history: Vec<f64>,
     /// The whole objective at the end, relative to `‖L‖²`:
     /// `(‖model − L‖² + λ Σ_i ‖∇R_i‖²) / ‖L‖²` (the squared relative residual
@@ -1066,6 +1087,29 @@ pub fn invert(
             opts.regularization
         )));
     }
+    if opts.warm_up_pitch_stride == 0 {
+        return Err(SolverError::InvalidParameter(
+            "warm_up_pitch_stride = 0: use 1 to fit all frames from the start".into(),
+        ));
+    }
+    let warm_up = match warm_up_frames(frames, opts) {
+        Some(subset) => Some(invert(
+            &subset,
+            depths,
+            medium,
+            init,
+            &ModelOptions {
+                warm_up_pitch_stride: 1,
+                ..*opts
+            },
+            cancel,
+            progress,
+        )?),
+        None => None,
+    };
+    let warm_up_iterations = warm_up.as_ref().map_or(0, |f| f.iterations);
+    let init = warm_up.as_ref().map(|f| &f.slices[..]).or(init);
+    let progress = |it: usize, res: f64| progress(warm_up_iterations + it, res);
     let patterns: Vec<CheckerPattern> = frames.iter().map(|(p, _)| *p).collect();
     let op = Operator::new(&patterns, depths, medium, w, h, opts.ignore_border_px)?;
     let l = depths.len();
@@ -1296,9 +1340,37 @@ pub fn invert(
             .map(|d| Plane::from_vec(w, h, d))
             .collect::<Result<Vec<_>>>()?,
         iterations,
+        warm_up_iterations,
         relative_residual,
         residual_history: history,
     })
+}
+
+/// The frames of the warm-up fit: those of every `stride`-th pitch, ascending
+/// from the finest; `None` when the options or the capture leave no warm-up
+/// (stride 1, no iterations, or fewer than `2 ×` [`MIN_WARM_UP_PITCHES`] pitches).
+fn warm_up_frames(
+    frames: &[(CheckerPattern, Plane)],
+    opts: &ModelOptions,
+) -> Option<Vec<(CheckerPattern, Plane)>> {
+    if opts.max_iterations == 0 {
+        return None;
+    }
+    let pitches: std::collections::BTreeSet<u32> = frames.iter().map(|(p, _)| p.pitch_px).collect();
+    let stride = opts
+        .warm_up_pitch_stride
+        .min(pitches.len() / MIN_WARM_UP_PITCHES);
+    if stride <= 1 {
+        return None;
+    }
+    let kept: std::collections::BTreeSet<u32> = pitches.into_iter().step_by(stride).collect();
+    Some(
+        frames
+            .iter()
+            .filter(|(p, _)| kept.contains(&p.pitch_px))
+            .cloned()
+            .collect(),
+    )
 }
 
 /// The data misfit for given slices (used by depth selection):
@@ -1552,7 +1624,8 @@ mod tests {
         );
         assert!(z0 >= 0.95, "top zncc {z0}");
         assert!(z1 >= 0.8, "bottom zncc {z1}");
-        assert!(fit.relative_residual < 0.01 * fit.residual_history[0]);
+        // From the zero start the relative residual starts at 1.
+        assert!(fit.relative_residual < 0.01, "{}", fit.relative_residual);
         // Starting from the (perturbed) truth converges at least as well.
         let init: Vec<Plane> = truth
             .iter()
@@ -1647,6 +1720,123 @@ mod tests {
             full.relative_residual
         );
         assert!(stalled(&stopped.residual_history, 2e-3));
+    }
+
+    #[test]
+    fn warm_up_fits_every_third_pitch_of_a_full_capture_only() {
+        let plan = |pitches: &[u32]| -> Vec<(CheckerPattern, Plane)> {
+            PhaseScheme::Diagonal3
+                .plan(pitches)
+                .into_iter()
+                .map(|p| (p, Plane::zeros(4, 4)))
+                .collect()
+        };
+        let pitches_of = |f: &[(CheckerPattern, Plane)]| -> Vec<u32> {
+            let mut p: Vec<u32> = f.iter().map(|(p, _)| p.pitch_px).collect();
+            p.dedup();
+            p
+        };
+        let all: Vec<u32> = (3..=20).collect();
+        let opts = ModelOptions::default();
+        let sub = warm_up_frames(&plan(&all), &opts).expect("a warm-up on 18 pitches");
+        assert_eq!(pitches_of(&sub), vec![3, 6, 9, 12, 15, 18]);
+        assert_eq!(sub.len(), 18, "all three phases of each kept pitch");
+        let every_other = ModelOptions {
+            warm_up_pitch_stride: 2,
+            ..opts
+        };
+        let sub = warm_up_frames(&plan(&all), &every_other).unwrap();
+        assert_eq!(pitches_of(&sub), (3..=20).step_by(2).collect::<Vec<_>>());
+        // Never fewer than six pitches: 17 allow a stride of 2 only, 11 none.
+        let sub = warm_up_frames(&plan(&all[..17]), &opts).unwrap();
+        assert_eq!(pitches_of(&sub).len(), 9);
+        assert!(warm_up_frames(&plan(&all[..11]), &opts).is_none());
+        // Off, or nothing to iterate.
+        let off = ModelOptions {
+            warm_up_pitch_stride: 1,
+            ..opts
+        };
+        assert!(warm_up_frames(&plan(&all), &off).is_none());
+        let none = ModelOptions {
+            max_iterations: 0,
+            ..opts
+        };
+        assert!(warm_up_frames(&plan(&all), &none).is_none());
+        // 0 is refused.
+        let (_, frames) = capture(24, 24, &[5.0]);
+        let zero = ModelOptions {
+            warm_up_pitch_stride: 0,
+            ..opts
+        };
+        let err = invert(
+            &frames,
+            &[5.0],
+            &medium(),
+            None,
+            &zero,
+            &|| false,
+            &|_, _| {},
+        )
+        .unwrap_err();
+        assert!(err.to_string().contains("warm_up_pitch_stride"), "{err}");
+    }
+
+    /// The warm-up on a third of the pitches leaves the full fit a few
+    /// iterations to the same residual, and the progress counts on across both.
+    #[test]
+    fn warm_up_reaches_the_residual_of_the_full_fit_in_fewer_full_iterations() {
+        let depths = [5.0, 15.0];
+        let (truth, frames) = capture_noisy(48, 48, &depths, 0.002);
+        let run = |stride: usize| {
+            let seen = Mutex::new(Vec::new());
+            let fit = invert(
+                &frames,
+                &depths,
+                &medium(),
+                None,
+                &ModelOptions {
+                    max_iterations: 200,
+                    preconditioner: Preconditioner::None,
+                    warm_up_pitch_stride: stride,
+                    ..ModelOptions::default()
+                },
+                &|| false,
+                &|it, _| seen.lock().unwrap().push(it),
+            )
+            .unwrap();
+            (fit, seen.into_inner().unwrap())
+        };
+        let (cold, _) = run(1);
+        let (warm, seen) = run(3);
+        eprintln!(
+            "without warm-up {} iterations, residual {:.5e}; with {}+{}, {:.5e}",
+            cold.iterations,
+            cold.relative_residual,
+            warm.warm_up_iterations,
+            warm.iterations,
+            warm.relative_residual
+        );
+        assert_eq!(cold.warm_up_iterations, 0);
+        assert!(warm.warm_up_iterations > 0);
+        assert!(
+            2 * warm.iterations < cold.iterations,
+            "{} full iterations after the warm-up, {} without",
+            warm.iterations,
+            cold.iterations
+        );
+        assert!(
+            (warm.relative_residual / cold.relative_residual - 1.0).abs() < 0.01,
+            "{} vs {}",
+            warm.relative_residual,
+            cold.relative_residual
+        );
+        for (a, b) in warm.slices.iter().zip(&truth) {
+            assert!(zncc(a, b) > 0.9, "zncc {}", zncc(a, b));
+        }
+        // The history is the full fit's; progress runs 1, 2, … over both.
+        assert_eq!(warm.residual_history.len(), warm.iterations + 1);
+        let total = warm.warm_up_iterations + warm.iterations;
+        assert_eq!(seen, (1..=total).collect::<Vec<_>>());
     }
 
     /// The reported residual agrees with an independent evaluation of the

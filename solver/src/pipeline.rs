@@ -364,6 +364,10 @@ impl Pipeline {
             );
             diag.insert("model_iterations".into(), fit.iterations.into());
             diag.insert(
+                "model_warm_up_iterations".into(),
+                fit.warm_up_iterations.into(),
+            );
+            diag.insert(
                 "model_relative_residual".into(),
                 fit.relative_residual.into(),
             );

@@ -74,6 +74,7 @@ pub fn run(args: Args) -> Result<()> {
         non_negative: false,
         iterations: None,
         preconditioner: None,
+        warm_up_pitch_stride: lamina_solver::model::ModelOptions::default().warm_up_pitch_stride,
         sigma: None,
         q: None,
         select_crop: args.select_crop,

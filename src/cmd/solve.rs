@@ -56,6 +56,11 @@ pub struct Args {
     /// Preconditioner of the model inversion: block (per-frequency blocks), jacobi or none.
     #[arg(long)]
     pub preconditioner: Option<String>,
+    /// The model inversion first fits every N-th pitch and starts the fit to
+    /// all frames from that (1: all frames from the start, slower; never fewer
+    /// than six pitches).
+    #[arg(long, default_value_t = lamina_solver::model::ModelOptions::default().warm_up_pitch_stride)]
+    pub warm_up_pitch_stride: usize,
     /// Override the medium's σ [1/px] (else the manifest's, else 4).
     #[arg(long)]
     pub sigma: Option<f64>,
@@ -159,6 +164,10 @@ pub fn options(args: &Args) -> Result<SolveOptions> {
         bail!("--select-pitch-stride must be at least 1");
     }
     opts.model_selection.pitch_stride = args.select_pitch_stride;
+    if args.warm_up_pitch_stride == 0 {
+        bail!("--warm-up-pitch-stride must be at least 1 (1 turns the warm-up off)");
+    }
+    opts.model.warm_up_pitch_stride = args.warm_up_pitch_stride;
     if let Some(p) = &args.preconditioner {
         opts.model.preconditioner = match p.as_str() {
             "block" => lamina_solver::model::Preconditioner::FrequencyBlock,
