@@ -59,6 +59,29 @@
 //! stalled at the noise floor ([`ModelOptions::stall_tolerance`]), so broad
 //! PSFs (σ = 2) get the iterations they need and sharp ones stop early.
 //!
+//! ## Warm-up on a third of the pitches (measured; the default)
+//!
+//! The number of iterations a fit needs hardly depends on how many frames it
+//! fits: what converges slowly is the deep layer's high-frequency detail, and
+//! the frames of every third pitch (3, 6, …, 18 px) determine it nearly as well
+//! as all of them. So [`invert`] first fits those frames (a third of the cost
+//! per iteration) from the given start, then all frames from that result; the
+//! full fit then stalls after a few iterations at the residual it would have
+//! reached alone ([`ModelOptions::warm_up_pitch_stride`]). Two-layer
+//! diagonal3 captures, noise 0.002, from the Eq. 17 start (iterations
+//! warm-up + full, model time on 2 cores, ZNCC top / bottom):
+//!
+//! | σ, size | without warm-up | with warm-up |
+//! | --- | --- | --- |
+//! | 4, 256² | 30, 2.16 s, 0.9997 / 0.9914 | 31 + 3, 1.35 s, 0.9998 / 0.9928 |
+//! | 2, 128² | 55, 1.27 s, 0.9991 / 0.9725 | 56 + 3, 0.59 s, 0.9990 / 0.9723 |
+//! | 8, 128² | 24, 0.55 s, 0.9998 / 0.9578 | 24 + 6, 0.44 s, 0.9998 / 0.9584 |
+//! | 4, 128² | 32, 0.74 s, 0.9996 / 0.9234 | 33 + 3, 0.47 s, 0.9996 / 0.9237 |
+//! | 4, 256², non-negative | 52, 3.24 s, 0.9992 / 0.967 | 52 + 3, 1.50 s, 0.9993 / 0.977 |
+//!
+//! (The 256² times are from a loaded machine; unloaded, the same fits take
+//! 1.70 s and 0.94 s.)
+//!
 //! `l * h` (the blurred illumination `P`) is cached process-wide per domain size,
 //! pitch, reduced shift, depth and medium, bounded by [`ILLUMINATION_CACHE_BYTES`].
 
@@ -94,12 +117,13 @@ pub enum Preconditioner {
 /// Options of [`invert`].
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ModelOptions {
-    /// Iteration cap (default 60; the stall stop usually ends the fit first).
+    /// Iteration cap, of the warm-up and of the fit to all frames each
+    /// (default 60; the stall stop usually ends the fit first).
     /// Started from the Eq. 17 solution (as the pipeline does) with the
     /// frequency-block preconditioner and the default μ, the 256² two-layer
     /// diagonal3 capture (σ = 4, noise 0.002) reaches ZNCC 0.998/0.962 after 20
-    /// and 0.9997/0.991 after 30 iterations (see the module documentation for
-    /// other σ and for μ = 1e-4).
+    /// and 0.9997/0.991 after 30 iterations without the warm-up (see the module
+    /// documentation for other σ, for μ = 1e-4 and for the warm-up).
     pub max_iterations: usize,
     /// Stop when the (preconditioned) gradient norm falls below this fraction of
     /// its initial value (default 1e-6: the well-determined low frequencies dominate

@@ -348,7 +348,13 @@ impl Pipeline {
 
         if opts.method == Method::Model {
             let started = Instant::now();
-            let total = opts.model.max_iterations as u64;
+            // The cap holds for the warm-up and the full fit each.
+            let passes = if opts.model.warm_up_pitch_stride > 1 {
+                2
+            } else {
+                1
+            };
+            let total = (passes * opts.model.max_iterations) as u64;
             let fit = invert(
                 &frames,
                 &depths,

@@ -311,7 +311,9 @@ pub struct ModelSelection {
     /// stall-stopped fits on a subset of the pitches, and the search is run
     /// again with every pitch, cold starts and [`Self::careful_stall_tolerance`]
     /// (96² diagonal3, σ = 4, noise 0.01: T = 7.86 alone in 5 s, then
-    /// 4.56 / 13.66 in 37 s).
+    /// 4.76 / 14.36 after 20 s in all). Its fits on every pitch get the model
+    /// inversion's warm-up ([`ModelOptions::warm_up_pitch_stride`]), which
+    /// halved the pass's time (39 s to 20 s there, 83 s to 35 s at 128²).
     #[serde(default = "default_noisy_misfit")]
     pub noisy_misfit: f64,
     /// Stall stop of the careful pass's fits (default 2e-4).

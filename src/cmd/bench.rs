@@ -508,7 +508,8 @@ fn child_solve(case: &str, variant: &str, n: usize, opts: SolveOptions) -> Resul
     }
     if let Some(it) = num("model_iterations") {
         let res = num("model_relative_residual").unwrap_or(f64::NAN);
-        extra.push_str(&format!("  {it} it, residual {res:.4}"));
+        let warm = num("model_warm_up_iterations").unwrap_or(0.0);
+        extra.push_str(&format!("  {warm}+{it} it, residual {res:.4}"));
     }
     if let Some(pps) = num("lasso_pixels_per_second") {
         extra.push_str(&format!("  lasso {:.0}k px/s", pps / 1e3));

@@ -49,8 +49,9 @@ pub struct Args {
     /// Non-negative Eq. 17 (and model inversion).
     #[arg(long)]
     pub non_negative: bool,
-    /// Cap on the model-inversion iterations (default 60; the fit stops earlier
-    /// once its residual has stalled at the noise floor).
+    /// Cap on the model-inversion iterations, of its warm-up and of its fit to
+    /// all frames each (default 60; each stops earlier once its residual has
+    /// stalled at the noise floor).
     #[arg(long)]
     pub iterations: Option<usize>,
     /// Preconditioner of the model inversion: block (per-frequency blocks), jacobi or none.
