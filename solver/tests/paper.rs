@@ -108,8 +108,11 @@ fn frequency_block_preconditioner_wins_from_the_eq17_start() {
     let run = |preconditioner| {
         let mut opts = given_depths(&SolveOptions::default(), &[5.0, 15.0]);
         opts.model.preconditioner = preconditioner;
-        // The same budget for both: no stop on a stalled residual.
+        // The same budget for both: no stop on a stalled residual, and no
+        // warm-up (its cheap iterations on a third of the pitches would add to
+        // the budget: with it, plain CG reaches 0.964 on the deep layer too).
         opts.model.stall_tolerance = 0.0;
+        opts.model.warm_up_pitch_stride = 1;
         layer_scores(&cap, &solve_capture(&cap, &opts).unwrap())
     };
     let (block, plain) = (
