@@ -1380,14 +1380,14 @@ fn warm_up_frames(
     if opts.max_iterations == 0 {
         return None;
     }
-    let pitches: std::collections::BTreeSet<u32> = frames.iter().map(|(p, _)| p.pitch_px).collect();
-    let stride = opts
-        .warm_up_pitch_stride
-        .min(pitches.len() / MIN_WARM_UP_PITCHES);
-    if stride <= 1 {
+    let (stride, kept) = crate::pattern::every_nth_pitch(
+        frames.iter().map(|(p, _)| p.pitch_px),
+        opts.warm_up_pitch_stride,
+        MIN_WARM_UP_PITCHES,
+    );
+    if stride == 1 {
         return None;
     }
-    let kept: std::collections::BTreeSet<u32> = pitches.into_iter().step_by(stride).collect();
     Some(
         frames
             .iter()

@@ -129,9 +129,41 @@ pub fn default_pitches() -> Vec<u32> {
     (3..=20).collect()
 }
 
+/// Every `stride`-th of the distinct `pitches`, ascending from the finest, with
+/// the stride lowered as far as needed to keep at least `min_kept` of them
+/// (all when there are fewer); returns the stride used (≥ 1) and the kept
+/// pitches. The depth search and the model inversion's warm-up thin a capture
+/// this way.
+pub fn every_nth_pitch(
+    pitches: impl IntoIterator<Item = u32>,
+    stride: usize,
+    min_kept: usize,
+) -> (usize, std::collections::BTreeSet<u32>) {
+    let all: std::collections::BTreeSet<u32> = pitches.into_iter().collect();
+    let stride = stride.min(all.len() / min_kept.max(1)).max(1);
+    (stride, all.into_iter().step_by(stride).collect())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_nth_pitch_keeps_at_least_the_minimum() {
+        let (stride, kept) = every_nth_pitch(default_pitches(), 3, 6);
+        assert_eq!(stride, 3);
+        assert_eq!(
+            kept.into_iter().collect::<Vec<_>>(),
+            vec![3, 6, 9, 12, 15, 18]
+        );
+        // Repeated pitches (three phases each) count once.
+        let phases = default_pitches().into_iter().flat_map(|p| [p, p, p]);
+        assert_eq!(every_nth_pitch(phases, 3, 6).1.len(), 6);
+        // 17 pitches allow a stride of 2, 11 none; fewer than the minimum: all.
+        assert_eq!(every_nth_pitch(3..=19, 3, 6).0, 2);
+        assert_eq!(every_nth_pitch(3..=13, 3, 6), (1, (3..=13).collect()));
+        assert_eq!(every_nth_pitch(3..=5, 3, 6), (1, (3..=5).collect()));
+    }
 
     #[test]
     fn origin_square_is_white_and_alternates() {

@@ -533,12 +533,11 @@ fn selection_data(
     let side_w = opts.crop_px.min(w);
     let side_h = opts.crop_px.min(h);
     let (x0, y0) = ((w - side_w) / 2, (h - side_h) / 2);
-    let pitches: std::collections::BTreeSet<u32> = frames.iter().map(|(p, _)| p.pitch_px).collect();
-    let stride = opts
-        .pitch_stride
-        .min(pitches.len() / MIN_SELECTION_PITCHES)
-        .max(1);
-    let kept: std::collections::BTreeSet<u32> = pitches.into_iter().step_by(stride).collect();
+    let (stride, kept) = crate::pattern::every_nth_pitch(
+        frames.iter().map(|(p, _)| p.pitch_px),
+        opts.pitch_stride,
+        MIN_SELECTION_PITCHES,
+    );
     let mut per_pitch: std::collections::BTreeMap<u32, usize> = Default::default();
     let mut sub = Vec::new();
     for (pat, frame) in frames.iter().filter(|(p, _)| kept.contains(&p.pitch_px)) {
