@@ -383,6 +383,12 @@ fn bad_solve_options_are_refused_before_anything_is_written() {
         &["--select-pitch-stride", "0"],
         &["--select-pitch-stride", "at least 1"],
     );
+    solve_fails(
+        &cache,
+        &cap,
+        &["--warm-up-pitch-stride", "0"],
+        &["--warm-up-pitch-stride", "at least 1"],
+    );
     // Nothing at all was added to the capture.
     assert_eq!(names(&cap), ["frames", "manifest.json", "truth"]);
 }
