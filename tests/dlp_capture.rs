@@ -9,8 +9,9 @@
 //!   differs from its script, which this test derives from TI's framing
 //!   with the driver's codec — and every frame shows its own pattern.
 //!
-//! Without `umockdev-run` the test prints a loud SKIPPED line and passes;
-//! `scripts/test` installs umockdev so it runs in CI.
+//! Without `umockdev-run` the test prints a loud SKIPPED line and passes,
+//! unless `LAMINA_REQUIRE_TEST_TOOLS` is set (`scripts/test` sets it, and
+//! installs umockdev): then it fails.
 #![cfg(feature = "dlp-usb")]
 
 mod common;
@@ -119,6 +120,10 @@ fn a_capture_paced_by_the_dlpc350_runs_each_pattern_once() {
 
 fn capture_through_dlpc350(paced: bool) {
     let Some(umockdev_run) = find_in_path("umockdev-run") else {
+        assert!(
+            std::env::var_os("LAMINA_REQUIRE_TEST_TOOLS").is_none(),
+            "umockdev-run is not installed, and LAMINA_REQUIRE_TEST_TOOLS (set by scripts/test) says the tests need it"
+        );
         eprintln!(
             "\n*** SKIPPED: umockdev-run is not installed (apt-get install umockdev; scripts/test installs it) ***\n"
         );

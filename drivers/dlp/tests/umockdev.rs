@@ -5,8 +5,8 @@
 //!
 //! Each test re-executes this test binary under `umockdev-run`, running only
 //! itself (marked by an environment variable). Without `umockdev-run` the
-//! tests print a loud SKIPPED line and pass; `scripts/test` installs umockdev
-//! so they run in CI.
+//! tests print a loud SKIPPED line and pass, unless `LAMINA_REQUIRE_TEST_TOOLS`
+//! is set (`scripts/test` sets it, and installs umockdev): then they fail.
 #![cfg(feature = "usb")]
 
 use std::path::PathBuf;
@@ -40,6 +40,10 @@ fn under_umockdev(test: &str, ioctl: &str) -> bool {
         return true;
     }
     let Some(run) = find_in_path("umockdev-run") else {
+        assert!(
+            std::env::var_os("LAMINA_REQUIRE_TEST_TOOLS").is_none(),
+            "umockdev-run is not installed, and LAMINA_REQUIRE_TEST_TOOLS (set by scripts/test) says the tests need it"
+        );
         eprintln!(
             "\n*** SKIPPED {test}: umockdev-run is not installed (apt-get install umockdev; scripts/test installs it) ***\n"
         );
