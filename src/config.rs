@@ -371,7 +371,7 @@ impl Config {
         }
         if !cfg!(feature = "aravis") {
             bail!(
-                "[rig] mock_camera = 'aravis-fake' needs the aravis backend: rebuild with `cargo build --release --features aravis` (and libaravis-dev installed)"
+                "[rig] mock_camera = 'aravis-fake' needs the aravis backend: rebuild with `cargo build --release --features aravis` (and libaravis-dev and libusb-1.0-0-dev installed)"
             );
         }
         if self.rig.trigger.is_some() {

@@ -10,7 +10,9 @@
 //! and the simulated rig.
 //!
 //! # Setup
-//! * Build: `apt-get install libaravis-dev` (Debian 12 ships Aravis 0.8.26)
+//! * Build: `apt-get install libaravis-dev libusb-1.0-0-dev` (Debian 12 ships
+//!   Aravis 0.8.26; its aravis-0.8.pc requires libusb-1.0.pc, which
+//!   libaravis-dev does not bring)
 //!   and `cargo build --release --features aravis`. `aravis-tools` brings
 //!   `arv-tool-0.8`, `arv-viewer-0.8` and `arv-fake-gv-camera-0.8`.
 //! * Find a camera's selector with `lamina devices` (or
