@@ -25,7 +25,7 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use crate::config::{CalibrationConfig, RequireCalibration};
-use crate::daemon::Rig;
+use crate::rig::Rig;
 
 /// Data-directory folder of the artefacts.
 pub const DIR: &str = "calibrations";

@@ -13,6 +13,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 
+pub use crate::sequencer::plan::CaptureDefaults;
+
 /// The whole file.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -210,43 +212,6 @@ impl Default for RigConfig {
 /// The values of `[rig] mock_camera`.
 pub const MOCK_CAMERAS: [&str; 2] = ["mock", "aravis-fake"];
 
-/// `[capture]`: what a capture request gets for each field it leaves out.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct CaptureDefaults {
-    /// Checker pitches, px.
-    pub pitches: Vec<u32>,
-    /// Phases per pitch (diagonal shifts of `round(k·p/phases)`).
-    pub phases: u32,
-    /// Exposure, µs.
-    pub exposure_us: u32,
-    /// Camera gain (linear).
-    pub gain: f64,
-    /// Take a dark frame (projector black) before the patterns.
-    pub dark_frame: bool,
-    /// Take a flat frame (projector white) before the patterns.
-    pub flat_frame: bool,
-    /// Time allowed for one frame beyond its exposure and readout, ms.
-    pub frame_timeout_ms: u64,
-    /// Re-takes of a pitch's stack allowed per capture before it fails.
-    pub max_retakes: u32,
-}
-
-impl Default for CaptureDefaults {
-    fn default() -> Self {
-        Self {
-            pitches: (3..=20).collect(),
-            phases: 3,
-            exposure_us: 10_000,
-            gain: 1.0,
-            dark_frame: false,
-            flat_frame: false,
-            frame_timeout_ms: 2_000,
-            max_retakes: 3,
-        }
-    }
-}
-
 /// `[medium]`: the PSF parameters used to solve captures of real objects
 /// (the mock rig records its scene's own medium instead).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -342,9 +307,7 @@ impl Config {
         self.validate_mock_camera()?;
         self.validate_dlp()?;
         let c = &self.capture;
-        crate::sequencer::plan::check_pitches(&c.pitches, c.phases)
-            .map_err(|e| anyhow::anyhow!("[capture] {}", e.message))?;
-        crate::sequencer::plan::check_exposure(c.exposure_us, c.gain)
+        c.validate()
             .map_err(|e| anyhow::anyhow!("[capture] {}", e.message))?;
         if c.frame_timeout_ms == 0 {
             bail!("[capture] frame_timeout_ms must be positive");

@@ -13,55 +13,13 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
-use lamina_drivers::{Camera, DeviceInfo, Projector, Slot, Stage, TriggerController};
 use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::histogram::Histogram;
 use tokio::sync::broadcast;
 
 use crate::config::Config;
+use crate::rig::Rig;
 use crate::store::{JobError, JobId, JobRecord, JobState, Store};
-
-/// The devices of the rig, each in a lease slot.
-pub struct Rig {
-    /// The projector.
-    pub projector: Slot<Box<dyn Projector>>,
-    /// The camera.
-    pub camera: Slot<Box<dyn Camera>>,
-    /// The trigger controller wired to the camera's input, if the rig has one.
-    pub trigger: Option<Slot<Box<dyn TriggerController>>>,
-    /// The camera input line the trigger controller drives.
-    pub trigger_line: u8,
-    /// The projector's trigger output fires the camera (`[rig] trigger =
-    /// "projector"`): the camera runs in hardware-trigger mode on
-    /// `trigger_line` and each `show` is its trigger.
-    pub projector_paces_camera: bool,
-    /// The XY stage, if the rig has one (unattended scans).
-    pub stage: Option<Slot<Box<dyn Stage>>>,
-    /// What they are.
-    pub devices: Vec<DeviceInfo>,
-    /// Projector grid, px.
-    pub resolution: (u32, u32),
-    /// Camera frame size, px.
-    pub camera_resolution: (u32, u32),
-    /// The medium recorded with each capture and used to solve it.
-    pub medium: lamina_solver::Medium,
-    /// Ground truth of a simulated rig (depth, radiance); empty for real rigs.
-    pub truth: Vec<(f64, lamina_solver::Plane)>,
-    /// `mock` or `real`, for the manifest.
-    pub kind: &'static str,
-    /// The simulation behind a mock rig (its scene and shared device state);
-    /// `None` for real rigs.
-    pub sim: Option<lamina_mock_hw::MockRig>,
-}
-
-impl std::fmt::Debug for Rig {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Rig")
-            .field("devices", &self.devices)
-            .field("resolution", &self.resolution)
-            .finish()
-    }
-}
 
 /// Messages to the sequencer thread.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

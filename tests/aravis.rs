@@ -9,7 +9,7 @@
 //! The fake listens on 127.0.0.1:3956, so the daemons here take turns.
 #![cfg(feature = "aravis")]
 
-mod common;
+use crate::common;
 
 use std::collections::BTreeSet;
 use std::path::Path;

@@ -5,7 +5,7 @@
 //! artefact survives a restart, and a corrupt or mismatched one is rejected
 //! with a clear error.
 
-mod common;
+use crate::common;
 
 use common::daemon::Served;
 use serde_json::Value;

@@ -3,7 +3,7 @@
 //! check what lands on disk — slices against the ground truth, the depth
 //! profile, the thickness map, summary.json — and how bad input is refused.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 

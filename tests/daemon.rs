@@ -2,7 +2,7 @@
 //! capture → SSE → slices with ZNCC against the scene's ground truth, crash
 //! and restart, two captures at once, injected faults, bad input.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 

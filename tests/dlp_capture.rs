@@ -14,7 +14,7 @@
 //! installs umockdev): then it fails.
 #![cfg(feature = "dlp-usb")]
 
-mod common;
+use crate::common;
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};

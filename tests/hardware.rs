@@ -3,7 +3,7 @@
 //!
 //! ```text
 //! LAMINA_HW_TOML=rig-test.toml cargo test --release --all-features \
-//!     --test hardware -- --ignored --nocapture
+//!     --test integration -- --ignored --nocapture hardware::
 //! ```
 //!
 //! Each check runs the real `lamina` binary (`lamina devices`, `lamina serve
@@ -11,7 +11,7 @@
 //! run on the simulated rig in every CI run
 //! (`the_tier_passes_on_the_simulated_rig`), so the tier itself is tested.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 

@@ -9,8 +9,8 @@ use lamina_drivers::{
     TriggerMode,
 };
 
-use crate::factory::info;
-use crate::rig::{CAMERA, Pending, Shared};
+use crate::info::info;
+use crate::state::{CAMERA, Pending, Shared};
 
 /// Exposure range accepted by [`Camera::configure`], µs.
 pub const EXPOSURE_RANGE_US: std::ops::RangeInclusive<u32> = 1..=10_000_000;

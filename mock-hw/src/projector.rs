@@ -7,8 +7,8 @@ use std::time::Duration;
 use lamina_drivers::{DeviceInfo, DeviceRole, DriverError, Pattern, Projector, Result, Shown};
 
 use crate::clock::fits;
-use crate::factory::info;
-use crate::rig::{PROJECTOR, Shared};
+use crate::info::info;
+use crate::state::{PROJECTOR, Shared};
 
 /// The simulated projector (from [`MockRig::projector`](crate::MockRig::projector)).
 ///

@@ -6,70 +6,9 @@ use std::sync::Arc;
 use lamina_drivers::{DeviceInfo, DeviceRole, DriverError, Position, Result, Stage};
 use serde::{Deserialize, Serialize};
 
-use crate::factory::info;
-use crate::rig::{STAGE, Shared};
-
-/// The simulated stage's mechanics. Every field has a default, so `[stage]`
-/// may list any subset. Positions are millimetres from home, which is
-/// `(0, 0)` and must lie within the travel.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct StageModel {
-    /// `[min, max]` travel of x, mm. Default `[0, 300]`.
-    pub x_range_mm: [f64; 2],
-    /// `[min, max]` travel of y, mm. Default `[0, 300]`.
-    pub y_range_mm: [f64; 2],
-    /// Speed of each axis (they move together), mm/s. Default 50.
-    pub speed_mm_s: f64,
-}
-
-impl Default for StageModel {
-    fn default() -> Self {
-        Self {
-            x_range_mm: [0.0, 300.0],
-            y_range_mm: [0.0, 300.0],
-            speed_mm_s: 50.0,
-        }
-    }
-}
-
-impl StageModel {
-    /// Checks the ranges; on failure gives `(field, reason)`.
-    pub fn validate(&self) -> Result<(), (&'static str, String)> {
-        for (field, [lo, hi]) in [
-            ("x_range_mm", self.x_range_mm),
-            ("y_range_mm", self.y_range_mm),
-        ] {
-            if !(lo.is_finite() && hi.is_finite() && lo <= 0.0 && 0.0 <= hi && lo < hi) {
-                return Err((
-                    field,
-                    format!("[{lo}, {hi}] must be finite, increasing and contain home (0)"),
-                ));
-            }
-        }
-        if !(self.speed_mm_s.is_finite() && self.speed_mm_s > 0.0) {
-            return Err((
-                "speed_mm_s",
-                format!("{} must be a positive number", self.speed_mm_s),
-            ));
-        }
-        Ok(())
-    }
-
-    /// Where the stage is at power-on (unhomed): the middle of the travel.
-    pub fn power_on_mm(&self) -> [f64; 2] {
-        [
-            0.5 * (self.x_range_mm[0] + self.x_range_mm[1]),
-            0.5 * (self.y_range_mm[0] + self.y_range_mm[1]),
-        ]
-    }
-
-    /// Whether `xy_mm` is within the travel.
-    pub fn contains(&self, xy_mm: [f64; 2]) -> bool {
-        let inside = |v: f64, [lo, hi]: [f64; 2]| v.is_finite() && v >= lo && v <= hi;
-        inside(xy_mm[0], self.x_range_mm) && inside(xy_mm[1], self.y_range_mm)
-    }
-}
+use crate::info::info;
+use crate::scene::StageModel;
+use crate::state::{STAGE, Shared};
 
 /// The simulated stage (from [`MockRig::stage`](crate::MockRig::stage)).
 ///

@@ -6,8 +6,8 @@ use std::time::Duration;
 
 use lamina_drivers::{DeviceInfo, DeviceRole, DriverError, Result, TriggerController, TriggerMode};
 
-use crate::factory::info;
-use crate::rig::{Shared, TRIGGER};
+use crate::info::info;
+use crate::state::{Shared, TRIGGER};
 
 /// The simulated trigger controller (from
 /// [`MockRig::trigger`](crate::MockRig::trigger)).

@@ -2,7 +2,7 @@
 //! right mean and variance with it, 12-bit clamp, counters and timestamps,
 //! configuration and modes.
 
-mod common;
+use crate::common;
 
 use common::*;
 use lamina_drivers::{CameraConfig, Pattern, TriggerMode};

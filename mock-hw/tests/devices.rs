@@ -1,6 +1,6 @@
 //! Stage limits and homing, the trigger board, and the factory's selectors.
 
-mod common;
+use crate::common;
 
 use common::*;
 use lamina_drivers::{

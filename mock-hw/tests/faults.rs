@@ -1,6 +1,6 @@
 //! Each injected fault does what its documentation says.
 
-mod common;
+use crate::common;
 
 use std::time::Duration;
 

@@ -18,7 +18,7 @@ use serde::Deserialize;
 use tokio::sync::broadcast;
 
 use super::error::ApiError;
-use super::{blocking, load};
+use super::load::{blocking, load};
 use crate::daemon::Daemon;
 use crate::store::{Event, JobId, JobState};
 
@@ -60,7 +60,7 @@ fn to_sse(e: &Event) -> Result<SseEvent, Infallible> {
 /// Stream a capture's events.
 #[utoipa::path(get, path = "/api/v1/captures/{id}/events",
     params(("id" = String, Path), EventsQuery, ("Last-Event-ID" = Option<u64>, Header, description = "resume after this event")),
-    responses((status = 200, content_type = "text/event-stream", body = String), (status = 404, body = super::ErrorBody)))]
+    responses((status = 200, content_type = "text/event-stream", body = String), (status = 404, body = super::error::ErrorBody)))]
 pub async fn stream(
     State(d): State<Arc<Daemon>>,
     Path(id): Path<String>,

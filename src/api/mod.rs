@@ -11,6 +11,7 @@
 
 pub mod error;
 mod events;
+mod load;
 mod metrics;
 
 use std::str::FromStr;
@@ -29,6 +30,7 @@ use crate::daemon::{Daemon, Wake};
 use crate::sequencer::plan::{CaptureRequest, SolveRequest};
 use crate::store::{JobId, JobRecord, JobState};
 use error::{ApiError, ErrorBody};
+use load::{blocking, load, parse_id};
 
 /// JSON body extractor whose rejections are [`ApiError`]s.
 #[derive(Debug, FromRequest)]
@@ -133,24 +135,6 @@ async fn require_token(State(d): State<Arc<Daemon>>, req: Request, next: Next) -
             r
         }
     }
-}
-
-async fn blocking<T: Send + 'static>(
-    f: impl FnOnce() -> Result<T, ApiError> + Send + 'static,
-) -> Result<T, ApiError> {
-    tokio::task::spawn_blocking(f)
-        .await
-        .map_err(|e| ApiError::internal(format!("worker failed: {e}")))?
-}
-
-fn parse_id(raw: &str) -> Result<JobId, ApiError> {
-    JobId::from_str(raw).map_err(|_| {
-        ApiError::new(
-            StatusCode::BAD_REQUEST,
-            "bad_job_id",
-            "a capture id is 1 to 64 characters of a-z, 0-9 and '-'",
-        )
-    })
 }
 
 /// Progress of a capture.
@@ -477,15 +461,6 @@ async fn list_captures(
         offset,
         limit,
     }))
-}
-
-async fn load(d: &Arc<Daemon>, raw: &str) -> Result<JobRecord, ApiError> {
-    let id = parse_id(raw)?;
-    let d2 = d.clone();
-    let shown = id.clone();
-    blocking(move || d2.store.get(&id).map_err(ApiError::from))
-        .await?
-        .ok_or_else(|| ApiError::not_found(format!("no capture '{shown}'")))
 }
 
 /// A capture's state, progress, error and result links.

@@ -9,8 +9,6 @@ use lamina_solver::pipeline::{DepthChoice, Method, SelectMethod, SolveOptions};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use crate::config::CaptureDefaults;
-
 /// Smallest pitch: at 1 px the phases of a third of a square coincide.
 pub const MIN_PITCH_PX: u32 = 2;
 /// Phases per pitch: at least 2 (Eq. 6 needs a max and a min), at most 8.
@@ -19,6 +17,52 @@ pub const PHASES_RANGE: (u32, u32) = (2, 8);
 pub const EXPOSURE_RANGE_US: (u32, u32) = (1, 10_000_000);
 /// Gain range (linear).
 pub const GAIN_RANGE: (f64, f64) = (0.1, 64.0);
+
+/// `[capture]`: what a capture request gets for each field it leaves out.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CaptureDefaults {
+    /// Checker pitches, px.
+    pub pitches: Vec<u32>,
+    /// Phases per pitch (diagonal shifts of `round(k·p/phases)`).
+    pub phases: u32,
+    /// Exposure, µs.
+    pub exposure_us: u32,
+    /// Camera gain (linear).
+    pub gain: f64,
+    /// Take a dark frame (projector black) before the patterns.
+    pub dark_frame: bool,
+    /// Take a flat frame (projector white) before the patterns.
+    pub flat_frame: bool,
+    /// Time allowed for one frame beyond its exposure and readout, ms.
+    pub frame_timeout_ms: u64,
+    /// Re-takes of a pitch's stack allowed per capture before it fails.
+    pub max_retakes: u32,
+}
+
+impl Default for CaptureDefaults {
+    fn default() -> Self {
+        Self {
+            pitches: (3..=20).collect(),
+            phases: 3,
+            exposure_us: 10_000,
+            gain: 1.0,
+            dark_frame: false,
+            flat_frame: false,
+            frame_timeout_ms: 2_000,
+            max_retakes: 3,
+        }
+    }
+}
+
+impl CaptureDefaults {
+    /// The pitches, phases, exposure and gain are in the ranges a request's
+    /// are held to.
+    pub fn validate(&self) -> Result<(), InvalidField> {
+        check_pitches(&self.pitches, self.phases)?;
+        check_exposure(self.exposure_us, self.gain)
+    }
+}
 
 /// A field of a request that is out of range.
 #[derive(Debug, Clone, PartialEq, Eq)]

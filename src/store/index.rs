@@ -10,8 +10,9 @@ use rusqlite::{Connection, OptionalExtension, Transaction, TransactionBehavior, 
 use serde_json::{Value, json};
 
 use super::clock::now_rfc3339;
-use super::error::{Result, StoreError};
-use super::{Event, JobError, JobId, JobRecord, JobState, OpenOptions, Progress, Recovery};
+use super::{
+    Event, JobError, JobId, JobRecord, JobState, OpenOptions, Progress, Recovery, Result, StoreError,
+};
 
 /// The database file inside the data directory.
 pub const DB_FILE: &str = "lamina.db";
@@ -559,7 +560,7 @@ fn take_lock(dir: &Path) -> Result<File> {
         .open(&path)
         .map_err(|e| StoreError::io(&path, e))?;
     // Fully qualified: on Rust ≥ 1.89 the inherent `File::try_lock` would win,
-    // and our MSRV is 1.85. Both are `flock`/`LockFileEx` underneath.
+    // and our MSRV is 1.88. Both are `flock`/`LockFileEx` underneath.
     match fs4::FileExt::try_lock(&file) {
         Ok(()) => {}
         Err(fs4::TryLockError::WouldBlock) => {

@@ -12,6 +12,7 @@ use aravis::glib::prelude::Cast;
 use aravis::prelude::*;
 use aravis::{Camera, GvStream, GvStreamOption, GvStreamSocketBuffer, Stream};
 
+use crate::ffi::ListedDevice;
 use crate::transport::{BufferStatus, Delivered, Transport, TransportError, TransportResult};
 
 /// Serialises Aravis's global device list (update, read, open).
@@ -27,25 +28,6 @@ const FRAME_RETENTION_US: u32 = 500_000;
 
 /// The smallest stream socket buffer, bytes.
 const MIN_SOCKET_BUFFER: usize = 1 << 20;
-
-/// One device in Aravis's list.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct ListedDevice {
-    /// Aravis device id (`Vendor-Model-Serial` or similar).
-    pub id: String,
-    /// Physical id (MAC address, USB path).
-    pub physical_id: String,
-    /// Vendor name.
-    pub vendor: String,
-    /// Model name.
-    pub model: String,
-    /// Serial number.
-    pub serial: String,
-    /// `GigEVision`, `USB3Vision` or `Fake`.
-    pub protocol: String,
-    /// Network address (GigE Vision), empty otherwise.
-    pub address: String,
-}
 
 /// Updates and reads Aravis's device list.
 pub(crate) fn list_devices() -> Vec<ListedDevice> {

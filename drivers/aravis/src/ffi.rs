@@ -11,7 +11,24 @@ use std::panic::AssertUnwindSafe;
 
 use aravis::glib::translate::ToGlibPtr;
 
-use crate::arv::ListedDevice;
+/// One device in Aravis's list.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ListedDevice {
+    /// Aravis device id (`Vendor-Model-Serial` or similar).
+    pub id: String,
+    /// Physical id (MAC address, USB path).
+    pub physical_id: String,
+    /// Vendor name.
+    pub vendor: String,
+    /// Model name.
+    pub model: String,
+    /// Serial number.
+    pub serial: String,
+    /// `GigEVision`, `USB3Vision` or `Fake`.
+    pub protocol: String,
+    /// Network address (GigE Vision), empty otherwise.
+    pub address: String,
+}
 
 fn owned(p: *const c_char) -> String {
     if p.is_null() {

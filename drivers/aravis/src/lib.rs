@@ -88,7 +88,7 @@ use lamina_drivers::{
     Unusable,
 };
 
-pub use arv::ListedDevice;
+pub use ffi::ListedDevice;
 pub use genicam::{CameraOptions, FrameStats, MonoFormat};
 pub use worker::{AravisCamera, CALL_TIMEOUT};
 

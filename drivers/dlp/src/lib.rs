@@ -108,6 +108,6 @@ pub mod usb;
 
 pub use codec::{Controller, Leds, Status};
 pub use controller::{Dlpc, PatternSequence, PatternSource, SequenceEntry, TriggerOut};
-pub use projector::{DlpProjector, ShowTiming, StoredPattern};
-pub use stored::PatternMap;
+pub use projector::{DlpProjector, ShowTiming};
+pub use stored::{PatternMap, StoredPattern};
 pub use transport::{ScriptedTransport, Step, Transport};

@@ -23,17 +23,8 @@ use lamina_drivers::{DeviceInfo, DeviceRole, DriverError, Pattern, Projector, Re
 
 use crate::codec::Leds;
 use crate::controller::{Dlpc, PatternSequence, PatternSource, SequenceEntry, TriggerOut};
-use crate::stored::PatternMap;
+use crate::stored::{PatternMap, StoredPattern};
 use crate::transport::Transport;
-
-/// Where one lamina pattern lives in the controller's flash.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct StoredPattern {
-    /// Flash image index.
-    pub image_index: u8,
-    /// 1-bit plane 0..=23 of that image.
-    pub bit_plane: u8,
-}
 
 /// Exposure timing and trigger out of the patterns `show` displays.
 #[derive(Clone, Copy, Debug, PartialEq)]

@@ -37,7 +37,15 @@ use lamina_drivers::Pattern;
 use serde::{Deserialize, Serialize};
 
 use crate::codec::Controller;
-use crate::projector::StoredPattern;
+
+/// Where one lamina pattern lives in the controller's flash.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct StoredPattern {
+    /// Flash image index.
+    pub image_index: u8,
+    /// 1-bit plane 0..=23 of that image.
+    pub bit_plane: u8,
+}
 
 /// The map file's format tag.
 pub const FORMAT: &str = "lamina.dlp-patterns/1";

@@ -33,6 +33,16 @@ fn find_in_path(program: &str) -> Option<PathBuf> {
     })
 }
 
+/// `test` as libtest names it in this binary: its module path, without the
+/// crate, then the function (the tests of a crate are one binary, each file a
+/// module of it).
+fn listed_name(test: &str) -> String {
+    match module_path!().split_once("::") {
+        Some((_, module)) => format!("{module}::{test}"),
+        None => test.to_string(),
+    }
+}
+
 /// True in the child (run the test body); in the parent runs the child
 /// under umockdev, asserts it passed, and returns false.
 fn under_umockdev(test: &str, ioctl: &str) -> bool {
@@ -57,7 +67,7 @@ fn under_umockdev(test: &str, ioctl: &str) -> bool {
         .arg(format!("/dev/bus/usb/001/002={}", data(ioctl)))
         .arg("--")
         .arg(exe)
-        .args([test, "--exact", "--nocapture", "--test-threads=1"])
+        .args([&listed_name(test), "--exact", "--nocapture", "--test-threads=1"])
         .env(CHILD, test)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())

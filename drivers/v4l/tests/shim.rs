@@ -28,12 +28,23 @@ fn build_shim() -> PathBuf {
     out
 }
 
+/// `test` as libtest names it in this binary: its module path, without the
+/// crate, then the function (the tests of a crate are one binary, each file a
+/// module of it).
+fn listed_name(test: &str) -> String {
+    match module_path!().split_once("::") {
+        Some((_, module)) => format!("{module}::{test}"),
+        None => test.to_string(),
+    }
+}
+
 fn run_child(test: &str, extra_env: &[(&str, &str)]) -> String {
     let shim = build_shim();
     let mut cmd = Command::new(std::env::current_exe().unwrap());
+    let test = listed_name(test);
     cmd.args([
         "--exact",
-        test,
+        &test,
         "--ignored",
         "--nocapture",
         "--test-threads=1",

@@ -1,0 +1,5 @@
+//! The integration tests of the calibration procedures and artefacts, in one test binary (`autotests = false`
+//! and one `[[test]]` in Cargo.toml): each file is a module of it.
+
+mod artefact;
+mod mock_rig;

@@ -1,0 +1,338 @@
+//! The state the simulated devices share: the rig clock, the pattern on
+//! the mirror, the camera's exposure queue, the stage position and the
+//! trigger board's count, and the pattern renderer with its cache. Leaf of
+//! the devices: they and [`MockRig`](crate::MockRig) import it, it imports
+//! none of them.
+
+use std::collections::{HashMap, VecDeque};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+
+use lamina_drivers::{
+    Camera, CameraConfig, DriverError, Pattern, Projector, Result, Stage, TriggerController,
+    TriggerMode,
+};
+use lamina_solver::Plane;
+use lamina_solver::forward::{ForwardModel, Layer};
+use lamina_solver::pattern::CheckerPattern;
+
+use crate::clock::RigClock;
+use crate::fault::{Fault, FaultKind};
+use crate::scene::{BUILTIN_SIZE, MockScene, SceneError};
+
+/// Device names used in errors.
+pub(crate) const CAMERA: &str = "mock camera";
+pub(crate) const PROJECTOR: &str = "mock projector";
+pub(crate) const STAGE: &str = "mock stage";
+pub(crate) const TRIGGER: &str = "mock trigger";
+
+#[derive(Debug)]
+pub(crate) struct Shared {
+    pub(crate) scene: MockScene,
+    pub(crate) state: Mutex<RigState>,
+    /// Notified whenever an exposure is queued or the camera changes state.
+    pub(crate) changed: Condvar,
+}
+
+impl Shared {
+    pub(crate) fn lock(&self) -> MutexGuard<'_, RigState> {
+        // Every update keeps the state consistent at each step, so a panic
+        // while holding the lock leaves nothing half-done: ignore poisoning.
+        self.state.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// The counts of one exposure of `image` (radiance on the projector
+    /// grid): seen through the camera's alignment with `drift` (camera
+    /// resolution), then through the sensor model.
+    pub(crate) fn sensor_frame(
+        &self,
+        image: &Plane,
+        drift: [f64; 2],
+        exposure_us: u32,
+        gain: f64,
+        frame_id: u64,
+    ) -> Vec<u16> {
+        let scene = &self.scene;
+        if scene.alignment.is_identity(scene.size()) && drift == [0.0, 0.0] {
+            return scene.camera.expose(image, exposure_us, gain, frame_id);
+        }
+        let view = scene.alignment.camera_view(image, drift);
+        scene.camera.expose(&view, exposure_us, gain, frame_id)
+    }
+}
+
+/// What the mock camera looks at.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub enum MockTarget {
+    /// The scene's layered object (through the forward model).
+    #[default]
+    Scene,
+    /// A flat matte white target of this albedo (0..=1), as for
+    /// calibration: the radiance is the projector's illumination times the
+    /// albedo, with no subsurface scattering.
+    WhiteSurface {
+        /// Reflectance, 0..=1.
+        albedo: f32,
+    },
+}
+
+#[derive(Clone, Debug, PartialEq, Eq, Hash)]
+enum PatternKey {
+    Checker {
+        pitch: u32,
+        shift: [i64; 2],
+    },
+    Black,
+    White,
+    Raster {
+        width: u32,
+        height: u32,
+        pixels: Arc<[u8]>,
+    },
+}
+
+/// One exposure waiting in the camera's output queue.
+#[derive(Debug)]
+pub(crate) struct Pending {
+    pub(crate) frame_id: u64,
+    pub(crate) start_ns: u64,
+    pub(crate) ready_ns: u64,
+    pub(crate) image: Arc<Plane>,
+    pub(crate) exposure_us: u32,
+    pub(crate) gain: f64,
+    /// Misalignment drift at the exposure's start, projector px.
+    pub(crate) drift: [f64; 2],
+    /// Held back by a `timeout` fault until a later exposure is queued.
+    pub(crate) held: bool,
+}
+
+#[derive(Debug)]
+pub(crate) struct CamState {
+    pub(crate) config: CameraConfig,
+    pub(crate) mode: Option<TriggerMode>,
+    pub(crate) queue: VecDeque<Pending>,
+    pub(crate) next_frame_id: u64,
+    pub(crate) sensor_free_ns: u64,
+    pub(crate) disconnected: bool,
+    pub(crate) slow: bool,
+}
+
+impl CamState {
+    /// Position and ready time of the next frame `grab` may return.
+    pub(crate) fn deliverable(&self) -> Option<(usize, u64)> {
+        let head = self.queue.front()?;
+        if head.held && self.queue.len() == 1 {
+            return None;
+        }
+        Some((0, head.ready_ns))
+    }
+}
+
+#[derive(Debug)]
+pub(crate) struct StageState {
+    pub(crate) xy_mm: [f64; 2],
+    pub(crate) homed: bool,
+}
+
+#[derive(Debug)]
+pub(crate) struct RigState {
+    pub(crate) clock: RigClock,
+    pub(crate) model: ForwardModel,
+    pub(crate) cache: HashMap<PatternKey, Arc<Plane>>,
+    /// Radiance at the camera under the pattern on the mirror now.
+    pub(crate) current: Arc<Plane>,
+    /// … and under the one before the last `show`.
+    pub(crate) previous: Arc<Plane>,
+    pub(crate) faults: Vec<Fault>,
+    /// Exposure requests since the rig was created (what faults count).
+    pub(crate) requests: u64,
+    pub(crate) camera: CamState,
+    pub(crate) stage: StageState,
+    pub(crate) pulses: u64,
+    pub(crate) pulse_delay_ns: u64,
+    /// Drift injected on top of the scene's `[alignment]`, projector px.
+    pub(crate) injected_drift: [f64; 2],
+    pub(crate) target: MockTarget,
+    pub(crate) gamma: f64,
+}
+
+impl RigState {
+    /// Fails once the camera is disconnected.
+    pub(crate) fn check_connected(&self) -> Result<()> {
+        if self.camera.disconnected {
+            Err(disconnected())
+        } else {
+            Ok(())
+        }
+    }
+
+    /// The noiseless radiance at the camera under `pattern` (cached).
+    pub(crate) fn render(&mut self, pattern: &Pattern) -> Result<Arc<Plane>> {
+        let (w, h) = (self.model.width(), self.model.height());
+        let key = match pattern {
+            Pattern::Checker { pitch_px, shift_px } => {
+                if *pitch_px == 0 {
+                    return Err(DriverError::InvalidSetting {
+                        device: PROJECTOR.into(),
+                        reason: "checker pitch 0 (must be >= 1)".into(),
+                    });
+                }
+                let reduced = CheckerPattern {
+                    pitch_px: *pitch_px,
+                    shift_px: *shift_px,
+                }
+                .reduced_shift();
+                PatternKey::Checker {
+                    pitch: *pitch_px,
+                    shift: reduced,
+                }
+            }
+            Pattern::Black => PatternKey::Black,
+            Pattern::White => PatternKey::White,
+            Pattern::Raster {
+                width,
+                height,
+                pixels,
+            } => {
+                if (*width as usize, *height as usize) != (w, h) || pixels.len() != w * h {
+                    return Err(DriverError::InvalidSetting {
+                        device: PROJECTOR.into(),
+                        reason: format!(
+                            "raster {width}x{height} with {} pixels for a {w}x{h} projector",
+                            pixels.len()
+                        ),
+                    });
+                }
+                PatternKey::Raster {
+                    width: *width,
+                    height: *height,
+                    pixels: Arc::clone(pixels),
+                }
+            }
+        };
+        if let Some(img) = self.cache.get(&key) {
+            return Ok(Arc::clone(img));
+        }
+        if let MockTarget::WhiteSurface { albedo } = self.target {
+            let illum = |x: usize, y: usize| -> f32 {
+                match &key {
+                    PatternKey::Checker { pitch, shift } => Pattern::Checker {
+                        pitch_px: *pitch,
+                        shift_px: *shift,
+                    }
+                    .level(x as u32, y as u32),
+                    PatternKey::Black => 0.0,
+                    PatternKey::White => 1.0,
+                    PatternKey::Raster { pixels, .. } => {
+                        (f32::from(pixels[y * w + x]) / 255.0).powf(self.gamma as f32)
+                    }
+                }
+            };
+            let img = Arc::new(Plane::from_fn(w, h, |x, y| albedo * illum(x, y)));
+            self.cache.insert(key, Arc::clone(&img));
+            return Ok(img);
+        }
+        let img = match &key {
+            PatternKey::Checker { pitch, shift } => self.model.render(&CheckerPattern {
+                pitch_px: *pitch,
+                shift_px: *shift,
+            }),
+            PatternKey::Black => Plane::zeros(w, h),
+            PatternKey::White => self.model.render_uniform(1.0),
+            PatternKey::Raster { pixels, .. } => {
+                let g = self.gamma as f32;
+                let illum = Plane::from_vec(
+                    w,
+                    h,
+                    pixels
+                        .iter()
+                        .map(|&v| (f32::from(v) / 255.0).powf(g))
+                        .collect(),
+                )
+                .expect("size checked");
+                self.model
+                    .render_illumination(&illum)
+                    .map_err(|e| DriverError::InvalidSetting {
+                        device: PROJECTOR.into(),
+                        reason: e.to_string(),
+                    })?
+            }
+        };
+        let img = Arc::new(img);
+        self.cache.insert(key, Arc::clone(&img));
+        Ok(img)
+    }
+
+    /// Latches `image` on the mirror.
+    pub(crate) fn latch(&mut self, image: Arc<Plane>) {
+        self.previous = std::mem::replace(&mut self.current, image);
+    }
+
+    /// One exposure request (software trigger, hardware pulse or free-run
+    /// grab) with the exposure starting at `start_ns` or when the sensor is
+    /// free, applying the faults.
+    pub(crate) fn request_exposure(&mut self, scene: &MockScene, start_ns: u64) -> Result<()> {
+        self.check_connected()?;
+        let index = self.requests;
+        self.requests += 1;
+        let fires = |kind: FaultKind| {
+            self.faults
+                .iter()
+                .any(|f| f.kind == kind && f.applies_at(index))
+        };
+        if fires(FaultKind::Disconnect) {
+            self.camera.disconnected = true;
+            self.camera.queue.clear();
+            return Err(disconnected());
+        }
+        if fires(FaultKind::Slow) {
+            self.camera.slow = true;
+        }
+        if fires(FaultKind::IgnoreTrigger) {
+            return Ok(());
+        }
+        let (drop, stale, held) = (
+            fires(FaultKind::Drop),
+            fires(FaultKind::Stale),
+            fires(FaultKind::Timeout),
+        );
+        let cam = &mut self.camera;
+        let frame_id = cam.next_frame_id;
+        cam.next_frame_id += 1;
+        let start = start_ns.max(cam.sensor_free_ns);
+        let mut readout_ns = scene.timing.readout_us * 1_000;
+        if cam.slow {
+            readout_ns *= FaultKind::SLOW_FACTOR;
+        }
+        let exposure_us = cam.config.exposure_us;
+        let ready = start + u64::from(exposure_us) * 1_000 + readout_ns;
+        cam.sensor_free_ns = ready;
+        if drop {
+            return Ok(());
+        }
+        let image = if stale {
+            Arc::clone(&self.previous)
+        } else {
+            Arc::clone(&self.current)
+        };
+        let drift = scene.alignment.drift_at(start, self.injected_drift);
+        let cam = &mut self.camera;
+        cam.queue.push_back(Pending {
+            frame_id,
+            start_ns: start,
+            ready_ns: ready,
+            image,
+            exposure_us,
+            gain: cam.config.gain,
+            drift,
+            held,
+        });
+        Ok(())
+    }
+}
+
+pub(crate) fn disconnected() -> DriverError {
+    DriverError::Disconnected {
+        device: CAMERA.into(),
+        reason: "injected fault: the camera link is down".into(),
+    }
+}

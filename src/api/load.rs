@@ -1,0 +1,41 @@
+//! How handlers reach the store: the hop to a blocking thread (SQLite and
+//! files never run on the async runtime), the job-id check and loading a job.
+//! A leaf of the API's modules: the router and the event stream use it.
+
+use std::str::FromStr;
+use std::sync::Arc;
+
+use axum::http::StatusCode;
+
+use super::error::ApiError;
+use crate::daemon::Daemon;
+use crate::store::{JobId, JobRecord};
+
+/// Runs `f` on a blocking thread.
+pub(super) async fn blocking<T: Send + 'static>(
+    f: impl FnOnce() -> Result<T, ApiError> + Send + 'static,
+) -> Result<T, ApiError> {
+    tokio::task::spawn_blocking(f)
+        .await
+        .map_err(|e| ApiError::internal(format!("worker failed: {e}")))?
+}
+
+pub(super) fn parse_id(raw: &str) -> Result<JobId, ApiError> {
+    JobId::from_str(raw).map_err(|_| {
+        ApiError::new(
+            StatusCode::BAD_REQUEST,
+            "bad_job_id",
+            "a capture id is 1 to 64 characters of a-z, 0-9 and '-'",
+        )
+    })
+}
+
+/// The job `raw` names, or 400 (not an id) / 404 (no such job).
+pub(super) async fn load(d: &Arc<Daemon>, raw: &str) -> Result<JobRecord, ApiError> {
+    let id = parse_id(raw)?;
+    let d2 = d.clone();
+    let shown = id.clone();
+    blocking(move || d2.store.get(&id).map_err(ApiError::from))
+        .await?
+        .ok_or_else(|| ApiError::not_found(format!("no capture '{shown}'")))
+}

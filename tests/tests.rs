@@ -1,0 +1,18 @@
+//! The end-to-end tests of the `lamina` binary, in one test binary (as
+//! ripgrep does: `autotests = false` and one `[[test]]` in Cargo.toml), so a
+//! build links the daemon's dependency tree into one test executable instead
+//! of seven. Each module is one area; run one with
+//! `cargo test --test integration daemon::`.
+
+mod common;
+
+#[cfg(feature = "aravis")]
+mod aravis;
+mod calibration;
+mod cli;
+mod daemon;
+#[cfg(feature = "dlp-usb")]
+mod dlp_capture;
+#[cfg(feature = "dlp-usb")]
+mod dlp_replay;
+mod hardware;
