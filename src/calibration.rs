@@ -370,7 +370,7 @@ impl Calibrations {
         gain: f64,
         created: &str,
     ) -> Result<Artefact, Failure> {
-        let software = format!("lamina {}", env!("CARGO_PKG_VERSION"));
+        let software = crate::SOFTWARE.to_string();
         let mut artefact = Artefact::new(req.kind, created, &software, self.identity.clone());
         match req.kind {
             ArtefactKind::Align => {

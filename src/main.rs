@@ -26,6 +26,10 @@ mod rig;
 mod sequencer;
 mod store;
 
+/// This program's name and version, as results, manifests and calibrations
+/// record it.
+pub const SOFTWARE: &str = concat!("lamina ", env!("CARGO_PKG_VERSION"));
+
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 

@@ -180,3 +180,96 @@ fn align_capture_restart_and_reject_bad_artefacts() {
         (409, Some("calibration_required"))
     );
 }
+
+/// The misaligned rig of [`SCENE`] with a second layer and a camera with a
+/// dark offset and its non-uniformity: frames carry an offset that only the
+/// capture's dark frame removes.
+fn two_layer_scene_with_dark_offset() -> String {
+    format!(
+        "{SCENE}[[layer]]\nimage = \"builtin:5\"\ndepth_t = 15.0\n\
+         [camera]\ndark_e = 400.0\ndsnu_e = 40.0\nprnu = 0.01\n"
+    )
+}
+
+/// One solve path: a capture the daemon took on a misaligned rig (alignment
+/// and field applied, a dark frame taken) and solved, then `lamina solve` on
+/// a copy of its directory: bit-identical slices and the same depths as the
+/// daemon's `results/`, for `--method model` and `--method hfi`. Without the
+/// dark frame applied offline as the daemon applies it, the slices differ.
+#[test]
+fn lamina_solve_of_a_stored_capture_gives_the_daemons_slices_bit_for_bit() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let data = tmp.path().join("data");
+    let scene = tmp.path().join("scene.toml");
+    std::fs::write(&scene, two_layer_scene_with_dark_offset()).unwrap();
+    let served = Served::start(&cache, &data, &["--mock-scene", scene.to_str().unwrap()]);
+    let (code, al) = post(&served, "/api/v1/calibrations", r#"{"kind": "align"}"#);
+    assert_eq!(code, 201, "{al}");
+    let (code, fl) = post(
+        &served,
+        "/api/v1/calibrations",
+        r#"{"kind": "field", "frames": 4}"#,
+    );
+    assert_eq!(code, 201, "{fl}");
+
+    for method in ["model", "hfi"] {
+        let body = format!(
+            r#"{{"dark_frame": true, "solve": {{"depths": [5, 15], "method": "{method}"}}}}"#
+        );
+        let (code, v) = post(&served, "/api/v1/captures", &body);
+        assert_eq!(code, 202, "{v}");
+        let id = v["id"].as_str().unwrap().to_string();
+        let done = served.wait(&id);
+        assert_eq!(done["state"], "done", "{done}");
+        let daemon_dir = data.join("captures").join(&id);
+        let manifest = common::read_json(&daemon_dir.join("manifest.json"));
+        let kinds: Vec<&str> = manifest["frames"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|f| f["kind"].as_str().unwrap_or("pattern"))
+            .collect();
+        assert_eq!(kinds.iter().filter(|k| **k == "dark").count(), 1, "{kinds:?}");
+        let dark = common::read_image(&daemon_dir.join(
+            manifest["frames"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|f| f["kind"] == "dark")
+                .unwrap()["file"]
+                .as_str()
+                .unwrap(),
+        ));
+        let mean_dark = dark.2.iter().map(|&v| f64::from(v)).sum::<f64>() / dark.2.len() as f64;
+        assert!(mean_dark > 100.0, "the dark frame holds the offset: {mean_dark}");
+
+        let copy = tmp.path().join(format!("copy-{method}"));
+        common::copy_dir(&daemon_dir, &copy);
+        std::fs::remove_dir_all(copy.join("results")).unwrap();
+        common::solve(
+            &cache,
+            &copy,
+            &["--depths", "5,15", "--method", method],
+        );
+        let daemon_summary = common::read_json(&daemon_dir.join("results/summary.json"));
+        let offline_summary = common::read_json(&copy.join("results/summary.json"));
+        assert_eq!(
+            daemon_summary["depths"], offline_summary["depths"],
+            "{method}: depths"
+        );
+        for i in 0..2 {
+            let name = format!("results/slice_{i}.tiff");
+            let daemon_bytes = std::fs::read(daemon_dir.join(&name)).unwrap();
+            let offline_bytes = std::fs::read(copy.join(&name)).unwrap();
+            assert!(
+                daemon_bytes == offline_bytes,
+                "{method}: {name} differs between the daemon and lamina solve"
+            );
+        }
+        eprintln!(
+            "{method}: lamina solve reproduced the daemon's slices bit for bit (depths {})",
+            offline_summary["depths"]
+        );
+    }
+}

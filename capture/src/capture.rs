@@ -98,6 +98,33 @@ impl CaptureDir {
             .map(|(i, e)| self.read_frame(i).map(|p| (e.pattern(), p)))
     }
 
+    /// The pattern frames as the solver takes them, in manifest order: each
+    /// one [`dark_corrected`] by the last dark frame stored before it (none:
+    /// as stored). This is what the daemon pushed into its pipeline while it
+    /// took the capture, so `lamina solve` of a stored capture sees the same
+    /// frames the daemon solved.
+    pub fn solver_frames(&self) -> impl Iterator<Item = Result<(CheckerPattern, Plane)>> + '_ {
+        let mut dark: Option<Plane> = None;
+        self.manifest
+            .frames
+            .iter()
+            .enumerate()
+            .filter_map(move |(i, e)| match e.kind {
+                FrameKind::Dark => match self.read_frame(i) {
+                    Ok(plane) => {
+                        dark = Some(plane);
+                        None
+                    }
+                    Err(err) => Some(Err(err)),
+                },
+                FrameKind::Flat => None,
+                FrameKind::Pattern => Some(
+                    self.read_frame(i)
+                        .map(|p| (e.pattern(), dark_corrected(p, dark.as_ref()))),
+                ),
+            })
+    }
+
     /// All ground-truth layers `(depth_t, radiance)` (empty for real captures).
     pub fn read_truth(&self) -> Result<Vec<(f64, Plane)>> {
         self.manifest
@@ -329,4 +356,19 @@ fn ensure_parent(path: &Path) -> Result<()> {
         Some(parent) => std::fs::create_dir_all(parent).map_err(|e| CaptureError::io(parent, e)),
         None => Ok(()),
     }
+}
+
+
+/// A pattern frame prepared for the separation (Eq. 6) and the model fit:
+/// `frame − dark` per pixel, clamped at 0 (a dark frame is the projector
+/// black: the camera's offset and the scene's ambient light). The one place
+/// lamina prepares a frame for the solver: the daemon's recorder and
+/// [`CaptureDir::solver_frames`] (hence `lamina solve`) both call it.
+pub fn dark_corrected(mut frame: Plane, dark: Option<&Plane>) -> Plane {
+    if let Some(dark) = dark {
+        for (value, offset) in frame.data.iter_mut().zip(&dark.data) {
+            *value = (*value - offset).max(0.0);
+        }
+    }
+    frame
 }

@@ -5,10 +5,16 @@
 //! - [`CaptureDir`] opens a capture and streams its frames as
 //!   [`Plane`](lamina_solver::Plane)s with their
 //!   [`CheckerPattern`](lamina_solver::pattern::CheckerPattern)s.
+//!   [`CaptureDir::solver_frames`] gives them as the solver takes them,
+//!   prepared by [`dark_corrected`] as the daemon prepares them.
 //! - [`CaptureWriter`] writes one, frame by frame, manifest last.
 //! - [`read_plane`], [`write_tiff_f32`], [`write_tiff_u16`], [`write_png_u16`],
 //!   [`write_png_u8_preview`], [`robust_range`]: single images.
-//! - [`write_slice`], [`write_depth_profile`], [`write_thickness`]: results.
+//! - [`write_results`] writes a solve's whole `results/` directory (slices,
+//!   depth profile, thickness, the typed [`Summary`]) and swaps it in
+//!   atomically; [`read_summary`] reads the summary back. The daemon and
+//!   `lamina solve` write through it, the API reads through it.
+//! - [`write_slice`], [`write_depth_profile`], [`write_thickness`]: single results.
 //! - [`write_atomic`]: temp file, fsync, rename, fsync the directory.
 //! - [`CaptureError`]: every error names its file and has a stable
 //!   [`code`](CaptureError::code) and a [`help`](CaptureError::help) text.
@@ -62,15 +68,17 @@ mod error;
 mod image_io;
 mod manifest;
 mod results;
+mod run_results;
 
 pub use atomic::write_atomic;
-pub use capture::{CaptureDir, CaptureWriter, FrameFormat, MANIFEST_FILE};
+pub use capture::{CaptureDir, CaptureWriter, FrameFormat, MANIFEST_FILE, dark_corrected};
 pub use error::{CaptureError, Result};
 pub use image_io::{
     decode_plane, quantize_u16, read_plane, read_radiance, robust_range, write_png_u8_preview,
     write_png_u16, write_tiff_f32, write_tiff_u16,
 };
 pub use manifest::{FrameEntry, FrameKind, Manifest, TruthEntry};
+pub use run_results::{SUMMARY_FILE, Summary, TruthScore, read_summary, truth_scores, write_results};
 pub use results::{
     DepthProfile, depth_profile_svg, thickness_image, viridis, write_depth_profile, write_slice,
     write_thickness,

@@ -2,19 +2,17 @@
 //! over the state they share ([`crate::state`]).
 
 use std::collections::{HashMap, VecDeque};
-use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::sync::{Arc, Condvar, Mutex};
 
 use lamina_drivers::{
-    Camera, CameraConfig, DriverError, Pattern, Projector, Result, Stage, TriggerController,
-    TriggerMode,
+    Camera, CameraConfig, Pattern, Projector, Result, Stage, TriggerController,
 };
 use lamina_solver::Plane;
 use lamina_solver::forward::{ForwardModel, Layer};
-use lamina_solver::pattern::CheckerPattern;
 
 use crate::camera::MockCamera;
 use crate::clock::RigClock;
-use crate::fault::{Fault, FaultKind};
+use crate::fault::Fault;
 use crate::projector::MockProjector;
 use crate::scene::{BUILTIN_SIZE, MockScene, SceneError};
 use crate::stage::MockStage;

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use lamina_solver::forward::Layer;
 use lamina_solver::textures::{TEXTURE_COUNT, texture};
 use lamina_solver::{Medium, Plane, SolverError};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::alignment::Alignment;
 use crate::clock::Timing;

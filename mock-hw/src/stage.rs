@@ -1,13 +1,11 @@
-//! [`MockStage`] and its [`StageModel`]: an XY stage with travel limits, a
+//! [`MockStage`] (mechanics: [`StageModel`](crate::StageModel)): an XY stage with travel limits, a
 //! speed, and homing before moves.
 
 use std::sync::Arc;
 
 use lamina_drivers::{DeviceInfo, DeviceRole, DriverError, Position, Result, Stage};
-use serde::{Deserialize, Serialize};
 
 use crate::info::info;
-use crate::scene::StageModel;
 use crate::state::{STAGE, Shared};
 
 /// The simulated stage (from [`MockRig::stage`](crate::MockRig::stage)).

@@ -8,16 +8,15 @@ use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 
 use lamina_drivers::{
-    Camera, CameraConfig, DriverError, Pattern, Projector, Result, Stage, TriggerController,
-    TriggerMode,
+    CameraConfig, DriverError, Pattern, Result, TriggerMode,
 };
 use lamina_solver::Plane;
-use lamina_solver::forward::{ForwardModel, Layer};
+use lamina_solver::forward::ForwardModel;
 use lamina_solver::pattern::CheckerPattern;
 
 use crate::clock::RigClock;
 use crate::fault::{Fault, FaultKind};
-use crate::scene::{BUILTIN_SIZE, MockScene, SceneError};
+use crate::scene::MockScene;
 
 /// Device names used in errors.
 pub(crate) const CAMERA: &str = "mock camera";
@@ -76,7 +75,7 @@ pub enum MockTarget {
 }
 
 #[derive(Clone, Debug, PartialEq, Eq, Hash)]
-enum PatternKey {
+pub(crate) enum PatternKey {
     Checker {
         pitch: u32,
         shift: [i64; 2],

@@ -28,9 +28,9 @@ use utoipa::{IntoParams, OpenApi, ToSchema};
 
 use crate::daemon::{Daemon, Wake};
 use crate::sequencer::plan::{CaptureRequest, SolveRequest};
-use crate::store::{JobId, JobRecord, JobState};
+use crate::store::{JobRecord, JobState};
 use error::{ApiError, ErrorBody};
-use load::{blocking, load, parse_id};
+use load::{blocking, load};
 
 /// JSON body extractor whose rejections are [`ApiError`]s.
 #[derive(Debug, FromRequest)]
@@ -206,19 +206,16 @@ fn status_of(d: &Daemon, r: JobRecord) -> CaptureStatus {
     let mut depth_profile = None;
     if r.state == JobState::Done {
         let results = d.store.capture_dir(&r.id).join("results");
-        if let Ok(text) = std::fs::read_to_string(results.join("summary.json")) {
-            if let Ok(v) = serde_json::from_str::<serde_json::Value>(&text) {
-                let n = v["slices"].as_array().map_or(0, Vec::len);
-                for i in 0..n {
-                    slices.push(format!("{base}/slices/{i}.tiff"));
-                    slices.push(format!("{base}/slices/{i}.png"));
-                }
-                result = Some(serde_json::json!({
-                    "depths": v["depths"],
-                    "truth_zncc": v["truth_zncc"],
-                    "seconds": v["seconds"],
-                }));
+        if let Ok(summary) = lamina_capture::read_summary(&results) {
+            for i in 0..summary.slices.len() {
+                slices.push(format!("{base}/slices/{i}.tiff"));
+                slices.push(format!("{base}/slices/{i}.png"));
             }
+            result = Some(serde_json::json!({
+                "depths": summary.depths,
+                "truth_zncc": summary.truth_zncc,
+                "seconds": summary.seconds,
+            }));
         }
         if results.join("depth_profile.json").exists() {
             depth_profile = Some(format!("{base}/depth-profile"));

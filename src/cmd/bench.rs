@@ -213,7 +213,7 @@ pub fn run(args: Args) -> Result<()> {
     let machine = machine_info();
     if args.json {
         let out = json!({
-            "software": format!("lamina {}", env!("CARGO_PKG_VERSION")),
+            "software": crate::SOFTWARE,
             "size": n,
             "machine": machine,
             "memory_note": "peak_mb: VmHWM of the case's child process; solve_peak_increase_mb: VmHWM during the solve (reset via /proc/self/clear_refs before it) minus VmRSS before the first push, frames already resident",

@@ -7,7 +7,6 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use lamina_capture::CaptureDir;
 use lamina_solver::Medium;
-use lamina_solver::metrics::zncc;
 use lamina_solver::pipeline::{
     DepthChoice, Method, Pipeline, SelectMethod, SolveOptions, SolveOutput,
 };
@@ -203,7 +202,8 @@ pub fn run(args: Args) -> Result<()> {
     let started = Instant::now();
     let mut pipeline = Pipeline::new(medium, opts.clone())?;
     let read_bar = bars.counter(capture.frame_count() as u64, "reading frames");
-    for item in capture.frames() {
+    // Dark-corrected as the daemon corrected them while it took the capture.
+    for item in capture.solver_frames() {
         let (pattern, frame) = item?;
         pipeline.push(pattern, frame)?;
         read_bar.inc(1);
@@ -214,130 +214,16 @@ pub fn run(args: Args) -> Result<()> {
     bars.finish();
     let elapsed = started.elapsed().as_secs_f64();
     let truth = capture.read_truth()?;
-    let scores = write_results(&out_dir, &output, &truth, &opts, elapsed)?;
-    print_summary(&args.dir, &out_dir, &output, &truth, &scores, elapsed);
+    let summary = lamina_capture::write_results(
+        &out_dir,
+        &output,
+        &truth,
+        &opts,
+        elapsed,
+        crate::SOFTWARE,
+    )?;
+    print_summary(&args.dir, &out_dir, &output, &truth, &summary.truth_zncc, elapsed);
     Ok(())
-}
-
-/// ZNCC of each truth layer against the slice at the nearest recovered depth.
-pub fn truth_scores(
-    output: &SolveOutput,
-    truth: &[(f64, lamina_solver::Plane)],
-) -> Vec<(f64, f64, f64)> {
-    truth
-        .iter()
-        .filter_map(|(t, plane)| {
-            let (i, _) = output
-                .depths
-                .iter()
-                .enumerate()
-                .min_by(|a, b| (a.1 - t).abs().total_cmp(&(b.1 - t).abs()))?;
-            plane
-                .same_size(&output.slices[i])
-                .then(|| (*t, output.depths[i], zncc(plane, &output.slices[i])))
-        })
-        .collect()
-}
-
-pub fn write_results(
-    out: &Path,
-    output: &SolveOutput,
-    truth: &[(f64, lamina_solver::Plane)],
-    opts: &SolveOptions,
-    elapsed: f64,
-) -> Result<Vec<(f64, f64, f64)>> {
-    // Everything is written into a staging directory beside `out`, which then
-    // replaces `out` in two renames: a failed solve leaves earlier results as they
-    // were, and no stale file of an earlier run (more slices, a thickness map)
-    // survives next to the new summary.
-    let staging = sibling(out, "partial");
-    if staging.exists() {
-        std::fs::remove_dir_all(&staging)
-            .with_context(|| format!("removing stale {}", staging.display()))?;
-    }
-    std::fs::create_dir_all(&staging).with_context(|| format!("creating {}", staging.display()))?;
-    let written = write_results_into(&staging, output, truth, opts, elapsed);
-    if let Err(e) = written {
-        let _ = std::fs::remove_dir_all(&staging);
-        return Err(e);
-    }
-    let old = sibling(out, "old");
-    if old.exists() {
-        std::fs::remove_dir_all(&old)
-            .with_context(|| format!("removing stale {}", old.display()))?;
-    }
-    if out.exists() {
-        std::fs::rename(out, &old)
-            .with_context(|| format!("moving the earlier {} aside", out.display()))?;
-    }
-    std::fs::rename(&staging, out)
-        .with_context(|| format!("moving the new results to {}", out.display()))?;
-    if let Some(parent) = out.parent() {
-        if let Ok(d) = std::fs::File::open(if parent.as_os_str().is_empty() {
-            Path::new(".")
-        } else {
-            parent
-        }) {
-            let _ = d.sync_all();
-        }
-    }
-    if old.exists() {
-        std::fs::remove_dir_all(&old).with_context(|| format!("removing {}", old.display()))?;
-    }
-    written
-}
-
-/// `DIR/results` → `DIR/.results.<tag>`.
-fn sibling(out: &Path, tag: &str) -> PathBuf {
-    let name = out
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "results".into());
-    out.with_file_name(format!(".{name}.{tag}"))
-}
-
-fn write_results_into(
-    out: &Path,
-    output: &SolveOutput,
-    truth: &[(f64, lamina_solver::Plane)],
-    opts: &SolveOptions,
-    elapsed: f64,
-) -> Result<Vec<(f64, f64, f64)>> {
-    let summary_path = out.join("summary.json");
-    for (i, s) in output.slices.iter().enumerate() {
-        lamina_capture::write_slice(out, i, s)?;
-    }
-    if let Some(p) = &output.profile {
-        let profile = lamina_capture::DepthProfile {
-            candidates: p.candidates.clone(),
-            score: p.score.clone(),
-            score_name: output.profile_score.clone(),
-            selected: p.selected_depths(),
-            method: format!("{:?}", opts.select).to_lowercase(),
-            extra: serde_json::json!({ "smoothed": p.smoothed }),
-        };
-        lamina_capture::write_depth_profile(out, &profile)?;
-    }
-    if let Some(t) = &output.thickness {
-        lamina_capture::write_thickness(out, t)?;
-    }
-    let scores = truth_scores(output, truth);
-    let summary = serde_json::json!({
-        "depths": output.depths,
-        "slices": (0..output.slices.len()).map(|i| format!("slice_{i}.tiff")).collect::<Vec<_>>(),
-        "method": format!("{:?}", opts.method).to_lowercase(),
-        "select": match opts.depths { DepthChoice::Auto => format!("{:?}", opts.select).to_lowercase(), _ => "given".into() },
-        "seconds": elapsed,
-        "truth_zncc": scores.iter().map(|(t, d, z)| serde_json::json!({"truth_depth": t, "slice_depth": d, "zncc": z})).collect::<Vec<_>>(),
-        "diagnostics": output.diagnostics,
-        "software": format!("lamina {}", env!("CARGO_PKG_VERSION")),
-    });
-    lamina_capture::write_atomic(
-        &summary_path,
-        serde_json::to_string_pretty(&summary)?.as_bytes(),
-    )
-    .with_context(|| format!("writing {}", summary_path.display()))?;
-    Ok(scores)
 }
 
 fn print_summary(
@@ -345,7 +231,7 @@ fn print_summary(
     out: &Path,
     output: &SolveOutput,
     truth: &[(f64, lamina_solver::Plane)],
-    scores: &[(f64, f64, f64)],
+    scores: &[lamina_capture::TruthScore],
     elapsed: f64,
 ) {
     println!("capture   {}", dir.display());
@@ -367,7 +253,8 @@ fn print_summary(
         );
     }
     if !truth.is_empty() {
-        for (t, d, z) in scores {
+        for score in scores {
+            let (t, d, z) = (score.truth_depth, score.slice_depth, score.zncc);
             println!("truth     T={t:<6.2} vs slice T={d:<6.2} ZNCC {z:.4}");
         }
     }

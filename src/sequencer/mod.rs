@@ -480,7 +480,7 @@ fn capture(
             .map_err(|e| job_error(e.code(), e.to_string()))?;
     }
     writer.set_metadata(json!({
-        "software": format!("lamina {}", env!("CARGO_PKG_VERSION")),
+        "software": crate::SOFTWARE,
         "job": id.as_str(),
         "label": settings.label,
         "rig": { "kind": rig.kind, "devices": rig.devices },
@@ -717,12 +717,7 @@ fn record_stack(
             PlannedKind::Flat => {}
             PlannedKind::Pattern => {
                 if let Some(p) = rec.pipeline.as_mut() {
-                    let mut plane = plane;
-                    if let Some(d) = dark.as_ref() {
-                        for (v, o) in plane.data.iter_mut().zip(&d.data) {
-                            *v = (*v - o).max(0.0);
-                        }
-                    }
+                    let plane = lamina_capture::dark_corrected(plane, dark.as_ref());
                     p.push(t.planned.checker.expect("checker"), plane)
                         .map_err(|e| job_error(e.code(), e.to_string()))?;
                 }

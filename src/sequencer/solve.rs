@@ -140,19 +140,20 @@ fn solve(daemon: &Arc<Daemon>, task: SolveTask) -> Result<serde_json::Value, Job
         .and_then(|c| c.read_truth())
         .map_err(|e| err(e.code(), e.to_string()))?;
     let elapsed = started.elapsed().as_secs_f64();
-    let scores = crate::cmd::solve::write_results(
+    let summary = lamina_capture::write_results(
         &task.dir.join("results"),
         &output,
         &truth,
         &options,
         elapsed,
+        crate::SOFTWARE,
     )
-    .map_err(|e| err("results_write_failed", format!("{e:#}")))?;
+    .map_err(|e| err("results_write_failed", e.to_string()))?;
     Ok(json!({
         "solved": true,
-        "depths": output.depths,
-        "slices": output.slices.len(),
-        "seconds": elapsed,
-        "truth_zncc": scores.iter().map(|(t, d, z)| json!({"truth_depth": t, "slice_depth": d, "zncc": z})).collect::<Vec<_>>(),
+        "depths": summary.depths,
+        "slices": summary.slices.len(),
+        "seconds": summary.seconds,
+        "truth_zncc": summary.truth_zncc,
     }))
 }

@@ -1,0 +1,200 @@
+//! A solve's `results/` directory as a whole: the typed [`Summary`]
+//! (`summary.json`), [`write_results`], which writes a solve's slices, depth
+//! profile, thickness map and summary and swaps them in atomically, and
+//! [`read_summary`]. The daemon's solver thread and `lamina solve` write
+//! through [`write_results`]; the HTTP API reads through [`read_summary`], so
+//! the format is defined once, here.
+//!
+//! ```text
+//! results/summary.json        Summary
+//! results/slice_<i>.tiff      slice i (32-bit float), shallow to deep
+//! results/slice_<i>.png       its 8-bit preview
+//! results/depth_profile.json  (+ .svg) what the depth selection scored
+//! results/thickness.tiff      (+ .png) the relative thickness map, if asked
+//! ```
+
+use std::path::{Path, PathBuf};
+
+use lamina_solver::Plane;
+use lamina_solver::metrics::zncc;
+use lamina_solver::pipeline::{DepthChoice, SolveOptions, SolveOutput};
+use serde::{Deserialize, Serialize};
+
+use crate::atomic::{sync_dir, write_atomic};
+use crate::error::{CaptureError, Result};
+use crate::results::{DepthProfile, write_depth_profile, write_slice, write_thickness};
+
+/// The summary file's name in a results directory.
+pub const SUMMARY_FILE: &str = "summary.json";
+
+/// `results/summary.json`: what a solve found and how.
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
+pub struct Summary {
+    /// The depths of the slices, optical depth `T`, shallow to deep.
+    pub depths: Vec<f64>,
+    /// The slice files, in the order of `depths`.
+    pub slices: Vec<String>,
+    /// How the slices were recovered (`model`, `hfi`).
+    pub method: String,
+    /// How the depths were chosen (`model`, `paper`, or `given`).
+    pub select: String,
+    /// Wall time of the solve, s.
+    pub seconds: f64,
+    /// ZNCC of each ground-truth layer against the slice at the nearest
+    /// depth (simulated captures only).
+    pub truth_zncc: Vec<TruthScore>,
+    /// The solver's diagnostics (free JSON).
+    #[serde(default)]
+    pub diagnostics: serde_json::Value,
+    /// `lamina <version>`.
+    pub software: String,
+}
+
+/// One ground-truth layer against the slice nearest its depth.
+#[derive(Serialize, Deserialize, Debug, Clone, Copy, PartialEq)]
+pub struct TruthScore {
+    /// The layer's depth.
+    pub truth_depth: f64,
+    /// The depth of the slice it is scored against.
+    pub slice_depth: f64,
+    /// Their zero-normalised cross-correlation.
+    pub zncc: f64,
+}
+
+/// ZNCC of each truth layer against the slice at the nearest recovered depth.
+pub fn truth_scores(output: &SolveOutput, truth: &[(f64, Plane)]) -> Vec<TruthScore> {
+    truth
+        .iter()
+        .filter_map(|(t, plane)| {
+            let (i, _) = output
+                .depths
+                .iter()
+                .enumerate()
+                .min_by(|a, b| (a.1 - t).abs().total_cmp(&(b.1 - t).abs()))?;
+            plane.same_size(&output.slices[i]).then(|| TruthScore {
+                truth_depth: *t,
+                slice_depth: output.depths[i],
+                zncc: zncc(plane, &output.slices[i]),
+            })
+        })
+        .collect()
+}
+
+/// Writes a solve's results into `out` (normally `<capture>/results`).
+///
+/// Everything is written into a staging directory beside `out`, which then
+/// replaces `out` in two renames: a failed write leaves earlier results as
+/// they were, and no stale file of an earlier run (more slices, a thickness
+/// map) survives next to the new summary. `software` is the writer's name
+/// and version (`lamina 0.1.0`). Returns the summary written.
+pub fn write_results(
+    out: &Path,
+    output: &SolveOutput,
+    truth: &[(f64, Plane)],
+    options: &SolveOptions,
+    seconds: f64,
+    software: &str,
+) -> Result<Summary> {
+    let staging = sibling(out, "partial");
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |e| CaptureError::io(&path, e)
+    };
+    if staging.exists() {
+        std::fs::remove_dir_all(&staging).map_err(io(&staging))?;
+    }
+    std::fs::create_dir_all(&staging).map_err(io(&staging))?;
+    let written = write_into(&staging, output, truth, options, seconds, software);
+    if written.is_err() {
+        let _ = std::fs::remove_dir_all(&staging);
+        return written;
+    }
+    let old = sibling(out, "old");
+    if old.exists() {
+        std::fs::remove_dir_all(&old).map_err(io(&old))?;
+    }
+    if out.exists() {
+        std::fs::rename(out, &old).map_err(io(out))?;
+    }
+    std::fs::rename(&staging, out).map_err(io(out))?;
+    if let Some(parent) = out.parent() {
+        let parent = if parent.as_os_str().is_empty() {
+            Path::new(".")
+        } else {
+            parent
+        };
+        sync_dir(parent).map_err(io(parent))?;
+    }
+    if old.exists() {
+        std::fs::remove_dir_all(&old).map_err(io(&old))?;
+    }
+    written
+}
+
+/// Reads `results/summary.json`.
+pub fn read_summary(results: &Path) -> Result<Summary> {
+    let path = results.join(SUMMARY_FILE);
+    let text = std::fs::read_to_string(&path).map_err(|e| CaptureError::io(&path, e))?;
+    serde_json::from_str(&text).map_err(|e| CaptureError::BadManifest {
+        path,
+        reason: e.to_string(),
+    })
+}
+
+/// `DIR/results` → `DIR/.results.<tag>`.
+fn sibling(out: &Path, tag: &str) -> PathBuf {
+    let name = out
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "results".into());
+    out.with_file_name(format!(".{name}.{tag}"))
+}
+
+fn write_into(
+    out: &Path,
+    output: &SolveOutput,
+    truth: &[(f64, Plane)],
+    options: &SolveOptions,
+    seconds: f64,
+    software: &str,
+) -> Result<Summary> {
+    for (i, s) in output.slices.iter().enumerate() {
+        write_slice(out, i, s)?;
+    }
+    if let Some(p) = &output.profile {
+        let profile = DepthProfile {
+            candidates: p.candidates.clone(),
+            score: p.score.clone(),
+            score_name: output.profile_score.clone(),
+            selected: p.selected_depths(),
+            method: format!("{:?}", options.select).to_lowercase(),
+            extra: serde_json::json!({ "smoothed": p.smoothed }),
+        };
+        write_depth_profile(out, &profile)?;
+    }
+    if let Some(t) = &output.thickness {
+        write_thickness(out, t)?;
+    }
+    let summary = Summary {
+        depths: output.depths.clone(),
+        slices: (0..output.slices.len())
+            .map(|i| format!("slice_{i}.tiff"))
+            .collect(),
+        method: format!("{:?}", options.method).to_lowercase(),
+        select: match options.depths {
+            DepthChoice::Auto => format!("{:?}", options.select).to_lowercase(),
+            _ => "given".into(),
+        },
+        seconds,
+        truth_zncc: truth_scores(output, truth),
+        diagnostics: output.diagnostics.clone(),
+        software: software.to_string(),
+    };
+    let path = out.join(SUMMARY_FILE);
+    let text = serde_json::to_string_pretty(&summary).map_err(|e| CaptureError::InvalidInput {
+        path: path.clone(),
+        reason: e.to_string(),
+    })?;
+    write_atomic(&path, text.as_bytes()).map_err(|e| CaptureError::io(&path, e))?;
+    Ok(summary)
+}
