@@ -21,8 +21,8 @@
 pub mod analytic;
 pub mod kernel;
 pub mod reference;
-// pub mod render;
-// pub mod textures;
+pub mod render;
+pub mod textures;
 pub mod transport;
 
 pub use kernel::{MonteCarloPsf, PixelKernel, monte_carlo_psf};
