@@ -79,6 +79,53 @@ pub struct SolveOptions {
     pub thickness_patch: Option<usize>,
     /// Options of the model-based inversion.
     pub model: ModelOptions,
+    /// When the model-based selection puts a depth on the last candidate, the
+    /// grid is extended (same step, by its own span) up to this depth and the
+    /// search run again (default 40.01; on the first candidate it is extended
+    /// down to at most 1.01, where Eq. 4 ends). A depth still on an edge is
+    /// never returned as a layer (see [`crate::select::IllFitted`]).
+    pub max_candidate_t: f64,
+}
+
+/// Depths the candidate grid is never extended beyond: Eq. 4 needs `T > 1`.
+const MIN_CANDIDATE_T: f64 = 1.01;
+
+/// The candidate grid extended beyond the edges that `edge_depths` touch (by
+/// the grid's span, same step, within `MIN_CANDIDATE_T..=max_t`), or `None`
+/// when it cannot grow there.
+fn widened_candidates(candidates: &[f64], edge_depths: &[f64], max_t: f64) -> Option<Vec<f64>> {
+    let n = candidates.len();
+    if n < 2 {
+        return None;
+    }
+    let (lo, hi) = (candidates[0], candidates[n - 1]);
+    let step = (hi - lo) / (n - 1) as f64;
+    let half = 0.5 * step;
+    let span = hi - lo;
+    let at_lo = edge_depths.iter().any(|t| (t - lo).abs() <= half);
+    let at_hi = edge_depths.iter().any(|t| (t - hi).abs() <= half);
+    // Whole steps, so that the old candidates stay on the grid.
+    let below = if at_lo {
+        ((lo - MIN_CANDIDATE_T.max(lo - span)) / step + 1e-9).floor() as usize
+    } else {
+        0
+    };
+    let above = if at_hi {
+        ((max_t.min(hi + span) - hi) / step + 1e-9).floor() as usize
+    } else {
+        0
+    };
+    if below == 0 && above == 0 {
+        return None;
+    }
+    let round = |t: f64| (t * 1e9).round() / 1e9;
+    let mut grid: Vec<f64> = (1..=below)
+        .rev()
+        .map(|k| round(lo - k as f64 * step))
+        .collect();
+    grid.extend_from_slice(candidates);
+    grid.extend((1..=above).map(|k| round(hi + k as f64 * step)));
+    Some(grid)
 }
 
 impl Default for SolveOptions {
@@ -94,6 +141,7 @@ impl Default for SolveOptions {
             recovery: Recovery::LeastSquares,
             thickness_patch: None,
             model: ModelOptions::default(),
+            max_candidate_t: 40.01,
         }
     }
 }
@@ -284,6 +332,12 @@ impl Pipeline {
                     let counts = supports.as_ref().expect("lasso ran").counts_per_candidate();
                     let p = select_paper(&opts.candidates, &counts, &opts.paper)?;
                     progress(Stage::Select, 1, 1);
+                    if let Some(ill) = &p.ill_fitted {
+                        diag.insert(
+                            "selection_ill_fitted".into(),
+                            serde_json::to_value(ill).unwrap_or_default(),
+                        );
+                    }
                     (
                         p.selected_depths(),
                         Some(p),
@@ -292,16 +346,59 @@ impl Pipeline {
                 }
                 SelectMethod::Model => {
                     let a = a_full.as_ref().expect("built above");
-                    let sel = select_model(
-                        &frames,
-                        &direct,
-                        a,
-                        &opts.candidates,
-                        &medium,
-                        &opts.model_selection,
-                        cancel,
-                        &|done, total| progress(Stage::Select, done, total),
-                    )?;
+                    let run = |a: &nalgebra::DMatrix<f64>, candidates: &[f64]| {
+                        select_model(
+                            &frames,
+                            &direct,
+                            a,
+                            candidates,
+                            &medium,
+                            &opts.model_selection,
+                            cancel,
+                            &|done, total| progress(Stage::Select, done, total),
+                        )
+                    };
+                    let mut sel = run(a, &opts.candidates)?;
+                    // A depth on an edge: search again on a wider grid when it can grow.
+                    let wider = sel.profile.ill_fitted.as_ref().and_then(|ill| {
+                        widened_candidates(&opts.candidates, &ill.edge_depths, opts.max_candidate_t)
+                    });
+                    if let Some(wider) = wider {
+                        let first = sel.profile.ill_fitted.clone().expect("ill-fitted");
+                        let a_wide = ratio_matrix(
+                            &RatioInputs {
+                                medium,
+                                candidates: wider.clone(),
+                                pitches: pitches.clone(),
+                            },
+                            store,
+                        )?;
+                        let mut again = run(&a_wide, &wider)?;
+                        let from = [
+                            opts.candidates[0],
+                            opts.candidates[opts.candidates.len() - 1],
+                        ];
+                        diag.insert(
+                            "selection_widened".into(),
+                            serde_json::json!({
+                                "from": from,
+                                "to": [wider[0], wider[wider.len() - 1]],
+                                "edge_depths": first.edge_depths,
+                                "first_depths": sel.profile.selected_depths(),
+                            }),
+                        );
+                        if let Some(ill) = again.profile.ill_fitted.as_mut() {
+                            ill.widened_from = Some(from);
+                        }
+                        again.trace.splice(0..0, sel.trace);
+                        sel = again;
+                    }
+                    if let Some(ill) = &sel.profile.ill_fitted {
+                        diag.insert(
+                            "selection_ill_fitted".into(),
+                            serde_json::to_value(ill).unwrap_or_default(),
+                        );
+                    }
                     diag.insert(
                         "selection_fits".into(),
                         serde_json::to_value(&sel.trace).unwrap_or_default(),
@@ -321,9 +418,15 @@ impl Pipeline {
             started.elapsed().as_secs_f64().into(),
         );
         if depths.is_empty() {
-            return Err(SolverError::NotEnoughData(
-                "no informative depth was found".into(),
-            ));
+            let why = diag
+                .get("selection_ill_fitted")
+                .and_then(|v| v.get("message"))
+                .and_then(|m| m.as_str())
+                .map(|m| format!(" (ill-fitted: {m})"))
+                .unwrap_or_default();
+            return Err(SolverError::NotEnoughData(format!(
+                "no informative depth was found{why}"
+            )));
         }
         check()?;
 

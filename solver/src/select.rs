@@ -12,6 +12,15 @@
 //! On the paper's own Table-1 protocol this counting is biased deep and finds
 //! spurious peaks; the model-based search lives in the `model_select` part of
 //! this module.
+//!
+//! **No depth at the edge** (issue 22). A depth on the first or last candidate
+//! is where the data pushed the search against the end of its range: the model
+//! cannot explain the capture there, and the depth is not a layer. Neither
+//! selection returns one: the paper's drops a peak of `f(T)` at an end, the
+//! model-based search falls back to its best set (by the information
+//! criterion) with no depth on an edge, and both say so in
+//! [`DepthProfile::ill_fitted`] ([`IllFitted`]). The pipeline first widens
+//! the range and searches again when it can (`SolveOptions::max_candidate_t`).
 
 use serde::{Deserialize, Serialize};
 
@@ -49,6 +58,81 @@ pub struct DepthProfile {
     pub smoothed: Vec<f64>,
     /// Indices into `candidates` of the selected depths, shallow to deep.
     pub selected: Vec<usize>,
+    /// Set when the selection put a depth on the first or last candidate
+    /// (which is then not among `selected`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ill_fitted: Option<IllFitted>,
+}
+
+/// Why a selection is not trusted: it put depths on the edge of its range.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct IllFitted {
+    /// The depths the selection put on the first or last candidate.
+    pub edge_depths: Vec<f64>,
+    /// The first and last candidate searched.
+    pub candidate_range: [f64; 2],
+    /// The depths returned instead (none: no set without an edge depth).
+    pub returned_depths: Vec<f64>,
+    /// The range searched before it was widened, if it was.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub widened_from: Option<[f64; 2]>,
+    /// One plain sentence for the operator.
+    pub message: String,
+}
+
+impl IllFitted {
+    fn new(edge_depths: Vec<f64>, candidates: &[f64], returned_depths: Vec<f64>) -> Self {
+        let range = [candidates[0], candidates[candidates.len() - 1]];
+        let list = |d: &[f64]| {
+            d.iter()
+                .map(|t| format!("{t:.2}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        let message = format!(
+            "the best fit put a depth on the edge of the searched range T = {:.2}..{:.2} (T = {}): \
+             the medium model does not explain this capture; {}",
+            range[0],
+            range[1],
+            list(&edge_depths),
+            if returned_depths.is_empty() {
+                "no depth set without an edge depth was found".to_string()
+            } else {
+                format!(
+                    "returned the best set without an edge depth instead (T = {})",
+                    list(&returned_depths)
+                )
+            }
+        );
+        Self {
+            edge_depths,
+            candidate_range: range,
+            returned_depths,
+            widened_from: None,
+            message,
+        }
+    }
+}
+
+/// The depths of `depths` on the first or last of `candidates` (within half
+/// a grid step).
+pub fn depths_at_edge(candidates: &[f64], depths: &[f64]) -> Vec<f64> {
+    let n = candidates.len();
+    if n == 0 {
+        return Vec::new();
+    }
+    let half_step = if n > 1 {
+        0.5 * (candidates[n - 1] - candidates[0]).abs() / (n - 1) as f64
+    } else {
+        0.0
+    };
+    depths
+        .iter()
+        .copied()
+        .filter(|t| {
+            (t - candidates[0]).abs() <= half_step || (t - candidates[n - 1]).abs() <= half_step
+        })
+        .collect()
 }
 
 impl DepthProfile {
@@ -132,13 +216,31 @@ pub fn select_paper(
         .filter(|&i| smoothed[i] >= opts.min_peak_fraction * top)
         .collect();
     peaks.sort_by(|&a, &b| smoothed[b].total_cmp(&smoothed[a]));
+    // A peak on the first or last candidate is an edge, not a layer.
+    let n = candidates.len();
+    let at_edge = |i: usize| i == 0 || i + 1 == n;
+    let edge_peaks: Vec<f64> = peaks
+        .iter()
+        .take(opts.max_depths.max(1))
+        .filter(|&&i| at_edge(i))
+        .map(|&i| candidates[i])
+        .collect();
+    peaks.retain(|&i| !at_edge(i));
     peaks.truncate(opts.max_depths.max(1));
     peaks.sort_unstable();
+    let ill_fitted = (!edge_peaks.is_empty()).then(|| {
+        IllFitted::new(
+            edge_peaks,
+            candidates,
+            peaks.iter().map(|&i| candidates[i]).collect(),
+        )
+    });
     Ok(DepthProfile {
         candidates: candidates.to_vec(),
         score,
         smoothed,
         selected: peaks,
+        ill_fitted,
     })
 }
 
@@ -160,6 +262,46 @@ mod tests {
         let p = select_paper(&cands, &counts, &PaperSelection::default()).unwrap();
         assert_eq!(p.selected, vec![20, 70]);
         assert!((p.selected_depths()[1] - 4.51).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_peak_on_the_last_candidate_is_not_a_layer() {
+        // f(T) rising to the end of the range, and a smaller interior bump.
+        let cands: Vec<f64> = (0..100).map(|i| 1.01 + 0.05 * i as f64).collect();
+        let counts: Vec<u64> = (0..100)
+            .map(|i| {
+                let bump = 500.0 * (-((i as f64 - 30.0) / 3.0).powi(2)).exp();
+                (bump + 10.0 * i as f64) as u64
+            })
+            .collect();
+        let p = select_paper(&cands, &counts, &PaperSelection::default()).unwrap();
+        assert_eq!(p.selected, vec![30]);
+        let ill = p.ill_fitted.expect("the edge peak is reported");
+        assert_eq!(ill.edge_depths, vec![cands[99]]);
+        assert_eq!(ill.returned_depths, vec![cands[30]]);
+        assert!(ill.message.contains("edge"), "{}", ill.message);
+        // Interior peaks only: nothing to report.
+        let inner: Vec<u64> = counts
+            .iter()
+            .enumerate()
+            .map(|(i, &c)| c - 10 * i as u64)
+            .collect();
+        assert!(
+            select_paper(&cands, &inner, &PaperSelection::default())
+                .unwrap()
+                .ill_fitted
+                .is_none()
+        );
+    }
+
+    #[test]
+    fn depths_at_edge_are_within_half_a_step_of_an_end() {
+        let cands = [1.01, 1.06, 1.11, 1.16];
+        assert_eq!(
+            depths_at_edge(&cands, &[1.01, 1.06, 1.14, 1.18]),
+            vec![1.01, 1.14, 1.18]
+        );
+        assert!(depths_at_edge(&cands, &[1.1]).is_empty());
     }
 
     #[test]
@@ -844,7 +986,7 @@ pub fn select_model(
         ..opts.clone()
     };
     if !noisy || careful_opts == *opts {
-        return Ok(fast);
+        return Ok(without_edge_depths(fast, candidates));
     }
     // The careful pass: every pitch, cold starts, fits run closer to convergence.
     let done = fast.trace.len() as u64;
@@ -853,7 +995,34 @@ pub fn select_model(
     let mut trace = fast.trace;
     trace.append(&mut careful.trace);
     careful.trace = trace;
-    Ok(careful)
+    Ok(without_edge_depths(careful, candidates))
+}
+
+/// The edge rule of the model-based search: when the chosen set has a depth on
+/// the first or last candidate, the best set by the information criterion
+/// with no depth on an edge is returned instead (none, when every set has
+/// one), and the result is marked ill-fitted.
+fn without_edge_depths(
+    mut result: ModelSelectionResult,
+    candidates: &[f64],
+) -> ModelSelectionResult {
+    let edge = depths_at_edge(candidates, &result.profile.selected_depths());
+    if edge.is_empty() {
+        return result;
+    }
+    let fallback = result
+        .by_layer_count
+        .iter()
+        .filter(|fit| depths_at_edge(candidates, &fit.depths).is_empty())
+        .min_by(|a, b| a.bic.total_cmp(&b.bic))
+        .map(|fit| fit.depths.clone())
+        .unwrap_or_default();
+    result.profile.selected = fallback
+        .iter()
+        .map(|&t| nearest_index(candidates, t))
+        .collect();
+    result.profile.ill_fitted = Some(IllFitted::new(edge, candidates, fallback));
+    result
 }
 
 /// What every pass of the model-based search reads.
@@ -1120,6 +1289,7 @@ fn search(
             smoothed: score.clone(),
             score,
             selected: chosen_idx,
+            ill_fitted: None,
         },
         score_name: "-log10 Eq. 12 residual with one selected depth moved to T".into(),
         trace: ev.trace,
