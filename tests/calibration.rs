@@ -230,28 +230,33 @@ fn lamina_solve_of_a_stored_capture_gives_the_daemons_slices_bit_for_bit() {
             .iter()
             .map(|f| f["kind"].as_str().unwrap_or("pattern"))
             .collect();
-        assert_eq!(kinds.iter().filter(|k| **k == "dark").count(), 1, "{kinds:?}");
-        let dark = common::read_image(&daemon_dir.join(
-            manifest["frames"]
-                .as_array()
-                .unwrap()
-                .iter()
-                .find(|f| f["kind"] == "dark")
-                .unwrap()["file"]
-                .as_str()
-                .unwrap(),
-        ));
+        assert_eq!(
+            kinds.iter().filter(|k| **k == "dark").count(),
+            1,
+            "{kinds:?}"
+        );
+        let dark = common::read_image(
+            &daemon_dir.join(
+                manifest["frames"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .find(|f| f["kind"] == "dark")
+                    .unwrap()["file"]
+                    .as_str()
+                    .unwrap(),
+            ),
+        );
         let mean_dark = dark.2.iter().map(|&v| f64::from(v)).sum::<f64>() / dark.2.len() as f64;
-        assert!(mean_dark > 100.0, "the dark frame holds the offset: {mean_dark}");
+        assert!(
+            mean_dark > 100.0,
+            "the dark frame holds the offset: {mean_dark}"
+        );
 
         let copy = tmp.path().join(format!("copy-{method}"));
         common::copy_dir(&daemon_dir, &copy);
         std::fs::remove_dir_all(copy.join("results")).unwrap();
-        common::solve(
-            &cache,
-            &copy,
-            &["--depths", "5,15", "--method", method],
-        );
+        common::solve(&cache, &copy, &["--depths", "5,15", "--method", method]);
         let daemon_summary = common::read_json(&daemon_dir.join("results/summary.json"));
         let offline_summary = common::read_json(&copy.join("results/summary.json"));
         assert_eq!(

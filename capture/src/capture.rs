@@ -358,7 +358,6 @@ fn ensure_parent(path: &Path) -> Result<()> {
     }
 }
 
-
 /// A pattern frame prepared for the separation (Eq. 6) and the model fit:
 /// `frame − dark` per pixel, clamped at 0 (a dark frame is the projector
 /// black: the camera's offset and the scene's ambient light). The one place

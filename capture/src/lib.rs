@@ -78,10 +78,12 @@ pub use image_io::{
     write_png_u16, write_tiff_f32, write_tiff_u16,
 };
 pub use manifest::{FrameEntry, FrameKind, Manifest, TruthEntry};
-pub use run_results::{SUMMARY_FILE, Summary, TruthScore, read_summary, truth_scores, write_results};
 pub use results::{
     DepthProfile, depth_profile_svg, thickness_image, viridis, write_depth_profile, write_slice,
     write_thickness,
+};
+pub use run_results::{
+    SUMMARY_FILE, Summary, TruthScore, read_summary, truth_scores, write_results,
 };
 
 /// The capture format this crate reads and writes.

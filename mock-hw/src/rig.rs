@@ -4,9 +4,7 @@
 use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Condvar, Mutex};
 
-use lamina_drivers::{
-    Camera, CameraConfig, Pattern, Projector, Result, Stage, TriggerController,
-};
+use lamina_drivers::{Camera, CameraConfig, Pattern, Projector, Result, Stage, TriggerController};
 use lamina_solver::Plane;
 use lamina_solver::forward::{ForwardModel, Layer};
 

@@ -7,9 +7,7 @@
 use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 
-use lamina_drivers::{
-    CameraConfig, DriverError, Pattern, Result, TriggerMode,
-};
+use lamina_drivers::{CameraConfig, DriverError, Pattern, Result, TriggerMode};
 use lamina_solver::Plane;
 use lamina_solver::forward::ForwardModel;
 use lamina_solver::pattern::CheckerPattern;

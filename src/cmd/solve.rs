@@ -214,15 +214,16 @@ pub fn run(args: Args) -> Result<()> {
     bars.finish();
     let elapsed = started.elapsed().as_secs_f64();
     let truth = capture.read_truth()?;
-    let summary = lamina_capture::write_results(
+    let summary =
+        lamina_capture::write_results(&out_dir, &output, &truth, &opts, elapsed, crate::SOFTWARE)?;
+    print_summary(
+        &args.dir,
         &out_dir,
         &output,
         &truth,
-        &opts,
+        &summary.truth_zncc,
         elapsed,
-        crate::SOFTWARE,
-    )?;
-    print_summary(&args.dir, &out_dir, &output, &truth, &summary.truth_zncc, elapsed);
+    );
     Ok(())
 }
 

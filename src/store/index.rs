@@ -11,7 +11,8 @@ use serde_json::{Value, json};
 
 use super::clock::now_rfc3339;
 use super::{
-    Event, JobError, JobId, JobRecord, JobState, OpenOptions, Progress, Recovery, Result, StoreError,
+    Event, JobError, JobId, JobRecord, JobState, OpenOptions, Progress, Recovery, Result,
+    StoreError,
 };
 
 /// The database file inside the data directory.

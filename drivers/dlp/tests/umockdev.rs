@@ -67,7 +67,12 @@ fn under_umockdev(test: &str, ioctl: &str) -> bool {
         .arg(format!("/dev/bus/usb/001/002={}", data(ioctl)))
         .arg("--")
         .arg(exe)
-        .args([&listed_name(test), "--exact", "--nocapture", "--test-threads=1"])
+        .args([
+            &listed_name(test),
+            "--exact",
+            "--nocapture",
+            "--test-threads=1",
+        ])
         .env(CHILD, test)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
