@@ -27,7 +27,8 @@ check = load_check()
 
 
 def packages_of_scripts_test():
-    text = open(os.path.join(HERE, "test")).read()
+    with open(os.path.join(HERE, "test")) as f:
+        text = f.read()
     return re.search(r"^PACKAGES=\(([^)]*)\)", text, re.M).group(1).split()
 
 

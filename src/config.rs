@@ -440,11 +440,11 @@ impl Config {
 
     /// The bearer token: `LAMINA_TOKEN`, else the config's token or token file.
     pub fn token(&self) -> Result<Option<String>> {
-        if let Ok(t) = std::env::var("LAMINA_TOKEN") {
-            if !t.is_empty() {
-                check_token(&t).context("LAMINA_TOKEN")?;
-                return Ok(Some(t));
-            }
+        if let Ok(t) = std::env::var("LAMINA_TOKEN")
+            && !t.is_empty()
+        {
+            check_token(&t).context("LAMINA_TOKEN")?;
+            return Ok(Some(t));
         }
         if let Some(t) = &self.server.token {
             return Ok(Some(t.clone()));

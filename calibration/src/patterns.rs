@@ -92,7 +92,7 @@ impl Default for CodeOptions {
 impl CodeOptions {
     /// Checks the ranges.
     pub fn validate(&self) -> Result<()> {
-        if self.period_px < 8 || self.period_px % 4 != 0 || self.period_px > 1024 {
+        if self.period_px < 8 || !self.period_px.is_multiple_of(4) || self.period_px > 1024 {
             return Err(CalibrationError::InvalidParameter(format!(
                 "period_px {} must be a multiple of 4 in 8..=1024",
                 self.period_px

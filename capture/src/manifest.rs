@@ -203,10 +203,10 @@ impl Manifest {
             if f.kind == FrameKind::Pattern && f.pitch_px == 0 {
                 return Err(format!("frame {i}: pitch_px must be at least 1"));
             }
-            if let Some(e) = f.exposure_us {
-                if !(e.is_finite() && e >= 0.0) {
-                    return Err(format!("frame {i}: exposure_us = {e} is not a duration"));
-                }
+            if let Some(e) = f.exposure_us
+                && !(e.is_finite() && e >= 0.0)
+            {
+                return Err(format!("frame {i}: exposure_us = {e} is not a duration"));
             }
             check_file(format!("frame {i}"), &f.file)?;
         }

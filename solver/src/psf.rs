@@ -182,7 +182,7 @@ pub fn rte_series(t: f64, mu: f64, q: f64) -> Result<SeriesValue> {
         g_k = g_next;
         k += 1;
         // Check the bound every few terms; it is cheap but not free.
-        if k >= 2 && (k < 64 || k % 16 == 0) {
+        if k >= 2 && (k < 64 || k.is_multiple_of(16)) {
             let tail = relative_tail_bound(t, q_abs, k);
             if tail <= SERIES_RELATIVE_TOLERANCE * sum.abs().max(f64::MIN_POSITIVE) {
                 let g1 = 1.0 / (t * t);

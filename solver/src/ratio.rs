@@ -180,10 +180,10 @@ pub fn ratio_matrix(inputs: &RatioInputs, store: &dyn RatioStore) -> Result<DMat
         ));
     }
     let key = inputs.cache_key();
-    if let Some(v) = store.load(&key, rows, cols) {
-        if v.len() == rows * cols {
-            return Ok(DMatrix::from_row_slice(rows, cols, &v));
-        }
+    if let Some(v) = store.load(&key, rows, cols)
+        && v.len() == rows * cols
+    {
+        return Ok(DMatrix::from_row_slice(rows, cols, &v));
     }
     let columns: Vec<Vec<f64>> = inputs
         .candidates

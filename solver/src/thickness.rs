@@ -31,7 +31,7 @@ pub fn thickness_map<'a, F>(
 where
     F: Fn(usize) -> &'a [u16] + Sync,
 {
-    if patch == 0 || patch % 2 == 0 {
+    if patch == 0 || patch.is_multiple_of(2) {
         return Err(SolverError::InvalidParameter(format!(
             "thickness patch {patch} must be odd and >= 1"
         )));
@@ -122,7 +122,7 @@ mod tests {
         let supports: Vec<Vec<u16>> = (0..w * h)
             .map(|k| {
                 (0..n as u16)
-                    .filter(|j| (k * 7 + *j as usize * 3) % 5 == 0)
+                    .filter(|j| (k * 7 + *j as usize * 3).is_multiple_of(5))
                     .collect()
             })
             .collect();

@@ -69,10 +69,10 @@ fn token(args: &Args) -> Option<String> {
 }
 
 fn token_fallback() -> Option<String> {
-    if let Ok(t) = std::env::var("LAMINA_TOKEN") {
-        if !t.is_empty() {
-            return Some(t);
-        }
+    if let Ok(t) = std::env::var("LAMINA_TOKEN")
+        && !t.is_empty()
+    {
+        return Some(t);
     }
     std::fs::read_to_string(crate::config::default_data_dir().join("token"))
         .ok()

@@ -363,13 +363,13 @@ impl CaptureRequest {
         let exposure_us = self.exposure_us.unwrap_or(defaults.exposure_us);
         let gain = self.gain.unwrap_or(defaults.gain);
         check_exposure(exposure_us, gain)?;
-        if let Some(l) = &self.label {
-            if l.chars().count() > 200 || l.chars().any(char::is_control) {
-                return Err(invalid(
-                    "label",
-                    "a label is at most 200 characters, without control characters",
-                ));
-            }
+        if let Some(l) = &self.label
+            && (l.chars().count() > 200 || l.chars().any(char::is_control))
+        {
+            return Err(invalid(
+                "label",
+                "a label is at most 200 characters, without control characters",
+            ));
         }
         let solve = match &self.solve {
             Some(s) if s.skip == Some(true) => None,

@@ -111,37 +111,36 @@ impl Verifier {
                 want: projector,
             });
         }
-        if let Some(last) = self.last_id {
-            if frame.frame_id != last + 1 {
-                self.last_id = Some(frame.frame_id);
-                return Err(Rejection::CounterGap {
-                    expected: last + 1,
-                    got: frame.frame_id,
-                });
-            }
+        if let Some(last) = self.last_id
+            && frame.frame_id != last + 1
+        {
+            self.last_id = Some(frame.frame_id);
+            return Err(Rejection::CounterGap {
+                expected: last + 1,
+                got: frame.frame_id,
+            });
         }
         self.last_id = Some(frame.frame_id);
-        if let Some(last) = self.last_ts {
-            if frame.timestamp_ns <= last {
-                return Err(Rejection::TimestampNotMonotone {
-                    previous_ns: last,
-                    got_ns: frame.timestamp_ns,
-                });
-            }
+        if let Some(last) = self.last_ts
+            && frame.timestamp_ns <= last
+        {
+            return Err(Rejection::TimestampNotMonotone {
+                previous_ns: last,
+                got_ns: frame.timestamp_ns,
+            });
         }
         self.last_ts = Some(frame.timestamp_ns);
-        if let Some(prev) = previous {
-            if let (Some(cur), Some(prev)) = (
+        if let Some(prev) = previous
+            && let (Some(cur), Some(prev)) = (
                 mask_correlation(frame, current),
                 mask_correlation(frame, prev),
-            ) {
-                if lagging(cur, prev, frame) {
-                    return Err(Rejection::Lag {
-                        current: cur,
-                        previous: prev,
-                    });
-                }
-            }
+            )
+            && lagging(cur, prev, frame)
+        {
+            return Err(Rejection::Lag {
+                current: cur,
+                previous: prev,
+            });
         }
         Ok(())
     }

@@ -483,16 +483,16 @@ impl StoreError {
     /// database" become [`Corrupt`](Self::Corrupt).
     pub(crate) fn db(path: impl Into<PathBuf>, source: rusqlite::Error) -> Self {
         let path = path.into();
-        if let rusqlite::Error::SqliteFailure(e, _) = &source {
-            if matches!(
+        if let rusqlite::Error::SqliteFailure(e, _) = &source
+            && matches!(
                 e.code,
                 rusqlite::ErrorCode::DatabaseCorrupt | rusqlite::ErrorCode::NotADatabase
-            ) {
-                return Self::Corrupt {
-                    path,
-                    reason: source.to_string(),
-                };
-            }
+            )
+        {
+            return Self::Corrupt {
+                path,
+                reason: source.to_string(),
+            };
         }
         Self::Db { path, source }
     }

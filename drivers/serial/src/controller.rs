@@ -145,15 +145,15 @@ impl<T: Transport> SerialTrigger<T> {
     }
 
     fn check_count(&mut self, count: u64) -> Result<u64> {
-        if let Some(last) = self.last_count {
-            if count < last {
-                return Err(DriverError::Protocol {
-                    device: self.device(),
-                    reason: format!(
-                        "pulse count went back from {last} to {count} (did the board reset?)"
-                    ),
-                });
-            }
+        if let Some(last) = self.last_count
+            && count < last
+        {
+            return Err(DriverError::Protocol {
+                device: self.device(),
+                reason: format!(
+                    "pulse count went back from {last} to {count} (did the board reset?)"
+                ),
+            });
         }
         self.last_count = Some(count);
         Ok(count)

@@ -279,7 +279,7 @@ impl Reply {
 /// Whole microseconds of `d`, if it is a whole number of them no larger
 /// than `max`.
 pub fn whole_micros(d: Duration, max: u32) -> Option<u32> {
-    if d.subsec_nanos() % 1000 != 0 {
+    if !d.subsec_nanos().is_multiple_of(1000) {
         return None;
     }
     u32::try_from(d.as_micros()).ok().filter(|us| *us <= max)

@@ -243,10 +243,10 @@ fn serve(mut port: SerialTransport, state: &Mutex<SimState>, stop: &AtomicBool) 
                 None => Some(format!("{}\n", st.board.handle(&line)).into_bytes()),
             }
         };
-        if let Some(bytes) = out {
-            if port.write_raw(&bytes).is_err() {
-                return;
-            }
+        if let Some(bytes) = out
+            && port.write_raw(&bytes).is_err()
+        {
+            return;
         }
     }
 }

@@ -94,10 +94,10 @@ impl KmsCard for DrmCard {
         for &h in res.connectors() {
             let info = self.card.get_connector(h, false)?;
             let mut crtcs = Vec::new();
-            if let Some(enc) = info.current_encoder() {
-                if let Some(c) = self.card.get_encoder(enc)?.crtc() {
-                    crtcs.push(u32::from(c));
-                }
+            if let Some(enc) = info.current_encoder()
+                && let Some(c) = self.card.get_encoder(enc)?.crtc()
+            {
+                crtcs.push(u32::from(c));
             }
             for &enc in info.encoders() {
                 let e = self.card.get_encoder(enc)?;

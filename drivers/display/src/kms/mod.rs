@@ -592,10 +592,10 @@ impl Drop for KmsProjector {
         if self.pending.is_some() {
             let _ = self.await_flip(Instant::now() + CLOSE_TIMEOUT);
         }
-        if let Some(ramp) = self.saved_gamma.take() {
-            if let Err(e) = self.card.set_gamma(self.crtc, &ramp) {
-                tracing::warn!(device = %self.device, "restoring the gamma ramp: {e}");
-            }
+        if let Some(ramp) = self.saved_gamma.take()
+            && let Err(e) = self.card.set_gamma(self.crtc, &ramp)
+        {
+            tracing::warn!(device = %self.device, "restoring the gamma ramp: {e}");
         }
         for fb in &self.buffers {
             if let Err(e) = self.card.destroy_framebuffer(fb) {
