@@ -182,8 +182,7 @@ fn align_capture_restart_and_reject_bad_artefacts() {
 }
 
 /// The misaligned rig of [`SCENE`] with a second layer and a camera with a
-/// dark offset and its non-uniformity: frames carry an offset that only the
-/// capture's dark frame removes.
+/// dark offset and its non-uniformity.
 fn two_layer_scene_with_dark_offset() -> String {
     format!(
         "{SCENE}[[layer]]\nimage = \"builtin:5\"\ndepth_t = 15.0\n\
@@ -248,9 +247,12 @@ fn lamina_solve_of_a_stored_capture_gives_the_daemons_slices_bit_for_bit() {
             ),
         );
         let mean_dark = dark.2.iter().map(|&v| f64::from(v)).sum::<f64>() / dark.2.len() as f64;
+        // The field calibration removes most of the camera's offset; what is
+        // left (and the scene's ambient) is in the dark frame, and a solve
+        // that did not subtract it would see other frames.
         assert!(
-            mean_dark > 100.0,
-            "the dark frame holds the offset: {mean_dark}"
+            mean_dark > 1.0,
+            "the dark frame holds a residual offset: {mean_dark}"
         );
 
         let copy = tmp.path().join(format!("copy-{method}"));
