@@ -13,7 +13,7 @@
 //! `cargo run --release -p lamina-solver --example mc_scenes -- [SIZE] [G] [--analytic]`
 use lamina_montecarlo::render::{LayeredScene, SceneLayer};
 use lamina_montecarlo::textures::NaturalTexture;
-use lamina_montecarlo::{PixelKernel, SlabMedium, SlabRun, monte_carlo_psf};
+use lamina_montecarlo::{KernelShape, PixelKernel, SlabMedium, SlabRun, monte_carlo_psf};
 use lamina_solver::Medium;
 use lamina_solver::metrics::zncc;
 use lamina_solver::pattern::{PhaseScheme, default_pitches};

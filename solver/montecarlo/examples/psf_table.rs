@@ -4,7 +4,7 @@
 //! `cargo run --release -p lamina-montecarlo --example psf_table [-- G PHOTONS]`
 use lamina_montecarlo::analytic::fermi_eyges_mean_r2;
 use lamina_montecarlo::reference::reference_slab;
-use lamina_montecarlo::{SlabMedium, SlabRun, monte_carlo_psf};
+use lamina_montecarlo::{KernelShape, SlabMedium, SlabRun, monte_carlo_psf};
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();

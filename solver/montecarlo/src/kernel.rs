@@ -11,38 +11,22 @@
 
 use crate::transport::{SlabMedium, SlabRun, SlabTally, simulate_slab};
 
-/// A sampled, centred, square PSF of side `2·radius + 1`, row-major
-/// (`dy = −r..=r` rows, `dx = −r..=r` columns), unit sum.
-#[derive(Clone, Debug, PartialEq)]
-pub struct PixelKernel {
-    /// Radius in px.
-    pub radius: usize,
-    /// `(2r+1)²` samples.
-    pub values: Vec<f64>,
+/// A sampled, centred, square PSF of side `2·radius + 1`, row-major, unit
+/// sum: the solver's container for a sampled PSF. Only the container is
+/// shared; the values come from the transport here, never from `psf.rs`.
+pub use lamina_solver::psf::Kernel as PixelKernel;
+
+/// Shape measures of a pixel kernel, to compare PSFs.
+pub trait KernelShape {
+    /// `Σ (dx² + dy²) h / Σ h` [px²].
+    fn second_moment_px2(&self) -> f64;
+    /// Full width at half maximum [px] of the profile along the x axis
+    /// through the centre (linear interpolation between samples).
+    fn fwhm_px(&self) -> f64;
 }
 
-impl PixelKernel {
-    /// Side length `2r + 1`.
-    pub fn side(&self) -> usize {
-        2 * self.radius + 1
-    }
-
-    /// Sample at offset `(dx, dy)` (0 outside the square).
-    pub fn at(&self, dx: i64, dy: i64) -> f64 {
-        let r = self.radius as i64;
-        if dx.abs() > r || dy.abs() > r {
-            return 0.0;
-        }
-        self.values[((dy + r) as usize) * self.side() + (dx + r) as usize]
-    }
-
-    /// Sum of the samples.
-    pub fn sum(&self) -> f64 {
-        self.values.iter().sum()
-    }
-
-    /// `Σ (dx² + dy²) h / Σ h` [px²].
-    pub fn second_moment_px2(&self) -> f64 {
+impl KernelShape for PixelKernel {
+    fn second_moment_px2(&self) -> f64 {
         let r = self.radius as i64;
         let mut m = 0.0;
         for dy in -r..=r {
@@ -53,9 +37,7 @@ impl PixelKernel {
         m / self.sum()
     }
 
-    /// Full width at half maximum [px] of the kernel's profile along the x
-    /// axis through the centre (linear interpolation between samples).
-    pub fn fwhm_px(&self) -> f64 {
+    fn fwhm_px(&self) -> f64 {
         let peak = self.at(0, 0);
         let half = 0.5 * peak;
         let r = self.radius as i64;

@@ -25,5 +25,5 @@ pub mod render;
 pub mod textures;
 pub mod transport;
 
-pub use kernel::{MonteCarloPsf, PixelKernel, monte_carlo_psf};
+pub use kernel::{KernelShape, MonteCarloPsf, PixelKernel, monte_carlo_psf};
 pub use transport::{SlabMedium, SlabRun, SlabTally, simulate_slab};

@@ -3,7 +3,7 @@
 use lamina_montecarlo::analytic::{lewis_mean_rho2, lewis_mean_z};
 use lamina_montecarlo::reference::reference_slab;
 use lamina_montecarlo::transport::{sample_hg_cosine, trace_fixed_path};
-use lamina_montecarlo::{SlabMedium, SlabRun, monte_carlo_psf, simulate_slab};
+use lamina_montecarlo::{KernelShape, SlabMedium, SlabRun, monte_carlo_psf, simulate_slab};
 
 fn run(photons: u64, seed: u64) -> SlabRun {
     SlabRun {
