@@ -20,6 +20,7 @@ pub(super) async fn blocking<T: Send + 'static>(
         .map_err(|e| ApiError::internal(format!("worker failed: {e}")))?
 }
 
+/// `raw` as a job id, or 400 `bad_job_id`.
 pub(super) fn parse_id(raw: &str) -> Result<JobId, ApiError> {
     JobId::from_str(raw).map_err(|_| {
         ApiError::new(

@@ -1,5 +1,7 @@
 //! The daemon's crash-safe job store: the job index in SQLite and the layout of
-//! the data directory.
+//! the data directory. This module holds the store's vocabulary (job states,
+//! ids, records, events, and [`StoreError`], every way the store can fail,
+//! with a stable code and help text); `index` implements the store on it.
 //!
 //! [`Store`] owns the data directory of one running daemon. It records every
 //! job (its request, state, progress, error, retakes and attempts) and an
