@@ -7,20 +7,18 @@
 //! At start the newest artefact of each kind that loads and matches this
 //! rig (kind, devices, camera and projector resolution) becomes current;
 //! the others are listed with the reason they were rejected. A calibration
-//! runs on the calling (blocking) thread with the rig leased, so it never
-//! overlaps a capture; on the mock rig the white target is put in front of
-//! it for the duration, as an operator would.
+//! is a job on the rig thread (`sequencer::calibrate`), queued with the
+//! captures, so it never overlaps one; its frames come through the same
+//! lockstep loop.
 
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
 
-use lamina_calibration::procedure::{self, Rig as CalRig};
+use lamina_calibration::procedure::{self, Exposures};
 use lamina_calibration::{
     Artefact, ArtefactKind, CalibrationError, CaptureCorrection, CodeOptions, FieldCorrection,
     FitOptions, ProjectorMap, ResponseLimits, RigIdentity,
 };
-use lamina_drivers::CameraConfig;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
@@ -45,11 +43,10 @@ pub struct CalibrationRequest {
     pub frames: Option<usize>,
 }
 
-/// A failed calibration: stable code, message, HTTP status class.
+/// A failed calibration: stable code (its HTTP status is
+/// `api::error::status_for_code`'s) and message.
 #[derive(Debug)]
 pub struct Failure {
-    /// 409 (rig busy, drift), 422 (bad request / no data), 500.
-    pub status: u16,
     /// Stable code.
     pub code: String,
     /// What happened and what to do.
@@ -58,15 +55,7 @@ pub struct Failure {
 
 impl From<CalibrationError> for Failure {
     fn from(e: CalibrationError) -> Self {
-        let status = match &e {
-            CalibrationError::InvalidParameter(_) => 422,
-            CalibrationError::NotEnoughData(_) | CalibrationError::FitFailed(_) => 422,
-            CalibrationError::Mismatch { .. } => 409,
-            CalibrationError::Device(_) => 503,
-            _ => 500,
-        };
         Self {
-            status,
             code: e.code().into(),
             message: format!("{e}; {}", e.help()),
         }
@@ -250,7 +239,6 @@ impl Calibrations {
         let cur = self.current.lock().expect("calibration lock");
         if cur.align.is_none() && self.needs_alignment && !allow_uncalibrated {
             return Err(Failure {
-                status: 409,
                 code: "calibration_required".into(),
                 message: format!(
                     "this rig needs an alignment (camera {}x{}, projector {}x{}) and has no valid one: run `lamina calibrate align`, or set \"allow_uncalibrated\": true to capture without it",
@@ -307,64 +295,12 @@ impl Calibrations {
         })
     }
 
-    /// Runs one calibration on the leased rig and stores its artefact;
-    /// an alignment or field becomes current. `exposure_us`/`gain` from
-    /// the request or the capture defaults.
-    pub fn run(
+    /// Runs one calibration through `rig` (the rig thread's lockstep)
+    /// and stores its artefact; an alignment or field becomes current.
+    /// `exposure_us`/`gain` from the request or the capture defaults.
+    pub fn measure(
         &self,
-        rig: &Rig,
-        req: &CalibrationRequest,
-        exposure_us: u32,
-        gain: f64,
-        lease_timeout: Duration,
-        created: &str,
-    ) -> Result<Artefact, Failure> {
-        let owner = format!("calibration {}", req.kind.as_str());
-        let busy = |e: lamina_drivers::DriverError| Failure {
-            status: 409,
-            code: e.code().into(),
-            message: format!("{e}; {}", e.help()),
-        };
-        let mut projector = rig.projector.acquire(&owner, lease_timeout).map_err(busy)?;
-        let mut camera = rig.camera.acquire(&owner, lease_timeout).map_err(busy)?;
-        let mut trigger = match &rig.trigger {
-            Some(s) => Some(s.acquire(&owner, lease_timeout).map_err(busy)?),
-            None => None,
-        };
-        camera
-            .configure(&CameraConfig {
-                exposure_us,
-                gain,
-                bit_depth: 12,
-            })
-            .map_err(|e| Failure::from(CalibrationError::from(e)))?;
-        // On the mock rig, the white target goes in front for align, field
-        // and response (the drift check looks at whatever is there).
-        let swap = rig.sim.as_ref().filter(|_| req.kind != ArtefactKind::Drift);
-        if let Some(sim) = swap {
-            sim.set_target(lamina_mock_hw::MockTarget::WhiteSurface { albedo: 0.8 });
-        }
-        let never = || false;
-        let mut cal = CalRig {
-            projector: &mut **projector,
-            camera: &mut **camera,
-            trigger: trigger
-                .as_mut()
-                .map(|t| &mut ***t as &mut dyn lamina_drivers::TriggerController),
-            trigger_line: rig.trigger_line,
-            timeout: Duration::from_micros(u64::from(exposure_us)) + Duration::from_secs(5),
-            cancel: &never,
-        };
-        let outcome = self.measure(&mut cal, req, exposure_us, gain, created);
-        if let Some(sim) = swap {
-            sim.set_target(lamina_mock_hw::MockTarget::Scene);
-        }
-        outcome
-    }
-
-    fn measure(
-        &self,
-        cal: &mut CalRig<'_>,
+        cal: &mut dyn Exposures,
         req: &CalibrationRequest,
         exposure_us: u32,
         gain: f64,
@@ -448,11 +384,13 @@ impl Calibrations {
     }
 
     /// The drift check against the current alignment.
-    pub fn drift(&self, cal: &mut CalRig<'_>) -> Result<lamina_calibration::DriftReport, Failure> {
+    pub fn drift(
+        &self,
+        cal: &mut dyn Exposures,
+    ) -> Result<lamina_calibration::DriftReport, Failure> {
         let (fit, code) = {
             let cur = self.current.lock().expect("calibration lock");
             let a = cur.align.as_ref().ok_or_else(|| Failure {
-                status: 409,
                 code: "calibration_required".into(),
                 message: "the drift check compares with the current alignment, and there is none: run `lamina calibrate align` first".into(),
             })?;

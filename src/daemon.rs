@@ -171,6 +171,18 @@ impl Daemon {
         r
     }
 
+    /// Finishes job `id` as `done` with `result` (a calibration's
+    /// artefact) and tells the API's listeners.
+    pub fn complete(
+        &self,
+        id: &JobId,
+        result: &serde_json::Value,
+    ) -> crate::store::Result<JobRecord> {
+        let r = self.store.complete(id, result);
+        let _ = self.notify.send(id.to_string());
+        r
+    }
+
     /// The cancellation flag of a job (created on first use).
     pub fn cancel_flag(&self, id: &JobId) -> Arc<AtomicBool> {
         self.cancels

@@ -280,3 +280,164 @@ fn lamina_solve_of_a_stored_capture_gives_the_daemons_slices_bit_for_bit() {
         );
     }
 }
+
+/// [`SCENE`] in real time: each frame takes its exposure and readout.
+fn real_time_scene() -> String {
+    SCENE.replace("time_scale = 0.0", "time_scale = 1.0")
+}
+
+/// One rig thread: a calibration is a job on it like a capture. It is
+/// listed by `GET /jobs` (not by `GET /captures`), streams its frames as
+/// events, and a cancel ends it `cancelled` within a second of the current
+/// frame, with the rig free for the next job.
+#[test]
+fn a_calibration_is_a_job_of_the_rig_thread_and_cancels_within_a_second() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let data = tmp.path().join("data");
+    let scene = tmp.path().join("scene.toml");
+    std::fs::write(&scene, real_time_scene()).unwrap();
+    let served = Served::start(&cache, &data, &["--mock-scene", scene.to_str().unwrap()]);
+    let (code, job) = post(
+        &served,
+        "/api/v1/calibrations?wait=false",
+        r#"{"kind": "align"}"#,
+    );
+    assert_eq!(code, 202, "{job}");
+    assert_eq!(job["kind"], "calibration", "{job}");
+    let id = job["id"].as_str().unwrap().to_string();
+    let mut frames = 0;
+    served.follow_job(&id, |kind, v| {
+        if kind == "calibration_frame" {
+            frames += 1;
+            assert!(v["pattern"].is_string(), "{v}");
+        }
+        frames < 3
+    });
+    let jobs = served.get_json("/api/v1/jobs?kind=calibration");
+    assert_eq!(jobs["total"], 1, "{jobs}");
+    assert_eq!(jobs["jobs"][0]["id"], id.as_str());
+    assert_eq!(jobs["jobs"][0]["state"], "running");
+    let captures = served.get_json("/api/v1/captures");
+    assert_eq!(
+        captures["total"], 0,
+        "a calibration is not a capture: {captures}"
+    );
+    let (code, _) = served.get(&format!("/api/v1/captures/{id}"));
+    assert_eq!(code, 404);
+
+    let asked = std::time::Instant::now();
+    let (code, v) = post(&served, &format!("/api/v1/jobs/{id}/cancel"), "");
+    assert_eq!(code, 202, "{v}");
+    served.follow_job(&id, |_, _| true);
+    let took = asked.elapsed();
+    let job = served.get_json(&format!("/api/v1/jobs/{id}"));
+    eprintln!(
+        "cancel during align: {took:?} after {} of the patterns",
+        job["progress"]["frames_done"]
+    );
+    assert_eq!(job["state"], "cancelled", "{job}");
+    assert!(
+        took < std::time::Duration::from_secs(1),
+        "cancel took {took:?}"
+    );
+    // Nothing was stored and the rig is free: the next job runs.
+    assert!(
+        !data.join("calibrations").exists()
+            || std::fs::read_dir(data.join("calibrations"))
+                .unwrap()
+                .count()
+                == 0,
+        "a cancelled calibration leaves no artefact"
+    );
+    let (code, fl) = post(
+        &served,
+        "/api/v1/calibrations",
+        r#"{"kind": "field", "frames": 2}"#,
+    );
+    assert_eq!(code, 201, "{fl}");
+    assert!(fl["job"].is_string(), "{fl}");
+    let job = served.get_json(&format!("/api/v1/jobs/{}", fl["job"].as_str().unwrap()));
+    assert_eq!(job["state"], "done");
+    assert_eq!(job["result"]["id"], fl["id"], "{job}");
+}
+
+/// SIGTERM during a calibration: the daemon exits within 2 s, and the job
+/// is `interrupted` after the restart.
+#[test]
+fn sigterm_during_a_calibration_exits_within_two_seconds() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let data = tmp.path().join("data");
+    let scene = tmp.path().join("scene.toml");
+    std::fs::write(&scene, real_time_scene()).unwrap();
+    let args = ["--mock-scene", scene.to_str().unwrap()];
+    let mut served = Served::start(&cache, &data, &args);
+    let (code, job) = post(
+        &served,
+        "/api/v1/calibrations?wait=false",
+        r#"{"kind": "align"}"#,
+    );
+    assert_eq!(code, 202, "{job}");
+    let id = job["id"].as_str().unwrap().to_string();
+    served.follow_job(&id, |kind, v| {
+        !(kind == "calibration_frame" && v["k"].as_u64() >= Some(2))
+    });
+    let asked = std::time::Instant::now();
+    let killed = std::process::Command::new("kill")
+        .args(["-TERM", &served.child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    let exit = served.child.wait().unwrap();
+    let took = asked.elapsed();
+    eprintln!("SIGTERM during align: exited {exit} after {took:?}");
+    assert!(exit.success(), "daemon exited {exit}: {}", served.stderr());
+    assert!(
+        took < std::time::Duration::from_secs(2),
+        "exit took {took:?}"
+    );
+    drop(served);
+    let served = Served::start(&cache, &data, &args);
+    let job = served.get_json(&format!("/api/v1/jobs/{id}"));
+    assert_eq!(job["state"], "interrupted", "{job}");
+}
+
+/// Calibration frames are verified like capture frames: a frame the camera
+/// drops during `align` is re-taken (one re-take on the job, a `retake`
+/// event naming the lost frame), never decoded, and the alignment is as
+/// good as on a clean run.
+#[test]
+fn a_frame_dropped_during_align_is_retaken_not_decoded() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let data = tmp.path().join("data");
+    let scene = tmp.path().join("scene.toml");
+    std::fs::write(&scene, SCENE).unwrap();
+    let served = Served::start(
+        &cache,
+        &data,
+        &[
+            "--mock-scene",
+            scene.to_str().unwrap(),
+            "--mock-fault",
+            "drop@7",
+        ],
+    );
+    let (code, al) = post(&served, "/api/v1/calibrations", r#"{"kind": "align"}"#);
+    assert_eq!(code, 201, "{al}");
+    let id = al["job"].as_str().unwrap().to_string();
+    let job = served.get_json(&format!("/api/v1/jobs/{id}"));
+    eprintln!("align with a dropped frame: {job}");
+    assert_eq!(job["retakes"], 1, "{job}");
+    let events = served.follow_job(&id, |_, _| true);
+    let retakes: Vec<&Value> = events
+        .iter()
+        .filter(|(_, k, _)| k == "retake")
+        .map(|(_, _, v)| v)
+        .collect();
+    assert_eq!(retakes.len(), 1, "{events:?}");
+    let rms = al["alignment"]["residuals"]["rms_px"].as_f64().unwrap();
+    eprintln!("residual RMS after the re-take: {rms} px");
+    assert!(rms < 0.1, "{al}");
+}

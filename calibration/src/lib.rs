@@ -3,8 +3,9 @@
 //! Measures how a coaxial projector-camera rig departs from the paper's
 //! assumption that camera pixel `c` and projector pixel `c` coincide, and
 //! undoes it for every capture. Pure: no devices and no I/O beyond reading
-//! and writing its own artefacts; the daemon projects the patterns and grabs
-//! the frames.
+//! and writing its own artefacts. The procedures ([`procedure`]) see the
+//! rig through [`procedure::Exposures`]; the daemon's rig thread projects
+//! the patterns and grabs (and verifies) the frames.
 //!
 //! * **Alignment** ([`patterns`], [`fit`], [`map`]): Gray-code plus
 //!   phase-shift patterns along both projector axes, with inverses

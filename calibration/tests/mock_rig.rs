@@ -4,7 +4,8 @@
 
 use std::time::Duration;
 
-use lamina_calibration::procedure::{self, Rig};
+use crate::direct_rig::DirectRig as Rig;
+use lamina_calibration::procedure;
 use lamina_calibration::{
     AlignmentFit, CaptureCorrection, CodeOptions, FieldCorrection, FitOptions, Interpolation,
     ProjectorMap, ResponseLimits, frame_plane,
@@ -47,14 +48,10 @@ fn with_rig<T>(rig: &MockRig, exposure_us: u32, f: impl FnOnce(&mut Rig<'_>) -> 
             ..CameraConfig::default()
         })
         .unwrap();
-    let never = || false;
     let mut r = Rig {
         projector: &mut *projector,
         camera: &mut *camera,
-        trigger: None,
-        trigger_line: 0,
         timeout: TIMEOUT,
-        cancel: &never,
     };
     f(&mut r)
 }

@@ -2,4 +2,5 @@
 //! and one `[[test]]` in Cargo.toml): each file is a module of it.
 
 mod artefact;
+mod direct_rig;
 mod mock_rig;

@@ -98,14 +98,69 @@ impl From<QueryRejection> for ApiError {
     }
 }
 
+/// The HTTP status of an error code, for every code a job or a handler
+/// can end with (the daemon's store, calibration, devices, captures and
+/// the solver): the one place that decides it.
+pub fn status_for_code(code: &str) -> StatusCode {
+    match code {
+        // The request itself is wrong.
+        "bad_job_id" | "bad_job_state" | "bad_job_kind" | "invalid_query" | "invalid_path" => {
+            StatusCode::BAD_REQUEST
+        }
+        "job_not_found" | "not_found" | "no_such_frame" => StatusCode::NOT_FOUND,
+        "invalid_request"
+        | "invalid_parameter"
+        | "calibration_invalid_parameter"
+        | "calibration_not_enough_data"
+        | "calibration_fit_failed"
+        | "exposure_too_long"
+        | "pattern_not_stored"
+        | "camera_size_mismatch"
+        | "invalid_device_setting"
+        | "depth_too_shallow"
+        | "not_enough_data" => StatusCode::UNPROCESSABLE_ENTITY,
+        // The rig or the job is not in a state that allows it.
+        "invalid_transition"
+        | "not_cancellable"
+        | "not_done"
+        | "calibration_required"
+        | "calibration_mismatch"
+        | "calibration_drift"
+        | "device_busy"
+        | "cancelled"
+        | "job_cancelled" => StatusCode::CONFLICT,
+        // The devices failed or the daemon is going away: retry later.
+        "device_not_found"
+        | "device_permission_denied"
+        | "device_timeout"
+        | "device_disconnected"
+        | "device_unsupported"
+        | "device_protocol_error"
+        | "device_io_error"
+        | "device_invalid_state"
+        | "frame_rejected"
+        | "too_many_retakes"
+        | "interrupted"
+        | "shutting_down" => StatusCode::SERVICE_UNAVAILABLE,
+        _ => StatusCode::INTERNAL_SERVER_ERROR,
+    }
+}
+
+impl ApiError {
+    /// An error whose status is [`status_for_code`]'s.
+    pub fn coded(code: &str, message: impl Into<String>) -> Self {
+        Self::new(status_for_code(code), code, message)
+    }
+}
+
 impl From<crate::store::StoreError> for ApiError {
     fn from(e: crate::store::StoreError) -> Self {
-        let status = match e.code() {
-            "job_not_found" => StatusCode::NOT_FOUND,
-            "bad_job_id" => StatusCode::BAD_REQUEST,
-            "invalid_transition" => StatusCode::CONFLICT,
-            _ => StatusCode::INTERNAL_SERVER_ERROR,
-        };
-        Self::new(status, e.code(), e.to_string())
+        Self::coded(e.code(), e.to_string())
+    }
+}
+
+impl From<&crate::store::JobError> for ApiError {
+    fn from(e: &crate::store::JobError) -> Self {
+        Self::coded(&e.code, e.message.clone())
     }
 }

@@ -1,4 +1,5 @@
-//! `GET /api/v1/captures/{id}/events`: the job's events as Server-Sent Events,
+//! `GET /api/v1/captures/{id}/events` and `GET /api/v1/jobs/{id}/events`:
+//! the job's events as Server-Sent Events,
 //! replayable. Each event's SSE id is its store sequence number; a client
 //! that reconnects with `Last-Event-ID` (or `?after=N`) gets everything after
 //! it. The stream ends after the event that puts the job in a final state.
@@ -18,7 +19,7 @@ use serde::Deserialize;
 use tokio::sync::broadcast;
 
 use super::error::ApiError;
-use super::load::{blocking, load};
+use super::load::{blocking, load, load_job};
 use crate::daemon::Daemon;
 use crate::store::{Event, JobId, JobState};
 
@@ -71,6 +72,33 @@ pub async fn stream(
     // Subscribe before reading the backlog, so nothing falls in between.
     let rx = d.notify.subscribe();
     let record = load(&d, &id).await?;
+    Ok(stream_of(d, record, rx, query, &headers))
+}
+
+/// Stream the events of a job of any kind (a calibration's state changes,
+/// `calibration_frame` and `retake` events).
+#[utoipa::path(get, path = "/api/v1/jobs/{id}/events",
+    params(("id" = String, Path), EventsQuery, ("Last-Event-ID" = Option<u64>, Header, description = "resume after this event")),
+    responses((status = 200, content_type = "text/event-stream", body = String), (status = 404, body = super::error::ErrorBody)))]
+pub async fn stream_job(
+    State(d): State<Arc<Daemon>>,
+    Path(id): Path<String>,
+    query: Result<Query<EventsQuery>, axum::extract::rejection::QueryRejection>,
+    headers: HeaderMap,
+) -> Result<Sse<impl Stream<Item = Result<SseEvent, Infallible>>>, ApiError> {
+    let Query(query) = query?;
+    let rx = d.notify.subscribe();
+    let record = load_job(&d, &id).await?;
+    Ok(stream_of(d, record, rx, query, &headers))
+}
+
+fn stream_of(
+    d: Arc<Daemon>,
+    record: crate::store::JobRecord,
+    rx: broadcast::Receiver<String>,
+    query: EventsQuery,
+    headers: &HeaderMap,
+) -> Sse<impl Stream<Item = Result<SseEvent, Infallible>> + use<>> {
     let after = headers
         .get("last-event-id")
         .and_then(|v| v.to_str().ok())
@@ -130,5 +158,5 @@ pub async fn stream(
         }
     })
     .flatten();
-    Ok(Sse::new(batches).keep_alive(KeepAlive::new().interval(Duration::from_secs(15))))
+    Sse::new(batches).keep_alive(KeepAlive::new().interval(Duration::from_secs(15)))
 }

@@ -9,7 +9,7 @@ use axum::http::StatusCode;
 
 use super::error::ApiError;
 use crate::daemon::Daemon;
-use crate::store::{JobId, JobRecord};
+use crate::store::{JobId, JobKind, JobRecord};
 
 /// Runs `f` on a blocking thread.
 pub(super) async fn blocking<T: Send + 'static>(
@@ -31,12 +31,30 @@ pub(super) fn parse_id(raw: &str) -> Result<JobId, ApiError> {
     })
 }
 
-/// The job `raw` names, or 400 (not an id) / 404 (no such job).
+/// The capture `raw` names, or 400 (not an id) / 404 (no such job, or a
+/// job of another kind).
 pub(super) async fn load(d: &Arc<Daemon>, raw: &str) -> Result<JobRecord, ApiError> {
+    match load_job(d, raw).await {
+        Ok(r) if r.kind == JobKind::Capture => Ok(r),
+        Ok(r) => Err(ApiError::not_found(format!(
+            "no capture '{}' (it is a {} job: /api/v1/jobs/{})",
+            r.id,
+            r.kind.as_str(),
+            r.id
+        ))),
+        Err(e) if e.status == StatusCode::NOT_FOUND => {
+            Err(ApiError::not_found(format!("no capture '{raw}'")))
+        }
+        Err(e) => Err(e),
+    }
+}
+
+/// The job of any kind `raw` names, or 400 (not an id) / 404 (no such job).
+pub(super) async fn load_job(d: &Arc<Daemon>, raw: &str) -> Result<JobRecord, ApiError> {
     let id = parse_id(raw)?;
     let d2 = d.clone();
     let shown = id.clone();
     blocking(move || d2.store.get(&id).map_err(ApiError::from))
         .await?
-        .ok_or_else(|| ApiError::not_found(format!("no capture '{shown}'")))
+        .ok_or_else(|| ApiError::not_found(format!("no job '{shown}'")))
 }

@@ -28,9 +28,9 @@ use utoipa::{IntoParams, OpenApi, ToSchema};
 
 use crate::daemon::{Daemon, Wake};
 use crate::sequencer::plan::{CaptureRequest, SolveRequest};
-use crate::store::{JobRecord, JobState};
+use crate::store::{JobId, JobKind, JobRecord, JobState};
 use error::{ApiError, ErrorBody};
-use load::{blocking, load};
+use load::{blocking, load, load_job};
 
 /// JSON body extractor whose rejections are [`ApiError`]s.
 #[derive(Debug, FromRequest)]
@@ -44,6 +44,7 @@ pub fn router(daemon: Arc<Daemon>) -> Router {
         .route("/api/v1/captures", post(create_capture))
         .route("/api/v1/captures/{id}/cancel", post(cancel_capture))
         .route("/api/v1/calibrations", post(run_calibration))
+        .route("/api/v1/jobs/{id}/cancel", post(cancel_job))
         .route_layer(middleware::from_fn_with_state(
             daemon.clone(),
             require_token,
@@ -62,7 +63,10 @@ pub fn router(daemon: Arc<Daemon>) -> Router {
             get(get_depth_profile),
         )
         .route("/api/v1/devices", get(devices))
-        .route("/api/v1/calibrations", get(list_calibrations));
+        .route("/api/v1/calibrations", get(list_calibrations))
+        .route("/api/v1/jobs", get(list_jobs))
+        .route("/api/v1/jobs/{id}", get(get_job))
+        .route("/api/v1/jobs/{id}/events", get(events::stream_job));
     if daemon.config.server.auth_reads {
         reads = reads.route_layer(middleware::from_fn_with_state(
             daemon.clone(),
@@ -291,11 +295,7 @@ async fn create_capture(
             )
         })?;
     if let Err(f) = d.calibrations.for_capture(settings.allow_uncalibrated) {
-        return Err(ApiError::new(
-            StatusCode::from_u16(f.status).unwrap_or(StatusCode::CONFLICT),
-            &f.code,
-            f.message,
-        ));
+        return Err(ApiError::coded(&f.code, f.message));
     }
     let request = serde_json::to_value(&req).map_err(|e| ApiError::internal(e.to_string()))?;
     let d2 = d.clone();
@@ -344,49 +344,204 @@ async fn list_calibrations(
     }))
 }
 
-/// Run a calibration on the rig (waits for it; the rig is leased meanwhile).
+/// `?wait=` of `POST /calibrations`.
+#[derive(Debug, Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct CalibrationQuery {
+    /// Wait for the calibration to end and answer with its artefact
+    /// (default `true`); `false` answers 202 with the queued job at once.
+    pub wait: Option<bool>,
+}
+
+/// Run a calibration on the rig: a job on the rig thread, queued behind
+/// any capture. Waits for it and answers with the artefact (201), or with
+/// `?wait=false` answers 202 with the job (cancel it with `POST
+/// /api/v1/jobs/{id}/cancel`).
 #[utoipa::path(post, path = "/api/v1/calibrations", request_body = crate::calibration::CalibrationRequest,
-    responses((status = 201, body = Object), (status = 409, body = ErrorBody), (status = 422, body = ErrorBody)),
+    params(CalibrationQuery),
+    responses((status = 201, body = Object), (status = 202, body = Object), (status = 409, body = ErrorBody),
+        (status = 422, body = ErrorBody), (status = 503, body = ErrorBody)),
     security(("bearer" = [])))]
 async fn run_calibration(
     State(d): State<Arc<Daemon>>,
+    q: Result<Query<CalibrationQuery>, axum::extract::rejection::QueryRejection>,
     ApiJson(req): ApiJson<crate::calibration::CalibrationRequest>,
 ) -> Result<(StatusCode, Json<serde_json::Value>), ApiError> {
+    let Query(q) = q?;
+    if d.shutting_down.load(std::sync::atomic::Ordering::SeqCst) {
+        return Err(ApiError::coded(
+            "shutting_down",
+            "the daemon is shutting down; retry once it is back",
+        ));
+    }
     let exposure = req.exposure_us.unwrap_or(d.config.capture.exposure_us);
-    crate::sequencer::plan::check_exposure(exposure, d.config.capture.gain).map_err(|e| {
-        ApiError::new(
-            StatusCode::UNPROCESSABLE_ENTITY,
-            "invalid_request",
-            format!("{}: {}", e.field, e.message),
-        )
-    })?;
+    crate::sequencer::plan::check_exposure(exposure, d.config.capture.gain)
+        .map_err(|e| ApiError::coded("invalid_request", format!("{}: {}", e.field, e.message)))?;
+    let request = serde_json::to_value(&req).map_err(|e| ApiError::internal(e.to_string()))?;
     let d2 = d.clone();
-    let artefact = blocking(move || {
-        let created = crate::store::now_rfc3339();
-        d2.calibrations
-            .run(
-                &d2.rig,
-                &req,
-                exposure,
-                d2.config.capture.gain,
-                std::time::Duration::from_secs(d2.config.rig.lease_timeout_s.min(60)),
-                &created,
-            )
-            .map_err(|f| {
-                ApiError::new(
-                    StatusCode::from_u16(f.status).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR),
-                    &f.code,
-                    f.message,
-                )
-            })
+    let label = format!("calibrate {}", req.kind.as_str());
+    let rec = blocking(move || {
+        Ok(d2
+            .store
+            .create_job_of(JobKind::Calibration, Some(&label), &request)?)
     })
     .await?;
-    tracing::info!(id = %artefact.id, "calibration stored");
-    let mut v = serde_json::to_value(&artefact).map_err(|e| ApiError::internal(e.to_string()))?;
-    if let Some(al) = v.get_mut("alignment").and_then(|x| x.as_object_mut()) {
-        al.remove("fit");
+    let _ = d.notify.send(rec.id.to_string());
+    d.wake(Wake::Job);
+    tracing::info!(job = %rec.id, kind = req.kind.as_str(), "calibration queued");
+    if q.wait == Some(false) {
+        return Ok((StatusCode::ACCEPTED, Json(job_json(&rec))));
     }
-    Ok((StatusCode::CREATED, Json(v)))
+    let rec = wait_until_final(&d, &rec.id).await?;
+    match (rec.state, &rec.result, &rec.error) {
+        (JobState::Done, Some(result), _) => {
+            let mut v = result.clone();
+            v["job"] = rec.id.to_string().into();
+            Ok((StatusCode::CREATED, Json(v)))
+        }
+        (_, _, Some(e)) => Err(ApiError::from(e)),
+        (state, _, None) => Err(ApiError::coded(
+            "job_cancelled",
+            format!("calibration job {} is {}", rec.id, state.as_str()),
+        )),
+    }
+}
+
+/// Waits until job `id` is final (done, failed, cancelled, interrupted).
+async fn wait_until_final(d: &Arc<Daemon>, id: &JobId) -> Result<JobRecord, ApiError> {
+    let mut changes = d.notify.subscribe();
+    loop {
+        let d2 = d.clone();
+        let id2 = id.clone();
+        let rec = blocking(move || {
+            d2.store
+                .get(&id2)?
+                .ok_or_else(|| ApiError::not_found(format!("no job '{id2}'")))
+        })
+        .await?;
+        if rec.state.is_terminal() || rec.state == JobState::Interrupted {
+            return Ok(rec);
+        }
+        // Every state change is announced; the timeout only bounds a
+        // missed (lagged) announcement.
+        let _ = tokio::time::timeout(std::time::Duration::from_secs(1), changes.recv()).await;
+    }
+}
+
+/// A job as the `/jobs` routes show it.
+fn job_json(r: &JobRecord) -> serde_json::Value {
+    let mut v = serde_json::to_value(r).unwrap_or_default();
+    let id = r.id.to_string();
+    v["links"] = match r.kind {
+        JobKind::Capture => serde_json::json!({
+            "status": format!("/api/v1/captures/{id}"),
+            "events": format!("/api/v1/captures/{id}/events"),
+            "cancel": format!("/api/v1/jobs/{id}/cancel"),
+        }),
+        JobKind::Calibration => serde_json::json!({
+            "status": format!("/api/v1/jobs/{id}"),
+            "events": format!("/api/v1/jobs/{id}/events"),
+            "cancel": format!("/api/v1/jobs/{id}/cancel"),
+        }),
+    };
+    v
+}
+
+/// `GET /jobs`: the query of `GET /captures` plus `kind`.
+#[derive(Debug, Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct JobListQuery {
+    /// Skip this many (newest first). Default 0.
+    #[serde(default)]
+    pub offset: u64,
+    /// At most this many, 1 to 500. Default 50.
+    pub limit: Option<u64>,
+    /// Only this state.
+    pub state: Option<String>,
+    /// Only this kind: `capture` or `calibration`.
+    pub kind: Option<String>,
+}
+
+/// List the rig's jobs of every kind (captures, calibrations), newest first.
+#[utoipa::path(get, path = "/api/v1/jobs", params(JobListQuery),
+    responses((status = 200, body = Object), (status = 400, body = ErrorBody)))]
+async fn list_jobs(
+    State(d): State<Arc<Daemon>>,
+    q: Result<Query<JobListQuery>, axum::extract::rejection::QueryRejection>,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    let Query(q) = q?;
+    let limit = q.limit.unwrap_or(50);
+    if !(1..=500).contains(&limit) {
+        return Err(ApiError::coded("invalid_query", "limit must be 1 to 500"));
+    }
+    let state = match &q.state {
+        Some(s) => Some(
+            JobState::from_str(s)
+                .map_err(|_| ApiError::coded("invalid_query", format!("unknown state '{s}'")))?,
+        ),
+        None => None,
+    };
+    let kind = match &q.kind {
+        Some(k) => Some(
+            JobKind::from_str(k).map_err(|e| ApiError::coded("invalid_query", e.to_string()))?,
+        ),
+        None => None,
+    };
+    let offset = q.offset;
+    let d2 = d.clone();
+    let (jobs, total) = blocking(move || Ok(d2.store.list_of(offset, limit, state, kind)?)).await?;
+    Ok(Json(serde_json::json!({
+        "jobs": jobs.iter().map(job_json).collect::<Vec<_>>(),
+        "total": total,
+        "offset": offset,
+        "limit": limit,
+    })))
+}
+
+/// One job of any kind: state, progress, error, result.
+#[utoipa::path(get, path = "/api/v1/jobs/{id}", params(("id" = String, Path, description = "job id")),
+    responses((status = 200, body = Object), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody)))]
+async fn get_job(
+    State(d): State<Arc<Daemon>>,
+    Path(id): Path<String>,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    let r = load_job(&d, &id).await?;
+    Ok(Json(job_json(&r)))
+}
+
+/// Cancel a queued or running job of any kind. A running job stops within
+/// a frame; it ends `cancelled`.
+#[utoipa::path(post, path = "/api/v1/jobs/{id}/cancel", params(("id" = String, Path, description = "job id")),
+    responses((status = 200, body = Object), (status = 202, body = Object), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)),
+    security(("bearer" = [])))]
+async fn cancel_job(
+    State(d): State<Arc<Daemon>>,
+    Path(id): Path<String>,
+) -> Result<(StatusCode, Json<serde_json::Value>), ApiError> {
+    let r = load_job(&d, &id).await?;
+    let (code, r) = cancel(&d, r).await?;
+    Ok((code, Json(job_json(&r))))
+}
+
+/// Cancels job `r`: a queued one at once (200), a running one by its flag
+/// (202; it stops within a frame).
+async fn cancel(d: &Arc<Daemon>, r: JobRecord) -> Result<(StatusCode, JobRecord), ApiError> {
+    match r.state {
+        JobState::Queued => {
+            let d2 = d.clone();
+            let id = r.id.clone();
+            let r = blocking(move || Ok(d2.transition(&id, JobState::Cancelled, None)?)).await?;
+            Ok((StatusCode::OK, r))
+        }
+        JobState::Running | JobState::Solving => {
+            d.request_cancel(&r.id);
+            Ok((StatusCode::ACCEPTED, r))
+        }
+        s => Err(ApiError::coded(
+            "not_cancellable",
+            format!("job {} is {} already", r.id, s.as_str()),
+        )),
+    }
 }
 
 /// Paging of `GET /captures`.
@@ -445,7 +600,9 @@ async fn list_captures(
     let d2 = d.clone();
     // Statuses read each done capture's summary.json: off the async workers.
     let (captures, total) = blocking(move || {
-        let (records, total) = d2.store.list(offset, limit, state)?;
+        let (records, total) = d2
+            .store
+            .list_of(offset, limit, state, Some(JobKind::Capture))?;
         Ok((
             records.into_iter().map(|r| status_of(&d2, r)).collect(),
             total,
@@ -486,23 +643,8 @@ async fn cancel_capture(
     Path(id): Path<String>,
 ) -> Result<(StatusCode, Json<CaptureStatus>), ApiError> {
     let r = load(&d, &id).await?;
-    match r.state {
-        JobState::Queued => {
-            let d2 = d.clone();
-            let id = r.id.clone();
-            let r = blocking(move || Ok(d2.transition(&id, JobState::Cancelled, None)?)).await?;
-            Ok((StatusCode::OK, Json(status(&d, r).await?)))
-        }
-        JobState::Running | JobState::Solving => {
-            d.request_cancel(&r.id);
-            Ok((StatusCode::ACCEPTED, Json(status(&d, r).await?)))
-        }
-        s => Err(ApiError::new(
-            StatusCode::CONFLICT,
-            "not_cancellable",
-            format!("capture {} is {} already", r.id, s.as_str()),
-        )),
-    }
+    let (code, r) = cancel(&d, r).await?;
+    Ok((code, Json(status(&d, r).await?)))
 }
 
 async fn send_file(
@@ -743,7 +885,8 @@ async fn healthz(State(d): State<Arc<Daemon>>) -> (StatusCode, Json<Health>) {
 #[openapi(
     info(title = "lamina", description = "Multi-frequency illumination capture daemon"),
     paths(create_capture, list_captures, get_capture, cancel_capture, events::stream, get_frame, get_slice,
-          get_depth_profile, devices, healthz, list_calibrations, run_calibration),
+          get_depth_profile, devices, healthz, list_calibrations, run_calibration,
+          list_jobs, get_job, cancel_job, events::stream_job),
     components(schemas(CaptureRequest, SolveRequest, Created, CaptureStatus, CaptureList, ProgressView, Links,
                        ErrorBody, DeviceList, DeviceView, Health, CalibrationList,
                        crate::calibration::CalibrationRequest)),

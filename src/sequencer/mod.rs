@@ -1,42 +1,45 @@
-//! The sequencer: one OS thread that owns the rig while a capture runs, and
-//! drives it in lockstep — show a pattern, wait until it is on the mirror,
-//! trigger the exposure, grab the frame, verify it — stack by stack (one
-//! stack per pitch, the phases Eq. 6 separates together).
+//! The sequencer: the one rig thread. It runs every job that touches the
+//! devices (captures, calibrations, the drift check), one at a time in
+//! queue order, through one lockstep loop ([`lockstep`]): show a pattern,
+//! wait until it is on the mirror, trigger the exposure, grab the frame,
+//! verify it.
 //!
-//! A stack whose frame is lost, late or lagging is re-taken as a whole
-//! (bounded by `max_retakes` per capture), never stored with a gap. Verified
-//! frames are written at once (each atomically) and streamed into the
-//! solver's per-pitch separation, so the solve starts the moment the last
-//! frame lands. The manifest is written last: a capture directory without
-//! one is never complete. The solve itself runs on the solver thread
-//! ([`solve`]), so the rig is free for the next capture meanwhile.
+//! A capture goes stack by stack (one stack per pitch, the phases Eq. 6
+//! separates together). A stack whose frame is lost, late or lagging is
+//! re-taken as a whole (bounded by `max_retakes` per capture), never stored
+//! with a gap. Verified frames are written at once (each atomically) and
+//! streamed into the solver's per-pitch separation, so the solve starts the
+//! moment the last frame lands. The manifest is written last: a capture
+//! directory without one is never complete. The solve itself runs on the
+//! solver thread ([`solve`]), so the rig is free for the next job meanwhile.
+//! A calibration ([`calibrate`]) re-takes one pattern at a time.
 //!
 //! Every blocking device call has a timeout; grabs wait in short slices and
 //! check the job's cancellation flag in between.
 
+pub mod calibrate;
+mod job;
+pub mod lockstep;
 pub mod plan;
 pub mod solve;
 pub mod verify;
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant, SystemTime};
+use std::time::Duration;
 
 use lamina_capture::{CaptureWriter, FrameEntry, FrameFormat, FrameKind};
-use lamina_drivers::{Camera, CameraConfig, DriverError, Frame, Pattern, TriggerMode};
+use lamina_drivers::{DriverError, Frame};
 use lamina_solver::Plane;
 use lamina_solver::pipeline::Pipeline;
 use serde_json::json;
 
 use crate::daemon::{Daemon, Wake};
-use crate::store::{JobError, JobRecord, JobState};
+use crate::store::{JobKind, JobRecord, JobState};
+use job::{Leases, Stop, job_error};
+use lockstep::Take;
 use plan::{CaptureRequest, CaptureSettings, PlannedKind};
-use verify::{Rejection, Verifier};
-
-/// How long `show` may take to put a pattern on the mirror.
-const SHOW_TIMEOUT: Duration = Duration::from_secs(5);
-/// Grabs wait in slices of this length, checking cancellation in between.
-const GRAB_SLICE: Duration = Duration::from_millis(100);
+use verify::Rejection;
 
 /// Starts the sequencer thread.
 pub fn spawn(
@@ -102,36 +105,29 @@ fn run_loop(
     }
 }
 
-/// Why a capture stopped early.
-enum Stop {
-    Cancelled,
-    Failed(JobError),
-}
-
-fn job_error(code: &str, message: impl Into<String>) -> Stop {
-    Stop::Failed(JobError {
-        code: code.to_string(),
-        message: message.into(),
-    })
-}
-
-fn driver_stop(e: DriverError) -> Stop {
-    match e {
-        DriverError::Cancelled => Stop::Cancelled,
-        e => job_error(e.code(), format!("{e}; {}", e.help())),
-    }
-}
-
 fn run_job(daemon: &Arc<Daemon>, job: JobRecord, solver: &solve::SolverHandle) {
     let id = job.id.clone();
-    let span = tracing::info_span!("capture", job = %id);
+    let span = tracing::info_span!("job", job = %id, kind = job.kind.as_str());
     let _enter = span.enter();
     let cancel = daemon.cancel_flag(&id);
     if let Err(e) = daemon.transition(&id, JobState::Running, None) {
         tracing::error!("could not start: {e}");
         return;
     }
-    tracing::info!("capture started");
+    tracing::info!("{} started", job.kind.as_str());
+    if job.kind == JobKind::Calibration {
+        let outcome = calibrate::run(daemon, &job, &cancel);
+        match outcome {
+            Ok(result) => {
+                if let Err(e) = daemon.complete(&id, &result) {
+                    tracing::error!("could not record the calibration: {e}");
+                }
+            }
+            Err(stop) => stopped(daemon, &id, stop),
+        }
+        daemon.forget_cancel(&id);
+        return;
+    }
     let outcome = serde_json::from_value::<CaptureRequest>(job.request.clone())
         .map_err(|e| job_error("invalid_request", e.to_string()))
         .and_then(|req| {
@@ -153,16 +149,24 @@ fn run_job(daemon: &Arc<Daemon>, job: JobRecord, solver: &solve::SolverHandle) {
                 cancel,
             });
         }
-        Err(Stop::Cancelled) => {
-            let (state, error) = daemon.stopped_state();
-            tracing::info!("capture stopped: {}", state.as_str());
-            let _ = daemon.transition(&id, state, error);
+        Err(stop) => {
+            stopped(daemon, &id, stop);
             daemon.forget_cancel(&id);
         }
-        Err(Stop::Failed(e)) => {
-            tracing::warn!(code = %e.code, "capture failed: {}", e.message);
-            let _ = daemon.transition(&id, JobState::Failed, Some(e));
-            daemon.forget_cancel(&id);
+    }
+}
+
+/// Records why job `id` stopped early.
+fn stopped(daemon: &Daemon, id: &crate::store::JobId, stop: Stop) {
+    match stop {
+        Stop::Cancelled => {
+            let (state, error) = daemon.stopped_state();
+            tracing::info!("job stopped: {}", state.as_str());
+            let _ = daemon.transition(id, state, error);
+        }
+        Stop::Failed(e) => {
+            tracing::warn!(code = %e.code, "job failed: {}", e.message);
+            let _ = daemon.transition(id, JobState::Failed, Some(e));
         }
     }
 }
@@ -170,17 +174,7 @@ fn run_job(daemon: &Arc<Daemon>, job: JobRecord, solver: &solve::SolverHandle) {
 /// One accepted frame, waiting for its stack to complete.
 struct Taken {
     planned: plan::PlannedFrame,
-    frame: Frame,
-    wall_ns: u64,
-    shown_index: u64,
-    shown_at_ns: u64,
-}
-
-fn wall_ns() -> u64 {
-    SystemTime::now()
-        .duration_since(SystemTime::UNIX_EPOCH)
-        .map(|d| d.as_nanos() as u64)
-        .unwrap_or(0)
+    shot: lockstep::Shot,
 }
 
 fn frame_plane(f: &Frame) -> Plane {
@@ -188,32 +182,6 @@ fn frame_plane(f: &Frame) -> Plane {
         width: f.width as usize,
         height: f.height as usize,
         data: f.pixels.iter().map(|&v| f32::from(v)).collect(),
-    }
-}
-
-/// Grabs one frame within `timeout`, in slices, checking `cancel`.
-fn grab(
-    camera: &mut dyn Camera,
-    timeout: Duration,
-    cancel: &AtomicBool,
-) -> Result<Frame, DriverError> {
-    let deadline = Instant::now() + timeout;
-    loop {
-        if cancel.load(Ordering::SeqCst) {
-            return Err(DriverError::Cancelled);
-        }
-        let left = deadline.saturating_duration_since(Instant::now());
-        if left.is_zero() {
-            return Err(DriverError::Timeout {
-                device: camera.info().display_name(),
-                operation: "grab",
-                after: timeout,
-            });
-        }
-        match camera.grab(left.min(GRAB_SLICE)) {
-            Err(DriverError::Timeout { .. }) => continue,
-            other => return other,
-        }
     }
 }
 
@@ -226,78 +194,17 @@ fn capture(
 ) -> Result<Option<Pipeline>, Stop> {
     let id = &job.id;
     let rig = &daemon.rig;
-    let lease_timeout = Duration::from_secs(daemon.config.rig.lease_timeout_s);
-    let mut projector = rig
-        .projector
-        .acquire(id.as_str(), lease_timeout)
-        .map_err(driver_stop)?;
-    let mut camera = rig
-        .camera
-        .acquire(id.as_str(), lease_timeout)
-        .map_err(driver_stop)?;
-    let mut trigger = match &rig.trigger {
-        Some(slot) => Some(
-            slot.acquire(id.as_str(), lease_timeout)
-                .map_err(driver_stop)?,
-        ),
-        None => None,
-    };
-    // With a trigger controller the camera waits for its pulse on the wired
-    // input line; without one, each exposure is a software trigger.
-    // A projector that paces the camera fires it from its own trigger
-    // output, pattern by pattern.
-    let trigger_mode = if trigger.is_some() || rig.projector_paces_camera {
-        TriggerMode::Hardware {
-            line: rig.trigger_line,
-        }
-    } else {
-        TriggerMode::Software
-    };
-    // Paced by the projector, an exposure longer than the pattern's would
-    // integrate whatever follows it.
-    let pattern_exposure_us = daemon.config.rig.dlp.exposure_us;
-    if rig.projector_paces_camera && settings.exposure_us > pattern_exposure_us {
-        return Err(job_error(
-            "exposure_too_long",
-            format!(
-                "the camera exposure ({} µs) is longer than the projector's pattern exposure ([rig.dlp] exposure_us = {pattern_exposure_us} µs) that triggers it; shorten exposure_us or lengthen the pattern's",
-                settings.exposure_us
-            ),
-        ));
-    }
+    let mut leases = Leases::acquire(daemon, id.as_str())?;
+    lockstep::check_paced_exposure(daemon, settings.exposure_us)?;
+    let frame_timeout = Duration::from_micros(u64::from(settings.exposure_us))
+        + Duration::from_millis(settings.frame_timeout_ms);
+    let mut ls = lockstep::Lockstep::over(&mut leases, daemon, frame_timeout, cancel);
     // A projector that shows only a stored set must hold every pattern of
     // the plan: refuse now, before the first frame.
     let stacks = settings.stacks();
-    let missing: Vec<String> = stacks
-        .iter()
-        .flatten()
-        .map(|planned| planned.pattern())
-        .filter(|p| !projector.can_show(p))
-        .map(|p| p.describe())
-        .collect();
-    if !missing.is_empty() {
-        return Err(job_error(
-            "pattern_not_stored",
-            format!(
-                "the projector cannot show {} of this capture's patterns ({}{}); store them (for a DLP controller: `lamina dlp patterns`, upload the images, set [rig.dlp] patterns) or capture fewer pitches",
-                missing.len(),
-                missing
-                    .iter()
-                    .take(4)
-                    .cloned()
-                    .collect::<Vec<_>>()
-                    .join(", "),
-                if missing.len() > 4 { ", …" } else { "" }
-            ),
-        ));
-    }
-    let mode = camera
-        .configure(&CameraConfig {
-            exposure_us: settings.exposure_us,
-            gain: settings.gain,
-            bit_depth: 12,
-        })
-        .map_err(driver_stop)?;
+    let patterns: Vec<_> = stacks.iter().flatten().map(|p| p.pattern()).collect();
+    lockstep::check_can_show(ls.projector(), &patterns)?;
+    let mode = ls.configure(settings.exposure_us, settings.gain)?;
     // Camera frames go onto the projector grid (field-corrected and
     // resampled with the current calibration) before verification.
     let grid = daemon
@@ -315,7 +222,7 @@ fn capture(
         ));
     }
     if settings.drift_check {
-        drift_check(daemon, &mut **projector, &mut **camera, settings)?;
+        calibrate::drift_check(daemon, &mut ls, job, (mode.width, mode.height), settings)?;
     }
     let dir = daemon
         .store
@@ -335,13 +242,8 @@ fn capture(
         ),
         None => None,
     };
-    projector.blank().map_err(driver_stop)?;
-    camera.start(trigger_mode).map_err(driver_stop)?;
-    let frame_timeout = Duration::from_micros(u64::from(settings.exposure_us))
-        + Duration::from_millis(settings.frame_timeout_ms);
+    ls.start()?;
     let total = settings.frame_count() as u32;
-    let mut verifier = Verifier::new();
-    let mut previous: Option<Pattern> = Some(Pattern::Black);
     let mut retakes = 0u32;
     let mut accepted = 0u32;
     let recorder =
@@ -351,6 +253,7 @@ fn capture(
                 format!("starting the recorder thread: {e}"),
             )
         })?;
+    let to_grid = |f: Frame| on_projector_grid(&grid, f);
     for stack in &stacks {
         'attempt: loop {
             let mut taken: Vec<Taken> = Vec::with_capacity(stack.len());
@@ -359,54 +262,16 @@ fn capture(
                 if recorder.failed() {
                     break;
                 }
-                if cancel.load(Ordering::SeqCst) {
-                    let _ = camera.stop();
-                    let _ = projector.blank();
-                    return Err(Stop::Cancelled);
-                }
-                daemon.heartbeat.beat();
                 let pattern = planned.pattern();
                 let span = tracing::debug_span!("frame", index = planned.index, pattern = %pattern.describe());
                 let _e = span.enter();
-                let started = Instant::now();
-                let shown = projector
-                    .show(&pattern, SHOW_TIMEOUT)
-                    .map_err(driver_stop)?;
-                let fired = match trigger.as_mut() {
-                    Some(board) => board.fire(SHOW_TIMEOUT).map(|_| ()),
-                    // `show` ran the pattern once: its TRIG_OUT_1 pulse was
-                    // the trigger.
-                    None if rig.projector_paces_camera => Ok(()),
-                    None => camera.trigger(),
-                };
-                let result = fired.and_then(|()| grab(&mut **camera, frame_timeout, cancel));
-                let frame = match result.and_then(|f| on_projector_grid(&grid, f)) {
-                    Ok(f) => f,
-                    Err(DriverError::Cancelled) => {
-                        let _ = camera.stop();
-                        return Err(Stop::Cancelled);
-                    }
-                    Err(e) if e.is_transient() => {
-                        rejection = Some(e.to_string());
-                        previous = Some(pattern);
+                let shot = match ls.take(&pattern, &to_grid, rig.resolution, true)? {
+                    Take::Accepted(shot) => shot,
+                    Take::Rejected(reason) => {
+                        rejection = Some(reason);
                         break;
                     }
-                    Err(e) => return Err(driver_stop(e)),
                 };
-                daemon
-                    .metrics
-                    .frame_latency
-                    .0
-                    .observe(started.elapsed().as_secs_f64());
-                let check = verifier.check(&frame, rig.resolution, &pattern, previous.as_ref());
-                previous = Some(pattern);
-                if let Err(r) = check {
-                    if !r.is_retryable() {
-                        return Err(job_error("frame_rejected", r.describe()));
-                    }
-                    rejection = Some(r.describe());
-                    break;
-                }
                 recorder.send(Record::Event(
                     "frame",
                     json!({
@@ -416,15 +281,12 @@ fn capture(
                         "kind": planned.kind,
                         "pitch_px": planned.checker.map(|c| c.pitch_px),
                         "phase": planned.phase,
-                        "frame_id": frame.frame_id,
+                        "frame_id": shot.frame.frame_id,
                     }),
                 ));
                 taken.push(Taken {
                     planned: planned.clone(),
-                    frame,
-                    wall_ns: wall_ns(),
-                    shown_index: shown.index,
-                    shown_at_ns: shown.at_ns,
+                    shot,
                 });
             }
             if let Some(reason) = rejection {
@@ -433,8 +295,6 @@ fn capture(
                 recorder.send(Record::Retake(reason.clone()));
                 tracing::warn!(retakes, "re-taking the stack: {reason}");
                 if retakes > settings.max_retakes {
-                    let _ = camera.stop();
-                    let _ = projector.blank();
                     return Err(job_error(
                         "too_many_retakes",
                         format!(
@@ -443,11 +303,7 @@ fn capture(
                         ),
                     ));
                 }
-                // Restart acquisition: frames still in flight belong to the
-                // discarded stack.
-                camera.stop().map_err(driver_stop)?;
-                camera.start(trigger_mode).map_err(driver_stop)?;
-                verifier.resync();
+                ls.restart()?;
                 continue 'attempt;
             }
             accepted += taken.len() as u32;
@@ -455,11 +311,9 @@ fn capture(
             break;
         }
     }
-    camera.stop().map_err(driver_stop)?;
-    projector.blank().map_err(driver_stop)?;
-    drop(trigger);
-    drop(camera);
-    drop(projector);
+    ls.stop()?;
+    drop(ls);
+    drop(leases);
     // Every frame is on disk once the recorder has drained.
     let Recorded {
         mut writer,
@@ -534,40 +388,6 @@ fn on_projector_grid(
         height: plane.height as u32,
         ..frame
     })
-}
-
-/// The drift check of a capture that asks for one (before unattended
-/// scans): fails the capture when the rig moved over the threshold.
-fn drift_check(
-    daemon: &Daemon,
-    projector: &mut dyn lamina_drivers::Projector,
-    camera: &mut dyn Camera,
-    settings: &CaptureSettings,
-) -> Result<(), Stop> {
-    let never = || false;
-    let mut cal = lamina_calibration::procedure::Rig {
-        projector,
-        camera,
-        trigger: None,
-        trigger_line: 0,
-        timeout: Duration::from_micros(u64::from(settings.exposure_us)) + Duration::from_secs(5),
-        cancel: &never,
-    };
-    let report = daemon
-        .calibrations
-        .drift(&mut cal)
-        .map_err(|f| job_error(&f.code, f.message))?;
-    tracing::info!(drift_px = report.drift_px, "drift check");
-    if report.exceeded {
-        return Err(job_error(
-            "calibration_drift",
-            format!(
-                "the rig drifted {:.2} projector px since its alignment (threshold {:.2} px): run `lamina calibrate align` again",
-                report.drift_px, report.threshold_px
-            ),
-        ));
-    }
-    Ok(())
 }
 
 /// What the sequencer hands to the recorder thread.
@@ -683,7 +503,8 @@ fn record_stack(
     taken: Vec<Taken>,
 ) -> Result<(), Stop> {
     for t in taken {
-        let plane = frame_plane(&t.frame);
+        let frame = &t.shot.frame;
+        let plane = frame_plane(frame);
         let (kind, pitch_px, shift_px) = match t.planned.kind {
             PlannedKind::Dark => (FrameKind::Dark, 0, [0, 0]),
             PlannedKind::Flat => (FrameKind::Flat, 0, [0, 0]),
@@ -697,18 +518,18 @@ fn record_stack(
             "",
         );
         entry.kind = kind;
-        entry.frame_id = Some(t.frame.frame_id);
-        entry.timestamp_ns = Some(t.wall_ns);
-        entry.exposure_us = Some(f64::from(t.frame.exposure_us));
+        entry.frame_id = Some(frame.frame_id);
+        entry.timestamp_ns = Some(t.shot.wall_ns);
+        entry.exposure_us = Some(f64::from(frame.exposure_us));
         rec.writer
             .add_frame_entry(entry, &plane)
             .map_err(|e| job_error(e.code(), e.to_string()))?;
         rec.acquisition.push(json!({
             "index": t.planned.index,
-            "frame_id": t.frame.frame_id,
-            "camera_timestamp_ns": t.frame.timestamp_ns,
-            "shown_index": t.shown_index,
-            "shown_at_ns": t.shown_at_ns,
+            "frame_id": frame.frame_id,
+            "camera_timestamp_ns": frame.timestamp_ns,
+            "shown_index": t.shot.shown.index,
+            "shown_at_ns": t.shot.shown.at_ns,
         }));
         rec.accepted += 1;
         daemon.metrics.frames.inc();

@@ -11,7 +11,7 @@ use serde_json::{Value, json};
 
 use super::clock::now_rfc3339;
 use super::{
-    Event, JobError, JobId, JobRecord, JobState, OpenOptions, Progress, Recovery, Result,
+    Event, JobError, JobId, JobKind, JobRecord, JobState, OpenOptions, Progress, Recovery, Result,
     StoreError,
 };
 
@@ -25,11 +25,11 @@ pub const CAPTURES_DIR: &str = "captures";
 pub const PARTIAL_DIR: &str = ".partial";
 
 /// Schema version this build writes (`PRAGMA user_version`).
-pub const SCHEMA_VERSION: i64 = 1;
+pub const SCHEMA_VERSION: i64 = 2;
 /// `PRAGMA application_id` of a lamina job database ("LMNA").
 const APPLICATION_ID: i64 = 0x4c4d_4e41;
 
-const SCHEMA_V1: &str = "
+pub(super) const SCHEMA_V1: &str = "
 CREATE TABLE jobs (
     n           INTEGER PRIMARY KEY AUTOINCREMENT,
     id          TEXT NOT NULL UNIQUE,
@@ -56,8 +56,18 @@ CREATE TABLE events (
 CREATE INDEX events_by_job ON events (job, seq);
 ";
 
+/// Version 2: jobs of every kind the rig runs (captures and calibrations)
+/// share the queue; `result` holds what a job produced that is not a
+/// capture directory (a calibration's artefact).
+const SCHEMA_V2: &str = "
+ALTER TABLE jobs ADD COLUMN kind TEXT NOT NULL DEFAULT 'capture'
+    CHECK (kind IN ('capture','calibration'));
+ALTER TABLE jobs ADD COLUMN result TEXT;
+CREATE INDEX jobs_by_kind ON jobs (kind, n);
+";
+
 const JOB_COLUMNS: &str = "id, state, label, request, created_at, started_at, finished_at, \
-                           progress, error, retakes, attempts";
+                           progress, error, retakes, attempts, kind, result";
 
 /// The job index of one data directory. See the [module documentation](super).
 ///
@@ -127,8 +137,19 @@ impl Store {
         &self.data_dir
     }
 
-    /// Create a `queued` job with a fresh id; appends a `state` event.
+    /// Create a `queued` capture job with a fresh id; appends a `state` event.
     pub fn create_job(&self, label: Option<&str>, request: &Value) -> Result<JobRecord> {
+        self.create_job_of(JobKind::Capture, label, request)
+    }
+
+    /// Create a `queued` job of `kind` with a fresh id; appends a `state`
+    /// event. Jobs of every kind share one queue, run in creation order.
+    pub fn create_job_of(
+        &self,
+        kind: JobKind,
+        label: Option<&str>,
+        request: &Value,
+    ) -> Result<JobRecord> {
         let path = &self.db_path;
         self.write(|tx| {
             let now = now_rfc3339();
@@ -140,8 +161,8 @@ impl Store {
                 id = JobId::generate();
             }
             tx.execute(
-                "INSERT INTO jobs (id, state, label, request, created_at, progress) \
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
+                "INSERT INTO jobs (id, state, label, request, created_at, progress, kind) \
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
                 params![
                     id.as_str(),
                     JobState::Queued.as_str(),
@@ -149,6 +170,7 @@ impl Store {
                     request.to_string(),
                     now,
                     to_json(&progress),
+                    kind.as_str(),
                 ],
             )
             .db(path)?;
@@ -161,6 +183,8 @@ impl Store {
             )?;
             Ok(JobRecord {
                 id,
+                kind,
+                result: None,
                 state: JobState::Queued,
                 label: label.map(str::to_owned),
                 request: request.clone(),
@@ -182,36 +206,35 @@ impl Store {
     }
 
     /// Up to `limit` jobs, newest first, skipping the `offset` newest, optionally
-    /// only those in `state`; and the total number of jobs matching the filter.
-    pub fn list(
+    /// only those in `state` and of `kind`; and the total number of jobs
+    /// matching the filter.
+    pub fn list_of(
         &self,
         offset: u64,
         limit: u64,
         state: Option<JobState>,
+        kind: Option<JobKind>,
     ) -> Result<(Vec<JobRecord>, u64)> {
         let path = &self.db_path;
         let conn = self.conn();
         let filter = state.map(JobState::as_str);
-        let cond = if filter.is_some() {
-            "WHERE state = ?1"
-        } else {
-            "WHERE ?1 IS NULL"
-        };
+        let kind = kind.map(JobKind::as_str);
+        let cond = "WHERE (?1 IS NULL OR state = ?1) AND (?2 IS NULL OR kind = ?2)";
         let total: i64 = conn
             .query_row(
                 &format!("SELECT COUNT(*) FROM jobs {cond}"),
-                [filter],
+                params![filter, kind],
                 |r| r.get(0),
             )
             .db(path)?;
         let mut stmt = conn
             .prepare(&format!(
-                "SELECT {JOB_COLUMNS} FROM jobs {cond} ORDER BY n DESC LIMIT ?2 OFFSET ?3"
+                "SELECT {JOB_COLUMNS} FROM jobs {cond} ORDER BY n DESC LIMIT ?3 OFFSET ?4"
             ))
             .db(path)?;
         let rows = stmt
             .query_map(
-                params![filter, to_i64(limit), to_i64(offset)],
+                params![filter, kind, to_i64(limit), to_i64(offset)],
                 RawJob::from_row,
             )
             .db(path)?;
@@ -254,6 +277,23 @@ impl Store {
     ) -> Result<JobRecord> {
         let path = &self.db_path;
         self.write(|tx| transition_in(tx, path, id, to, error, None))
+    }
+
+    /// Finish job `id` (`running` or `solving`) as `done` with `result`
+    /// (what a job produces besides a capture directory, e.g. a
+    /// calibration's artefact), in one transaction with its `state` event.
+    pub fn complete(&self, id: &JobId, result: &Value) -> Result<JobRecord> {
+        let path = &self.db_path;
+        self.write(|tx| {
+            tx.execute(
+                "UPDATE jobs SET result = ?1 WHERE id = ?2",
+                params![result.to_string(), id.as_str()],
+            )
+            .db(path)?;
+            let mut job = transition_in(tx, path, id, JobState::Done, None, None)?;
+            job.result = Some(result.clone());
+            Ok(job)
+        })
     }
 
     /// Record the progress of job `id`. Appends no event: the daemon sends
@@ -665,7 +705,15 @@ fn migrate(conn: &mut Connection, path: &Path, from: i64) -> Result<()> {
         tx.pragma_update(None, "user_version", 1).db(path)?;
         tx.commit().db(path)?;
     }
-    // Future steps: `if from < 2 { ... user_version = 2 }`.
+    if from < 2 {
+        let tx = conn
+            .transaction_with_behavior(TransactionBehavior::Exclusive)
+            .db(path)?;
+        tx.execute_batch(SCHEMA_V2).db(path)?;
+        tx.pragma_update(None, "user_version", 2).db(path)?;
+        tx.commit().db(path)?;
+    }
+    // Future steps: `if from < 3 { ... user_version = 3 }`.
     Ok(())
 }
 
@@ -778,6 +826,8 @@ struct RawJob {
     error: Option<String>,
     retakes: u32,
     attempts: u32,
+    kind: String,
+    result: Option<String>,
 }
 
 impl RawJob {
@@ -795,6 +845,8 @@ impl RawJob {
             error: r.get(8)?,
             retakes: r.get(9)?,
             attempts: r.get(10)?,
+            kind: r.get(11)?,
+            result: r.get(12)?,
         })
     }
 
@@ -817,6 +869,14 @@ impl RawJob {
                 .transpose()?,
             retakes: self.retakes,
             attempts: self.attempts,
+            kind: self.kind.parse().map_err(|_| StoreError::Corrupt {
+                path: path.to_path_buf(),
+                reason: format!("unknown job kind {:?}", self.kind),
+            })?,
+            result: self
+                .result
+                .map(|r| from_json(path, &r, "job result"))
+                .transpose()?,
             id,
         })
     }

@@ -130,7 +130,7 @@ impl JobState {
         matches!(
             (self, to),
             (Queued, Running | Cancelled)
-                | (Running, Solving | Failed | Cancelled | Interrupted)
+                | (Running, Solving | Done | Failed | Cancelled | Interrupted)
                 | (Solving, Done | Failed | Cancelled | Interrupted)
                 | (Interrupted, Queued)
         )
@@ -268,6 +268,8 @@ pub struct Progress {
 pub struct JobRecord {
     /// Its id.
     pub id: JobId,
+    /// What it does on the rig.
+    pub kind: JobKind,
     /// Its current state.
     pub state: JobState,
     /// A free-form label given at creation.
@@ -288,6 +290,47 @@ pub struct JobRecord {
     pub retakes: u32,
     /// Times it entered `running`.
     pub attempts: u32,
+    /// What it produced besides a capture directory (a calibration: its
+    /// artefact), set when it is `done`.
+    pub result: Option<serde_json::Value>,
+}
+
+/// What a job does on the rig. Every kind runs on the one rig thread, in
+/// queue order, with the same states and events.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum JobKind {
+    /// A multi-frequency capture (and its solve).
+    Capture,
+    /// A calibration (`align`, `field`, `response`, `drift`); its result
+    /// is the artefact.
+    Calibration,
+}
+
+impl JobKind {
+    /// Every kind.
+    pub const ALL: [JobKind; 2] = [JobKind::Capture, JobKind::Calibration];
+
+    /// Its name in the database and the API.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobKind::Capture => "capture",
+            JobKind::Calibration => "calibration",
+        }
+    }
+}
+
+impl FromStr for JobKind {
+    type Err = StoreError;
+
+    fn from_str(s: &str) -> Result<Self> {
+        Self::ALL
+            .into_iter()
+            .find(|k| k.as_str() == s)
+            .ok_or_else(|| StoreError::BadJobKind {
+                input: s.chars().take(80).collect(),
+            })
+    }
 }
 
 /// One entry of a job's event log.
@@ -412,6 +455,12 @@ pub enum StoreError {
         /// Why it is refused.
         reason: &'static str,
     },
+    /// A string is not a job kind name.
+    #[error("unknown job kind {input:?}: expected capture or calibration")]
+    BadJobKind {
+        /// The string given (truncated to 80 characters).
+        input: String,
+    },
     /// A string is not a job state name.
     #[error("unknown job state {input:?}: expected one of {}", JobState::NAMES.join(", "))]
     BadJobState {
@@ -433,6 +482,7 @@ impl StoreError {
             Self::InvalidTransition { .. } => "invalid_transition",
             Self::BadJobId { .. } => "bad_job_id",
             Self::BadJobState { .. } => "bad_job_state",
+            Self::BadJobKind { .. } => "bad_job_kind",
         }
     }
 
@@ -471,6 +521,7 @@ impl StoreError {
             Self::BadJobState { .. } => {
                 "Use one of: queued, running, solving, done, failed, cancelled, interrupted."
             }
+            Self::BadJobKind { .. } => "Use one of: capture, calibration.",
         }
     }
 

@@ -71,7 +71,7 @@ fn create_get_list_and_next_queued() {
     let (store, rec) = open(dir.path());
     assert_eq!(rec, Recovery::default());
     assert_eq!(store.data_dir(), dir.path());
-    assert_eq!(store.list(0, 10, None).unwrap(), (vec![], 0));
+    assert_eq!(store.list_of(0, 10, None, None).unwrap(), (vec![], 0));
     assert_eq!(store.next_queued().unwrap(), None);
 
     let request = json!({"exposure_ms": 40, "pitches": [1, 2, 3], "nested": {"a": null}});
@@ -104,30 +104,33 @@ fn create_get_list_and_next_queued() {
     let rev: Vec<JobId> = ids(&jobs).into_iter().rev().collect();
 
     // Newest first, paged, with the total.
-    let (page, total) = store.list(0, 2, None).unwrap();
+    let (page, total) = store.list_of(0, 2, None, None).unwrap();
     assert_eq!((ids(&page), total), (rev[0..2].to_vec(), 6));
-    let (page, total) = store.list(2, 3, None).unwrap();
+    let (page, total) = store.list_of(2, 3, None, None).unwrap();
     assert_eq!((ids(&page), total), (rev[2..5].to_vec(), 6));
-    let (page, total) = store.list(5, 100, None).unwrap();
+    let (page, total) = store.list_of(5, 100, None, None).unwrap();
     assert_eq!((ids(&page), total), (rev[5..].to_vec(), 6));
-    assert_eq!(store.list(6, 100, None).unwrap(), (vec![], 6));
-    assert_eq!(store.list(0, 0, None).unwrap(), (vec![], 6));
-    assert_eq!(ids(&store.list(0, u64::MAX, None).unwrap().0), rev);
-    assert_eq!(store.list(u64::MAX, u64::MAX, None).unwrap(), (vec![], 6));
-    assert_eq!(store.list(0, 10, None).unwrap().0[0], jobs[5]);
+    assert_eq!(store.list_of(6, 100, None, None).unwrap(), (vec![], 6));
+    assert_eq!(store.list_of(0, 0, None, None).unwrap(), (vec![], 6));
+    assert_eq!(ids(&store.list_of(0, u64::MAX, None, None).unwrap().0), rev);
+    assert_eq!(
+        store.list_of(u64::MAX, u64::MAX, None, None).unwrap(),
+        (vec![], 6)
+    );
+    assert_eq!(store.list_of(0, 10, None, None).unwrap().0[0], jobs[5]);
 
     // The state filter.
     store.transition(&jobs[1].id, Running, None).unwrap();
     store.transition(&jobs[3].id, Running, None).unwrap();
     store.transition(&jobs[0].id, Cancelled, None).unwrap();
-    let (page, total) = store.list(0, 10, Some(Running)).unwrap();
+    let (page, total) = store.list_of(0, 10, Some(Running), None).unwrap();
     assert_eq!(
         (ids(&page), total),
         (vec![jobs[3].id.clone(), jobs[1].id.clone()], 2)
     );
-    let (page, total) = store.list(1, 1, Some(Queued)).unwrap();
+    let (page, total) = store.list_of(1, 1, Some(Queued), None).unwrap();
     assert_eq!((ids(&page), total), (vec![jobs[4].id.clone()], 3));
-    assert_eq!(store.list(0, 10, Some(Done)).unwrap(), (vec![], 0));
+    assert_eq!(store.list_of(0, 10, Some(Done), None).unwrap(), (vec![], 0));
 
     // Oldest queued first.
     assert_eq!(store.next_queued().unwrap().unwrap().id, jobs[2].id);
@@ -148,6 +151,7 @@ fn exactly_the_allowed_transitions_work() {
         (Queued, Running),
         (Queued, Cancelled),
         (Running, Solving),
+        (Running, Done),
         (Running, Failed),
         (Running, Cancelled),
         (Running, Interrupted),
@@ -500,7 +504,7 @@ fn reopen_with_requeue_puts_interrupted_jobs_back() {
     );
     // Queue order is creation order: the requeued job, older, runs first.
     assert_eq!(store.next_queued().unwrap().unwrap().id, job.id);
-    assert_eq!(store.list(0, 10, Some(Queued)).unwrap().1, 2);
+    assert_eq!(store.list_of(0, 10, Some(Queued), None).unwrap().1, 2);
     assert_eq!(store.get(&later.id).unwrap().unwrap(), later);
     let again = store.transition(&job.id, Running, None).unwrap();
     assert_eq!(again.attempts, 2);
@@ -556,7 +560,7 @@ fn a_second_store_on_the_same_dir_is_locked_out() {
     assert!(e.help().contains("Only one daemon"));
     drop(first);
     let (second, _) = open(dir.path());
-    assert_eq!(second.list(0, 10, None).unwrap().1, 1);
+    assert_eq!(second.list_of(0, 10, None, None).unwrap().1, 1);
 }
 
 #[test]
@@ -575,7 +579,7 @@ fn a_newer_schema_is_refused_and_left_alone() {
         msg.contains("lamina.db") && msg.contains("version 7"),
         "{msg}"
     );
-    assert!(msg.contains("supports up to 1"), "{msg}");
+    assert!(msg.contains("supports up to 2"), "{msg}");
     let conn = rusqlite::Connection::open(&db).unwrap();
     let v: i64 = conn
         .pragma_query_value(None, "user_version", |r| r.get(0))
@@ -585,9 +589,70 @@ fn a_newer_schema_is_refused_and_left_alone() {
     // The lock was released by the failed open.
     drop(std::fs::File::open(dir.path().join("lock")).unwrap());
     let conn = rusqlite::Connection::open(&db).unwrap();
-    conn.pragma_update(None, "user_version", 1).unwrap();
+    conn.pragma_update(None, "user_version", 2).unwrap();
     drop(conn);
     drop(open(dir.path()));
+}
+
+/// A data directory of the previous schema (1: captures only) opens
+/// migrated: its jobs are captures, kept as they were, and calibration
+/// jobs can be added beside them.
+#[test]
+fn a_version_1_database_is_migrated_and_keeps_its_jobs() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("lamina.db");
+    {
+        let conn = rusqlite::Connection::open(&db).unwrap();
+        conn.execute_batch(super::index::SCHEMA_V1).unwrap();
+        conn.pragma_update(None, "application_id", 0x4c4d_4e41)
+            .unwrap();
+        conn.pragma_update(None, "user_version", 1).unwrap();
+        conn.execute(
+            "INSERT INTO jobs (id, state, label, request, created_at, progress) \
+             VALUES ('old-job', 'done', 'before', '{\"pitches\": [4]}', '2026-01-01T00:00:00Z', \
+             '{\"frames_done\":0,\"frames_total\":0,\"stage\":null,\"stage_done\":0,\"stage_total\":0}')",
+            [],
+        )
+        .unwrap();
+    }
+    let (store, _) = open(dir.path());
+    let old = store.get(&"old-job".parse().unwrap()).unwrap().unwrap();
+    assert_eq!(old.kind, JobKind::Capture);
+    assert_eq!(old.state, Done);
+    assert_eq!(old.label.as_deref(), Some("before"));
+    assert_eq!(old.request, json!({"pitches": [4]}));
+    assert_eq!(old.result, None);
+    let cal = store
+        .create_job_of(
+            JobKind::Calibration,
+            Some("calibrate align"),
+            &json!({"kind": "align"}),
+        )
+        .unwrap();
+    store.transition(&cal.id, Running, None).unwrap();
+    let done = store.complete(&cal.id, &json!({"id": "align-1"})).unwrap();
+    assert_eq!(done.state, Done);
+    assert_eq!(store.get(&cal.id).unwrap().unwrap(), done);
+    assert_eq!(done.result, Some(json!({"id": "align-1"})));
+    let (all, total) = store.list_of(0, 10, None, None).unwrap();
+    assert_eq!((all.len(), total), (2, 2));
+    let (caps, total) = store.list_of(0, 10, None, Some(JobKind::Capture)).unwrap();
+    assert_eq!(total, 1);
+    assert_eq!(caps[0].id, old.id);
+    let (cals, total) = store
+        .list_of(0, 10, Some(Done), Some(JobKind::Calibration))
+        .unwrap();
+    assert_eq!(total, 1);
+    assert_eq!(cals[0].id, cal.id);
+    drop(store);
+    // And reopening a migrated database migrates nothing twice.
+    let (store, _) = open(dir.path());
+    assert_eq!(store.get(&cal.id).unwrap().unwrap(), done);
+    let v: i64 = rusqlite::Connection::open(&db)
+        .unwrap()
+        .pragma_query_value(None, "user_version", |r| r.get(0))
+        .unwrap();
+    assert_eq!(v, super::index::SCHEMA_VERSION);
 }
 
 #[test]
@@ -742,6 +807,6 @@ fn a_killed_writer_loses_nothing_committed() {
         assert_eq!(job.state, Queued);
         assert_eq!(all_events(&store, id).len(), 2);
     }
-    let total = store.list(0, 0, None).unwrap().1;
+    let total = store.list_of(0, 0, None, None).unwrap().1;
     assert!(total >= 41, "{total}");
 }

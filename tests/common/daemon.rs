@@ -215,11 +215,28 @@ impl Served {
     pub fn follow(
         &self,
         id: &str,
+        on_event: impl FnMut(&str, &Value) -> bool,
+    ) -> Vec<(u64, String, Value)> {
+        self.follow_events(&format!("/api/v1/captures/{id}/events"), on_event)
+    }
+
+    /// [`follow`](Self::follow) for a job of any kind (`/api/v1/jobs/{id}/events`).
+    pub fn follow_job(
+        &self,
+        id: &str,
+        on_event: impl FnMut(&str, &Value) -> bool,
+    ) -> Vec<(u64, String, Value)> {
+        self.follow_events(&format!("/api/v1/jobs/{id}/events"), on_event)
+    }
+
+    fn follow_events(
+        &self,
+        path: &str,
         mut on_event: impl FnMut(&str, &Value) -> bool,
     ) -> Vec<(u64, String, Value)> {
         let r = self
             .http
-            .get(format!("{}/api/v1/captures/{id}/events", self.base))
+            .get(format!("{}{path}", self.base))
             .send()
             .expect("SSE");
         assert_eq!(r.status().as_u16(), 200);
