@@ -14,6 +14,7 @@
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
+use lamina_calibration::prepare;
 use lamina_calibration::procedure::{self, Exposures};
 use lamina_calibration::{
     Artefact, ArtefactKind, CalibrationError, CaptureCorrection, CodeOptions, FieldCorrection,
@@ -90,15 +91,15 @@ impl std::fmt::Debug for Calibrations {
     }
 }
 
-/// What a capture applies, and what its manifest records.
+/// What a capture applies to its raw frames, and what its manifest
+/// records about it.
 #[derive(Debug, Clone)]
 pub struct ForCapture {
-    /// Field correction and resampling.
-    pub correction: CaptureCorrection,
-    /// `calibration` in the manifest.
-    pub record: serde_json::Value,
-    /// Whether the frames need converting at all.
-    pub active: bool,
+    /// Field correction and resampling onto the projector grid, the one
+    /// preparation the solver applies (`lamina_calibration::FramePrep`).
+    pub prep: lamina_calibration::FramePrep,
+    /// `calibration` in the manifest: the artefacts by id and checksum.
+    pub record: lamina_capture::CalibrationUse,
 }
 
 /// The identity the artefacts of `rig` must carry.
@@ -178,8 +179,7 @@ impl Calibrations {
         a: &Artefact,
         dir: &std::path::Path,
     ) -> Result<Loaded<ProjectorMap>, CalibrationError> {
-        let fit = &a.alignment.as_ref().expect("align artefacts carry one").fit;
-        let map = a.projector_map(dir)?.with_view(fit);
+        let map = a.resampling_map(dir)?;
         Ok(Loaded {
             artefact: a.clone(),
             data: Arc::new(map),
@@ -253,16 +253,20 @@ impl Calibrations {
             interpolation: self.config.interpolation,
             ..CaptureCorrection::default()
         };
-        let mut record = serde_json::json!({});
+        let mut record = lamina_capture::CalibrationUse {
+            align: None,
+            field: None,
+            interpolation: String::new(),
+            nominal_resize: false,
+            uncalibrated: false,
+        };
         if let Some(a) = &cur.align {
             correction.map = Some((*a.data).clone());
             let al = a.artefact.alignment.as_ref().expect("align");
-            record["align"] = serde_json::json!({
-                "id": a.artefact.id,
-                "created": a.artefact.created,
-                "residuals": al.residuals,
-                "interpolation": self.config.interpolation,
-            });
+            record.align = Some(prepare::artefact_use(
+                &a.artefact,
+                serde_json::json!({ "residuals": al.residuals }),
+            ));
         } else if self.identity.camera != self.identity.projector {
             // No alignment allowed: the camera frame stretched onto the grid.
             let nominal = lamina_calibration::AlignmentFit::nominal(
@@ -271,27 +275,26 @@ impl Calibrations {
             );
             correction.map = Some(ProjectorMap::from_fit(&nominal, None));
             correction.interpolation = lamina_calibration::Interpolation::Bicubic;
-            record["align"] =
-                serde_json::json!({"id": null, "uncalibrated": true, "nominal_resize": true});
+            record.nominal_resize = true;
+            record.uncalibrated = true;
         } else {
-            record["align"] = serde_json::json!({"id": null, "uncalibrated": self.needs_alignment});
+            record.uncalibrated = self.needs_alignment;
         }
         if let Some(f) = &cur.field {
             correction.field = Some((*f.data).clone());
-            record["field"] = serde_json::json!({
-                "id": f.artefact.id,
-                "created": f.artefact.created,
-                "dark": { "frames": f.data.stats.dark_frames, "mean_adu": f.data.stats.dark_mean_adu, "std_adu": f.data.stats.dark_std_adu },
-                "flat": { "frames": f.data.stats.flat_frames, "p01_relative": f.data.stats.flat_p01_relative, "p99_relative": f.data.stats.flat_p99_relative },
-            });
-        } else {
-            record["field"] = serde_json::Value::Null;
+            let st = &f.data.stats;
+            record.field = Some(prepare::artefact_use(
+                &f.artefact,
+                serde_json::json!({
+                    "dark": { "frames": st.dark_frames, "mean_adu": st.dark_mean_adu, "std_adu": st.dark_std_adu },
+                    "flat": { "frames": st.flat_frames, "p01_relative": st.flat_p01_relative, "p99_relative": st.flat_p99_relative },
+                }),
+            ));
         }
-        let active = correction.map.is_some() || correction.field.is_some();
+        record.interpolation = prepare::interpolation_name(correction.interpolation);
         Ok(ForCapture {
-            correction,
+            prep: lamina_calibration::FramePrep::new(correction),
             record,
-            active,
         })
     }
 

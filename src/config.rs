@@ -119,6 +119,9 @@ pub struct RigConfig {
     pub mock_scene: Option<PathBuf>,
     /// Faults injected into the simulated rig, `KIND@FRAME`.
     pub mock_faults: Vec<String>,
+    /// The simulated camera also writes every frame it delivers here
+    /// (`frame-<frame_id>.u16`), to check stored captures against it.
+    pub mock_tap: Option<PathBuf>,
     /// The simulated rig's camera: `mock` (the mock camera), or `aravis-fake`
     /// (the aravis backend against Aravis's fake GigE Vision camera on
     /// 127.0.0.1, its frames rendered from the scene; needs the `aravis`
@@ -196,6 +199,7 @@ impl Default for RigConfig {
             mock: false,
             mock_scene: None,
             mock_faults: Vec::new(),
+            mock_tap: None,
             mock_camera: MOCK_CAMERAS[0].to_string(),
             projector: None,
             camera: None,

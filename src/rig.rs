@@ -210,6 +210,10 @@ fn open_mock(config: &Config) -> Result<Rig> {
         rig.devices.push(stage.info());
         rig.stage = Some(Slot::new(stage.info().display_name(), stage));
     }
+    if let Some(dir) = &config.rig.mock_tap {
+        sim.set_tap(dir.clone())
+            .with_context(|| format!("mock camera tap {}", dir.display()))?;
+    }
     rig.sim = Some(sim);
     Ok(rig)
 }

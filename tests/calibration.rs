@@ -112,14 +112,27 @@ fn align_capture_restart_and_reject_bad_artefacts() {
         "manifest names the field"
     );
     assert!(text.contains("rms_px"), "manifest records the residuals");
+    // The record is the camera's raw frames; the manifest names the
+    // artefacts (by id and checksum) that put them on the grid.
+    assert_eq!(manifest["format"], "lamina.capture/2");
+    assert_eq!(
+        manifest["camera"],
+        serde_json::json!({"width": 120, "height": 90, "bit_depth": 12})
+    );
+    assert_eq!(manifest["calibration"]["align"]["id"], align_id.as_str());
+    assert_eq!(
+        manifest["calibration"]["align"]["files"][0]["sha256"],
+        al["files"][0]["sha256"]
+    );
+    assert_eq!(manifest["calibration"]["field"]["id"], fl["id"]);
     let (code, frame) = served.get(&format!("/api/v1/captures/{id}/frames/4/0"));
     assert_eq!(code, 200);
     let img = lamina_capture::decode_plane(std::path::Path::new("frame.tiff"), &frame)
         .expect("a TIFF frame");
     assert_eq!(
         (img.width, img.height),
-        (96, 72),
-        "frames are on the projector grid"
+        (120, 90),
+        "frames are stored as the camera gave them"
     );
     drop(served);
 
@@ -258,7 +271,34 @@ fn lamina_solve_of_a_stored_capture_gives_the_daemons_slices_bit_for_bit() {
         let copy = tmp.path().join(format!("copy-{method}"));
         common::copy_dir(&daemon_dir, &copy);
         std::fs::remove_dir_all(copy.join("results")).unwrap();
-        common::solve(&cache, &copy, &["--depths", "5,15", "--method", method]);
+        // A copy away from the data directory finds no calibrations by
+        // itself: refused, naming the artefact it needs.
+        let out = common::run(
+            &cache,
+            &["solve", copy.to_str().unwrap(), "--depths", "5,15"],
+        );
+        common::assert_error(
+            &out,
+            "solve without its calibrations",
+            &[
+                "which is not in",
+                manifest["calibration"]["align"]["id"].as_str().unwrap(),
+                "--calibrations",
+            ],
+        );
+        let calibrations = data.join("calibrations");
+        common::solve(
+            &cache,
+            &copy,
+            &[
+                "--depths",
+                "5,15",
+                "--method",
+                method,
+                "--calibrations",
+                calibrations.to_str().unwrap(),
+            ],
+        );
         let daemon_summary = common::read_json(&daemon_dir.join("results/summary.json"));
         let offline_summary = common::read_json(&copy.join("results/summary.json"));
         assert_eq!(
@@ -279,6 +319,76 @@ fn lamina_solve_of_a_stored_capture_gives_the_daemons_slices_bit_for_bit() {
             offline_summary["depths"]
         );
     }
+}
+
+/// Raw frames are the record: every frame a capture stores (pattern and
+/// dark frames, on a misaligned rig with alignment and field current) holds
+/// exactly the samples the simulated camera delivered for that frame id.
+#[test]
+fn stored_frames_are_what_the_camera_emitted_sample_for_sample() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let data = tmp.path().join("data");
+    let tap = tmp.path().join("tap");
+    let scene = tmp.path().join("scene.toml");
+    std::fs::write(&scene, two_layer_scene_with_dark_offset()).unwrap();
+    let served = Served::start(
+        &cache,
+        &data,
+        &[
+            "--mock-scene",
+            scene.to_str().unwrap(),
+            "--mock-tap",
+            tap.to_str().unwrap(),
+        ],
+    );
+    let (code, al) = post(&served, "/api/v1/calibrations", r#"{"kind": "align"}"#);
+    assert_eq!(code, 201, "{al}");
+    let (code, fl) = post(
+        &served,
+        "/api/v1/calibrations",
+        r#"{"kind": "field", "frames": 2}"#,
+    );
+    assert_eq!(code, 201, "{fl}");
+    let (code, v) = post(
+        &served,
+        "/api/v1/captures",
+        r#"{"pitches": [4, 8, 12], "dark_frame": true, "solve": {"skip": true}}"#,
+    );
+    assert_eq!(code, 202, "{v}");
+    let id = v["id"].as_str().unwrap().to_string();
+    let done = served.wait(&id);
+    assert_eq!(done["state"], "done", "{done}");
+    let dir = data.join("captures").join(&id);
+    let manifest = common::read_json(&dir.join("manifest.json"));
+    let frames = manifest["frames"].as_array().unwrap();
+    assert_eq!(frames.len(), 3 * 3 + 1, "{manifest}");
+    for f in frames {
+        let frame_id = f["frame_id"].as_u64().unwrap();
+        let emitted = std::fs::read(tap.join(format!("frame-{frame_id}.u16")))
+            .unwrap_or_else(|e| panic!("the camera never emitted frame {frame_id}: {e}"));
+        let emitted: Vec<u16> = emitted
+            .chunks_exact(2)
+            .map(|b| u16::from_le_bytes([b[0], b[1]]))
+            .collect();
+        let (w, h, stored) = common::read_image(&dir.join(f["file"].as_str().unwrap()));
+        assert_eq!((w, h), (120, 90), "{f}");
+        assert_eq!(stored.len(), emitted.len());
+        let differing = stored
+            .iter()
+            .zip(&emitted)
+            .filter(|(s, e)| **s != f32::from(**e))
+            .count();
+        assert_eq!(
+            differing, 0,
+            "{}: {differing} samples differ from the camera's",
+            f["file"]
+        );
+    }
+    eprintln!(
+        "{} stored frames equal the camera's, sample for sample",
+        frames.len()
+    );
 }
 
 /// [`SCENE`] in real time: each frame takes its exposure and readout.

@@ -246,8 +246,7 @@ fn capture_through_dlpc350(paced: bool) {
     assert_eq!(state["error"]["error"], "pattern_not_stored", "{state}");
     let message = state["error"]["message"].as_str().unwrap();
     assert!(
-        message.contains("3 of this capture's patterns")
-            && message.contains("checker p=12 s=(0,0)"),
+        message.contains("3 of this job's patterns") && message.contains("checker p=12 s=(0,0)"),
         "{message}"
     );
 

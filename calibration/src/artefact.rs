@@ -335,6 +335,20 @@ impl Artefact {
         })
     }
 
+    /// The projector map of an alignment artefact in `dir` as captures
+    /// resample with it: with the fit's imaging operator (for
+    /// [`Interpolation::Inverse`](crate::Interpolation::Inverse)). The
+    /// daemon and `lamina solve` both load maps through this.
+    pub fn resampling_map(&self, dir: &Path) -> Result<ProjectorMap> {
+        let map = self.projector_map(dir)?;
+        let fit = &self
+            .alignment
+            .as_ref()
+            .expect("projector_map checked the kind")
+            .fit;
+        Ok(map.with_view(fit))
+    }
+
     /// The dark/gain of a field artefact in `dir`.
     pub fn field_correction(&self, dir: &Path) -> Result<FieldCorrection> {
         let stats = self.field.ok_or_else(|| CalibrationError::Corrupt {

@@ -36,9 +36,21 @@ pub enum CalibrationError {
         /// What is wrong.
         reason: String,
     },
+    /// A capture's frames could not be read.
+    #[error(transparent)]
+    Capture(#[from] lamina_capture::CaptureError),
     /// A device failed during the calibration.
     #[error(transparent)]
     Device(#[from] lamina_drivers::DriverError),
+    /// A capture names an artefact that is not in the calibrations
+    /// directory searched.
+    #[error("capture needs calibration {id}, which is not in {}", dir.display())]
+    MissingArtefact {
+        /// The artefact's id.
+        id: String,
+        /// The calibrations directory searched.
+        dir: PathBuf,
+    },
     /// The artefact was made on another rig or at other resolutions.
     #[error("calibration {id} does not match this rig: {reason}")]
     Mismatch {
@@ -59,7 +71,9 @@ impl CalibrationError {
             Self::Io { .. } => "calibration_io",
             Self::Corrupt { .. } => "calibration_corrupt",
             Self::Mismatch { .. } => "calibration_mismatch",
+            Self::MissingArtefact { .. } => "calibration_missing",
             Self::Device(e) => e.code(),
+            Self::Capture(e) => e.code(),
         }
     }
 
@@ -78,6 +92,10 @@ impl CalibrationError {
                 "the artefact cannot be used; run `lamina calibrate align` (or `field`) again to make a new one"
             }
             Self::Device(e) => e.help(),
+            Self::Capture(e) => e.help(),
+            Self::MissingArtefact { .. } => {
+                "solve it where its calibrations are: `lamina solve DIR --calibrations <data dir>/calibrations` (the daemon's data directory holds every artefact it used)"
+            }
             Self::Mismatch { .. } => {
                 "calibrate this rig (`lamina calibrate align`); an artefact only fits the rig, devices and resolutions it was made with"
             }

@@ -54,6 +54,7 @@ pub mod field;
 pub mod fit;
 pub mod map;
 pub mod patterns;
+pub mod prepare;
 pub mod procedure;
 pub mod response;
 
@@ -64,6 +65,7 @@ pub use field::{FieldCorrection, FieldStats};
 pub use fit::{AlignmentFit, FitOptions, ResidualStats};
 pub use map::{Interpolation, ProjectorMap};
 pub use patterns::{CodeOptions, CodePattern, CodeSet, DecodeStats, Decoded};
+pub use prepare::{FramePrep, correction_for, solver_frames};
 pub use response::{ResponseLimits, ResponseReport};
 
 use lamina_drivers::{Frame, Pattern};

@@ -7,10 +7,13 @@ use lamina_solver::pattern::CheckerPattern;
 use lamina_solver::{Medium, Plane};
 use serde::{Deserialize, Serialize};
 
+use crate::FORMAT_RAW;
 use crate::atomic::{sync_dir, write_atomic};
 use crate::error::{CaptureError, Result};
 use crate::image_io::{self, read_plane};
-use crate::manifest::{FrameEntry, FrameKind, Manifest, TruthEntry, check_relative_path};
+use crate::manifest::{
+    CalibrationUse, CameraFrames, FrameEntry, FrameKind, Manifest, TruthEntry, check_relative_path,
+};
 
 /// The manifest's file name inside a capture directory.
 pub const MANIFEST_FILE: &str = "manifest.json";
@@ -57,8 +60,9 @@ impl CaptureDir {
         self.manifest.frames.len()
     }
 
-    /// Read frame `i` (any kind) and check it is on the projector grid.
-    /// Integer samples become `f32` counts as they are; float samples are kept.
+    /// Read frame `i` (any kind) and check its size (the projector grid's,
+    /// or the camera's for raw frames: [`Manifest::frame_size`]). Integer
+    /// samples become `f32` counts as they are; float samples are kept.
     pub fn read_frame(&self, i: usize) -> Result<Plane> {
         let entry = self
             .manifest
@@ -68,13 +72,12 @@ impl CaptureDir {
                 index: i,
                 count: self.manifest.frames.len(),
             })?;
-        self.read_sized(&entry.file)
+        self.read_sized(&entry.file, self.manifest.frame_size())
     }
 
-    fn read_sized(&self, file: &str) -> Result<Plane> {
+    fn read_sized(&self, file: &str, expected: (u32, u32)) -> Result<Plane> {
         let path = self.path_of(file);
         let plane = read_plane(&path)?;
-        let expected = (self.manifest.width, self.manifest.height);
         let got = (plane.width as u32, plane.height as u32);
         if plane.width != expected.0 as usize || plane.height != expected.1 as usize {
             return Err(CaptureError::WrongSize {
@@ -98,39 +101,15 @@ impl CaptureDir {
             .map(|(i, e)| self.read_frame(i).map(|p| (e.pattern(), p)))
     }
 
-    /// The pattern frames as the solver takes them, in manifest order: each
-    /// one [`dark_corrected`] by the last dark frame stored before it (none:
-    /// as stored). This is what the daemon pushed into its pipeline while it
-    /// took the capture, so `lamina solve` of a stored capture sees the same
-    /// frames the daemon solved.
-    pub fn solver_frames(&self) -> impl Iterator<Item = Result<(CheckerPattern, Plane)>> + '_ {
-        let mut dark: Option<Plane> = None;
-        self.manifest
-            .frames
-            .iter()
-            .enumerate()
-            .filter_map(move |(i, e)| match e.kind {
-                FrameKind::Dark => match self.read_frame(i) {
-                    Ok(plane) => {
-                        dark = Some(plane);
-                        None
-                    }
-                    Err(err) => Some(Err(err)),
-                },
-                FrameKind::Flat => None,
-                FrameKind::Pattern => Some(
-                    self.read_frame(i)
-                        .map(|p| (e.pattern(), dark_corrected(p, dark.as_ref()))),
-                ),
-            })
-    }
-
     /// All ground-truth layers `(depth_t, radiance)` (empty for real captures).
     pub fn read_truth(&self) -> Result<Vec<(f64, Plane)>> {
         self.manifest
             .truth
             .iter()
-            .map(|t| self.read_sized(&t.file).map(|p| (t.depth_t, p)))
+            .map(|t| {
+                self.read_sized(&t.file, (self.manifest.width, self.manifest.height))
+                    .map(|p| (t.depth_t, p))
+            })
             .collect()
     }
 }
@@ -250,8 +229,20 @@ impl CaptureWriter {
         name
     }
 
-    fn check_size(&self, path: &Path, plane: &Plane) -> Result<()> {
-        let expected = (self.manifest.width, self.manifest.height);
+    /// Records that the frames are the camera's raw frames (format
+    /// `lamina.capture/2`): each frame added from now on must have the
+    /// camera's size; truth layers stay on the projector grid.
+    pub fn set_camera(&mut self, camera: CameraFrames) {
+        self.manifest.format = FORMAT_RAW.to_string();
+        self.manifest.camera = Some(camera);
+    }
+
+    /// Records the calibration that puts the raw frames on the grid.
+    pub fn set_calibration(&mut self, calibration: CalibrationUse) {
+        self.manifest.calibration = Some(calibration);
+    }
+
+    fn check_size(&self, path: &Path, plane: &Plane, expected: (u32, u32)) -> Result<()> {
         if plane.width != expected.0 as usize || plane.height != expected.1 as usize {
             return Err(CaptureError::WrongSize {
                 path: path.to_path_buf(),
@@ -295,7 +286,7 @@ impl CaptureWriter {
         if entry.kind == FrameKind::Pattern && entry.pitch_px == 0 {
             return Err(CaptureError::invalid(&path, "pitch_px must be at least 1"));
         }
-        self.check_size(&path, plane)?;
+        self.check_size(&path, plane, self.manifest.frame_size())?;
         ensure_parent(&path)?;
         let bytes = self.frame_format.encode(&path, plane)?;
         write_atomic(&path, &bytes).map_err(|e| CaptureError::io(&path, e))?;
@@ -307,7 +298,7 @@ impl CaptureWriter {
     pub fn add_truth(&mut self, depth_t: f64, plane: &Plane) -> Result<()> {
         let name = format!("truth/layer_{}.tiff", self.manifest.truth.len());
         let path = self.root.join(&name);
-        self.check_size(&path, plane)?;
+        self.check_size(&path, plane, (self.manifest.width, self.manifest.height))?;
         ensure_parent(&path)?;
         image_io::write_tiff_f32(&path, plane)?;
         self.used.insert(name.clone());
@@ -360,9 +351,9 @@ fn ensure_parent(path: &Path) -> Result<()> {
 
 /// A pattern frame prepared for the separation (Eq. 6) and the model fit:
 /// `frame − dark` per pixel, clamped at 0 (a dark frame is the projector
-/// black: the camera's offset and the scene's ambient light). The one place
-/// lamina prepares a frame for the solver: the daemon's recorder and
-/// [`CaptureDir::solver_frames`] (hence `lamina solve`) both call it.
+/// black: the camera's offset and the scene's ambient light), after the
+/// frame is on the projector grid. `lamina_calibration::FramePrep`, the one
+/// preparation the daemon's recorder and `lamina solve` share, calls it.
 pub fn dark_corrected(mut frame: Plane, dark: Option<&Plane>) -> Plane {
     if let Some(dark) = dark {
         for (value, offset) in frame.data.iter_mut().zip(&dark.data) {

@@ -15,10 +15,12 @@ pub type Result<T, E = CaptureError> = std::result::Result<T, E>;
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum CaptureError {
-    /// The manifest's `format` is not [`FORMAT`](crate::FORMAT).
+    /// The manifest's `format` is neither [`FORMAT`](crate::FORMAT) nor
+    /// [`FORMAT_RAW`](crate::FORMAT_RAW).
     #[error(
-        "unsupported capture format '{found}': this lamina reads {}",
-        crate::FORMAT
+        "unsupported capture format '{found}': this lamina reads {} and {}",
+        crate::FORMAT,
+        crate::FORMAT_RAW
     )]
     UnsupportedFormat {
         /// The `format` string found in the manifest.

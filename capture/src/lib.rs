@@ -1,12 +1,13 @@
-//! `lamina-capture`: all file I/O of lamina — the `lamina.capture/1` capture
-//! directory, single-image TIFF/PNG reading and writing, atomic writes, and the
+//! `lamina-capture`: all file I/O of lamina — the `lamina.capture/1` and
+//! `/2` capture directory, single-image TIFF/PNG reading and writing, atomic writes, and the
 //! writers of a run's `results/` directory. The solver crate stays pure numerics.
 //!
 //! - [`CaptureDir`] opens a capture and streams its frames as
 //!   [`Plane`](lamina_solver::Plane)s with their
 //!   [`CheckerPattern`](lamina_solver::pattern::CheckerPattern)s.
-//!   [`CaptureDir::solver_frames`] gives them as the solver takes them,
-//!   prepared by [`dark_corrected`] as the daemon prepares them.
+//!   `lamina_calibration::solver_frames` gives them as the solver takes
+//!   them (onto the grid with the calibration the manifest names, then
+//!   [`dark_corrected`]), exactly as the daemon prepares them.
 //! - [`CaptureWriter`] writes one, frame by frame, manifest last.
 //! - [`read_plane`], [`write_tiff_f32`], [`write_tiff_u16`], [`write_png_u16`],
 //!   [`write_png_u8_preview`], [`robust_range`]: single images.
@@ -36,11 +37,19 @@
 //!   "metadata": { "anything": "free JSON" } }
 //! ```
 //!
-//! - `format` must be exactly `"lamina.capture/1"`; any other value is refused
-//!   ("unsupported capture format 'X': this lamina reads lamina.capture/1"),
-//!   checked before any other field.
-//! - `width`, `height` (> 0): the projector grid. Every frame and truth image
-//!   is on this grid.
+//! - `format` must be `"lamina.capture/1"` (frames on the projector grid) or
+//!   `"lamina.capture/2"` (raw camera frames); any other value is refused
+//!   ("unsupported capture format 'X': this lamina reads …"), checked before
+//!   any other field.
+//! - `width`, `height` (> 0): the projector grid. Every truth image is on
+//!   this grid, and so is every frame of format 1.
+//! - `camera` (format 2 only, required there): `{width, height, bit_depth}`
+//!   of the raw frames, each stored exactly as the camera read it out.
+//! - `calibration` (format 2): what puts the raw frames on the grid: `align`
+//!   and `field` (each `{id, created, files: [{name, sha256}], detail}`, an
+//!   artefact under the data directory's `calibrations/`), `interpolation`,
+//!   `nominal_resize` (no alignment: the frame stretched onto the grid) and
+//!   `uncalibrated`.
 //! - `frames` (required, may be empty), in acquisition order: `pitch_px` (checker
 //!   square size, ≥ 1 for pattern frames), `shift_px` `[s_x, s_y]`, `file`; and
 //!   the optional acquisition fields `frame_id` (u64), `timestamp_ns` (u64,
@@ -77,7 +86,10 @@ pub use image_io::{
     decode_plane, quantize_u16, read_plane, read_radiance, robust_range, write_png_u8_preview,
     write_png_u16, write_tiff_f32, write_tiff_u16,
 };
-pub use manifest::{FrameEntry, FrameKind, Manifest, TruthEntry};
+pub use manifest::{
+    ArtefactFile, ArtefactUse, CalibrationUse, CameraFrames, FrameEntry, FrameKind, Manifest,
+    TruthEntry,
+};
 pub use results::{
     DepthProfile, depth_profile_svg, thickness_image, viridis, write_depth_profile, write_slice,
     write_thickness,
@@ -86,5 +98,11 @@ pub use run_results::{
     SUMMARY_FILE, Summary, TruthScore, read_summary, truth_scores, write_results,
 };
 
-/// The capture format this crate reads and writes.
+/// The capture format of frames on the projector grid (simulations, rigs
+/// that need no correction).
 pub const FORMAT: &str = "lamina.capture/1";
+/// The capture format of raw camera frames: each frame exactly as the
+/// camera gave it (`camera` gives its size and bit depth), with the
+/// calibration artefacts that put it on the projector grid named in
+/// `calibration` (id and checksums). Whoever solves applies them.
+pub const FORMAT_RAW: &str = "lamina.capture/2";

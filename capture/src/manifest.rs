@@ -7,8 +7,8 @@ use lamina_solver::Medium;
 use lamina_solver::pattern::CheckerPattern;
 use serde::{Deserialize, Serialize};
 
-use crate::FORMAT;
 use crate::error::{CaptureError, Result};
+use crate::{FORMAT, FORMAT_RAW};
 
 /// The manifest of a capture directory (`manifest.json`).
 ///
@@ -32,9 +32,80 @@ pub struct Manifest {
     /// Ground-truth layers of a simulated capture (empty for real ones).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub truth: Vec<TruthEntry>,
+    /// The camera's raw frames (format `lamina.capture/2`): every frame has
+    /// this size instead of the grid's and holds the camera's counts as they
+    /// were read out.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera: Option<CameraFrames>,
+    /// The calibration that puts raw frames on the projector grid (format
+    /// `lamina.capture/2`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub calibration: Option<CalibrationUse>,
     /// Free-form JSON (rig, operator, simulation parameters…); `null` if absent.
     #[serde(default, skip_serializing_if = "serde_json::Value::is_null")]
     pub metadata: serde_json::Value,
+}
+
+/// The size and depth of a capture's raw camera frames.
+#[derive(Serialize, Deserialize, Debug, Clone, Copy, PartialEq, Eq)]
+#[serde(deny_unknown_fields)]
+pub struct CameraFrames {
+    /// Frame width, camera pixels.
+    pub width: u32,
+    /// Frame height, camera pixels.
+    pub height: u32,
+    /// Significant bits per sample (the camera's readout depth).
+    pub bit_depth: u8,
+}
+
+/// One file of a calibration artefact, by checksum.
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq, Eq)]
+#[serde(deny_unknown_fields)]
+pub struct ArtefactFile {
+    /// Its name inside the artefact's directory.
+    pub name: String,
+    /// SHA-256 of its bytes, lowercase hex.
+    pub sha256: String,
+}
+
+/// A calibration artefact a capture's frames need.
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ArtefactUse {
+    /// The artefact's id (its directory under `<data dir>/calibrations/`).
+    pub id: String,
+    /// When it was made (RFC 3339).
+    pub created: String,
+    /// Its data files, by checksum: the solve refuses an artefact whose
+    /// files differ.
+    pub files: Vec<ArtefactFile>,
+    /// What it measured, for people (residuals, dark and flat statistics).
+    #[serde(default, skip_serializing_if = "serde_json::Value::is_null")]
+    pub detail: serde_json::Value,
+}
+
+/// The calibration that puts a capture's raw frames on the projector grid:
+/// field correction (per camera pixel), then resampling.
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct CalibrationUse {
+    /// The alignment (camera → projector map); `None`: no map (camera and
+    /// projector coincide), or a nominal resize when `nominal_resize`.
+    #[serde(default)]
+    pub align: Option<ArtefactUse>,
+    /// The dark/flat field correction, if one was current.
+    #[serde(default)]
+    pub field: Option<ArtefactUse>,
+    /// How frames are resampled onto the grid (`inverse`, `bicubic`,
+    /// `bilinear`).
+    pub interpolation: String,
+    /// No alignment was allowed (`allow_uncalibrated`): the camera frame is
+    /// stretched onto the grid.
+    #[serde(default)]
+    pub nominal_resize: bool,
+    /// The rig needed an alignment and the capture ran without one.
+    #[serde(default)]
+    pub uncalibrated: bool,
 }
 
 /// What a frame shows.
@@ -127,7 +198,18 @@ impl Manifest {
             frames: Vec::new(),
             medium: None,
             truth: Vec::new(),
+            camera: None,
+            calibration: None,
             metadata: serde_json::Value::Null,
+        }
+    }
+
+    /// The size every frame file has: the camera's for raw frames, else the
+    /// projector grid's.
+    pub fn frame_size(&self) -> (u32, u32) {
+        match &self.camera {
+            Some(c) => (c.width, c.height),
+            None => (self.width, self.height),
         }
     }
 
@@ -153,7 +235,7 @@ impl Manifest {
                     "no \"format\" field (expected \"{FORMAT}\"): is this a lamina capture?"
                 )));
             }
-            Some(serde_json::Value::String(s)) if s == FORMAT => {}
+            Some(serde_json::Value::String(s)) if s == FORMAT || s == FORMAT_RAW => {}
             Some(serde_json::Value::String(s)) => {
                 return Err(CaptureError::UnsupportedFormat { found: s.clone() });
             }
@@ -181,8 +263,31 @@ impl Manifest {
     /// depths and exposures, a valid medium, and file names that are relative,
     /// `/`-separated, free of `..`, and not used twice.
     pub fn validate(&self) -> std::result::Result<(), String> {
-        if self.format != FORMAT {
-            return Err(format!("format is '{}', expected '{FORMAT}'", self.format));
+        match (self.format.as_str(), &self.camera) {
+            (FORMAT, None) | (FORMAT_RAW, Some(_)) => {}
+            (FORMAT, Some(_)) => {
+                return Err(format!(
+                    "format '{FORMAT}' has frames on the projector grid; raw camera frames (\"camera\") need '{FORMAT_RAW}'"
+                ));
+            }
+            (FORMAT_RAW, None) => {
+                return Err(format!(
+                    "format '{FORMAT_RAW}' holds raw camera frames: \"camera\" (width, height, bit_depth) is missing"
+                ));
+            }
+            (other, _) => {
+                return Err(format!(
+                    "format is '{other}', expected '{FORMAT}' or '{FORMAT_RAW}'"
+                ));
+            }
+        }
+        if let Some(c) = &self.camera
+            && (c.width == 0 || c.height == 0 || !(1..=16).contains(&c.bit_depth))
+        {
+            return Err(format!(
+                "camera frames {}x{} at {} bits are not a camera's",
+                c.width, c.height, c.bit_depth
+            ));
         }
         if self.width == 0 || self.height == 0 {
             return Err(format!(
@@ -337,13 +442,29 @@ mod tests {
 
     #[test]
     fn unknown_format_is_refused_with_the_message() {
-        let text = MINIMAL.replace("lamina.capture/1", "lamina.capture/2");
+        let text = MINIMAL.replace("lamina.capture/1", "lamina.capture/3");
         let e = Manifest::from_json(&text, p()).unwrap_err();
         assert_eq!(e.code(), "unsupported_format");
         assert_eq!(
             e.to_string(),
-            "unsupported capture format 'lamina.capture/2': this lamina reads lamina.capture/1"
+            "unsupported capture format 'lamina.capture/3': this lamina reads lamina.capture/1 and lamina.capture/2"
         );
+        // Format 2 holds raw camera frames: without `camera` it is refused,
+        // and format 1 with `camera` too.
+        let text = MINIMAL.replace("lamina.capture/1", "lamina.capture/2");
+        let e = Manifest::from_json(&text, p()).unwrap_err();
+        assert!(e.to_string().contains("\"camera\""), "{e}");
+        let raw = MINIMAL.replacen(
+            "\"width\": 4,",
+            "\"camera\": {\"width\": 8, \"height\": 6, \"bit_depth\": 12}, \"width\": 4,",
+            1,
+        );
+        let e = Manifest::from_json(&raw, p()).unwrap_err();
+        assert!(e.to_string().contains("lamina.capture/2"), "{e}");
+        let m =
+            Manifest::from_json(&raw.replace("lamina.capture/1", "lamina.capture/2"), p()).unwrap();
+        assert_eq!(m.frame_size(), (8, 6));
+        assert_eq!((m.width, m.height), (4, 3));
         // Even with fields this version does not know.
         let text = r#"{"format": "lamina.capture/9", "whatever": 1}"#;
         let e = Manifest::from_json(text, p()).unwrap_err();

@@ -222,12 +222,12 @@ fn first_read_err(dir: &tempfile::TempDir) -> CaptureError {
 
 #[test]
 fn unknown_format_version_is_refused() {
-    let dir = edited(|v| v["format"] = "lamina.capture/2".into());
+    let dir = edited(|v| v["format"] = "lamina.capture/3".into());
     let e = open_err(&dir);
     assert_eq!(e.code(), "unsupported_format");
     assert_eq!(
         e.to_string(),
-        "unsupported capture format 'lamina.capture/2': this lamina reads lamina.capture/1"
+        "unsupported capture format 'lamina.capture/3': this lamina reads lamina.capture/1 and lamina.capture/2"
     );
     assert!(!e.help().is_empty());
 }

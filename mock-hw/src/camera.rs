@@ -59,7 +59,7 @@ impl MockCamera {
                 .shared
                 .sensor_frame(&p.image, p.drift, p.exposure_us, p.gain, p.frame_id),
         };
-        Frame {
+        let frame = Frame {
             pixels,
             width: w,
             height: h,
@@ -67,7 +67,16 @@ impl MockCamera {
             frame_id: p.frame_id,
             timestamp_ns: p.start_ns,
             exposure_us: p.exposure_us,
+        };
+        let tap = self.shared.lock().tap.clone();
+        if let Some(dir) = tap {
+            let bytes: Vec<u8> = frame.pixels.iter().flat_map(|v| v.to_le_bytes()).collect();
+            let path = dir.join(format!("frame-{}.u16", frame.frame_id));
+            if let Err(e) = std::fs::write(&path, bytes) {
+                tracing::warn!(path = %path.display(), "mock camera tap: {e}");
+            }
         }
+        frame
     }
 
     fn mode(&self) -> CameraMode {

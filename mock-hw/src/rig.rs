@@ -79,6 +79,7 @@ impl MockRig {
             pulse_delay_ns: 0,
             injected_drift: [0.0, 0.0],
             target: MockTarget::Scene,
+            tap: None,
             gamma: scene.projector_gamma,
         };
         Ok(Self {
@@ -161,6 +162,16 @@ impl MockRig {
             st.target = target;
             st.cache.clear();
         }
+    }
+
+    /// From now on the camera also writes every frame it delivers to
+    /// `dir` as `frame-<frame_id>.u16` (its samples, little-endian, row by
+    /// row; the size is [`camera_size`](Self::camera_size)), so a test or an
+    /// operator can check a stored capture against what the camera gave.
+    pub fn set_tap(&self, dir: std::path::PathBuf) -> std::io::Result<()> {
+        std::fs::create_dir_all(&dir)?;
+        self.shared.lock().tap = Some(dir);
+        Ok(())
     }
 
     /// What the camera looks at now.

@@ -149,6 +149,8 @@ pub(crate) struct RigState {
     /// Drift injected on top of the scene's `[alignment]`, projector px.
     pub(crate) injected_drift: [f64; 2],
     pub(crate) target: MockTarget,
+    /// Where the camera also writes every frame it delivers, if anywhere.
+    pub(crate) tap: Option<std::path::PathBuf>,
     pub(crate) gamma: f64,
 }
 

@@ -691,7 +691,8 @@ fn require_done(r: &JobRecord, what: &str) -> Result<(), ApiError> {
     ))
 }
 
-/// One raw frame (16-bit TIFF) by pitch and phase number (0-based).
+/// One raw frame (16-bit TIFF, exactly as the camera gave it) by pitch and
+/// phase number (0-based, in acquisition order), looked up in the manifest.
 #[utoipa::path(get, path = "/api/v1/captures/{id}/frames/{pitch}/{phase}",
     params(("id" = String, Path), ("pitch" = u32, Path, description = "pitch, px"), ("phase" = u32, Path, description = "phase, 0-based")),
     responses((status = 200, content_type = "image/tiff", body = Vec<u8>), (status = 404, body = ErrorBody)))]
@@ -701,24 +702,40 @@ async fn get_frame(
 ) -> Result<Response, ApiError> {
     let Path((id, pitch, phase)) = p?;
     let r = load(&d, &id).await?;
-    let req: CaptureRequest = serde_json::from_value(r.request.clone())
-        .map_err(|e| ApiError::internal(format!("stored request: {e}")))?;
-    let phases = req.phases.unwrap_or(d.config.capture.phases);
-    let pitches = req
-        .pitches
-        .clone()
-        .unwrap_or_else(|| d.config.capture.pitches.clone());
-    if !pitches.contains(&pitch) || phase >= phases {
-        return Err(ApiError::not_found(format!(
-            "capture {id} has no frame at pitch {pitch}, phase {phase} (pitches {pitches:?}, phases 0-{})",
-            phases - 1
-        )));
-    }
-    let [sx, sy] = crate::sequencer::plan::phase_shifts(pitch, phases)[phase as usize];
-    let path = d
-        .store
-        .capture_dir(&r.id)
-        .join(format!("frames/p{pitch:02}_s{sx}_{sy}.tiff"));
+    let dir = d.store.capture_dir(&r.id);
+    // The manifest is the record of what was taken: the frame is its
+    // `phase`-th pattern frame of `pitch`, in acquisition order.
+    let path = blocking(move || {
+        let capture = lamina_capture::CaptureDir::open(&dir).map_err(|e| {
+            if r.state.is_terminal() {
+                ApiError::not_found(format!("capture {} has no frames: {e}", r.id))
+            } else {
+                ApiError::coded(
+                    "not_done",
+                    format!(
+                        "capture {} is {}; its frames are listed once its manifest is written",
+                        r.id,
+                        r.state.as_str()
+                    ),
+                )
+            }
+        })?;
+        let of_pitch: Vec<&lamina_capture::FrameEntry> = capture
+            .manifest
+            .frames
+            .iter()
+            .filter(|f| f.kind == lamina_capture::FrameKind::Pattern && f.pitch_px == pitch)
+            .collect();
+        match of_pitch.get(phase as usize) {
+            Some(f) => Ok(capture.path_of(&f.file)),
+            None => Err(ApiError::not_found(format!(
+                "capture {} has no frame at pitch {pitch}, phase {phase} ({} phases at that pitch)",
+                r.id,
+                of_pitch.len()
+            ))),
+        }
+    })
+    .await?;
     send_file(path, "image/tiff").await
 }
 

@@ -64,6 +64,7 @@ pub fn run(args: Args) -> Result<()> {
     super::solve::run(super::solve::Args {
         dir: args.out.clone(),
         out: None,
+        calibrations: None,
         depths: "auto".into(),
         select: "model".into(),
         method: "model".into(),

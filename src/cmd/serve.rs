@@ -32,6 +32,10 @@ pub struct Args {
     /// drop, stale, timeout, disconnect, ignore-trigger, slow.
     #[arg(long, value_name = "KIND@FRAME")]
     pub mock_fault: Vec<String>,
+    /// The simulated camera also writes every frame it delivers to DIR
+    /// (`frame-<frame_id>.u16`), to check the stored record against it.
+    #[arg(long, value_name = "DIR")]
+    pub mock_tap: Option<PathBuf>,
     /// Listen here instead (`127.0.0.1:0` picks a free port).
     #[arg(long, value_name = "ADDR:PORT")]
     pub listen: Option<std::net::SocketAddr>,
@@ -59,6 +63,9 @@ pub fn run(args: Args) -> Result<()> {
         .rig
         .mock_faults
         .extend(args.mock_fault.iter().cloned());
+    if args.mock_tap.is_some() {
+        config.rig.mock_tap = args.mock_tap.clone();
+    }
     if let Some(l) = args.listen {
         config.server.listen = l;
     }

@@ -1,4 +1,6 @@
-//! `lamina solve`: recover the inner slices of a `lamina.capture/1` directory and
+//! `lamina solve`: recover the inner slices of a capture directory
+//! (`lamina.capture/1`, or `/2` with raw camera frames and the calibration
+//! they need) and
 //! write `results/` (slices, depth profile, thickness, summary).
 
 use std::path::{Path, PathBuf};
@@ -24,6 +26,11 @@ pub struct Args {
     /// Where results go (default DIR/results).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// The calibration artefacts a capture of raw camera frames names
+    /// (default: the data directory's, DIR/../../calibrations, as the
+    /// daemon lays captures out).
+    #[arg(long, value_name = "DIR")]
+    pub calibrations: Option<PathBuf>,
     /// `auto`, or the optical depths to recover, e.g. `5,15`.
     #[arg(long, default_value = "auto")]
     pub depths: String,
@@ -201,9 +208,19 @@ pub fn run(args: Args) -> Result<()> {
     let bars = StageBars::new(args.quiet);
     let started = Instant::now();
     let mut pipeline = Pipeline::new(medium, opts.clone())?;
+    // Raw frames onto the grid with the calibration the manifest names,
+    // then dark-corrected: exactly what the daemon streamed into its
+    // pipeline while it took the capture.
+    let calibrations = args
+        .calibrations
+        .clone()
+        .unwrap_or_else(|| default_calibrations(&args.dir));
+    let correction = lamina_calibration::correction_for(&capture.manifest, &calibrations)
+        .map_err(|e| anyhow::anyhow!("{e}; {}", e.help()))?;
     let read_bar = bars.counter(capture.frame_count() as u64, "reading frames");
-    // Dark-corrected as the daemon corrected them while it took the capture.
-    for item in capture.solver_frames() {
+    let frames =
+        lamina_calibration::solver_frames(&capture, lamina_calibration::FramePrep::new(correction));
+    for item in frames {
         let (pattern, frame) = item?;
         pipeline.push(pattern, frame)?;
         read_bar.inc(1);
@@ -225,6 +242,15 @@ pub fn run(args: Args) -> Result<()> {
         elapsed,
     );
     Ok(())
+}
+
+/// `<data dir>/calibrations` for a capture at `<data dir>/captures/<id>`.
+fn default_calibrations(dir: &Path) -> PathBuf {
+    let dir = dir.canonicalize().unwrap_or_else(|_| dir.to_path_buf());
+    dir.parent()
+        .and_then(Path::parent)
+        .map(|data| data.join(crate::calibration::DIR))
+        .unwrap_or_else(|| PathBuf::from(crate::calibration::DIR))
 }
 
 fn print_summary(

@@ -158,7 +158,10 @@ impl RigExposures<'_, '_> {
             'pattern: loop {
                 let mut sum: Option<Plane> = None;
                 for _ in 0..repeats {
-                    match self.lockstep.take(pattern, &Ok, size, lag_check)? {
+                    match self
+                        .lockstep
+                        .take(pattern, &|_| Ok(None), size, lag_check)?
+                    {
                         Take::Accepted(shot) => {
                             let plane = frame_plane(&shot.frame);
                             match sum.as_mut() {

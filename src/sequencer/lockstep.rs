@@ -20,6 +20,8 @@ use lamina_drivers::{
     TriggerController, TriggerMode,
 };
 
+use lamina_solver::Plane;
+
 use super::job::{Leases, Stop, driver_stop, job_error};
 use super::verify::Verifier;
 use crate::daemon::Daemon;
@@ -33,8 +35,11 @@ pub const GRAB_SLICE: Duration = Duration::from_millis(100);
 /// One accepted frame.
 #[derive(Debug)]
 pub struct Shot {
-    /// The frame, on the grid the caller's conversion put it on.
+    /// The frame exactly as the camera gave it: the record.
     pub frame: Frame,
+    /// The frame on the projector grid, when the caller's conversion put
+    /// it there (what was verified, and what the solver takes).
+    pub grid: Option<Plane>,
     /// What the projector reported when the pattern was on the mirror.
     pub shown: Shown,
     /// Wall clock when it was accepted, ns since the Unix epoch.
@@ -113,6 +118,22 @@ fn wall_ns() -> u64 {
         .duration_since(SystemTime::UNIX_EPOCH)
         .map(|d| d.as_nanos() as u64)
         .unwrap_or(0)
+}
+
+/// The grid plane as the verifier sees a frame: the raw frame's counter
+/// and timestamps, the plane's pixels rounded to camera counts.
+fn grid_view(raw: &Frame, grid: &Plane) -> Frame {
+    let max = ((1u32 << raw.bit_depth.clamp(1, 16)) - 1) as f32;
+    Frame {
+        pixels: grid
+            .data
+            .iter()
+            .map(|v| v.round().clamp(0.0, max) as u16)
+            .collect(),
+        width: grid.width as u32,
+        height: grid.height as u32,
+        ..raw.clone()
+    }
 }
 
 /// The leased devices of one job, driven in lockstep.
@@ -236,14 +257,15 @@ impl<'a> Lockstep<'a> {
     }
 
     /// Shows `pattern`, exposes and grabs one frame, puts it through
-    /// `convert` (e.g. onto the projector grid), and verifies it: its size
-    /// is `size`, its counter follows the last one, its timestamp moves
-    /// forward and, when `lag_check` (the frame is on the pattern's grid),
-    /// it shows `pattern` rather than the one before.
+    /// `convert` (onto the projector grid, or `None`: verify the raw frame),
+    /// and verifies it: its size is `size`, its counter follows the last
+    /// one, its timestamp moves forward and, when `lag_check` (the frame is
+    /// on the pattern's grid), it shows `pattern` rather than the one
+    /// before.
     pub fn take(
         &mut self,
         pattern: &Pattern,
-        convert: &dyn Fn(Frame) -> Result<Frame, DriverError>,
+        convert: &dyn Fn(&Frame) -> Result<Option<Plane>, DriverError>,
         size: (u32, u32),
         lag_check: bool,
     ) -> Result<Take, Stop> {
@@ -264,8 +286,10 @@ impl<'a> Lockstep<'a> {
             None if self.daemon.rig.projector_paces_camera => Ok(()),
             None => self.camera.trigger(),
         };
-        let result = fired.and_then(|()| self.grab()).and_then(convert);
-        let frame = match result {
+        let result = fired
+            .and_then(|()| self.grab())
+            .and_then(|f| convert(&f).map(|grid| (f, grid)));
+        let (frame, grid) = match result {
             Ok(f) => f,
             Err(DriverError::Cancelled) => {
                 self.abandon();
@@ -290,11 +314,17 @@ impl<'a> Lockstep<'a> {
         } else {
             None
         };
-        let check = self.verifier.check(&frame, size, pattern, previous);
+        let check = match &grid {
+            Some(plane) => self
+                .verifier
+                .check(&grid_view(&frame, plane), size, pattern, previous),
+            None => self.verifier.check(&frame, size, pattern, previous),
+        };
         self.previous = Some(pattern.clone());
         match check {
             Ok(()) => Ok(Take::Accepted(Shot {
                 frame,
+                grid,
                 shown,
                 wall_ns: wall_ns(),
             })),

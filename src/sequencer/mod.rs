@@ -28,7 +28,8 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use lamina_capture::{CaptureWriter, FrameEntry, FrameFormat, FrameKind};
+use lamina_calibration::FramePrep;
+use lamina_capture::{CameraFrames, CaptureWriter, FrameEntry, FrameFormat, FrameKind};
 use lamina_drivers::{DriverError, Frame};
 use lamina_solver::Plane;
 use lamina_solver::pipeline::Pipeline;
@@ -211,7 +212,7 @@ fn capture(
         .calibrations
         .for_capture(settings.allow_uncalibrated)
         .map_err(|f| job_error(&f.code, f.message))?;
-    if !grid.active && (mode.width, mode.height) != rig.resolution {
+    if !grid.prep.is_active() && (mode.width, mode.height) != rig.resolution {
         return Err(job_error(
             "camera_size_mismatch",
             Rejection::WrongSize {
@@ -228,13 +229,21 @@ fn capture(
         .store
         .prepare_capture_dir(id)
         .map_err(|e| job_error(e.code(), e.to_string()))?;
-    let writer = CaptureWriter::create(
+    let mut writer = CaptureWriter::create(
         &dir,
         rig.resolution.0,
         rig.resolution.1,
         FrameFormat::Tiff16,
     )
     .map_err(|e| job_error(e.code(), e.to_string()))?;
+    // The record is the camera's frames as read out; the calibration that
+    // puts them on the grid is named, and applied by whoever solves.
+    writer.set_camera(CameraFrames {
+        width: mode.width,
+        height: mode.height,
+        bit_depth: mode.bit_depth,
+    });
+    writer.set_calibration(grid.record.clone());
     let pipeline = match &settings.solve {
         Some(opts) => Some(
             Pipeline::new(rig.medium, opts.clone())
@@ -246,14 +255,34 @@ fn capture(
     let total = settings.frame_count() as u32;
     let mut retakes = 0u32;
     let mut accepted = 0u32;
-    let recorder =
-        Recorder::spawn(daemon.clone(), id.clone(), writer, pipeline, total).map_err(|e| {
-            job_error(
-                "internal_error",
-                format!("starting the recorder thread: {e}"),
-            )
-        })?;
-    let to_grid = |f: Frame| on_projector_grid(&grid, f);
+    let recorder = Recorder::spawn(
+        daemon.clone(),
+        id.clone(),
+        writer,
+        pipeline,
+        grid.prep.clone(),
+        total,
+    )
+    .map_err(|e| {
+        job_error(
+            "internal_error",
+            format!("starting the recorder thread: {e}"),
+        )
+    })?;
+    // Onto the projector grid for verification; the same plane goes to the
+    // solver.
+    let to_grid = |f: &Frame| -> Result<Option<Plane>, DriverError> {
+        if !grid.prep.is_active() {
+            return Ok(None);
+        }
+        grid.prep
+            .to_grid(frame_plane(f))
+            .map(Some)
+            .map_err(|e| DriverError::InvalidSetting {
+                device: "calibration".into(),
+                reason: e.to_string(),
+            })
+    };
     for stack in &stacks {
         'attempt: loop {
             let mut taken: Vec<Taken> = Vec::with_capacity(stack.len());
@@ -320,6 +349,7 @@ fn capture(
         pipeline,
         acquisition,
         accepted: written,
+        ..
     } = recorder.finish()?;
     if written != accepted {
         return Err(job_error(
@@ -350,44 +380,12 @@ fn capture(
         },
         "retakes": retakes,
         "acquisition": acquisition,
-        "calibration": grid.record,
     }));
     writer
         .finish()
         .map_err(|e| job_error(e.code(), e.to_string()))?;
     tracing::info!(frames = accepted, retakes, "capture complete");
     Ok(pipeline)
-}
-
-/// A camera frame on the projector grid: dark/flat-corrected and resampled
-/// with the current calibration (unchanged when there is none to apply).
-/// Counts stay `u16` at the camera's bit depth, so verification and the
-/// recorder see a frame like any other.
-fn on_projector_grid(
-    grid: &crate::calibration::ForCapture,
-    frame: Frame,
-) -> Result<Frame, DriverError> {
-    if !grid.active {
-        return Ok(frame);
-    }
-    let plane = grid
-        .correction
-        .to_projector_grid(lamina_calibration::frame_plane(&frame))
-        .map_err(|e| DriverError::InvalidSetting {
-            device: "calibration".into(),
-            reason: e.to_string(),
-        })?;
-    let max = f32::from(((1u32 << frame.bit_depth.min(16)) - 1) as u16);
-    Ok(Frame {
-        pixels: plane
-            .data
-            .iter()
-            .map(|v| v.round().clamp(0.0, max) as u16)
-            .collect(),
-        width: plane.width as u32,
-        height: plane.height as u32,
-        ..frame
-    })
 }
 
 /// What the sequencer hands to the recorder thread.
@@ -404,6 +402,8 @@ enum Record {
 struct Recorded {
     writer: CaptureWriter,
     pipeline: Option<Pipeline>,
+    /// The frames' way to the solver (it remembers the dark frame).
+    prep: FramePrep,
     acquisition: Vec<serde_json::Value>,
     accepted: u32,
 }
@@ -426,6 +426,7 @@ impl Recorder {
         id: crate::store::JobId,
         writer: CaptureWriter,
         pipeline: Option<Pipeline>,
+        prep: FramePrep,
         total: u32,
     ) -> std::io::Result<Self> {
         let (tx, rx) = std::sync::mpsc::channel::<Record>();
@@ -437,10 +438,10 @@ impl Recorder {
                 let mut rec = Recorded {
                     writer,
                     pipeline,
+                    prep,
                     acquisition: Vec::new(),
                     accepted: 0,
                 };
-                let mut dark: Option<Plane> = None;
                 let mut error: Option<Stop> = None;
                 for msg in rx {
                     match msg {
@@ -450,7 +451,7 @@ impl Recorder {
                             let _ = daemon.notify.send(id.to_string());
                         }
                         Record::Stack(taken) if error.is_none() => {
-                            if let Err(e) = record_stack(&daemon, &mut rec, &mut dark, taken) {
+                            if let Err(e) = record_stack(&daemon, &mut rec, taken) {
                                 flag.store(true, Ordering::SeqCst);
                                 error = Some(e);
                                 continue;
@@ -496,12 +497,10 @@ impl Recorder {
     }
 }
 
-fn record_stack(
-    daemon: &Daemon,
-    rec: &mut Recorded,
-    dark: &mut Option<Plane>,
-    taken: Vec<Taken>,
-) -> Result<(), Stop> {
+/// Writes each frame of a verified stack as the camera gave it, and
+/// streams it, on the grid and dark-corrected ([`FramePrep`]), into the
+/// separation.
+fn record_stack(daemon: &Daemon, rec: &mut Recorded, taken: Vec<Taken>) -> Result<(), Stop> {
     for t in taken {
         let frame = &t.shot.frame;
         let plane = frame_plane(frame);
@@ -533,16 +532,18 @@ fn record_stack(
         }));
         rec.accepted += 1;
         daemon.metrics.frames.inc();
-        match t.planned.kind {
-            PlannedKind::Dark => *dark = Some(plane),
-            PlannedKind::Flat => {}
-            PlannedKind::Pattern => {
-                if let Some(p) = rec.pipeline.as_mut() {
-                    let plane = lamina_capture::dark_corrected(plane, dark.as_ref());
-                    p.push(t.planned.checker.expect("checker"), plane)
-                        .map_err(|e| job_error(e.code(), e.to_string()))?;
-                }
-            }
+        let grid = match t.shot.grid {
+            Some(grid) => grid,
+            None => plane,
+        };
+        if let Some(prepared) = rec.prep.accept(kind, grid)
+            && let Some(p) = rec.pipeline.as_mut()
+        {
+            p.push(
+                t.planned.checker.expect("pattern frames carry a checker"),
+                prepared,
+            )
+            .map_err(|e| job_error(e.code(), e.to_string()))?;
         }
     }
     Ok(())
