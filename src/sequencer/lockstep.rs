@@ -132,7 +132,10 @@ fn grid_view(raw: &Frame, grid: &Plane) -> Frame {
             .collect(),
         width: grid.width as u32,
         height: grid.height as u32,
-        ..raw.clone()
+        bit_depth: raw.bit_depth,
+        frame_id: raw.frame_id,
+        timestamp_ns: raw.timestamp_ns,
+        exposure_us: raw.exposure_us,
     }
 }
 

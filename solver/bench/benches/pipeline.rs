@@ -9,7 +9,7 @@
 //! - `solve`: the whole pipeline with depths given and `--method hfi` (frames
 //!   pushed one by one, then `finish`).
 //!
-//! Small sample sizes keep `cargo bench -p lamina-solver --bench pipeline` to a
+//! Small sample sizes keep `cargo bench -p lamina-solver-bench --bench pipeline` to a
 //! few minutes.
 
 use std::cell::Cell;
