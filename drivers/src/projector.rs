@@ -57,16 +57,11 @@ impl Pattern {
     /// Level in `[0, 1]` at pixel `(x, y)`.
     pub fn level(&self, x: u32, y: u32) -> f32 {
         match self {
-            Pattern::Checker { pitch_px, shift_px } => {
-                let p = i64::from((*pitch_px).max(1));
-                let cx = (i64::from(x) - shift_px[0]).div_euclid(p);
-                let cy = (i64::from(y) - shift_px[1]).div_euclid(p);
-                if (cx + cy).rem_euclid(2) == 0 {
-                    1.0
-                } else {
-                    0.0
-                }
+            Pattern::Checker { pitch_px, shift_px } => lamina_pattern::CheckerPattern {
+                pitch_px: *pitch_px,
+                shift_px: *shift_px,
             }
+            .value(i64::from(x), i64::from(y)),
             Pattern::Black => 0.0,
             Pattern::White => 1.0,
             Pattern::Raster {

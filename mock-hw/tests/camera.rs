@@ -35,8 +35,7 @@ fn noiseless_frame_is_the_forward_model_in_adu() {
         pitch_px: 4,
         shift_px: [1, 1],
     };
-    let raster: Vec<u8> = cp
-        .render(0, 0, 32, 24)
+    let raster: Vec<u8> = lamina_solver::pattern::render(&cp, 0, 0, 32, 24)
         .data
         .iter()
         .map(|&v| (v * 255.0) as u8)
@@ -47,7 +46,9 @@ fn noiseless_frame_is_the_forward_model_in_adu() {
         pixels: raster.into(),
     };
     let f = shot(p.as_mut(), c.as_mut(), &rp);
-    let want = model.render_illumination(&cp.render(0, 0, 32, 24)).unwrap();
+    let want = model
+        .render_illumination(&lamina_solver::pattern::render(&cp, 0, 0, 32, 24))
+        .unwrap();
     assert_eq!(f.pixels, adu(&want, 4_000, 1.0));
     // A raster of the wrong size is refused.
     let bad = Pattern::Raster {

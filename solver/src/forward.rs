@@ -461,7 +461,7 @@ mod tests {
             pitch_px: 4,
             shift_px: [1, 2],
         };
-        let raster = pattern.render(0, 0, 40, 30);
+        let raster = crate::pattern::render(&pattern, 0, 0, 40, 30);
         let a = model.render(&pattern);
         let b = model.render_illumination(&raster).unwrap();
         // Exact where the pattern within 2r is the same (the interior).

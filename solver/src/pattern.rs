@@ -1,54 +1,26 @@
 //! Checker patterns of the multi-frequency illumination (paper §4.1, §5).
 //!
-//! A pattern of square size `p` px shifted by `(s_x, s_y)` px has value 1 where
-//! `⌊(y−s_y)/p⌋ + ⌊(x−s_x)/p⌋` is even and 0 elsewhere, with the origin at the
-//! top-left pixel, `x` right and `y` down. A capture lists every frame's exact
-//! shift, so the phase scheme only decides which shifts are taken.
+//! The pattern's geometry and the phase-shift rule are `lamina-pattern`'s
+//! (re-exported here): a pattern of square size `p` px shifted by
+//! `(s_x, s_y)` px is 1 where `⌊(y−s_y)/p⌋ + ⌊(x−s_x)/p⌋` is even. A capture
+//! lists every frame's exact shift, so the phase scheme only decides which
+//! shifts are taken.
 
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, SolverError};
 use crate::plane::Plane;
 
-/// One projected pattern: pitch (square size) and shift in projector pixels.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
-pub struct CheckerPattern {
-    /// Square size `p` in projector pixels.
-    pub pitch_px: u32,
-    /// `(s_x, s_y)` in projector pixels.
-    pub shift_px: [i64; 2],
-}
+/// One projected pattern (its geometry is `lamina-pattern`'s, shared with
+/// the drivers and the capture manifest).
+pub use lamina_pattern::CheckerPattern;
 
-impl CheckerPattern {
-    /// Value (0 or 1) at pixel `(x, y)`; coordinates may be negative (padding).
-    #[inline]
-    pub fn value(&self, x: i64, y: i64) -> f32 {
-        let p = self.pitch_px as i64;
-        let cx = (x - self.shift_px[0]).div_euclid(p);
-        let cy = (y - self.shift_px[1]).div_euclid(p);
-        if (cx + cy).rem_euclid(2) == 0 {
-            1.0
-        } else {
-            0.0
-        }
-    }
-
-    /// Render over the rectangle whose top-left pixel is `(x0, y0)` in pattern
-    /// coordinates (`x0 = -pad` renders a domain padded by `pad`).
-    pub fn render(&self, x0: i64, y0: i64, width: usize, height: usize) -> Plane {
-        Plane::from_fn(width, height, |x, y| {
-            self.value(x0 + x as i64, y0 + y as i64)
-        })
-    }
-
-    /// Shifts reduced modulo the pattern period `2p` (patterns equal iff these are).
-    pub fn reduced_shift(&self) -> [i64; 2] {
-        let period = 2 * self.pitch_px as i64;
-        [
-            self.shift_px[0].rem_euclid(period),
-            self.shift_px[1].rem_euclid(period),
-        ]
-    }
+/// `pattern` over the rectangle whose top-left pixel is `(x0, y0)` in
+/// pattern coordinates (`x0 = -pad` renders a domain padded by `pad`).
+pub fn render(pattern: &CheckerPattern, x0: i64, y0: i64, width: usize, height: usize) -> Plane {
+    Plane::from_fn(width, height, |x, y| {
+        pattern.value(x0 + x as i64, y0 + y as i64)
+    })
 }
 
 /// Which shifts of each pitch a capture takes.
@@ -72,7 +44,7 @@ impl PhaseScheme {
 
     /// The shifts `(s_x, s_y)` taken for pitch `p`.
     pub fn shifts(&self, pitch_px: u32) -> Vec<[i64; 2]> {
-        let third = |k: i64| ((k as f64) * pitch_px as f64 / 3.0).round() as i64;
+        let third = |k: u32| lamina_pattern::phase_shift(k, 3, pitch_px);
         match self {
             PhaseScheme::Diagonal3 => (0..3).map(|k| [third(k), third(k)]).collect(),
             PhaseScheme::X3 => (0..3).map(|k| [third(k), 0]).collect(),
@@ -176,23 +148,6 @@ mod tests {
         assert_eq!(p.value(3, 0), 0.0);
         assert_eq!(p.value(3, 3), 1.0);
         assert_eq!(p.value(-1, 0), 0.0);
-    }
-
-    #[test]
-    fn shift_moves_the_pattern() {
-        let a = CheckerPattern {
-            pitch_px: 5,
-            shift_px: [0, 0],
-        };
-        let b = CheckerPattern {
-            pitch_px: 5,
-            shift_px: [2, 1],
-        };
-        for y in -7..7 {
-            for x in -7..7 {
-                assert_eq!(b.value(x + 2, y + 1), a.value(x, y));
-            }
-        }
     }
 
     #[test]

@@ -38,7 +38,7 @@ use serde_json::json;
 use crate::daemon::{Daemon, Wake};
 use crate::store::{JobKind, JobRecord, JobState};
 use job::{Leases, Stop, job_error};
-use lockstep::Take;
+use lockstep::{Lockstep, Take};
 use plan::{CaptureRequest, CaptureSettings, PlannedKind};
 use verify::Rejection;
 
@@ -186,7 +186,10 @@ fn frame_plane(f: &Frame) -> Plane {
     }
 }
 
-/// Runs the plan; returns the pipeline with every pattern frame pushed.
+/// Runs the plan: prepares the job (leases, checks, calibration, the
+/// capture directory and the recorder), takes the stacks ([`take_stacks`]),
+/// and finishes ([`finish`]); returns the pipeline with every pattern frame
+/// pushed.
 fn capture(
     daemon: &Arc<Daemon>,
     job: &JobRecord,
@@ -253,8 +256,6 @@ fn capture(
     };
     ls.start()?;
     let total = settings.frame_count() as u32;
-    let mut retakes = 0u32;
-    let mut accepted = 0u32;
     let recorder = Recorder::spawn(
         daemon.clone(),
         id.clone(),
@@ -283,7 +284,29 @@ fn capture(
                 reason: e.to_string(),
             })
     };
-    for stack in &stacks {
+    let (accepted, retakes) = take_stacks(daemon, &mut ls, &recorder, &stacks, &to_grid, settings)?;
+    ls.stop()?;
+    drop(ls);
+    drop(leases);
+    finish(daemon, job, settings, &mode, recorder, accepted, retakes)
+}
+
+/// Takes every stack of the plan through the lockstep loop, re-taking a
+/// stack whole when one of its frames is rejected; each verified stack goes
+/// to the recorder. Returns the frames accepted and the re-takes.
+fn take_stacks(
+    daemon: &Daemon,
+    ls: &mut Lockstep<'_>,
+    recorder: &Recorder,
+    stacks: &[Vec<plan::PlannedFrame>],
+    to_grid: &dyn Fn(&Frame) -> Result<Option<Plane>, DriverError>,
+    settings: &CaptureSettings,
+) -> Result<(u32, u32), Stop> {
+    let rig = &daemon.rig;
+    let total = settings.frame_count() as u32;
+    let mut retakes = 0u32;
+    let mut accepted = 0u32;
+    for stack in stacks {
         'attempt: loop {
             let mut taken: Vec<Taken> = Vec::with_capacity(stack.len());
             let mut rejection: Option<String> = None;
@@ -294,7 +317,7 @@ fn capture(
                 let pattern = planned.pattern();
                 let span = tracing::debug_span!("frame", index = planned.index, pattern = %pattern.describe());
                 let _e = span.enter();
-                let shot = match ls.take(&pattern, &to_grid, rig.resolution, true)? {
+                let shot = match ls.take(&pattern, to_grid, rig.resolution, true)? {
                     Take::Accepted(shot) => shot,
                     Take::Rejected(reason) => {
                         rejection = Some(reason);
@@ -340,9 +363,22 @@ fn capture(
             break;
         }
     }
-    ls.stop()?;
-    drop(ls);
-    drop(leases);
+    Ok((accepted, retakes))
+}
+
+/// Waits until the recorder has written every frame, then writes the
+/// manifest (medium, truth, settings, per-frame acquisition data) last.
+fn finish(
+    daemon: &Daemon,
+    job: &JobRecord,
+    settings: &CaptureSettings,
+    mode: &lamina_drivers::CameraMode,
+    recorder: Recorder,
+    accepted: u32,
+    retakes: u32,
+) -> Result<Option<Pipeline>, Stop> {
+    let rig = &daemon.rig;
+    let id = &job.id;
     // Every frame is on disk once the recorder has drained.
     let Recorded {
         mut writer,

@@ -267,12 +267,7 @@ impl CaptureSettings {
 /// Diagonal shifts of a pitch: `s_x = s_y = round(k·p/phases)`, `k < phases`
 /// (for 3 phases this is the `diagonal3` scheme).
 pub fn phase_shifts(pitch_px: u32, phases: u32) -> Vec<[i64; 2]> {
-    (0..phases)
-        .map(|k| {
-            let s = (f64::from(k) * f64::from(pitch_px) / f64::from(phases)).round() as i64;
-            [s, s]
-        })
-        .collect()
+    lamina_pattern::diagonal_shifts(pitch_px, phases)
 }
 
 /// Pitches must be ≥ 2, distinct, at least `phases` (so the shifts differ) and
