@@ -1,10 +1,12 @@
 //! The HTTP API under `/api/v1` (axum): captures (create, list, status,
-//! cancel, events as SSE, raw frames, slices, depth profile), devices,
+//! cancel, events as SSE, raw frames, slices, depth profile), calibrations
+//! (run, list), jobs of every kind (list, status, cancel, events), devices,
 //! health, Prometheus metrics and the OpenAPI description.
 //!
 //! Handlers never touch devices and never block a tokio worker: store calls
-//! run in `spawn_blocking`, captures run on the sequencer thread. Every error
-//! is JSON `{"error": code, "message": …}` ([`error::ApiError`]).
+//! run in `spawn_blocking`; captures and calibrations are jobs the rig
+//! thread runs. Every error is JSON `{"error": code, "message": …}`
+//! ([`error::ApiError`]), its status from [`error::status_for_code`].
 //!
 //! Auth: a bearer token is required on every mutating route, and on reads
 //! when `auth_reads` is set.
