@@ -82,25 +82,16 @@ pub(super) fn run(
     if let Some(sim) = swap {
         sim.set_target(lamina_mock_hw::MockTarget::Scene);
     }
+    let retakes = rig.retakes;
     drop(lockstep);
     let artefact = outcome?;
-    tracing::info!(id = %artefact.id, retakes = rig_retakes(daemon, &job.id), "calibration stored");
+    tracing::info!(id = %artefact.id, retakes, "calibration stored");
     let mut v =
         serde_json::to_value(&artefact).map_err(|e| job_error("internal_error", e.to_string()))?;
     if let Some(al) = v.get_mut("alignment").and_then(|x| x.as_object_mut()) {
         al.remove("fit");
     }
     Ok(v)
-}
-
-fn rig_retakes(daemon: &Daemon, id: &JobId) -> u32 {
-    daemon
-        .store
-        .get(id)
-        .ok()
-        .flatten()
-        .map(|j| j.retakes)
-        .unwrap_or(0)
 }
 
 /// The rig as a calibration procedure sees it: patterns exposed through

@@ -178,14 +178,6 @@ struct Taken {
     shot: lockstep::Shot,
 }
 
-fn frame_plane(f: &Frame) -> Plane {
-    Plane {
-        width: f.width as usize,
-        height: f.height as usize,
-        data: f.pixels.iter().map(|&v| f32::from(v)).collect(),
-    }
-}
-
 /// Runs the plan: prepares the job (leases, checks, calibration, the
 /// capture directory and the recorder), takes the stacks ([`take_stacks`]),
 /// and finishes ([`finish`]); returns the pipeline with every pattern frame
@@ -277,7 +269,7 @@ fn capture(
             return Ok(None);
         }
         grid.prep
-            .to_grid(frame_plane(f))
+            .to_grid(lamina_calibration::frame_plane(f))
             .map(Some)
             .map_err(|e| DriverError::InvalidSetting {
                 device: "calibration".into(),
@@ -539,7 +531,7 @@ impl Recorder {
 fn record_stack(daemon: &Daemon, rec: &mut Recorded, taken: Vec<Taken>) -> Result<(), Stop> {
     for t in taken {
         let frame = &t.shot.frame;
-        let plane = frame_plane(frame);
+        let plane = lamina_calibration::frame_plane(frame);
         let (kind, pitch_px, shift_px) = match t.planned.kind {
             PlannedKind::Dark => (FrameKind::Dark, 0, [0, 0]),
             PlannedKind::Flat => (FrameKind::Flat, 0, [0, 0]),
