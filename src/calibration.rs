@@ -121,14 +121,10 @@ impl Calibrations {
     /// Loads the current artefacts for `rig` from `<data_dir>/calibrations`.
     pub fn open(data_dir: &std::path::Path, rig: &Rig, config: CalibrationConfig) -> Self {
         let identity = identity(rig);
-        let misaligned_mock = rig
-            .sim
-            .as_ref()
-            .is_some_and(|s| !s.scene().alignment.is_identity(rig.resolution));
         let needs_alignment = match config.require {
             RequireCalibration::Always => true,
             RequireCalibration::Never => false,
-            RequireCalibration::Auto => rig.camera_resolution != rig.resolution || misaligned_mock,
+            RequireCalibration::Auto => rig.camera_resolution != rig.resolution,
         };
         let c = Self {
             root: data_dir.join(DIR),

@@ -37,8 +37,8 @@ pub struct Config {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum RequireCalibration {
-    /// When the camera's resolution differs from the projector's (or a mock
-    /// rig is misaligned).
+    /// When the camera's resolution differs from the projector's (a camera
+    /// of the projector's size that is misaligned needs `always`).
     #[default]
     Auto,
     /// Always.
@@ -140,6 +140,12 @@ pub struct RigConfig {
     pub trigger_line: u8,
     /// XY stage selector (unattended scans).
     pub stage: Option<String>,
+    /// White reference target selector: a device that puts a white tile in
+    /// front of the object for the `align`, `field` and `response`
+    /// calibrations and takes it away after. Without one, the operator
+    /// places the white target before asking for those calibrations. The
+    /// simulated rig always has one (`mock`).
+    pub reference: Option<String>,
     /// How long a capture waits for the rig when another holds it, seconds.
     pub lease_timeout_s: u64,
     /// The simulated rig's projector: `mock`, or a DLP controller selector
@@ -206,6 +212,7 @@ impl Default for RigConfig {
             trigger: None,
             trigger_line: 0,
             stage: None,
+            reference: None,
             lease_timeout_s: 3600,
             mock_projector: "mock".into(),
             dlp: DlpConfig::default(),
@@ -300,6 +307,7 @@ impl Config {
             .chain(&self.rig.camera)
             .chain(&self.rig.trigger)
             .chain(&self.rig.stage)
+            .chain(&self.rig.reference)
         {
             s.parse::<lamina_drivers::Selector>()
                 .map_err(|e| anyhow::anyhow!("[rig] {e}; {}", e.help()))?;

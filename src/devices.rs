@@ -1,6 +1,7 @@
 //! The device backends compiled into this `lamina`, as factories per role,
-//! and discovery across all of them (`lamina devices`,
-//! `GET /api/v1/devices`).
+//! discovery across all of them (`lamina devices`, `GET /api/v1/devices`),
+//! and the opening of a DLP projector with the stored-pattern map and
+//! timing of `[rig.dlp]`.
 //!
 //! Each real backend lives in its own crate under `drivers/` behind a cargo
 //! feature of the same name; a backend that was not compiled in is still
@@ -9,7 +10,8 @@
 
 use lamina_drivers::{
     Camera, CameraFactory, DeviceRole, Discovery, DriverError, Projector, ProjectorFactory,
-    Selector, Stage, StageFactory, TriggerController, TriggerFactory, Unusable,
+    ReferenceFactory, ReferenceTarget, Selector, Stage, StageFactory, TriggerController,
+    TriggerFactory, Unusable,
 };
 
 /// Every backend this binary knows, by role.
@@ -23,6 +25,8 @@ pub struct Backends {
     pub stages: Vec<Box<dyn StageFactory>>,
     /// Trigger-controller factories.
     pub triggers: Vec<Box<dyn TriggerFactory>>,
+    /// White-reference-target factories.
+    pub references: Vec<Box<dyn ReferenceFactory>>,
     /// Backends known to lamina but not compiled in: (role, backend, feature).
     pub missing: Vec<(DeviceRole, &'static str, &'static str)>,
 }
@@ -84,6 +88,11 @@ impl Backends {
                     .iter()
                     .map(|f| (DeviceRole::Trigger, f.backend())),
             )
+            .chain(
+                self.references
+                    .iter()
+                    .map(|f| (DeviceRole::Reference, f.backend())),
+            )
             .collect();
         self.missing = KNOWN
             .iter()
@@ -100,6 +109,7 @@ impl Backends {
         out.extend(self.projectors.iter().map(|f| f.discover()));
         out.extend(self.stages.iter().map(|f| f.discover()));
         out.extend(self.triggers.iter().map(|f| f.discover()));
+        out.extend(self.references.iter().map(|f| f.discover()));
         for (role, backend, feature) in &self.missing {
             out.push(Discovery {
                 role: *role,
@@ -183,6 +193,92 @@ impl Backends {
     }
 }
 
+impl Backends {
+    /// Opens the white reference target `selector` names.
+    pub fn open_reference(
+        &self,
+        selector: &Selector,
+    ) -> lamina_drivers::Result<Box<dyn ReferenceTarget>> {
+        match self
+            .references
+            .iter()
+            .find(|f| f.backend() == selector.backend)
+        {
+            Some(f) => f.open(selector),
+            None => Err(self.not_built(DeviceRole::Reference, selector)),
+        }
+    }
+}
+
+/// Opens a DLPC350/DLPC900 with the stored patterns and timing of
+/// `[rig.dlp]`.
+#[cfg(feature = "dlp-usb")]
+pub fn open_dlp(
+    selector: &Selector,
+    config: &crate::config::Config,
+) -> anyhow::Result<Box<dyn lamina_drivers::Projector>> {
+    use lamina_driver_dlp::projector::device_info;
+    use lamina_driver_dlp::usb::DlpFactory;
+    use lamina_driver_dlp::{Controller, DlpProjector, PatternMap, ShowTiming, TriggerOut};
+
+    let Some(controller) = Controller::from_backend(&selector.backend) else {
+        anyhow::bail!(
+            "'{}' is not a DLP controller backend (dlpc350, dlpc900)",
+            selector.backend
+        );
+    };
+    let d = &config.rig.dlp;
+    let map = match &d.patterns {
+        Some(path) => {
+            PatternMap::load(path).map_err(|e| anyhow::anyhow!("[rig.dlp] patterns: {e}"))?
+        }
+        None => {
+            tracing::warn!(
+                "[rig.dlp] patterns is not set: the {} can show black only, so captures will be refused; write the map with `lamina dlp patterns`",
+                controller.backend()
+            );
+            PatternMap::assign(controller, controller.resolution(), &[])
+                .map_err(|e| anyhow::anyhow!("{e}"))?
+        }
+    };
+    let timing = ShowTiming {
+        exposure_us: d.exposure_us,
+        period_us: d.period_us,
+        trigger_out: TriggerOut {
+            invert: d.trigger_out_invert,
+            rising_delay_us: d.trigger_out_rising_delay_us,
+            falling_delay_us: d.trigger_out_falling_delay_us,
+        },
+        paces_camera: config.projector_paces_camera(),
+    };
+    let failed = |e: lamina_drivers::DriverError| {
+        anyhow::anyhow!("opening projector '{selector}': {e} ({})", e.help())
+    };
+    let dlpc = DlpFactory::new(controller)
+        .open_session(selector)
+        .map_err(failed)?;
+    let info = device_info(controller, dlpc.transport().id().to_string());
+    tracing::info!(
+        projector = %info.display_name(),
+        stored = map.entries.len(),
+        paces_camera = timing.paces_camera,
+        "DLP projector showing stored patterns"
+    );
+    Ok(Box::new(
+        DlpProjector::from_map(dlpc, info, &map, timing).map_err(failed)?,
+    ))
+}
+
+#[cfg(not(feature = "dlp-usb"))]
+pub fn open_dlp(
+    selector: &Selector,
+    _config: &crate::config::Config,
+) -> anyhow::Result<Box<dyn lamina_drivers::Projector>> {
+    anyhow::bail!(
+        "projector '{selector}' needs the DLP USB backend: rebuild with `cargo build --release --features dlp-usb`"
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -216,7 +312,7 @@ mod tests {
             .open_camera(&"nosuch:serial=1".parse().unwrap())
             .err()
             .unwrap();
-        assert_eq!(e.code(), "bad_selector");
+        assert_eq!(e.code(), "device_bad_selector");
         assert!(e.to_string().contains("no camera backend named 'nosuch'"));
     }
 }

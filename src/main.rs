@@ -24,6 +24,7 @@ mod devices;
 mod progress;
 mod rig;
 mod sequencer;
+mod simulated;
 mod store;
 
 /// This program's name and version, as results, manifests and calibrations

@@ -401,7 +401,14 @@ fn openapi_metrics_devices_and_listing_answer() {
     }
     let devices = served.get_json("/api/v1/devices");
     assert_eq!(devices["resolution"], serde_json::json!([96, 96]));
-    assert_eq!(devices["devices"].as_array().unwrap().len(), 2);
+    // Projector, camera and the simulated rig's white reference target.
+    let roles: Vec<&str> = devices["devices"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|d| d["role"].as_str().unwrap())
+        .collect();
+    assert_eq!(roles, ["projector", "camera", "reference"], "{devices}");
     // Discovery covers every backend lamina knows, built in or not; one that
     // is not built in says which feature builds it.
     let discovered = devices["discovered"].as_array().unwrap();
@@ -634,7 +641,7 @@ fn cancel_and_sigterm_end_a_capture_as_asked() {
     assert_eq!(s["state"], "cancelled", "{s}");
     let (status, v) = served.post_raw(&format!("/api/v1/captures/{id}/cancel"), "", Some(&token));
     assert_eq!(status, 409, "{v}");
-    assert_eq!(v["error"], "not_cancellable");
+    assert_eq!(v["error"], "job_not_cancellable");
 
     // SIGTERM: the daemon was stopped, so the job ends `interrupted`, and the
     // daemon exits cleanly.
@@ -777,7 +784,7 @@ fn a_trigger_controller_fires_each_exposure_of_a_hardware_triggered_camera() {
         .collect();
     assert_eq!(
         roles,
-        ["projector", "camera", "trigger", "stage"],
+        ["projector", "camera", "trigger", "stage", "reference"],
         "{devices}"
     );
     // A camera in hardware-trigger mode exposes only on the board's pulses:

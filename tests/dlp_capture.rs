@@ -86,10 +86,10 @@ fn ioctl_script(urbs: &[(bool, Vec<u8>)]) -> String {
 type Image = (usize, usize, Vec<f32>);
 
 fn checker(p: u32, s: i64) -> Pattern {
-    Pattern::Checker {
+    Pattern::Checker(lamina_drivers::CheckerPattern {
         pitch_px: p,
         shift_px: [s, s],
-    }
+    })
 }
 
 fn write_config(dir: &Path, map: &Path, paced: bool) -> PathBuf {

@@ -78,7 +78,7 @@ impl CalibrationError {
     }
 
     /// What the operator can do about it.
-    pub fn help(&self) -> &'static str {
+    pub fn help(&self) -> &str {
         match self {
             Self::InvalidParameter(_) => "change the value the message names",
             Self::NotEnoughData(_) => {

@@ -140,15 +140,7 @@ fn capture(rig: &MockRig, plan: &[CheckerPattern]) -> Vec<Plane> {
     camera.start(TriggerMode::Software).unwrap();
     plan.iter()
         .map(|c| {
-            projector
-                .show(
-                    &Pattern::Checker {
-                        pitch_px: c.pitch_px,
-                        shift_px: c.shift_px,
-                    },
-                    TIMEOUT,
-                )
-                .unwrap();
+            projector.show(&Pattern::Checker(*c), TIMEOUT).unwrap();
             camera.trigger().unwrap();
             frame_plane(&camera.grab(TIMEOUT).unwrap())
         })

@@ -101,15 +101,15 @@ impl CaptureError {
     /// Stable snake_case identifier of the error kind.
     pub fn code(&self) -> &'static str {
         match self {
-            Self::UnsupportedFormat { .. } => "unsupported_format",
-            Self::BadManifest { .. } => "bad_manifest",
-            Self::MissingFile { .. } => "missing_file",
-            Self::UnreadableFrame { .. } => "unreadable_frame",
-            Self::WrongSize { .. } => "wrong_size",
-            Self::Io { .. } => "io",
-            Self::NoSuchFrame { .. } => "no_such_frame",
-            Self::AlreadyExists { .. } => "already_exists",
-            Self::InvalidInput { .. } => "invalid_input",
+            Self::UnsupportedFormat { .. } => "capture_unsupported_format",
+            Self::BadManifest { .. } => "capture_bad_manifest",
+            Self::MissingFile { .. } => "capture_missing_file",
+            Self::UnreadableFrame { .. } => "capture_unreadable_frame",
+            Self::WrongSize { .. } => "capture_wrong_size",
+            Self::Io { .. } => "capture_io",
+            Self::NoSuchFrame { .. } => "capture_no_such_frame",
+            Self::AlreadyExists { .. } => "capture_already_exists",
+            Self::InvalidInput { .. } => "capture_invalid_input",
         }
     }
 

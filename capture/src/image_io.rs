@@ -368,7 +368,7 @@ mod tests {
         let p = dir.path().join("rgb.png");
         image::RgbImage::new(2, 2).save(&p).unwrap();
         let e = read_plane(&p).unwrap_err();
-        assert_eq!(e.code(), "unreadable_frame");
+        assert_eq!(e.code(), "capture_unreadable_frame");
         assert!(e.to_string().contains("rgb.png"), "{e}");
         assert!(e.to_string().contains("grayscale"), "{e}");
     }
@@ -379,10 +379,10 @@ mod tests {
         let p = dir.path().join("junk.tiff");
         std::fs::write(&p, b"II*\0garbage").unwrap();
         let e = read_plane(&p).unwrap_err();
-        assert_eq!(e.code(), "unreadable_frame");
+        assert_eq!(e.code(), "capture_unreadable_frame");
         assert!(e.to_string().contains("junk.tiff"));
         let e = read_plane(&dir.path().join("nope.png")).unwrap_err();
-        assert_eq!(e.code(), "missing_file");
+        assert_eq!(e.code(), "capture_missing_file");
         assert!(e.to_string().contains("nope.png"));
     }
 
@@ -419,6 +419,6 @@ mod tests {
     fn empty_planes_are_refused() {
         let dir = tempfile::tempdir().unwrap();
         let e = write_tiff_f32(&dir.path().join("e.tiff"), &Plane::zeros(0, 3)).unwrap_err();
-        assert_eq!(e.code(), "invalid_input");
+        assert_eq!(e.code(), "capture_invalid_input");
     }
 }

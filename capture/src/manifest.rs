@@ -444,7 +444,7 @@ mod tests {
     fn unknown_format_is_refused_with_the_message() {
         let text = MINIMAL.replace("lamina.capture/1", "lamina.capture/3");
         let e = Manifest::from_json(&text, p()).unwrap_err();
-        assert_eq!(e.code(), "unsupported_format");
+        assert_eq!(e.code(), "capture_unsupported_format");
         assert_eq!(
             e.to_string(),
             "unsupported capture format 'lamina.capture/3': this lamina reads lamina.capture/1 and lamina.capture/2"
@@ -468,7 +468,7 @@ mod tests {
         // Even with fields this version does not know.
         let text = r#"{"format": "lamina.capture/9", "whatever": 1}"#;
         let e = Manifest::from_json(text, p()).unwrap_err();
-        assert_eq!(e.code(), "unsupported_format");
+        assert_eq!(e.code(), "capture_unsupported_format");
     }
 
     #[test]
@@ -479,7 +479,7 @@ mod tests {
         ] {
             let text = MINIMAL.replace(from, to);
             let e = Manifest::from_json(&text, p()).unwrap_err();
-            assert_eq!(e.code(), "bad_manifest", "{e}");
+            assert_eq!(e.code(), "capture_bad_manifest", "{e}");
             assert!(e.to_string().contains("unknown field"), "{e}");
             assert!(e.to_string().contains("manifest.json"), "{e}");
         }
@@ -506,7 +506,7 @@ mod tests {
             let text = MINIMAL.replace(from, to);
             assert_ne!(text, MINIMAL);
             let e = Manifest::from_json(&text, p()).unwrap_err();
-            assert_eq!(e.code(), "bad_manifest", "{to}: {e}");
+            assert_eq!(e.code(), "capture_bad_manifest", "{to}: {e}");
             assert!(e.to_string().contains(needle), "{to}: {e}");
         }
     }
@@ -526,7 +526,7 @@ mod tests {
     fn not_json_or_no_format_is_a_bad_manifest() {
         for text in ["{", "[]", r#"{"width": 3}"#] {
             let e = Manifest::from_json(text, p()).unwrap_err();
-            assert_eq!(e.code(), "bad_manifest", "{text}");
+            assert_eq!(e.code(), "capture_bad_manifest", "{text}");
         }
     }
 }

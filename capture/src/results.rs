@@ -483,7 +483,7 @@ mod tests {
         let mut p = profile();
         p.score.pop();
         let e = write_depth_profile(dir.path(), &p).unwrap_err();
-        assert_eq!(e.code(), "invalid_input");
+        assert_eq!(e.code(), "capture_invalid_input");
         assert!(!dir.path().join("depth_profile.json").exists());
     }
 

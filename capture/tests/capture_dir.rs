@@ -114,7 +114,10 @@ fn acquisition_fields_round_trip_and_dark_frames_are_not_patterns() {
     let got: Vec<_> = cap.frames().map(|r| r.unwrap().0).collect();
     assert_eq!(got, vec![p]);
     assert_eq!(cap.read_frame(0).unwrap().data[0], 3.0);
-    assert_eq!(cap.read_frame(2).unwrap_err().code(), "no_such_frame");
+    assert_eq!(
+        cap.read_frame(2).unwrap_err().code(),
+        "capture_no_such_frame"
+    );
 }
 
 #[test]
@@ -153,7 +156,7 @@ fn dropped_writer_leaves_no_manifest_and_no_temp_files() {
     assert!(!dir.path().join(MANIFEST_FILE).exists());
     assert!(dir.path().join("frames/p03_s0_0.tiff").exists());
     let e = CaptureDir::open(dir.path()).unwrap_err();
-    assert_eq!(e.code(), "missing_file");
+    assert_eq!(e.code(), "capture_missing_file");
     assert!(e.to_string().contains("manifest.json"), "{e}");
     // No temp files anywhere.
     for sub in ["", "frames"] {
@@ -169,7 +172,7 @@ fn writer_refuses_an_existing_capture_and_wrong_sizes() {
     let dir = tempfile::tempdir().unwrap();
     write_capture(dir.path(), FrameFormat::Tiff16);
     let e = CaptureWriter::create(dir.path(), W, H, FrameFormat::Tiff16).unwrap_err();
-    assert_eq!(e.code(), "already_exists");
+    assert_eq!(e.code(), "capture_already_exists");
 
     let dir = tempfile::tempdir().unwrap();
     let mut w = CaptureWriter::create(dir.path(), W, H, FrameFormat::Tiff16).unwrap();
@@ -182,7 +185,7 @@ fn writer_refuses_an_existing_capture_and_wrong_sizes() {
             &Plane::zeros(3, 3),
         )
         .unwrap_err();
-    assert_eq!(e.code(), "wrong_size");
+    assert_eq!(e.code(), "capture_wrong_size");
     let e = w
         .add_frame_entry(
             FrameEntry::new(
@@ -195,7 +198,7 @@ fn writer_refuses_an_existing_capture_and_wrong_sizes() {
             &frame(0),
         )
         .unwrap_err();
-    assert_eq!(e.code(), "invalid_input");
+    assert_eq!(e.code(), "capture_invalid_input");
     assert!(!dir.path().parent().unwrap().join("escape.tiff").exists());
 }
 
@@ -224,7 +227,7 @@ fn first_read_err(dir: &tempfile::TempDir) -> CaptureError {
 fn unknown_format_version_is_refused() {
     let dir = edited(|v| v["format"] = "lamina.capture/3".into());
     let e = open_err(&dir);
-    assert_eq!(e.code(), "unsupported_format");
+    assert_eq!(e.code(), "capture_unsupported_format");
     assert_eq!(
         e.to_string(),
         "unsupported capture format 'lamina.capture/3': this lamina reads lamina.capture/1 and lamina.capture/2"
@@ -236,7 +239,7 @@ fn unknown_format_version_is_refused() {
 fn unknown_manifest_fields_are_refused() {
     let dir = edited(|v| v["frame"] = serde_json::json!([]));
     let e = open_err(&dir);
-    assert_eq!(e.code(), "bad_manifest");
+    assert_eq!(e.code(), "capture_bad_manifest");
     assert!(e.to_string().contains("unknown field `frame`"), "{e}");
     let dir = edited(|v| v["frames"][0]["exposure"] = 3.into());
     assert!(
@@ -253,10 +256,10 @@ fn path_traversal_is_refused() {
     for bad in ["../x.tiff", "/tmp/x.tiff", "frames/../../x.tiff"] {
         let dir = edited(|v| v["frames"][1]["file"] = bad.into());
         let e = open_err(&dir);
-        assert_eq!(e.code(), "bad_manifest", "{bad}");
+        assert_eq!(e.code(), "capture_bad_manifest", "{bad}");
         assert!(e.to_string().contains(bad), "{e}");
         let dir = edited(|v| v["truth"][0]["file"] = bad.into());
-        assert_eq!(open_err(&dir).code(), "bad_manifest", "truth {bad}");
+        assert_eq!(open_err(&dir).code(), "capture_bad_manifest", "truth {bad}");
     }
 }
 
@@ -270,7 +273,7 @@ fn missing_frame_names_the_file() {
     // Streaming: the frames before the missing one were read fine.
     assert!(results[..4].iter().all(|r| r.is_ok()));
     let e = results[4].as_ref().unwrap_err();
-    assert_eq!(e.code(), "missing_file");
+    assert_eq!(e.code(), "capture_missing_file");
     assert!(e.to_string().contains("frames/p04_s1_1.tiff"), "{e}");
 }
 
@@ -281,7 +284,7 @@ fn wrong_size_frame_names_the_file_and_both_sizes() {
     lamina_capture::write_png_u16(&dir.path().join("frames/p03_s1_1.png"), &Plane::zeros(7, 5))
         .unwrap();
     let e = first_read_err(&dir);
-    assert_eq!(e.code(), "wrong_size");
+    assert_eq!(e.code(), "capture_wrong_size");
     let msg = e.to_string();
     assert!(msg.contains("frames/p03_s1_1.png"), "{msg}");
     assert!(msg.contains("7x5") && msg.contains("12x9"), "{msg}");
@@ -299,7 +302,7 @@ fn unreadable_frame_names_the_file() {
     write_capture(dir.path(), FrameFormat::Tiff32Float);
     std::fs::write(dir.path().join("frames/p03_s0_0.tiff"), b"not an image").unwrap();
     let e = first_read_err(&dir);
-    assert_eq!(e.code(), "unreadable_frame");
+    assert_eq!(e.code(), "capture_unreadable_frame");
     assert!(e.to_string().contains("frames/p03_s0_0.tiff"), "{e}");
 }
 
@@ -307,7 +310,7 @@ fn unreadable_frame_names_the_file() {
 fn missing_directory_names_the_manifest() {
     let dir = tempfile::tempdir().unwrap();
     let e = CaptureDir::open(&dir.path().join("nope")).unwrap_err();
-    assert_eq!(e.code(), "missing_file");
+    assert_eq!(e.code(), "capture_missing_file");
     assert!(e.to_string().contains("nope/manifest.json"), "{e}");
 }
 

@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::Result;
 use crate::info::{DeviceInfo, Selector};
+use crate::known::KnownScene;
 
 /// Lists and opens cameras of one backend.
 pub trait CameraFactory: Send + Sync {
@@ -110,4 +111,10 @@ pub trait Camera: Send {
     fn grab(&mut self, timeout: Duration) -> Result<Frame>;
     /// Stops acquisition; frames not yet grabbed are discarded.
     fn stop(&mut self) -> Result<()>;
+    /// What the camera knows of the scene in front of it (see
+    /// [`KnownScene`]): `None`, the default, for every camera in front of
+    /// an unknown object.
+    fn known_scene(&self) -> Option<KnownScene> {
+        None
+    }
 }

@@ -21,6 +21,8 @@ pub enum DeviceRole {
     Stage,
     /// Hardware trigger controller.
     Trigger,
+    /// White reference target the rig puts in front of the object.
+    Reference,
 }
 
 impl DeviceRole {
@@ -31,6 +33,7 @@ impl DeviceRole {
             Self::Camera => "camera",
             Self::Stage => "stage",
             Self::Trigger => "trigger",
+            Self::Reference => "reference",
         }
     }
 }
@@ -220,7 +223,7 @@ mod tests {
     fn rejects_malformed_selectors_with_the_reason() {
         for bad in ["", ":x", "a b", "x:", "x:k=", "x:k=1,k=2", "x:a=1,b"] {
             let e = bad.parse::<Selector>().unwrap_err();
-            assert_eq!(e.code(), "bad_selector", "{bad}");
+            assert_eq!(e.code(), "device_bad_selector", "{bad}");
         }
     }
 

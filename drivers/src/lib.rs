@@ -1,7 +1,8 @@
 //! Device seams of a lamina rig.
 //!
 //! This crate owns the traits every device backend implements — [`Projector`],
-//! [`Camera`], [`Stage`] and [`TriggerController`] — plus their factories,
+//! [`Camera`], [`Stage`], [`TriggerController`] and [`ReferenceTarget`] —
+//! plus their factories,
 //! [`DeviceInfo`] and [`Selector`]s, the exclusive [`Lease`] a capture holds
 //! on the rig, and [`DriverError`], whose variants carry a stable code and a
 //! help text an operator can act on.
@@ -22,16 +23,21 @@ mod camera;
 mod discovery;
 mod error;
 mod info;
+mod known;
 mod lease;
 mod projector;
+mod reference;
 mod stage;
 mod trigger;
 
 pub use camera::{Camera, CameraConfig, CameraFactory, CameraMode, Frame, TriggerMode};
 pub use discovery::{Discovery, Unusable};
-pub use error::{DriverError, Result};
+pub use error::{BackendError, DriverError, Result};
 pub use info::{DeviceInfo, DeviceRole, Selector};
+pub use known::{KnownLayer, KnownMedium, KnownScene};
+pub use lamina_pattern::CheckerPattern;
 pub use lease::{Lease, Slot};
 pub use projector::{Pattern, Projector, ProjectorFactory, Shown};
+pub use reference::{ReferenceFactory, ReferenceTarget};
 pub use stage::{Position, Stage, StageFactory};
 pub use trigger::{TriggerController, TriggerFactory};

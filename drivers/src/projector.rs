@@ -4,6 +4,7 @@
 use std::sync::Arc;
 use std::time::Duration;
 
+use lamina_pattern::CheckerPattern;
 use serde::{Deserialize, Serialize};
 
 use crate::error::Result;
@@ -29,14 +30,11 @@ pub trait ProjectorFactory: Send + Sync {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case", tag = "kind")]
 pub enum Pattern {
-    /// Value 1 where `⌊(y−s_y)/p⌋ + ⌊(x−s_x)/p⌋` is even, 0 elsewhere; origin
-    /// at the top-left pixel, `x` right, `y` down.
-    Checker {
-        /// Square size `p` in pixels (≥ 1).
-        pitch_px: u32,
-        /// `(s_x, s_y)` in pixels.
-        shift_px: [i64; 2],
-    },
+    /// A checker of the capture plan, as [`lamina_pattern`] defines it: 1
+    /// where `⌊(y−s_y)/p⌋ + ⌊(x−s_x)/p⌋` is even, 0 elsewhere; origin at the
+    /// top-left pixel, `x` right, `y` down. (Serialised as `kind =
+    /// "checker"` with its `pitch_px` and `shift_px`.)
+    Checker(CheckerPattern),
     /// All pixels off.
     Black,
     /// All pixels fully on.
@@ -57,11 +55,7 @@ impl Pattern {
     /// Level in `[0, 1]` at pixel `(x, y)`.
     pub fn level(&self, x: u32, y: u32) -> f32 {
         match self {
-            Pattern::Checker { pitch_px, shift_px } => lamina_pattern::CheckerPattern {
-                pitch_px: *pitch_px,
-                shift_px: *shift_px,
-            }
-            .value(i64::from(x), i64::from(y)),
+            Pattern::Checker(checker) => checker.value(i64::from(x), i64::from(y)),
             Pattern::Black => 0.0,
             Pattern::White => 1.0,
             Pattern::Raster {
@@ -81,7 +75,7 @@ impl Pattern {
     /// Short description for logs (`checker p=5 s=(2,2)`).
     pub fn describe(&self) -> String {
         match self {
-            Pattern::Checker { pitch_px, shift_px } => {
+            Pattern::Checker(CheckerPattern { pitch_px, shift_px }) => {
                 format!("checker p={pitch_px} s=({},{})", shift_px[0], shift_px[1])
             }
             Pattern::Black => "black".into(),
@@ -127,10 +121,10 @@ mod tests {
 
     #[test]
     fn checker_matches_the_convention() {
-        let p = Pattern::Checker {
+        let p = Pattern::Checker(CheckerPattern {
             pitch_px: 3,
             shift_px: [1, 0],
-        };
+        });
         // x = 0 lies in the square left of the shifted origin: odd, so off.
         let row: Vec<f32> = (0..8).map(|x| p.level(x, 0)).collect();
         assert_eq!(row, [0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 1.0]);

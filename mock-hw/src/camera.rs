@@ -5,12 +5,13 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use lamina_drivers::{
-    Camera, CameraConfig, CameraMode, DeviceInfo, DeviceRole, DriverError, Frame, Result,
-    TriggerMode,
+    Camera, CameraConfig, CameraMode, DeviceInfo, DeviceRole, DriverError, Frame, KnownLayer,
+    KnownMedium, KnownScene, Result, TriggerMode,
 };
 
 use crate::info::info;
-use crate::state::{CAMERA, Pending, Shared};
+use crate::scene::MockScene;
+use crate::state::{CAMERA, MockTarget, Pending, Shared};
 
 /// Exposure range accepted by [`Camera::configure`], µs.
 pub const EXPOSURE_RANGE_US: std::ops::RangeInclusive<u32> = 1..=10_000_000;
@@ -263,5 +264,37 @@ impl Camera for MockCamera {
         drop(st);
         self.shared.changed.notify_all();
         Ok(())
+    }
+
+    /// The scene's medium and layers while the camera looks at the scene;
+    /// nothing while the white reference is in front of it.
+    fn known_scene(&self) -> Option<KnownScene> {
+        if self.shared.lock().target != MockTarget::Scene {
+            return None;
+        }
+        Some(known_scene(&self.shared.scene))
+    }
+}
+
+/// The ground truth of `scene` as a camera reports it.
+pub fn known_scene(scene: &MockScene) -> KnownScene {
+    let m = scene.medium;
+    KnownScene {
+        medium: KnownMedium {
+            q: m.q,
+            sigma_per_px: m.sigma_per_px,
+            psf_radius_px: m.psf_radius_px,
+            unit_sum: m.psf_normalization == lamina_solver::PsfNormalization::UnitSum,
+        },
+        layers: scene
+            .truth()
+            .iter()
+            .map(|l| KnownLayer {
+                depth_t: l.depth_t,
+                width: l.radiance.width,
+                height: l.radiance.height,
+                radiance: l.radiance.data.clone(),
+            })
+            .collect(),
     }
 }

@@ -3,13 +3,14 @@
 
 use lamina_drivers::{
     Camera, CameraFactory, DeviceInfo, DeviceRole, DriverError, Projector, ProjectorFactory,
-    Result, Selector, Stage, StageFactory, TriggerController, TriggerFactory,
+    ReferenceFactory, ReferenceTarget, Result, Selector, Stage, StageFactory, TriggerController,
+    TriggerFactory,
 };
 
 use crate::info::{BACKEND, info};
 use crate::rig::MockRig;
 
-/// Lists and opens the devices of one [`MockRig`] for all four roles.
+/// Lists and opens the devices of one [`MockRig`] for all five roles.
 ///
 /// A selector opens the mock device if its backend is `mock` and its keys
 /// (only `id`, `vendor`, `model` and `serial` are known) match the device's
@@ -103,5 +104,18 @@ impl TriggerFactory for MockFactory {
     fn open(&self, selector: &Selector) -> Result<Box<dyn TriggerController>> {
         self.check(DeviceRole::Trigger, selector)?;
         Ok(self.rig.trigger())
+    }
+}
+
+impl ReferenceFactory for MockFactory {
+    fn backend(&self) -> &'static str {
+        BACKEND
+    }
+    fn list(&self) -> Result<Vec<DeviceInfo>> {
+        Ok(vec![info(DeviceRole::Reference)])
+    }
+    fn open(&self, selector: &Selector) -> Result<Box<dyn ReferenceTarget>> {
+        self.check(DeviceRole::Reference, selector)?;
+        Ok(self.rig.reference())
     }
 }

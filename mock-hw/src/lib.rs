@@ -8,12 +8,12 @@
 //! `ForwardModel`), through a sensor model ([`CameraModel`]: full well, shot
 //! and read noise, 12-bit ADC), with device timing ([`Timing`]) and injected
 //! faults ([`Fault`]: dropped, stale, late frames, disconnects, ignored
-//! triggers, slow readout). [`MockFactory`] is the `mock` backend of all four
-//! roles; [`MockConfig`] is how a configuration asks for a rig.
+//! triggers, slow readout). [`MockFactory`] is the `mock` backend of all five
+//! roles (with the white [`MockReference`] target); [`MockConfig`] is how a configuration asks for a rig.
 //!
 //! ```
 //! use std::time::Duration;
-//! use lamina_drivers::{CameraConfig, Pattern, TriggerMode};
+//! use lamina_drivers::{CameraConfig, CheckerPattern, Pattern, TriggerMode};
 //! use lamina_mock_hw::{MockRig, MockScene};
 //!
 //! let mut scene = MockScene::builtin(32, 32);
@@ -23,7 +23,7 @@
 //! let (mut projector, mut camera) = (rig.projector(), rig.camera());
 //! camera.configure(&CameraConfig::default()).unwrap();
 //! camera.start(TriggerMode::Software).unwrap();
-//! let checker = Pattern::Checker { pitch_px: 4, shift_px: [0, 0] };
+//! let checker = Pattern::Checker(CheckerPattern { pitch_px: 4, shift_px: [0, 0] });
 //! projector.show(&checker, Duration::from_secs(1)).unwrap();
 //! camera.trigger().unwrap();
 //! let frame = camera.grab(Duration::from_secs(1)).unwrap();
@@ -82,6 +82,7 @@ mod factory;
 mod fault;
 mod info;
 mod projector;
+mod reference;
 mod render;
 mod rig;
 mod scene;
@@ -91,13 +92,14 @@ mod state;
 mod trigger;
 
 pub use alignment::Alignment;
-pub use camera::{EXPOSURE_RANGE_US, GAIN_RANGE, MockCamera};
+pub use camera::{EXPOSURE_RANGE_US, GAIN_RANGE, MockCamera, known_scene};
 pub use clock::Timing;
 pub use config::MockConfig;
 pub use factory::MockFactory;
 pub use fault::{Fault, FaultKind, FaultParseError};
 pub use info::{BACKEND, DEVICE_ID, info};
 pub use projector::MockProjector;
+pub use reference::{MockReference, REFERENCE_ALBEDO};
 pub use rig::MockRig;
 pub use scene::{BUILTIN_SIZE, MAX_SIZE, MockScene, SceneError, StageModel};
 pub use sensor::CameraModel;

@@ -39,10 +39,10 @@ mod tests {
         scene.medium.psf_radius_px = 4;
         scene.camera = CameraModel::noiseless();
         let rig = MockRig::new(scene, Vec::new()).unwrap();
-        let checker = Pattern::Checker {
+        let checker = Pattern::Checker(lamina_drivers::CheckerPattern {
             pitch_px: 4,
             shift_px: [0, 0],
-        };
+        });
         let px = rig.expose(&checker, 10_000, 1.0, 7).unwrap();
         let want = rig
             .scene()

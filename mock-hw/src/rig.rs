@@ -4,7 +4,9 @@
 use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Condvar, Mutex};
 
-use lamina_drivers::{Camera, CameraConfig, Pattern, Projector, Result, Stage, TriggerController};
+use lamina_drivers::{
+    Camera, CameraConfig, Pattern, Projector, ReferenceTarget, Result, Stage, TriggerController,
+};
 use lamina_solver::Plane;
 use lamina_solver::forward::{ForwardModel, Layer};
 
@@ -12,6 +14,7 @@ use crate::camera::MockCamera;
 use crate::clock::RigClock;
 use crate::fault::Fault;
 use crate::projector::MockProjector;
+use crate::reference::MockReference;
 use crate::scene::{BUILTIN_SIZE, MockScene, SceneError};
 use crate::stage::MockStage;
 use crate::state::{CamState, MockTarget, RigState, Shared, StageState};
@@ -131,6 +134,12 @@ impl MockRig {
     /// the rig was created).
     pub fn trigger(&self) -> Box<dyn TriggerController> {
         Box::new(MockTrigger::new(Arc::clone(&self.shared)))
+    }
+
+    /// Opens the white reference target (it is where the rig's target is:
+    /// the scene until it is inserted).
+    pub fn reference(&self) -> Box<dyn ReferenceTarget> {
+        Box::new(MockReference::new(Arc::clone(&self.shared)))
     }
 
     /// The rig clock now, ns (the clock of every timestamp).

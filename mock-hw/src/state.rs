@@ -168,7 +168,7 @@ impl RigState {
     pub(crate) fn render(&mut self, pattern: &Pattern) -> Result<Arc<Plane>> {
         let (w, h) = (self.model.width(), self.model.height());
         let key = match pattern {
-            Pattern::Checker { pitch_px, shift_px } => {
+            Pattern::Checker(CheckerPattern { pitch_px, shift_px }) => {
                 if *pitch_px == 0 {
                     return Err(DriverError::InvalidSetting {
                         device: PROJECTOR.into(),
@@ -214,10 +214,10 @@ impl RigState {
         if let MockTarget::WhiteSurface { albedo } = self.target {
             let illum = |x: usize, y: usize| -> f32 {
                 match &key {
-                    PatternKey::Checker { pitch, shift } => Pattern::Checker {
+                    PatternKey::Checker { pitch, shift } => Pattern::Checker(CheckerPattern {
                         pitch_px: *pitch,
                         shift_px: *shift,
-                    }
+                    })
                     .level(x as u32, y as u32),
                     PatternKey::Black => 0.0,
                     PatternKey::White => 1.0,

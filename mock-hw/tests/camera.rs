@@ -58,11 +58,11 @@ fn noiseless_frame_is_the_forward_model_in_adu() {
     };
     assert_eq!(
         p.show(&bad, T).unwrap_err().code(),
-        "invalid_device_setting"
+        "device_invalid_setting"
     );
     assert_eq!(
         p.show(&checker(0, 0), T).unwrap_err().code(),
-        "invalid_device_setting"
+        "device_invalid_setting"
     );
 }
 
@@ -226,7 +226,7 @@ fn configuration_is_validated() {
                 bit_depth,
             })
             .unwrap_err();
-        assert_eq!(err.code(), "invalid_device_setting", "{err}");
+        assert_eq!(err.code(), "device_invalid_setting", "{err}");
     }
     let mode = c
         .configure(&CameraConfig {
@@ -314,10 +314,7 @@ fn a_capture_renders_each_pattern_once() {
     let mut first = Vec::new();
     for round in 0..2 {
         for (i, cp) in plan.iter().enumerate() {
-            let pattern = Pattern::Checker {
-                pitch_px: cp.pitch_px,
-                shift_px: cp.shift_px,
-            };
+            let pattern = Pattern::Checker(*cp);
             let f = shot(p.as_mut(), c.as_mut(), &pattern);
             if round == 0 {
                 first.push(f.pixels);

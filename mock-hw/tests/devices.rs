@@ -4,9 +4,10 @@ use crate::common;
 
 use common::*;
 use lamina_drivers::{
-    CameraFactory, DeviceRole, ProjectorFactory, Selector, StageFactory, TriggerFactory,
+    CameraFactory, DeviceRole, Pattern, ProjectorFactory, ReferenceFactory, Selector, StageFactory,
+    TriggerFactory,
 };
-use lamina_mock_hw::{MockFactory, StageModel};
+use lamina_mock_hw::{MockFactory, REFERENCE_ALBEDO, StageModel};
 
 #[test]
 fn the_stage_must_be_homed_and_stays_within_travel() {
@@ -37,7 +38,7 @@ fn the_stage_must_be_homed_and_stays_within_travel() {
     ] {
         assert_eq!(
             s.move_to(bad).unwrap_err().code(),
-            "invalid_device_setting",
+            "device_invalid_setting",
             "{bad:?}"
         );
     }
@@ -66,6 +67,7 @@ fn the_factory_lists_and_opens_by_selector() {
         (DeviceRole::Camera, CameraFactory::list(&f).unwrap()),
         (DeviceRole::Stage, StageFactory::list(&f).unwrap()),
         (DeviceRole::Trigger, TriggerFactory::list(&f).unwrap()),
+        (DeviceRole::Reference, ReferenceFactory::list(&f).unwrap()),
     ] {
         assert_eq!(list.len(), 1);
         let i = &list[0];
@@ -89,11 +91,12 @@ fn the_factory_lists_and_opens_by_selector() {
     let by_model: Selector = "mock:model=mock stage".parse().unwrap();
     assert!(StageFactory::open(&f, &by_model).is_ok());
     assert!(TriggerFactory::open(&f, &mock).is_ok());
+    assert!(ReferenceFactory::open(&f, &mock).is_ok());
     for (sel, code) in [
         ("mock:id=7", "device_not_found"),
         ("aravis", "device_not_found"),
         ("mock:model=mock camera", "device_not_found"),
-        ("mock:ip=10.0.0.1", "bad_selector"),
+        ("mock:ip=10.0.0.1", "device_bad_selector"),
     ] {
         let s: Selector = sel.parse().unwrap();
         let e = StageFactory::open(&f, &s).err().unwrap();
@@ -112,5 +115,43 @@ fn devices_are_send() {
     send(&rig.projector());
     send(&rig.stage());
     send(&rig.trigger());
+    send(&rig.reference());
     send(&rig);
+}
+
+#[test]
+fn the_reference_target_covers_the_scene_and_hides_its_truth() {
+    let rig = rig(false, "");
+    let (mut p, mut c) = open(&rig, 10_000);
+    // Looking at the scene, the camera reports its medium and layers.
+    let known = c.known_scene().expect("the mock camera knows its scene");
+    assert_eq!(known.medium.q, rig.scene().medium.q);
+    assert_eq!(known.medium.sigma_per_px, rig.scene().medium.sigma_per_px);
+    assert_eq!(known.medium.psf_radius_px, 8);
+    assert_eq!(known.layers.len(), rig.truth().len());
+    for (k, t) in known.layers.iter().zip(rig.truth()) {
+        assert_eq!(k.depth_t, t.depth_t);
+        assert_eq!((k.width, k.height), (32, 24));
+        assert_eq!(k.radiance, t.radiance.data);
+    }
+    let scene_frame = shot(p.as_mut(), c.as_mut(), &Pattern::White);
+    let mut reference = rig.reference();
+    assert_eq!(reference.info().role, DeviceRole::Reference);
+    reference.insert(T).unwrap();
+    // Under full white the tile is flat: albedo × illumination, every pixel.
+    let white = shot(p.as_mut(), c.as_mut(), &Pattern::White);
+    let expected = adu(
+        &lamina_solver::Plane::filled(32, 24, REFERENCE_ALBEDO),
+        10_000,
+        1.0,
+    );
+    assert_eq!(white.pixels, expected);
+    assert_ne!(white.pixels, scene_frame.pixels);
+    assert!(c.known_scene().is_none(), "no ground truth of a white tile");
+    reference.retract(T).unwrap();
+    assert_eq!(
+        shot(p.as_mut(), c.as_mut(), &Pattern::White).pixels,
+        scene_frame.pixels
+    );
+    assert!(c.known_scene().is_some());
 }

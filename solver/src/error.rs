@@ -29,10 +29,10 @@ impl SolverError {
     /// A stable machine-readable code.
     pub fn code(&self) -> &'static str {
         match self {
-            SolverError::DepthTooShallow(_) => "depth_too_shallow",
-            SolverError::InvalidParameter(_) => "invalid_parameter",
-            SolverError::SizeMismatch(_) => "size_mismatch",
-            SolverError::NotEnoughData(_) => "not_enough_data",
+            SolverError::DepthTooShallow(_) => "solver_depth_too_shallow",
+            SolverError::InvalidParameter(_) => "solver_invalid_parameter",
+            SolverError::SizeMismatch(_) => "solver_size_mismatch",
+            SolverError::NotEnoughData(_) => "solver_not_enough_data",
             SolverError::Cancelled => "cancelled",
         }
     }

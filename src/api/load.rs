@@ -20,12 +20,12 @@ pub(super) async fn blocking<T: Send + 'static>(
         .map_err(|e| ApiError::internal(format!("worker failed: {e}")))?
 }
 
-/// `raw` as a job id, or 400 `bad_job_id`.
+/// `raw` as a job id, or 400 `job_bad_id`.
 pub(super) fn parse_id(raw: &str) -> Result<JobId, ApiError> {
     JobId::from_str(raw).map_err(|_| {
         ApiError::new(
             StatusCode::BAD_REQUEST,
-            "bad_job_id",
+            "job_bad_id",
             "a capture id is 1 to 64 characters of a-z, 0-9 and '-'",
         )
     })

@@ -540,7 +540,7 @@ async fn cancel(d: &Arc<Daemon>, r: JobRecord) -> Result<(StatusCode, JobRecord)
             Ok((StatusCode::ACCEPTED, r))
         }
         s => Err(ApiError::coded(
-            "not_cancellable",
+            "job_not_cancellable",
             format!("job {} is {} already", r.id, s.as_str()),
         )),
     }
@@ -684,7 +684,7 @@ fn require_done(r: &JobRecord, what: &str) -> Result<(), ApiError> {
     }
     Err(ApiError::new(
         StatusCode::CONFLICT,
-        "not_done",
+        "job_not_done",
         format!(
             "capture {} is {}; {what} once it is done",
             r.id,
@@ -713,7 +713,7 @@ async fn get_frame(
                 ApiError::not_found(format!("capture {} has no frames: {e}", r.id))
             } else {
                 ApiError::coded(
-                    "not_done",
+                    "job_not_done",
                     format!(
                         "capture {} is {}; its frames are listed once its manifest is written",
                         r.id,
@@ -832,6 +832,7 @@ async fn devices(State(d): State<Arc<Daemon>>) -> Result<Json<DeviceList>, ApiEr
         DeviceRole::Camera => d.rig.camera.holder(),
         DeviceRole::Trigger => d.rig.trigger.as_ref().and_then(|s| s.holder()),
         DeviceRole::Stage => d.rig.stage.as_ref().and_then(|s| s.holder()),
+        DeviceRole::Reference => d.rig.reference.as_ref().and_then(|s| s.holder()),
     };
     // Discovery may scan a network or a bus: off the async workers, bounded.
     let discovered = tokio::time::timeout(
@@ -909,9 +910,40 @@ async fn healthz(State(d): State<Arc<Daemon>>) -> (StatusCode, Json<Health>) {
     components(schemas(CaptureRequest, SolveRequest, Created, CaptureStatus, CaptureList, ProgressView, Links,
                        ErrorBody, DeviceList, DeviceView, Health, CalibrationList,
                        crate::calibration::CalibrationRequest)),
-    modifiers(&BearerAuth)
+    modifiers(&BearerAuth, &ErrorCodes)
 )]
 struct ApiDoc;
+
+/// `ErrorBody.error` lists every code of [`error::ERROR_CODES`], each with
+/// its status, so a client generated from the document knows them all.
+struct ErrorCodes;
+
+impl utoipa::Modify for ErrorCodes {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        use utoipa::openapi::RefOr;
+        use utoipa::openapi::schema::{ObjectBuilder, Schema, Type};
+        let Some(RefOr::T(Schema::Object(body))) = openapi
+            .components
+            .as_mut()
+            .and_then(|c| c.schemas.get_mut("ErrorBody"))
+        else {
+            return;
+        };
+        let listing: Vec<String> = error::ERROR_CODES
+            .iter()
+            .map(|c| format!("`{}` ({}): {}", c.code, c.status, c.meaning))
+            .collect();
+        let code = ObjectBuilder::new()
+            .schema_type(Type::String)
+            .description(Some(format!(
+                "Stable machine-readable code; the HTTP status of the answer follows from it:\n\n- {}",
+                listing.join("\n- ")
+            )))
+            .enum_values(Some(error::ERROR_CODES.iter().map(|c| c.code)))
+            .build();
+        body.properties.insert("error".into(), code.into());
+    }
+}
 
 struct BearerAuth;
 

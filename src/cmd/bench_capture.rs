@@ -57,7 +57,8 @@ fn start(size: u32) -> Result<Running> {
         },
     )
     .map_err(|e| anyhow::anyhow!("{e}"))?;
-    let rig = crate::rig::mock(scene, Vec::new())?;
+    let sim = lamina_mock_hw::MockRig::new(scene, Vec::new())?;
+    let rig = crate::rig::open_with(&config, &crate::simulated::over(sim, &config, &[])?)?;
     let (daemon, wake) = Daemon::new(
         config,
         Arc::new(store),
@@ -302,10 +303,7 @@ fn mock_alone() -> Result<f64> {
     for _ in 0..3 {
         let t = Instant::now();
         for p in &plan {
-            let pattern = Pattern::Checker {
-                pitch_px: p.pitch_px,
-                shift_px: p.shift_px,
-            };
+            let pattern = Pattern::Checker(*p);
             projector.show(&pattern, Duration::from_secs(5))?;
             camera.trigger()?;
             camera.grab(Duration::from_secs(5))?;

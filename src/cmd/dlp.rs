@@ -121,10 +121,10 @@ fn patterns(args: PatternsArgs) -> Result<()> {
     let mut wanted = vec![Pattern::White];
     for &p in &pitches {
         for shift_px in crate::sequencer::plan::phase_shifts(p, args.phases) {
-            wanted.push(Pattern::Checker {
+            wanted.push(Pattern::Checker(lamina_drivers::CheckerPattern {
                 pitch_px: p,
                 shift_px,
-            });
+            }));
         }
     }
     let map = PatternMap::assign(controller, size, &wanted)?;

@@ -1,5 +1,6 @@
 //! A calibration job (`align`, `field`, `response`, `drift`) on the rig
-//! thread: the job's leases, the mock's white target, and
+//! thread: the job's leases, the rig's white reference target (when it
+//! has one), and
 //! [`RigExposures`], the [`Exposures`] the calibration procedures see,
 //! implemented with the rig's one [`Lockstep`] loop. So calibration frames
 //! are paced, verified (counter, timestamps, lag where the frame is on the
@@ -17,7 +18,7 @@ use lamina_calibration::{ArtefactKind, CalibrationError, frame_plane};
 use lamina_drivers::{CameraMode, DriverError, Pattern};
 use lamina_solver::Plane;
 
-use super::job::{Leases, Stop, job_error};
+use super::job::{Leases, Stop, driver_stop, job_error, lease_timeout};
 use super::lockstep::{Lockstep, Take, check_can_show, check_paced_exposure};
 use super::plan::CaptureSettings;
 use crate::calibration::CalibrationRequest;
@@ -51,16 +52,18 @@ pub(super) fn run(
         camera_size: daemon.rig.camera_resolution,
         stop: None,
     };
-    // On the mock rig the white target goes in front for align, field and
-    // response, as an operator would (the drift check looks at whatever is
-    // there).
-    let swap = daemon
-        .rig
-        .sim
-        .as_ref()
-        .filter(|_| req.kind != ArtefactKind::Drift);
-    if let Some(sim) = swap {
-        sim.set_target(lamina_mock_hw::MockTarget::WhiteSurface { albedo: 0.8 });
+    // A rig with a white reference target puts it in front for align,
+    // field and response, as an operator would (the drift check looks at
+    // whatever is there); without one, the operator has placed it.
+    let mut reference = match &daemon.rig.reference {
+        Some(slot) if req.kind != ArtefactKind::Drift => Some(
+            slot.acquire(job.id.as_str(), lease_timeout(daemon))
+                .map_err(driver_stop)?,
+        ),
+        _ => None,
+    };
+    if let Some(r) = reference.as_mut() {
+        r.insert(frame_timeout).map_err(driver_stop)?;
     }
     let created = crate::store::now_rfc3339();
     // What the rig thread stopped for (cancel, SIGTERM, a device fault, too
@@ -79,12 +82,15 @@ pub(super) fn run(
                     .unwrap_or_else(|| job_error(&f.code, f.message))
             }),
     };
-    if let Some(sim) = swap {
-        sim.set_target(lamina_mock_hw::MockTarget::Scene);
-    }
     let retakes = rig.retakes;
     drop(lockstep);
+    // Taken away whatever the outcome: the next capture sees the object.
+    let retracted = match reference.as_mut() {
+        Some(r) => r.retract(frame_timeout).map_err(driver_stop),
+        None => Ok(()),
+    };
     let artefact = outcome?;
+    retracted?;
     tracing::info!(id = %artefact.id, retakes, "calibration stored");
     let mut v =
         serde_json::to_value(&artefact).map_err(|e| job_error("internal_error", e.to_string()))?;

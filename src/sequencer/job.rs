@@ -43,11 +43,17 @@ pub struct Leases {
     pub trigger: Option<Lease<Box<dyn TriggerController>>>,
 }
 
+/// How long a job waits for a device another job holds (`[rig]
+/// lease_timeout_s`).
+pub fn lease_timeout(daemon: &Daemon) -> Duration {
+    Duration::from_secs(daemon.config.rig.lease_timeout_s)
+}
+
 impl Leases {
     /// Leases the projector, camera and trigger controller for `owner`.
     pub fn acquire(daemon: &Daemon, owner: &str) -> Result<Self, Stop> {
         let rig = &daemon.rig;
-        let timeout = Duration::from_secs(daemon.config.rig.lease_timeout_s);
+        let timeout = lease_timeout(daemon);
         Ok(Self {
             projector: rig.projector.acquire(owner, timeout).map_err(driver_stop)?,
             camera: rig.camera.acquire(owner, timeout).map_err(driver_stop)?,

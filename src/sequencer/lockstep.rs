@@ -203,6 +203,12 @@ impl<'a> Lockstep<'a> {
         &*self.projector
     }
 
+    /// What the camera knows of the scene in front of it (the ground truth
+    /// a capture records), if anything.
+    pub fn known_scene(&self) -> Option<lamina_drivers::KnownScene> {
+        self.camera.known_scene()
+    }
+
     /// Whether the job was asked to stop.
     pub fn cancelled(&self) -> bool {
         self.cancel.load(Ordering::SeqCst)

@@ -239,6 +239,14 @@ fn capture(
         bit_depth: mode.bit_depth,
     });
     writer.set_calibration(grid.record.clone());
+    // The ground truth, when the camera knows its scene.
+    if let Some(known) = ls.known_scene() {
+        for (t, plane) in crate::rig::truth_of(&known) {
+            writer
+                .add_truth(t, &plane)
+                .map_err(|e| job_error(e.code(), e.to_string()))?;
+        }
+    }
     let pipeline = match &settings.solve {
         Some(opts) => Some(
             Pipeline::new(rig.medium, opts.clone())
@@ -359,7 +367,7 @@ fn take_stacks(
 }
 
 /// Waits until the recorder has written every frame, then writes the
-/// manifest (medium, truth, settings, per-frame acquisition data) last.
+/// manifest (medium, settings, per-frame acquisition data) last.
 fn finish(
     daemon: &Daemon,
     job: &JobRecord,
@@ -386,11 +394,6 @@ fn finish(
         ));
     }
     writer.set_medium(rig.medium);
-    for (t, plane) in &rig.truth {
-        writer
-            .add_truth(*t, plane)
-            .map_err(|e| job_error(e.code(), e.to_string()))?;
-    }
     writer.set_metadata(json!({
         "software": crate::SOFTWARE,
         "job": id.as_str(),

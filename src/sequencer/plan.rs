@@ -176,10 +176,7 @@ impl PlannedFrame {
         match (self.kind, self.checker) {
             (PlannedKind::Dark, _) => Pattern::Black,
             (PlannedKind::Flat, _) => Pattern::White,
-            (PlannedKind::Pattern, Some(c)) => Pattern::Checker {
-                pitch_px: c.pitch_px,
-                shift_px: c.shift_px,
-            },
+            (PlannedKind::Pattern, Some(c)) => Pattern::Checker(c),
             (PlannedKind::Pattern, None) => unreachable!("pattern frames carry a checker"),
         }
     }

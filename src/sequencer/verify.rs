@@ -211,10 +211,7 @@ mod tests {
     }
 
     fn to_pattern(c: CheckerPattern) -> Pattern {
-        Pattern::Checker {
-            pitch_px: c.pitch_px,
-            shift_px: c.shift_px,
-        }
+        Pattern::Checker(c)
     }
 
     /// Two-layer scenes at σ = 4 (T = 5 and 15) with camera noise: clean
@@ -285,10 +282,10 @@ mod tests {
 
     #[test]
     fn counter_gaps_and_time_going_backwards_are_rejected() {
-        let p = Pattern::Checker {
+        let p = Pattern::Checker(lamina_drivers::CheckerPattern {
             pitch_px: 4,
             shift_px: [0, 0],
-        };
+        });
         let plane = lamina_solver::Plane::from_fn(16, 16, |x, y| p.level(x as u32, y as u32));
         let mut v = Verifier::new();
         v.check(&frame_of(&plane, 10), (16, 16), &p, None).unwrap();

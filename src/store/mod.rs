@@ -479,10 +479,10 @@ impl StoreError {
             Self::Corrupt { .. } => "store_corrupt",
             Self::NewerSchema { .. } => "store_too_new",
             Self::JobNotFound { .. } => "job_not_found",
-            Self::InvalidTransition { .. } => "invalid_transition",
-            Self::BadJobId { .. } => "bad_job_id",
-            Self::BadJobState { .. } => "bad_job_state",
-            Self::BadJobKind { .. } => "bad_job_kind",
+            Self::InvalidTransition { .. } => "job_invalid_transition",
+            Self::BadJobId { .. } => "job_bad_id",
+            Self::BadJobState { .. } => "job_bad_state",
+            Self::BadJobKind { .. } => "job_bad_kind",
         }
     }
 

@@ -188,7 +188,7 @@ fn exactly_the_allowed_transitions_work() {
             } else {
                 assert!(!from.can_become(to));
                 let e = result.unwrap_err();
-                assert_eq!(e.code(), "invalid_transition", "{from} → {to}");
+                assert_eq!(e.code(), "job_invalid_transition", "{from} → {to}");
                 assert!(
                     matches!(e, StoreError::InvalidTransition { from: f, to: t } if f == from && t == to)
                 );
@@ -281,7 +281,7 @@ fn state_names_and_terminality() {
         assert_eq!(s.is_terminal(), matches!(s, Done | Failed | Cancelled));
     }
     let e = "Running".parse::<JobState>().unwrap_err();
-    assert_eq!(e.code(), "bad_job_state");
+    assert_eq!(e.code(), "job_bad_state");
     assert!(serde_json::from_value::<JobState>(json!("paused")).is_err());
 }
 
@@ -305,7 +305,7 @@ fn job_id_validation() {
         &"a".repeat(65),
     ] {
         let e = bad.parse::<JobId>().unwrap_err();
-        assert_eq!(e.code(), "bad_job_id", "{bad:?}");
+        assert_eq!(e.code(), "job_bad_id", "{bad:?}");
         assert!(!e.help().is_empty());
         assert!(
             serde_json::from_value::<JobId>(json!(bad)).is_err(),

@@ -39,7 +39,7 @@
 //!   buffer of four frames (at least 1 MiB), which the kernel caps there.
 //! * Dedicate a NIC to the camera and keep it off busy switches: lost
 //!   packets that resends cannot recover show up as incomplete frames
-//!   (a `device_protocol_error`, and the capture re-takes the stack).
+//!   (a `device_protocol`, and the capture re-takes the stack).
 //!
 //! # Quirks
 //! * **Loopback.** On 127.0.0.1 (the fake camera), Aravis's packet-socket
@@ -371,7 +371,7 @@ mod tests {
             ("aravis:packet_socket=maybe", "packet_socket"),
         ] {
             let e = options_of(&bad.parse().unwrap()).unwrap_err();
-            assert_eq!(e.code(), "bad_selector");
+            assert_eq!(e.code(), "device_bad_selector");
             assert!(e.to_string().contains(needle), "{bad}: {e}");
         }
     }

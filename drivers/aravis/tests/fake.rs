@@ -185,7 +185,7 @@ fn discovery_lists_the_fake_and_selectors_open_it_by_serial() {
             ..CameraConfig::default()
         })
         .unwrap_err();
-    assert_eq!(e.code(), "invalid_device_setting", "{e}");
+    assert_eq!(e.code(), "device_invalid_setting", "{e}");
     let e = factory
         .open(&"aravis:serial=NOSUCH".parse().unwrap())
         .err()

@@ -48,7 +48,7 @@ pub fn render_xrgb8888(pattern: &Pattern, width: u32, height: u32, stride: usize
                 fill_gray(&mut row[..row_bytes], v);
             }
         }
-        Pattern::Checker { pitch_px, shift_px } => {
+        Pattern::Checker(lamina_drivers::CheckerPattern { pitch_px, shift_px }) => {
             // A checker row depends only on the parity of its cell row, so
             // two rendered rows serve the whole image.
             let p = i64::from((*pitch_px).max(1));
@@ -137,10 +137,10 @@ mod tests {
         for p in 3..=20u32 {
             for k in 0..3i64 {
                 let s = (2 * k * i64::from(p) + 3) / 6;
-                let pat = Pattern::Checker {
+                let pat = Pattern::Checker(lamina_drivers::CheckerPattern {
                     pitch_px: p,
                     shift_px: [s, s],
-                };
+                });
                 let buf = rendered_xrgb8888(&pat, w, h);
                 assert_matches(&pat, w, h, w as usize * 4, &buf);
             }
@@ -149,10 +149,10 @@ mod tests {
 
     #[test]
     fn checker_values_are_only_0_and_255() {
-        let pat = Pattern::Checker {
+        let pat = Pattern::Checker(lamina_drivers::CheckerPattern {
             pitch_px: 4,
             shift_px: [-3, 7],
-        };
+        });
         let buf = rendered_xrgb8888(&pat, 40, 20);
         let mut seen: Vec<u8> = buf
             .chunks_exact(4)
@@ -167,10 +167,10 @@ mod tests {
 
     #[test]
     fn padded_rows_keep_their_padding() {
-        let pat = Pattern::Checker {
+        let pat = Pattern::Checker(lamina_drivers::CheckerPattern {
             pitch_px: 3,
             shift_px: [1, 2],
-        };
+        });
         let (w, h, stride) = (10u32, 5u32, 64usize);
         let mut buf = vec![0xAB; stride * h as usize];
         render_xrgb8888(&pat, w, h, stride, &mut buf);

@@ -126,10 +126,10 @@ fn capture_patterns() -> Vec<Pattern> {
         .flat_map(|p| {
             (0..3i64).map(move |k| {
                 let s = (2 * k * i64::from(p) + 3) / 6;
-                Pattern::Checker {
+                Pattern::Checker(lamina_drivers::CheckerPattern {
                     pitch_px: p,
                     shift_px: [s, s],
-                }
+                })
             })
         })
         .collect()
@@ -225,10 +225,10 @@ fn a_show_the_server_does_not_complete_times_out_and_the_next_one_works() {
     let x = Xvfb::start(w, h);
     let mut projector = x.open();
     let other = x.client();
-    let first = Pattern::Checker {
+    let first = Pattern::Checker(lamina_drivers::CheckerPattern {
         pitch_px: 4,
         shift_px: [0, 0],
-    };
+    });
     let before = projector.show(&first, Duration::from_secs(5)).unwrap();
     // Another client grabs the server: it stops serving us, so our present
     // (small enough to sit in the socket buffer) never completes.
@@ -243,10 +243,10 @@ fn a_show_the_server_does_not_complete_times_out_and_the_next_one_works() {
     other.flush().unwrap();
     // The projector recovers: the late completion is skipped, the next
     // pattern is shown and timed after the first.
-    let second = Pattern::Checker {
+    let second = Pattern::Checker(lamina_drivers::CheckerPattern {
         pitch_px: 5,
         shift_px: [2, 2],
-    };
+    });
     let after = projector.show(&second, Duration::from_secs(5)).unwrap();
     assert!(after.at_ns > before.at_ns);
     let shot = screenshot(&other, w as u16, h as u16);
@@ -299,12 +299,12 @@ fn a_display_without_a_server_is_a_clear_error() {
     );
     // No display at all: the error says where to set one.
     let e = f.open(&"x11".parse().unwrap()).err().unwrap();
-    assert_eq!(e.code(), "bad_selector");
+    assert_eq!(e.code(), "device_bad_selector");
     assert!(e.to_string().contains("DISPLAY"), "{e}");
     // Discovery reports the backend unusable with the same reason.
     let d = f.discover();
     assert!(d.devices.is_empty());
-    assert_eq!(d.unusable[0].error, "bad_selector");
+    assert_eq!(d.unusable[0].error, "device_bad_selector");
 }
 
 #[test]

@@ -460,7 +460,7 @@ mod tests {
         ]);
         let mut d = Dlpc::new(t, Controller::Dlpc900, T);
         let e = d.start().unwrap_err();
-        assert_eq!(e.code(), "device_protocol_error");
+        assert_eq!(e.code(), "device_protocol");
         assert!(e.to_string().contains("PAT_START_STOP"), "{e}");
         assert!(e.to_string().contains("error flag"), "{e}");
     }
@@ -473,7 +473,7 @@ mod tests {
         ]);
         let mut d = Dlpc::new(t, Controller::Dlpc350, T);
         let e = d.stop().unwrap_err();
-        assert_eq!(e.code(), "device_protocol_error");
+        assert_eq!(e.code(), "device_protocol");
         assert!(
             e.to_string().contains("sequence 0x09, expected 0x00"),
             "{e}"
@@ -631,7 +631,7 @@ mod tests {
         let e = d
             .configure(&sequence(PatternSource::VideoPort))
             .unwrap_err();
-        assert_eq!(e.code(), "invalid_device_setting");
+        assert_eq!(e.code(), "device_invalid_setting");
         assert!(
             e.to_string()
                 .contains("pattern numbers in the LUT are invalid"),

@@ -285,10 +285,10 @@ mod tests {
     }
 
     fn projector() -> DlpProjector<Healthy> {
-        let checker = Pattern::Checker {
+        let checker = Pattern::Checker(lamina_drivers::CheckerPattern {
             pitch_px: 8,
             shift_px: [0, 0],
-        };
+        });
         DlpProjector::new(
             Dlpc::new(
                 Healthy::default(),
@@ -312,10 +312,10 @@ mod tests {
         let mut p = projector();
         let shown = p
             .show(
-                &Pattern::Checker {
+                &Pattern::Checker(lamina_drivers::CheckerPattern {
                     pitch_px: 8,
                     shift_px: [0, 0],
-                },
+                }),
                 Duration::from_secs(5),
             )
             .unwrap();
@@ -338,10 +338,10 @@ mod tests {
         let mut p = projector();
         let e = p
             .show(
-                &Pattern::Checker {
+                &Pattern::Checker(lamina_drivers::CheckerPattern {
                     pitch_px: 9,
                     shift_px: [1, 0],
-                },
+                }),
                 Duration::from_secs(1),
             )
             .unwrap_err();
@@ -354,10 +354,10 @@ mod tests {
 
     #[test]
     fn pacing_runs_each_pattern_once_and_repeats_otherwise() {
-        let checker = Pattern::Checker {
+        let checker = Pattern::Checker(lamina_drivers::CheckerPattern {
             pitch_px: 8,
             shift_px: [0, 0],
-        };
+        });
         for paces_camera in [false, true] {
             let mut p = projector();
             p.timing.paces_camera = paces_camera;
@@ -383,10 +383,10 @@ mod tests {
 
     #[test]
     fn a_map_opens_at_its_size_and_only_on_its_controller() {
-        let checker = Pattern::Checker {
+        let checker = Pattern::Checker(lamina_drivers::CheckerPattern {
             pitch_px: 5,
             shift_px: [2, 2],
-        };
+        });
         let map = PatternMap::assign(
             Controller::Dlpc350,
             (640, 480),
@@ -411,7 +411,7 @@ mod tests {
             ShowTiming::default(),
         )
         .unwrap_err();
-        assert_eq!(e.code(), "invalid_device_setting");
+        assert_eq!(e.code(), "device_invalid_setting");
         assert!(e.to_string().contains("--controller dlpc900"), "{e}");
     }
 

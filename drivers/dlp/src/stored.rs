@@ -135,7 +135,7 @@ impl PatternMap {
                         p.describe()
                     )));
                 }
-                Pattern::Checker { .. } | Pattern::White => {}
+                Pattern::Checker(lamina_drivers::CheckerPattern { .. }) | Pattern::White => {}
             }
             if entries.iter().any(|(q, _)| q == p) {
                 continue;
@@ -268,7 +268,7 @@ impl PatternMap {
             }
             let pattern = match (e.kind.as_str(), e.pitch_px, e.shift_px) {
                 ("checker", Some(pitch_px), Some(shift_px)) if pitch_px >= 1 => {
-                    Pattern::Checker { pitch_px, shift_px }
+                    Pattern::Checker(lamina_drivers::CheckerPattern { pitch_px, shift_px })
                 }
                 ("checker", _, _) => {
                     return Err(invalid(format!(
@@ -319,7 +319,7 @@ impl PatternMap {
                 .iter()
                 .map(|(p, s)| {
                     let (kind, pitch_px, shift_px) = match p {
-                        Pattern::Checker { pitch_px, shift_px } => {
+                        Pattern::Checker(lamina_drivers::CheckerPattern { pitch_px, shift_px }) => {
                             ("checker", Some(*pitch_px), Some(*shift_px))
                         }
                         _ => ("white", None, None),
@@ -361,10 +361,10 @@ mod tests {
         for p in 3..=20u32 {
             for k in 0..3u32 {
                 let s = (f64::from(k * p) / 3.0).round() as i64;
-                v.push(Pattern::Checker {
+                v.push(Pattern::Checker(lamina_drivers::CheckerPattern {
                     pitch_px: p,
                     shift_px: [s, s],
-                });
+                }));
             }
         }
         v

@@ -26,35 +26,77 @@ use crate::transport::Transport;
 /// Default per-transfer timeout.
 pub const DEFAULT_TIMEOUT: Duration = Duration::from_millis(500);
 
-/// Maps a libusb error to the driver error an operator can act on.
+/// A libusb failure during `operation`; the [`rusb::Error`] is kept typed.
+///
+/// A busy device (another program or kernel driver claimed the interface)
+/// is a [`DriverError::Backend`] with this as its source; any other failure
+/// travels inside the [`std::io::Error`] [`DriverError::from_io`] maps
+/// ([`UsbError::into_io`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("{operation}: {cause}")]
+pub struct UsbError {
+    /// What lamina was doing (`open`, `claim the HID interface`, …).
+    pub operation: &'static str,
+    /// What libusb said.
+    #[source]
+    pub cause: rusb::Error,
+}
+
+impl UsbError {
+    /// This error as an [`std::io::Error`] of the kind libusb's error
+    /// stands for (`Access` → `PermissionDenied`, `Timeout` → `TimedOut`,
+    /// `NoDevice` → `NotConnected`, `Busy` → `ResourceBusy`, …; `Other`
+    /// when no kind fits), with this error inside.
+    pub fn into_io(self) -> std::io::Error {
+        use std::io::ErrorKind as K;
+        let kind = match self.cause {
+            rusb::Error::Access => K::PermissionDenied,
+            rusb::Error::Timeout => K::TimedOut,
+            rusb::Error::NoDevice => K::NotConnected,
+            rusb::Error::Busy => K::ResourceBusy,
+            rusb::Error::NotFound => K::NotFound,
+            rusb::Error::InvalidParam => K::InvalidInput,
+            rusb::Error::Interrupted => K::Interrupted,
+            rusb::Error::NoMem => K::OutOfMemory,
+            rusb::Error::NotSupported => K::Unsupported,
+            // A stall (`Pipe`), an overflow, a bad descriptor or a libusb
+            // I/O error is not a lost device: keep them `device_io`.
+            _ => K::Other,
+        };
+        std::io::Error::new(kind, self)
+    }
+}
+
+impl lamina_drivers::BackendError for UsbError {
+    fn help(&self) -> &str {
+        match self.cause {
+            rusb::Error::Busy => {
+                "another program (TI's GUI, a second lamina) or kernel driver has claimed the \
+                 controller's USB interface: close it and retry (`lsof /dev/bus/usb/BBB/DDD` \
+                 finds it)"
+            }
+            _ => "check the USB cable and the system log (dmesg), then power-cycle the controller",
+        }
+    }
+}
+
+/// Maps a libusb error from `operation` on `device` (which waited up to
+/// `timeout`) to the driver error an operator can act on:
+/// [`DriverError::from_io`] of [`UsbError::into_io`], except that a busy
+/// device is a [`UsbError`] with its own help.
 pub fn usb_error(
     device: &str,
     operation: &'static str,
     e: rusb::Error,
     timeout: Duration,
 ) -> DriverError {
+    let error = UsbError {
+        operation,
+        cause: e,
+    };
     match e {
-        rusb::Error::Access => DriverError::PermissionDenied {
-            device: device.to_string(),
-        },
-        rusb::Error::Timeout => DriverError::Timeout {
-            device: device.to_string(),
-            operation,
-            after: timeout,
-        },
-        rusb::Error::NoDevice => DriverError::Disconnected {
-            device: device.to_string(),
-            reason: format!("{operation}: the device is gone"),
-        },
-        rusb::Error::Busy => DriverError::Busy {
-            device: device.to_string(),
-            holder: "another process or driver".into(),
-            waited: Duration::ZERO,
-        },
-        other => DriverError::Io {
-            device: device.to_string(),
-            source: std::io::Error::other(format!("{operation}: {other}")),
-        },
+        rusb::Error::Busy => DriverError::backend(device, error),
+        _ => DriverError::from_io(device, operation, timeout, error.into_io()),
     }
 }
 
@@ -413,5 +455,85 @@ impl Drop for UsbReplayer {
                 let _ = self.handle.attach_kernel_driver(*interface);
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn map(e: rusb::Error) -> DriverError {
+        usb_error(
+            "dlpc350:001-004",
+            "claim the HID interface",
+            e,
+            Duration::from_millis(9),
+        )
+    }
+
+    #[test]
+    fn a_busy_controller_is_a_usb_error_with_its_own_help() {
+        let e = map(rusb::Error::Busy);
+        assert_eq!(e.code(), "device_backend");
+        assert!(
+            e.help().contains("claimed the controller's USB interface"),
+            "{}",
+            e.help()
+        );
+        assert!(!e.is_transient());
+        assert_eq!(
+            e.to_string(),
+            format!(
+                "dlpc350:001-004: claim the HID interface: {}",
+                rusb::Error::Busy
+            )
+        );
+        let DriverError::Backend { source, .. } = &e else {
+            panic!("{e:?}")
+        };
+        assert_eq!(
+            std::error::Error::source(&**source).and_then(|s| s.downcast_ref::<rusb::Error>()),
+            Some(&rusb::Error::Busy)
+        );
+    }
+
+    #[test]
+    fn other_libusb_errors_map_as_io_errors_keeping_the_cause() {
+        let code = |e| map(e).code();
+        assert_eq!(code(rusb::Error::Access), "device_permission_denied");
+        assert_eq!(code(rusb::Error::Timeout), "device_timeout");
+        assert_eq!(code(rusb::Error::NoDevice), "device_disconnected");
+        for e in [
+            rusb::Error::Pipe,
+            rusb::Error::Io,
+            rusb::Error::Other,
+            rusb::Error::NotFound,
+        ] {
+            assert_eq!(code(e), "device_io", "{e:?}");
+        }
+        match map(rusb::Error::Timeout) {
+            DriverError::Timeout {
+                operation, after, ..
+            } => {
+                assert_eq!(operation, "claim the HID interface");
+                assert_eq!(after, Duration::from_millis(9));
+            }
+            other => panic!("{other:?}"),
+        }
+        let DriverError::Disconnected { reason, .. } = map(rusb::Error::NoDevice) else {
+            panic!()
+        };
+        assert!(reason.starts_with("claim the HID interface: "), "{reason}");
+        let DriverError::Io { source, .. } = map(rusb::Error::Pipe) else {
+            panic!()
+        };
+        let inner = source.get_ref().and_then(|e| e.downcast_ref::<UsbError>());
+        assert_eq!(
+            inner,
+            Some(&UsbError {
+                operation: "claim the HID interface",
+                cause: rusb::Error::Pipe
+            })
+        );
     }
 }

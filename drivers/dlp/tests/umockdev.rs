@@ -136,7 +136,7 @@ fn a_nack_over_libusb_names_the_command() {
         .open_session(&Selector::backend("dlpc350"))
         .unwrap();
     let e = dlpc.start().unwrap_err();
-    assert_eq!(e.code(), "device_protocol_error");
+    assert_eq!(e.code(), "device_protocol");
     let text = e.to_string();
     assert!(
         text.contains("PAT_START_STOP") && text.contains("error flag"),
@@ -157,7 +157,7 @@ fn a_wrong_sequence_over_libusb_is_a_protocol_error() {
         .open_session(&Selector::backend("dlpc350"))
         .unwrap();
     let e = dlpc.status().unwrap_err();
-    assert_eq!(e.code(), "device_protocol_error");
+    assert_eq!(e.code(), "device_protocol");
     assert!(
         e.to_string()
             .contains("STATUS_HW: reply has sequence 0x05, expected 0x00"),

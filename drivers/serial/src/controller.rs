@@ -334,10 +334,10 @@ mod tests {
         let e = t
             .configure(Duration::ZERO, Duration::from_micros(1))
             .unwrap_err();
-        assert_eq!(e.code(), "invalid_device_setting");
+        assert_eq!(e.code(), "device_invalid_setting");
         assert!(e.to_string().contains("ERR 3 DELAY 0 out of range"), "{e}");
         let e = t.fire(Duration::from_secs(1)).unwrap_err();
-        assert_eq!(e.code(), "device_protocol_error");
+        assert_eq!(e.code(), "device_protocol");
         assert!(
             e.to_string()
                 .contains("sent `FIRE`, got the reply `OK DELAY 7`"),
@@ -346,7 +346,7 @@ mod tests {
         let e = t.fire(Duration::from_secs(1)).unwrap_err();
         assert!(e.to_string().contains("ERR 1 unknown command"), "{e}");
         let e = t.fire(Duration::from_secs(1)).unwrap_err();
-        assert_eq!(e.code(), "device_protocol_error");
+        assert_eq!(e.code(), "device_protocol");
         assert!(e.to_string().contains("received `\\x00\\xffOK`"), "{e}");
     }
 
@@ -384,7 +384,7 @@ mod tests {
         ] {
             assert_eq!(
                 t.configure(d, w).unwrap_err().code(),
-                "invalid_device_setting"
+                "device_invalid_setting"
             );
         }
         assert_eq!(t.transport().written(), ["HELLO 1"]);

@@ -31,7 +31,7 @@
 //! every USB-serial port is listed (vendor, product, serial number from
 //! sysfs), plus `/dev/lamina-trigger` if the udev rule made it. Listing never
 //! opens a port (opening resets an Arduino Uno); `open` sends `HELLO` and
-//! fails with `device_protocol_error` or `device_timeout` if the port is some
+//! fails with `device_protocol` or `device_timeout` if the port is some
 //! other device.
 //!
 //! # Protocol (version 1)
@@ -55,11 +55,11 @@
 //!
 //! | Code | Meaning | lamina error |
 //! |---|---|---|
-//! | 1 | unknown command | `device_protocol_error` |
-//! | 2 | bad argument: missing, extra, or not a decimal number | `device_protocol_error` |
-//! | 3 | argument out of range | `invalid_device_setting` |
+//! | 1 | unknown command | `device_protocol` |
+//! | 2 | bad argument: missing, extra, or not a decimal number | `device_protocol` |
+//! | 3 | argument out of range | `device_invalid_setting` |
 //! | 4 | protocol version not supported (`HELLO`) | `device_unsupported` |
-//! | 5 | line longer than 63 bytes (discarded) | `device_protocol_error` |
+//! | 5 | line longer than 63 bytes (discarded) | `device_protocol` |
 //!
 //! `errors` counts error replies plus latch edges that arrived while a
 //! pulse was still in progress.
@@ -68,7 +68,7 @@
 //! No wait is unbounded: each command has a timeout (`fire`'s is the
 //! caller's, the others [`COMMAND_TIMEOUT`], the handshake
 //! `hello_ms`, default 3 s). A reply that is not in the table is
-//! `device_protocol_error` naming what was sent and what was received
+//! `device_protocol` naming what was sent and what was received
 //! (escaped); silence is `device_timeout`; a closed or unplugged port is
 //! `device_disconnected`; a port the service may not open is
 //! `device_permission_denied` (whose help names the udev rule). Before each

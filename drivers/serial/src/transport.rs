@@ -5,7 +5,8 @@
 //!
 //! Errors are `std::io::Error`s with a meaningful kind ([`TimedOut`],
 //! [`BrokenPipe`]/[`UnexpectedEof`] for a closed port, [`InvalidData`] for an
-//! over-long line); [`to_driver_error`] turns them into [`DriverError`]s.
+//! over-long line); [`to_driver_error`] turns them into [`DriverError`]s
+//! ([`DriverError::from_io`] plus serialport's errno-less EIO).
 //!
 //! [`TimedOut`]: io::ErrorKind::TimedOut
 //! [`BrokenPipe`]: io::ErrorKind::BrokenPipe
@@ -238,47 +239,25 @@ impl Transport for ScriptedTransport {
 const EIO_TEXT: &str = "I/O error";
 
 /// Maps a transport error during `operation` (which waited up to `after`)
-/// on `device` to the [`DriverError`] an operator sees.
+/// on `device` to the [`DriverError`] an operator sees:
+/// [`DriverError::from_io`], plus one quirk.
 pub fn to_driver_error(
     device: &str,
     operation: &'static str,
     after: Duration,
     error: io::Error,
 ) -> DriverError {
-    let device = device.to_string();
-    match error.kind() {
-        io::ErrorKind::TimedOut | io::ErrorKind::WouldBlock => DriverError::Timeout {
-            device,
-            operation,
-            after,
-        },
-        io::ErrorKind::BrokenPipe
-        | io::ErrorKind::UnexpectedEof
-        | io::ErrorKind::ConnectionReset
-        | io::ErrorKind::ConnectionAborted
-        | io::ErrorKind::NotConnected => DriverError::Disconnected {
-            device,
+    // EIO is what a tty gives once a USB-serial adapter (or the pty
+    // master) is gone. serialport drops the errno and keeps only its text
+    // (kind `Other`), hence the comparison with EIO's message; `from_io`
+    // maps a real EIO the same way.
+    if error.kind() == io::ErrorKind::Other && error.to_string() == EIO_TEXT {
+        return DriverError::Disconnected {
+            device: device.to_string(),
             reason: error.to_string(),
-        },
-        io::ErrorKind::PermissionDenied => DriverError::PermissionDenied { device },
-        io::ErrorKind::InvalidData => DriverError::Protocol {
-            device,
-            reason: error.to_string(),
-        },
-        // EIO is what a tty gives once a USB-serial adapter (or the pty
-        // master) is gone. serialport drops the errno and keeps only its
-        // text, hence the comparison with EIO's message.
-        _ if error.raw_os_error() == Some(5) || error.to_string() == EIO_TEXT => {
-            DriverError::Disconnected {
-                device,
-                reason: error.to_string(),
-            }
-        }
-        _ => DriverError::Io {
-            device,
-            source: error,
-        },
+        };
     }
+    DriverError::from_io(device, operation, after, error)
 }
 
 /// Maps an error opening the port at `path`.
@@ -302,7 +281,7 @@ pub fn open_error(path: &str, error: serialport::Error) -> DriverError {
         ),
         K::InvalidInput | K::Unknown => DriverError::Io {
             device: path.to_string(),
-            source: io::Error::other(error.description),
+            source: io::Error::other(error),
         },
     }
 }
@@ -332,8 +311,8 @@ mod tests {
         );
         assert_eq!(map(K::PermissionDenied, None), "device_permission_denied");
         assert_eq!(map(K::Other, Some(13)), "device_permission_denied");
-        assert_eq!(map(K::InvalidData, None), "device_protocol_error");
-        assert_eq!(map(K::Other, None), "device_io_error");
+        assert_eq!(map(K::InvalidData, None), "device_protocol");
+        assert_eq!(map(K::Other, None), "device_io");
     }
 
     #[test]

@@ -75,7 +75,7 @@ fn garbage_from_the_board_is_a_protocol_error_showing_the_bytes() {
     let mut t = open(&sim);
     sim.set_fault(Some(Fault::Garbage(b"\x00\xfe\xffOK FIRE\n".to_vec())));
     let e = t.fire(Duration::from_secs(2)).unwrap_err();
-    assert_eq!(e.code(), "device_protocol_error", "{e}");
+    assert_eq!(e.code(), "device_protocol", "{e}");
     assert!(
         e.to_string()
             .contains("sent `FIRE`, received `\\x00\\xfe\\xffOK FIRE`"),
@@ -84,7 +84,7 @@ fn garbage_from_the_board_is_a_protocol_error_showing_the_bytes() {
     // Bytes with no line end at all: bounded by the line limit or timeout.
     sim.set_fault(Some(Fault::Garbage(vec![b'~'; 300])));
     let e = t.fire(Duration::from_secs(2)).unwrap_err();
-    assert_eq!(e.code(), "device_protocol_error", "{e}");
+    assert_eq!(e.code(), "device_protocol", "{e}");
     assert!(e.to_string().contains("no end of line"), "{e}");
     sim.set_fault(None);
     assert_eq!(t.count().unwrap(), 0);
@@ -144,8 +144,5 @@ fn a_second_opener_of_the_same_port_is_refused() {
         .open(&sim.selector().parse().unwrap())
         .err()
         .unwrap();
-    assert!(
-        ["device_busy", "device_io_error"].contains(&e.code()),
-        "{e}"
-    );
+    assert!(["device_busy", "device_io"].contains(&e.code()), "{e}");
 }

@@ -4,13 +4,14 @@
 //! tests implement it with fakes that misbehave like real drivers do.
 //!
 //! Errors are `std::io::Error`s as the kernel gives them (`raw_os_error`
-//! set); the camera maps them with [`to_driver_error`].
+//! set); the camera maps them with [`to_driver_error`], V4L2's own faults
+//! being [`V4lError`]s.
 
 use std::fmt;
 use std::io;
 use std::time::Duration;
 
-use lamina_drivers::DriverError;
+use lamina_drivers::{BackendError, DriverError};
 
 /// A V4L2 four-character code (`*b"Y16 "`).
 #[derive(Clone, Copy, PartialEq, Eq, Hash)]
@@ -171,44 +172,131 @@ pub trait VideoDevice: Send {
     fn now_ns(&self) -> u64;
 }
 
-/// `ENODEV`: the device is gone (unplugged).
-const ENODEV: i32 = 19;
 /// `EINVAL`: the driver rejects the request (no such control, format…).
 pub(crate) const EINVAL: i32 = 22;
 /// `EBUSY`: another process streams from the device.
 const EBUSY: i32 = 16;
 
-/// Maps an error from `operation` on `device` (which waited up to `after`).
+/// A fault only V4L2 gives, carried by [`DriverError::Backend`].
+#[derive(Debug)]
+#[non_exhaustive]
+pub enum V4lError {
+    /// `EBUSY`: another process has the node streaming (or has its buffers
+    /// allocated), so it cannot be configured or streamed from.
+    Busy {
+        /// What lamina was doing.
+        operation: &'static str,
+        /// The kernel's error.
+        source: io::Error,
+    },
+}
+
+impl fmt::Display for V4lError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Busy { operation, source } => {
+                write!(
+                    f,
+                    "{operation}: the node is in use by another process ({source})"
+                )
+            }
+        }
+    }
+}
+
+impl std::error::Error for V4lError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            Self::Busy { source, .. } => Some(source),
+        }
+    }
+}
+
+impl BackendError for V4lError {
+    fn help(&self) -> &str {
+        match self {
+            Self::Busy { .. } => {
+                "another program is streaming from this camera: find it with `fuser -v` on the \
+                 device node, stop it, and retry"
+            }
+        }
+    }
+}
+
+/// Maps an error from `operation` on `device` (which waited up to `after`):
+/// [`DriverError::from_io`], except that a missing node is a camera not
+/// found and `EBUSY` is [`V4lError::Busy`].
 pub fn to_driver_error(
     device: &str,
     operation: &'static str,
     after: Duration,
     error: io::Error,
 ) -> DriverError {
-    let device = device.to_string();
-    match (error.kind(), error.raw_os_error()) {
-        (io::ErrorKind::TimedOut, _) => DriverError::Timeout {
-            device,
-            operation,
-            after,
-        },
-        (io::ErrorKind::PermissionDenied, _) => DriverError::PermissionDenied { device },
-        (io::ErrorKind::NotFound, _) => DriverError::NotFound {
+    if error.kind() == io::ErrorKind::NotFound {
+        return DriverError::NotFound {
             role: "camera",
             selector: format!("v4l:path={device}"),
-        },
-        (_, Some(ENODEV)) => DriverError::Disconnected {
+        };
+    }
+    if error.raw_os_error() == Some(EBUSY) {
+        return DriverError::backend(
             device,
-            reason: error.to_string(),
-        },
-        (_, Some(EBUSY)) => DriverError::Busy {
-            device,
-            holder: "another process (see `fuser -v` on the node)".into(),
-            waited: Duration::ZERO,
-        },
-        _ => DriverError::Io {
-            device,
-            source: error,
-        },
+            V4lError::Busy {
+                operation,
+                source: error,
+            },
+        );
+    }
+    DriverError::from_io(device, operation, after, error)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn map(error: io::Error) -> DriverError {
+        to_driver_error("/dev/video0", "start", Duration::from_millis(3), error)
+    }
+
+    #[test]
+    fn ebusy_is_a_v4l_error_whose_help_names_fuser() {
+        let e = map(io::Error::from_raw_os_error(EBUSY));
+        assert_eq!(e.code(), "device_backend");
+        assert!(e.help().contains("`fuser -v`"), "{}", e.help());
+        assert!(!e.is_transient());
+        let text = e.to_string();
+        assert!(
+            text.starts_with("/dev/video0: start: the node is in use by another process"),
+            "{text}"
+        );
+        let DriverError::Backend { source, .. } = &e else {
+            panic!("{e:?}")
+        };
+        // The kernel's error is kept, typed, under the V4L2 one.
+        let os = std::error::Error::source(&**source)
+            .and_then(|s| s.downcast_ref::<io::Error>())
+            .expect("the io::Error");
+        assert_eq!(os.raw_os_error(), Some(EBUSY));
+    }
+
+    #[test]
+    fn a_missing_node_is_a_camera_not_found() {
+        let e = map(io::Error::from_raw_os_error(2));
+        assert!(
+            matches!(&e, DriverError::NotFound { role: "camera", selector } if selector == "v4l:path=/dev/video0"),
+            "{e:?}"
+        );
+    }
+
+    #[test]
+    fn the_rest_maps_as_any_io_error() {
+        let code = |errno| map(io::Error::from_raw_os_error(errno)).code();
+        assert_eq!(code(19), "device_disconnected"); // ENODEV: unplugged
+        assert_eq!(code(13), "device_permission_denied");
+        assert_eq!(code(EINVAL), "device_io");
+        assert_eq!(
+            map(io::Error::new(io::ErrorKind::TimedOut, "no frame")).code(),
+            "device_timeout"
+        );
     }
 }

@@ -25,7 +25,7 @@
 //! grey format is taken and reported (`CameraMode::bit_depth`); a non-grey
 //! format is `device_unsupported` naming both; a size other than the
 //! selector's `size` is `device_unsupported`; a `bytesperline` shorter than
-//! a row is `device_protocol_error`. Row padding (`bytesperline` > row) is
+//! a row is `device_protocol`. Row padding (`bytesperline` > row) is
 //! handled. Single-planar only: multi-planar devices are refused.
 //!
 //! # Exposure and gain
@@ -94,6 +94,10 @@
 //! - Sensor drivers without `V4L2_CID_EXPOSURE_ABSOLUTE` (only
 //!   `V4L2_CID_EXPOSURE`, in lines) are refused: their units depend on the
 //!   line time.
+//! - A node another program streams from answers `EBUSY`: that is
+//!   `device_backend` ([`V4lError::Busy`], whose help says to find the
+//!   program with `fuser -v`), not `device_busy`, which means another
+//!   lamina job holds the device.
 
 mod camera;
 mod device;
@@ -104,7 +108,7 @@ pub use camera::{StreamStats, V4lCamera, V4lOptions};
 pub use device::{
     BUF_FLAG_ERROR, BUF_FLAG_TIMESTAMP_MASK, BUF_FLAG_TIMESTAMP_MONOTONIC,
     BUF_FLAG_TSTAMP_SRC_MASK, BUF_FLAG_TSTAMP_SRC_SOE, DeviceCaps, FourCc, PixelFormat, RawFrame,
-    VideoDevice, cid, to_driver_error,
+    V4lError, VideoDevice, cid, to_driver_error,
 };
 pub use factory::{V4lFactory, options};
 pub use real::{V4l2Device, monotonic_now_ns};

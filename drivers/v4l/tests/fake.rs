@@ -247,7 +247,7 @@ fn a_substituted_format_is_adapted_to_or_refused() {
     let mut fake = Fake::new(&[FourCc::Y16]);
     fake.substitute = Some(fmt(FourCc::Y16, 4, 2, 6));
     let e = camera(fake).configure(&config(16)).unwrap_err();
-    assert_eq!(e.code(), "device_protocol_error");
+    assert_eq!(e.code(), "device_protocol");
 }
 
 #[test]
@@ -358,7 +358,7 @@ fn bytesused_beyond_the_buffer_is_a_protocol_error() {
     cam.configure(&config(16)).unwrap();
     cam.start(TriggerMode::FreeRun).unwrap();
     let e = cam.grab(Duration::from_secs(1)).unwrap_err();
-    assert_eq!(e.code(), "device_protocol_error");
+    assert_eq!(e.code(), "device_protocol");
     assert!(
         e.to_string().contains("bytesused 4096 > buffer length 16"),
         "{e}"

@@ -29,10 +29,10 @@ pub fn rig(noise: bool, faults: &str) -> MockRig {
 
 /// Checker `p`, shift `(s, s)`.
 pub fn checker(p: u32, s: i64) -> Pattern {
-    Pattern::Checker {
+    Pattern::Checker(lamina_drivers::CheckerPattern {
         pitch_px: p,
         shift_px: [s, s],
-    }
+    })
 }
 
 /// Projector and a camera started in software mode with `exposure_us`.

@@ -516,7 +516,7 @@ fn transport_errors_map_to_operator_errors() {
                 feature: "Width".into(),
                 reason: "out of range".into(),
             },
-            "invalid_device_setting",
+            "device_invalid_setting",
         ),
         (
             TransportError::Timeout {
@@ -546,7 +546,7 @@ fn transport_errors_map_to_operator_errors() {
             TransportError::Other {
                 reason: "weird".into(),
             },
-            "device_protocol_error",
+            "device_protocol",
         ),
     ];
     for (e, code) in cases {

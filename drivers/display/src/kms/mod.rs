@@ -152,25 +152,17 @@ impl KmsFactory {
     }
 }
 
-/// The error for a card that does not open.
+/// The error for a card that does not open: [`DriverError::from_io`], a
+/// missing card being a projector not found. (Permission denied keeps the
+/// generic help, which names the video group and the udev rule.)
 pub(crate) fn open_error(path: &Path, e: io::Error) -> DriverError {
-    match e.kind() {
-        io::ErrorKind::PermissionDenied => DriverError::PermissionDenied {
-            device: format!(
-                "{} (a DRM card: the service user needs the video group, see \
-                 systemd/70-lamina.rules)",
-                path.display()
-            ),
-        },
-        io::ErrorKind::NotFound => DriverError::NotFound {
+    if e.kind() == io::ErrorKind::NotFound {
+        return DriverError::NotFound {
             role: "projector",
             selector: format!("{BACKEND}:card={}", path.display()),
-        },
-        _ => DriverError::Io {
-            device: path.display().to_string(),
-            source: e,
-        },
+        };
     }
+    DriverError::from_io(path.display().to_string(), "open", Duration::ZERO, e)
 }
 
 /// `1024x768@60*, 800x600@60, …`: the distinct modes, native starred.
@@ -188,10 +180,7 @@ pub(crate) fn modes_summary(modes: &[ModeInfo]) -> String {
 /// The connected connectors of one card, as devices.
 fn describe_card(path: &Path, card: &mut dyn KmsCard) -> Result<Vec<DeviceInfo>> {
     let device = path.display().to_string();
-    let io_err = |e| DriverError::Io {
-        device: device.clone(),
-        source: e,
-    };
+    let io_err = |e| ioctl_error(&device, e);
     let driver = card.driver().map_err(io_err)?;
     let connectors = card.connectors().map_err(io_err)?;
     Ok(connectors
@@ -321,10 +310,9 @@ impl ProjectorFactory for KmsFactory {
                     continue;
                 }
             };
-            let connectors = card.connectors().map_err(|e| DriverError::Io {
-                device: path.display().to_string(),
-                source: e,
-            })?;
+            let connectors = card
+                .connectors()
+                .map_err(|e| ioctl_error(&path.display().to_string(), e))?;
             let found = match &connector {
                 Some(name) => connectors.into_iter().find(|c| &c.name == name),
                 None => connectors.into_iter().find(|c| c.connected),
@@ -535,25 +523,47 @@ fn set_identity_gamma(
     Ok(Some(before))
 }
 
-/// Maps a failed DRM ioctl to what the operator can do about it.
+/// Maps a failed DRM ioctl to what the operator can do about it:
+/// [`DriverError::from_io`], except that `EACCES`/`EPERM` from a modeset or
+/// flip means another DRM master ([`KmsError::NotMaster`]) and `EBUSY`
+/// means a flip still pending on the CRTC (a lamina bug, not another
+/// process: kept `device_io`).
 fn ioctl_error(device: &str, e: io::Error) -> DriverError {
     use rustix::io::Errno;
     match e.raw_os_error().map(Errno::from_raw_os_error) {
-        Some(Errno::ACCESS | Errno::PERM) => DriverError::Busy {
-            device: device.to_string(),
-            holder: "another DRM master (an X or Wayland session on this card: stop it, or \
-                     use the x11 backend)"
-                .into(),
-            waited: Duration::ZERO,
-        },
-        Some(Errno::NODEV) => DriverError::Disconnected {
-            device: device.to_string(),
-            reason: "the DRM device went away".into(),
-        },
-        _ => DriverError::Io {
+        Some(Errno::ACCESS | Errno::PERM) => {
+            DriverError::backend(device, KmsError::NotMaster { source: e })
+        }
+        Some(Errno::BUSY) => DriverError::Io {
             device: device.to_string(),
             source: e,
         },
+        _ => DriverError::from_io(device, "DRM ioctl", Duration::ZERO, e),
+    }
+}
+
+/// A fault only KMS gives, carried by [`DriverError::Backend`].
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum KmsError {
+    /// The kernel refused a master-only ioctl: another process (an X or
+    /// Wayland session) is the card's DRM master.
+    #[error("another DRM master drives this card ({source})")]
+    NotMaster {
+        /// The kernel's error (`EACCES` or `EPERM`).
+        #[source]
+        source: io::Error,
+    },
+}
+
+impl lamina_drivers::BackendError for KmsError {
+    fn help(&self) -> &str {
+        match self {
+            Self::NotMaster { .. } => {
+                "an X or Wayland session holds this card: stop it (or switch to a text \
+                 console), or use the x11 backend instead of kms"
+            }
+        }
     }
 }
 

@@ -264,7 +264,7 @@ fn the_native_mode_wins_then_the_largest_then_the_fastest() {
         0
     );
     let e = choose_mode(&no_edid, Some((1920, 1080, None)), "d").unwrap_err();
-    assert_eq!(e.code(), "invalid_device_setting");
+    assert_eq!(e.code(), "device_invalid_setting");
     assert!(e.to_string().contains("1024x768@75"), "{e}");
     assert_eq!(
         choose_mode(&[], None, "d").unwrap_err().code(),
@@ -279,7 +279,7 @@ fn the_native_mode_wins_then_the_largest_then_the_fastest() {
     for bad in ["1024", "x768", "1024x768@", "axb"] {
         assert_eq!(
             parse_mode(&s, bad).unwrap_err().code(),
-            "bad_selector",
+            "device_bad_selector",
             "{bad}"
         );
     }
@@ -335,10 +335,10 @@ fn each_show_draws_the_back_buffer_flips_and_reports_the_latch_time() {
     let mut last = 0;
     let mut fronts = Vec::new();
     for (i, pitch) in (3..=20u32).enumerate() {
-        let pattern = Pattern::Checker {
+        let pattern = Pattern::Checker(lamina_drivers::CheckerPattern {
             pitch_px: pitch,
             shift_px: [i64::from(pitch) / 3, i64::from(pitch) / 3],
-        };
+        });
         let shown = p.show(&pattern, Duration::from_secs(1)).unwrap();
         let s = shared.lock().unwrap();
         assert_eq!(shown.index, i as u64);
@@ -388,10 +388,10 @@ fn a_flip_that_does_not_complete_times_out_and_is_awaited_before_the_next() {
     assert_eq!(shared.lock().unwrap().flips.len(), 1);
     // Vblanks resume: the late flip lands, then the new pattern.
     shared.lock().unwrap().vblanks = true;
-    let pattern = Pattern::Checker {
+    let pattern = Pattern::Checker(lamina_drivers::CheckerPattern {
         pitch_px: 7,
         shift_px: [2, 2],
-    };
+    });
     let shown = p.show(&pattern, timeout).unwrap();
     let s = shared.lock().unwrap();
     assert_eq!(s.flips.len(), 2);
@@ -416,14 +416,25 @@ fn flips_of_other_crtcs_do_not_complete_ours() {
 }
 
 #[test]
-fn another_drm_master_is_reported_as_busy() {
+fn another_drm_master_is_a_kms_error_pointing_at_the_x11_backend() {
     let mut s = Script::new();
     s.set_crtc_error = Some(rustix::io::Errno::ACCESS);
     let c = s.connectors[1].clone();
     let (card, shared) = scripted(s);
     let e = KmsProjector::open(card, "/dev/dri/card0", c, None).unwrap_err();
-    assert_eq!(e.code(), "device_busy");
-    assert!(e.to_string().contains("DRM master"), "{e}");
+    assert_eq!(e.code(), "device_backend");
+    assert!(e.to_string().contains("another DRM master"), "{e}");
+    assert!(e.help().contains("use the x11 backend"), "{}", e.help());
+    assert!(!e.is_transient());
+    let DriverError::Backend { source, .. } = &e else {
+        panic!("{e:?}")
+    };
+    assert_eq!(
+        std::error::Error::source(&**source)
+            .and_then(|s| s.downcast_ref::<io::Error>())
+            .and_then(io::Error::raw_os_error),
+        Some(rustix::io::Errno::ACCESS.raw_os_error())
+    );
     assert!(
         shared.lock().unwrap().fbs.is_empty(),
         "buffers freed on failure"
@@ -522,8 +533,15 @@ fn a_card_we_may_not_open_is_permission_denied_with_the_video_group() {
         dir.path().join("card1").display().to_string()
     );
     assert_eq!(d.unusable[0].error, "device_permission_denied");
-    assert!(d.unusable[0].message.contains("video group"));
+    assert_eq!(
+        d.unusable[0].message,
+        format!(
+            "permission denied opening {}",
+            dir.path().join("card1").display()
+        )
+    );
     assert!(d.unusable[0].help.contains("udev rule"));
+    assert!(d.unusable[0].help.contains("video"));
     // Opening says so too, rather than "not found".
     let e = f
         .open(&"kms:connector=DVI-D-1".parse().unwrap())
@@ -539,4 +557,27 @@ fn no_dri_directory_means_no_devices_and_says_so() {
     assert!(d.devices.is_empty());
     assert_eq!(d.unusable[0].error, "device_not_found");
     assert!(d.unusable[0].message.contains("no DRM card"));
+}
+
+#[test]
+fn ioctl_and_open_errors_map_through_from_io_with_the_kms_quirks() {
+    use rustix::io::Errno;
+    let ioctl = |errno: Errno| ioctl_error("card0:DVI-D-1", io::Error::from(errno)).code();
+    assert_eq!(ioctl(Errno::ACCESS), "device_backend");
+    assert_eq!(ioctl(Errno::PERM), "device_backend");
+    assert_eq!(ioctl(Errno::NODEV), "device_disconnected");
+    // A flip still pending is lamina's own doing, not another process.
+    assert_eq!(ioctl(Errno::BUSY), "device_io");
+    assert_eq!(ioctl(Errno::INVAL), "device_io");
+    let card = Path::new("/dev/dri/card7");
+    let e = open_error(card, io::ErrorKind::NotFound.into());
+    assert!(
+        matches!(&e, DriverError::NotFound { role: "projector", selector } if selector == "kms:card=/dev/dri/card7"),
+        "{e:?}"
+    );
+    let e = open_error(card, io::Error::from(Errno::ACCESS));
+    assert!(
+        matches!(&e, DriverError::PermissionDenied { device } if device == "/dev/dri/card7"),
+        "{e:?}"
+    );
 }

@@ -894,10 +894,13 @@ mod tests {
             t("x11:id=:2/HDMI-1").unwrap(),
             (":2".into(), Some("HDMI-1".into()))
         );
-        assert_eq!(t("x11:id=HDMI-1").unwrap_err().code(), "bad_selector");
+        assert_eq!(
+            t("x11:id=HDMI-1").unwrap_err().code(),
+            "device_bad_selector"
+        );
         let none = X11Factory::with_default_display(None);
         let e = none.target(&"x11".parse().unwrap()).unwrap_err();
-        assert_eq!(e.code(), "bad_selector");
+        assert_eq!(e.code(), "device_bad_selector");
         assert!(e.to_string().contains("DISPLAY"), "{e}");
         assert_eq!(
             X11Factory::with_default_display(Some(String::new())).default_display,

@@ -332,7 +332,7 @@ mod tests {
             output("DVI-I-1", true, Some((1024, 768))),
         ];
         let e = choose_output(&two, None, &sel("x11"), "d").unwrap_err();
-        assert_eq!(e.code(), "bad_selector");
+        assert_eq!(e.code(), "device_bad_selector");
         assert!(e.to_string().contains("eDP-1, DVI-I-1"), "{e}");
         let none = [output("VGA-1", false, None)];
         assert_eq!(
@@ -348,7 +348,7 @@ mod tests {
         let s = sel("x11");
         let off = [output("DVI-I-1", true, None)];
         let e = choose_output(&off, Some("DVI-I-1"), &s, "d").unwrap_err();
-        assert_eq!(e.code(), "invalid_device_setting");
+        assert_eq!(e.code(), "device_invalid_setting");
         assert!(e.to_string().contains("--auto"), "{e}");
         let unplugged = [output("DVI-I-1", false, None)];
         let e = choose_output(&unplugged, Some("DVI-I-1"), &s, "d").unwrap_err();
