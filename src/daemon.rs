@@ -171,6 +171,20 @@ impl Daemon {
         r
     }
 
+    /// Changes a job's state from `from` only (see
+    /// [`Store::transition_from`](crate::store::Store::transition_from))
+    /// and announces it.
+    pub fn transition_from(
+        &self,
+        id: &JobId,
+        from: JobState,
+        to: JobState,
+    ) -> crate::store::Result<JobRecord> {
+        let r = self.store.transition_from(id, from, to, None);
+        let _ = self.notify.send(id.to_string());
+        r
+    }
+
     /// Finishes job `id` as `done` with `result` (a calibration's
     /// artefact) and tells the API's listeners.
     pub fn complete(
@@ -219,6 +233,26 @@ impl Daemon {
             )
         } else {
             (JobState::Cancelled, None)
+        }
+    }
+
+    /// Ends job `id` that stopped on its cancel flag: `cancelled` when an
+    /// operator asked, or, when the daemon is going down, `interrupted` as a
+    /// crash's recovery would make it (its unfinished directory moved to
+    /// `captures/.partial/`, and back to `queued` with `[store]
+    /// requeue_interrupted`).
+    pub fn end_stopped(&self, id: &JobId) {
+        let r = match self.stopped_state() {
+            (JobState::Interrupted, Some(error)) => {
+                self.store
+                    .interrupt(id, error, self.config.store.requeue_interrupted)
+            }
+            (state, error) => self.store.transition(id, state, error),
+        };
+        let _ = self.notify.send(id.to_string());
+        match r {
+            Ok(job) => tracing::info!(job = %id, "job stopped: {}", job.state.as_str()),
+            Err(e) => tracing::error!(job = %id, "could not record that the job stopped: {e}"),
         }
     }
 

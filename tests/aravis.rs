@@ -236,6 +236,9 @@ fn a_camera_that_keeps_dropping_fails_the_job_with_the_reason_and_no_manifest() 
     assert_eq!(s["error"]["error"], "too_many_retakes", "{s}");
     let message = s["error"]["message"].as_str().unwrap();
     assert!(message.contains("timed out"), "{message}");
+    // The count reported is the re-takes made: as many as the error says.
+    assert_eq!(s["retakes"], 3, "{s}");
+    assert!(message.contains("gave up after 3 re-takes"), "{message}");
     eprintln!("five drops: {message}");
     let dir = served.data_dir.join("captures").join(&id);
     assert!(

@@ -241,6 +241,126 @@ fn two_captures_at_once_run_one_after_the_other() {
     );
 }
 
+/// A frame of a uniform pattern delivered for a checker, which the lag
+/// check cannot see (there is no other checker before it), is caught by its
+/// brightness and re-taken: the black first frame of a capture (`stale@0`:
+/// the blanked projector), and the flat delivered for the first checker
+/// (`stale@1` after a flat frame). The slices are a clean capture's.
+#[test]
+fn a_black_first_frame_or_a_flat_for_a_checker_is_re_taken() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let truth = builtin_truth();
+    let slices = |served: &Served, id: &str| -> Vec<f64> {
+        (0..truth.len())
+            .map(|i| {
+                let (code, bytes) = served.get(&format!("/api/v1/captures/{id}/slices/{i}.tiff"));
+                assert_eq!(code, 200);
+                zncc(&truth[i].1, &decode_tiff(&bytes))
+            })
+            .collect()
+    };
+    let clean = Served::start(&cache, &tmp.path().join("clean"), &[]);
+    let id = clean.start_capture(r#"{"flat_frame": true, "solve": {"depths": [5, 15]}}"#);
+    assert_eq!(clean.wait(&id)["state"], "done");
+    let clean_zncc = slices(&clean, &id);
+    drop(clean);
+    for (fault, body) in [
+        ("stale@0", r#"{"solve": {"depths": [5, 15]}}"#),
+        (
+            "stale@1",
+            r#"{"flat_frame": true, "solve": {"depths": [5, 15]}}"#,
+        ),
+    ] {
+        let served = Served::start(&cache, &tmp.path().join(fault), &["--mock-fault", fault]);
+        let id = served.start_capture(body);
+        let s = served.wait(&id);
+        assert_eq!(s["state"], "done", "{fault}: {s}");
+        assert_eq!(s["retakes"], 1, "{fault}: {s}");
+        let events = served.follow(&id, |_, _| true);
+        let reasons: Vec<&str> = events
+            .iter()
+            .filter(|(_, k, _)| k == "retake")
+            .map(|(_, _, v)| v["reason"].as_str().unwrap())
+            .collect();
+        assert!(
+            reasons.len() == 1 && reasons[0].contains("brightness"),
+            "{fault}: {reasons:?}"
+        );
+        // The stored first pattern frame shows its checker: about half
+        // as bright as the flat (or, without one, not black).
+        let dir = served.data_dir.join("captures").join(&id);
+        let manifest = common::read_json(&dir.join("manifest.json"));
+        let frames = manifest["frames"].as_array().unwrap();
+        let mean = |entry: &Value| {
+            let (_, _, px) = common::read_image(&dir.join(entry["file"].as_str().unwrap()));
+            px.iter().map(|&v| f64::from(v)).sum::<f64>() / px.len() as f64
+        };
+        let first_checker = frames
+            .iter()
+            .find(|f| f.get("kind").is_none_or(|k| k == "pattern"))
+            .unwrap();
+        let flat = frames.iter().find(|f| f["kind"] == "flat");
+        let m = mean(first_checker);
+        match flat {
+            Some(flat) => {
+                let ratio = m / mean(flat);
+                assert!((0.3..0.7).contains(&ratio), "{fault}: checker/flat {ratio}");
+            }
+            None => assert!(m > 100.0, "{fault}: first checker frame mean {m} ADU"),
+        }
+        let z = slices(&served, &id);
+        for (k, (z, c)) in z.iter().zip(&clean_zncc).enumerate() {
+            eprintln!("{fault}: slice {k} ZNCC {z:.4} (clean {c:.4})");
+            assert!(
+                *z >= c - 0.01,
+                "{fault}: slice {k} ZNCC {z} against {c} clean"
+            );
+        }
+    }
+}
+
+/// Cancel raced 200 times against a short capture, from before the rig
+/// thread takes it to after its last frame: what the cancel answered, the
+/// job's final state and the files on disk always agree (a job reported
+/// `cancelled` never goes on to write its manifest).
+#[test]
+fn cancel_raced_against_the_capture_always_agrees_with_the_files() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let served = Served::start(&cache, &tmp.path().join("data"), &[]);
+    let token = served.token.clone();
+    // Three frames of 10 ms + 5 ms readout: the cancel lands before, during
+    // and after them as the delay grows.
+    let body = r#"{"pitches": [3], "solve": {"skip": true}}"#;
+    let mut seen = std::collections::BTreeMap::new();
+    for i in 0..200u64 {
+        let id = served.start_capture(body);
+        std::thread::sleep(std::time::Duration::from_micros((i * 397) % 90_000));
+        let (answer, v) =
+            served.post_raw(&format!("/api/v1/captures/{id}/cancel"), "", Some(&token));
+        let s = served.wait(&id);
+        let state = s["state"].as_str().unwrap().to_string();
+        let manifest = served
+            .data_dir
+            .join("captures")
+            .join(&id)
+            .join("manifest.json")
+            .exists();
+        match (answer, state.as_str()) {
+            (200, "cancelled") | (202, "cancelled") => {
+                assert!(!manifest, "{id}: cancelled but its manifest was written")
+            }
+            (202, "done") | (409, "done") => assert!(manifest, "{id}: done without a manifest"),
+            other => panic!("{id}: cancel answered {other:?}: {v} / {s}"),
+        }
+        *seen.entry((answer, state)).or_insert(0) += 1;
+    }
+    eprintln!("cancel race outcomes: {seen:?}");
+    // The race was run: some cancels came first, some came too late.
+    assert!(seen.keys().any(|(_, s)| s == "cancelled"), "{seen:?}");
+}
+
 #[test]
 fn injected_faults_end_in_a_retake_or_a_clear_failure() {
     let tmp = tempfile::tempdir().unwrap();
@@ -662,6 +782,62 @@ fn cancel_and_sigterm_end_a_capture_as_asked() {
     let s = served.get_json(&format!("/api/v1/captures/{id}"));
     assert_eq!(s["state"], "interrupted", "{s}");
     assert_eq!(s["error"]["error"], "interrupted");
+    // Its event stream ends there: nothing changes an interrupted job while
+    // this daemon runs.
+    let events = served.follow(&id, |_, _| true);
+    let last = events.iter().rev().find(|(_, k, _)| k == "state").unwrap();
+    assert_eq!(last.2["state"], "interrupted", "{events:?}");
+    // Its frames went aside as a crash's would: nothing half-written is
+    // left where a finished capture lives.
+    let captures = data.join("captures");
+    assert!(!captures.join(&id).exists());
+    let aside = captures.join(".partial").join(format!("{id}-1"));
+    assert!(
+        std::fs::read_dir(&aside).unwrap().count() > 0,
+        "{} is empty",
+        aside.display()
+    );
+    drop(served);
+
+    // With `requeue_interrupted`, a capture stopped by SIGTERM goes back in
+    // the queue and the next start takes it to the end.
+    let config = tmp.path().join("requeue.toml");
+    std::fs::write(
+        &config,
+        "[rig]\nmock = true\n[store]\nrequeue_interrupted = true\n",
+    )
+    .unwrap();
+    let data = tmp.path().join("requeue");
+    let mut served = Served::start_with_config(&cache, &data, &config);
+    let id = served.start_capture(r#"{"solve": {"skip": true}}"#);
+    served.follow(&id, |kind, v| {
+        !(kind == "frame" && v["k"].as_u64() >= Some(5))
+    });
+    let pid = served.child.id().to_string();
+    assert!(
+        std::process::Command::new("kill")
+            .args(["-TERM", &pid])
+            .status()
+            .unwrap()
+            .success()
+    );
+    assert!(served.child.wait().unwrap().success());
+    drop(served);
+    let served = Served::start_with_config(&cache, &data, &config);
+    let s = served.wait(&id);
+    assert_eq!(s["state"], "done", "{s}");
+    assert_eq!(s["attempts"], 2, "{s}");
+    assert!(
+        data.join("captures")
+            .join(&id)
+            .join("manifest.json")
+            .exists()
+    );
+    assert!(
+        data.join("captures/.partial")
+            .join(format!("{id}-1"))
+            .exists()
+    );
 }
 
 /// systemd's notify protocol, with a datagram socket standing in for systemd:

@@ -39,12 +39,22 @@ struct Cursor {
     finished: bool,
 }
 
-fn is_final(e: &Event) -> bool {
+/// Whether a follower's stream ends with `e`: a terminal state, or the
+/// `interrupted` the job is still in (nothing changes it while this daemon
+/// runs; an earlier `interrupted` of a job that was requeued is not the
+/// end). `still_interrupted`: the job is `interrupted` now and `e` is its
+/// last event.
+fn is_final(e: &Event, still_interrupted: bool) -> bool {
     e.kind == "state"
         && e.data["state"]
             .as_str()
             .and_then(|s| s.parse::<JobState>().ok())
-            .is_some_and(|s| s.is_terminal())
+            .is_some_and(|s| s.is_terminal() || (s == JobState::Interrupted && still_interrupted))
+}
+
+/// A job state a follower waits no longer in.
+fn settled(state: JobState) -> bool {
+    state.is_terminal() || state == JobState::Interrupted
 }
 
 fn to_sse(e: &Event) -> Result<SseEvent, Infallible> {
@@ -122,19 +132,24 @@ fn stream_of(
             // final before this read, the read saw everything.
             let (d, id, after) = (c.daemon.clone(), c.id.clone(), c.after);
             let read = blocking(move || {
-                let final_before = d.store.get(&id)?.is_none_or(|r| r.state.is_terminal());
-                Ok((final_before, d.store.events_after(&id, after, 256)?))
+                let state = d.store.get(&id)?.map(|r| r.state);
+                Ok((state, d.store.events_after(&id, after, 256)?))
             })
             .await;
-            let Ok((final_before, events)) = read else {
+            let Ok((state, events)) = read else {
                 return None;
             };
+            let final_before = state.is_none_or(settled);
             if !events.is_empty() {
                 c.after = events.last().map_or(c.after, |e| e.seq);
+                let complete = events.len() < 256;
+                let last = events.len() - 1;
                 let mut out = Vec::with_capacity(events.len());
-                for e in &events {
+                for (k, e) in events.iter().enumerate() {
                     out.push(to_sse(e));
-                    if is_final(e) {
+                    let still_interrupted =
+                        state == Some(JobState::Interrupted) && complete && k == last;
+                    if is_final(e, still_interrupted) {
                         c.finished = true;
                         break;
                     }

@@ -530,10 +530,27 @@ async fn cancel_job(
 async fn cancel(d: &Arc<Daemon>, r: JobRecord) -> Result<(StatusCode, JobRecord), ApiError> {
     match r.state {
         JobState::Queued => {
+            // Only from `queued`, in one transaction: if the rig thread took
+            // the job meanwhile it is cancelled by its flag like a running
+            // one (never marked `cancelled` while it goes on).
             let d2 = d.clone();
             let id = r.id.clone();
-            let r = blocking(move || Ok(d2.transition(&id, JobState::Cancelled, None)?)).await?;
-            Ok((StatusCode::OK, r))
+            let taken = blocking(move || {
+                Ok(d2.transition_from(&id, JobState::Queued, JobState::Cancelled))
+            })
+            .await?;
+            match taken {
+                Ok(r) => Ok((StatusCode::OK, r)),
+                Err(crate::store::StoreError::InvalidTransition {
+                    from: JobState::Running | JobState::Solving,
+                    ..
+                }) => {
+                    d.request_cancel(&r.id);
+                    let r = load_job(d, r.id.as_str()).await?;
+                    Ok((StatusCode::ACCEPTED, r))
+                }
+                Err(e) => Err(e.into()),
+            }
         }
         JobState::Running | JobState::Solving => {
             d.request_cancel(&r.id);

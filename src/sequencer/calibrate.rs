@@ -124,20 +124,21 @@ impl RigExposures<'_, '_> {
     }
 
     fn retake(&mut self, reason: String) -> Result<(), Stop> {
+        // The count the job reports is the re-takes made, never one more.
+        if self.retakes >= self.max_retakes {
+            return Err(job_error(
+                "too_many_retakes",
+                format!(
+                    "gave up after {} re-takes (max_retakes = {}); last reason: {reason}",
+                    self.retakes, self.max_retakes
+                ),
+            ));
+        }
         self.retakes += 1;
         self.daemon.metrics.retakes.inc();
         let _ = self.daemon.store.add_retake(self.id, &reason);
         let _ = self.daemon.notify.send(self.id.to_string());
         tracing::warn!(retakes = self.retakes, "re-taking the pattern: {reason}");
-        if self.retakes > self.max_retakes {
-            return Err(job_error(
-                "too_many_retakes",
-                format!(
-                    "gave up after {} re-takes; last reason: {reason}",
-                    self.max_retakes
-                ),
-            ));
-        }
         self.lockstep.restart()
     }
 

@@ -30,7 +30,7 @@ use std::time::Duration;
 
 use lamina_calibration::FramePrep;
 use lamina_capture::{CameraFrames, CaptureWriter, FrameEntry, FrameFormat, FrameKind};
-use lamina_drivers::{DriverError, Frame};
+use lamina_drivers::{DriverError, Frame, Pattern};
 use lamina_solver::Plane;
 use lamina_solver::pipeline::Pipeline;
 use serde_json::json;
@@ -111,8 +111,9 @@ fn run_job(daemon: &Arc<Daemon>, job: JobRecord, solver: &solve::SolverHandle) {
     let span = tracing::info_span!("job", job = %id, kind = job.kind.as_str());
     let _enter = span.enter();
     let cancel = daemon.cancel_flag(&id);
-    if let Err(e) = daemon.transition(&id, JobState::Running, None) {
-        tracing::error!("could not start: {e}");
+    // Only from `queued`: a cancel that got there first wins.
+    if let Err(e) = daemon.transition_from(&id, JobState::Queued, JobState::Running) {
+        tracing::info!("not started: {e}");
         return;
     }
     tracing::info!("{} started", job.kind.as_str());
@@ -160,11 +161,7 @@ fn run_job(daemon: &Arc<Daemon>, job: JobRecord, solver: &solve::SolverHandle) {
 /// Records why job `id` stopped early.
 fn stopped(daemon: &Daemon, id: &crate::store::JobId, stop: Stop) {
     match stop {
-        Stop::Cancelled => {
-            let (state, error) = daemon.stopped_state();
-            tracing::info!("job stopped: {}", state.as_str());
-            let _ = daemon.transition(id, state, error);
-        }
+        Stop::Cancelled => daemon.end_stopped(id),
         Stop::Failed(e) => {
             tracing::warn!(code = %e.code, "job failed: {}", e.message);
             let _ = daemon.transition(id, JobState::Failed, Some(e));
@@ -306,6 +303,7 @@ fn take_stacks(
     let total = settings.frame_count() as u32;
     let mut retakes = 0u32;
     let mut accepted = 0u32;
+    let mut levels = verify::Levels::default();
     for stack in stacks {
         'attempt: loop {
             let mut taken: Vec<Taken> = Vec::with_capacity(stack.len());
@@ -341,20 +339,37 @@ fn take_stacks(
                     shot,
                 });
             }
+            // Every frame passed on its own: does each one's brightness
+            // belong to its pattern (a black, white or stale frame for a
+            // checker, a flat that shows black)?
+            if rejection.is_none() && !recorder.failed() {
+                let patterns: Vec<Pattern> = taken.iter().map(|t| t.planned.pattern()).collect();
+                let stack: Vec<_> = taken
+                    .iter()
+                    .zip(&patterns)
+                    .map(|(t, p)| {
+                        let (b, size) = brightness(&t.shot);
+                        (p, b, size)
+                    })
+                    .collect();
+                if let Err(r) = levels.check_stack(&stack) {
+                    rejection = Some(r.describe());
+                }
+            }
             if let Some(reason) = rejection {
-                retakes += 1;
-                daemon.metrics.retakes.inc();
-                recorder.send(Record::Retake(reason.clone()));
-                tracing::warn!(retakes, "re-taking the stack: {reason}");
-                if retakes > settings.max_retakes {
+                if retakes >= settings.max_retakes {
                     return Err(job_error(
                         "too_many_retakes",
                         format!(
-                            "gave up after {} re-takes; last reason: {reason}",
+                            "gave up after {retakes} re-takes (max_retakes = {}); last reason: {reason}",
                             settings.max_retakes
                         ),
                     ));
                 }
+                retakes += 1;
+                daemon.metrics.retakes.inc();
+                recorder.send(Record::Retake(reason.clone()));
+                tracing::warn!(retakes, "re-taking the stack: {reason}");
                 ls.restart()?;
                 continue 'attempt;
             }
@@ -417,6 +432,21 @@ fn finish(
         .map_err(|e| job_error(e.code(), e.to_string()))?;
     tracing::info!(frames = accepted, retakes, "capture complete");
     Ok(pipeline)
+}
+
+/// The brightness of a shot as verified (on the projector grid when it was
+/// put there), and the size it has.
+fn brightness(shot: &lockstep::Shot) -> (verify::Brightness, (u32, u32)) {
+    match &shot.grid {
+        Some(g) => (
+            verify::Brightness::of(g.data.iter().map(|&v| f64::from(v))),
+            (g.width as u32, g.height as u32),
+        ),
+        None => (
+            verify::Brightness::of(shot.frame.pixels.iter().map(|&v| f64::from(v))),
+            (shot.frame.width, shot.frame.height),
+        ),
+    }
 }
 
 /// What the sequencer hands to the recorder thread.

@@ -73,10 +73,7 @@ fn run(daemon: &Arc<Daemon>, task: SolveTask) {
             }
             tracing::info!("done");
         }
-        Err(e) if e.code == "cancelled" => {
-            let (state, error) = daemon.stopped_state();
-            let _ = daemon.transition(&id, state, error);
-        }
+        Err(e) if e.code == "cancelled" => daemon.end_stopped(&id),
         Err(e) => {
             tracing::warn!(code = %e.code, "solve failed: {}", e.message);
             let _ = daemon.transition(&id, JobState::Failed, Some(e));

@@ -13,6 +13,15 @@
 //! timestamp checks still hold there. Measured on four two-layer scenes at
 //! σ = 4 with noise: every lag from pitch 6 up is caught, 46–50 of the 53
 //! transitions in all, and no clean frame is ever rejected.
+//!
+//! The lag check needs two different checkers, so it cannot see a frame of
+//! a uniform pattern (black, white) delivered for a checker, the first
+//! frame of a capture or the one after its dark or flat. [`Levels`] does:
+//! illumination is linear, so a frame's mean brightness above the dark
+//! level is the pattern's lit fraction times the flat's, whatever the
+//! medium and the pitch (a 50 % checker gives half the flat; a black frame
+//! for it gives none, a white one twice). Each capture stack is checked
+//! against that, and frames of a uniform pattern against the dark frame.
 
 use lamina_drivers::{Frame, Pattern};
 
@@ -40,6 +49,16 @@ pub enum Rejection {
         /// Correlation with the previous pattern.
         previous: f64,
     },
+    /// The frame's brightness is not its pattern's: the camera delivered a
+    /// frame of another pattern (a black, white or stale one).
+    Level {
+        /// What was shown (`checker p=5 s=(2,2)`, `white`).
+        pattern: String,
+        /// The mean brightness above dark the pattern should give, ADU.
+        expected: f64,
+        /// The frame's, ADU.
+        got: f64,
+    },
     /// The frame has another size than the projector grid.
     WrongSize {
         /// Camera frame size.
@@ -64,6 +83,13 @@ impl Rejection {
             } => format!("frame timestamp did not increase ({got_ns} ns after {previous_ns} ns)"),
             Rejection::Lag { current, previous } => format!(
                 "one-frame lag: the image matches the previous pattern (correlation {previous:.3}) better than the one shown ({current:.3})"
+            ),
+            Rejection::Level {
+                pattern,
+                expected,
+                got,
+            } => format!(
+                "frame brightness {got:.1} ADU above dark does not match the {pattern} shown (about {expected:.1} expected): the camera delivered a frame of another pattern"
             ),
             Rejection::WrongSize { got, want } => format!(
                 "camera frame is {}x{} but the projector grid is {}x{}; calibrate the rig (lamina calibrate align)",
@@ -187,6 +213,158 @@ pub fn mask_correlation(frame: &Frame, pattern: &Pattern) -> Option<f64> {
     Some(cov / (vf * vm).sqrt())
 }
 
+/// A frame's mean and pixel standard deviation, ADU.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Brightness {
+    /// Mean over the frame.
+    pub mean: f64,
+    /// Standard deviation over the frame.
+    pub std: f64,
+}
+
+impl Brightness {
+    /// Of `samples`.
+    pub fn of(samples: impl ExactSizeIterator<Item = f64> + Clone) -> Self {
+        let n = samples.len().max(1) as f64;
+        let mean = samples.clone().sum::<f64>() / n;
+        let var = samples.map(|v| (v - mean).powi(2)).sum::<f64>() / n;
+        Self {
+            mean,
+            std: var.sqrt(),
+        }
+    }
+}
+
+/// The lit fraction of `pattern` on a `width × height` grid: 0 for black,
+/// 1 for white, the exact share of lit pixels for a checker (counted per
+/// row and column parity, not per pixel); `None` for a raster.
+pub fn lit_fraction(pattern: &Pattern, width: u32, height: u32) -> Option<f64> {
+    match pattern {
+        Pattern::Black => Some(0.0),
+        Pattern::White => Some(1.0),
+        Pattern::Checker(c) => {
+            let p = i64::from(c.pitch_px.max(1));
+            let even = |n: u32, shift: i64| {
+                (0..i64::from(n))
+                    .filter(|v| (v - shift).div_euclid(p).rem_euclid(2) == 0)
+                    .count() as f64
+            };
+            let (w, h) = (f64::from(width), f64::from(height));
+            let (ex, ey) = (even(width, c.shift_px[0]), even(height, c.shift_px[1]));
+            // Lit where the column and row cells have the same parity.
+            let lit = ex * ey + (w - ex) * (h - ey);
+            Some(lit / (w * h).max(1.0))
+        }
+        Pattern::Raster { .. } => None,
+    }
+}
+
+/// The brightness model of one capture ([module docs](self)): the dark
+/// frame's level, the flat frame's, and the level the checker stacks
+/// accepted so far imply.
+#[derive(Debug, Default, Clone)]
+pub struct Levels {
+    dark: Option<Brightness>,
+    /// Flat minus dark, ADU: the brightness of a fully lit frame.
+    flat: Option<f64>,
+    /// `(mean − dark) / lit fraction` of every accepted checker frame.
+    accepted: Vec<f64>,
+}
+
+/// How far a checker frame's brightness may stray from what its lit
+/// fraction predicts, as a share of the fully lit level. The scene's own
+/// texture correlating with a coarse checker moves it by 10–15 %; a frame
+/// of black or white delivered for a checker by 100 %.
+pub const LEVEL_TOLERANCE: f64 = 0.4;
+
+impl Levels {
+    /// Checks one stack (a dark, a flat, or the phases of one pitch), each
+    /// frame as `(pattern, brightness, grid size)`, and learns from it when
+    /// it passes.
+    ///
+    /// - A dark frame sets the dark level.
+    /// - A flat frame must stand out of the dark one (by five times its
+    ///   pixel noise and at least 1 ADU): a stale flat shows black.
+    /// - A checker frame's brightness above dark, divided by its lit
+    ///   fraction, must be within [`LEVEL_TOLERANCE`] of the fully lit
+    ///   level: the flat's when there is one, else the median of the
+    ///   checker frames accepted so far, else this stack's median (so of
+    ///   the first stack's phases, the one that is not like the others is
+    ///   rejected).
+    pub fn check_stack(
+        &mut self,
+        stack: &[(&Pattern, Brightness, (u32, u32))],
+    ) -> Result<(), Rejection> {
+        let dark = self.dark.map_or(0.0, |d| d.mean);
+        let mut checkers = Vec::new();
+        for (pattern, b, (w, h)) in stack {
+            match pattern {
+                Pattern::Black => {}
+                Pattern::White => {
+                    if let Some(d) = self.dark {
+                        let floor = (5.0 * d.std).max(1.0);
+                        if b.mean - d.mean < floor {
+                            return Err(Rejection::Level {
+                                pattern: pattern.describe(),
+                                expected: floor,
+                                got: b.mean - d.mean,
+                            });
+                        }
+                    }
+                }
+                Pattern::Checker(_) => {
+                    if let Some(fill) = lit_fraction(pattern, *w, *h).filter(|f| *f > 0.05) {
+                        checkers.push(((b.mean - dark) / fill, fill, pattern));
+                    }
+                }
+                Pattern::Raster { .. } => {}
+            }
+        }
+        let reference = self
+            .flat
+            .or_else(|| median(self.accepted.iter().copied()))
+            .or_else(|| median(checkers.iter().map(|(level, _, _)| *level)));
+        if let Some(full) = reference.filter(|r| *r > 0.0) {
+            for (level, fill, pattern) in &checkers {
+                if (level - full).abs() > LEVEL_TOLERANCE * full {
+                    return Err(Rejection::Level {
+                        pattern: pattern.describe(),
+                        expected: full * fill,
+                        got: level * fill,
+                    });
+                }
+            }
+        }
+        // Passed: learn.
+        for (pattern, b, _) in stack {
+            match pattern {
+                Pattern::Black if self.dark.is_none() => self.dark = Some(*b),
+                Pattern::White if self.flat.is_none() => {
+                    self.flat = Some(b.mean - self.dark.map_or(0.0, |d| d.mean));
+                }
+                _ => {}
+            }
+        }
+        self.accepted
+            .extend(checkers.iter().map(|(level, _, _)| *level));
+        Ok(())
+    }
+}
+
+fn median(values: impl Iterator<Item = f64>) -> Option<f64> {
+    let mut v: Vec<f64> = values.collect();
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let m = v.len() / 2;
+    Some(if v.len() % 2 == 1 {
+        v[m]
+    } else {
+        (v[m - 1] + v[m]) / 2.0
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -308,5 +486,124 @@ mod tests {
             .unwrap_err();
         assert!(!e.is_retryable());
         assert!(e.describe().contains("calibrate"));
+    }
+
+    #[test]
+    fn the_lit_fraction_is_the_share_of_lit_pixels() {
+        for (pitch, shift, w, h) in [
+            (3, [0, 0], 96, 96),
+            (20, [7, 7], 96, 64),
+            (5, [-2, 3], 17, 9),
+        ] {
+            let p = to_pattern(CheckerPattern {
+                pitch_px: pitch,
+                shift_px: shift,
+            });
+            let counted = (0..h)
+                .flat_map(|y| (0..w).map(move |x| (x, y)))
+                .filter(|&(x, y)| p.level(x, y) > 0.5)
+                .count() as f64
+                / f64::from(w * h);
+            assert_eq!(
+                lit_fraction(&p, w, h),
+                Some(counted),
+                "p={pitch} s={shift:?}"
+            );
+        }
+        assert_eq!(lit_fraction(&Pattern::Black, 4, 4), Some(0.0));
+        assert_eq!(lit_fraction(&Pattern::White, 4, 4), Some(1.0));
+    }
+
+    /// Frames of the built-in two-layer scene through the forward model:
+    /// every clean stack passes, and a black or white frame delivered for a
+    /// checker is rejected whether or not a flat frame came first, as is a
+    /// flat that shows black.
+    #[test]
+    fn frames_of_another_brightness_than_their_pattern_are_rejected() {
+        let scene = Scene {
+            medium: lamina_solver::Medium {
+                psf_radius_px: 12,
+                ..Default::default()
+            },
+            layers: vec![
+                Layer {
+                    depth_t: 5.0,
+                    radiance: lamina_solver::textures::texture(2, 64, 64),
+                },
+                Layer {
+                    depth_t: 15.0,
+                    radiance: lamina_solver::textures::texture(7, 64, 64),
+                },
+            ],
+        };
+        let model = ForwardModel::new(&scene).unwrap();
+        let dark = 40.0;
+        let shot = |p: &Pattern| -> Brightness {
+            let plane = match p {
+                Pattern::Checker(c) => model.render(c),
+                Pattern::White => model.render_uniform(1.0),
+                _ => model.render_uniform(0.0),
+            };
+            Brightness::of(plane.data.iter().map(|&v| dark + 2000.0 * f64::from(v)))
+        };
+        let size = (64, 64);
+        let stacks: Vec<Vec<Pattern>> = lamina_solver::pattern::default_pitches()
+            .iter()
+            .map(|&p| {
+                lamina_pattern::diagonal_shifts(p, 3)
+                    .into_iter()
+                    .map(|s| {
+                        to_pattern(CheckerPattern {
+                            pitch_px: p,
+                            shift_px: s,
+                        })
+                    })
+                    .collect()
+            })
+            .collect();
+        let check = |levels: &mut Levels, stack: &[Pattern], shown: &[Pattern]| {
+            let frames: Vec<_> = stack
+                .iter()
+                .zip(shown)
+                .map(|(p, s)| (p, shot(s), size))
+                .collect();
+            levels.check_stack(&frames)
+        };
+        for with_flat in [false, true] {
+            // Clean: dark, flat (or not), every pitch.
+            let mut levels = Levels::default();
+            check(&mut levels, &[Pattern::Black], &[Pattern::Black]).unwrap();
+            if with_flat {
+                check(&mut levels, &[Pattern::White], &[Pattern::White]).unwrap();
+            }
+            for stack in &stacks {
+                check(&mut levels, stack, stack).unwrap();
+            }
+            // The first stack with its first frame black, or white.
+            for wrong in [Pattern::Black, Pattern::White] {
+                let mut levels = Levels::default();
+                check(&mut levels, &[Pattern::Black], &[Pattern::Black]).unwrap();
+                if with_flat {
+                    check(&mut levels, &[Pattern::White], &[Pattern::White]).unwrap();
+                }
+                let mut shown = stacks[0].clone();
+                shown[0] = wrong.clone();
+                let e = check(&mut levels, &stacks[0], &shown).unwrap_err();
+                assert!(matches!(e, Rejection::Level { .. }), "{e:?}");
+                assert!(e.describe().contains("brightness"), "{}", e.describe());
+                // The re-take passes, and so does the rest.
+                for stack in &stacks {
+                    check(&mut levels, stack, stack).unwrap();
+                }
+                // Later, with the level learnt, one wrong frame is enough.
+                let mut shown = stacks[5].clone();
+                shown[2] = wrong;
+                assert!(check(&mut levels, &stacks[5], &shown).is_err());
+            }
+        }
+        // A flat frame that shows black.
+        let mut levels = Levels::default();
+        check(&mut levels, &[Pattern::Black], &[Pattern::Black]).unwrap();
+        assert!(check(&mut levels, &[Pattern::White], &[Pattern::Black]).is_err());
     }
 }

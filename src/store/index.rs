@@ -120,6 +120,7 @@ impl Store {
             std::fs::create_dir_all(&dir).map_err(|e| StoreError::io(&dir, e))?;
         }
         let db_path = data_dir.join(DB_FILE);
+        refuse_emptied_index(&db_path, &data_dir.join(CAPTURES_DIR))?;
         let conn = open_db(&db_path)?;
         let store = Store {
             conn: Mutex::new(conn),
@@ -277,6 +278,32 @@ impl Store {
     ) -> Result<JobRecord> {
         let path = &self.db_path;
         self.write(|tx| transition_in(tx, path, id, to, error, None))
+    }
+
+    /// Like [`transition`](Self::transition), but only from `from`: if the
+    /// job has moved on meanwhile (the sequencer took a queued job while a
+    /// cancel was on its way), nothing changes and the answer is
+    /// [`StoreError::InvalidTransition`] from the state it is in. The check
+    /// and the change are one transaction.
+    pub fn transition_from(
+        &self,
+        id: &JobId,
+        from: JobState,
+        to: JobState,
+        error: Option<JobError>,
+    ) -> Result<JobRecord> {
+        let path = &self.db_path;
+        self.write(|tx| {
+            let job =
+                load(tx, path, id)?.ok_or_else(|| StoreError::JobNotFound { id: id.clone() })?;
+            if job.state != from {
+                return Err(StoreError::InvalidTransition {
+                    from: job.state,
+                    to,
+                });
+            }
+            transition_in(tx, path, id, to, error, None)
+        })
     }
 
     /// Finish job `id` (`running` or `solving`) as `done` with `result`
@@ -515,8 +542,47 @@ impl Store {
         Ok(Some(to))
     }
 
+    /// Job `id` (`running` or `solving`) was stopped by the daemon going
+    /// down (SIGTERM): as a crash's recovery would at the next start, its
+    /// unfinished capture directory goes to `captures/.partial/`, it
+    /// becomes `interrupted` with `error`, and with `requeue` it goes back
+    /// to `queued` at once, so the next start runs it again.
+    pub fn interrupt(&self, id: &JobId, error: JobError, requeue: bool) -> Result<JobRecord> {
+        let attempts = self
+            .get(id)?
+            .ok_or_else(|| StoreError::JobNotFound { id: id.clone() })?
+            .attempts;
+        let to = self.move_aside(id, attempts)?;
+        if let Some(to) = &to {
+            tracing::warn!(job = %id, to = %to.display(), "moved the interrupted capture aside");
+        }
+        let partial = to.as_ref().map(|p| {
+            p.strip_prefix(&self.data_dir)
+                .unwrap_or(p)
+                .to_string_lossy()
+                .into_owned()
+        });
+        let path = &self.db_path;
+        self.write(|tx| {
+            let job = transition_in(
+                tx,
+                path,
+                id,
+                JobState::Interrupted,
+                Some(error),
+                Some(("partial_dir", json!(partial))),
+            )?;
+            if requeue {
+                transition_in(tx, path, id, JobState::Queued, None, None)
+            } else {
+                Ok(job)
+            }
+        })
+    }
+
     /// Mark jobs a stopped daemon left `running`/`solving` as `interrupted`,
     /// move their capture directories aside, and requeue them if asked.
+    /// (A graceful stop does the same itself: [`interrupt`](Self::interrupt).)
     fn recover(&self, opts: OpenOptions) -> Result<Recovery> {
         let path = &self.db_path;
         let stale: Vec<JobRecord> = {
@@ -538,8 +604,9 @@ impl Store {
             }
             jobs
         };
+        let mut recovery = Recovery::default();
         if stale.is_empty() {
-            return Ok(Recovery::default());
+            return Ok(recovery);
         }
         // Move the directories first: if that fails, the database is unchanged
         // and the next start tries again. A crash after a move but before the
@@ -554,7 +621,6 @@ impl Store {
         }
         let data_dir = &self.data_dir;
         self.write(|tx| {
-            let mut recovery = Recovery::default();
             for (job, to) in stale.iter().zip(&moved) {
                 let during = if job.state == JobState::Solving {
                     "while solving the capture"
@@ -627,6 +693,39 @@ fn take_lock(dir: &Path) -> Result<File> {
     })()
     .map_err(|e| StoreError::io(&path, e))?;
     Ok(file)
+}
+
+/// A job index of 0 bytes next to capture directories was emptied, not
+/// created (SQLite would take it for a new database and the captures would
+/// be orphaned): refuse it, naming what to do. A 0-byte file with no
+/// capture (a crash while the index was first created) is initialised.
+fn refuse_emptied_index(db_path: &Path, captures: &Path) -> Result<()> {
+    let Ok(meta) = std::fs::metadata(db_path) else {
+        return Ok(());
+    };
+    if meta.len() != 0 {
+        return Ok(());
+    }
+    let orphans = std::fs::read_dir(captures)
+        .map(|d| {
+            d.flatten()
+                .filter(|e| e.file_name() != PARTIAL_DIR && e.path().is_dir())
+                .count()
+        })
+        .unwrap_or(0);
+    if orphans == 0 {
+        tracing::warn!(path = %db_path.display(), "the job index is an empty file and there are no captures: starting a new index");
+        return Ok(());
+    }
+    Err(StoreError::Corrupt {
+        path: db_path.to_path_buf(),
+        reason: format!(
+            "the job index is empty (0 bytes) while {orphans} capture director{} exist{}: it was truncated, not created. \
+             Restore it from a backup, or move it aside to start a new index (the captures stay on disk)",
+            if orphans == 1 { "y" } else { "ies" },
+            if orphans == 1 { "s" } else { "" },
+        ),
+    })
 }
 
 /// Open the database, refuse a foreign or newer one, set WAL and

@@ -810,3 +810,84 @@ fn a_killed_writer_loses_nothing_committed() {
     let total = store.list_of(0, 0, None, None).unwrap().1;
     assert!(total >= 41, "{total}");
 }
+
+#[test]
+fn a_graceful_stop_sets_the_job_aside_like_a_crash_and_requeues_if_asked() {
+    let dir = tempfile::tempdir().unwrap();
+    let (store, _) = open(dir.path());
+    for requeue in [false, true] {
+        let job = job_in(&store, Running);
+        let d = store.prepare_capture_dir(&job.id).unwrap();
+        std::fs::create_dir_all(&d).unwrap();
+        std::fs::write(d.join("frame-000.tiff"), b"frame").unwrap();
+        let err = JobError::new("interrupted", "the daemon was stopped");
+        let now = store.interrupt(&job.id, err, requeue).unwrap();
+        assert_eq!(now.state, if requeue { Queued } else { Interrupted });
+        assert!(!store.capture_dir(&job.id).exists());
+        let aside = dir.path().join(format!("captures/.partial/{}-1", job.id));
+        assert_eq!(
+            std::fs::read(aside.join("frame-000.tiff")).unwrap(),
+            b"frame"
+        );
+        let states: Vec<_> = all_events(&store, &job.id)
+            .iter()
+            .filter(|e| e.kind == "state")
+            .map(|e| e.data["state"].as_str().unwrap().to_owned())
+            .collect();
+        let mut want = vec!["queued", "running", "interrupted"];
+        if requeue {
+            want.push("queued");
+        }
+        assert_eq!(states, want);
+    }
+}
+
+#[test]
+fn a_transition_from_a_state_the_job_has_left_changes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let (store, _) = open(dir.path());
+    let job = store.create_job(None, &json!({})).unwrap();
+    // The rig thread took it first: a cancel meant for a queued job fails
+    // and the job stays running.
+    store
+        .transition_from(&job.id, Queued, Running, None)
+        .unwrap();
+    let e = store
+        .transition_from(&job.id, Queued, Cancelled, None)
+        .unwrap_err();
+    assert!(
+        matches!(
+            e,
+            StoreError::InvalidTransition {
+                from: Running,
+                to: Cancelled
+            }
+        ),
+        "{e:?}"
+    );
+    assert_eq!(store.get(&job.id).unwrap().unwrap().state, Running);
+}
+
+#[test]
+fn an_emptied_index_next_to_captures_is_refused_and_an_empty_new_one_is_not() {
+    let dir = tempfile::tempdir().unwrap();
+    let (store, _) = open(dir.path());
+    let job = store.create_job(None, &json!({})).unwrap();
+    std::fs::create_dir_all(store.capture_dir(&job.id)).unwrap();
+    drop(store);
+    let db = dir.path().join("lamina.db");
+    for extra in ["lamina.db-wal", "lamina.db-shm"] {
+        let _ = std::fs::remove_file(dir.path().join(extra));
+    }
+    std::fs::write(&db, b"").unwrap();
+    let e = Store::open(dir.path(), OpenOptions::default()).unwrap_err();
+    assert_eq!(e.code(), "store_corrupt");
+    assert!(e.to_string().contains("empty (0 bytes)"), "{e}");
+    assert!(e.to_string().contains("1 capture directory"), "{e}");
+    assert_eq!(std::fs::metadata(&db).unwrap().len(), 0, "left as it was");
+    // No capture: a 0-byte index is one whose creation was cut short.
+    let fresh = tempfile::tempdir().unwrap();
+    std::fs::write(fresh.path().join("lamina.db"), b"").unwrap();
+    let (store, _) = open(fresh.path());
+    assert!(store.create_job(None, &json!({})).is_ok());
+}
