@@ -100,13 +100,28 @@ impl Default for ServerConfig {
 }
 
 /// `[store]`.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct StoreConfig {
     /// Data directory (default: `$STATE_DIRECTORY`, else `~/.local/state/lamina`).
     pub data_dir: Option<PathBuf>,
     /// Put captures interrupted by a crash back in the queue at start.
     pub requeue_interrupted: bool,
+    /// Space kept free on the data directory's filesystem, MiB: a capture
+    /// starts only with room for its frames and results on top of it, and
+    /// stops (`disk_full`) before a stack would eat into it, so the job
+    /// index always has room to record how the job ended.
+    pub reserve_mb: u64,
+}
+
+impl Default for StoreConfig {
+    fn default() -> Self {
+        Self {
+            data_dir: None,
+            requeue_interrupted: false,
+            reserve_mb: 256,
+        }
+    }
 }
 
 /// `[rig]`.

@@ -104,6 +104,52 @@ pub struct Daemon {
     pub heartbeat: Heartbeat,
     /// Set once SIGTERM arrived.
     pub shutting_down: AtomicBool,
+    /// Free space where the captures go.
+    pub space: SpaceProbe,
+    /// What keeps the daemon from working now (the job index cannot be
+    /// written, …), for `/healthz` and the log; `None` when all is well.
+    pub problem: Mutex<Option<String>>,
+}
+
+/// The free space of the data directory's filesystem, as an unprivileged
+/// writer sees it (`statvfs`'s available blocks).
+pub struct SpaceProbe {
+    path: std::path::PathBuf,
+    /// A stand-in for `statvfs`, so that a test can fill a disk it does not
+    /// have (set with [`SpaceProbe::replace`]).
+    stand_in: Mutex<Option<Box<dyn FnMut() -> u64 + Send>>>,
+}
+
+impl SpaceProbe {
+    /// The probe of `path`'s filesystem.
+    pub fn of(path: &std::path::Path) -> Self {
+        Self {
+            path: path.to_path_buf(),
+            stand_in: Mutex::new(None),
+        }
+    }
+
+    /// Bytes available now.
+    pub fn available(&self) -> std::io::Result<u64> {
+        if let Some(f) = self.stand_in.lock().expect("space lock").as_mut() {
+            return Ok(f());
+        }
+        fs4::available_space(&self.path)
+    }
+
+    /// Answers `f()` instead of asking the filesystem from now on (tests).
+    #[cfg(test)]
+    pub fn replace(&self, f: impl FnMut() -> u64 + Send + 'static) {
+        *self.stand_in.lock().expect("space lock") = Some(Box::new(f));
+    }
+}
+
+impl std::fmt::Debug for SpaceProbe {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SpaceProbe")
+            .field("path", &self.path)
+            .finish()
+    }
 }
 
 impl std::fmt::Debug for Daemon {
@@ -127,6 +173,7 @@ impl Daemon {
             &rig,
             config.calibration.clone(),
         );
+        let space = SpaceProbe::of(store.data_dir());
         let d = Arc::new(Self {
             config,
             store,
@@ -139,6 +186,8 @@ impl Daemon {
             metrics: Metrics::default(),
             heartbeat: Heartbeat::new(),
             shutting_down: AtomicBool::new(false),
+            space,
+            problem: Mutex::new(None),
         });
         d.heartbeat.beat();
         (d, rx)
@@ -253,6 +302,19 @@ impl Daemon {
         match r {
             Ok(job) => tracing::info!(job = %id, "job stopped: {}", job.state.as_str()),
             Err(e) => tracing::error!(job = %id, "could not record that the job stopped: {e}"),
+        }
+    }
+
+    /// Records what keeps the daemon from working (`None`: all is well
+    /// again), logging each change once.
+    pub fn set_problem(&self, problem: Option<String>) {
+        let mut p = self.problem.lock().expect("problem lock");
+        if *p != problem {
+            match &problem {
+                Some(what) => tracing::error!("{what}"),
+                None => tracing::info!("recovered: {}", p.as_deref().unwrap_or_default()),
+            }
+            *p = problem;
         }
     }
 

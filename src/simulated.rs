@@ -419,7 +419,8 @@ mod tests {
     #[test]
     fn the_daemon_core_does_not_know_the_simulation() {
         // Only this module, the configuration's validation of the mock_*
-        // keys and the benchmark commands name the simulated rig's crate.
+        // keys and the benchmark commands name the simulated rig's crate
+        // (test modules, `tests.rs`, build simulated rigs of their own).
         let src = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
         let mut stack = vec![src.clone()];
         let mut named = Vec::new();
@@ -428,9 +429,10 @@ mod tests {
                 let p = e.path();
                 if p.is_dir() {
                     stack.push(p);
-                } else if std::fs::read_to_string(&p)
-                    .unwrap()
-                    .contains(concat!("lamina_", "mock_hw"))
+                } else if !p.ends_with("tests.rs")
+                    && std::fs::read_to_string(&p)
+                        .unwrap()
+                        .contains(concat!("lamina_", "mock_hw"))
                 {
                     named.push(p.strip_prefix(&src).unwrap().display().to_string());
                 }

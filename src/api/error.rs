@@ -232,6 +232,11 @@ pub const ERROR_CODES: &[ErrorCode] = &[
         500,
         "the solver's results could not be written",
     ),
+    code(
+        "disk_full",
+        507,
+        "no room for the capture above `[store] reserve_mb`",
+    ),
     // Devices (lamina-drivers).
     code("device_not_found", 503, "no device matches the selector"),
     code(

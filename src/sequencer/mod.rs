@@ -22,6 +22,8 @@ mod job;
 pub mod lockstep;
 pub mod plan;
 pub mod solve;
+#[cfg(test)]
+mod tests;
 pub mod verify;
 
 use std::sync::Arc;
@@ -83,38 +85,69 @@ fn run_loop(
     wake: &std::sync::mpsc::Receiver<Wake>,
     solver: &solve::SolverHandle,
 ) {
+    let mut backoff: Option<Duration> = None;
     loop {
         daemon.heartbeat.beat();
         loop {
             if daemon.shutting_down.load(Ordering::SeqCst) {
                 return;
             }
-            match daemon.store.next_queued() {
-                Ok(Some(job)) => run_job(daemon, job, solver),
-                Ok(None) => break,
+            let outcome = daemon
+                .store
+                .next_queued()
+                .and_then(|job| job.map(|job| run_job(daemon, job, solver)).transpose());
+            match outcome {
+                Ok(Some(())) => {
+                    backoff = None;
+                    daemon.set_problem(None);
+                }
+                Ok(None) => {
+                    daemon.set_problem(None);
+                    break;
+                }
+                // The index cannot be read or written (a full disk, a
+                // damaged file): never retry in a tight loop. Wait, longer
+                // each time up to a minute, and say why meanwhile.
                 Err(e) => {
-                    tracing::error!("reading the job queue: {e}");
+                    let wait = backoff.map_or(Duration::from_secs(1), |b: Duration| {
+                        (b * 2).min(Duration::from_secs(60))
+                    });
+                    backoff = Some(wait);
+                    daemon.set_problem(Some(format!(
+                        "the job index cannot be used ({}: {e}); the queue waits, next try in {wait:?}",
+                        e.code()
+                    )));
                     break;
                 }
             }
             daemon.heartbeat.beat();
         }
-        match wake.recv_timeout(Duration::from_secs(1)) {
+        match wake.recv_timeout(backoff.unwrap_or(Duration::from_secs(1))) {
             Ok(Wake::Job) | Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
             Ok(Wake::Shutdown) | Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => return,
         }
     }
 }
 
-fn run_job(daemon: &Arc<Daemon>, job: JobRecord, solver: &solve::SolverHandle) {
+/// Runs `job`; an error is the job index failing to record its start
+/// (the job stays queued and the loop backs off).
+fn run_job(
+    daemon: &Arc<Daemon>,
+    job: JobRecord,
+    solver: &solve::SolverHandle,
+) -> Result<(), crate::store::StoreError> {
     let id = job.id.clone();
     let span = tracing::info_span!("job", job = %id, kind = job.kind.as_str());
     let _enter = span.enter();
     let cancel = daemon.cancel_flag(&id);
     // Only from `queued`: a cancel that got there first wins.
-    if let Err(e) = daemon.transition_from(&id, JobState::Queued, JobState::Running) {
-        tracing::info!("not started: {e}");
-        return;
+    match daemon.transition_from(&id, JobState::Queued, JobState::Running) {
+        Ok(_) => {}
+        Err(e @ crate::store::StoreError::InvalidTransition { .. }) => {
+            tracing::info!("not started: {e}");
+            return Ok(());
+        }
+        Err(e) => return Err(e),
     }
     tracing::info!("{} started", job.kind.as_str());
     if job.kind == JobKind::Calibration {
@@ -128,7 +161,7 @@ fn run_job(daemon: &Arc<Daemon>, job: JobRecord, solver: &solve::SolverHandle) {
             Err(stop) => stopped(daemon, &id, stop),
         }
         daemon.forget_cancel(&id);
-        return;
+        return Ok(());
     }
     let outcome = serde_json::from_value::<CaptureRequest>(job.request.clone())
         .map_err(|e| job_error("invalid_request", e.to_string()))
@@ -141,7 +174,7 @@ fn run_job(daemon: &Arc<Daemon>, job: JobRecord, solver: &solve::SolverHandle) {
         Ok((settings, pipeline)) => {
             if let Err(e) = daemon.transition(&id, JobState::Solving, None) {
                 tracing::error!("could not enter solving: {e}");
-                return;
+                return Ok(());
             }
             solver.submit(solve::SolveTask {
                 id: id.clone(),
@@ -156,6 +189,7 @@ fn run_job(daemon: &Arc<Daemon>, job: JobRecord, solver: &solve::SolverHandle) {
             daemon.forget_cancel(&id);
         }
     }
+    Ok(())
 }
 
 /// Records why job `id` stopped early.
@@ -164,7 +198,37 @@ fn stopped(daemon: &Daemon, id: &crate::store::JobId, stop: Stop) {
         Stop::Cancelled => daemon.end_stopped(id),
         Stop::Failed(e) => {
             tracing::warn!(code = %e.code, "job failed: {}", e.message);
-            let _ = daemon.transition(id, JobState::Failed, Some(e));
+            // A final state must not be lost: until the index takes it,
+            // the queue waits (backing off) and /healthz says why.
+            let mut wait = Duration::from_secs(1);
+            loop {
+                match daemon.transition(id, JobState::Failed, Some(e.clone())) {
+                    Ok(_) => break,
+                    Err(crate::store::StoreError::InvalidTransition { from, .. }) => {
+                        tracing::warn!("the job is {from} already; its failure is not recorded");
+                        break;
+                    }
+                    Err(w) => {
+                        daemon.set_problem(Some(format!(
+                            "cannot record that job {id} failed ({}: {w}); the queue waits, next try in {wait:?}",
+                            w.code()
+                        )));
+                        // Backing off in slices, so SIGTERM is not held up.
+                        let until = std::time::Instant::now() + wait;
+                        while std::time::Instant::now() < until
+                            && !daemon.shutting_down.load(Ordering::SeqCst)
+                        {
+                            std::thread::sleep(Duration::from_millis(100));
+                            daemon.heartbeat.beat();
+                        }
+                        if daemon.shutting_down.load(Ordering::SeqCst) {
+                            break;
+                        }
+                        wait = (wait * 2).min(Duration::from_secs(60));
+                    }
+                }
+            }
+            daemon.set_problem(None);
         }
     }
 }
@@ -187,6 +251,13 @@ fn capture(
 ) -> Result<Option<Pipeline>, Stop> {
     let id = &job.id;
     let rig = &daemon.rig;
+    // Room for the whole capture, before the rig is touched.
+    let frame_bytes = frame_bytes(rig.camera_resolution);
+    check_space(
+        daemon,
+        settings.frame_count() as u64 * frame_bytes + result_bytes(rig.resolution, settings),
+        "its frames and results",
+    )?;
     let mut leases = Leases::acquire(daemon, id.as_str())?;
     lockstep::check_paced_exposure(daemon, settings.exposure_us)?;
     let frame_timeout = Duration::from_micros(u64::from(settings.exposure_us))
@@ -281,7 +352,20 @@ fn capture(
                 reason: e.to_string(),
             })
     };
-    let (accepted, retakes) = take_stacks(daemon, &mut ls, &recorder, &stacks, &to_grid, settings)?;
+    let (accepted, retakes) =
+        match take_stacks(daemon, &mut ls, &recorder, &stacks, &to_grid, settings) {
+            Ok(taken) => taken,
+            Err(stop) => {
+                // The frames already handed over are written before the job's
+                // end is recorded (and before a stop moves its directory
+                // aside): the files never change after the state says the job
+                // ended.
+                drop(ls);
+                drop(leases);
+                let _ = recorder.finish();
+                return Err(stop);
+            }
+        };
     ls.stop()?;
     drop(ls);
     drop(leases);
@@ -304,7 +388,11 @@ fn take_stacks(
     let mut retakes = 0u32;
     let mut accepted = 0u32;
     let mut levels = verify::Levels::default();
+    let frame_bytes = frame_bytes(rig.camera_resolution);
     for stack in stacks {
+        // Never into the reserve: the index must be able to say how the
+        // job ended.
+        check_space(daemon, stack.len() as u64 * frame_bytes, "the next stack")?;
         'attempt: loop {
             let mut taken: Vec<Taken> = Vec::with_capacity(stack.len());
             let mut rejection: Option<String> = None;
@@ -432,6 +520,50 @@ fn finish(
         .map_err(|e| job_error(e.code(), e.to_string()))?;
     tracing::info!(frames = accepted, retakes, "capture complete");
     Ok(pipeline)
+}
+
+/// Bytes one stored frame of a `camera`-sized sensor takes (16-bit TIFF,
+/// uncompressed, plus its header).
+fn frame_bytes(camera: (u32, u32)) -> u64 {
+    u64::from(camera.0) * u64::from(camera.1) * 2 + 4096
+}
+
+/// A generous estimate of what a capture's solve writes on a `grid`:
+/// up to eight slices as 32-bit TIFF and PNG, the thickness map and the
+/// depth profile; nothing when the solve is skipped.
+fn result_bytes(grid: (u32, u32), settings: &CaptureSettings) -> u64 {
+    if settings.solve.is_none() {
+        return 0;
+    }
+    let plane = u64::from(grid.0) * u64::from(grid.1) * 4;
+    10 * 2 * plane + (1 << 20)
+}
+
+/// Fails with `disk_full` unless `needed` bytes fit on the data
+/// directory's filesystem above `[store] reserve_mb`.
+fn check_space(daemon: &Daemon, needed: u64, what: &str) -> Result<(), Stop> {
+    let available = match daemon.space.available() {
+        Ok(a) => a,
+        Err(e) => {
+            tracing::warn!("cannot tell the free space of the data directory: {e}");
+            return Ok(());
+        }
+    };
+    let reserve = daemon.config.store.reserve_mb << 20;
+    if available >= reserve.saturating_add(needed) {
+        return Ok(());
+    }
+    let mib = |b: u64| b as f64 / f64::from(1u32 << 20);
+    Err(job_error(
+        "disk_full",
+        format!(
+            "{what} need {:.1} MiB on top of the {} MiB reserve, and {:.1} MiB are free in {}: free some space (or lower [store] reserve_mb)",
+            mib(needed),
+            daemon.config.store.reserve_mb,
+            mib(available),
+            daemon.store.data_dir().display()
+        ),
+    ))
 }
 
 /// The brightness of a shot as verified (on the projector grid when it was
