@@ -85,6 +85,25 @@ pub struct ServerConfig {
     pub auth_reads: bool,
     /// Largest accepted request body, bytes.
     pub max_body_bytes: usize,
+    /// Most HTTP connections open at once. Over it, the connection idle the
+    /// longest (no request under way) is closed to make room; when every one
+    /// has a request under way, the new one gets a 503 and is closed.
+    pub max_connections: usize,
+    /// A connection must send complete request headers within this many ms
+    /// of opening, or of the end of its previous answer (so an idle
+    /// keep-alive connection is closed after it too).
+    pub header_timeout_ms: u64,
+    /// A request body that stops arriving, or an answer the client stops
+    /// reading, for this many ms ends its connection.
+    pub stall_timeout_ms: u64,
+    /// On SIGTERM, requests under way get this many ms to finish (event
+    /// streams end at once); the connections left then are dropped.
+    pub shutdown_timeout_ms: u64,
+    /// Host names accepted in the `Host` header besides loopback ones
+    /// (`localhost`, `127.0.0.1`, `[::1]`) when listening on loopback, e.g.
+    /// the name a reverse proxy on this machine passes on. Other names are
+    /// refused (421), against DNS rebinding from a browser.
+    pub allowed_hosts: Vec<String>,
 }
 
 impl Default for ServerConfig {
@@ -95,6 +114,11 @@ impl Default for ServerConfig {
             token_file: None,
             auth_reads: false,
             max_body_bytes: 64 * 1024,
+            max_connections: 256,
+            header_timeout_ms: 10_000,
+            stall_timeout_ms: 60_000,
+            shutdown_timeout_ms: 3_000,
+            allowed_hosts: Vec::new(),
         }
     }
 }
@@ -235,6 +259,9 @@ impl Default for RigConfig {
     }
 }
 
+/// The largest `[server] max_connections`.
+pub const MAX_CONNECTIONS_LIMIT: usize = 16_384;
+
 /// The values of `[rig] mock_camera`.
 pub const MOCK_CAMERAS: [&str; 2] = ["mock", "aravis-fake"];
 
@@ -310,6 +337,7 @@ impl Config {
         if self.server.max_body_bytes < 1024 {
             bail!("[server] max_body_bytes must be at least 1024");
         }
+        self.validate_server_limits()?;
         if !self.rig.mock && (self.rig.projector.is_none() || self.rig.camera.is_none()) {
             bail!(
                 "[rig] needs projector and camera selectors, or mock = true for the simulated rig"
@@ -343,6 +371,39 @@ impl Config {
             .to_medium()
             .validate()
             .map_err(|e| anyhow::anyhow!("[medium] {e}"))?;
+        Ok(())
+    }
+
+    /// `[server]`: the connection limit, the timeouts and the allowed hosts.
+    fn validate_server_limits(&self) -> Result<()> {
+        let s = &self.server;
+        if !(1..=MAX_CONNECTIONS_LIMIT).contains(&s.max_connections) {
+            bail!(
+                "[server] max_connections must be 1 to {MAX_CONNECTIONS_LIMIT} (and below the file-descriptor limit, LimitNOFILE= in the unit)"
+            );
+        }
+        if !(100..=600_000).contains(&s.header_timeout_ms) {
+            bail!("[server] header_timeout_ms must be 100 to 600000 ms");
+        }
+        if !(100..=3_600_000).contains(&s.stall_timeout_ms) {
+            bail!("[server] stall_timeout_ms must be 100 to 3600000 ms");
+        }
+        if s.shutdown_timeout_ms > 20_000 {
+            bail!(
+                "[server] shutdown_timeout_ms must be at most 20000 ms (systemd's TimeoutStopSec=30 must cover it and the devices' close)"
+            );
+        }
+        for h in &s.allowed_hosts {
+            let ok = !h.is_empty()
+                && h.len() <= 253
+                && h.bytes()
+                    .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'.');
+            if !ok {
+                bail!(
+                    "[server] allowed_hosts: '{h}' is not a host name (letters, digits, '-' and '.'; no port)"
+                );
+            }
+        }
         Ok(())
     }
 
@@ -604,6 +665,26 @@ mod tests {
             ("[rig]\nprojector = \"mock\"\n", "camera"),
             ("[rig]\nmock = true\n[server]\ntoken = \"short\"\n", "token"),
             ("[rig]\nmock = true\n[medium]\nq = 1.5\n", "medium"),
+            (
+                "[rig]\nmock = true\n[server]\nmax_connections = 0\n",
+                "max_connections",
+            ),
+            (
+                "[rig]\nmock = true\n[server]\nheader_timeout_ms = 0\n",
+                "header_timeout_ms",
+            ),
+            (
+                "[rig]\nmock = true\n[server]\nstall_timeout_ms = 10\n",
+                "stall_timeout_ms",
+            ),
+            (
+                "[rig]\nmock = true\n[server]\nshutdown_timeout_ms = 60000\n",
+                "shutdown_timeout_ms",
+            ),
+            (
+                "[rig]\nmock = true\n[server]\nallowed_hosts = [\"lab:7878\"]\n",
+                "allowed_hosts",
+            ),
             (
                 "[rig]\nmock = true\nmock_camera = \"webcam\"\n",
                 "mock_camera",

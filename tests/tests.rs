@@ -16,3 +16,4 @@ mod dlp_capture;
 #[cfg(feature = "dlp-usb")]
 mod dlp_replay;
 mod hardware;
+mod hostile;

@@ -88,6 +88,12 @@ impl From<JsonRejection> for ApiError {
 
 impl From<PathRejection> for ApiError {
     fn from(r: PathRejection) -> Self {
+        // A route without the parameters its handler wants is a bug of
+        // ours (500); anything else is the client's path (not UTF-8 once
+        // percent-decoded, not a number where one is expected).
+        if r.status().is_server_error() {
+            return Self::internal(r.body_text());
+        }
         Self::new(StatusCode::BAD_REQUEST, "invalid_path", r.body_text())
     }
 }
@@ -161,6 +167,16 @@ pub const ERROR_CODES: &[ErrorCode] = &[
         "the route needs `Authorization: Bearer <token>`",
     ),
     code("wrong_token", 401, "the bearer token is not the daemon's"),
+    code(
+        "host_not_allowed",
+        421,
+        "the `Host` header names another machine (on a loopback listener)",
+    ),
+    code(
+        "too_many_connections",
+        503,
+        "`[server] max_connections` are all busy with requests",
+    ),
     code(
         "shutting_down",
         503,

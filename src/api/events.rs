@@ -6,9 +6,11 @@
 //!
 //! Live delivery and replay are one loop: read what is new from the store,
 //! send it, then wait for the daemon's notification that this job has more.
+//! On shutdown the stream ends with a `shutdown` event.
 
 use std::convert::Infallible;
 use std::sync::Arc;
+use std::sync::atomic::Ordering;
 use std::time::Duration;
 
 use axum::extract::{Path, Query, State};
@@ -66,6 +68,17 @@ fn to_sse(e: &Event) -> Result<SseEvent, Infallible> {
         .id(e.seq.to_string())
         .event(e.kind.clone())
         .data(data.to_string()))
+}
+
+/// The last event of a stream the daemon's shutdown ends: no id (a client
+/// resuming after it gets everything after the last stored event).
+fn shutdown_event() -> Result<SseEvent, Infallible> {
+    Ok(SseEvent::default().event("shutdown").data(
+        serde_json::json!({
+            "message": "the daemon is shutting down; reconnect with Last-Event-ID once it is back"
+        })
+        .to_string(),
+    ))
 }
 
 /// Stream a capture's events.
@@ -159,9 +172,18 @@ fn stream_of(
             if final_before {
                 return None;
             }
+            // The daemon is stopping (`lamina serve` announces it on the
+            // notify channel once the flag is set): after what is stored,
+            // say so and end, so the server's shutdown is not held up; the
+            // client resumes with `Last-Event-ID` once the daemon is back.
+            if c.daemon.shutting_down.load(Ordering::SeqCst) {
+                c.finished = true;
+                return Some((stream::iter(vec![shutdown_event()]), c));
+            }
             loop {
                 match tokio::time::timeout(Duration::from_secs(5), c.rx.recv()).await {
                     Ok(Ok(job)) if job == c.id.as_str() => break,
+                    Ok(Ok(_)) if c.daemon.shutting_down.load(Ordering::SeqCst) => break,
                     Ok(Ok(_)) => continue,
                     // Lagged: we may have missed our job's news; re-read.
                     Ok(Err(broadcast::error::RecvError::Lagged(_))) => break,

@@ -90,10 +90,14 @@ pub fn router(daemon: Arc<Daemon>) -> Router {
             "/metrics",
             get(|| async { axum::response::Redirect::permanent("/api/v1/metrics") }),
         );
-    Router::new()
+    let mut app = Router::new()
         .merge(mutating)
         .merge(reads)
         .merge(open)
+        // Every route's path parameters are checked (valid UTF-8 once
+        // percent-decoded) before its handler, so a bad one is a JSON 400
+        // whatever extractor the handler uses.
+        .route_layer(middleware::from_fn(check_path_params))
         .fallback(|| async { ApiError::not_found("no such route") })
         .method_not_allowed_fallback(|| async {
             ApiError::new(
@@ -103,8 +107,128 @@ pub fn router(daemon: Arc<Daemon>) -> Router {
             )
         })
         .layer(DefaultBodyLimit::max(daemon.config.server.max_body_bytes))
-        .layer(tower_http::trace::TraceLayer::new_for_http())
+        // Before any route reads a byte of the body.
+        .layer(middleware::from_fn_with_state(
+            daemon.clone(),
+            refuse_oversized_body,
+        ));
+    if daemon.config.server.listen.ip().is_loopback() {
+        // Outermost: a page a browser loaded from another name (DNS
+        // rebinding) never reaches a route.
+        app = app.layer(middleware::from_fn_with_state(
+            daemon.clone(),
+            require_local_host,
+        ));
+    }
+    app.layer(tower_http::trace::TraceLayer::new_for_http())
         .with_state(daemon)
+}
+
+/// 400 `invalid_path` (JSON) for a path parameter that is not UTF-8 once
+/// percent-decoded (`/captures/%FF`), before any handler's own extractor
+/// could answer in plain text.
+async fn check_path_params(
+    params: Result<Path<Vec<(String, String)>>, axum::extract::rejection::PathRejection>,
+    req: Request,
+    next: Next,
+) -> Response {
+    use axum::extract::rejection::PathRejection;
+    match params {
+        Ok(_) | Err(PathRejection::MissingPathParams(_)) => next.run(req).await,
+        Err(e) => ApiError::from(e).into_response(),
+    }
+}
+
+/// 413 `body_too_large` for a request whose `Content-Length` is over
+/// `[server] max_body_bytes`, at once: the body is never waited for (a
+/// client that declares 10 MB and sends nothing is answered, not kept).
+async fn refuse_oversized_body(State(d): State<Arc<Daemon>>, req: Request, next: Next) -> Response {
+    let limit = d.config.server.max_body_bytes;
+    let declared = req
+        .headers()
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.trim().parse::<u64>().ok());
+    match declared {
+        Some(n) if n > limit as u64 => {
+            let mut r = ApiError::coded(
+                "body_too_large",
+                format!(
+                    "the request body is declared as {n} bytes; [server] max_body_bytes is {limit}"
+                ),
+            )
+            .into_response();
+            // The body is left unread: the connection cannot carry another request.
+            r.headers_mut()
+                .insert(header::CONNECTION, HeaderValue::from_static("close"));
+            r
+        }
+        _ => next.run(req).await,
+    }
+}
+
+/// On a loopback listener, 421 `host_not_allowed` unless the request names
+/// this machine: `localhost` (or a `*.localhost` name), a loopback address,
+/// or one of `[server] allowed_hosts`. A browser page served from a name
+/// that was re-pointed at 127.0.0.1 (DNS rebinding) sends its own name as
+/// `Host`, so it cannot read the API. A request without `Host` (HTTP/1.0
+/// tools; no browser) is let through.
+async fn require_local_host(State(d): State<Arc<Daemon>>, req: Request, next: Next) -> Response {
+    let allowed = &d.config.server.allowed_hosts;
+    let header = req.headers().get(header::HOST).map(|v| v.to_str().ok());
+    let authority = req.uri().authority().map(|a| a.as_str());
+    let refused = match (header, authority) {
+        (Some(None), _) => Some("(not ASCII)".to_string()),
+        (Some(Some(h)), _) if !is_local_host(h, allowed) => Some(h.to_string()),
+        (_, Some(a)) if !is_local_host(a, allowed) => Some(a.to_string()),
+        _ => None,
+    };
+    let Some(host) = refused else {
+        return next.run(req).await;
+    };
+    let host: String = host.chars().take(100).collect();
+    ApiError::new(
+        StatusCode::MISDIRECTED_REQUEST,
+        "host_not_allowed",
+        format!(
+            "Host '{host}' is not this daemon's: on a loopback address it answers for localhost, 127.0.0.1 and [::1] only (add a reverse proxy's name to [server] allowed_hosts)"
+        ),
+    )
+    .into_response()
+}
+
+/// Whether `authority` (`name[:port]`, `[v6]:port`) names the loopback
+/// interface or one of `allowed` (case-insensitive).
+fn is_local_host(authority: &str, allowed: &[String]) -> bool {
+    let authority = authority.trim();
+    let name = if let Some(rest) = authority.strip_prefix('[') {
+        match rest.split_once(']') {
+            Some((v6, port)) if port.is_empty() || port.strip_prefix(':').is_some() => v6,
+            _ => return false,
+        }
+    } else {
+        match authority.rsplit_once(':') {
+            Some((name, port)) if port.bytes().all(|b| b.is_ascii_digit()) => name,
+            Some(_) => return false,
+            None => authority,
+        }
+    };
+    let name = name.strip_suffix('.').unwrap_or(name);
+    if name.is_empty() {
+        return false;
+    }
+    if let Ok(ip) = name.parse::<std::net::IpAddr>() {
+        return match ip {
+            std::net::IpAddr::V6(v6) => {
+                v6.is_loopback() || v6.to_ipv4_mapped().is_some_and(|v4| v4.is_loopback())
+            }
+            v4 => v4.is_loopback(),
+        };
+    }
+    let lower = name.to_ascii_lowercase();
+    lower == "localhost"
+        || lower.ends_with(".localhost")
+        || allowed.iter().any(|a| a.eq_ignore_ascii_case(&lower))
 }
 
 /// Compares in time independent of where the strings differ.
@@ -119,11 +243,15 @@ async fn require_token(State(d): State<Arc<Daemon>>, req: Request, next: Next) -
     let Some(want) = d.token.as_deref() else {
         return next.run(req).await;
     };
+    // RFC 9110 §11.1: the scheme is case-insensitive (`bearer`, `BEARER`),
+    // one or more spaces before the credentials.
     let got = req
         .headers()
         .get(header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.strip_prefix("Bearer "));
+        .and_then(|v| v.trim_start().split_once(' '))
+        .filter(|(scheme, _)| scheme.eq_ignore_ascii_case("bearer"))
+        .map(|(_, token)| token);
     match got {
         Some(t) if constant_time_eq(t.trim().as_bytes(), want.as_bytes()) => next.run(req).await,
         other => {
@@ -767,8 +895,15 @@ async fn get_slice(
     Path((id, file)): Path<(String, String)>,
 ) -> Result<Response, ApiError> {
     let r = load(&d, &id).await?;
+    // The index in plain decimal, as the links spell it: `0`, `12`; never
+    // `+0`, `00` or ` 1`, so each slice has one name.
     let (index, ext) = file
         .split_once('.')
+        .filter(|(i, _)| {
+            !i.is_empty()
+                && i.bytes().all(|b| b.is_ascii_digit())
+                && (i.len() == 1 || !i.starts_with('0'))
+        })
         .and_then(|(i, e)| i.parse::<u32>().ok().map(|i| (i, e)))
         .ok_or_else(|| {
             ApiError::not_found(format!("'{file}' is not <index>.tiff or <index>.png"))
@@ -896,6 +1031,10 @@ pub struct Health {
     pub status: String,
     /// Whether the sequencer thread showed life in the last 30 s.
     pub sequencer_alive: bool,
+    /// What keeps the daemon from working, when something does (the job
+    /// index cannot be written, …): the status is then `degraded`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub problem: Option<String>,
     /// Software version.
     pub version: String,
 }
@@ -904,15 +1043,18 @@ pub struct Health {
 #[utoipa::path(get, path = "/api/v1/healthz", responses((status = 200, body = Health), (status = 503, body = Health)))]
 async fn healthz(State(d): State<Arc<Daemon>>) -> (StatusCode, Json<Health>) {
     let alive = d.heartbeat.age() < std::time::Duration::from_secs(30);
+    let problem = d.problem.lock().unwrap_or_else(|p| p.into_inner()).clone();
+    let ok = alive && problem.is_none();
     (
-        if alive {
+        if ok {
             StatusCode::OK
         } else {
             StatusCode::SERVICE_UNAVAILABLE
         },
         Json(Health {
-            status: if alive { "ok" } else { "degraded" }.into(),
+            status: if ok { "ok" } else { "degraded" }.into(),
             sequencer_alive: alive,
+            problem,
             version: env!("CARGO_PKG_VERSION").into(),
         }),
     )
