@@ -361,6 +361,16 @@ fn cancel_raced_against_the_capture_always_agrees_with_the_files() {
     assert!(seen.keys().any(|(_, s)| s == "cancelled"), "{seen:?}");
 }
 
+/// The roles of the rig's devices in a `GET /api/v1/devices` answer.
+fn device_roles(devices: &Value) -> Vec<&str> {
+    devices["devices"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|d| d["role"].as_str().unwrap())
+        .collect()
+}
+
 #[test]
 fn injected_faults_end_in_a_retake_or_a_clear_failure() {
     let tmp = tempfile::tempdir().unwrap();
@@ -522,12 +532,7 @@ fn openapi_metrics_devices_and_listing_answer() {
     let devices = served.get_json("/api/v1/devices");
     assert_eq!(devices["resolution"], serde_json::json!([96, 96]));
     // Projector, camera and the simulated rig's white reference target.
-    let roles: Vec<&str> = devices["devices"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|d| d["role"].as_str().unwrap())
-        .collect();
+    let roles = device_roles(&devices);
     assert_eq!(roles, ["projector", "camera", "reference"], "{devices}");
     // Discovery covers every backend lamina knows, built in or not; one that
     // is not built in says which feature builds it.
@@ -952,12 +957,7 @@ fn a_trigger_controller_fires_each_exposure_of_a_hardware_triggered_camera() {
         &["--config", config.to_str().unwrap()],
     );
     let devices = served.get_json("/api/v1/devices");
-    let roles: Vec<&str> = devices["devices"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|d| d["role"].as_str().unwrap())
-        .collect();
+    let roles = device_roles(&devices);
     assert_eq!(
         roles,
         ["projector", "camera", "trigger", "stage", "reference"],

@@ -388,10 +388,6 @@ mod tests {
         }
     }
 
-    fn to_pattern(c: CheckerPattern) -> Pattern {
-        Pattern::Checker(c)
-    }
-
     /// Two-layer scenes at σ = 4 (T = 5 and 15) with camera noise: clean
     /// frames pass at every one of the 54 transitions, and a frame of the
     /// previous pattern (one-frame lag) is caught at every transition where
@@ -427,8 +423,8 @@ mod tests {
             .unwrap();
             let mut caught = 0;
             for k in 1..plan.len() {
-                let cur = to_pattern(plan[k]);
-                let prev = to_pattern(plan[k - 1]);
+                let cur = Pattern::Checker(plan[k]);
+                let prev = Pattern::Checker(plan[k - 1]);
                 let mut v = Verifier::new();
                 let clean = frame_of(&renders[k], 5);
                 assert_eq!(
@@ -495,7 +491,7 @@ mod tests {
             (20, [7, 7], 96, 64),
             (5, [-2, 3], 17, 9),
         ] {
-            let p = to_pattern(CheckerPattern {
+            let p = Pattern::Checker(CheckerPattern {
                 pitch_px: pitch,
                 shift_px: shift,
             });
@@ -553,7 +549,7 @@ mod tests {
                 lamina_pattern::diagonal_shifts(p, 3)
                     .into_iter()
                     .map(|s| {
-                        to_pattern(CheckerPattern {
+                        Pattern::Checker(CheckerPattern {
                             pitch_px: p,
                             shift_px: s,
                         })
