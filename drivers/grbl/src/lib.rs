@@ -1,0 +1,1 @@
+//! lamina's `grbl` stage backend (work in progress).

@@ -1,0 +1,1 @@
+//! Stitched mosaics of scan tiles (work in progress).
