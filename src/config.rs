@@ -540,12 +540,30 @@ impl Config {
         if let Some(f) = &self.server.token_file {
             let text = std::fs::read_to_string(f)
                 .with_context(|| format!("reading token file {}", f.display()))?;
+            if let Some(warning) = exposed_secret(f) {
+                tracing::warn!("{warning}");
+            }
             let t = text.lines().next().unwrap_or("").trim().to_string();
             check_token(&t).with_context(|| format!("token file {}", f.display()))?;
             return Ok(Some(t));
         }
         Ok(None)
     }
+}
+
+/// A warning if the secret in `path` can be read or changed by anyone but
+/// its owner (group or other permission bits set): it is still used, as
+/// `ssh` would refuse to, but the operator is told how to fix it.
+pub fn exposed_secret(path: &std::path::Path) -> Option<String> {
+    use std::os::unix::fs::PermissionsExt;
+    let mode = std::fs::metadata(path).ok()?.permissions().mode() & 0o777;
+    (mode & 0o077 != 0).then(|| {
+        format!(
+            "the token file {} has mode {mode:03o}: other users of this machine can read the API token; `chmod 600 {}`",
+            path.display(),
+            path.display()
+        )
+    })
 }
 
 /// A token is 16 to 256 visible ASCII characters.
@@ -581,6 +599,38 @@ pub fn default_data_dir() -> PathBuf {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_token_file_others_can_read_is_warned_about() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("token");
+        std::fs::write(&path, "0123456789abcdef0123\n").unwrap();
+        for (mode, warned) in [
+            (0o600, false),
+            (0o400, false),
+            (0o640, true),
+            (0o644, true),
+            (0o606, true),
+        ] {
+            std::fs::set_permissions(&path, std::fs::Permissions::from_mode(mode)).unwrap();
+            let warning = exposed_secret(&path);
+            assert_eq!(warning.is_some(), warned, "mode {mode:o}: {warning:?}");
+            if let Some(w) = warning {
+                assert!(
+                    w.contains(&format!("{mode:03o}")) && w.contains("chmod 600"),
+                    "{w}"
+                );
+            }
+        }
+        let mut config = Config::default();
+        config.server.token_file = Some(path.clone());
+        // Still used: the warning is the operator's to act on.
+        assert_eq!(
+            config.token().unwrap().as_deref(),
+            Some("0123456789abcdef0123")
+        );
+    }
 
     #[test]
     fn the_example_parses_and_matches_the_defaults_it_documents() {

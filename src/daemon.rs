@@ -1,12 +1,13 @@
 //! The daemon's shared state: the store, the rig, the wake-up channel of the
-//! sequencer thread, live-event notification for SSE clients, cancellation
-//! flags, metrics and the sequencer's heartbeat (which gates the systemd
-//! watchdog).
+//! sequencer thread, the shutdown signal, cancellation flags, metrics and
+//! the sequencer's heartbeat (which gates the systemd watchdog).
 //!
 //! The store is the single source of truth: every state change and event is
-//! written there first, then announced on `notify` (a job id only). SSE
-//! clients read what is new from the store, so a live stream and a replay
-//! with `Last-Event-ID` are the same code and cannot disagree.
+//! written there first, and the store itself then publishes it to live
+//! followers ([`Store::subscribe`]). An event stream replays the backlog
+//! from the database once and then follows that in-memory broadcast, so a
+//! follower never holds the database while the rig and the solver write to
+//! it.
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -15,7 +16,7 @@ use std::time::Instant;
 
 use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::histogram::Histogram;
-use tokio::sync::broadcast;
+use tokio::sync::watch;
 
 use crate::config::Config;
 use crate::rig::Rig;
@@ -95,8 +96,9 @@ pub struct Daemon {
     pub token: Option<String>,
     /// Wakes the sequencer.
     wake: Mutex<std::sync::mpsc::Sender<Wake>>,
-    /// Announces that a job has new events (job id).
-    pub notify: broadcast::Sender<String>,
+    /// `true` once the daemon is stopping: what async waiters (event
+    /// streams, a calibration request waiting for its job) watch.
+    stopping: watch::Sender<bool>,
     cancels: Mutex<HashMap<String, Arc<AtomicBool>>>,
     /// Counters.
     pub metrics: Metrics,
@@ -167,7 +169,6 @@ impl Daemon {
         token: Option<String>,
     ) -> (Arc<Self>, std::sync::mpsc::Receiver<Wake>) {
         let (tx, rx) = std::sync::mpsc::channel();
-        let (notify, _) = broadcast::channel(1024);
         let calibrations = crate::calibration::Calibrations::open(
             store.data_dir(),
             &rig,
@@ -181,7 +182,7 @@ impl Daemon {
             calibrations,
             token,
             wake: Mutex::new(tx),
-            notify,
+            stopping: watch::channel(false).0,
             cancels: Mutex::new(HashMap::new()),
             metrics: Metrics::default(),
             heartbeat: Heartbeat::new(),
@@ -201,9 +202,7 @@ impl Daemon {
     /// Writes an event and announces it.
     pub fn event(&self, id: &JobId, kind: &str, data: serde_json::Value) {
         match self.store.append_event(id, kind, &data) {
-            Ok(_) => {
-                let _ = self.notify.send(id.to_string());
-            }
+            Ok(_) => {}
             Err(e) => tracing::error!(job = %id, "could not record event {kind}: {e}"),
         }
     }
@@ -215,9 +214,7 @@ impl Daemon {
         to: JobState,
         error: Option<JobError>,
     ) -> crate::store::Result<JobRecord> {
-        let r = self.store.transition(id, to, error);
-        let _ = self.notify.send(id.to_string());
-        r
+        self.store.transition(id, to, error)
     }
 
     /// Changes a job's state from `from` only (see
@@ -229,9 +226,7 @@ impl Daemon {
         from: JobState,
         to: JobState,
     ) -> crate::store::Result<JobRecord> {
-        let r = self.store.transition_from(id, from, to, None);
-        let _ = self.notify.send(id.to_string());
-        r
+        self.store.transition_from(id, from, to, None)
     }
 
     /// Finishes job `id` as `done` with `result` (a calibration's
@@ -241,9 +236,7 @@ impl Daemon {
         id: &JobId,
         result: &serde_json::Value,
     ) -> crate::store::Result<JobRecord> {
-        let r = self.store.complete(id, result);
-        let _ = self.notify.send(id.to_string());
-        r
+        self.store.complete(id, result)
     }
 
     /// The cancellation flag of a job (created on first use).
@@ -259,6 +252,22 @@ impl Daemon {
     /// Asks a running job to stop.
     pub fn request_cancel(&self, id: &JobId) {
         self.cancel_flag(id).store(true, Ordering::SeqCst);
+    }
+
+    /// The daemon is stopping: no new captures, every running job is
+    /// interrupted, the sequencer is woken to stop, and every async waiter
+    /// (event streams) sees it.
+    pub fn begin_shutdown(&self) {
+        self.shutting_down.store(true, Ordering::SeqCst);
+        self.interrupt_all();
+        self.wake(Wake::Shutdown);
+        self.stopping.send_replace(true);
+    }
+
+    /// Resolves once [`begin_shutdown`](Self::begin_shutdown) was called.
+    pub async fn stopped(&self) {
+        let mut rx = self.stopping.subscribe();
+        let _ = rx.wait_for(|stopping| *stopping).await;
     }
 
     /// Sets every running job's cancellation flag (shutdown); the jobs end
@@ -298,7 +307,6 @@ impl Daemon {
             }
             (state, error) => self.store.transition(id, state, error),
         };
-        let _ = self.notify.send(id.to_string());
         match r {
             Ok(job) => tracing::info!(job = %id, "job stopped: {}", job.state.as_str()),
             Err(e) => tracing::error!(job = %id, "could not record that the job stopped: {e}"),

@@ -24,6 +24,7 @@ mod devices;
 mod progress;
 mod rig;
 mod sequencer;
+mod server;
 mod simulated;
 mod store;
 

@@ -321,6 +321,162 @@ fn sigterm_with_followers_and_half_sent_requests_exits_within_five_seconds() {
     assert_eq!(status["state"], "interrupted", "{status}");
 }
 
+/// Opens an event stream of `id` on a raw connection and reads its head.
+fn attach(addr: SocketAddr, id: &str) -> BufReader<TcpStream> {
+    let mut s = connect(addr);
+    s.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
+    write!(
+        s,
+        "GET /api/v1/captures/{id}/events HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n"
+    )
+    .unwrap();
+    let mut r = BufReader::new(s);
+    let mut status = String::new();
+    r.read_line(&mut status).unwrap();
+    assert!(status.starts_with("HTTP/1.1 200"), "{status:?}");
+    loop {
+        let mut line = String::new();
+        r.read_line(&mut line).unwrap();
+        if line == "\r\n" {
+            break;
+        }
+    }
+    r
+}
+
+/// The SSE ids of a stream read to its end.
+fn event_ids(mut r: BufReader<TcpStream>) -> Vec<u64> {
+    let mut text = String::new();
+    let _ = r.read_to_string(&mut text);
+    text.lines()
+        .filter_map(|l| l.strip_prefix("id: "))
+        .map(|v| v.trim().parse().unwrap())
+        .collect()
+}
+
+/// One figure of `GET /api/v1/metrics`.
+fn metric(served: &Served, name: &str) -> f64 {
+    let text = reqwest::blocking::get(format!("{}/api/v1/metrics", served.base))
+        .unwrap()
+        .text()
+        .unwrap();
+    text.lines()
+        .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no {name} in\n{text}"))
+}
+
+/// 100 followers of a running capture get every event, in order, and what
+/// they cost the job index does not grow with the events: each reads the
+/// stored backlog once when it attaches, then follows the in-memory
+/// broadcast (the audit's 500 followers made the solve 3× slower because
+/// each one re-read the database on every event).
+#[test]
+fn event_followers_read_the_database_once_not_once_per_event() {
+    let tmp = tempfile::tempdir().unwrap();
+    let served = Served::start(&tmp.path().join("cache"), &tmp.path().join("data"), &[]);
+    let addr = addr_of(&served);
+    let id = served.start_capture(r#"{"solve": {"skip": true}}"#);
+    wait_running(&served, &id);
+    let before = metric(&served, "lamina_store_event_reads");
+    let followers: Vec<_> = (0..100)
+        .map(|_| {
+            let r = attach(addr, &id);
+            std::thread::spawn(move || event_ids(r))
+        })
+        .collect();
+    let streams: Vec<Vec<u64>> = followers.into_iter().map(|f| f.join().unwrap()).collect();
+    let status = served.wait(&id);
+    assert_eq!(status["state"], "done", "{status}");
+    let reads = metric(&served, "lamina_store_event_reads") - before;
+    // The whole log, replayed once after the end.
+    let all = event_ids(attach(addr, &id));
+    assert!(all.len() > 54, "{} events", all.len());
+    for (i, ids) in streams.iter().enumerate() {
+        assert!(!ids.is_empty(), "follower {i} got nothing");
+        assert!(
+            ids.windows(2).all(|w| w[0] < w[1]),
+            "follower {i}: out of order {ids:?}"
+        );
+        // From where it joined to the end, nothing missing.
+        let from = all.iter().position(|s| *s == ids[0]).unwrap();
+        assert_eq!(ids[..], all[from..], "follower {i} missed events");
+    }
+    eprintln!(
+        "100 followers of a capture of {} events: {reads} reads of stored events",
+        all.len()
+    );
+    assert!(
+        reads <= 2.0 * 100.0 + 2.0,
+        "{reads} reads of stored events for 100 followers: followers re-read the database"
+    );
+}
+
+/// Request bodies are JSON objects, and so is every struct inside them: the
+/// audit's `[[3,4],3,5000,1.0,"x"]` started a capture with its fields taken
+/// by position (getting around "unknown fields refused"). Refused with 422
+/// `invalid_request` naming the place, and no job is created.
+#[test]
+fn json_arrays_are_refused_where_objects_are_required() {
+    let tmp = tempfile::tempdir().unwrap();
+    let served = Served::start(&tmp.path().join("cache"), &tmp.path().join("data"), &[]);
+    let token = served.token.clone();
+    for (route, body, place) in [
+        ("/api/v1/captures", r#"[[3,4],3,5000,1.0,"x"]"#, ""),
+        ("/api/v1/captures", r#"{"solve": [true]}"#, "solve"),
+        (
+            "/api/v1/captures",
+            r#"{"solve": [[5.0, 15.0], "hfi"]}"#,
+            "solve",
+        ),
+        ("/api/v1/calibrations", r#"["align"]"#, ""),
+        ("/api/v1/captures", "42", ""),
+    ] {
+        let (status, v) = served.post_raw(route, body, Some(&token));
+        assert_eq!(status, 422, "{route} {body}: {v}");
+        assert_eq!(v["error"], "invalid_request", "{route} {body}: {v}");
+        let message = v["message"].as_str().unwrap();
+        assert!(
+            message.contains("expected a JSON object"),
+            "{route} {body}: {message}"
+        );
+        assert!(message.starts_with(place), "{route} {body}: {message}");
+    }
+    let jobs = served.get_json("/api/v1/jobs");
+    assert_eq!(jobs["total"], 0, "a refused body created a job: {jobs}");
+    // The same fields as an object are taken.
+    let id = served.start_capture(r#"{"pitches": [3, 4], "solve": {"skip": true}}"#);
+    assert_eq!(served.wait(&id)["state"], "done");
+}
+
+/// A capture whose directory is deleted behind the daemon's back keeps its
+/// record, but says so: its status carries `capture_deleted`, and its
+/// frames and slices are 410 with that code, not a `done` with dead links.
+#[test]
+fn a_capture_deleted_behind_the_daemons_back_says_so() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    let served = Served::start(&tmp.path().join("cache"), &data, &[]);
+    let id = served.start_capture(r#"{"solve": {"depths": [5.0]}}"#);
+    assert_eq!(served.wait(&id)["state"], "done");
+    let (status, _) = served.get(&format!("/api/v1/captures/{id}/slices/0.png"));
+    assert_eq!(status, 200);
+    std::fs::remove_dir_all(data.join("captures").join(&id)).unwrap();
+    let v = served.get_json(&format!("/api/v1/captures/{id}"));
+    assert_eq!(v["state"], "done", "{v}");
+    assert_eq!(v["error"]["error"], "capture_deleted", "{v}");
+    assert_eq!(v["links"]["slices"], serde_json::json!([]), "{v}");
+    for path in [
+        format!("/api/v1/captures/{id}/slices/0.png"),
+        format!("/api/v1/captures/{id}/frames/3/0"),
+        format!("/api/v1/captures/{id}/depth-profile"),
+    ] {
+        let (status, body) = served.get(&path);
+        let body: Value = serde_json::from_slice(&body).unwrap();
+        assert_eq!(status, 410, "{path}: {body}");
+        assert_eq!(body["error"], "capture_deleted", "{path}: {body}");
+    }
+}
+
 /// The small HTTP items: a lower-case `bearer` scheme is accepted, an
 /// oversized `Content-Length` is refused at once, bad UTF-8 in a path and
 /// non-canonical slice names are JSON errors, and on a loopback listener a

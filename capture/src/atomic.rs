@@ -41,11 +41,35 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
         let _ = std::fs::remove_file(&tmp);
         return Err(e);
     }
+    #[cfg(test)]
+    durability::record(format!("rename {}", path.display()));
     sync_dir(&dir)
+}
+
+/// What this thread made durable, in order (`sync <dir>`, `rename
+/// <path>`): tests check the order of renames and directory fsyncs.
+#[cfg(test)]
+pub(crate) mod durability {
+    use std::cell::RefCell;
+
+    thread_local! {
+        static LOG: RefCell<Vec<String>> = const { RefCell::new(Vec::new()) };
+    }
+
+    pub(crate) fn record(step: String) {
+        LOG.with(|l| l.borrow_mut().push(step));
+    }
+
+    /// The steps since the last call.
+    pub(crate) fn take() -> Vec<String> {
+        LOG.with(|l| std::mem::take(&mut *l.borrow_mut()))
+    }
 }
 
 /// fsync a directory (a no-op where directories cannot be opened, e.g. Windows).
 pub(crate) fn sync_dir(dir: &Path) -> std::io::Result<()> {
+    #[cfg(test)]
+    durability::record(format!("sync {}", dir.display()));
     #[cfg(unix)]
     {
         File::open(dir)?.sync_all()

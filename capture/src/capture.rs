@@ -200,6 +200,11 @@ impl CaptureWriter {
             ));
         }
         std::fs::create_dir_all(dir).map_err(|e| CaptureError::io(dir, e))?;
+        // The new directory's entry is durable in its parent (`captures/`)
+        // before anything is written into it.
+        if let Some(parent) = dir.parent().filter(|p| !p.as_os_str().is_empty()) {
+            sync_dir(parent).map_err(|e| CaptureError::io(parent, e))?;
+        }
         if manifest_path.exists() {
             return Err(CaptureError::AlreadyExists {
                 path: manifest_path,
@@ -328,7 +333,8 @@ impl CaptureWriter {
                 path: path.clone(),
                 reason,
             })?;
-        // The frame files' renames are durable before the manifest names them.
+        // The frame files' renames, and their directories' entries, are
+        // durable before the manifest names them.
         for sub in ["frames", "truth"] {
             let d = self.root.join(sub);
             if !d.is_dir() {
@@ -336,6 +342,7 @@ impl CaptureWriter {
             }
             sync_dir(&d).map_err(|e| CaptureError::io(&d, e))?;
         }
+        sync_dir(&self.root).map_err(|e| CaptureError::io(&self.root, e))?;
         write_atomic(&path, self.manifest.to_json().as_bytes())
             .map_err(|e| CaptureError::io(&path, e))?;
         Ok(self.manifest)
@@ -361,4 +368,51 @@ pub fn dark_corrected(mut frame: Plane, dark: Option<&Plane>) -> Plane {
         }
     }
     frame
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::atomic::durability;
+
+    /// A capture directory's entry in `captures/` is fsynced when it is
+    /// created, and the directory itself (holding `frames/`) before the
+    /// manifest is renamed into it: after a power cut a manifest never names
+    /// a directory or frames that are not there.
+    #[test]
+    fn the_capture_directory_is_durable_before_and_under_its_manifest() {
+        let tmp = tempfile::tempdir().unwrap();
+        let captures = tmp.path().join("captures");
+        let dir = captures.join("job-1");
+        durability::take();
+        let mut w = CaptureWriter::create(&dir, 4, 3, FrameFormat::Tiff16).unwrap();
+        assert_eq!(
+            durability::take(),
+            vec![format!("sync {}", captures.display())],
+            "creating the directory"
+        );
+        let pattern = CheckerPattern {
+            pitch_px: 3,
+            shift_px: [0, 0],
+        };
+        w.add_frame(pattern, &Plane::filled(4, 3, 100.0)).unwrap();
+        durability::take();
+        w.finish().unwrap();
+        let steps = durability::take();
+        let manifest = format!("rename {}", dir.join(MANIFEST_FILE).display());
+        let at = |step: &str| {
+            steps
+                .iter()
+                .position(|s| s == step)
+                .unwrap_or_else(|| panic!("no {step:?} in {steps:?}"))
+        };
+        assert!(
+            at(&format!("sync {}", dir.join("frames").display())) < at(&manifest),
+            "{steps:?}"
+        );
+        assert!(
+            at(&format!("sync {}", dir.display())) < at(&manifest),
+            "{steps:?}"
+        );
+    }
 }

@@ -97,6 +97,14 @@ pub enum CaptureError {
     },
 }
 
+/// A write that failed because the filesystem (or a quota) is full.
+fn is_disk_full(e: &std::io::Error) -> bool {
+    matches!(
+        e.kind(),
+        std::io::ErrorKind::StorageFull | std::io::ErrorKind::QuotaExceeded
+    )
+}
+
 impl CaptureError {
     /// Stable snake_case identifier of the error kind.
     pub fn code(&self) -> &'static str {
@@ -106,6 +114,7 @@ impl CaptureError {
             Self::MissingFile { .. } => "capture_missing_file",
             Self::UnreadableFrame { .. } => "capture_unreadable_frame",
             Self::WrongSize { .. } => "capture_wrong_size",
+            Self::Io { source, .. } if is_disk_full(source) => "disk_full",
             Self::Io { .. } => "capture_io",
             Self::NoSuchFrame { .. } => "capture_no_such_frame",
             Self::AlreadyExists { .. } => "capture_already_exists",
@@ -135,6 +144,10 @@ impl CaptureError {
             Self::WrongSize { .. } => {
                 "Every frame must be on the projector grid given by the manifest's width and \
                  height. Warp or crop the camera images to the projector grid first."
+            }
+            Self::Io { source, .. } if is_disk_full(source) => {
+                "The filesystem is full (or the user's quota used up). Free space on it or \
+                 point the data directory elsewhere; what was written before stays whole."
             }
             Self::Io { .. } => {
                 "Check that the path exists, that you have permission to read or write it, and \
@@ -173,5 +186,25 @@ impl CaptureError {
             path: path.into(),
             reason: reason.into(),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_full_disk_is_disk_full_not_an_io_error() {
+        let full = |errno| CaptureError::Io {
+            path: "frames/f.tiff".into(),
+            source: std::io::Error::from_raw_os_error(errno),
+        };
+        // ENOSPC and EDQUOT (Linux).
+        for errno in [28, 122] {
+            assert_eq!(full(errno).code(), "disk_full", "errno {errno}");
+            assert!(full(errno).help().contains("Free space"));
+        }
+        // EACCES stays what it was.
+        assert_eq!(full(13).code(), "capture_io");
     }
 }

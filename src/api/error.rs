@@ -324,6 +324,11 @@ pub const ERROR_CODES: &[ErrorCode] = &[
         "a file the manifest names is missing",
     ),
     code(
+        "capture_deleted",
+        410,
+        "the capture's directory is gone from the data directory (deleted or moved outside lamina); its record is kept",
+    ),
+    code(
         "capture_unreadable_frame",
         500,
         "a frame file cannot be decoded",
@@ -617,9 +622,12 @@ mod tests {
                     let mut codes = BTreeSet::new();
                     quoted_after(&body[..end], &["=>"], &mut codes);
                     for code in codes {
-                        // A cancel is the job's state, whoever saw it.
+                        // A cancel is the job's state, whoever saw it; a
+                        // full disk is the disk's, whoever wrote to it.
                         assert!(
-                            code == "cancelled" || prefixes.iter().any(|p| code.starts_with(p)),
+                            code == "cancelled"
+                                || code == "disk_full"
+                                || prefixes.iter().any(|p| code.starts_with(p)),
                             "{}: {code} does not start with {prefixes:?}",
                             f.display()
                         );

@@ -4,8 +4,11 @@
 //! that reconnects with `Last-Event-ID` (or `?after=N`) gets everything after
 //! it. The stream ends after the event that puts the job in a final state.
 //!
-//! Live delivery and replay are one loop: read what is new from the store,
-//! send it, then wait for the daemon's notification that this job has more.
+//! A follower subscribes to the store's broadcast of committed events
+//! ([`Store::subscribe`](crate::store::Store::subscribe)) before it reads
+//! the backlog from the database, then follows the broadcast: once caught
+//! up it costs the database nothing, however many followers there are. One
+//! that falls behind the broadcast reads what it missed from the database.
 //! On shutdown the stream ends with a `shutdown` event.
 
 use std::convert::Infallible;
@@ -33,12 +36,26 @@ pub struct EventsQuery {
     pub after: Option<u64>,
 }
 
+/// Events read from the database per query of a replay.
+const BACKLOG_PAGE: u64 = 256;
+
+/// Where a follower is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Phase {
+    /// Reading stored events (a replay, or catching up after a lag).
+    Backlog,
+    /// Caught up: following the store's broadcast, touching no database.
+    Live,
+    /// The stream has ended.
+    Done,
+}
+
 struct Cursor {
     daemon: Arc<Daemon>,
     id: JobId,
     after: u64,
-    rx: broadcast::Receiver<String>,
-    finished: bool,
+    rx: broadcast::Receiver<Arc<Event>>,
+    phase: Phase,
 }
 
 /// Whether a follower's stream ends with `e`: a terminal state, or the
@@ -93,7 +110,7 @@ pub async fn stream(
 ) -> Result<Sse<impl Stream<Item = Result<SseEvent, Infallible>>>, ApiError> {
     let Query(query) = query?;
     // Subscribe before reading the backlog, so nothing falls in between.
-    let rx = d.notify.subscribe();
+    let rx = d.store.subscribe();
     let record = load(&d, &id).await?;
     Ok(stream_of(d, record, rx, query, &headers))
 }
@@ -110,7 +127,7 @@ pub async fn stream_job(
     headers: HeaderMap,
 ) -> Result<Sse<impl Stream<Item = Result<SseEvent, Infallible>>>, ApiError> {
     let Query(query) = query?;
-    let rx = d.notify.subscribe();
+    let rx = d.store.subscribe();
     let record = load_job(&d, &id).await?;
     Ok(stream_of(d, record, rx, query, &headers))
 }
@@ -118,7 +135,7 @@ pub async fn stream_job(
 fn stream_of(
     d: Arc<Daemon>,
     record: crate::store::JobRecord,
-    rx: broadcast::Receiver<String>,
+    rx: broadcast::Receiver<Arc<Event>>,
     query: EventsQuery,
     headers: &HeaderMap,
 ) -> Sse<impl Stream<Item = Result<SseEvent, Infallible>> + use<>> {
@@ -133,67 +150,109 @@ fn stream_of(
         id: record.id,
         after,
         rx,
-        finished: false,
+        phase: Phase::Backlog,
     };
     let batches = stream::unfold(cursor, |mut c| async move {
         loop {
-            if c.finished {
-                return None;
-            }
-            // Read the state before the events: a job is final only after
-            // its last event is stored (same transaction), so if it was
-            // final before this read, the read saw everything.
-            let (d, id, after) = (c.daemon.clone(), c.id.clone(), c.after);
-            let read = blocking(move || {
-                let state = d.store.get(&id)?.map(|r| r.state);
-                Ok((state, d.store.events_after(&id, after, 256)?))
-            })
-            .await;
-            let Ok((state, events)) = read else {
-                return None;
-            };
-            let final_before = state.is_none_or(settled);
-            if !events.is_empty() {
-                c.after = events.last().map_or(c.after, |e| e.seq);
-                let complete = events.len() < 256;
-                let last = events.len() - 1;
-                let mut out = Vec::with_capacity(events.len());
-                for (k, e) in events.iter().enumerate() {
-                    out.push(to_sse(e));
-                    let still_interrupted =
-                        state == Some(JobState::Interrupted) && complete && k == last;
-                    if is_final(e, still_interrupted) {
-                        c.finished = true;
-                        break;
+            match c.phase {
+                Phase::Done => return None,
+                Phase::Backlog => match c.read_backlog().await {
+                    Some(batch) => return Some((stream::iter(batch), c)),
+                    None if c.phase == Phase::Done => return None,
+                    None => {}
+                },
+                Phase::Live => {
+                    // The daemon is stopping: what is already published,
+                    // then say so and end, so the server's shutdown is not
+                    // held up; the client resumes with `Last-Event-ID` once
+                    // the daemon is back.
+                    if c.daemon.shutting_down.load(Ordering::SeqCst) {
+                        return Some((stream::iter(c.close_for_shutdown()), c));
                     }
-                }
-                return Some((stream::iter(out), c));
-            }
-            if final_before {
-                return None;
-            }
-            // The daemon is stopping (`lamina serve` announces it on the
-            // notify channel once the flag is set): after what is stored,
-            // say so and end, so the server's shutdown is not held up; the
-            // client resumes with `Last-Event-ID` once the daemon is back.
-            if c.daemon.shutting_down.load(Ordering::SeqCst) {
-                c.finished = true;
-                return Some((stream::iter(vec![shutdown_event()]), c));
-            }
-            loop {
-                match tokio::time::timeout(Duration::from_secs(5), c.rx.recv()).await {
-                    Ok(Ok(job)) if job == c.id.as_str() => break,
-                    Ok(Ok(_)) if c.daemon.shutting_down.load(Ordering::SeqCst) => break,
-                    Ok(Ok(_)) => continue,
-                    // Lagged: we may have missed our job's news; re-read.
-                    Ok(Err(broadcast::error::RecvError::Lagged(_))) => break,
-                    Ok(Err(broadcast::error::RecvError::Closed)) => return None,
-                    // Re-check now and then, whatever the notifications say.
-                    Err(_) => break,
+                    let daemon = c.daemon.clone();
+                    tokio::select! {
+                        r = c.rx.recv() => match r {
+                            Ok(e) if e.job == c.id && e.seq > c.after => {
+                                c.after = e.seq;
+                                if is_final(&e, false) {
+                                    c.phase = Phase::Done;
+                                }
+                                return Some((stream::iter(vec![to_sse(&e)]), c));
+                            }
+                            Ok(_) => {}
+                            // Fell behind the broadcast: the database has
+                            // what was missed.
+                            Err(broadcast::error::RecvError::Lagged(_)) => c.phase = Phase::Backlog,
+                            Err(broadcast::error::RecvError::Closed) => return None,
+                        },
+                        () = daemon.stopped() => {}
+                    }
                 }
             }
         }
     })
     .flatten();
     Sse::new(batches).keep_alive(KeepAlive::new().interval(Duration::from_secs(15)))
+}
+
+impl Cursor {
+    /// One read of the stored events after `after` (at most a page): the
+    /// replay of a client that (re)connects, or what a follower that lagged
+    /// behind the broadcast missed. Switches to following the broadcast once
+    /// the read comes back short, and ends the stream on the job's final
+    /// event (or if it is settled with nothing more to send). `None`: no
+    /// events to send.
+    async fn read_backlog(&mut self) -> Option<Vec<Result<SseEvent, Infallible>>> {
+        // Read the state before the events: a job is final only after its
+        // last event is stored (same transaction), so if it was final
+        // before this read, the read saw everything.
+        let (d, id, after) = (self.daemon.clone(), self.id.clone(), self.after);
+        let read = blocking(move || {
+            let state = d.store.get(&id)?.map(|r| r.state);
+            Ok((state, d.store.events_after(&id, after, BACKLOG_PAGE)?))
+        })
+        .await;
+        let Ok((state, events)) = read else {
+            self.phase = Phase::Done;
+            return None;
+        };
+        let complete = (events.len() as u64) < BACKLOG_PAGE;
+        if complete {
+            self.phase = if state.is_none_or(settled) && events.is_empty() {
+                Phase::Done
+            } else {
+                Phase::Live
+            };
+        }
+        if events.is_empty() {
+            return None;
+        }
+        self.after = events.last().map_or(self.after, |e| e.seq);
+        let last = events.len() - 1;
+        let mut out = Vec::with_capacity(events.len());
+        for (k, e) in events.iter().enumerate() {
+            out.push(to_sse(e));
+            let still_interrupted = state == Some(JobState::Interrupted) && complete && k == last;
+            if is_final(e, still_interrupted) {
+                self.phase = Phase::Done;
+                break;
+            }
+        }
+        Some(out)
+    }
+
+    /// The end of a stream the daemon's shutdown stops: this job's events
+    /// already published, then the `shutdown` event.
+    fn close_for_shutdown(&mut self) -> Vec<Result<SseEvent, Infallible>> {
+        let mut out = Vec::new();
+        while let Ok(e) = self.rx.try_recv() {
+            if e.job == self.id && e.seq > self.after {
+                self.after = e.seq;
+                out.push(to_sse(&e));
+            }
+        }
+        out.push(shutdown_event());
+        self.phase = Phase::Done;
+        out
+    }
 }

@@ -1,5 +1,6 @@
 //! `GET /metrics` in the Prometheus text format (prometheus-client): captures
-//! by state, frames, re-takes, and the show-to-grab frame latency histogram.
+//! by state, frames, re-takes, the show-to-grab frame latency histogram, and
+//! what event streams cost: followers now and reads of stored events.
 
 use std::sync::Arc;
 
@@ -23,6 +24,8 @@ struct StateLabel {
 pub struct Exporter {
     registry: Registry,
     captures: Family<StateLabel, Gauge>,
+    followers: Gauge,
+    event_reads: Gauge,
 }
 
 impl std::fmt::Debug for Exporter {
@@ -44,11 +47,30 @@ impl Exporter {
             "Time from show to frame grabbed",
             d.metrics.frame_latency.0.clone(),
         );
-        Self { registry, captures }
+        let followers = Gauge::default();
+        registry.register(
+            "event_followers",
+            "Live subscribers of the store's event broadcast now (event streams, calibration requests waiting for their job)",
+            followers.clone(),
+        );
+        let event_reads = Gauge::default();
+        registry.register(
+            "store_event_reads",
+            "Reads of stored events since start (replays and followers that fell behind; a follower that keeps up reads none)",
+            event_reads.clone(),
+        );
+        Self {
+            registry,
+            captures,
+            followers,
+            event_reads,
+        }
     }
 
     /// The current figures.
     pub async fn render(&self, d: Arc<Daemon>) -> Result<Response, ApiError> {
+        self.followers.set(d.store.followers() as i64);
+        self.event_reads.set(d.store.event_reads() as i64);
         let counts = tokio::task::spawn_blocking(move || d.store.counts_by_state())
             .await
             .map_err(|e| ApiError::internal(e.to_string()))??;

@@ -15,6 +15,7 @@ pub mod error;
 mod events;
 mod load;
 mod metrics;
+mod strict;
 
 use std::str::FromStr;
 use std::sync::Arc;
@@ -34,10 +35,30 @@ use crate::store::{JobId, JobKind, JobRecord, JobState};
 use error::{ApiError, ErrorBody};
 use load::{blocking, load, load_job};
 
-/// JSON body extractor whose rejections are [`ApiError`]s.
-#[derive(Debug, FromRequest)]
-#[from_request(via(axum::Json), rejection(ApiError))]
+/// JSON body extractor whose rejections are [`ApiError`]s. The body must be
+/// a JSON object, and so must every struct nested in it
+/// ([`strict`]: serde alone would fill a struct from an array by position).
+#[derive(Debug)]
 pub struct ApiJson<T>(pub T);
+
+impl<T, S> FromRequest<S> for ApiJson<T>
+where
+    T: serde::de::DeserializeOwned,
+    S: Send + Sync,
+{
+    type Rejection = ApiError;
+
+    async fn from_request(req: Request, state: &S) -> Result<Self, ApiError> {
+        let Json(value) = Json::<serde_json::Value>::from_request(req, state).await?;
+        strict::from_value(&value).map(ApiJson).map_err(|e| {
+            ApiError::new(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "invalid_request",
+                e.to_string(),
+            )
+        })
+    }
+}
 
 /// The router.
 pub fn router(daemon: Arc<Daemon>) -> Router {
@@ -316,7 +337,8 @@ pub struct CaptureStatus {
     pub finished_at: Option<String>,
     /// Progress.
     pub progress: ProgressView,
-    /// Why it failed.
+    /// Why it failed; for a `done` capture whose directory was deleted
+    /// outside lamina, `capture_deleted`.
     pub error: Option<ErrorBody>,
     /// Stack re-takes so far.
     pub retakes: u32,
@@ -338,7 +360,8 @@ fn status_of(d: &Daemon, r: JobRecord) -> CaptureStatus {
     let mut result = None;
     let mut slices = Vec::new();
     let mut depth_profile = None;
-    if r.state == JobState::Done {
+    let gone = deleted(d, &r);
+    if r.state == JobState::Done && gone.is_none() {
         let results = d.store.capture_dir(&r.id).join("results");
         if let Ok(summary) = lamina_capture::read_summary(&results) {
             for i in 0..summary.slices.len() {
@@ -369,10 +392,17 @@ fn status_of(d: &Daemon, r: JobRecord) -> CaptureStatus {
             stage_done: r.progress.stage_done,
             stage_total: r.progress.stage_total,
         },
-        error: r.error.map(|e| ErrorBody {
-            error: e.code,
-            message: e.message,
-        }),
+        // A capture deleted behind the daemon's back says so (its state
+        // stays what it ended in).
+        error: gone
+            .map(|e| ErrorBody {
+                error: e.code,
+                message: e.message,
+            })
+            .or(r.error.map(|e| ErrorBody {
+                error: e.code,
+                message: e.message,
+            })),
         retakes: r.retakes,
         attempts: r.attempts,
         request: r.request,
@@ -431,7 +461,6 @@ async fn create_capture(
     let d2 = d.clone();
     let label = settings.label.clone();
     let rec = blocking(move || Ok(d2.store.create_job(label.as_deref(), &request)?)).await?;
-    let _ = d.notify.send(rec.id.to_string());
     d.wake(Wake::Job);
     tracing::info!(job = %rec.id, frames = settings.frame_count(), "capture queued");
     let id = rec.id.to_string();
@@ -516,7 +545,6 @@ async fn run_calibration(
             .create_job_of(JobKind::Calibration, Some(&label), &request)?)
     })
     .await?;
-    let _ = d.notify.send(rec.id.to_string());
     d.wake(Wake::Job);
     tracing::info!(job = %rec.id, kind = req.kind.as_str(), "calibration queued");
     if q.wait == Some(false) {
@@ -539,7 +567,7 @@ async fn run_calibration(
 
 /// Waits until job `id` is final (done, failed, cancelled, interrupted).
 async fn wait_until_final(d: &Arc<Daemon>, id: &JobId) -> Result<JobRecord, ApiError> {
-    let mut changes = d.notify.subscribe();
+    let mut changes = d.store.subscribe();
     loop {
         let d2 = d.clone();
         let id2 = id.clone();
@@ -552,9 +580,18 @@ async fn wait_until_final(d: &Arc<Daemon>, id: &JobId) -> Result<JobRecord, ApiE
         if rec.state.is_terminal() || rec.state == JobState::Interrupted {
             return Ok(rec);
         }
-        // Every state change is announced; the timeout only bounds a
-        // missed (lagged) announcement.
-        let _ = tokio::time::timeout(std::time::Duration::from_secs(1), changes.recv()).await;
+        // Until this job's next state change (a lagged receiver re-reads;
+        // the timeout only bounds what a lag could hide).
+        let wait = async {
+            loop {
+                match changes.recv().await {
+                    Ok(e) if e.job == *id && e.kind == "state" => break,
+                    Ok(_) => {}
+                    Err(_) => break,
+                }
+            }
+        };
+        let _ = tokio::time::timeout(std::time::Duration::from_secs(5), wait).await;
     }
 }
 
@@ -823,7 +860,27 @@ async fn send_file(
 }
 
 /// 409 unless the capture is done (its results exist only then).
-fn require_done(r: &JobRecord, what: &str) -> Result<(), ApiError> {
+/// 410 `capture_deleted` for a finished capture whose directory is gone
+/// (removed or moved behind the daemon's back): its record says `done`,
+/// but nothing of it can be served.
+fn deleted(d: &Daemon, r: &JobRecord) -> Option<ApiError> {
+    let dir = d.store.capture_dir(&r.id);
+    (r.state == JobState::Done && !dir.join(lamina_capture::MANIFEST_FILE).exists()).then(|| {
+        ApiError::coded(
+            "capture_deleted",
+            format!(
+                "capture {} is done but {} is gone (deleted or moved outside lamina); its record is kept, its frames and slices are not",
+                r.id,
+                dir.display()
+            ),
+        )
+    })
+}
+
+fn require_done(d: &Daemon, r: &JobRecord, what: &str) -> Result<(), ApiError> {
+    if let Some(e) = deleted(d, r) {
+        return Err(e);
+    }
     if r.state == JobState::Done {
         return Ok(());
     }
@@ -849,6 +906,9 @@ async fn get_frame(
 ) -> Result<Response, ApiError> {
     let Path((id, pitch, phase)) = p?;
     let r = load(&d, &id).await?;
+    if let Some(e) = deleted(&d, &r) {
+        return Err(e);
+    }
     let dir = d.store.capture_dir(&r.id);
     // The manifest is the record of what was taken: the frame is its
     // `phase`-th pattern frame of `pitch`, in acquisition order.
@@ -917,7 +977,7 @@ async fn get_slice(
             )));
         }
     };
-    require_done(&r, "slices exist")?;
+    require_done(&d, &r, "slices exist")?;
     let path = d
         .store
         .capture_dir(&r.id)
@@ -933,7 +993,7 @@ async fn get_depth_profile(
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
     let r = load(&d, &id).await?;
-    require_done(&r, "the depth profile exists")?;
+    require_done(&d, &r, "the depth profile exists")?;
     let path = d
         .store
         .capture_dir(&r.id)

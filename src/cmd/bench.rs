@@ -183,6 +183,11 @@ pub fn run(args: Args) -> Result<()> {
         case: "capture",
         size: n,
     });
+    jobs.push(Job {
+        name: "capture-followers",
+        case: "capture",
+        size: 256,
+    });
     jobs.retain(|j| args.only.as_deref().is_none_or(|o| o == j.case));
 
     let spinner = Spinner::new();
@@ -363,6 +368,7 @@ fn run_child(job: &str, n: usize) -> Result<Vec<Row>> {
         "ratio" => child_ratio(),
         "capture-overhead" => Ok(capture_rows(super::bench_capture::overhead()?)),
         "capture-latency" => Ok(capture_rows(super::bench_capture::latency(n)?)),
+        "capture-followers" => Ok(capture_rows(super::bench_capture::followers(n as u32)?)),
         other => bail!("unknown benchmark job '{other}'"),
     }
 }

@@ -6,10 +6,14 @@
 //!   status every 100 ms, 100 following the event stream) during the capture;
 //! - **latency** from the last frame grabbed to the slices written, for a
 //!   1024 × 1024 projector grid (depths given), with `--method hfi` and
-//!   `--method model`.
+//!   `--method model`;
+//! - **followers**: the frame loop and the solve of a capture with 500
+//!   clients following its event stream, against none (the goal: within 2 %
+//!   and 10 %).
 //!
 //! Everything runs in this process: a store in a temporary directory, the
-//! sequencer and solver threads, and (loaded case) the HTTP API on loopback.
+//! sequencer and solver threads, and (loaded cases) the HTTP API on
+//! loopback, served by the daemon's own server ([`crate::server`]).
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -206,11 +210,7 @@ pub fn overhead() -> Result<Vec<Figure>> {
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;
-    let listener = runtime.block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))?;
-    let addr = listener.local_addr()?;
-    let app = crate::api::router(r.daemon.clone());
-    runtime.spawn(async move { axum::serve(listener, app).await });
-    let base = format!("http://{addr}");
+    let base = serve_api(&runtime, &r.daemon, 256)?;
     let job = r.daemon.store.create_job(None, &skip)?;
     let id = job.id.to_string();
     let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
@@ -281,6 +281,137 @@ pub fn overhead() -> Result<Vec<Figure>> {
                         "clients_answered": served, "answers": total_ok, "errors": total_failed, "retakes": retakes}),
     });
     Ok(out)
+}
+
+/// Serves the daemon's API on a free loopback port through the daemon's own
+/// server, allowing `max_connections`; returns its base URL.
+fn serve_api(
+    runtime: &tokio::runtime::Runtime,
+    daemon: &Arc<Daemon>,
+    max_connections: usize,
+) -> Result<String> {
+    raise_open_file_limit();
+    let mut server = daemon.config.server.clone();
+    server.max_connections = max_connections;
+    let limits = crate::server::Limits::new(&server)?;
+    let loopback = std::net::SocketAddr::from(([127, 0, 0, 1], 0));
+    let listener = runtime.block_on(async { crate::server::bind(loopback) })?;
+    let addr = listener.local_addr()?;
+    let app = crate::api::router(daemon.clone());
+    runtime.spawn(crate::server::serve_http(
+        listener,
+        app,
+        limits,
+        std::future::pending(),
+    ));
+    Ok(format!("http://{addr}"))
+}
+
+/// Raises this process's soft open-file limit to its hard limit (the loaded
+/// cases open hundreds of sockets at both ends).
+fn raise_open_file_limit() {
+    use rustix::process::{Resource, Rlimit, getrlimit, setrlimit};
+    let lim = getrlimit(Resource::Nofile);
+    let _ = setrlimit(
+        Resource::Nofile,
+        Rlimit {
+            current: lim.maximum,
+            maximum: lim.maximum,
+        },
+    );
+}
+
+/// Solve time of job `id`: from `solving` to `done`.
+fn solve_seconds(d: &Daemon, id: &crate::store::JobId) -> Result<f64> {
+    let (states, _, _) = timeline(d, id)?;
+    Ok(state_at(&states, "done") - state_at(&states, "solving"))
+}
+
+/// One capture (solved with `--method model` at two given depths) with
+/// `followers` clients on its event stream from before its first frame to
+/// its end: (frame loop seconds, solve seconds, events the job has, how
+/// many followers got every one of them).
+fn followed_capture(r: &Running, base: &str, followers: usize) -> Result<(f64, f64, usize, usize)> {
+    let d = &r.daemon;
+    let job = d.store.create_job(
+        None,
+        &json!({"solve": {"depths": [5.0, 15.0], "method": "model"}}),
+    )?;
+    let id = job.id.to_string();
+    let ready = Arc::new(std::sync::Barrier::new(followers + 1));
+    let mut clients = Vec::new();
+    for _ in 0..followers {
+        let (base, id, ready) = (base.to_string(), id.clone(), ready.clone());
+        clients.push(std::thread::spawn(move || -> usize {
+            let http = reqwest::blocking::Client::builder()
+                .timeout(Duration::from_secs(600))
+                .build()
+                .expect("HTTP client");
+            let response = http
+                .get(format!("{base}/api/v1/captures/{id}/events"))
+                .send();
+            ready.wait();
+            match response {
+                Ok(r) if r.status().is_success() => r
+                    .text()
+                    .unwrap_or_default()
+                    .lines()
+                    .filter(|l| l.starts_with("id:"))
+                    .count(),
+                _ => 0,
+            }
+        }));
+    }
+    // Every follower has its answer's head: all are attached.
+    ready.wait();
+    d.wake(Wake::Job);
+    wait_final(d, &job.id, Duration::from_secs(3600))?;
+    let got: Vec<usize> = clients.into_iter().map(|c| c.join().unwrap_or(0)).collect();
+    let (first, last, n) = frame_span(d, &job.id)?;
+    let loop_wall = (last - first) as f64 * 1e-9 * n as f64 / (n - 1) as f64;
+    let solve = solve_seconds(d, &job.id)?;
+    let events = d.store.events_after(&job.id, 0, u64::MAX >> 1)?.len();
+    let complete = got.iter().filter(|&&n| n == events).count();
+    Ok((loop_wall, solve, events, complete))
+}
+
+/// Frame loop and solve with 500 event followers, against none: the best
+/// of three captures each, alternated so that drift hits both alike.
+pub fn followers(size: u32) -> Result<Vec<Figure>> {
+    const FOLLOWERS: usize = 500;
+    let r = start(size)?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    let base = serve_api(&runtime, &r.daemon, 1024)?;
+    // Warm the mock's render cache and the solver's plans.
+    followed_capture(&r, &base, 0)?;
+    let (mut alone, mut loaded) = (Vec::new(), Vec::new());
+    for _ in 0..3 {
+        alone.push(followed_capture(&r, &base, 0)?);
+        loaded.push(followed_capture(&r, &base, FOLLOWERS)?);
+    }
+    let best = |runs: &[(f64, f64, usize, usize)], pick: fn(&(f64, f64, usize, usize)) -> f64| {
+        runs.iter().map(pick).fold(f64::INFINITY, f64::min)
+    };
+    let (loop_alone, solve_alone) = (best(&alone, |r| r.0), best(&alone, |r| r.1));
+    let (loop_loaded, solve_loaded) = (best(&loaded, |r| r.0), best(&loaded, |r| r.1));
+    let events: Vec<usize> = loaded.iter().map(|r| r.2).collect();
+    let complete: Vec<usize> = loaded.iter().map(|r| r.3).collect();
+    let loop_change = 100.0 * (loop_loaded / loop_alone - 1.0);
+    let solve_change = 100.0 * (solve_loaded / solve_alone - 1.0);
+    Ok(vec![Figure {
+        variant: format!("{FOLLOWERS} event followers during a capture and its solve"),
+        size: size as usize,
+        seconds: solve_loaded,
+        extra: format!(
+            "frame loop {loop_change:+.1}% (goal within 2 %), solve {solve_change:+.1}% (goal within 10 %): {solve_alone:.2} s alone, {solve_loaded:.2} s followed; followers that got every event: {complete:?} of {FOLLOWERS} (events {events:?})"
+        ),
+        details: json!({"followers": FOLLOWERS, "frame_loop_s": {"alone": loop_alone, "followed": loop_loaded},
+                        "solve_s": {"alone": solve_alone, "followed": solve_loaded},
+                        "frame_loop_change_pct": loop_change, "solve_change_pct": solve_change,
+                        "events": events, "followers_complete": complete}),
+    }])
 }
 
 fn mock_alone() -> Result<f64> {

@@ -137,7 +137,6 @@ impl RigExposures<'_, '_> {
         self.retakes += 1;
         self.daemon.metrics.retakes.inc();
         let _ = self.daemon.store.add_retake(self.id, &reason);
-        let _ = self.daemon.notify.send(self.id.to_string());
         tracing::warn!(retakes = self.retakes, "re-taking the pattern: {reason}");
         self.lockstep.restart()
     }

@@ -641,7 +641,6 @@ impl Recorder {
                         Record::Event(kind, data) => daemon.event(&id, kind, data),
                         Record::Retake(reason) => {
                             let _ = daemon.store.add_retake(&id, &reason);
-                            let _ = daemon.notify.send(id.to_string());
                         }
                         Record::Stack(taken) if error.is_none() => {
                             if let Err(e) = record_stack(&daemon, &mut rec, taken) {

@@ -35,10 +35,10 @@ fn daemon(dir: &std::path::Path) -> Arc<Daemon> {
     daemon
 }
 
-/// Queues a capture and waits (on the daemon's notifications, at most a
+/// Queues a capture and waits (on the store's live events, at most a
 /// minute) until it has ended.
 fn capture(d: &Daemon, request: serde_json::Value) -> crate::store::JobRecord {
-    let mut rx = d.notify.subscribe();
+    let mut rx = d.store.subscribe();
     let job = d.store.create_job(None, &request).unwrap();
     d.wake(Wake::Job);
     let id: JobId = job.id;

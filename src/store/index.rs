@@ -1,13 +1,15 @@
 //! [`Store`]: the SQLite job index and the data directory it lives in.
 
+use std::cell::RefCell;
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::{Read, Seek, Write};
 use std::path::{Path, PathBuf};
-use std::sync::{Mutex, MutexGuard};
+use std::sync::{Arc, Mutex, MutexGuard};
 
 use rusqlite::{Connection, OptionalExtension, Transaction, TransactionBehavior, params};
 use serde_json::{Value, json};
+use tokio::sync::broadcast;
 
 use super::clock::now_rfc3339;
 use super::{
@@ -82,8 +84,32 @@ pub struct Store {
     fs: Mutex<()>,
     data_dir: PathBuf,
     db_path: PathBuf,
+    /// Every event, once its transaction has committed, in `seq` order
+    /// (see [`subscribe`](Store::subscribe)).
+    live: broadcast::Sender<Arc<Event>>,
+    /// Reads of a job's stored events ([`events_after`](Store::events_after)).
+    event_reads: std::sync::atomic::AtomicU64,
     /// The open lock file; closing it (dropping the store) releases the lock.
     _lock: File,
+}
+
+/// Events a live follower may fall behind by before it is told it lagged
+/// (and reads the rest from the database).
+const LIVE_EVENTS: usize = 4096;
+
+/// A write transaction and the events it appended: [`Store::write`]
+/// publishes them once it has committed, so a live follower never sees an
+/// event the database could still roll back.
+struct Tx<'c> {
+    tx: Transaction<'c>,
+    appended: RefCell<Vec<Event>>,
+}
+
+impl<'c> std::ops::Deref for Tx<'c> {
+    type Target = Transaction<'c>;
+    fn deref(&self) -> &Transaction<'c> {
+        &self.tx
+    }
 }
 
 /// `rusqlite::Result` → [`StoreError`] naming the database.
@@ -127,6 +153,8 @@ impl Store {
             fs: Mutex::new(()),
             data_dir,
             db_path,
+            live: broadcast::channel(LIVE_EVENTS).0,
+            event_reads: std::sync::atomic::AtomicU64::new(0),
             _lock: lock,
         };
         let recovery = store.recover(opts)?;
@@ -381,6 +409,8 @@ impl Store {
 
     /// Up to `limit` events of job `id` with `seq > after_seq`, oldest first.
     pub fn events_after(&self, id: &JobId, after_seq: u64, limit: u64) -> Result<Vec<Event>> {
+        self.event_reads
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let path = &self.db_path;
         let conn = self.conn();
         if !exists(&conn, path, id)? {
@@ -499,15 +529,46 @@ impl Store {
         self.conn.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    /// Run `f` in one immediate transaction; commit if it returns `Ok`.
-    fn write<T>(&self, f: impl FnOnce(&Transaction<'_>) -> Result<T>) -> Result<T> {
+    /// Run `f` in one immediate transaction; commit if it returns `Ok`, then
+    /// publish the events it appended to the live followers. (Still under
+    /// the connection's lock, so they go out in `seq` order.)
+    fn write<T>(&self, f: impl FnOnce(&Tx<'_>) -> Result<T>) -> Result<T> {
         let mut conn = self.conn();
-        let tx = conn
-            .transaction_with_behavior(TransactionBehavior::Immediate)
-            .db(&self.db_path)?;
+        let tx = Tx {
+            tx: conn
+                .transaction_with_behavior(TransactionBehavior::Immediate)
+                .db(&self.db_path)?,
+            appended: RefCell::new(Vec::new()),
+        };
         let out = f(&tx)?;
+        let Tx { tx, appended } = tx;
         tx.commit().db(&self.db_path)?;
+        for event in appended.into_inner() {
+            // No follower listening is not an error.
+            let _ = self.live.send(Arc::new(event));
+        }
         Ok(out)
+    }
+
+    /// Every event appended from now on, as soon as it is committed, in
+    /// `seq` order: what the event streams follow, so that a follower costs
+    /// the database nothing once it has caught up. A receiver that falls
+    /// more than 4096 events behind gets `Lagged` and reads what it missed
+    /// with [`events_after`](Self::events_after).
+    pub fn subscribe(&self) -> broadcast::Receiver<Arc<Event>> {
+        self.live.subscribe()
+    }
+
+    /// How many times stored events were read ([`events_after`](Self::events_after))
+    /// since the store was opened: a replay or a lagged follower each read
+    /// once per page; a follower that keeps up reads nothing.
+    pub fn event_reads(&self) -> u64 {
+        self.event_reads.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// Live followers subscribed now.
+    pub fn followers(&self) -> usize {
+        self.live.receiver_count()
     }
 
     /// Move `captures/<id>` (if it exists) to `captures/.partial/<id>-<attempt>`
@@ -843,7 +904,7 @@ fn exists(conn: &Connection, path: &Path, id: &JobId) -> Result<bool> {
 /// The state change of [`Store::transition`] inside transaction `tx`; `extra`
 /// is one more field of the event's data.
 fn transition_in(
-    tx: &Transaction<'_>,
+    tx: &Tx<'_>,
     path: &Path,
     id: &JobId,
     to: JobState,
@@ -888,28 +949,24 @@ fn transition_in(
     Ok(job)
 }
 
-fn insert_event(
-    conn: &Connection,
-    path: &Path,
-    id: &JobId,
-    kind: &str,
-    data: &Value,
-) -> Result<Event> {
+fn insert_event(tx: &Tx<'_>, path: &Path, id: &JobId, kind: &str, data: &Value) -> Result<Event> {
     let at = now_rfc3339();
-    let seq: i64 = conn
+    let seq: i64 = tx
         .query_row(
             "INSERT INTO events (job, kind, data, at) VALUES (?1, ?2, ?3, ?4) RETURNING seq",
             params![id.as_str(), kind, data.to_string(), at],
             |r| r.get(0),
         )
         .db(path)?;
-    Ok(Event {
+    let event = Event {
         seq: seq as u64,
         job: id.clone(),
         kind: kind.to_owned(),
         data: data.clone(),
         at,
-    })
+    };
+    tx.appended.borrow_mut().push(event.clone());
+    Ok(event)
 }
 
 /// A `jobs` row as SQLite returns it, before validation.

@@ -1,0 +1,244 @@
+//! Request bodies read strictly: every struct of a request must come from a
+//! JSON object.
+//!
+//! serde's derived `Deserialize` fills a struct from a JSON array by
+//! position too (serde-rs/serde#1587, which serde keeps for compatibility),
+//! so `[[3,4],3,5000]` would start a capture with its fields taken in
+//! declaration order and get around `deny_unknown_fields`. No crate offers
+//! a deserializer that refuses it, so this one is written here: it walks a
+//! parsed [`Value`] like `serde_json`'s own, but answers a struct asked of
+//! an array with an error, at every depth (its maps and sequences hand
+//! their values on wrapped in it again). Everything else (numbers, strings,
+//! options, enums, sequences where a `Vec` is wanted) behaves as
+//! `serde_json::from_value` does.
+
+use serde::de::{
+    self, DeserializeSeed, Deserializer, IntoDeserializer, MapAccess, SeqAccess, Visitor,
+};
+use serde::forward_to_deserialize_any;
+use serde_json::{Map, Value};
+
+/// Deserializes `T` from `value`, refusing an array wherever `T` (or any
+/// struct nested in it) wants an object. Errors name the path
+/// (`solve.depths: …`).
+pub fn from_value<T: de::DeserializeOwned>(
+    value: &Value,
+) -> Result<T, serde_path_to_error::Error<serde_json::Error>> {
+    serde_path_to_error::deserialize(Strict(value))
+}
+
+/// A [`Value`] that fills structs only from objects.
+#[derive(Clone, Copy)]
+struct Strict<'a>(&'a Value);
+
+impl<'de> Deserializer<'de> for Strict<'_> {
+    type Error = serde_json::Error;
+
+    fn deserialize_any<V: Visitor<'de>>(self, visitor: V) -> Result<V::Value, Self::Error> {
+        match self.0 {
+            Value::Null => visitor.visit_unit(),
+            Value::Bool(b) => visitor.visit_bool(*b),
+            Value::Number(n) => n.deserialize_any(visitor),
+            Value::String(s) => visitor.visit_str(s),
+            Value::Array(items) => visitor.visit_seq(Items(items.iter())),
+            Value::Object(map) => visitor.visit_map(Fields::new(map)),
+        }
+    }
+
+    fn deserialize_struct<V: Visitor<'de>>(
+        self,
+        name: &'static str,
+        _fields: &'static [&'static str],
+        visitor: V,
+    ) -> Result<V::Value, Self::Error> {
+        match self.0 {
+            Value::Object(map) => visitor.visit_map(Fields::new(map)),
+            other => Err(de::Error::custom(format!(
+                "expected a JSON object ({name}), found {}",
+                kind(other)
+            ))),
+        }
+    }
+
+    fn deserialize_map<V: Visitor<'de>>(self, visitor: V) -> Result<V::Value, Self::Error> {
+        match self.0 {
+            Value::Object(map) => visitor.visit_map(Fields::new(map)),
+            other => Err(de::Error::custom(format!(
+                "expected a JSON object, found {}",
+                kind(other)
+            ))),
+        }
+    }
+
+    fn deserialize_option<V: Visitor<'de>>(self, visitor: V) -> Result<V::Value, Self::Error> {
+        match self.0 {
+            Value::Null => visitor.visit_none(),
+            _ => visitor.visit_some(self),
+        }
+    }
+
+    fn deserialize_newtype_struct<V: Visitor<'de>>(
+        self,
+        _name: &'static str,
+        visitor: V,
+    ) -> Result<V::Value, Self::Error> {
+        visitor.visit_newtype_struct(self)
+    }
+
+    fn deserialize_enum<V: Visitor<'de>>(
+        self,
+        name: &'static str,
+        variants: &'static [&'static str],
+        visitor: V,
+    ) -> Result<V::Value, Self::Error> {
+        // Externally tagged enums: a variant name, or `{variant: content}`.
+        // Their content is not a request struct of ours; serde_json's own
+        // handling is kept.
+        self.0.clone().deserialize_enum(name, variants, visitor)
+    }
+
+    forward_to_deserialize_any! {
+        bool i8 i16 i32 i64 i128 u8 u16 u32 u64 u128 f32 f64 char str string
+        bytes byte_buf unit unit_struct seq tuple tuple_struct identifier
+        ignored_any
+    }
+}
+
+/// What a JSON value is, for an error message.
+fn kind(v: &Value) -> &'static str {
+    match v {
+        Value::Null => "null",
+        Value::Bool(_) => "a boolean",
+        Value::Number(_) => "a number",
+        Value::String(_) => "a string",
+        Value::Array(_) => "an array",
+        Value::Object(_) => "an object",
+    }
+}
+
+/// The elements of an array, each strict.
+struct Items<'a>(std::slice::Iter<'a, Value>);
+
+impl<'de> SeqAccess<'de> for Items<'_> {
+    type Error = serde_json::Error;
+
+    fn next_element_seed<T: DeserializeSeed<'de>>(
+        &mut self,
+        seed: T,
+    ) -> Result<Option<T::Value>, Self::Error> {
+        self.0
+            .next()
+            .map(|v| seed.deserialize(Strict(v)))
+            .transpose()
+    }
+
+    fn size_hint(&self) -> Option<usize> {
+        Some(self.0.len())
+    }
+}
+
+/// The entries of an object, each value strict.
+struct Fields<'a> {
+    entries: serde_json::map::Iter<'a>,
+    value: Option<&'a Value>,
+}
+
+impl<'a> Fields<'a> {
+    fn new(map: &'a Map<String, Value>) -> Self {
+        Self {
+            entries: map.iter(),
+            value: None,
+        }
+    }
+}
+
+impl<'de> MapAccess<'de> for Fields<'_> {
+    type Error = serde_json::Error;
+
+    fn next_key_seed<K: DeserializeSeed<'de>>(
+        &mut self,
+        seed: K,
+    ) -> Result<Option<K::Value>, Self::Error> {
+        match self.entries.next() {
+            Some((key, value)) => {
+                self.value = Some(value);
+                let key: de::value::StrDeserializer<'_, serde_json::Error> =
+                    key.as_str().into_deserializer();
+                seed.deserialize(key).map(Some)
+            }
+            None => Ok(None),
+        }
+    }
+
+    fn next_value_seed<V: DeserializeSeed<'de>>(
+        &mut self,
+        seed: V,
+    ) -> Result<V::Value, Self::Error> {
+        let value = self
+            .value
+            .take()
+            .ok_or_else(|| de::Error::custom("a value asked for before its key"))?;
+        seed.deserialize(Strict(value))
+    }
+
+    fn size_hint(&self) -> Option<usize> {
+        Some(self.entries.len())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde::Deserialize;
+    use serde_json::json;
+
+    #[derive(Debug, Deserialize, PartialEq)]
+    #[serde(deny_unknown_fields)]
+    struct Inner {
+        depth: f64,
+    }
+
+    #[derive(Debug, Deserialize, PartialEq)]
+    #[serde(deny_unknown_fields)]
+    struct Outer {
+        pitches: Vec<u32>,
+        label: Option<String>,
+        inner: Option<Inner>,
+        list: Option<Vec<Inner>>,
+    }
+
+    #[test]
+    fn objects_deserialize_as_serde_json_would() {
+        let v = json!({"pitches": [3, 4], "label": "x", "inner": {"depth": 2.5},
+                       "list": [{"depth": 1.0}]});
+        let strict: Outer = from_value(&v).unwrap();
+        let plain: Outer = serde_json::from_value(v).unwrap();
+        assert_eq!(strict, plain);
+        assert_eq!(strict.inner, Some(Inner { depth: 2.5 }));
+    }
+
+    #[test]
+    fn an_array_where_a_struct_is_wanted_is_refused_at_every_depth() {
+        // serde_json alone takes all three.
+        for (v, path) in [
+            (json!([[3, 4], "x", null, null]), "."),
+            (json!({"pitches": [3], "inner": [2.5]}), "inner"),
+            (json!({"pitches": [3], "list": [[1.0]]}), "list[0]"),
+        ] {
+            assert!(serde_json::from_value::<Outer>(v.clone()).is_ok(), "{v}");
+            let e = from_value::<Outer>(&v).unwrap_err();
+            assert_eq!(e.path().to_string(), path, "{v}: {e}");
+            assert!(e.to_string().contains("expected a JSON object"), "{v}: {e}");
+        }
+    }
+
+    #[test]
+    fn unknown_fields_and_wrong_types_keep_their_messages_and_paths() {
+        let e = from_value::<Outer>(&json!({"pitches": [3], "extra": 1})).unwrap_err();
+        assert!(e.to_string().contains("unknown field `extra`"), "{e}");
+        let e = from_value::<Outer>(&json!({"pitches": ["a"]})).unwrap_err();
+        assert_eq!(e.path().to_string(), "pitches[0]", "{e}");
+        let e = from_value::<Outer>(&json!("text")).unwrap_err();
+        assert!(e.to_string().contains("a string"), "{e}");
+    }
+}
