@@ -326,6 +326,35 @@ impl Daemon {
         }
     }
 
+    /// What keeps the daemon from working now: the recorded problem (the
+    /// job index cannot be written, …), else a data directory with less
+    /// free space than `[store] reserve_mb` (every capture would be refused
+    /// with `disk_full`), asked of the filesystem now, so it clears as soon
+    /// as space is freed. Blocks (`statvfs`).
+    pub fn current_problem(&self) -> Option<String> {
+        if let Some(p) = self
+            .problem
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+        {
+            return Some(p);
+        }
+        let reserve = self.config.store.reserve_mb;
+        match self.space.available() {
+            Ok(free) if free < reserve << 20 => Some(format!(
+                "disk_full: {:.1} MiB free on the data directory's filesystem ({}), under [store] reserve_mb = {reserve}: captures are refused until space is freed",
+                free as f64 / f64::from(1u32 << 20),
+                self.store.data_dir().display()
+            )),
+            Ok(_) => None,
+            Err(e) => Some(format!(
+                "cannot tell the free space of {}: {e}",
+                self.store.data_dir().display()
+            )),
+        }
+    }
+
     /// Forgets a finished job's flag.
     pub fn forget_cancel(&self, id: &JobId) {
         self.cancels

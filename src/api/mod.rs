@@ -1092,7 +1092,8 @@ pub struct Health {
     /// Whether the sequencer thread showed life in the last 30 s.
     pub sequencer_alive: bool,
     /// What keeps the daemon from working, when something does (the job
-    /// index cannot be written, …): the status is then `degraded`.
+    /// index cannot be written, the data directory's free space is under
+    /// `[store] reserve_mb`, …): the status is then `degraded`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub problem: Option<String>,
     /// Software version.
@@ -1103,7 +1104,10 @@ pub struct Health {
 #[utoipa::path(get, path = "/api/v1/healthz", responses((status = 200, body = Health), (status = 503, body = Health)))]
 async fn healthz(State(d): State<Arc<Daemon>>) -> (StatusCode, Json<Health>) {
     let alive = d.heartbeat.age() < std::time::Duration::from_secs(30);
-    let problem = d.problem.lock().unwrap_or_else(|p| p.into_inner()).clone();
+    let d2 = d.clone();
+    let problem = blocking(move || Ok(d2.current_problem()))
+        .await
+        .unwrap_or_else(|e| Some(e.message));
     let ok = alive && problem.is_none();
     (
         if ok {

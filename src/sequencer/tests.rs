@@ -64,6 +64,29 @@ fn capture(d: &Daemon, request: serde_json::Value) -> crate::store::JobRecord {
     }
 }
 
+/// `GET /api/v1/healthz` through the router.
+fn healthz(d: &Arc<Daemon>) -> serde_json::Value {
+    use tower::ServiceExt;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let request = axum::http::Request::get("/api/v1/healthz")
+            .header("host", "localhost")
+            .body(axum::body::Body::empty())
+            .unwrap();
+        let answer = crate::api::router(d.clone())
+            .oneshot(request)
+            .await
+            .unwrap();
+        let body = axum::body::to_bytes(answer.into_body(), 1 << 20)
+            .await
+            .unwrap();
+        serde_json::from_slice(&body).unwrap()
+    })
+}
+
 #[test]
 fn a_capture_without_room_is_refused_up_front_and_one_that_fills_the_disk_stops_before_the_reserve()
 {
@@ -120,8 +143,29 @@ fn a_capture_without_room_is_refused_up_front_and_one_that_fills_the_disk_stops_
             .unwrap_or(0)
     }
     assert_eq!(tiffs(&dir), 9, "three stacks of three phases");
-    // The index took the failure: all is well with the daemon itself.
+    // The index took the failure; what keeps the daemon from capturing is
+    // the disk, and /healthz says so until space is freed.
     assert_eq!(*d.problem.lock().unwrap(), None);
+    let health = healthz(&d);
+    assert_eq!(health["status"], "degraded", "{health}");
+    let problem = health["problem"].as_str().unwrap();
+    assert!(
+        problem.starts_with("disk_full") && problem.contains("reserve_mb"),
+        "{problem}"
+    );
+    // The next job is refused up front, naming the space it needs, and
+    // the queue then waits: nothing is retried (the sequencer sleeps).
+    let r = capture(&d, json!({"solve": {"skip": true}}));
+    assert_eq!(r.error.as_ref().unwrap().code, "disk_full");
+    assert_eq!(r.attempts, 1, "{r:?}");
+    assert!(
+        r.error
+            .unwrap()
+            .message
+            .contains("its frames and results need"),
+    );
+    d.space.replace(move || 10 << 30);
+    assert_eq!(healthz(&d)["status"], "ok");
     d.shutting_down.store(true, Ordering::SeqCst);
     d.wake(Wake::Shutdown);
 }
