@@ -207,16 +207,6 @@ impl Daemon {
         }
     }
 
-    /// Changes a job's state and announces it.
-    pub fn transition(
-        &self,
-        id: &JobId,
-        to: JobState,
-        error: Option<JobError>,
-    ) -> crate::store::Result<JobRecord> {
-        self.store.transition(id, to, error)
-    }
-
     /// Changes a job's state from `from` only (see
     /// [`Store::transition_from`](crate::store::Store::transition_from))
     /// and announces it.
@@ -229,14 +219,49 @@ impl Daemon {
         self.store.transition_from(id, from, to, None)
     }
 
-    /// Finishes job `id` as `done` with `result` (a calibration's
-    /// artefact) and tells the API's listeners.
-    pub fn complete(
+    /// Writes a state change of job `id` (`what`: `failed`, `done`, …) that
+    /// must not be lost, and does not give up: while the job index refuses
+    /// it (a full disk, a damaged file), the calling thread (the queue or
+    /// the solver) waits, backing off from 1 s to 60 s, and `/healthz` and
+    /// the log say why. Returns the job once written; `None` if the change
+    /// no longer applies (the job moved on: a cancel got there first) or
+    /// the daemon is stopping (the next start's recovery marks a job left
+    /// `running` `interrupted`).
+    pub fn record(
         &self,
         id: &JobId,
-        result: &serde_json::Value,
-    ) -> crate::store::Result<JobRecord> {
-        self.store.complete(id, result)
+        what: &str,
+        mut write: impl FnMut() -> crate::store::Result<JobRecord>,
+    ) -> Option<JobRecord> {
+        let mut wait = std::time::Duration::from_secs(1);
+        loop {
+            match write() {
+                Ok(job) => {
+                    self.set_problem(None);
+                    return Some(job);
+                }
+                Err(crate::store::StoreError::InvalidTransition { from, to }) => {
+                    tracing::warn!(job = %id, "the job is {from} already; not made {to}");
+                    return None;
+                }
+                Err(e) => {
+                    self.set_problem(Some(format!(
+                        "cannot record that job {id} is {what} ({}: {e}); the queue waits, next try in {wait:?}",
+                        e.code()
+                    )));
+                    // Backing off in slices, so SIGTERM is not held up.
+                    let until = std::time::Instant::now() + wait;
+                    while std::time::Instant::now() < until {
+                        if self.shutting_down.load(Ordering::SeqCst) {
+                            return None;
+                        }
+                        std::thread::sleep(std::time::Duration::from_millis(100));
+                        self.heartbeat.beat();
+                    }
+                    wait = (wait * 2).min(std::time::Duration::from_secs(60));
+                }
+            }
+        }
     }
 
     /// The cancellation flag of a job (created on first use).
@@ -300,16 +325,15 @@ impl Daemon {
     /// `captures/.partial/`, and back to `queued` with `[store]
     /// requeue_interrupted`).
     pub fn end_stopped(&self, id: &JobId) {
-        let r = match self.stopped_state() {
+        let stopped = self.record(id, "stopped", || match self.stopped_state() {
             (JobState::Interrupted, Some(error)) => {
                 self.store
                     .interrupt(id, error, self.config.store.requeue_interrupted)
             }
             (state, error) => self.store.transition(id, state, error),
-        };
-        match r {
-            Ok(job) => tracing::info!(job = %id, "job stopped: {}", job.state.as_str()),
-            Err(e) => tracing::error!(job = %id, "could not record that the job stopped: {e}"),
+        });
+        if let Some(job) = stopped {
+            tracing::info!(job = %id, "job stopped: {}", job.state.as_str());
         }
     }
 

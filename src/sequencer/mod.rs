@@ -154,9 +154,7 @@ fn run_job(
         let outcome = calibrate::run(daemon, &job, &cancel);
         match outcome {
             Ok(result) => {
-                if let Err(e) = daemon.complete(&id, &result) {
-                    tracing::error!("could not record the calibration: {e}");
-                }
+                daemon.record(&id, "done", || daemon.store.complete(&id, &result));
             }
             Err(stop) => stopped(daemon, &id, stop),
         }
@@ -172,8 +170,11 @@ fn run_job(
         .and_then(|settings| capture(daemon, &job, &settings, &cancel).map(|p| (settings, p)));
     match outcome {
         Ok((settings, pipeline)) => {
-            if let Err(e) = daemon.transition(&id, JobState::Solving, None) {
-                tracing::error!("could not enter solving: {e}");
+            let solving = daemon.record(&id, "solving", || {
+                daemon.store.transition(&id, JobState::Solving, None)
+            });
+            if solving.is_none() {
+                daemon.forget_cancel(&id);
                 return Ok(());
             }
             solver.submit(solve::SolveTask {
@@ -200,35 +201,11 @@ fn stopped(daemon: &Daemon, id: &crate::store::JobId, stop: Stop) {
             tracing::warn!(code = %e.code, "job failed: {}", e.message);
             // A final state must not be lost: until the index takes it,
             // the queue waits (backing off) and /healthz says why.
-            let mut wait = Duration::from_secs(1);
-            loop {
-                match daemon.transition(id, JobState::Failed, Some(e.clone())) {
-                    Ok(_) => break,
-                    Err(crate::store::StoreError::InvalidTransition { from, .. }) => {
-                        tracing::warn!("the job is {from} already; its failure is not recorded");
-                        break;
-                    }
-                    Err(w) => {
-                        daemon.set_problem(Some(format!(
-                            "cannot record that job {id} failed ({}: {w}); the queue waits, next try in {wait:?}",
-                            w.code()
-                        )));
-                        // Backing off in slices, so SIGTERM is not held up.
-                        let until = std::time::Instant::now() + wait;
-                        while std::time::Instant::now() < until
-                            && !daemon.shutting_down.load(Ordering::SeqCst)
-                        {
-                            std::thread::sleep(Duration::from_millis(100));
-                            daemon.heartbeat.beat();
-                        }
-                        if daemon.shutting_down.load(Ordering::SeqCst) {
-                            break;
-                        }
-                        wait = (wait * 2).min(Duration::from_secs(60));
-                    }
-                }
-            }
-            daemon.set_problem(None);
+            daemon.record(id, "failed", || {
+                daemon
+                    .store
+                    .transition(id, JobState::Failed, Some(e.clone()))
+            });
         }
     }
 }

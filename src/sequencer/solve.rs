@@ -68,15 +68,23 @@ fn run(daemon: &Arc<Daemon>, task: SolveTask) {
     match result {
         Ok(summary) => {
             daemon.event(&id, "result", summary);
-            if let Err(e) = daemon.transition(&id, JobState::Done, None) {
-                tracing::error!("could not mark done: {e}");
+            if daemon
+                .record(&id, "done", || {
+                    daemon.store.transition(&id, JobState::Done, None)
+                })
+                .is_some()
+            {
+                tracing::info!("done");
             }
-            tracing::info!("done");
         }
         Err(e) if e.code == "cancelled" => daemon.end_stopped(&id),
         Err(e) => {
             tracing::warn!(code = %e.code, "solve failed: {}", e.message);
-            let _ = daemon.transition(&id, JobState::Failed, Some(e));
+            daemon.record(&id, "failed", || {
+                daemon
+                    .store
+                    .transition(&id, JobState::Failed, Some(e.clone()))
+            });
         }
     }
 }

@@ -14,6 +14,14 @@ use crate::store::{JobId, JobState, OpenOptions, Store};
 /// A daemon on a 48×48 simulated rig at virtual time, its rig and solver
 /// threads running.
 fn daemon(dir: &std::path::Path) -> Arc<Daemon> {
+    let (daemon, wake) = idle_daemon(dir);
+    let (solver, _) = super::solve::spawn(daemon.clone()).unwrap();
+    super::spawn(daemon.clone(), wake, solver).unwrap();
+    daemon
+}
+
+/// The same daemon with no thread taking its jobs.
+fn idle_daemon(dir: &std::path::Path) -> (Arc<Daemon>, std::sync::mpsc::Receiver<Wake>) {
     let mut scene = lamina_mock_hw::MockScene::builtin(48, 48);
     scene.medium.psf_radius_px = 8;
     scene.timing.time_scale = 0.0;
@@ -29,10 +37,7 @@ fn daemon(dir: &std::path::Path) -> Arc<Daemon> {
     let sim = lamina_mock_hw::MockRig::new(scene, Vec::new()).unwrap();
     let rig = crate::rig::open_with(&config, &crate::simulated::over(sim, &config, &[]).unwrap())
         .unwrap();
-    let (daemon, wake) = Daemon::new(config, Arc::new(store), rig, None);
-    let (solver, _) = super::solve::spawn(daemon.clone()).unwrap();
-    super::spawn(daemon.clone(), wake, solver).unwrap();
-    daemon
+    Daemon::new(config, Arc::new(store), rig, None)
 }
 
 /// Queues a capture and waits (on the store's live events, at most a
@@ -85,6 +90,100 @@ fn healthz(d: &Arc<Daemon>) -> serde_json::Value {
             .unwrap();
         serde_json::from_slice(&body).unwrap()
     })
+}
+
+/// The job index cannot be written (a full disk under the database): the
+/// queue neither drops the job nor spins. It waits, backing off (at most a
+/// few tries in seconds, where a tight loop made thousands), `/healthz` says
+/// why, and once the index can be written again the job runs.
+#[test]
+fn an_index_that_cannot_be_written_makes_the_queue_back_off_and_say_why() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = daemon(dir.path());
+    let (allowed, tries) = &d.store.failing_writes;
+    // The job's creation is the last write that succeeds.
+    allowed.store(1, Ordering::SeqCst);
+    let job = d
+        .store
+        .create_job(None, &json!({"solve": {"skip": true}}))
+        .unwrap();
+    d.wake(Wake::Job);
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    while d.problem.lock().unwrap().is_none() {
+        assert!(std::time::Instant::now() < deadline, "no problem reported");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let first = tries.load(Ordering::SeqCst);
+    let health = healthz(&d);
+    assert_eq!(health["status"], "degraded", "{health}");
+    let problem = health["problem"].as_str().unwrap();
+    assert!(
+        problem.contains("job index cannot be used") && problem.contains("store_db"),
+        "{problem}"
+    );
+    // Measuring what happens in 2.5 s: with 1 s, 2 s, … between tries the
+    // queue tries at most three more times.
+    std::thread::sleep(Duration::from_millis(2500));
+    let more = tries.load(Ordering::SeqCst) - first;
+    assert!(more <= 3, "{more} writes tried in 2.5 s: the queue spins");
+    assert_eq!(
+        d.store.get(&job.id).unwrap().unwrap().state,
+        JobState::Queued
+    );
+    allowed.store(u64::MAX, Ordering::SeqCst);
+    let r = capture(&d, json!({"solve": {"skip": true}}));
+    assert_eq!(r.state, JobState::Done);
+    assert_eq!(
+        d.store.get(&job.id).unwrap().unwrap().state,
+        JobState::Done,
+        "the first job ran too"
+    );
+    assert_eq!(healthz(&d)["status"], "ok");
+    d.shutting_down.store(true, Ordering::SeqCst);
+    d.wake(Wake::Shutdown);
+}
+
+/// A state change that must not be lost ([`Daemon::record`]) is tried again
+/// after a pause while the index refuses it, `/healthz` saying why
+/// meanwhile, and the problem clears once it is written; a change that no
+/// longer applies (the job moved on) is not retried.
+#[test]
+fn a_final_state_the_index_refuses_is_retried_after_a_pause_not_dropped() {
+    let dir = tempfile::tempdir().unwrap();
+    let (d, _wake) = idle_daemon(dir.path());
+    let job = d.store.create_job(None, &json!({})).unwrap();
+    let mut calls = 0;
+    let started = std::time::Instant::now();
+    let mut seen_problem = None;
+    let recorded = d.record(&job.id, "cancelled", || {
+        calls += 1;
+        if calls == 1 {
+            let full = rusqlite::ffi::Error::new(rusqlite::ffi::SQLITE_FULL);
+            return Err(crate::store::StoreError::db(
+                "lamina.db",
+                rusqlite::Error::SqliteFailure(full, None),
+            ));
+        }
+        seen_problem = d.problem.lock().unwrap().clone();
+        d.store.transition(&job.id, JobState::Cancelled, None)
+    });
+    assert_eq!(recorded.map(|j| j.state), Some(JobState::Cancelled));
+    assert_eq!(calls, 2);
+    assert!(started.elapsed() >= Duration::from_secs(1), "no pause");
+    let problem = seen_problem.expect("the refusal was reported while it lasted");
+    assert!(
+        problem.contains("cannot record that job") && problem.contains("cancelled"),
+        "{problem}"
+    );
+    assert_eq!(*d.problem.lock().unwrap(), None, "cleared once written");
+    // Cancelled is final: making it failed no longer applies.
+    let mut tries = 0;
+    let again = d.record(&job.id, "failed", || {
+        tries += 1;
+        d.store.transition(&job.id, JobState::Failed, None)
+    });
+    assert!(again.is_none());
+    assert_eq!(tries, 1);
 }
 
 #[test]

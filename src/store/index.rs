@@ -89,6 +89,10 @@ pub struct Store {
     live: broadcast::Sender<Arc<Event>>,
     /// Reads of a job's stored events ([`events_after`](Store::events_after)).
     event_reads: std::sync::atomic::AtomicU64,
+    /// Tests: how many more writes succeed (`u64::MAX`: all) before each
+    /// fails as on a full disk, and how many failed.
+    #[cfg(test)]
+    pub(crate) failing_writes: (std::sync::atomic::AtomicU64, std::sync::atomic::AtomicU64),
     /// The open lock file; closing it (dropping the store) releases the lock.
     _lock: File,
 }
@@ -155,6 +159,11 @@ impl Store {
             db_path,
             live: broadcast::channel(LIVE_EVENTS).0,
             event_reads: std::sync::atomic::AtomicU64::new(0),
+            #[cfg(test)]
+            failing_writes: (
+                std::sync::atomic::AtomicU64::new(u64::MAX),
+                std::sync::atomic::AtomicU64::new(0),
+            ),
             _lock: lock,
         };
         let recovery = store.recover(opts)?;
@@ -533,6 +542,30 @@ impl Store {
     /// publish the events it appended to the live followers. (Still under
     /// the connection's lock, so they go out in `seq` order.)
     fn write<T>(&self, f: impl FnOnce(&Tx<'_>) -> Result<T>) -> Result<T> {
+        #[cfg(test)]
+        if self
+            .failing_writes
+            .0
+            .fetch_update(
+                std::sync::atomic::Ordering::SeqCst,
+                std::sync::atomic::Ordering::SeqCst,
+                |left| match left {
+                    u64::MAX => Some(u64::MAX),
+                    0 => None,
+                    n => Some(n - 1),
+                },
+            )
+            .is_err()
+        {
+            self.failing_writes
+                .1
+                .fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+            let full = rusqlite::ffi::Error::new(rusqlite::ffi::SQLITE_FULL);
+            return Err(StoreError::db(
+                &self.db_path,
+                rusqlite::Error::SqliteFailure(full, Some("database or disk is full".into())),
+            ));
+        }
         let mut conn = self.conn();
         let tx = Tx {
             tx: conn
