@@ -31,6 +31,33 @@ pub struct Config {
     pub medium: MediumConfig,
     /// Rig calibration (alignment, fields, drift).
     pub calibration: CalibrationConfig,
+    /// Unattended scans on the XY stage.
+    pub scan: ScanConfig,
+}
+
+/// `[scan]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ScanConfig {
+    /// Millimetres of painting per projector pixel: a tile's field of view
+    /// is the projector grid times this. Unset: scans are refused
+    /// (`scan_not_calibrated`) until it is given.
+    pub mm_per_px: Option<f64>,
+    /// The most tiles one scan may have.
+    pub max_tiles: u32,
+    /// Wait after each move before the tile's first frame, ms (the
+    /// gantry's ringing dies down).
+    pub settle_ms: u64,
+}
+
+impl Default for ScanConfig {
+    fn default() -> Self {
+        Self {
+            mm_per_px: None,
+            max_tiles: 400,
+            settle_ms: 200,
+        }
+    }
 }
 
 /// When captures need an alignment.
@@ -336,6 +363,14 @@ impl Config {
         }
         if self.server.max_body_bytes < 1024 {
             bail!("[server] max_body_bytes must be at least 1024");
+        }
+        if let Some(s) = self.scan.mm_per_px
+            && !(s.is_finite() && s > 0.0 && s <= 100.0)
+        {
+            bail!("[scan] mm_per_px must be in (0, 100] mm per projector pixel");
+        }
+        if self.scan.max_tiles == 0 {
+            bail!("[scan] max_tiles must be at least 1");
         }
         self.validate_server_limits()?;
         if !self.rig.mock && (self.rig.projector.is_none() || self.rig.camera.is_none()) {
@@ -643,6 +678,7 @@ mod tests {
         assert_eq!(c.capture, CaptureDefaults::default());
         assert_eq!(c.medium, MediumConfig::default());
         assert_eq!(c.calibration, CalibrationConfig::default());
+        assert_eq!(c.scan, ScanConfig::default());
         assert!(c.rig.mock);
         assert_eq!(c.rig.lease_timeout_s, RigConfig::default().lease_timeout_s);
         assert_eq!(c.rig.mock_projector, RigConfig::default().mock_projector);

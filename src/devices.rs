@@ -40,6 +40,7 @@ pub const KNOWN: &[(DeviceRole, &str, &str)] = &[
     (DeviceRole::Projector, "dlpc350", "dlp-usb"),
     (DeviceRole::Projector, "dlpc900", "dlp-usb"),
     (DeviceRole::Trigger, "serial", "serial"),
+    (DeviceRole::Stage, "grbl", "grbl"),
 ];
 
 impl Backends {
@@ -56,6 +57,9 @@ impl Backends {
         #[cfg(feature = "serial")]
         b.triggers
             .push(Box::new(lamina_driver_serial::SerialTriggerFactory::new()));
+        #[cfg(feature = "grbl")]
+        b.stages
+            .push(Box::new(lamina_driver_grbl::GrblStageFactory::new()));
         #[cfg(feature = "dlp-usb")]
         b.projectors.extend(lamina_driver_dlp::usb::factories());
         #[cfg(feature = "kms")]

@@ -23,6 +23,7 @@ mod daemon;
 mod devices;
 mod progress;
 mod rig;
+mod scan;
 mod sequencer;
 mod server;
 mod simulated;
@@ -67,6 +68,8 @@ enum Command {
     Capture(cmd::capture::Args),
     /// Calibrate the rig of a running daemon (align, field, response, drift) or list calibrations.
     Calibrate(cmd::calibrate::Args),
+    /// Unattended scans of a region on the XY stage: `plan` prints the tile grid of a region.
+    Scan(cmd::scan::Args),
     /// List the devices every compiled-in backend sees, and what cannot be opened and why.
     Devices(cmd::devices::Args),
     /// TI DLP tools: `patterns` renders the flash images of the capture patterns, `replay` resends a recorded USB capture.
@@ -91,6 +94,7 @@ fn main() {
         Command::Serve(a) => cmd::serve::run(a),
         Command::Capture(a) => cmd::capture::run(a),
         Command::Calibrate(a) => cmd::calibrate::run(a),
+        Command::Scan(a) => cmd::scan::run(a),
         Command::Devices(a) => cmd::devices::run(a),
         #[cfg(feature = "dlp-usb")]
         Command::Dlp(a) => cmd::dlp::run(a),

@@ -141,7 +141,9 @@ impl DriverError {
             Self::InvalidState { .. } => "device_invalid_state",
             Self::Protocol { .. } => "device_protocol",
             Self::Io { .. } => "device_io",
-            Self::Backend { .. } => "device_backend",
+            // The backend's own code when it has one (`stage_alarm`), else
+            // `device_backend`.
+            Self::Backend { source, .. } => source.code(),
             Self::Cancelled => "cancelled",
         }
     }
@@ -293,6 +295,12 @@ const ENODEV: i32 = 19;
 pub trait BackendError: std::error::Error + Send + Sync + 'static {
     /// What the operator can do about it ([`DriverError::help`]).
     fn help(&self) -> &str;
+    /// Its stable code ([`DriverError::code`]): `device_backend` unless the
+    /// backend's errors are a vocabulary of their own that scripts and the
+    /// HTTP API act on (a stage's `stage_alarm`, `stage_soft_limit`).
+    fn code(&self) -> &'static str {
+        "device_backend"
+    }
     /// Whether retrying may succeed ([`DriverError::is_transient`]).
     fn is_transient(&self) -> bool {
         false

@@ -39,5 +39,5 @@ pub use lamina_pattern::CheckerPattern;
 pub use lease::{Lease, Slot};
 pub use projector::{Pattern, Projector, ProjectorFactory, Shown};
 pub use reference::{ReferenceFactory, ReferenceTarget};
-pub use stage::{Position, Stage, StageFactory};
+pub use stage::{Position, Stage, StageFactory, StageLimits, StageState, StageStatus};
 pub use trigger::{TriggerController, TriggerFactory};

@@ -303,9 +303,125 @@ pub const ERROR_CODES: &[ErrorCode] = &[
         "a fault specific to one backend; its help says what to do",
     ),
     code(
+        "stage_alarm",
+        503,
+        "the stage controller raised an alarm (hard or soft limit, homing failure, abort during motion); the message gives the firmware's meaning, and the stage must be homed again",
+    ),
+    code(
+        "stage_soft_limit",
+        422,
+        "the target is outside the stage's travel",
+    ),
+    code(
+        "stage_not_homed",
+        409,
+        "the stage's position is not trusted (not homed since it was opened, reset or alarmed): home it first",
+    ),
+    code(
+        "stage_reset",
+        503,
+        "the stage controller reset itself during an operation (power, cable); home it and resume",
+    ),
+    code(
+        "stage_position_mismatch",
+        503,
+        "the stage stopped more than one step from its target (a feed hold, lost steps)",
+    ),
+    code(
+        "stage_homing_disabled",
+        409,
+        "the controller has homing disabled ($22=0); lamina needs homing to trust a position",
+    ),
+    code(
+        "stage_locked",
+        409,
+        "the controller is locked in its alarm state; home it (or unlock) first",
+    ),
+    code(
+        "stage_command_rejected",
+        502,
+        "the stage controller refused a command (error:N, the firmware's meaning in the message)",
+    ),
+    code(
+        "stage_settings",
+        503,
+        "the stage controller's settings ($$) lack what lamina needs or use inches",
+    ),
+    code(
+        "scan_outside_travel",
+        422,
+        "the scan's tiles would go outside the stage's travel",
+    ),
+    code(
+        "scan_too_many_tiles",
+        422,
+        "the region needs more tiles than [scan] max_tiles",
+    ),
+    code(
+        "scan_not_calibrated",
+        409,
+        "the rig has no scale for scans: set [scan] mm_per_px",
+    ),
+    code(
         "backend_not_built",
         422,
         "the backend is not built into this lamina",
+    ),
+    // Mosaics of scans (lamina-mosaic).
+    code(
+        "mosaic_invalid_layout",
+        500,
+        "a scan's tile layout cannot be stitched (no tiles, an empty tile, a position that is not a number)",
+    ),
+    code(
+        "mosaic_invalid_parameter",
+        500,
+        "a stitching parameter is out of range",
+    ),
+    code(
+        "mosaic_invalid_image",
+        500,
+        "a tile image is empty or not the size it says",
+    ),
+    code(
+        "mosaic_tile_source",
+        500,
+        "a tile's slice could not be read while stitching",
+    ),
+    code(
+        "mosaic_tile_size_mismatch",
+        500,
+        "a tile is not the size the layout says",
+    ),
+    code(
+        "mosaic_too_large",
+        422,
+        "the mosaic would be larger than a TIFF can hold",
+    ),
+    code(
+        "mosaic_io",
+        500,
+        "a mosaic file cannot be written",
+    ),
+    code(
+        "mosaic_tiff",
+        500,
+        "encoding the OME-TIFF failed",
+    ),
+    code(
+        "mosaic_png",
+        500,
+        "encoding the PNG preview failed",
+    ),
+    code(
+        "mosaic_report",
+        500,
+        "the registration report cannot be written",
+    ),
+    code(
+        "mosaic_internal",
+        500,
+        "a bug in the stitching; please report it",
     ),
     // The capture format (lamina-capture).
     code(
@@ -548,8 +664,10 @@ mod tests {
         );
         // The table names nothing stale: each code is raised somewhere
         // (the JSON rejections' codes are written in this file, the token
-        // check's in api/mod.rs as a pair).
+        // check's in api/mod.rs as a pair; `device_backend` is the default of
+        // `BackendError::code`, not a match arm).
         let here = [
+            "device_backend",
             "missing_token",
             "wrong_token",
             "invalid_request",
@@ -603,10 +721,13 @@ mod tests {
     fn each_library_crate_prefixes_its_codes_with_its_domain() {
         let root = Path::new(env!("CARGO_MANIFEST_DIR"));
         let domains = [
-            ("drivers", &["device_"][..]),
+            // A stage backend's errors are the scan's vocabulary.
+            ("drivers/grbl", &["stage_", "device_"][..]),
+            ("drivers", &["device_"]),
             ("capture", &["capture_"]),
             ("calibration", &["calibration_"]),
             ("solver", &["solver_"]),
+            ("mosaic", &["mosaic_"]),
             ("mock-hw", &["scene_"]),
             ("src/store", &["store_", "job_"]),
         ];
@@ -615,6 +736,9 @@ mod tests {
             let mut files = Vec::new();
             sources(&root.join(dir), &mut files);
             for f in files {
+                if dir == "drivers" && f.starts_with(root.join("drivers/grbl")) {
+                    continue;
+                }
                 let text = std::fs::read_to_string(&f).unwrap();
                 for (i, _) in text.match_indices("fn code(&self)") {
                     let body = &text[i..];

@@ -11,6 +11,7 @@ pub mod devices;
 #[cfg(feature = "dlp-usb")]
 pub mod dlp;
 pub mod reproduce;
+pub mod scan;
 pub mod serve;
 pub mod simulate;
 pub mod solve;

@@ -31,6 +31,17 @@ pub trait Transport: Send {
     /// Throws away whatever was received and not yet read (late replies to
     /// a command that timed out).
     fn discard_input(&mut self) -> io::Result<()>;
+    /// Sends `bytes` as they are, with no line end: the single-byte
+    /// real-time commands of protocols such as GRBL's (`?`, `!`, `~`,
+    /// 0x85, 0x18). A transport that carries only lines keeps this default,
+    /// which refuses with [`Unsupported`](io::ErrorKind::Unsupported).
+    fn write_bytes(&mut self, bytes: &[u8]) -> io::Result<()> {
+        let _ = bytes;
+        Err(io::Error::new(
+            io::ErrorKind::Unsupported,
+            "this transport sends whole lines only",
+        ))
+    }
 }
 
 /// Longest line [`SerialTransport`] buffers before giving up on it.
@@ -131,6 +142,10 @@ impl Transport for SerialTransport {
         self.pending.clear();
         self.port.clear(serialport::ClearBuffer::Input)?;
         Ok(())
+    }
+
+    fn write_bytes(&mut self, bytes: &[u8]) -> io::Result<()> {
+        self.write_raw(bytes)
     }
 }
 
