@@ -398,21 +398,9 @@ pub const ERROR_CODES: &[ErrorCode] = &[
         422,
         "the mosaic would be larger than a TIFF can hold",
     ),
-    code(
-        "mosaic_io",
-        500,
-        "a mosaic file cannot be written",
-    ),
-    code(
-        "mosaic_tiff",
-        500,
-        "encoding the OME-TIFF failed",
-    ),
-    code(
-        "mosaic_png",
-        500,
-        "encoding the PNG preview failed",
-    ),
+    code("mosaic_io", 500, "a mosaic file cannot be written"),
+    code("mosaic_tiff", 500, "encoding the OME-TIFF failed"),
+    code("mosaic_png", 500, "encoding the PNG preview failed"),
     code(
         "mosaic_report",
         500,
