@@ -198,6 +198,16 @@ pub const ERROR_CODES: &[ErrorCode] = &[
         409,
         "the job cannot go to that state from its own",
     ),
+    code(
+        "job_no_such_tile",
+        404,
+        "the scan has no tile of this index",
+    ),
+    code(
+        "job_invalid_tile_step",
+        409,
+        "the scan journal does not allow this step of a tile (it moved on)",
+    ),
     code("job_not_cancellable", 409, "the job has ended"),
     code("job_not_done", 409, "the job has no results (yet)"),
     code(

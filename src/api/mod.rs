@@ -605,7 +605,7 @@ fn job_json(r: &JobRecord) -> serde_json::Value {
             "events": format!("/api/v1/captures/{id}/events"),
             "cancel": format!("/api/v1/jobs/{id}/cancel"),
         }),
-        JobKind::Calibration => serde_json::json!({
+        JobKind::Calibration | JobKind::Scan => serde_json::json!({
             "status": format!("/api/v1/jobs/{id}"),
             "events": format!("/api/v1/jobs/{id}/events"),
             "cancel": format!("/api/v1/jobs/{id}/cancel"),

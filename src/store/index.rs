@@ -27,7 +27,7 @@ pub const CAPTURES_DIR: &str = "captures";
 pub const PARTIAL_DIR: &str = ".partial";
 
 /// Schema version this build writes (`PRAGMA user_version`).
-pub const SCHEMA_VERSION: i64 = 2;
+pub const SCHEMA_VERSION: i64 = 3;
 /// `PRAGMA application_id` of a lamina job database ("LMNA").
 const APPLICATION_ID: i64 = 0x4c4d_4e41;
 
@@ -58,10 +58,61 @@ CREATE TABLE events (
 CREATE INDEX events_by_job ON events (job, seq);
 ";
 
+/// Version 3: scans. A scan is a job of kind `scan` (which may also be
+/// `paused`); its tiles are the `scan_tiles` journal, one row each, written
+/// with the scan before anything moves, and each tile's capture is a job of
+/// its own. SQLite cannot change a CHECK constraint in place, so `jobs` is
+/// rebuilt (rows, `n` and the AUTOINCREMENT counter kept) with the new
+/// kind and state; `events` refers to it by id, which does not change.
+pub(super) const SCHEMA_V3: &str = "
+CREATE TABLE jobs_v3 (
+    n           INTEGER PRIMARY KEY AUTOINCREMENT,
+    id          TEXT NOT NULL UNIQUE,
+    state       TEXT NOT NULL CHECK (state IN
+                  ('queued','running','solving','done','failed','cancelled','interrupted','paused')),
+    label       TEXT,
+    request     TEXT NOT NULL,
+    created_at  TEXT NOT NULL,
+    started_at  TEXT,
+    finished_at TEXT,
+    progress    TEXT NOT NULL,
+    error       TEXT,
+    retakes     INTEGER NOT NULL DEFAULT 0,
+    attempts    INTEGER NOT NULL DEFAULT 0,
+    kind        TEXT NOT NULL DEFAULT 'capture'
+                  CHECK (kind IN ('capture','calibration','scan')),
+    result      TEXT
+);
+INSERT INTO jobs_v3 (n, id, state, label, request, created_at, started_at, finished_at,
+                     progress, error, retakes, attempts, kind, result)
+    SELECT n, id, state, label, request, created_at, started_at, finished_at,
+           progress, error, retakes, attempts, kind, result FROM jobs;
+DROP TABLE jobs;
+ALTER TABLE jobs_v3 RENAME TO jobs;
+CREATE INDEX jobs_by_state ON jobs (state, n);
+CREATE INDEX jobs_by_kind ON jobs (kind, n);
+CREATE TABLE scan_tiles (
+    scan        TEXT NOT NULL REFERENCES jobs (id),
+    idx         INTEGER NOT NULL CHECK (idx >= 0),
+    col         INTEGER NOT NULL,
+    row         INTEGER NOT NULL,
+    planned_x   REAL NOT NULL,
+    planned_y   REAL NOT NULL,
+    measured_x  REAL,
+    measured_y  REAL,
+    state       TEXT NOT NULL CHECK (state IN
+                  ('pending','moving','capturing','captured','solved','failed')),
+    capture     TEXT REFERENCES jobs (id),
+    attempts    INTEGER NOT NULL DEFAULT 0,
+    updated_at  TEXT NOT NULL,
+    PRIMARY KEY (scan, idx)
+);
+";
+
 /// Version 2: jobs of every kind the rig runs (captures and calibrations)
 /// share the queue; `result` holds what a job produced that is not a
 /// capture directory (a calibration's artefact).
-const SCHEMA_V2: &str = "
+pub(super) const SCHEMA_V2: &str = "
 ALTER TABLE jobs ADD COLUMN kind TEXT NOT NULL DEFAULT 'capture'
     CHECK (kind IN ('capture','calibration'));
 ALTER TABLE jobs ADD COLUMN result TEXT;
@@ -104,7 +155,7 @@ const LIVE_EVENTS: usize = 4096;
 /// A write transaction and the events it appended: [`Store::write`]
 /// publishes them once it has committed, so a live follower never sees an
 /// event the database could still roll back.
-struct Tx<'c> {
+pub(super) struct Tx<'c> {
     tx: Transaction<'c>,
     appended: RefCell<Vec<Event>>,
 }
@@ -117,7 +168,7 @@ impl<'c> std::ops::Deref for Tx<'c> {
 }
 
 /// `rusqlite::Result` → [`StoreError`] naming the database.
-trait DbResult<T> {
+pub(super) trait DbResult<T> {
     fn db(self, path: &Path) -> Result<T>;
 }
 
@@ -175,6 +226,11 @@ impl Store {
         &self.data_dir
     }
 
+    /// The job index's file.
+    pub(super) fn db_path(&self) -> &Path {
+        &self.db_path
+    }
+
     /// Create a `queued` capture job with a fresh id; appends a `state` event.
     pub fn create_job(&self, label: Option<&str>, request: &Value) -> Result<JobRecord> {
         self.create_job_of(JobKind::Capture, label, request)
@@ -188,52 +244,61 @@ impl Store {
         label: Option<&str>,
         request: &Value,
     ) -> Result<JobRecord> {
+        self.write(|tx| self.create_job_in(tx, kind, label, request))
+    }
+
+    /// [`create_job_of`](Self::create_job_of) inside transaction `tx`.
+    pub(super) fn create_job_in(
+        &self,
+        tx: &Tx<'_>,
+        kind: JobKind,
+        label: Option<&str>,
+        request: &Value,
+    ) -> Result<JobRecord> {
         let path = &self.db_path;
-        self.write(|tx| {
-            let now = now_rfc3339();
-            let progress = Progress::default();
-            // A clash of generated ids needs two jobs in one second with the same
-            // 24 random bits; retry rather than fail.
-            let mut id = JobId::generate();
-            while exists(tx, path, &id)? {
-                id = JobId::generate();
-            }
-            tx.execute(
-                "INSERT INTO jobs (id, state, label, request, created_at, progress, kind) \
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
-                params![
-                    id.as_str(),
-                    JobState::Queued.as_str(),
-                    label,
-                    request.to_string(),
-                    now,
-                    to_json(&progress),
-                    kind.as_str(),
-                ],
-            )
-            .db(path)?;
-            insert_event(
-                tx,
-                path,
-                &id,
-                "state",
-                &json!({ "state": JobState::Queued, "from": null, "error": null }),
-            )?;
-            Ok(JobRecord {
-                id,
-                kind,
-                result: None,
-                state: JobState::Queued,
-                label: label.map(str::to_owned),
-                request: request.clone(),
-                created_at: now,
-                started_at: None,
-                finished_at: None,
-                progress,
-                error: None,
-                retakes: 0,
-                attempts: 0,
-            })
+        let now = now_rfc3339();
+        let progress = Progress::default();
+        // A clash of generated ids needs two jobs in one second with the same
+        // 24 random bits; retry rather than fail.
+        let mut id = JobId::generate();
+        while exists(tx, path, &id)? {
+            id = JobId::generate();
+        }
+        tx.execute(
+            "INSERT INTO jobs (id, state, label, request, created_at, progress, kind) \
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
+            params![
+                id.as_str(),
+                JobState::Queued.as_str(),
+                label,
+                request.to_string(),
+                now,
+                to_json(&progress),
+                kind.as_str(),
+            ],
+        )
+        .db(path)?;
+        insert_event(
+            tx,
+            path,
+            &id,
+            "state",
+            &json!({ "state": JobState::Queued, "from": null, "error": null }),
+        )?;
+        Ok(JobRecord {
+            id,
+            kind,
+            result: None,
+            state: JobState::Queued,
+            label: label.map(str::to_owned),
+            request: request.clone(),
+            created_at: now,
+            started_at: None,
+            finished_at: None,
+            progress,
+            error: None,
+            retakes: 0,
+            attempts: 0,
         })
     }
 
@@ -541,7 +606,7 @@ impl Store {
     /// Run `f` in one immediate transaction; commit if it returns `Ok`, then
     /// publish the events it appended to the live followers. (Still under
     /// the connection's lock, so they go out in `seq` order.)
-    fn write<T>(&self, f: impl FnOnce(&Tx<'_>) -> Result<T>) -> Result<T> {
+    pub(super) fn write<T>(&self, f: impl FnOnce(&Tx<'_>) -> Result<T>) -> Result<T> {
         #[cfg(test)]
         if self
             .failing_writes
@@ -906,7 +971,31 @@ fn migrate(conn: &mut Connection, path: &Path, from: i64) -> Result<()> {
         tx.pragma_update(None, "user_version", 2).db(path)?;
         tx.commit().db(path)?;
     }
-    // Future steps: `if from < 3 { ... user_version = 3 }`.
+    if from < 3 {
+        // Rebuilding `jobs` drops the table `events` and `scan_tiles` refer
+        // to: foreign keys are off for the step (they cannot be switched
+        // inside a transaction) and checked before it commits.
+        conn.pragma_update(None, "foreign_keys", false).db(path)?;
+        let tx = conn
+            .transaction_with_behavior(TransactionBehavior::Exclusive)
+            .db(path)?;
+        tx.execute_batch(SCHEMA_V3).db(path)?;
+        let dangling: i64 = tx
+            .query_row("SELECT COUNT(*) FROM pragma_foreign_key_check", [], |r| {
+                r.get(0)
+            })
+            .db(path)?;
+        if dangling != 0 {
+            return Err(StoreError::Corrupt {
+                path: path.to_path_buf(),
+                reason: format!("{dangling} events refer to no job; the database was not migrated"),
+            });
+        }
+        tx.pragma_update(None, "user_version", 3).db(path)?;
+        tx.commit().db(path)?;
+        conn.pragma_update(None, "foreign_keys", true).db(path)?;
+    }
+    // Future steps: `if from < 4 { ... user_version = 4 }`.
     Ok(())
 }
 
@@ -982,7 +1071,13 @@ fn transition_in(
     Ok(job)
 }
 
-fn insert_event(tx: &Tx<'_>, path: &Path, id: &JobId, kind: &str, data: &Value) -> Result<Event> {
+pub(super) fn insert_event(
+    tx: &Tx<'_>,
+    path: &Path,
+    id: &JobId,
+    kind: &str,
+    data: &Value,
+) -> Result<Event> {
     let at = now_rfc3339();
     let seq: i64 = tx
         .query_row(

@@ -34,11 +34,14 @@
 //!              │ └───────────│─┴──▶ cancelled ◀─┘ │
 //!              │             ▼                    │
 //!              └──────── interrupted ◀────────────┘
+//!
+//!  scans also:  running ◀──▶ paused ──▶ failed | cancelled | interrupted
 //! ```
 //!
 //! Allowed: `queued → running | cancelled`; `running → solving | failed |
-//! cancelled | interrupted`; `solving → done | failed | cancelled |
-//! interrupted`; `interrupted → queued`. `done`, `failed` and `cancelled` are
+//! cancelled | interrupted | paused`; `solving → done | failed | cancelled |
+//! interrupted`; `paused → running | failed | cancelled | interrupted`
+//! (only scans pause, at a tile boundary); `interrupted → queued`. `done`, `failed` and `cancelled` are
 //! terminal. Entering `running` starts an attempt (`attempts += 1`,
 //! `started_at`); entering a terminal state sets `finished_at`.
 //!
@@ -58,6 +61,10 @@
 
 mod clock;
 mod index;
+// Used by the scan runner and the scan routes, which come next (issue 18);
+// tested on its own meanwhile.
+#[cfg_attr(not(test), allow(dead_code))]
+mod scans;
 #[cfg(test)]
 mod tests;
 
@@ -69,6 +76,8 @@ use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
 pub(crate) use clock::now_rfc3339;
 pub use index::Store;
+#[allow(unused_imports)] // the scan routes come with the scan runner
+pub use scans::{NewTile, TileChange, TileRecord, TileState};
 
 /// The state of a job. See the [module documentation](self) for the diagram.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
@@ -89,11 +98,14 @@ pub enum JobState {
     /// The daemon stopped while the job was running or solving; it can be
     /// requeued.
     Interrupted,
+    /// A scan waiting at a tile boundary: asked to, or stopped by a
+    /// suspender (a full disk, a stage alarm) until its cause clears.
+    Paused,
 }
 
 impl JobState {
     /// Every state, in declaration order.
-    pub const ALL: [JobState; 7] = [
+    pub const ALL: [JobState; 8] = [
         JobState::Queued,
         JobState::Running,
         JobState::Solving,
@@ -101,10 +113,11 @@ impl JobState {
         JobState::Failed,
         JobState::Cancelled,
         JobState::Interrupted,
+        JobState::Paused,
     ];
 
     /// The names of [`ALL`](Self::ALL), as [`as_str`](Self::as_str) spells them.
-    pub const NAMES: [&'static str; 7] = [
+    pub const NAMES: [&'static str; 8] = [
         "queued",
         "running",
         "solving",
@@ -112,6 +125,7 @@ impl JobState {
         "failed",
         "cancelled",
         "interrupted",
+        "paused",
     ];
 
     /// The snake_case name (as in JSON and in the database).
@@ -130,7 +144,11 @@ impl JobState {
         matches!(
             (self, to),
             (Queued, Running | Cancelled)
-                | (Running, Solving | Done | Failed | Cancelled | Interrupted)
+                | (
+                    Running,
+                    Solving | Done | Failed | Cancelled | Interrupted | Paused
+                )
+                | (Paused, Running | Failed | Cancelled | Interrupted)
                 | (Solving, Done | Failed | Cancelled | Interrupted)
                 | (Interrupted, Queued)
         )
@@ -305,17 +323,21 @@ pub enum JobKind {
     /// A calibration (`align`, `field`, `response`, `drift`); its result
     /// is the artefact.
     Calibration,
+    /// An unattended scan of a region: its tiles are capture jobs, its
+    /// plan and their progress the `scan_tiles` journal.
+    Scan,
 }
 
 impl JobKind {
     /// Every kind.
-    pub const ALL: [JobKind; 2] = [JobKind::Capture, JobKind::Calibration];
+    pub const ALL: [JobKind; 3] = [JobKind::Capture, JobKind::Calibration, JobKind::Scan];
 
     /// Its name in the database and the API.
     pub fn as_str(self) -> &'static str {
         match self {
             JobKind::Capture => "capture",
             JobKind::Calibration => "calibration",
+            JobKind::Scan => "scan",
         }
     }
 }
@@ -447,6 +469,25 @@ pub enum StoreError {
         /// The state asked for.
         to: JobState,
     },
+    /// A scan has no tile of this index.
+    #[error("scan {scan} has no tile {index}")]
+    TileNotFound {
+        /// The scan.
+        scan: JobId,
+        /// The index asked for.
+        index: u32,
+    },
+    /// The scan journal does not allow this step of a tile (or the tile has
+    /// moved on).
+    #[error("tile {index} is {state}; it cannot become {to}")]
+    InvalidTileStep {
+        /// The tile.
+        index: u32,
+        /// Where it is.
+        state: TileState,
+        /// The step asked for.
+        to: TileState,
+    },
     /// A string is not a valid job id.
     #[error("bad job id {input:?}: {reason}")]
     BadJobId {
@@ -480,6 +521,8 @@ impl StoreError {
             Self::NewerSchema { .. } => "store_too_new",
             Self::JobNotFound { .. } => "job_not_found",
             Self::InvalidTransition { .. } => "job_invalid_transition",
+            Self::TileNotFound { .. } => "job_no_such_tile",
+            Self::InvalidTileStep { .. } => "job_invalid_tile_step",
             Self::BadJobId { .. } => "job_bad_id",
             Self::BadJobState { .. } => "job_bad_state",
             Self::BadJobKind { .. } => "job_bad_kind",
@@ -514,14 +557,21 @@ impl StoreError {
                 "Re-read the job: its state changed. Only queued jobs can start; only queued, \
                  running or solving jobs can be cancelled; only interrupted jobs can be requeued."
             }
+            Self::TileNotFound { .. } => {
+                "List the scan's tiles (GET /api/v1/scans/{id}/tiles) to see which exist."
+            }
+            Self::InvalidTileStep { .. } => {
+                "Re-read the scan's tiles: this one moved on. A captured tile is never taken \
+                 again; an interrupted one goes back to pending first."
+            }
             Self::BadJobId { .. } => {
                 "A job id is 1 to 64 characters of lowercase letters, digits and '-', as \
                  returned when the job was created."
             }
             Self::BadJobState { .. } => {
-                "Use one of: queued, running, solving, done, failed, cancelled, interrupted."
+                "Use one of: queued, running, solving, done, failed, cancelled, interrupted, paused."
             }
-            Self::BadJobKind { .. } => "Use one of: capture, calibration.",
+            Self::BadJobKind { .. } => "Use one of: capture, calibration, scan.",
         }
     }
 

@@ -56,6 +56,7 @@ fn job_in(store: &Store, state: JobState) -> JobRecord {
         Failed => &[Running, Failed],
         Cancelled => &[Cancelled],
         Interrupted => &[Running, Interrupted],
+        Paused => &[Running, Paused],
     };
     let mut rec = job;
     for s in path {
@@ -155,6 +156,11 @@ fn exactly_the_allowed_transitions_work() {
         (Running, Failed),
         (Running, Cancelled),
         (Running, Interrupted),
+        (Running, Paused),
+        (Paused, Running),
+        (Paused, Failed),
+        (Paused, Cancelled),
+        (Paused, Interrupted),
         (Solving, Done),
         (Solving, Failed),
         (Solving, Cancelled),
@@ -282,7 +288,7 @@ fn state_names_and_terminality() {
     }
     let e = "Running".parse::<JobState>().unwrap_err();
     assert_eq!(e.code(), "job_bad_state");
-    assert!(serde_json::from_value::<JobState>(json!("paused")).is_err());
+    assert!(serde_json::from_value::<JobState>(json!("suspended")).is_err());
 }
 
 #[test]
@@ -579,7 +585,10 @@ fn a_newer_schema_is_refused_and_left_alone() {
         msg.contains("lamina.db") && msg.contains("version 7"),
         "{msg}"
     );
-    assert!(msg.contains("supports up to 2"), "{msg}");
+    assert!(
+        msg.contains(&format!("supports up to {}", super::index::SCHEMA_VERSION)),
+        "{msg}"
+    );
     let conn = rusqlite::Connection::open(&db).unwrap();
     let v: i64 = conn
         .pragma_query_value(None, "user_version", |r| r.get(0))
@@ -589,7 +598,8 @@ fn a_newer_schema_is_refused_and_left_alone() {
     // The lock was released by the failed open.
     drop(std::fs::File::open(dir.path().join("lock")).unwrap());
     let conn = rusqlite::Connection::open(&db).unwrap();
-    conn.pragma_update(None, "user_version", 2).unwrap();
+    conn.pragma_update(None, "user_version", super::index::SCHEMA_VERSION)
+        .unwrap();
     drop(conn);
     drop(open(dir.path()));
 }
@@ -890,4 +900,222 @@ fn an_emptied_index_next_to_captures_is_refused_and_an_empty_new_one_is_not() {
     std::fs::write(fresh.path().join("lamina.db"), b"").unwrap();
     let (store, _) = open(fresh.path());
     assert!(store.create_job(None, &json!({})).is_ok());
+}
+
+fn tiles(n: u32) -> Vec<NewTile> {
+    (0..n)
+        .map(|i| NewTile {
+            index: i,
+            grid: [i % 3, i / 3],
+            planned_mm: [f64::from(i % 3) * 8.5, f64::from(i / 3) * 6.8],
+        })
+        .collect()
+}
+
+/// A scan and its whole plan are one transaction: the scan job and a
+/// `pending` row per tile exist together, with the plan in the request.
+#[test]
+fn a_scan_is_stored_with_its_whole_plan_before_anything_moves() {
+    let dir = tempfile::tempdir().unwrap();
+    let (store, _) = open(dir.path());
+    let plan = json!({"grid": [3, 3]});
+    let scan = store
+        .create_scan(
+            Some("north corner"),
+            &json!({"overlap": 0.15}),
+            &plan,
+            &tiles(9),
+        )
+        .unwrap();
+    assert_eq!(scan.kind, JobKind::Scan);
+    assert_eq!(scan.state, Queued);
+    assert_eq!(scan.request["plan"], plan);
+    assert_eq!(scan.request["overlap"], 0.15);
+    let journal = store.scan_tiles(&scan.id).unwrap();
+    assert_eq!(journal.len(), 9);
+    for (k, t) in journal.iter().enumerate() {
+        assert_eq!(t.index, k as u32);
+        assert_eq!(t.state, TileState::Pending);
+        assert_eq!(
+            (t.attempts, t.capture_id.as_ref(), t.measured_mm),
+            (0, None, None)
+        );
+    }
+    assert_eq!(journal[4].grid, [1, 1]);
+    assert_eq!(journal[4].planned_mm, [8.5, 6.8]);
+    // A plan with a duplicate tile is refused whole: no scan job is left.
+    let mut bad = tiles(3);
+    bad[2].index = 1;
+    assert!(store.create_scan(None, &json!({}), &plan, &bad).is_err());
+    let (scans, total) = store.list_of(0, 10, None, Some(JobKind::Scan)).unwrap();
+    assert_eq!((scans.len(), total), (1, 1));
+}
+
+/// Each tile goes pending → moving → capturing → captured → solved, one
+/// committed step (and one `tile` event) at a time; a step from the wrong
+/// state is refused and changes nothing, so a captured tile cannot be taken
+/// again by mistake; an interrupted one goes back to pending and its next
+/// capture is a new attempt.
+#[test]
+fn tiles_advance_one_journalled_step_at_a_time() {
+    let dir = tempfile::tempdir().unwrap();
+    let (store, _) = open(dir.path());
+    let scan = store
+        .create_scan(None, &json!({}), &json!({}), &tiles(2))
+        .unwrap();
+    let capture = store.create_job(None, &json!({})).unwrap();
+    use TileState as T;
+    let step = |index, from, to, change| store.advance_tile(&scan.id, index, from, to, change);
+    step(0, T::Pending, T::Moving, TileChange::default()).unwrap();
+    let t = step(
+        0,
+        T::Moving,
+        T::Capturing,
+        TileChange {
+            capture_id: Some(capture.id.clone()),
+            measured_mm: Some([0.004, -0.002]),
+        },
+    )
+    .unwrap();
+    assert_eq!((t.state, t.attempts), (T::Capturing, 1));
+    assert_eq!(t.capture_id.as_ref(), Some(&capture.id));
+    assert_eq!(t.measured_mm, Some([0.004, -0.002]));
+    let t = step(0, T::Capturing, T::Captured, TileChange::default()).unwrap();
+    // What was recorded before stays.
+    assert_eq!(t.capture_id.as_ref(), Some(&capture.id));
+    assert_eq!(t.measured_mm, Some([0.004, -0.002]));
+    // Captured is never captured again, nor sent back to pending.
+    for (from, to) in [
+        (T::Captured, T::Capturing),
+        (T::Captured, T::Pending),
+        (T::Moving, T::Capturing),
+    ] {
+        let before = store.scan_tiles(&scan.id).unwrap();
+        let e = step(0, from, to, TileChange::default()).unwrap_err();
+        assert_eq!(e.code(), "job_invalid_tile_step", "{from} → {to}: {e}");
+        assert_eq!(store.scan_tiles(&scan.id).unwrap(), before);
+    }
+    step(0, T::Captured, T::Solved, TileChange::default()).unwrap();
+    // Tile 1: interrupted while capturing, back to pending, then a second
+    // attempt.
+    step(1, T::Pending, T::Moving, TileChange::default()).unwrap();
+    step(1, T::Moving, T::Capturing, TileChange::default()).unwrap();
+    step(1, T::Capturing, T::Pending, TileChange::default()).unwrap();
+    step(1, T::Pending, T::Moving, TileChange::default()).unwrap();
+    let t = step(1, T::Moving, T::Capturing, TileChange::default()).unwrap();
+    assert_eq!(t.attempts, 2);
+    assert_eq!(
+        step(7, T::Pending, T::Moving, TileChange::default())
+            .unwrap_err()
+            .code(),
+        "job_no_such_tile"
+    );
+    // The log: one `tile` event per step, in order, after the scan's
+    // `queued`.
+    let events: Vec<(u64, String)> = all_events(&store, &scan.id)
+        .into_iter()
+        .filter(|e| e.kind == "tile")
+        .map(|e| {
+            (
+                e.data["index"].as_u64().unwrap(),
+                e.data["state"].as_str().unwrap().to_string(),
+            )
+        })
+        .collect();
+    let expected: Vec<(u64, &str)> = vec![
+        (0, "moving"),
+        (0, "capturing"),
+        (0, "captured"),
+        (0, "solved"),
+        (1, "moving"),
+        (1, "capturing"),
+        (1, "pending"),
+        (1, "moving"),
+        (1, "capturing"),
+    ];
+    assert_eq!(
+        events,
+        expected
+            .into_iter()
+            .map(|(i, s)| (i, s.to_string()))
+            .collect::<Vec<_>>()
+    );
+}
+
+/// A data directory of schema 2 opens migrated to 3: `jobs` is rebuilt
+/// with its rows, ids, order and events as they were, and scans can be
+/// stored beside them; new jobs continue the old numbering.
+#[test]
+fn a_version_2_database_is_migrated_to_scans_and_keeps_its_jobs_and_events() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("lamina.db");
+    {
+        let conn = rusqlite::Connection::open(&db).unwrap();
+        conn.execute_batch(super::index::SCHEMA_V1).unwrap();
+        conn.execute_batch(super::index::SCHEMA_V2).unwrap();
+        conn.pragma_update(None, "application_id", 0x4c4d_4e41)
+            .unwrap();
+        conn.pragma_update(None, "user_version", 2).unwrap();
+        let progress =
+            r#"{"frames_done":54,"frames_total":54,"stage":null,"stage_done":0,"stage_total":0}"#;
+        for (id, state, kind) in [
+            ("cap-1", "done", "capture"),
+            ("cal-1", "failed", "calibration"),
+        ] {
+            conn.execute(
+                "INSERT INTO jobs (id, state, request, created_at, progress, kind) \
+                 VALUES (?1, ?2, '{}', '2026-01-01T00:00:00.000Z', ?3, ?4)",
+                rusqlite::params![id, state, progress, kind],
+            )
+            .unwrap();
+            conn.execute(
+                "INSERT INTO events (job, kind, data, at) VALUES (?1, 'state', ?2, '2026-01-01T00:00:00.000Z')",
+                rusqlite::params![id, format!(r#"{{"state":"{state}"}}"#)],
+            )
+            .unwrap();
+        }
+    }
+    let (store, _) = open(dir.path());
+    let cap = store.get(&"cap-1".parse().unwrap()).unwrap().unwrap();
+    assert_eq!(
+        (cap.state, cap.kind, cap.progress.frames_done),
+        (Done, JobKind::Capture, 54)
+    );
+    let cal = store.get(&"cal-1".parse().unwrap()).unwrap().unwrap();
+    assert_eq!((cal.state, cal.kind), (Failed, JobKind::Calibration));
+    assert_eq!(
+        all_events(&store, &cal.id)[0].data,
+        json!({"state": "failed"})
+    );
+    let scan = store
+        .create_scan(None, &json!({}), &json!({}), &tiles(1))
+        .unwrap();
+    store.transition(&scan.id, Running, None).unwrap();
+    store.transition(&scan.id, Paused, None).unwrap();
+    let (all, _) = store.list_of(0, 10, None, None).unwrap();
+    assert_eq!(
+        ids(&all),
+        vec![scan.id.clone(), cal.id.clone(), cap.id.clone()]
+    );
+    drop(store);
+    let conn = rusqlite::Connection::open(&db).unwrap();
+    let v: i64 = conn
+        .pragma_query_value(None, "user_version", |r| r.get(0))
+        .unwrap();
+    assert_eq!(v, 3);
+    let dangling: i64 = conn
+        .query_row("SELECT COUNT(*) FROM pragma_foreign_key_check", [], |r| {
+            r.get(0)
+        })
+        .unwrap();
+    assert_eq!(dangling, 0);
+    // The old CHECKs are gone: a scan job and a paused state are stored.
+    let paused: i64 = conn
+        .query_row(
+            "SELECT COUNT(*) FROM jobs WHERE kind = 'scan' AND state = 'paused'",
+            [],
+            |r| r.get(0),
+        )
+        .unwrap();
+    assert_eq!(paused, 1);
 }
