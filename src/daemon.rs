@@ -274,6 +274,15 @@ impl Daemon {
             .clone()
     }
 
+    /// Job `child` (a scan's tile capture) stops when `flag` (its scan's)
+    /// is set, and sets it when it is cancelled itself.
+    pub fn share_cancel(&self, child: &JobId, flag: Arc<AtomicBool>) {
+        self.cancels
+            .lock()
+            .expect("cancel lock")
+            .insert(child.to_string(), flag);
+    }
+
     /// Asks a running job to stop.
     pub fn request_cancel(&self, id: &JobId) {
         self.cancel_flag(id).store(true, Ordering::SeqCst);

@@ -27,6 +27,9 @@ pub struct Backends {
     pub triggers: Vec<Box<dyn TriggerFactory>>,
     /// White-reference-target factories.
     pub references: Vec<Box<dyn ReferenceFactory>>,
+    /// mm of painting per projector pixel, when the devices know it (the
+    /// simulated painting); `[scan] mm_per_px` overrides it.
+    pub mm_per_px: Option<f64>,
     /// Backends known to lamina but not compiled in: (role, backend, feature).
     pub missing: Vec<(DeviceRole, &'static str, &'static str)>,
 }

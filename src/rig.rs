@@ -29,6 +29,12 @@ pub struct Rig {
     pub projector_paces_camera: bool,
     /// The XY stage, if the rig has one (unattended scans).
     pub stage: Option<Slot<Box<dyn Stage>>>,
+    /// What the stage reported of its travel and speeds when it was opened
+    /// (scans are planned against it while the stage itself is leased).
+    pub stage_limits: Option<lamina_drivers::StageLimits>,
+    /// mm of painting per projector pixel: `[scan] mm_per_px`, else what
+    /// the devices know (the simulated painting's scale).
+    pub mm_per_px: Option<f64>,
     /// The white reference target, if the rig has one: the `align`, `field`
     /// and `response` calibrations put it in front of the object.
     pub reference: Option<Slot<Box<dyn ReferenceTarget>>>,
@@ -117,7 +123,8 @@ pub fn open_with(config: &Config, backends: &Backends) -> Result<Rig> {
         ),
         None => None,
     };
-    let stage = match selector("stage", &config.rig.stage)? {
+    // The simulated rig has its stage (a scan runs with no config).
+    let stage = match selector("stage", &or_mock(&config.rig.stage))? {
         Some(sel) => Some(
             backends
                 .open_stage(&sel)
@@ -154,6 +161,7 @@ pub fn open_with(config: &Config, backends: &Backends) -> Result<Rig> {
     let mut devices = vec![projector.info(), camera.info()];
     devices.extend(trigger.as_ref().map(|t| t.info()));
     devices.extend(stage.as_ref().map(|s| s.info()));
+    let stage_limits = stage.as_ref().and_then(|s| s.limits());
     devices.extend(reference.as_ref().map(|r| r.info()));
     Ok(Rig {
         projector: Slot::new(projector.info().display_name(), projector),
@@ -162,6 +170,8 @@ pub fn open_with(config: &Config, backends: &Backends) -> Result<Rig> {
         trigger_line: config.rig.trigger_line,
         projector_paces_camera: paces,
         stage: stage.map(|s| Slot::new(s.info().display_name(), s)),
+        stage_limits,
+        mm_per_px: config.scan.mm_per_px.or(backends.mm_per_px),
         reference: reference.map(|r| Slot::new(r.info().display_name(), r)),
         devices,
         resolution,

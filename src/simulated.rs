@@ -32,7 +32,9 @@ pub fn backends(config: &Config) -> Result<Backends> {
     let scene = match &config.rig.mock_scene {
         Some(path) => lamina_mock_hw::MockScene::from_toml_file(path)
             .with_context(|| format!("mock scene {}", path.display()))?,
-        None => lamina_mock_hw::MockScene::builtin(
+        // The built-in painting, several fields of view wide: captures see
+        // the window under the stage, and a scan runs with no files.
+        None => lamina_mock_hw::MockScene::builtin_painting(
             lamina_mock_hw::BUILTIN_SIZE,
             lamina_mock_hw::BUILTIN_SIZE,
         ),
@@ -86,7 +88,10 @@ pub fn over(
             .with_context(|| format!("mock camera tap {}", dir.display()))?;
     }
     let mock = MockFactory::new(sim.clone());
-    let mut b = Backends::default();
+    let mut b = Backends {
+        mm_per_px: sim.scene().mm_per_px(),
+        ..Backends::default()
+    };
     b.stages.push(Box::new(mock.clone()));
     b.triggers.push(Box::new(mock.clone()));
     b.references.push(Box::new(mock.clone()));
@@ -376,8 +381,9 @@ impl Camera for SceneCamera {
         self.inner.stop()
     }
     fn known_scene(&self) -> Option<lamina_drivers::KnownScene> {
-        (self.sim.target() == lamina_mock_hw::MockTarget::Scene)
-            .then(|| lamina_mock_hw::known_scene(self.sim.scene()))
+        // The window of the painting under the stage (None behind the
+        // white target).
+        self.sim.known_scene()
     }
 }
 

@@ -1,5 +1,7 @@
-//! [`MockCamera`]: exposes whatever the projector shows, through the sensor
-//! model, with the rig's timing and injected faults.
+//! [`MockCamera`]: exposes whatever the projector shows (on a painting: on
+//! the window under the stage when the exposure is requested), through the
+//! sensor model, with the rig's timing and injected faults; and the ground
+//! truth it reports ([`known_scene`]).
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -8,6 +10,7 @@ use lamina_drivers::{
     Camera, CameraConfig, CameraMode, DeviceInfo, DeviceRole, DriverError, Frame, KnownLayer,
     KnownMedium, KnownScene, Result, TriggerMode,
 };
+use lamina_solver::forward::Layer;
 
 use crate::info::info;
 use crate::scene::MockScene;
@@ -33,6 +36,11 @@ pub const GAIN_RANGE: std::ops::RangeInclusive<f64> = 0.1..=64.0;
 /// Frames carry `frame_id` (per exposure, 0 for the first after open) and
 /// `timestamp_ns` = exposure start on the rig clock. Frames come out at the
 /// sensor's `adc_bits` (12 by default) whatever bit depth was asked for.
+///
+/// On a [painting](crate::MockScene::painting), an exposure sees the window
+/// under the [`WindowHandle`](crate::WindowHandle) at the moment it is
+/// requested (`trigger`, the board's pulse, or a free-run `grab`), and
+/// [`known_scene`](Camera::known_scene) reports that window's layers.
 #[derive(Debug)]
 pub struct MockCamera {
     shared: Arc<Shared>,
@@ -266,18 +274,30 @@ impl Camera for MockCamera {
         Ok(())
     }
 
-    /// The scene's medium and layers while the camera looks at the scene;
-    /// nothing while the white reference is in front of it.
+    /// The scene's medium and layers while the camera looks at the scene
+    /// (on a painting: the layers of the window it sees now, the truth of
+    /// this tile); nothing while the white reference is in front of it.
     fn known_scene(&self) -> Option<KnownScene> {
-        if self.shared.lock().target != MockTarget::Scene {
+        let st = self.shared.lock();
+        if st.target != MockTarget::Scene {
             return None;
         }
-        Some(known_scene(&self.shared.scene))
+        let layers = st.truth_now(&self.shared.scene);
+        drop(st);
+        Some(known_scene_of(&self.shared.scene, &layers))
     }
 }
 
-/// The ground truth of `scene` as a camera reports it.
+/// The ground truth of `scene` as a camera reports it: its medium and its
+/// layers as they are. For a painting that is the whole painting; what a
+/// camera on it reports is the window under the stage,
+/// [`MockRig::known_scene`](crate::MockRig::known_scene).
 pub fn known_scene(scene: &MockScene) -> KnownScene {
+    known_scene_of(scene, scene.truth())
+}
+
+/// `layers` in the medium of `scene`, as a camera reports them.
+pub(crate) fn known_scene_of(scene: &MockScene, layers: &[Layer]) -> KnownScene {
     let m = scene.medium;
     KnownScene {
         medium: KnownMedium {
@@ -286,8 +306,7 @@ pub fn known_scene(scene: &MockScene) -> KnownScene {
             psf_radius_px: m.psf_radius_px,
             unit_sum: m.psf_normalization == lamina_solver::PsfNormalization::UnitSum,
         },
-        layers: scene
-            .truth()
+        layers: layers
             .iter()
             .map(|l| KnownLayer {
                 depth_t: l.depth_t,

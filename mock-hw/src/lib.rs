@@ -11,6 +11,28 @@
 //! triggers, slow readout). [`MockFactory`] is the `mock` backend of all five
 //! roles (with the white [`MockReference`] target); [`MockConfig`] is how a configuration asks for a rig.
 //!
+//! A scene is either one field of view, or a [`Painting`] larger than it:
+//! then the layers are the whole painting, the camera sees the window under
+//! the stage ([`WindowHandle`], from [`MockRig::window`]), reports that
+//! window's layers as its ground truth, and [`MockScene::painting_truth`]
+//! is the whole painting to score a mosaic against.
+//! [`MockScene::builtin_painting`] is one 3.5 × 3 fields of view large, for
+//! scans without files.
+//!
+//! ```
+//! use lamina_mock_hw::{MockRig, MockScene};
+//!
+//! let mut scene = MockScene::builtin_painting(32, 24); // 112 × 72 px, 10 px/mm
+//! scene.medium.psf_radius_px = 8;
+//! let rig = MockRig::new(scene, Vec::new()).unwrap();
+//! let window = rig.window(); // the rig's stage moves it too
+//! window.set_position_mm([2.0, 1.5]); // the field's top-left at (20, 15) px
+//! let tile = rig.known_scene().unwrap(); // what the camera reports
+//! assert_eq!((tile.layers[0].width, tile.layers[0].height), (32, 24));
+//! let whole = &rig.painting_truth().unwrap()[0].radiance;
+//! assert_eq!(tile.layers[0].radiance, whole.crop(20, 15, 32, 24).data);
+//! ```
+//!
 //! ```
 //! use std::time::Duration;
 //! use lamina_drivers::{CameraConfig, CheckerPattern, Pattern, TriggerMode};
@@ -42,7 +64,9 @@
 //! the call's timeout or the stage's travel. With `time_scale = 0` nothing
 //! waits and the rig clock is virtual (see [`Timing`]). The devices of one
 //! rig share its state behind a mutex, so they may also live on different
-//! threads; the forward model may use rayon inside a render.
+//! threads; the forward model may use rayon inside a render. The
+//! [`WindowHandle`] has its own small lock and may be set from any thread
+//! (a real stage's driver) while the rig thread renders.
 //!
 //! # Scene files
 //! ```toml
@@ -69,10 +93,17 @@
 //! camera_width = 120
 //! camera_height = 120
 //! rotation_deg = 0.7
+//! [painting]          # optional: the layers are a painting, [projector] its field of view
+//! px_per_mm = 10.0    # layer-image px per mm; the rig's mm per projector px is 1/px_per_mm
+//! width = 336         # painting size, px: optional with an image-file layer (its own size)
+//! height = 288
+//! background = 0.0    # optional: every layer's radiance beyond the painting
 //! ```
+//! A layer image may also be `"natural:SEED"` (any `u64`): a
+//! [`natural_texture`], features at every scale, nothing periodic.
 //! Unknown keys are errors everywhere; [`SceneError`] names the file and the
 //! field. `mock-hw/scenes/two-layer.toml` is a commented example with every
-//! key.
+//! key, `mock-hw/scenes/painting.toml` the built-in painting.
 
 mod alignment;
 mod camera;
@@ -81,6 +112,8 @@ mod config;
 mod factory;
 mod fault;
 mod info;
+mod natural;
+mod painting;
 mod projector;
 mod reference;
 mod render;
@@ -90,6 +123,7 @@ mod sensor;
 mod stage;
 mod state;
 mod trigger;
+mod window;
 
 pub use alignment::Alignment;
 pub use camera::{EXPOSURE_RANGE_US, GAIN_RANGE, MockCamera, known_scene};
@@ -98,11 +132,17 @@ pub use config::MockConfig;
 pub use factory::MockFactory;
 pub use fault::{Fault, FaultKind, FaultParseError};
 pub use info::{BACKEND, DEVICE_ID, info};
+pub use natural::natural_texture;
+pub use painting::{MAX_PAINTING_SIZE, Painting};
 pub use projector::MockProjector;
 pub use reference::{MockReference, REFERENCE_ALBEDO};
 pub use rig::MockRig;
-pub use scene::{BUILTIN_SIZE, MAX_SIZE, MockScene, SceneError, StageModel};
+pub use scene::{
+    BUILTIN_PAINTING_FIELDS, BUILTIN_PX_PER_MM, BUILTIN_SIZE, MAX_SIZE, MockScene, SceneError,
+    StageModel,
+};
 pub use sensor::CameraModel;
 pub use stage::MockStage;
 pub use state::MockTarget;
 pub use trigger::MockTrigger;
+pub use window::WindowHandle;

@@ -16,7 +16,8 @@ use crate::state::{PROJECTOR, Shared};
 /// the solver's `ForwardModel::render`, `White` by `render_uniform(1.0)`,
 /// `Black` is zero, and a `Raster` (which must have the projector's size) by
 /// `render_illumination`, dark beyond the projector's pixels. Renderings are
-/// cached per pattern.
+/// cached per pattern (and window, on a painting: the projector's field is
+/// the window, see [`WindowHandle`](crate::WindowHandle)).
 #[derive(Debug)]
 pub struct MockProjector {
     shared: Arc<Shared>,
@@ -35,7 +36,7 @@ impl MockProjector {
         // pattern fails before any waiting.
         let image = {
             let mut st = self.shared.lock();
-            let image = st.render(pattern)?;
+            let image = st.render(&self.shared.scene, pattern)?;
             if !fits(&st.clock, latency_ns, timeout) {
                 let real = st.clock.real(st.clock.sim_ns(timeout));
                 let ns = st.clock.sim_ns(timeout);

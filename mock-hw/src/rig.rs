@@ -1,24 +1,28 @@
-//! [`MockRig`]: one simulated rig, the handle that builds its four devices
-//! over the state they share ([`crate::state`]).
+//! [`MockRig`]: one simulated rig, the handle that builds its devices over
+//! the state they share ([`crate::state`]), and the window handle and
+//! ground truth of a painting scene.
 
 use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Condvar, Mutex};
 
 use lamina_drivers::{
-    Camera, CameraConfig, Pattern, Projector, ReferenceTarget, Result, Stage, TriggerController,
+    Camera, CameraConfig, KnownScene, Pattern, Projector, ReferenceTarget, Result, Stage,
+    TriggerController,
 };
 use lamina_solver::Plane;
 use lamina_solver::forward::{ForwardModel, Layer};
 
-use crate::camera::MockCamera;
+use crate::camera::{MockCamera, known_scene_of};
 use crate::clock::RigClock;
 use crate::fault::Fault;
+use crate::painting::{SceneRenderer, WindowModel, window_key};
 use crate::projector::MockProjector;
 use crate::reference::MockReference;
 use crate::scene::{BUILTIN_SIZE, MockScene, SceneError};
 use crate::stage::MockStage;
-use crate::state::{CamState, MockTarget, RigState, Shared, StageState};
+use crate::state::{CamState, Latched, MockTarget, PatternKey, RigState, Shared, StageState};
 use crate::trigger::MockTrigger;
+use crate::window::WindowHandle;
 
 /// A simulated rig: a scene, the faults to inject, and the shared state of
 /// its devices. Cloning gives another handle on the same rig.
@@ -27,6 +31,12 @@ use crate::trigger::MockTrigger;
 /// [`camera`](Self::camera), …) sees the same rig: what the projector shows
 /// is what the camera exposes, and the trigger board's pulses expose a camera
 /// started in [`TriggerMode::Hardware`].
+///
+/// On a [painting](MockScene::painting) the camera sees the window under
+/// [`window`](Self::window), which the rig's stage moves (or anything else
+/// that holds the handle).
+///
+/// [`TriggerMode::Hardware`]: lamina_drivers::TriggerMode::Hardware
 #[derive(Clone, Debug)]
 pub struct MockRig {
     shared: Arc<Shared>,
@@ -34,7 +44,8 @@ pub struct MockRig {
 
 impl MockRig {
     /// A rig looking at `scene`, injecting `faults`. Fails if the scene
-    /// cannot be rendered (no layers, mismatched sizes, T ≤ 1, bad medium).
+    /// cannot be rendered (no layers, mismatched sizes, T ≤ 1, bad medium,
+    /// a bad painting scale or field).
     pub fn new(scene: MockScene, faults: Vec<Fault>) -> Result<Self, SceneError> {
         let invalid = |field: &str, reason: String| SceneError::Invalid {
             file: "<scene>".into(),
@@ -53,9 +64,30 @@ impl MockRig {
         if let Err((f, r)) = scene.alignment.validate() {
             return Err(invalid(&format!("alignment.{f}"), r));
         }
-        let model = ForwardModel::new(&scene.solver_scene())?;
-        let (w, h) = (model.width(), model.height());
-        let black = Arc::new(Plane::zeros(w, h));
+        let window = WindowHandle::new(scene.stage.power_on_mm());
+        let (model, first_window) = match &scene.painting {
+            None => (
+                SceneRenderer::Field(ForwardModel::new(&scene.solver_scene())?),
+                [0, 0],
+            ),
+            Some(painting) => {
+                if let Err((f, r)) = painting.validate() {
+                    return Err(invalid(&format!("painting.{f}"), r));
+                }
+                // Sizes, depths and medium of the whole painting; the
+                // window's model is built for the window the camera sees.
+                scene.solver_scene().validate()?;
+                let origin = painting.origin_px(window.position_mm());
+                let model = WindowModel::new(&scene.medium, &scene.layers, painting, origin)?;
+                (SceneRenderer::Window(model), window_key(origin))
+            }
+        };
+        let (w, h) = model.size();
+        let black = Latched {
+            key: PatternKey::Black,
+            window: first_window,
+            image: Arc::new(Plane::zeros(w, h)),
+        };
         let stage = StageState {
             xy_mm: scene.stage.power_on_mm(),
             homed: false,
@@ -64,7 +96,9 @@ impl MockRig {
             clock: RigClock::new(scene.timing.time_scale),
             model,
             cache: HashMap::new(),
-            current: Arc::clone(&black),
+            cache_window: first_window,
+            window: window.clone(),
+            current: black.clone(),
             previous: black,
             faults,
             requests: 0,
@@ -88,6 +122,7 @@ impl MockRig {
         Ok(Self {
             shared: Arc::new(Shared {
                 scene,
+                window,
                 state: Mutex::new(state),
                 changed: Condvar::new(),
             }),
@@ -104,9 +139,45 @@ impl MockRig {
         &self.shared.scene
     }
 
-    /// The ground truth: each layer's depth and radiance.
+    /// Each layer's depth and radiance: the ground truth of a scene that
+    /// is the field of view, the whole painting of a painting (see
+    /// [`MockScene::truth`]).
     pub fn truth(&self) -> &[Layer] {
         self.shared.scene.truth()
+    }
+
+    /// The whole painting's layers, for a painting (to score a mosaic).
+    pub fn painting_truth(&self) -> Option<&[Layer]> {
+        self.shared.scene.painting_truth()
+    }
+
+    /// The ground truth of what the camera sees now: the layers of the
+    /// window under [`window`](Self::window) (the whole scene if it is not
+    /// a painting), whatever the target.
+    pub fn window_truth(&self) -> Vec<Layer> {
+        self.shared.lock().truth_now(&self.shared.scene)
+    }
+
+    /// What the camera reports it sees now ([`Camera::known_scene`]): the
+    /// medium and the layers of the window (for a painting) or of the
+    /// scene, or nothing while the white reference is in front of it. A
+    /// camera backend that is not the mock's but renders this rig's scene
+    /// reports this too.
+    pub fn known_scene(&self) -> Option<KnownScene> {
+        let st = self.shared.lock();
+        if st.target != MockTarget::Scene {
+            return None;
+        }
+        let layers = st.truth_now(&self.shared.scene);
+        drop(st);
+        Some(known_scene_of(&self.shared.scene, &layers))
+    }
+
+    /// The position of the camera's field of view on a painting: set by
+    /// this rig's stage, or by whoever drives the rig's motion (see
+    /// [`WindowHandle`] for threads and timing).
+    pub fn window(&self) -> WindowHandle {
+        self.shared.window.clone()
     }
 
     /// The faults this rig injects.
@@ -153,7 +224,8 @@ impl MockRig {
         self.shared.lock().requests
     }
 
-    /// How many distinct patterns have been rendered (and are cached).
+    /// How many distinct patterns are cached: those rendered at the
+    /// current window (a painting's cache holds one window).
     pub fn rendered_patterns(&self) -> usize {
         self.shared.lock().cache.len()
     }
@@ -216,9 +288,14 @@ impl MockRig {
             .camera_to_projector(scene.size(), x, y, drift)
     }
 
-    /// The noiseless radiance at the camera under `pattern`: what a frame
-    /// averages to, before the sensor model.
+    /// The noiseless radiance at the camera under `pattern`, at the window
+    /// now on a painting: what a frame averages to, before the sensor
+    /// model (and the camera's alignment).
     pub fn render(&self, pattern: &Pattern) -> Result<Arc<Plane>> {
-        self.shared.lock().render(pattern)
+        Ok(self
+            .shared
+            .lock()
+            .render(&self.shared.scene, pattern)?
+            .image)
     }
 }

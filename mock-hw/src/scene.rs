@@ -1,6 +1,7 @@
 //! [`MockScene`]: what the simulated rig looks at (the layered object and its
-//! medium) and how its devices behave (camera, timing, stage), built in or
-//! read from a scene TOML file; and [`SceneError`].
+//! medium, either one field of view or a [`Painting`] larger than it) and
+//! how its devices behave (camera, timing, stage), built in or read from a
+//! scene TOML file; and [`SceneError`].
 
 use std::path::{Path, PathBuf};
 
@@ -11,6 +12,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::alignment::Alignment;
 use crate::clock::Timing;
+use crate::natural::natural_texture;
+use crate::painting::{MAX_PAINTING_SIZE, Painting};
 use crate::sensor::CameraModel;
 
 /// The simulated stage's mechanics. Every field has a default, so `[stage]`
@@ -79,7 +82,15 @@ impl StageModel {
 pub const BUILTIN_SIZE: u32 = 96;
 
 /// Largest projector side a scene file may ask for.
-pub const MAX_SIZE: u32 = 4096;
+pub const MAX_SIZE: u32 = crate::painting::MAX_FIELD_SIZE;
+
+/// Scale of [`MockScene::builtin_painting`]: pixels per mm of painting
+/// (0.1 mm per projector px).
+pub const BUILTIN_PX_PER_MM: f64 = 10.0;
+
+/// Size of [`MockScene::builtin_painting`] in fields of view, `(across,
+/// down)`.
+pub const BUILTIN_PAINTING_FIELDS: (f64, f64) = (3.5, 3.0);
 
 /// A scene that cannot be read or is not valid.
 ///
@@ -153,7 +164,7 @@ impl SceneError {
             }
             Self::Invalid { .. } => "change the value the message names to one in its range",
             Self::LayerImage { .. } => {
-                "image paths are relative to the scene file; use a grayscale PNG or TIFF, or builtin:N (0-14)"
+                "image paths are relative to the scene file; use a grayscale PNG or TIFF, builtin:N (0-14) or natural:SEED"
             }
             Self::Model(_) => "check the medium and the layer depths of the scene",
         }
@@ -162,11 +173,16 @@ impl SceneError {
 
 /// The simulated world: medium and layers (the object), camera, timing and
 /// stage (the devices).
+///
+/// Without [`painting`](Self::painting) the layers are the field of view,
+/// on the projector grid, wherever the stage is. With it they are the whole
+/// painting, and the camera sees the field-of-view window under the stage
+/// (see [`Painting`]).
 #[derive(Clone, Debug)]
 pub struct MockScene {
     /// The scattering medium.
     pub medium: Medium,
-    /// The layers, top first, each on the projector grid.
+    /// The layers, top first: on the projector grid, or the whole painting.
     pub layers: Vec<Layer>,
     /// The camera sensor.
     pub camera: CameraModel,
@@ -178,6 +194,8 @@ pub struct MockScene {
     pub alignment: Alignment,
     /// Projector gamma: a raster level `v` emits `(v/255)^gamma` (1 = linear).
     pub projector_gamma: f64,
+    /// `Some`: the layers are a painting larger than the field of view.
+    pub painting: Option<Painting>,
 }
 
 #[derive(Deserialize)]
@@ -196,6 +214,20 @@ struct SceneFile {
     stage: StageModel,
     #[serde(default)]
     alignment: Alignment,
+    #[serde(default)]
+    painting: Option<PaintingFile>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct PaintingFile {
+    px_per_mm: f64,
+    #[serde(default)]
+    width: Option<u32>,
+    #[serde(default)]
+    height: Option<u32>,
+    #[serde(default)]
+    background: Option<f32>,
 }
 
 #[derive(Deserialize)]
@@ -229,26 +261,72 @@ impl MockScene {
     /// with default camera, timing and stage.
     pub fn builtin(width: u32, height: u32) -> Self {
         let (w, h) = (width as usize, height as usize);
+        Self::with_builtin_devices(vec![
+            Layer {
+                depth_t: 5.0,
+                radiance: texture(2, w, h),
+            },
+            Layer {
+                depth_t: 15.0,
+                radiance: texture(5, w, h),
+            },
+        ])
+    }
+
+    /// `layers` in the built-in medium (q = 0.9, σ = 4 /px, PSF radius 32)
+    /// with default camera, timing, stage and alignment.
+    fn with_builtin_devices(layers: Vec<Layer>) -> Self {
         Self {
             medium: Medium {
                 psf_radius_px: 32,
                 ..Medium::new(0.9, 4.0)
             },
-            layers: vec![
-                Layer {
-                    depth_t: 5.0,
-                    radiance: texture(2, w, h),
-                },
-                Layer {
-                    depth_t: 15.0,
-                    radiance: texture(5, w, h),
-                },
-            ],
+            layers,
             camera: CameraModel::default(),
             timing: Timing::default(),
             stage: StageModel::default(),
             alignment: Alignment::default(),
             projector_gamma: 1.0,
+            painting: None,
+        }
+    }
+
+    /// A painting [`BUILTIN_PAINTING_FIELDS`] fields of view of
+    /// `field_width × field_height` across and down (336 × 288 px at
+    /// [`BUILTIN_SIZE`]), at [`BUILTIN_PX_PER_MM`] (33.6 × 28.8 mm), for
+    /// scans without files: like [`builtin`](Self::builtin) (same medium,
+    /// depths T = 5 and 15, default camera and timing), but its layers are
+    /// natural textures (`natural:1` over `natural:2`, see
+    /// [`natural_texture`](crate::natural_texture)) that register
+    /// unambiguously anywhere. Background 0 beyond the edge. The stage's
+    /// travel is the painting, `[0, width]` × `[0, height]` mm, so at
+    /// power-on (the middle of the travel) the camera sees its middle.
+    pub fn builtin_painting(field_width: u32, field_height: u32) -> Self {
+        let (w, h) = builtin_painting_size(field_width, field_height);
+        let painting = Painting {
+            px_per_mm: BUILTIN_PX_PER_MM,
+            field_width,
+            field_height,
+            background: 0.0,
+        };
+        let (w_mm, h_mm) = (w as f64 / BUILTIN_PX_PER_MM, h as f64 / BUILTIN_PX_PER_MM);
+        Self {
+            stage: StageModel {
+                x_range_mm: [0.0, w_mm],
+                y_range_mm: [0.0, h_mm],
+                ..StageModel::default()
+            },
+            painting: Some(painting),
+            ..Self::with_builtin_devices(vec![
+                Layer {
+                    depth_t: 5.0,
+                    radiance: natural_texture(1, w, h),
+                },
+                Layer {
+                    depth_t: 15.0,
+                    radiance: natural_texture(2, w, h),
+                },
+            ])
         }
     }
 
@@ -276,19 +354,60 @@ impl MockScene {
         parse(text, base, &base.join("<inline scene>"))
     }
 
-    /// Projector size `(width, height)`; `(0, 0)` without layers.
+    /// Projector size `(width, height)`, the field of view: the layers'
+    /// size (`(0, 0)` without layers), or a painting's field.
     pub fn size(&self) -> (u32, u32) {
+        if let Some(p) = &self.painting {
+            return (p.field_width, p.field_height);
+        }
+        self.painting_size()
+    }
+
+    /// Size of the layer images `(width, height)`: the whole painting, or
+    /// the field of view of a scene that is not a painting.
+    pub fn painting_size(&self) -> (u32, u32) {
         self.layers.first().map_or((0, 0), |l| {
             (l.radiance.width as u32, l.radiance.height as u32)
         })
     }
 
-    /// The ground truth: each layer's depth and radiance slice.
+    /// mm of painting per projector px, for a painting.
+    pub fn mm_per_px(&self) -> Option<f64> {
+        self.painting.as_ref().map(Painting::mm_per_px)
+    }
+
+    /// Each layer's depth and radiance slice: the ground truth of a scene
+    /// that is the field of view; the whole painting of a painting (the
+    /// truth of one tile is [`window_truth`](Self::window_truth)).
     pub fn truth(&self) -> &[Layer] {
         &self.layers
     }
 
-    /// The solver's view of the object.
+    /// The whole painting's layers (to score a mosaic against), for a
+    /// painting.
+    pub fn painting_truth(&self) -> Option<&[Layer]> {
+        self.painting.as_ref().map(|_| self.layers.as_slice())
+    }
+
+    /// The ground truth of the field of view with the stage at `xy_mm`:
+    /// each layer's window of the painting (see [`Painting`]), or the
+    /// layers of a scene that is not a painting (wherever the stage is).
+    pub fn window_truth(&self, xy_mm: [f64; 2]) -> Vec<Layer> {
+        match &self.painting {
+            None => self.layers.clone(),
+            Some(p) => self
+                .layers
+                .iter()
+                .map(|l| Layer {
+                    depth_t: l.depth_t,
+                    radiance: p.window(&l.radiance, xy_mm),
+                })
+                .collect(),
+        }
+    }
+
+    /// The solver's view of the object: the layers as they are (the whole
+    /// painting of a painting, which the camera never sees at once).
     pub fn solver_scene(&self) -> lamina_solver::forward::Scene {
         lamina_solver::forward::Scene {
             medium: self.medium,
@@ -351,6 +470,12 @@ fn parse(text: &str, base: &Path, file: &Path) -> Result<MockScene, SceneError> 
             "a scene needs at least one [[layer]] with image and depth_t".into(),
         ));
     }
+    let painting = match &raw.painting {
+        None => None,
+        Some(p) => Some(painting(p, &raw.layer, (w, h), base, file)?),
+    };
+    // The layer images' size: the projector grid, or the whole painting.
+    let (lw, lh) = painting.as_ref().map_or((w, h), |(_, size)| *size);
     let mut layers = Vec::with_capacity(raw.layer.len());
     for (i, l) in raw.layer.iter().enumerate() {
         if !(l.depth_t.is_finite() && l.depth_t > 1.0) {
@@ -362,7 +487,7 @@ fn parse(text: &str, base: &Path, file: &Path) -> Result<MockScene, SceneError> 
                 ),
             ));
         }
-        let radiance = load_image(&l.image, base, file, i, w as usize, h as usize)?;
+        let radiance = load_image(&l.image, base, file, i, lw as usize, lh as usize)?;
         layers.push(Layer {
             depth_t: l.depth_t,
             radiance,
@@ -388,11 +513,98 @@ fn parse(text: &str, base: &Path, file: &Path) -> Result<MockScene, SceneError> 
         stage: raw.stage,
         alignment: raw.alignment,
         projector_gamma,
+        painting: painting.map(|(p, _)| p),
     })
 }
 
-/// A layer's radiance: `builtin:N`, or an image file resampled to `w × h`
-/// and scaled by its maximum to `[0, 1]` (as `lamina simulate` does).
+/// Painting size of `field_width × field_height` fields of view at
+/// [`BUILTIN_PAINTING_FIELDS`].
+fn builtin_painting_size(field_width: u32, field_height: u32) -> (usize, usize) {
+    let (across, down) = BUILTIN_PAINTING_FIELDS;
+    (
+        (across * f64::from(field_width)).round() as usize,
+        (down * f64::from(field_height)).round() as usize,
+    )
+}
+
+/// The `[painting]` table: the painting (its field is the projector grid
+/// `field`) and the size of its layer images, given or the first image
+/// file's own.
+fn painting(
+    raw: &PaintingFile,
+    layers: &[LayerFile],
+    field: (u32, u32),
+    base: &Path,
+    file: &Path,
+) -> Result<(Painting, (u32, u32)), SceneError> {
+    let invalid = |field: &str, reason: String| SceneError::Invalid {
+        file: file.to_path_buf(),
+        field: format!("painting.{field}"),
+        reason,
+    };
+    let painting = Painting {
+        px_per_mm: raw.px_per_mm,
+        field_width: field.0,
+        field_height: field.1,
+        background: raw.background.unwrap_or(0.0),
+    };
+    if let Err((field, reason)) = painting.validate() {
+        return Err(invalid(field, reason));
+    }
+    let size = match (raw.width, raw.height) {
+        (Some(w), Some(h)) => (w, h),
+        (None, None) => {
+            let Some((i, l)) = layers
+                .iter()
+                .enumerate()
+                .find(|(_, l)| !is_procedural(&l.image))
+            else {
+                return Err(invalid(
+                    "width",
+                    "a painting whose layers are all builtin: or natural: textures needs width and height".into(),
+                ));
+            };
+            let image = base.join(&l.image);
+            let plane = lamina_capture::read_plane(&image).map_err(|e| SceneError::LayerImage {
+                file: file.to_path_buf(),
+                field: format!("layer[{i}].image"),
+                image: image.clone(),
+                reason: e.to_string(),
+            })?;
+            (plane.width as u32, plane.height as u32)
+        }
+        (Some(_), None) => {
+            return Err(invalid(
+                "height",
+                "give both width and height, or neither".into(),
+            ));
+        }
+        (None, Some(_)) => {
+            return Err(invalid(
+                "width",
+                "give both width and height, or neither".into(),
+            ));
+        }
+    };
+    for (field, v) in [("width", size.0), ("height", size.1)] {
+        if v == 0 || v > MAX_PAINTING_SIZE {
+            return Err(invalid(
+                field,
+                format!("{v} px must be in 1..={MAX_PAINTING_SIZE}"),
+            ));
+        }
+    }
+    Ok((painting, size))
+}
+
+/// Whether a layer's image is generated, not read from a file.
+fn is_procedural(spec: &str) -> bool {
+    spec.starts_with("builtin:") || spec.starts_with("natural:")
+}
+
+/// A layer's radiance: `builtin:N`, `natural:SEED`, or an image file
+/// resampled to `w × h` and scaled by its maximum to `[0, 1]` (as
+/// `lamina simulate` does).
 fn load_image(
     spec: &str,
     base: &Path,
@@ -402,6 +614,16 @@ fn load_image(
     h: usize,
 ) -> Result<Plane, SceneError> {
     let field = format!("layer[{index}].image");
+    if let Some(seed) = spec.strip_prefix("natural:") {
+        return match seed.parse::<u64>() {
+            Ok(seed) => Ok(natural_texture(seed, w, h)),
+            Err(_) => Err(SceneError::Invalid {
+                file: file.to_path_buf(),
+                field,
+                reason: format!("'{spec}': natural textures are natural:SEED, SEED a number"),
+            }),
+        };
+    }
     if let Some(id) = spec.strip_prefix("builtin:") {
         return match id.parse::<usize>() {
             Ok(id) if id < TEXTURE_COUNT => Ok(texture(id, w, h)),

@@ -1,9 +1,10 @@
 //! [`MockStage`] (mechanics: [`StageModel`](crate::StageModel)): an XY stage with travel limits, a
-//! speed, and homing before moves.
+//! speed, and homing before moves; on a painting it carries the camera's
+//! window ([`WindowHandle`](crate::WindowHandle)).
 
 use std::sync::Arc;
 
-use lamina_drivers::{DeviceInfo, DeviceRole, DriverError, Position, Result, Stage};
+use lamina_drivers::{DeviceInfo, DeviceRole, DriverError, Position, Result, Stage, StageLimits};
 
 use crate::info::info;
 use crate::state::{STAGE, Shared};
@@ -14,7 +15,9 @@ use crate::state::{STAGE, Shared};
 /// (`InvalidState`) and a target within the travel (`InvalidSetting`). Both
 /// take `max(|Δx|, |Δy|) / speed` of rig time (scaled real waiting, or none
 /// with `time_scale = 0`), at most the travel over the speed: that is their
-/// bound.
+/// bound. When the travel is over, the rig's
+/// [`window`](crate::MockRig::window) is set to the arrival (the stage
+/// position is where the field of view's top-left corner is on a painting).
 #[derive(Debug)]
 pub struct MockStage {
     shared: Arc<Shared>,
@@ -41,6 +44,7 @@ impl MockStage {
         st.clock.advance(ns);
         st.stage.xy_mm = to;
         st.stage.homed = homed;
+        st.window.set_position_mm(to);
         Position { xy_mm: to, homed }
     }
 }
@@ -79,6 +83,17 @@ impl Stage for MockStage {
         Ok(Position {
             xy_mm: st.stage.xy_mm,
             homed: st.stage.homed,
+        })
+    }
+
+    /// The model's travel and speed; it reaches full speed at once (an
+    /// acceleration no move notices).
+    fn limits(&self) -> Option<StageLimits> {
+        let model = &self.shared.scene.stage;
+        Some(StageLimits {
+            range_mm: [model.x_range_mm, model.y_range_mm],
+            max_speed_mm_s: [model.speed_mm_s; 2],
+            acceleration_mm_s2: [1e9; 2],
         })
     }
 }

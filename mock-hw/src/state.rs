@@ -1,20 +1,30 @@
 //! The state the simulated devices share: the rig clock, the pattern on
 //! the mirror, the camera's exposure queue, the stage position and the
-//! trigger board's count, and the pattern renderer with its cache. Leaf of
-//! the devices: they and [`MockRig`](crate::MockRig) import it, it imports
-//! none of them.
+//! trigger board's count, the window of a painting the camera sees, and the
+//! pattern renderer (Eq. 18–19) with its cache. Leaf of the devices: they
+//! and [`MockRig`](crate::MockRig) import it, it imports none of them.
+//!
+//! # The render cache
+//! Each pattern is rendered once per window: the cache holds the renders of
+//! the current window only (a scene that is not a painting has one window,
+//! so it holds every pattern shown, as many as a capture has). When the
+//! window moves, the next render rebuilds the window's forward model and
+//! empties the cache, so its memory stays that of one capture however many
+//! positions a scan visits.
 
 use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 
 use lamina_drivers::{CameraConfig, DriverError, Pattern, Result, TriggerMode};
 use lamina_solver::Plane;
-use lamina_solver::forward::ForwardModel;
+use lamina_solver::forward::Layer;
 use lamina_solver::pattern::CheckerPattern;
 
 use crate::clock::RigClock;
 use crate::fault::{Fault, FaultKind};
+use crate::painting::{SceneRenderer, WindowKey, WindowModel, origin_now, window_key};
 use crate::scene::MockScene;
+use crate::window::WindowHandle;
 
 /// Device names used in errors.
 pub(crate) const CAMERA: &str = "mock camera";
@@ -25,6 +35,8 @@ pub(crate) const TRIGGER: &str = "mock trigger";
 #[derive(Debug)]
 pub(crate) struct Shared {
     pub(crate) scene: MockScene,
+    /// The same handle as `RigState::window`, reachable without the lock.
+    pub(crate) window: WindowHandle,
     pub(crate) state: Mutex<RigState>,
     /// Notified whenever an exposure is queued or the camera changes state.
     pub(crate) changed: Condvar,
@@ -87,6 +99,15 @@ pub(crate) enum PatternKey {
     },
 }
 
+/// A pattern on the mirror and its rendering at the window it was
+/// rendered at.
+#[derive(Clone, Debug)]
+pub(crate) struct Latched {
+    pub(crate) key: PatternKey,
+    pub(crate) window: WindowKey,
+    pub(crate) image: Arc<Plane>,
+}
+
 /// One exposure waiting in the camera's output queue.
 #[derive(Debug)]
 pub(crate) struct Pending {
@@ -133,12 +154,16 @@ pub(crate) struct StageState {
 #[derive(Debug)]
 pub(crate) struct RigState {
     pub(crate) clock: RigClock,
-    pub(crate) model: ForwardModel,
+    pub(crate) model: SceneRenderer,
+    /// Renders of the window `cache_window` (see the module docs).
     pub(crate) cache: HashMap<PatternKey, Arc<Plane>>,
+    pub(crate) cache_window: WindowKey,
+    /// Where the camera looks on a painting.
+    pub(crate) window: WindowHandle,
     /// Radiance at the camera under the pattern on the mirror now.
-    pub(crate) current: Arc<Plane>,
+    pub(crate) current: Latched,
     /// … and under the one before the last `show`.
-    pub(crate) previous: Arc<Plane>,
+    pub(crate) previous: Latched,
     pub(crate) faults: Vec<Fault>,
     /// Exposure requests since the rig was created (what faults count).
     pub(crate) requests: u64,
@@ -164,10 +189,34 @@ impl RigState {
         }
     }
 
-    /// The noiseless radiance at the camera under `pattern` (cached).
-    pub(crate) fn render(&mut self, pattern: &Pattern) -> Result<Arc<Plane>> {
-        let (w, h) = (self.model.width(), self.model.height());
-        let key = match pattern {
+    /// The window the camera sees now: a painting's under the window
+    /// handle, or the one window of a scene that is not a painting.
+    pub(crate) fn window_now(&self, scene: &MockScene) -> WindowKey {
+        self.origin_now(scene).map_or([0, 0], window_key)
+    }
+
+    /// A painting's window origin now, painting px.
+    fn origin_now(&self, scene: &MockScene) -> Option<[f64; 2]> {
+        scene.painting.as_ref().map(|p| origin_now(p, &self.window))
+    }
+
+    /// The ground truth of the window the camera sees now.
+    pub(crate) fn truth_now(&self, scene: &MockScene) -> Vec<Layer> {
+        scene.window_truth(self.window.position_mm())
+    }
+
+    /// The noiseless radiance at the camera under `pattern` at the window
+    /// now (cached), and what to latch.
+    pub(crate) fn render(&mut self, scene: &MockScene, pattern: &Pattern) -> Result<Latched> {
+        let key = self.pattern_key(pattern)?;
+        let (window, image) = self.render_key(scene, &key)?;
+        Ok(Latched { key, window, image })
+    }
+
+    /// A pattern as the cache knows it, checked against the projector.
+    fn pattern_key(&self, pattern: &Pattern) -> Result<PatternKey> {
+        let (w, h) = self.model.size();
+        Ok(match pattern {
             Pattern::Checker(CheckerPattern { pitch_px, shift_px }) => {
                 if *pitch_px == 0 {
                     return Err(DriverError::InvalidSetting {
@@ -207,13 +256,40 @@ impl RigState {
                     pixels: Arc::clone(pixels),
                 }
             }
-        };
-        if let Some(img) = self.cache.get(&key) {
-            return Ok(Arc::clone(img));
+        })
+    }
+
+    /// The rendering of `key` at the window now (cached), and that window.
+    fn render_key(
+        &mut self,
+        scene: &MockScene,
+        key: &PatternKey,
+    ) -> Result<(WindowKey, Arc<Plane>)> {
+        let origin = self.origin_now(scene);
+        let window = origin.map_or([0, 0], window_key);
+        if window != self.cache_window {
+            self.cache.clear();
+            self.cache_window = window;
         }
+        if let Some(img) = self.cache.get(key) {
+            return Ok((window, Arc::clone(img)));
+        }
+        let img = self.render_uncached(scene, origin, key)?;
+        self.cache.insert(key.clone(), Arc::clone(&img));
+        Ok((window, img))
+    }
+
+    /// The rendering of `key`, at the painting's window at `origin` px.
+    fn render_uncached(
+        &mut self,
+        scene: &MockScene,
+        origin: Option<[f64; 2]>,
+        key: &PatternKey,
+    ) -> Result<Arc<Plane>> {
+        let (w, h) = self.model.size();
         if let MockTarget::WhiteSurface { albedo } = self.target {
             let illum = |x: usize, y: usize| -> f32 {
-                match &key {
+                match key {
                     PatternKey::Checker { pitch, shift } => Pattern::Checker(CheckerPattern {
                         pitch_px: *pitch,
                         shift_px: *shift,
@@ -226,11 +302,22 @@ impl RigState {
                     }
                 }
             };
-            let img = Arc::new(Plane::from_fn(w, h, |x, y| albedo * illum(x, y)));
-            self.cache.insert(key, Arc::clone(&img));
-            return Ok(img);
+            return Ok(Arc::new(Plane::from_fn(w, h, |x, y| albedo * illum(x, y))));
         }
-        let img = match &key {
+        if let (Some(painting), Some(origin)) = (&scene.painting, origin)
+            && *key != PatternKey::Black
+            && self.model.window_key() != Some(window_key(origin))
+        {
+            let model =
+                WindowModel::new(&scene.medium, &scene.layers, painting, origin).map_err(|e| {
+                    DriverError::InvalidSetting {
+                        device: PROJECTOR.into(),
+                        reason: format!("rendering the painting at {origin:?} px: {e}"),
+                    }
+                })?;
+            self.model = SceneRenderer::Window(model);
+        }
+        let img = match key {
             PatternKey::Checker { pitch, shift } => self.model.render(&CheckerPattern {
                 pitch_px: *pitch,
                 shift_px: *shift,
@@ -256,14 +343,35 @@ impl RigState {
                     })?
             }
         };
-        let img = Arc::new(img);
-        self.cache.insert(key, Arc::clone(&img));
-        Ok(img)
+        Ok(Arc::new(img))
     }
 
-    /// Latches `image` on the mirror.
-    pub(crate) fn latch(&mut self, image: Arc<Plane>) {
-        self.previous = std::mem::replace(&mut self.current, image);
+    /// Latches `latched` on the mirror.
+    pub(crate) fn latch(&mut self, latched: Latched) {
+        self.previous = std::mem::replace(&mut self.current, latched);
+    }
+
+    /// What the camera sees of the pattern on the mirror (or of the one
+    /// before, for a stale frame): rendered again if the window moved since
+    /// it was latched.
+    fn seen(&mut self, scene: &MockScene, stale: bool) -> Result<Arc<Plane>> {
+        let latched = if stale { &self.previous } else { &self.current };
+        if scene.painting.is_none() || latched.window == self.window_now(scene) {
+            return Ok(Arc::clone(&latched.image));
+        }
+        let key = latched.key.clone();
+        let (window, image) = self.render_key(scene, &key)?;
+        let moved = Latched {
+            key,
+            window,
+            image: Arc::clone(&image),
+        };
+        if stale {
+            self.previous = moved;
+        } else {
+            self.current = moved;
+        }
+        Ok(image)
     }
 
     /// One exposure request (software trigger, hardware pulse or free-run
@@ -308,11 +416,7 @@ impl RigState {
         if drop {
             return Ok(());
         }
-        let image = if stale {
-            Arc::clone(&self.previous)
-        } else {
-            Arc::clone(&self.current)
-        };
+        let image = self.seen(scene, stale)?;
         let drift = scene.alignment.drift_at(start, self.injected_drift);
         let cam = &mut self.camera;
         cam.queue.push_back(Pending {

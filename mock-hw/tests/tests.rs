@@ -6,4 +6,5 @@ mod common;
 mod camera;
 mod devices;
 mod faults;
+mod painting;
 mod scene;

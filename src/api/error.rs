@@ -358,6 +358,16 @@ pub const ERROR_CODES: &[ErrorCode] = &[
         "the stage controller's settings ($$) lack what lamina needs or use inches",
     ),
     code(
+        "stage_required",
+        409,
+        "the rig has no stage ([rig] stage): scans need one",
+    ),
+    code(
+        "scan_tile_failed",
+        500,
+        "a tile of the scan could not be captured or solved; the scan stops there (its captured tiles are kept)",
+    ),
+    code(
         "scan_outside_travel",
         422,
         "the scan's tiles would go outside the stage's travel",

@@ -5,7 +5,8 @@
 use std::str::FromStr;
 use std::sync::Arc;
 
-use axum::http::StatusCode;
+use axum::http::{HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
 
 use super::error::ApiError;
 use crate::daemon::Daemon;
@@ -57,4 +58,32 @@ pub(super) async fn load_job(d: &Arc<Daemon>, raw: &str) -> Result<JobRecord, Ap
     blocking(move || d2.store.get(&id).map_err(ApiError::from))
         .await?
         .ok_or_else(|| ApiError::not_found(format!("no job '{shown}'")))
+}
+
+pub(super) async fn send_file(
+    path: std::path::PathBuf,
+    content_type: &'static str,
+) -> Result<Response, ApiError> {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    match tokio::fs::read(&path).await {
+        Ok(bytes) => Ok((
+            [
+                (header::CONTENT_TYPE, HeaderValue::from_static(content_type)),
+                (
+                    header::CONTENT_DISPOSITION,
+                    HeaderValue::from_str(&format!("inline; filename=\"{name}\""))
+                        .unwrap_or(HeaderValue::from_static("inline")),
+                ),
+            ],
+            bytes,
+        )
+            .into_response()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            Err(ApiError::not_found(format!("{name} does not exist (yet)")))
+        }
+        Err(e) => Err(ApiError::internal(format!("reading {name}: {e}"))),
+    }
 }

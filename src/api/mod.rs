@@ -15,12 +15,13 @@ pub mod error;
 mod events;
 mod load;
 mod metrics;
+mod scans;
 mod strict;
 
 use std::str::FromStr;
 use std::sync::Arc;
 
-use axum::extract::{DefaultBodyLimit, FromRequest, Path, Query, Request, State};
+use axum::extract::{DefaultBodyLimit, Path, Query, Request, State};
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
@@ -33,32 +34,8 @@ use crate::daemon::{Daemon, Wake};
 use crate::sequencer::plan::{CaptureRequest, SolveRequest};
 use crate::store::{JobId, JobKind, JobRecord, JobState};
 use error::{ApiError, ErrorBody};
-use load::{blocking, load, load_job};
-
-/// JSON body extractor whose rejections are [`ApiError`]s. The body must be
-/// a JSON object, and so must every struct nested in it
-/// ([`strict`]: serde alone would fill a struct from an array by position).
-#[derive(Debug)]
-pub struct ApiJson<T>(pub T);
-
-impl<T, S> FromRequest<S> for ApiJson<T>
-where
-    T: serde::de::DeserializeOwned,
-    S: Send + Sync,
-{
-    type Rejection = ApiError;
-
-    async fn from_request(req: Request, state: &S) -> Result<Self, ApiError> {
-        let Json(value) = Json::<serde_json::Value>::from_request(req, state).await?;
-        strict::from_value(&value).map(ApiJson).map_err(|e| {
-            ApiError::new(
-                StatusCode::UNPROCESSABLE_ENTITY,
-                "invalid_request",
-                e.to_string(),
-            )
-        })
-    }
-}
+use load::{blocking, load, load_job, send_file};
+use strict::ApiJson;
 
 /// The router.
 pub fn router(daemon: Arc<Daemon>) -> Router {
@@ -68,6 +45,8 @@ pub fn router(daemon: Arc<Daemon>) -> Router {
         .route("/api/v1/captures/{id}/cancel", post(cancel_capture))
         .route("/api/v1/calibrations", post(run_calibration))
         .route("/api/v1/jobs/{id}/cancel", post(cancel_job))
+        .route("/api/v1/scans", post(scans::create))
+        .route("/api/v1/scans/{id}/cancel", post(scans::cancel))
         .route_layer(middleware::from_fn_with_state(
             daemon.clone(),
             require_token,
@@ -89,7 +68,13 @@ pub fn router(daemon: Arc<Daemon>) -> Router {
         .route("/api/v1/calibrations", get(list_calibrations))
         .route("/api/v1/jobs", get(list_jobs))
         .route("/api/v1/jobs/{id}", get(get_job))
-        .route("/api/v1/jobs/{id}/events", get(events::stream_job));
+        .route("/api/v1/jobs/{id}/events", get(events::stream_job))
+        .route("/api/v1/scans", get(scans::list))
+        .route("/api/v1/scans/{id}", get(scans::get))
+        .route("/api/v1/scans/{id}/tiles", get(scans::tiles))
+        .route("/api/v1/scans/{id}/events", get(events::stream_job))
+        .route("/api/v1/scans/{id}/mosaics", get(scans::mosaics))
+        .route("/api/v1/scans/{id}/mosaics/{file}", get(scans::mosaic_file));
     if daemon.config.server.auth_reads {
         reads = reads.route_layer(middleware::from_fn_with_state(
             daemon.clone(),
@@ -831,34 +816,6 @@ async fn cancel_capture(
     Ok((code, Json(status(&d, r).await?)))
 }
 
-async fn send_file(
-    path: std::path::PathBuf,
-    content_type: &'static str,
-) -> Result<Response, ApiError> {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    match tokio::fs::read(&path).await {
-        Ok(bytes) => Ok((
-            [
-                (header::CONTENT_TYPE, HeaderValue::from_static(content_type)),
-                (
-                    header::CONTENT_DISPOSITION,
-                    HeaderValue::from_str(&format!("inline; filename=\"{name}\""))
-                        .unwrap_or(HeaderValue::from_static("inline")),
-                ),
-            ],
-            bytes,
-        )
-            .into_response()),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            Err(ApiError::not_found(format!("{name} does not exist (yet)")))
-        }
-        Err(e) => Err(ApiError::internal(format!("reading {name}: {e}"))),
-    }
-}
-
 /// 409 unless the capture is done (its results exist only then).
 /// 410 `capture_deleted` for a finished capture whose directory is gone
 /// (removed or moved behind the daemon's back): its record says `done`,
@@ -1129,10 +1086,15 @@ async fn healthz(State(d): State<Arc<Daemon>>) -> (StatusCode, Json<Health>) {
     info(title = "lamina", description = "Multi-frequency illumination capture daemon"),
     paths(create_capture, list_captures, get_capture, cancel_capture, events::stream, get_frame, get_slice,
           get_depth_profile, devices, healthz, list_calibrations, run_calibration,
-          list_jobs, get_job, cancel_job, events::stream_job),
+          list_jobs, get_job, cancel_job, events::stream_job,
+          scans::create, scans::list, scans::get, scans::tiles, scans::cancel, scans::mosaics,
+          scans::mosaic_file),
     components(schemas(CaptureRequest, SolveRequest, Created, CaptureStatus, CaptureList, ProgressView, Links,
                        ErrorBody, DeviceList, DeviceView, Health, CalibrationList,
-                       crate::calibration::CalibrationRequest)),
+                       crate::calibration::CalibrationRequest, crate::scan::plan::ScanRequest,
+                       crate::scan::plan::Region, scans::ScanStatus, scans::ScanCreated,
+                       crate::store::TileRecord, crate::store::TileState,
+                       crate::scan::mosaic::MosaicFile)),
     modifiers(&BearerAuth, &ErrorCodes)
 )]
 struct ApiDoc;

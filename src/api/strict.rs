@@ -12,11 +12,41 @@
 //! options, enums, sequences where a `Vec` is wanted) behaves as
 //! `serde_json::from_value` does.
 
+use axum::Json;
+use axum::extract::{FromRequest, Request};
+use axum::http::StatusCode;
 use serde::de::{
     self, DeserializeSeed, Deserializer, IntoDeserializer, MapAccess, SeqAccess, Visitor,
 };
 use serde::forward_to_deserialize_any;
 use serde_json::{Map, Value};
+
+use super::error::ApiError;
+
+/// JSON body extractor whose rejections are [`ApiError`]s. The body must be
+/// a JSON object, and so must every struct nested in it
+/// (this module: serde alone would fill a struct from an array by position).
+#[derive(Debug)]
+pub struct ApiJson<T>(pub T);
+
+impl<T, S> FromRequest<S> for ApiJson<T>
+where
+    T: serde::de::DeserializeOwned,
+    S: Send + Sync,
+{
+    type Rejection = ApiError;
+
+    async fn from_request(req: Request, state: &S) -> Result<Self, ApiError> {
+        let Json(value) = Json::<serde_json::Value>::from_request(req, state).await?;
+        from_value(&value).map(ApiJson).map_err(|e| {
+            ApiError::new(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "invalid_request",
+                e.to_string(),
+            )
+        })
+    }
+}
 
 /// Deserializes `T` from `value`, refusing an array wherever `T` (or any
 /// struct nested in it) wants an object. Errors name the path

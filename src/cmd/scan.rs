@@ -38,7 +38,7 @@ pub struct PlanArgs {
     /// mm_per_px).
     #[arg(long)]
     pub mm_per_px: Option<f64>,
-    /// The stage's travel, XxY mm (no check without it).
+    /// The stage's travel, XxY mm from 0 (no check without it).
     #[arg(long, value_name = "XxY")]
     pub travel: Option<String>,
     /// Configuration file ([scan] settings).
@@ -99,7 +99,7 @@ fn plan(a: PlanArgs) -> Result<()> {
         travel_mm: a
             .travel
             .as_deref()
-            .map(|t| pair(t, 'x', "--travel"))
+            .map(|t| pair(t, 'x', "--travel").map(|[x, y]| [[0.0, x], [0.0, y]]))
             .transpose()?,
         max_tiles: config.scan.max_tiles,
     };

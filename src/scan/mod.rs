@@ -3,8 +3,15 @@
 //! depths, and every slice is stitched into a mosaic.
 //!
 //! - [`plan`]: the request and its tile plan (serpentine grid of
-//!   overlapping fields of view).
+//!   overlapping fields of view);
+//! - [`mosaic`]: the finished scan's slices stitched into OME-TIFF mosaics.
 //!
-//! Work in progress: the journal, the runner and the mosaics come next.
+//! The journal of tiles is the store's (`crate::store`, `scan_tiles`); the
+//! runner is the sequencer's (`crate::sequencer::scan`).
 
+pub mod mosaic;
 pub mod plan;
+
+/// Where each scan's mosaics and registration report go, inside the data
+/// directory: `scans/<id>/mosaics/`.
+pub const SCANS_DIR: &str = "scans";

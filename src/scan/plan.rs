@@ -71,8 +71,9 @@ pub struct Geometry {
     pub grid_px: (u32, u32),
     /// mm of painting per projector pixel.
     pub mm_per_px: f64,
-    /// The stage's travel `[x, y]`, mm from its origin, when it reports it.
-    pub travel_mm: Option<[f64; 2]>,
+    /// The positions the stage reaches, `[[x_min, x_max], [y_min, y_max]]`
+    /// mm, when it reports them.
+    pub travel_mm: Option<[[f64; 2]; 2]>,
     /// The most tiles a scan may have (`[scan] max_tiles`).
     pub max_tiles: u32,
 }
@@ -205,20 +206,21 @@ impl ScanRequest {
         ];
         let (nx, step_x) = axis(x[0], x[1], tile_mm[0], overlap);
         let (ny, step_y) = axis(y[0], y[1], tile_mm[1], overlap);
-        // The tiles cover [start, start + field] at least: a region smaller
-        // than a field of view is covered by one field from its start.
-        let reach = [
-            x[0] + (f64::from(nx - 1) * step_x) + tile_mm[0],
-            y[0] + (f64::from(ny - 1) * step_y) + tile_mm[1],
+        // Where the stage goes: from the region's start to one field of
+        // view before its end.
+        let last = [
+            x[0] + f64::from(nx - 1) * step_x,
+            y[0] + f64::from(ny - 1) * step_y,
         ];
         if let Some(travel) = geometry.travel_mm {
-            for (axis_name, k, start, end) in [("x", 0, x[0], reach[0]), ("y", 1, y[0], reach[1])] {
-                if start < 0.0 || end > travel[k] + 1e-9 {
+            for (axis_name, k, start, end) in [("x", 0, x[0], last[0]), ("y", 1, y[0], last[1])] {
+                let [min, max] = travel[k];
+                if start < min - 1e-9 || end > max + 1e-9 {
                     return Err(PlanError {
                         code: "scan_outside_travel",
                         message: format!(
-                            "region_mm.{axis_name}: the tiles would span [{start:.3}, {end:.3}] mm, outside the stage's travel [0, {:.3}] mm (a tile is {:.3} mm wide)",
-                            travel[k], tile_mm[k]
+                            "region_mm.{axis_name}: the stage would go from {start:.3} to {end:.3} mm, outside its travel [{min:.3}, {max:.3}] mm (a tile's field of view is {:.3} mm)",
+                            tile_mm[k]
                         ),
                     });
                 }
@@ -271,7 +273,7 @@ mod tests {
         Geometry {
             grid_px: (100, 80),
             mm_per_px: 0.1,
-            travel_mm: Some([200.0, 150.0]),
+            travel_mm: Some([[0.0, 200.0], [0.0, 150.0]]),
             max_tiles: 400,
         }
     }
@@ -391,9 +393,14 @@ mod tests {
                 "[0, 0.9]",
             ),
             (
-                r#"{"region_mm": {"x": [195, 199], "y": [0, 5]}}"#,
+                r#"{"region_mm": {"x": [201, 205], "y": [0, 5]}}"#,
                 "scan_outside_travel",
-                "travel [0, 200.000]",
+                "travel [0.000, 200.000]",
+            ),
+            (
+                r#"{"region_mm": {"x": [0, 5], "y": [100, 170]}}"#,
+                "scan_outside_travel",
+                "to 162.000",
             ),
             (
                 r#"{"region_mm": {"x": [-1, 5], "y": [0, 5]}}"#,

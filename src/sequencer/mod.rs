@@ -21,6 +21,7 @@ pub mod calibrate;
 mod job;
 pub mod lockstep;
 pub mod plan;
+mod scan;
 pub mod solve;
 #[cfg(test)]
 mod tests;
@@ -150,6 +151,17 @@ fn run_job(
         Err(e) => return Err(e),
     }
     tracing::info!("{} started", job.kind.as_str());
+    if job.kind == JobKind::Scan {
+        let run_capture = |tile: JobRecord| run_job(daemon, tile, solver);
+        match scan::run(daemon, &job, &cancel, &run_capture) {
+            Ok(result) => {
+                daemon.record(&id, "done", || daemon.store.complete(&id, &result));
+            }
+            Err(stop) => stopped(daemon, &id, stop),
+        }
+        daemon.forget_cancel(&id);
+        return Ok(());
+    }
     if job.kind == JobKind::Calibration {
         let outcome = calibrate::run(daemon, &job, &cancel);
         match outcome {

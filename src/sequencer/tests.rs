@@ -14,7 +14,19 @@ use crate::store::{JobId, JobState, OpenOptions, Store};
 /// A daemon on a 48×48 simulated rig at virtual time, its rig and solver
 /// threads running.
 fn daemon(dir: &std::path::Path) -> Arc<Daemon> {
-    let (daemon, wake) = idle_daemon(dir);
+    running(idle_daemon(dir))
+}
+
+/// The same daemon looking at the built-in painting (3.5 × 3 fields of
+/// view of 48 px at 10 px/mm) through its stage.
+fn painting_daemon(dir: &std::path::Path) -> Arc<Daemon> {
+    running(daemon_on(
+        dir,
+        lamina_mock_hw::MockScene::builtin_painting(48, 48),
+    ))
+}
+
+fn running((daemon, wake): (Arc<Daemon>, std::sync::mpsc::Receiver<Wake>)) -> Arc<Daemon> {
     let (solver, _) = super::solve::spawn(daemon.clone()).unwrap();
     super::spawn(daemon.clone(), wake, solver).unwrap();
     daemon
@@ -22,7 +34,13 @@ fn daemon(dir: &std::path::Path) -> Arc<Daemon> {
 
 /// The same daemon with no thread taking its jobs.
 fn idle_daemon(dir: &std::path::Path) -> (Arc<Daemon>, std::sync::mpsc::Receiver<Wake>) {
-    let mut scene = lamina_mock_hw::MockScene::builtin(48, 48);
+    daemon_on(dir, lamina_mock_hw::MockScene::builtin(48, 48))
+}
+
+fn daemon_on(
+    dir: &std::path::Path,
+    mut scene: lamina_mock_hw::MockScene,
+) -> (Arc<Daemon>, std::sync::mpsc::Receiver<Wake>) {
     scene.medium.psf_radius_px = 8;
     scene.timing.time_scale = 0.0;
     let mut config = Config::default();
@@ -267,4 +285,167 @@ fn a_capture_without_room_is_refused_up_front_and_one_that_fills_the_disk_stops_
     assert_eq!(healthz(&d)["status"], "ok");
     d.shutting_down.store(true, Ordering::SeqCst);
     d.wake(Wake::Shutdown);
+}
+
+/// Queues the scan `body` (planned as `POST /api/v1/scans` plans it) and
+/// waits until it has ended.
+fn scan(d: &Arc<Daemon>, body: serde_json::Value) -> crate::store::JobRecord {
+    let request: crate::scan::plan::ScanRequest = serde_json::from_value(body.clone()).unwrap();
+    let plan = request
+        .plan(&crate::scan::plan::Geometry {
+            grid_px: d.rig.resolution,
+            mm_per_px: d.rig.mm_per_px.expect("the simulated painting's scale"),
+            travel_mm: d.rig.stage_limits.map(|l| l.range_mm),
+            max_tiles: 400,
+        })
+        .unwrap();
+    let tiles: Vec<crate::store::NewTile> = plan
+        .tiles
+        .iter()
+        .map(|t| crate::store::NewTile {
+            index: t.index,
+            grid: t.grid,
+            planned_mm: t.planned_mm,
+        })
+        .collect();
+    let mut rx = d.store.subscribe();
+    let job = d
+        .store
+        .create_scan(None, &body, &serde_json::to_value(&plan).unwrap(), &tiles)
+        .unwrap();
+    d.wake(Wake::Job);
+    let deadline = std::time::Instant::now() + Duration::from_secs(300);
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_time()
+        .build()
+        .unwrap();
+    loop {
+        let r = d.store.get(&job.id).unwrap().unwrap();
+        if r.state.is_terminal() {
+            return r;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "scan still {}",
+            r.state
+        );
+        rt.block_on(async {
+            let _ = tokio::time::timeout(Duration::from_millis(500), rx.recv()).await;
+        });
+    }
+}
+
+/// A 2 × 2 scan on the simulated rig runs to its mosaics: the stage is
+/// homed, every tile is captured once (one capture job each, at the
+/// position the stage reported) and solved at the scan's depths, and each
+/// slice's mosaic is a pyramidal OME-TIFF of the stitched
+/// size on disk.
+#[test]
+fn a_scan_captures_every_tile_once_and_stitches_its_slices() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = painting_daemon(dir.path());
+    let r = scan(
+        &d,
+        json!({"region_mm": {"x": [1.0, 9.0], "y": [2.0, 10.0]}, "overlap": 0.2,
+               "solve": {"depths": [5.0, 15.0]}}),
+    );
+    assert_eq!(r.state, JobState::Done, "{:?}", r.error);
+    let tiles = d.store.scan_tiles(&r.id).unwrap();
+    assert_eq!(tiles.len(), 4);
+    let mut captures = std::collections::BTreeSet::new();
+    for t in &tiles {
+        assert_eq!(t.state, crate::store::TileState::Solved, "{t:?}");
+        assert_eq!(t.attempts, 1, "{t:?}");
+        let measured = t.measured_mm.unwrap();
+        assert!(
+            (measured[0] - t.planned_mm[0]).abs() < 1e-9
+                && (measured[1] - t.planned_mm[1]).abs() < 1e-9
+        );
+        let capture = d
+            .store
+            .get(t.capture_id.as_ref().unwrap())
+            .unwrap()
+            .unwrap();
+        assert_eq!(capture.state, JobState::Done);
+        captures.insert(capture.id);
+    }
+    assert_eq!(captures.len(), 4, "one capture job per tile");
+    let events = d.store.events_after(&r.id, 0, 1 << 40).unwrap();
+    let homed = events
+        .iter()
+        .position(|e| e.kind == "stage")
+        .expect("homed");
+    let first_move = events.iter().position(|e| e.kind == "tile").unwrap();
+    assert!(
+        homed < first_move,
+        "the stage is homed before the first move"
+    );
+    let result = r.result.unwrap();
+    let depths: Vec<f64> = serde_json::from_value(result["depths"].clone()).unwrap();
+    assert!(!depths.is_empty());
+    // Every tile was solved at those depths.
+    for t in &tiles {
+        let summary = lamina_capture::read_summary(
+            &d.store
+                .capture_dir(t.capture_id.as_ref().unwrap())
+                .join("results"),
+        )
+        .unwrap();
+        assert_eq!(summary.depths, depths, "tile {}", t.index);
+    }
+    let mosaics = result["mosaics"].as_array().unwrap();
+    assert_eq!(mosaics.len(), depths.len());
+    // 8 mm of region at 0.1 mm/px: 80 px (the tiles end at its far edge),
+    // give or take the registration's fraction of a pixel.
+    let scan_dir = dir.path().join("scans").join(r.id.as_str());
+    for m in mosaics {
+        let size: [u32; 2] = serde_json::from_value(m["size_px"].clone()).unwrap();
+        assert!(size.iter().all(|s| (79..=82).contains(s)), "{m}");
+        let bytes = std::fs::read(scan_dir.join(m["ome_tiff"].as_str().unwrap())).unwrap();
+        // BigTIFF, little-endian: II, 43.
+        assert_eq!(&bytes[..4], &[b'I', b'I', 43, 0]);
+        assert!(scan_dir.join(m["png"].as_str().unwrap()).exists());
+    }
+    assert!(scan_dir.join("mosaics/registration.json").exists());
+    // The top slice's mosaic against the painting's top layer over the
+    // scanned area (from about 1, 2 mm: painting px 10, 20), inside a
+    // 2-px margin.
+    let painting = lamina_mock_hw::MockScene::builtin_painting(48, 48);
+    let top = &painting.painting_truth().unwrap()[0].radiance;
+    let mosaic =
+        lamina_capture::read_plane(&scan_dir.join(mosaics[0]["ome_tiff"].as_str().unwrap()))
+            .unwrap();
+    let origin: [f64; 2] = serde_json::from_value(mosaics[0]["origin_mm"].clone()).unwrap();
+    let at = [
+        (origin[0] * 10.0).round() as usize,
+        (origin[1] * 10.0).round() as usize,
+    ];
+    let (mut got, mut truth) = (Vec::new(), Vec::new());
+    for y in 2..mosaic.height - 2 {
+        for x in 2..mosaic.width - 2 {
+            got.push(mosaic.data[y * mosaic.width + x]);
+            truth.push(top.data[(at[1] + y) * top.width + at[0] + x]);
+        }
+    }
+    let z = zncc(&got, &truth);
+    eprintln!(
+        "2 × 2 scan of the built-in painting: top-slice mosaic ZNCC {z:.3} against the painting"
+    );
+    assert!(z > 0.93, "top-slice mosaic ZNCC {z}");
+    d.shutting_down.store(true, Ordering::SeqCst);
+    d.wake(Wake::Shutdown);
+}
+
+fn zncc(a: &[f32], b: &[f32]) -> f64 {
+    let n = a.len() as f64;
+    let mean = |v: &[f32]| v.iter().map(|&x| f64::from(x)).sum::<f64>() / n;
+    let (ma, mb) = (mean(a), mean(b));
+    let (mut ab, mut aa, mut bb) = (0.0, 0.0, 0.0);
+    for (&x, &y) in a.iter().zip(b) {
+        let (x, y) = (f64::from(x) - ma, f64::from(y) - mb);
+        ab += x * y;
+        aa += x * x;
+        bb += y * y;
+    }
+    ab / (aa * bb).sqrt()
 }

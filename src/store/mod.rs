@@ -61,9 +61,6 @@
 
 mod clock;
 mod index;
-// Used by the scan runner and the scan routes, which come next (issue 18);
-// tested on its own meanwhile.
-#[cfg_attr(not(test), allow(dead_code))]
 mod scans;
 #[cfg(test)]
 mod tests;
@@ -76,7 +73,6 @@ use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
 pub(crate) use clock::now_rfc3339;
 pub use index::Store;
-#[allow(unused_imports)] // the scan routes come with the scan runner
 pub use scans::{NewTile, TileChange, TileRecord, TileState};
 
 /// The state of a job. See the [module documentation](self) for the diagram.

@@ -1,0 +1,381 @@
+//! `/api/v1/scans`: unattended scans of a region on the XY stage (issue 18).
+//! A scan is planned when it is posted (its tiles, where each goes) and the
+//! plan is stored with it before anything moves; the rig thread runs it
+//! (`crate::sequencer::scan`); its tiles are listed from the journal, and
+//! its mosaics are served once it is done.
+
+use std::sync::Arc;
+
+use axum::Json;
+use axum::extract::{Path, State};
+use axum::http::StatusCode;
+use axum::response::Response;
+use serde::Serialize;
+use utoipa::ToSchema;
+
+use super::error::ApiError;
+use super::load::{blocking, load_job, send_file};
+use super::strict::ApiJson;
+use crate::daemon::{Daemon, Wake};
+use crate::scan::SCANS_DIR;
+use crate::scan::plan::{Geometry, ScanRequest};
+use crate::store::{JobKind, JobRecord, JobState, NewTile, TileRecord, TileState};
+
+/// A scan as `GET /api/v1/scans/{id}` shows it.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ScanStatus {
+    /// Its id.
+    pub id: String,
+    /// `queued`, `running`, `paused`, `solving`, `done`, `failed`,
+    /// `cancelled` or `interrupted`.
+    pub state: String,
+    /// Operator's label.
+    pub label: Option<String>,
+    /// When it was posted, started and ended (RFC 3339).
+    pub created_at: String,
+    /// When its current run started.
+    pub started_at: Option<String>,
+    /// When it ended.
+    pub finished_at: Option<String>,
+    /// Tiles in the plan.
+    pub tiles_total: usize,
+    /// Tiles captured (or solved).
+    pub tiles_done: usize,
+    /// Seconds to the last tile at the pace so far, while running.
+    pub eta_s: Option<f64>,
+    /// Why it waits, when it is paused.
+    pub paused_reason: Option<String>,
+    /// Why it failed.
+    pub error: Option<super::error::ErrorBody>,
+    /// The plan's grid `[columns, rows]`.
+    pub grid: [u32; 2],
+    /// What it produced once done: depths, mosaics, the registration.
+    #[schema(value_type = Option<Object>)]
+    pub result: Option<serde_json::Value>,
+    /// Links.
+    #[schema(value_type = Object)]
+    pub links: serde_json::Value,
+}
+
+fn status_of(r: &JobRecord, tiles: &[TileRecord], eta_s: Option<f64>) -> ScanStatus {
+    let id = r.id.to_string();
+    let base = format!("/api/v1/scans/{id}");
+    let grid = r.request["plan"]["grid"]
+        .as_array()
+        .map(|g| {
+            [
+                g.first().and_then(|v| v.as_u64()).unwrap_or(0) as u32,
+                g.get(1).and_then(|v| v.as_u64()).unwrap_or(0) as u32,
+            ]
+        })
+        .unwrap_or([0, 0]);
+    ScanStatus {
+        id: id.clone(),
+        state: r.state.as_str().into(),
+        label: r.label.clone(),
+        created_at: r.created_at.clone(),
+        started_at: r.started_at.clone(),
+        finished_at: r.finished_at.clone(),
+        tiles_total: tiles.len(),
+        tiles_done: tiles
+            .iter()
+            .filter(|t| matches!(t.state, TileState::Captured | TileState::Solved))
+            .count(),
+        eta_s: if r.state == JobState::Running {
+            eta_s
+        } else {
+            None
+        },
+        paused_reason: None,
+        error: r.error.as_ref().map(|e| super::error::ErrorBody {
+            error: e.code.clone(),
+            message: e.message.clone(),
+        }),
+        grid,
+        result: r.result.clone(),
+        links: serde_json::json!({
+            "status": base,
+            "tiles": format!("{base}/tiles"),
+            "events": format!("{base}/events"),
+            "mosaics": format!("{base}/mosaics"),
+            "cancel": format!("{base}/cancel"),
+        }),
+    }
+}
+
+/// The scan `raw` names: 400 (not an id) / 404 (none, or another kind).
+async fn load_scan(d: &Arc<Daemon>, raw: &str) -> Result<JobRecord, ApiError> {
+    let r = load_job(d, raw).await?;
+    if r.kind != JobKind::Scan {
+        return Err(ApiError::not_found(format!(
+            "no scan '{}' (it is a {} job: /api/v1/jobs/{})",
+            r.id,
+            r.kind.as_str(),
+            r.id
+        )));
+    }
+    Ok(r)
+}
+
+/// The scan's tiles and the ETA of its last progress event.
+async fn journal(
+    d: &Arc<Daemon>,
+    r: &JobRecord,
+) -> Result<(Vec<TileRecord>, Option<f64>), ApiError> {
+    let (d2, id) = (d.clone(), r.id.clone());
+    blocking(move || {
+        let tiles = d2.store.scan_tiles(&id)?;
+        let eta = d2
+            .store
+            .events_after(&id, 0, u64::MAX >> 1)?
+            .iter()
+            .rev()
+            .find(|e| e.kind == "scan_progress")
+            .and_then(|e| e.data["eta_s"].as_f64());
+        Ok((tiles, eta))
+    })
+    .await
+}
+
+/// The answer to a posted scan.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ScanCreated {
+    /// The scan's id.
+    pub id: String,
+    /// Tiles planned.
+    pub tiles: usize,
+    /// The plan's grid `[columns, rows]`.
+    pub grid: [u32; 2],
+    /// A tile's field of view, mm.
+    pub tile_mm: [f64; 2],
+    /// Links.
+    #[schema(value_type = Object)]
+    pub links: serde_json::Value,
+}
+
+/// Plans a scan of a region and queues it. Nothing moves before the whole
+/// plan is stored.
+#[utoipa::path(post, path = "/api/v1/scans", request_body = ScanRequest,
+    responses((status = 202, body = ScanCreated), (status = 409, body = super::error::ErrorBody), (status = 422, body = super::error::ErrorBody)))]
+pub async fn create(
+    State(d): State<Arc<Daemon>>,
+    ApiJson(req): ApiJson<ScanRequest>,
+) -> Result<(StatusCode, Json<ScanCreated>), ApiError> {
+    if d.shutting_down.load(std::sync::atomic::Ordering::SeqCst) {
+        return Err(ApiError::coded(
+            "shutting_down",
+            "the daemon is stopping; post the scan again once it is back",
+        ));
+    }
+    if d.rig.stage.is_none() {
+        return Err(ApiError::coded(
+            "stage_required",
+            "this rig has no stage: set [rig] stage (e.g. \"grbl:path=/dev/ttyUSB0\") to scan",
+        ));
+    }
+    let geometry = Geometry {
+        grid_px: d.rig.resolution,
+        mm_per_px: d.rig.mm_per_px.unwrap_or(0.0),
+        travel_mm: d.rig.stage_limits.map(|l| l.range_mm),
+        max_tiles: d.config.scan.max_tiles,
+    };
+    let plan = req
+        .plan(&geometry)
+        .map_err(|e| ApiError::coded(e.code, e.message))?;
+    let allow = req
+        .capture
+        .as_ref()
+        .and_then(|c| c.allow_uncalibrated)
+        .unwrap_or(false);
+    if let Err(f) = d.calibrations.for_capture(allow) {
+        return Err(ApiError::coded(&f.code, f.message));
+    }
+    let tiles: Vec<NewTile> = plan
+        .tiles
+        .iter()
+        .map(|t| NewTile {
+            index: t.index,
+            grid: t.grid,
+            planned_mm: t.planned_mm,
+        })
+        .collect();
+    let request = serde_json::to_value(&req).map_err(|e| ApiError::internal(e.to_string()))?;
+    let plan_json = serde_json::to_value(&plan).map_err(|e| ApiError::internal(e.to_string()))?;
+    let (d2, label) = (d.clone(), req.label.clone());
+    let rec = blocking(move || {
+        Ok(d2
+            .store
+            .create_scan(label.as_deref(), &request, &plan_json, &tiles)?)
+    })
+    .await?;
+    d.wake(Wake::Job);
+    tracing::info!(scan = %rec.id, tiles = plan.tiles.len(), "scan queued");
+    let id = rec.id.to_string();
+    Ok((
+        StatusCode::ACCEPTED,
+        Json(ScanCreated {
+            tiles: plan.tiles.len(),
+            grid: plan.grid,
+            tile_mm: plan.tile_mm,
+            links: serde_json::json!({
+                "status": format!("/api/v1/scans/{id}"),
+                "tiles": format!("/api/v1/scans/{id}/tiles"),
+                "events": format!("/api/v1/scans/{id}/events"),
+            }),
+            id,
+        }),
+    ))
+}
+
+/// The scans, newest first.
+#[utoipa::path(get, path = "/api/v1/scans", responses((status = 200, body = [ScanStatus])))]
+pub async fn list(State(d): State<Arc<Daemon>>) -> Result<Json<Vec<ScanStatus>>, ApiError> {
+    let d2 = d.clone();
+    let scans = blocking(move || {
+        let (scans, _) = d2.store.list_of(0, 500, None, Some(JobKind::Scan))?;
+        let mut out = Vec::with_capacity(scans.len());
+        for s in scans {
+            let tiles = d2.store.scan_tiles(&s.id)?;
+            out.push(status_of(&s, &tiles, None));
+        }
+        Ok(out)
+    })
+    .await?;
+    Ok(Json(scans))
+}
+
+/// One scan.
+#[utoipa::path(get, path = "/api/v1/scans/{id}", params(("id" = String, Path)),
+    responses((status = 200, body = ScanStatus), (status = 404, body = super::error::ErrorBody)))]
+pub async fn get(
+    State(d): State<Arc<Daemon>>,
+    Path(id): Path<String>,
+) -> Result<Json<ScanStatus>, ApiError> {
+    let r = load_scan(&d, &id).await?;
+    let (tiles, eta) = journal(&d, &r).await?;
+    Ok(Json(status_of(&r, &tiles, eta)))
+}
+
+/// The scan's tiles, from its journal, in acquisition order.
+#[utoipa::path(get, path = "/api/v1/scans/{id}/tiles", params(("id" = String, Path)),
+    responses((status = 200, body = [TileRecord]), (status = 404, body = super::error::ErrorBody)))]
+pub async fn tiles(
+    State(d): State<Arc<Daemon>>,
+    Path(id): Path<String>,
+) -> Result<Json<Vec<TileRecord>>, ApiError> {
+    let r = load_scan(&d, &id).await?;
+    Ok(Json(journal(&d, &r).await?.0))
+}
+
+/// Cancels a scan: a queued or paused one at once, a running one at its
+/// current tile (the tile's capture stops with it; captured tiles and their
+/// slices are kept).
+#[utoipa::path(post, path = "/api/v1/scans/{id}/cancel", params(("id" = String, Path)),
+    responses((status = 200, body = ScanStatus), (status = 202, body = ScanStatus), (status = 409, body = super::error::ErrorBody)))]
+pub async fn cancel(
+    State(d): State<Arc<Daemon>>,
+    Path(id): Path<String>,
+) -> Result<(StatusCode, Json<ScanStatus>), ApiError> {
+    let r = load_scan(&d, &id).await?;
+    let status = match r.state {
+        JobState::Queued | JobState::Paused => {
+            let (d2, id, from) = (d.clone(), r.id.clone(), r.state);
+            let taken =
+                blocking(move || Ok(d2.transition_from(&id, from, JobState::Cancelled))).await?;
+            match taken {
+                Ok(_) => StatusCode::OK,
+                Err(crate::store::StoreError::InvalidTransition {
+                    from: JobState::Running | JobState::Solving,
+                    ..
+                }) => {
+                    d.request_cancel(&r.id);
+                    StatusCode::ACCEPTED
+                }
+                Err(e) => return Err(e.into()),
+            }
+        }
+        JobState::Running | JobState::Solving => {
+            d.request_cancel(&r.id);
+            StatusCode::ACCEPTED
+        }
+        s => {
+            return Err(ApiError::coded(
+                "job_not_cancellable",
+                format!("scan {} is {} already", r.id, s.as_str()),
+            ));
+        }
+    };
+    let r = load_scan(&d, r.id.as_str()).await?;
+    let (tiles, eta) = journal(&d, &r).await?;
+    Ok((status, Json(status_of(&r, &tiles, eta))))
+}
+
+/// The mosaics of a done scan.
+#[utoipa::path(get, path = "/api/v1/scans/{id}/mosaics", params(("id" = String, Path)),
+    responses((status = 200, body = [crate::scan::mosaic::MosaicFile]), (status = 409, body = super::error::ErrorBody)))]
+pub async fn mosaics(
+    State(d): State<Arc<Daemon>>,
+    Path(id): Path<String>,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    let r = load_scan(&d, &id).await?;
+    let result = done(&r)?;
+    Ok(Json(result["mosaics"].clone()))
+}
+
+fn done(r: &JobRecord) -> Result<&serde_json::Value, ApiError> {
+    match (&r.result, r.state) {
+        (Some(result), JobState::Done) => Ok(result),
+        _ => Err(ApiError::coded(
+            "job_not_done",
+            format!(
+                "scan {} is {}; its mosaics exist once it is done",
+                r.id,
+                r.state.as_str()
+            ),
+        )),
+    }
+}
+
+/// One mosaic: `{index}.ome.tiff` (the pyramidal OME-TIFF) or
+/// `{index}.png` (its preview).
+#[utoipa::path(get, path = "/api/v1/scans/{id}/mosaics/{file}", params(("id" = String, Path), ("file" = String, Path, description = "`0.ome.tiff`, `0.png`, …")),
+    responses((status = 200, content_type = "image/tiff", body = Vec<u8>), (status = 404, body = super::error::ErrorBody)))]
+pub async fn mosaic_file(
+    State(d): State<Arc<Daemon>>,
+    Path((id, file)): Path<(String, String)>,
+) -> Result<Response, ApiError> {
+    let r = load_scan(&d, &id).await?;
+    let result = done(&r)?;
+    let (index, kind) = file
+        .split_once('.')
+        .filter(|(i, _)| {
+            !i.is_empty()
+                && i.bytes().all(|b| b.is_ascii_digit())
+                && (i.len() == 1 || !i.starts_with('0'))
+        })
+        .and_then(|(i, e)| i.parse::<usize>().ok().map(|i| (i, e)))
+        .ok_or_else(|| {
+            ApiError::not_found(format!("'{file}' is not <index>.ome.tiff or <index>.png"))
+        })?;
+    let entry = result["mosaics"]
+        .as_array()
+        .and_then(|m| m.get(index))
+        .ok_or_else(|| ApiError::not_found(format!("scan {} has no mosaic {index}", r.id)))?;
+    let (key, content_type) = match kind {
+        "ome.tiff" | "ome.tif" => ("ome_tiff", "image/tiff"),
+        "png" => ("png", "image/png"),
+        _ => {
+            return Err(ApiError::not_found(format!(
+                "'{file}' is not <index>.ome.tiff or <index>.png"
+            )));
+        }
+    };
+    let relative = entry[key].as_str().unwrap_or_default();
+    let path = d
+        .store
+        .data_dir()
+        .join(SCANS_DIR)
+        .join(r.id.as_str())
+        .join(relative);
+    send_file(path, content_type).await
+}

@@ -1,0 +1,385 @@
+//! The scan runner (issue 18): a scan job on the rig thread. It leases the
+//! stage, homes it (before the first move of every run, so a restart never
+//! trusts a position from before it), and walks the journal's tiles in
+//! acquisition order: move, settle, capture (each tile a capture job of its
+//! own, run like any other), and hand the solve to the solver thread, so
+//! that tile k + 1 is captured while tile k is solved. Every step is one
+//! committed journal transaction (`crate::store`, `scan_tiles`), so after a
+//! crash the next run takes exactly the tiles that were not captured: a
+//! tile left `moving` or `capturing` goes back to `pending` and is taken
+//! again as a new attempt (the old one's directory is in
+//! `captures/.partial/`), a `captured` one never.
+//!
+//! Depths: a mosaic means slice *i* is one depth in every tile. Given
+//! depths are used for every tile; otherwise the first tile is solved with
+//! depth selection first, and every other tile at the depths it chose
+//! (recorded as the scan's `depths` event, so a resumed scan keeps them).
+//!
+//! When every tile is captured the scan is `solving`: it waits for the
+//! tiles' solves, then stitches each slice into a mosaic
+//! ([`crate::scan::mosaic`]) in `<data_dir>/scans/<id>/mosaics/`.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use serde_json::{Value, json};
+
+use super::job::{Stop, driver_stop, job_error, lease_timeout};
+use super::plan::{CaptureRequest, SolveRequest};
+use crate::daemon::Daemon;
+use crate::scan::plan::{ScanPlan, ScanRequest};
+use crate::store::{JobId, JobRecord, JobState, TileChange, TileRecord, TileState};
+
+fn store_stop(e: crate::store::StoreError) -> Stop {
+    job_error(e.code(), e.to_string())
+}
+
+/// The request and plan of a scan job.
+fn parse(job: &JobRecord) -> Result<(ScanRequest, ScanPlan), Stop> {
+    let mut request = job.request.clone();
+    let plan = request
+        .as_object_mut()
+        .and_then(|o| o.remove("plan"))
+        .ok_or_else(|| job_error("invalid_request", "the scan has no stored plan"))?;
+    let request: ScanRequest = serde_json::from_value(request)
+        .map_err(|e| job_error("invalid_request", format!("the stored scan request: {e}")))?;
+    let plan: ScanPlan = serde_json::from_value(plan)
+        .map_err(|e| job_error("invalid_request", format!("the stored scan plan: {e}")))?;
+    Ok((request, plan))
+}
+
+/// The depths an earlier run of this scan selected, if any.
+fn selected_depths(daemon: &Daemon, id: &JobId) -> Result<Option<Vec<f64>>, Stop> {
+    let events = daemon
+        .store
+        .events_after(id, 0, u64::MAX >> 1)
+        .map_err(store_stop)?;
+    Ok(events
+        .iter()
+        .rev()
+        .find(|e| e.kind == "depths")
+        .and_then(|e| serde_json::from_value(e.data["depths"].clone()).ok()))
+}
+
+/// The capture request of one tile.
+fn tile_request(request: &ScanRequest, depths: Option<&[f64]>) -> CaptureRequest {
+    let solve = request.solve.clone().unwrap_or_default();
+    CaptureRequest {
+        solve: Some(SolveRequest {
+            depths: depths.map(<[f64]>::to_vec).or(solve.depths.clone()),
+            thickness: request.thickness.or(solve.thickness),
+            ..solve
+        }),
+        ..request.capture.clone().unwrap_or_default()
+    }
+}
+
+/// Waits until every job of `ids` is final; `None` if the scan was
+/// cancelled or the daemon is stopping meanwhile.
+fn wait_final(
+    daemon: &Daemon,
+    ids: &[JobId],
+    cancel: &AtomicBool,
+) -> Result<Option<Vec<JobRecord>>, Stop> {
+    let mut live = daemon.store.subscribe();
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_time()
+        .build()
+        .map_err(|e| job_error("internal_error", format!("a timer for the scan: {e}")))?;
+    loop {
+        let mut records = Vec::with_capacity(ids.len());
+        for id in ids {
+            records.push(
+                daemon
+                    .store
+                    .get(id)
+                    .map_err(store_stop)?
+                    .ok_or_else(|| job_error("job_not_found", format!("tile job {id} is gone")))?,
+            );
+        }
+        if records
+            .iter()
+            .all(|r| r.state.is_terminal() || r.state == JobState::Interrupted)
+        {
+            return Ok(Some(records));
+        }
+        if cancel.load(Ordering::SeqCst) || daemon.shutting_down.load(Ordering::SeqCst) {
+            return Ok(None);
+        }
+        daemon.heartbeat.beat();
+        // Until one of them changes state (the timeout bounds a lag and
+        // lets the cancel flag be seen).
+        runtime.block_on(async {
+            let _ = tokio::time::timeout(Duration::from_secs(1), async {
+                loop {
+                    match live.recv().await {
+                        Ok(e) if e.kind == "state" && ids.contains(&e.job) => break,
+                        Ok(_) => {}
+                        Err(_) => break,
+                    }
+                }
+            })
+            .await;
+        });
+    }
+}
+
+fn step(
+    daemon: &Daemon,
+    scan: &JobId,
+    tile: &TileRecord,
+    to: TileState,
+    change: TileChange,
+) -> Result<TileRecord, Stop> {
+    daemon
+        .store
+        .advance_tile(scan, tile.index, tile.state, to, change)
+        .map_err(store_stop)
+}
+
+/// Runs scan `job` to its mosaics; the result is the scan's summary.
+/// `run_capture` runs one tile's capture job as the queue runs any (its
+/// capture on this thread, its solve handed to the solver).
+pub(super) fn run(
+    daemon: &Arc<Daemon>,
+    job: &JobRecord,
+    cancel: &Arc<AtomicBool>,
+    run_capture: &dyn Fn(JobRecord) -> Result<(), crate::store::StoreError>,
+) -> Result<Value, Stop> {
+    let id = &job.id;
+    let (request, plan) = parse(job)?;
+    let slot = daemon.rig.stage.as_ref().ok_or_else(|| {
+        job_error(
+            "stage_required",
+            "this rig has no stage ([rig] stage): a scan needs one",
+        )
+    })?;
+    let mut stage = slot
+        .acquire(id.as_str(), lease_timeout(daemon))
+        .map_err(driver_stop)?;
+    let homed = stage.home().map_err(driver_stop)?;
+    daemon.event(
+        id,
+        "stage",
+        json!({"homed": true, "position_mm": homed.xy_mm}),
+    );
+    // Tiles an earlier run left under way are taken again.
+    for tile in daemon.store.scan_tiles(id).map_err(store_stop)? {
+        if matches!(tile.state, TileState::Moving | TileState::Capturing) {
+            step(daemon, id, &tile, TileState::Pending, TileChange::default())?;
+        }
+    }
+    let mut depths = match request.solve.as_ref().and_then(|s| s.depths.clone()) {
+        Some(given) => Some(given),
+        None => selected_depths(daemon, id)?,
+    };
+    let settle = Duration::from_millis(daemon.config.scan.settle_ms);
+    let total = plan.tiles.len();
+    let started = Instant::now();
+    let mut taken_now = 0usize;
+    let journal = daemon.store.scan_tiles(id).map_err(store_stop)?;
+    let mut done = journal
+        .iter()
+        .filter(|t| matches!(t.state, TileState::Captured | TileState::Solved))
+        .count();
+    for tile in journal
+        .into_iter()
+        .filter(|t| t.state == TileState::Pending)
+    {
+        if cancel.load(Ordering::SeqCst) {
+            return Err(Stop::Cancelled);
+        }
+        daemon.heartbeat.beat();
+        let tile = step(daemon, id, &tile, TileState::Moving, TileChange::default())?;
+        let position = match stage.move_to(tile.planned_mm) {
+            Ok(p) => p,
+            Err(e) => {
+                step(daemon, id, &tile, TileState::Pending, TileChange::default())?;
+                return Err(driver_stop(e));
+            }
+        };
+        // The gantry's ringing dies down (a physical wait, not a sync).
+        std::thread::sleep(settle);
+        let capture_request = tile_request(&request, depths.as_deref());
+        let label = format!(
+            "scan {id} tile {} [{}, {}]",
+            tile.index, tile.grid[0], tile.grid[1]
+        );
+        let capture = daemon
+            .store
+            .create_job(
+                Some(&label),
+                &serde_json::to_value(&capture_request)
+                    .map_err(|e| job_error("internal_error", e.to_string()))?,
+            )
+            .map_err(store_stop)?;
+        // Cancelling the scan stops its tile's capture, and the other way.
+        daemon.share_cancel(&capture.id, cancel.clone());
+        let tile = step(
+            daemon,
+            id,
+            &tile,
+            TileState::Capturing,
+            TileChange {
+                capture_id: Some(capture.id.clone()),
+                measured_mm: Some(position.xy_mm),
+            },
+        )?;
+        run_capture(capture.clone()).map_err(store_stop)?;
+        let after = daemon
+            .store
+            .get(&capture.id)
+            .map_err(store_stop)?
+            .ok_or_else(|| {
+                job_error("job_not_found", format!("tile job {} is gone", capture.id))
+            })?;
+        match after.state {
+            JobState::Solving | JobState::Done => {
+                step(
+                    daemon,
+                    id,
+                    &tile,
+                    TileState::Captured,
+                    TileChange::default(),
+                )?;
+            }
+            JobState::Failed => {
+                step(daemon, id, &tile, TileState::Failed, TileChange::default())?;
+                let why = after.error.map(|e| format!("{}: {}", e.code, e.message));
+                return Err(job_error(
+                    "scan_tile_failed",
+                    format!(
+                        "tile {} ({label}) failed: {}",
+                        tile.index,
+                        why.unwrap_or_default()
+                    ),
+                ));
+            }
+            _ => {
+                // Cancelled or interrupted: taken again by the next run.
+                step(daemon, id, &tile, TileState::Pending, TileChange::default())?;
+                return Err(Stop::Cancelled);
+            }
+        }
+        done += 1;
+        taken_now += 1;
+        // The first tile without given depths chooses them for the scan.
+        if depths.is_none() {
+            let Some(solved) = wait_final(daemon, std::slice::from_ref(&capture.id), cancel)?
+            else {
+                return Err(Stop::Cancelled);
+            };
+            if solved[0].state != JobState::Done {
+                return Err(job_error(
+                    "scan_tile_failed",
+                    format!(
+                        "tile {} could not be solved, so no depths were selected",
+                        tile.index
+                    ),
+                ));
+            }
+            let summary = lamina_capture::read_summary(
+                &daemon.store.capture_dir(&capture.id).join("results"),
+            )
+            .map_err(|e| job_error(e.code(), e.to_string()))?;
+            daemon.event(
+                id,
+                "depths",
+                json!({"depths": summary.depths, "selected_on": [tile.index]}),
+            );
+            depths = Some(summary.depths);
+        }
+        let per_tile = started.elapsed().as_secs_f64() / taken_now as f64;
+        let eta_s = per_tile * (total - done) as f64;
+        let _ = daemon.store.set_progress(
+            id,
+            &crate::store::Progress {
+                frames_done: done as u32,
+                frames_total: total as u32,
+                stage: Some("tiles".into()),
+                stage_done: done as u64,
+                stage_total: total as u64,
+            },
+        );
+        daemon.event(
+            id,
+            "scan_progress",
+            json!({"tiles_done": done, "tiles_total": total, "tile": tile.index, "eta_s": eta_s}),
+        );
+    }
+    drop(stage);
+    let solving = daemon.record(id, "solving", || {
+        daemon.store.transition(id, JobState::Solving, None)
+    });
+    if solving.is_none() {
+        return Err(Stop::Cancelled);
+    }
+    // Every tile's solve, then the mosaics.
+    let journal = daemon.store.scan_tiles(id).map_err(store_stop)?;
+    let captures: Vec<JobId> = journal
+        .iter()
+        .filter_map(|t| t.capture_id.clone())
+        .collect();
+    let Some(finals) = wait_final(daemon, &captures, cancel)? else {
+        return Err(Stop::Cancelled);
+    };
+    for (tile, record) in journal.iter().zip(&finals) {
+        if tile.state != TileState::Captured {
+            continue;
+        }
+        let to = if record.state == JobState::Done {
+            TileState::Solved
+        } else {
+            TileState::Failed
+        };
+        step(daemon, id, tile, to, TileChange::default())?;
+        if to == TileState::Failed {
+            return Err(job_error(
+                "scan_tile_failed",
+                format!(
+                    "the solve of tile {} (capture {}) ended {}",
+                    tile.index,
+                    record.id,
+                    record.state.as_str()
+                ),
+            ));
+        }
+    }
+    let depths = depths.unwrap_or_default();
+    let tiles: Vec<crate::scan::mosaic::TileResults> = journal
+        .iter()
+        .map(|t| crate::scan::mosaic::TileResults {
+            capture_dir: daemon.store.capture_dir(
+                t.capture_id
+                    .as_ref()
+                    .expect("a captured tile has its capture"),
+            ),
+            measured_mm: t.measured_mm.unwrap_or(t.planned_mm),
+        })
+        .collect();
+    let dir = daemon
+        .store
+        .data_dir()
+        .join(crate::scan::SCANS_DIR)
+        .join(id.as_str());
+    let stitched = crate::scan::mosaic::stitch(
+        &tiles,
+        plan.tile_px,
+        plan.mm_per_px,
+        &depths,
+        request.thickness.unwrap_or(false),
+        &dir,
+        id.as_str(),
+    )
+    .map_err(|e| job_error("mosaic_io", format!("{e:#}")))?;
+    Ok(json!({
+        "tiles": total,
+        "depths": depths,
+        "mosaics": stitched.mosaics,
+        "report": stitched.report,
+        "overlaps": {"accepted": stitched.overlaps_accepted, "found": stitched.overlaps},
+        "max_residual_px": stitched.max_residual_px,
+        "seconds": started.elapsed().as_secs_f64(),
+    }))
+}
