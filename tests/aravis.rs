@@ -158,20 +158,21 @@ fn a_full_capture_through_the_fake_gige_camera_recovers_the_scene() {
         "a clean link needs no re-take: {status}"
     );
 
-    // The same bounds as the mock-camera e2e test (tests/daemon.rs).
-    let truth = [
-        lamina_solver::textures::texture(2, 96, 96),
-        lamina_solver::textures::texture(5, 96, 96),
-    ];
+    // The same bounds as the mock-camera e2e test (tests/daemon.rs),
+    // against the truth the capture recorded.
+    let truth = served.truth(&id);
     let mut scores = Vec::new();
-    for (i, plane) in truth.iter().enumerate() {
+    for (i, (_, plane)) in truth.iter().enumerate() {
         let (code, bytes) = served.get(&format!("/api/v1/captures/{id}/slices/{i}.tiff"));
         assert_eq!(code, 200);
         let slice = lamina_capture::decode_plane(Path::new("s.tiff"), &bytes).unwrap();
         scores.push(zncc(plane, &slice));
     }
     eprintln!("aravis-fake: slice ZNCC {scores:?}");
-    assert!(scores[0] >= 0.95 && scores[1] >= 0.65, "ZNCC {scores:?}");
+    assert!(
+        scores[0] >= common::TOP_SLICE_ZNCC && scores[1] >= common::BOTTOM_SLICE_ZNCC,
+        "ZNCC {scores:?}"
+    );
 
     // The frames came through GigE Vision as Mono16 (the mock camera's are
     // 12-bit), from the fake's counter.

@@ -10,31 +10,6 @@ use common::daemon::Served;
 use lamina_solver::metrics::zncc;
 use serde_json::Value;
 
-/// Least ZNCC of the top and bottom slices of a clean 54-frame capture of
-/// the simulated painting at σ = 4 against its ground truth.
-const TOP_SLICE_ZNCC: f64 = 0.94;
-const BOTTOM_SLICE_ZNCC: f64 = 0.65;
-
-/// The ground truth capture `id` recorded: the layers of the window of
-/// the simulated painting its camera looked at (`truth/layer_*.tiff`).
-fn capture_truth(served: &Served, id: &str) -> Vec<(f64, lamina_solver::Plane)> {
-    let dir = lamina_capture::CaptureDir::open(&served.data_dir.join("captures").join(id))
-        .expect("the capture directory");
-    let truth: Vec<_> = dir
-        .manifest
-        .truth
-        .iter()
-        .map(|t| {
-            (
-                t.depth_t,
-                lamina_capture::read_plane(&dir.path_of(&t.file)).expect("a truth layer"),
-            )
-        })
-        .collect();
-    assert_eq!(truth.len(), 2, "the built-in painting has two layers");
-    truth
-}
-
 fn decode_tiff(bytes: &[u8]) -> lamina_solver::Plane {
     lamina_capture::decode_plane(Path::new("slice.tiff"), bytes).expect("a valid TIFF slice")
 }
@@ -104,7 +79,7 @@ fn capture_over_http_recovers_the_scene_like_lamina_solve() {
     );
 
     // Slices over HTTP against the scene's ground truth.
-    let truth = capture_truth(&served, &id);
+    let truth = served.truth(&id);
     let mut scores = Vec::new();
     for (i, (t, plane)) in truth.iter().enumerate() {
         let (code, bytes) = served.get(&format!("/api/v1/captures/{id}/slices/{i}.tiff"));
@@ -121,7 +96,7 @@ fn capture_over_http_recovers_the_scene_like_lamina_solve() {
     // issue's 0.95 top bound was set on procedural textures; the painting's
     // window measures 0.949 / 0.826 here, which issue 19 is about).
     assert!(
-        scores[0] >= TOP_SLICE_ZNCC && scores[1] >= BOTTOM_SLICE_ZNCC,
+        scores[0] >= common::TOP_SLICE_ZNCC && scores[1] >= common::BOTTOM_SLICE_ZNCC,
         "ZNCC {scores:?}"
     );
 
@@ -273,7 +248,7 @@ fn a_black_first_frame_or_a_flat_for_a_checker_is_re_taken() {
     let tmp = tempfile::tempdir().unwrap();
     let cache = tmp.path().join("cache");
     let slices = |served: &Served, id: &str| -> Vec<f64> {
-        let truth = capture_truth(served, id);
+        let truth = served.truth(id);
         (0..truth.len())
             .map(|i| {
                 let (code, bytes) = served.get(&format!("/api/v1/captures/{id}/slices/{i}.tiff"));
@@ -427,10 +402,13 @@ fn injected_faults_end_in_a_retake_or_a_clear_failure() {
         reasons.iter().any(|r| r.contains("timed out")),
         "{reasons:?}"
     );
-    let truth = capture_truth(&served, &id);
+    let truth = served.truth(&id);
     let (_, bytes) = served.get(&format!("/api/v1/captures/{id}/slices/0.tiff"));
     let z = zncc(&truth[0].1, &decode_tiff(&bytes));
-    assert!(z >= TOP_SLICE_ZNCC, "top slice after re-takes: ZNCC {z}");
+    assert!(
+        z >= common::TOP_SLICE_ZNCC,
+        "top slice after re-takes: ZNCC {z}"
+    );
     drop(served);
 
     // A disconnect cannot be re-taken: the job fails with the device's code
@@ -630,15 +608,15 @@ fn the_capture_client_follows_and_downloads_the_results() {
     assert!(stdout.contains("ZNCC"), "{stdout}");
     let listed = served.get_json("/api/v1/captures");
     let id = listed["captures"][0]["id"].as_str().unwrap().to_string();
-    let truth = capture_truth(&served, &id);
+    let truth = served.truth(&id);
     for (i, (_, plane)) in truth.iter().enumerate() {
         let slice = lamina_capture::read_plane(&out.join(format!("slice_{i}.tiff"))).unwrap();
         let z = zncc(plane, &slice);
         assert!(
             z >= if i == 0 {
-                TOP_SLICE_ZNCC
+                common::TOP_SLICE_ZNCC
             } else {
-                BOTTOM_SLICE_ZNCC
+                common::BOTTOM_SLICE_ZNCC
             },
             "downloaded slice {i}: ZNCC {z}"
         );

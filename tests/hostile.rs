@@ -231,25 +231,7 @@ fn sigterm_with_followers_and_half_sent_requests_exits_within_five_seconds() {
         .map(|i| {
             let route = if i % 2 == 0 { "captures" } else { "jobs" };
             let id = if i < 10 { id.clone() } else { queued.clone() };
-            let mut s = connect(addr);
-            s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
-            write!(
-                s,
-                "GET /api/v1/{route}/{id}/events HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n"
-            )
-            .unwrap();
-            let mut r = BufReader::new(s);
-            let mut status = String::new();
-            r.read_line(&mut status).unwrap();
-            assert!(status.starts_with("HTTP/1.1 200"), "{status:?}");
-            // The rest of the head: the stream is attached once it is read.
-            loop {
-                let mut line = String::new();
-                r.read_line(&mut line).unwrap();
-                if line == "\r\n" {
-                    break;
-                }
-            }
+            let r = attach(addr, route, &id, Duration::from_secs(10));
             (id, r)
         })
         .collect();
@@ -321,19 +303,21 @@ fn sigterm_with_followers_and_half_sent_requests_exits_within_five_seconds() {
     assert_eq!(status["state"], "interrupted", "{status}");
 }
 
-/// Opens an event stream of `id` on a raw connection and reads its head.
-fn attach(addr: SocketAddr, id: &str) -> BufReader<TcpStream> {
+/// Opens the event stream `/api/v1/{route}/{id}/events` on a raw
+/// connection (reads time out after `timeout`) and reads its head.
+fn attach(addr: SocketAddr, route: &str, id: &str, timeout: Duration) -> BufReader<TcpStream> {
     let mut s = connect(addr);
-    s.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
+    s.set_read_timeout(Some(timeout)).unwrap();
     write!(
         s,
-        "GET /api/v1/captures/{id}/events HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n"
+        "GET /api/v1/{route}/{id}/events HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n"
     )
     .unwrap();
     let mut r = BufReader::new(s);
     let mut status = String::new();
     r.read_line(&mut status).unwrap();
     assert!(status.starts_with("HTTP/1.1 200"), "{status:?}");
+    // The rest of the head: the stream is attached once it is read.
     loop {
         let mut line = String::new();
         r.read_line(&mut line).unwrap();
@@ -380,7 +364,7 @@ fn event_followers_read_the_database_once_not_once_per_event() {
     let before = metric(&served, "lamina_store_event_reads");
     let followers: Vec<_> = (0..100)
         .map(|_| {
-            let r = attach(addr, &id);
+            let r = attach(addr, "captures", &id, Duration::from_secs(60));
             std::thread::spawn(move || event_ids(r))
         })
         .collect();
@@ -389,7 +373,7 @@ fn event_followers_read_the_database_once_not_once_per_event() {
     assert_eq!(status["state"], "done", "{status}");
     let reads = metric(&served, "lamina_store_event_reads") - before;
     // The whole log, replayed once after the end.
-    let all = event_ids(attach(addr, &id));
+    let all = event_ids(attach(addr, "captures", &id, Duration::from_secs(60)));
     assert!(all.len() > 54, "{} events", all.len());
     for (i, ids) in streams.iter().enumerate() {
         assert!(!ids.is_empty(), "follower {i} got nothing");

@@ -17,3 +17,4 @@ mod dlp_capture;
 mod dlp_replay;
 mod hardware;
 mod hostile;
+mod scan;

@@ -132,6 +132,21 @@ pub async fn stream_job(
     Ok(stream_of(d, record, rx, query, &headers))
 }
 
+/// Stream a scan's events: its state changes, each tile's journal step
+/// (`tile`), `scan_progress` (tiles done of total, ETA) and the `depths`
+/// it selected.
+#[utoipa::path(get, path = "/api/v1/scans/{id}/events",
+    params(("id" = String, Path), EventsQuery, ("Last-Event-ID" = Option<u64>, Header, description = "resume after this event")),
+    responses((status = 200, content_type = "text/event-stream", body = String), (status = 404, body = super::error::ErrorBody)))]
+pub async fn stream_scan(
+    state: State<Arc<Daemon>>,
+    id: Path<String>,
+    query: Result<Query<EventsQuery>, axum::extract::rejection::QueryRejection>,
+    headers: HeaderMap,
+) -> Result<Sse<impl Stream<Item = Result<SseEvent, Infallible>>>, ApiError> {
+    stream_job(state, id, query, headers).await
+}
+
 fn stream_of(
     d: Arc<Daemon>,
     record: crate::store::JobRecord,

@@ -47,6 +47,7 @@ pub fn router(daemon: Arc<Daemon>) -> Router {
         .route("/api/v1/jobs/{id}/cancel", post(cancel_job))
         .route("/api/v1/scans", post(scans::create))
         .route("/api/v1/scans/{id}/cancel", post(scans::cancel))
+        .route("/api/v1/stage/home", post(scans::home_stage))
         .route_layer(middleware::from_fn_with_state(
             daemon.clone(),
             require_token,
@@ -72,7 +73,7 @@ pub fn router(daemon: Arc<Daemon>) -> Router {
         .route("/api/v1/scans", get(scans::list))
         .route("/api/v1/scans/{id}", get(scans::get))
         .route("/api/v1/scans/{id}/tiles", get(scans::tiles))
-        .route("/api/v1/scans/{id}/events", get(events::stream_job))
+        .route("/api/v1/scans/{id}/events", get(events::stream_scan))
         .route("/api/v1/scans/{id}/mosaics", get(scans::mosaics))
         .route("/api/v1/scans/{id}/mosaics/{file}", get(scans::mosaic_file));
     if daemon.config.server.auth_reads {
@@ -1088,13 +1089,13 @@ async fn healthz(State(d): State<Arc<Daemon>>) -> (StatusCode, Json<Health>) {
           get_depth_profile, devices, healthz, list_calibrations, run_calibration,
           list_jobs, get_job, cancel_job, events::stream_job,
           scans::create, scans::list, scans::get, scans::tiles, scans::cancel, scans::mosaics,
-          scans::mosaic_file),
+          scans::mosaic_file, scans::home_stage, events::stream_scan),
     components(schemas(CaptureRequest, SolveRequest, Created, CaptureStatus, CaptureList, ProgressView, Links,
                        ErrorBody, DeviceList, DeviceView, Health, CalibrationList,
                        crate::calibration::CalibrationRequest, crate::scan::plan::ScanRequest,
                        crate::scan::plan::Region, scans::ScanStatus, scans::ScanCreated,
                        crate::store::TileRecord, crate::store::TileState,
-                       crate::scan::mosaic::MosaicFile)),
+                       crate::scan::mosaic::MosaicFile, scans::StageHomed)),
     modifiers(&BearerAuth, &ErrorCodes)
 )]
 struct ApiDoc;

@@ -379,3 +379,43 @@ pub async fn mosaic_file(
         .join(relative);
     send_file(path, content_type).await
 }
+
+/// Where the stage is after homing.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct StageHomed {
+    /// The stage's position after homing, mm.
+    pub position_mm: [f64; 2],
+    /// Whether the stage trusts its position now.
+    pub homed: bool,
+}
+
+/// Homes the stage (after a stage alarm, or before a first scan). Refused
+/// with `409 device_busy` while a scan holds the stage; the stage's own
+/// timeout bounds the call.
+#[utoipa::path(post, path = "/api/v1/stage/home",
+    responses((status = 200, body = StageHomed), (status = 409, body = super::error::ErrorBody), (status = 503, body = super::error::ErrorBody)))]
+pub async fn home_stage(State(d): State<Arc<Daemon>>) -> Result<Json<StageHomed>, ApiError> {
+    if d.rig.stage.is_none() {
+        return Err(ApiError::coded(
+            "stage_required",
+            "this rig has no stage ([rig] stage)",
+        ));
+    }
+    let d2 = d.clone();
+    let homed = blocking(move || {
+        let slot = d2.rig.stage.as_ref().expect("checked above");
+        let driver = |e: lamina_drivers::DriverError| {
+            ApiError::coded(e.code(), format!("{e}; {}", e.help()))
+        };
+        let mut stage = slot
+            .try_acquire("POST /api/v1/stage/home")
+            .map_err(driver)?;
+        stage.home().map_err(driver)
+    })
+    .await?;
+    tracing::info!(position = ?homed.xy_mm, "stage homed on request");
+    Ok(Json(StageHomed {
+        position_mm: homed.xy_mm,
+        homed: homed.homed,
+    }))
+}

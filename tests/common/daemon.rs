@@ -184,6 +184,26 @@ impl Served {
         serde_json::from_slice(&body).unwrap()
     }
 
+    /// The ground truth capture `id` recorded: the layers of the window of
+    /// the simulated painting its camera looked at (`truth/layer_*.tiff`).
+    pub fn truth(&self, id: &str) -> Vec<(f64, lamina_solver::Plane)> {
+        let dir = lamina_capture::CaptureDir::open(&self.data_dir.join("captures").join(id))
+            .expect("the capture directory");
+        let truth: Vec<_> = dir
+            .manifest
+            .truth
+            .iter()
+            .map(|t| {
+                (
+                    t.depth_t,
+                    lamina_capture::read_plane(&dir.path_of(&t.file)).expect("a truth layer"),
+                )
+            })
+            .collect();
+        assert_eq!(truth.len(), 2, "the built-in painting has two layers");
+        truth
+    }
+
     /// `POST path` with a raw body and the token → (status, JSON body).
     pub fn post_raw(&self, path: &str, body: &str, token: Option<&str>) -> (u16, Value) {
         let mut req = self
@@ -227,6 +247,15 @@ impl Served {
         on_event: impl FnMut(&str, &Value) -> bool,
     ) -> Vec<(u64, String, Value)> {
         self.follow_events(&format!("/api/v1/jobs/{id}/events"), on_event)
+    }
+
+    /// [`follow`](Self::follow) on any event route (`/api/v1/scans/{id}/events`).
+    pub fn follow_events_of(
+        &self,
+        route: &str,
+        on_event: impl FnMut(&str, &Value) -> bool,
+    ) -> Vec<(u64, String, Value)> {
+        self.follow_events(route, on_event)
     }
 
     fn follow_events(

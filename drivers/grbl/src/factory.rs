@@ -8,7 +8,7 @@
 use std::path::Path;
 use std::time::Duration;
 
-use lamina_driver_serial::{SerialTransport, open_error};
+use lamina_driver_serial::{SerialTransport, open_error, port_info, usb_serial_ports};
 use lamina_drivers::{DeviceInfo, DeviceRole, DriverError, Result, Selector, Stage, StageFactory};
 
 use crate::frame::Origin;
@@ -47,39 +47,12 @@ impl GrblStageFactory {
 }
 
 fn info(path: &str) -> DeviceInfo {
-    DeviceInfo {
-        role: DeviceRole::Stage,
-        backend: "grbl".into(),
-        id: path.to_string(),
-        vendor: None,
-        model: None,
-        serial: None,
-    }
+    port_info(DeviceRole::Stage, "grbl", path)
 }
 
 /// USB-serial ports, as sysfs describes them (no port is opened).
 fn usb_ports() -> Vec<DeviceInfo> {
-    // serialport's sysfs scan panics without /sys/class/tty (containers).
-    if !Path::new("/sys/class/tty").is_dir() {
-        return Vec::new();
-    }
-    let Ok(ports) = serialport::available_ports() else {
-        return Vec::new();
-    };
-    ports
-        .into_iter()
-        .filter_map(|p| match p.port_type {
-            serialport::SerialPortType::UsbPort(usb) => Some(DeviceInfo {
-                vendor: usb
-                    .manufacturer
-                    .or_else(|| Some(format!("{:04x}", usb.vid))),
-                model: usb.product.or_else(|| Some(format!("{:04x}", usb.pid))),
-                serial: usb.serial_number,
-                ..info(&p.port_name)
-            }),
-            _ => None,
-        })
-        .collect()
+    usb_serial_ports(DeviceRole::Stage, "grbl")
 }
 
 /// The [`GrblOptions`] a selector asks for.

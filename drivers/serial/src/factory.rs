@@ -39,9 +39,19 @@ impl SerialTriggerFactory {
 }
 
 fn info(path: &str) -> DeviceInfo {
+    port_info(DeviceRole::Trigger, "serial", path)
+}
+
+fn usb_ports() -> Vec<DeviceInfo> {
+    usb_serial_ports(DeviceRole::Trigger, "serial")
+}
+
+/// The serial port `path` as a device of `role` for `backend`, known by
+/// its path only.
+pub fn port_info(role: DeviceRole, backend: &str, path: &str) -> DeviceInfo {
     DeviceInfo {
-        role: DeviceRole::Trigger,
-        backend: "serial".into(),
+        role,
+        backend: backend.into(),
         id: path.to_string(),
         vendor: None,
         model: None,
@@ -49,7 +59,11 @@ fn info(path: &str) -> DeviceInfo {
     }
 }
 
-fn usb_ports() -> Vec<DeviceInfo> {
+/// Every USB-serial port as sysfs describes it (vendor, product, serial
+/// number), as a device of `role` for `backend`: for any backend on a
+/// serial line (the trigger board, a GRBL stage). No port is opened
+/// (opening resets an Arduino).
+pub fn usb_serial_ports(role: DeviceRole, backend: &str) -> Vec<DeviceInfo> {
     // serialport's sysfs scan panics when /sys/class/tty is absent
     // (containers without sysfs): then there is nothing to list.
     if !Path::new("/sys/class/tty").is_dir() {
@@ -67,7 +81,7 @@ fn usb_ports() -> Vec<DeviceInfo> {
                     .or_else(|| Some(format!("{:04x}", usb.vid))),
                 model: usb.product.or_else(|| Some(format!("{:04x}", usb.pid))),
                 serial: usb.serial_number,
-                ..info(&p.port_name)
+                ..port_info(role, backend, &p.port_name)
             }),
             _ => None,
         })
