@@ -142,3 +142,113 @@ fn a_scan_over_http_is_planned_runs_and_serves_its_mosaics() {
     assert_eq!(homed["homed"], true);
     assert_eq!(homed["position_mm"], serde_json::json!([0.0, 0.0]));
 }
+
+/// SIGKILL during a scan's second tile, restart, resume: every tile is
+/// captured once more than it had been, never twice over: the first and
+/// third tiles in one attempt, the killed one in a second (whatever its
+/// first attempt wrote is in `captures/.partial/`); a tile captured but
+/// still solving at the kill is solved again from its frames, not taken
+/// again; the stage is homed after the restart before anything moves, and
+/// the scan ends with its mosaics.
+#[test]
+fn a_scan_killed_mid_tile_resumes_and_takes_every_tile_once() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let data = tmp.path().join("data");
+    let mut served = Served::start(&cache, &data, &[]);
+    let (got, created) = served.post_raw(
+        "/api/v1/scans",
+        r#"{"region_mm": {"x": [2, 26], "y": [3, 12.6]}, "solve": {"depths": [5, 15]}}"#,
+        Some(&served.token.clone()),
+    );
+    assert_eq!(got, 202, "{created}");
+    assert_eq!(created["tiles"], 3, "{created}");
+    let id = created["id"].as_str().unwrap().to_string();
+    // Kill it the moment tile 1's capture has started.
+    served.follow_events_of(&format!("/api/v1/scans/{id}/events"), |kind, v| {
+        !(kind == "tile" && v["index"] == 1 && v["state"] == "capturing")
+    });
+    served.child.kill().unwrap();
+    served.child.wait().unwrap();
+    drop(served);
+
+    let served = Served::start(&cache, &data, &[]);
+    let status = served.get_json(&format!("/api/v1/scans/{id}"));
+    assert_eq!(status["state"], "interrupted", "{status}");
+    let before: Value = served.get_json(&format!("/api/v1/scans/{id}/tiles"));
+    assert_eq!(before[0]["state"], "captured", "{before}");
+    assert_eq!(before[1]["state"], "capturing", "{before}");
+    assert_eq!(before[2]["state"], "pending", "{before}");
+    let killed_capture = before[1]["capture_id"].as_str().unwrap().to_string();
+    // Only an interrupted scan resumes.
+    let token = served.token.clone();
+    let (got, v) = served.post_raw(&format!("/api/v1/scans/{id}/resume"), "{}", Some(&token));
+    assert_eq!(got, 202, "{v}");
+    let events = served.follow_events_of(&format!("/api/v1/scans/{id}/events"), |_, _| true);
+    let status = served.get_json(&format!("/api/v1/scans/{id}"));
+    assert_eq!(status["state"], "done", "{status}");
+    let (got, v) = served.post_raw(&format!("/api/v1/scans/{id}/resume"), "{}", Some(&token));
+    assert_eq!(
+        (got, v["error"].as_str()),
+        (409, Some("job_invalid_transition")),
+        "{v}"
+    );
+
+    // After the restart: homed, then the killed tile again, then the rest.
+    // From the second run's start (the last `queued → running`).
+    let second_run = events
+        .iter()
+        .rposition(|(_, kind, v)| {
+            kind == "state" && v["state"] == "running" && v["from"] == "queued"
+        })
+        .expect("the resumed run started");
+    let after_restart = &events[second_run..];
+    let homed = after_restart
+        .iter()
+        .position(|(_, k, _)| k == "stage")
+        .expect("homed after the restart");
+    let moved = after_restart
+        .iter()
+        .position(|(_, k, v)| k == "tile" && v["state"] == "moving")
+        .expect("a move after the restart");
+    assert!(
+        homed < moved,
+        "homed before the first move after the restart"
+    );
+    let retaken: Vec<u64> = after_restart
+        .iter()
+        .filter(|(_, k, v)| k == "tile" && v["state"] == "capturing")
+        .map(|(_, _, v)| v["index"].as_u64().unwrap())
+        .collect();
+    assert_eq!(
+        retaken,
+        [1, 2],
+        "only the killed tile and the rest are taken"
+    );
+    let tiles = served.get_json(&format!("/api/v1/scans/{id}/tiles"));
+    let attempts: Vec<u64> = tiles
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t["attempts"].as_u64().unwrap())
+        .collect();
+    assert_eq!(attempts, [1, 2, 1], "{tiles}");
+    for t in tiles.as_array().unwrap() {
+        assert_eq!(t["state"], "solved", "{t}");
+    }
+    assert_eq!(
+        tiles[0]["capture_id"], before[0]["capture_id"],
+        "tile 0 was not taken again"
+    );
+    assert_ne!(tiles[1]["capture_id"].as_str().unwrap(), killed_capture);
+    let killed = served.get_json(&format!("/api/v1/captures/{killed_capture}"));
+    assert_eq!(killed["state"], "interrupted", "{killed}");
+    // Whatever the killed attempt had written went to captures/.partial/
+    // (nothing, if it was killed before its first stack).
+    assert!(
+        !data.join("captures").join(&killed_capture).exists(),
+        "the killed attempt's directory is not left among the captures"
+    );
+    let mosaics = served.get_json(&format!("/api/v1/scans/{id}/mosaics"));
+    assert_eq!(mosaics.as_array().unwrap().len(), 2, "{mosaics}");
+}

@@ -310,6 +310,41 @@ pub async fn cancel(
     Ok((status, Json(status_of(&r, &tiles, eta))))
 }
 
+/// Resumes a scan a crash, a power cut or a stop left `interrupted`: it is
+/// queued again, and its next run homes the stage, takes again the tile
+/// that was under way (as a new attempt) and goes on from there; captured
+/// tiles are never taken again.
+#[utoipa::path(post, path = "/api/v1/scans/{id}/resume", params(("id" = String, Path)),
+    responses((status = 202, body = ScanStatus), (status = 409, body = super::error::ErrorBody)))]
+pub async fn resume(
+    State(d): State<Arc<Daemon>>,
+    Path(id): Path<String>,
+) -> Result<(StatusCode, Json<ScanStatus>), ApiError> {
+    let r = load_scan(&d, &id).await?;
+    if r.state != JobState::Interrupted {
+        return Err(ApiError::coded(
+            "job_invalid_transition",
+            format!(
+                "scan {} is {}; only an interrupted scan is resumed",
+                r.id,
+                r.state.as_str()
+            ),
+        ));
+    }
+    let (d2, id) = (d.clone(), r.id.clone());
+    blocking(move || {
+        Ok(d2
+            .store
+            .transition_from(&id, JobState::Interrupted, JobState::Queued, None)?)
+    })
+    .await?;
+    d.wake(Wake::Job);
+    tracing::info!(scan = %r.id, "scan resumed");
+    let r = load_scan(&d, r.id.as_str()).await?;
+    let (tiles, eta) = journal(&d, &r).await?;
+    Ok((StatusCode::ACCEPTED, Json(status_of(&r, &tiles, eta))))
+}
+
 /// The mosaics of a done scan.
 #[utoipa::path(get, path = "/api/v1/scans/{id}/mosaics", params(("id" = String, Path)),
     responses((status = 200, body = [crate::scan::mosaic::MosaicFile]), (status = 409, body = super::error::ErrorBody)))]

@@ -179,7 +179,21 @@ fn run_job(
             req.resolve(&daemon.config.capture, daemon.rig.resolution)
                 .map_err(|e| job_error("invalid_request", e.message))
         })
-        .and_then(|settings| capture(daemon, &job, &settings, &cancel).map(|p| (settings, p)));
+        .and_then(|settings| {
+            if daemon.store.capture_is_complete(&id) {
+                // An earlier attempt took every frame and only its solve was
+                // cut short (a crash, a stop): solve them again from disk.
+                tracing::info!("the frames of an earlier attempt are complete: solving them again");
+                let dir = daemon.store.capture_dir(&id);
+                let pipeline = settings
+                    .solve
+                    .clone()
+                    .map(|opts| stored_pipeline(daemon, &dir, opts))
+                    .transpose()?;
+                return Ok((settings, pipeline));
+            }
+            capture(daemon, &job, &settings, &cancel).map(|p| (settings, p))
+        });
     match outcome {
         Ok((settings, pipeline)) => {
             let solving = daemon.record(&id, "solving", || {
@@ -203,6 +217,31 @@ fn run_job(
         }
     }
     Ok(())
+}
+
+/// A pipeline fed the stored frames of the complete capture in `dir`, put
+/// on the grid with the calibration its manifest names, as `lamina solve`
+/// feeds it (and as the rig thread fed it while the frames came in).
+fn stored_pipeline(
+    daemon: &Daemon,
+    dir: &std::path::Path,
+    opts: lamina_solver::pipeline::SolveOptions,
+) -> Result<Pipeline, Stop> {
+    let capture =
+        lamina_capture::CaptureDir::open(dir).map_err(|e| job_error(e.code(), e.to_string()))?;
+    let medium = capture.manifest.medium.unwrap_or(daemon.rig.medium);
+    let mut pipeline =
+        Pipeline::new(medium, opts).map_err(|e| job_error(e.code(), e.to_string()))?;
+    let calibrations = daemon.store.data_dir().join(crate::calibration::DIR);
+    let correction = lamina_calibration::correction_for(&capture.manifest, &calibrations)
+        .map_err(|e| job_error(e.code(), e.to_string()))?;
+    for item in lamina_calibration::solver_frames(&capture, FramePrep::new(correction)) {
+        let (pattern, frame) = item.map_err(|e| job_error(e.code(), e.to_string()))?;
+        pipeline
+            .push(pattern, frame)
+            .map_err(|e| job_error(e.code(), e.to_string()))?;
+    }
+    Ok(pipeline)
 }
 
 /// Records why job `id` stopped early.

@@ -164,10 +164,30 @@ pub(super) fn run(
         "stage",
         json!({"homed": true, "position_mm": homed.xy_mm}),
     );
-    // Tiles an earlier run left under way are taken again.
+    // Tiles an earlier run left under way are taken again; a captured
+    // tile whose solve was cut short is solved again from its frames.
     for tile in daemon.store.scan_tiles(id).map_err(store_stop)? {
         if matches!(tile.state, TileState::Moving | TileState::Capturing) {
             step(daemon, id, &tile, TileState::Pending, TileChange::default())?;
+        }
+        if tile.state != TileState::Captured {
+            continue;
+        }
+        let Some(capture) = tile.capture_id.as_ref() else {
+            continue;
+        };
+        let record = daemon
+            .store
+            .get(capture)
+            .map_err(store_stop)?
+            .ok_or_else(|| job_error("job_not_found", format!("tile job {capture} is gone")))?;
+        if record.state == JobState::Interrupted {
+            let queued = daemon
+                .store
+                .transition(capture, JobState::Queued, None)
+                .map_err(store_stop)?;
+            daemon.share_cancel(capture, cancel.clone());
+            run_capture(queued).map_err(store_stop)?;
         }
     }
     let mut depths = match request.solve.as_ref().and_then(|s| s.depths.clone()) {

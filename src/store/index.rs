@@ -481,6 +481,12 @@ impl Store {
         })
     }
 
+    /// Whether job `id`'s capture directory holds a complete capture (its
+    /// manifest is written last, so then every frame is on disk).
+    pub fn capture_is_complete(&self, id: &JobId) -> bool {
+        self.capture_dir(id).join("manifest.json").exists()
+    }
+
     /// Up to `limit` events of job `id` with `seq > after_seq`, oldest first.
     pub fn events_after(&self, id: &JobId, after_seq: u64, limit: u64) -> Result<Vec<Event>> {
         self.event_reads
@@ -711,7 +717,11 @@ impl Store {
             .get(id)?
             .ok_or_else(|| StoreError::JobNotFound { id: id.clone() })?
             .attempts;
-        let to = self.move_aside(id, attempts)?;
+        let to = if self.capture_is_complete(id) {
+            None
+        } else {
+            self.move_aside(id, attempts)?
+        };
         if let Some(to) = &to {
             tracing::warn!(job = %id, to = %to.display(), "moved the interrupted capture aside");
         }
@@ -772,6 +782,13 @@ impl Store {
         // commit just finds no directory to move the next time.
         let mut moved = Vec::with_capacity(stale.len());
         for job in &stale {
+            // A capture whose frames are complete (its manifest written)
+            // and only its solve was cut short stays where it is: it is
+            // solved again from disk, never taken again.
+            if self.capture_is_complete(&job.id) {
+                moved.push(None);
+                continue;
+            }
             let to = self.move_aside(&job.id, job.attempts)?;
             if let Some(to) = &to {
                 tracing::warn!(job = %job.id, to = %to.display(), "moved an interrupted capture aside");

@@ -455,24 +455,31 @@ fn reopen_recovers_interrupted_jobs_and_moves_partials_aside() {
         assert_eq!(err.code, "interrupted");
         assert!(err.message.contains("daemon stopped"), "{}", err.message);
         assert!(err.message.contains(was), "{}", err.message);
-        assert!(!store.capture_dir(&job.id).exists());
-        assert!(partial(&job.id, 1).join("frame-000.png").exists());
         let last = all_events(&store, &job.id).pop().unwrap();
         assert_eq!(last.kind, "state");
         assert_eq!(last.data["state"], json!("interrupted"));
         assert_eq!(last.data["from"], json!(was));
         assert_eq!(last.data["error"]["code"], json!("interrupted"));
-        assert_eq!(
-            last.data["partial_dir"],
-            json!(format!("captures/.partial/{}-1", job.id))
-        );
     }
-    assert!(partial(&solving.id, 1).join("manifest.json").exists());
-    assert_eq!(store.partial_dirs().unwrap(), {
-        let mut v = vec![partial(&running.id, 1), partial(&solving.id, 1)];
-        v.sort();
-        v
-    });
+    // The unfinished capture is moved aside; the complete one whose solve
+    // was cut short stays, to be solved again from its frames.
+    assert!(!store.capture_dir(&running.id).exists());
+    assert!(partial(&running.id, 1).join("frame-000.png").exists());
+    let last = all_events(&store, &running.id).pop().unwrap();
+    assert_eq!(
+        last.data["partial_dir"],
+        json!(format!("captures/.partial/{}-1", running.id))
+    );
+    assert!(store.capture_is_complete(&solving.id));
+    assert!(
+        store
+            .capture_dir(&solving.id)
+            .join("frame-000.png")
+            .exists()
+    );
+    let last = all_events(&store, &solving.id).pop().unwrap();
+    assert_eq!(last.data["partial_dir"], json!(null));
+    assert_eq!(store.partial_dirs().unwrap(), vec![partial(&running.id, 1)]);
     assert_eq!(store.get(&queued.id).unwrap().unwrap(), queued);
     assert_eq!(store.get(&done.id).unwrap().unwrap(), done);
     assert!(store.capture_dir(&done.id).join("manifest.json").exists());
@@ -482,7 +489,7 @@ fn reopen_recovers_interrupted_jobs_and_moves_partials_aside() {
     let (store, rec) = open_requeue(dir.path());
     assert_eq!(rec, Recovery::default());
     assert_eq!(store.get(&running.id).unwrap().unwrap().state, Interrupted);
-    assert_eq!(store.partial_dirs().unwrap().len(), 2);
+    assert_eq!(store.partial_dirs().unwrap().len(), 1);
 }
 
 #[test]
