@@ -8,7 +8,7 @@
 use std::path::Path;
 use std::time::Duration;
 
-use lamina_driver_serial::{SerialTransport, open_error, port_info, usb_serial_ports};
+use lamina_driver_serial::{SerialTransport, open_error, pick_port, port_info, usb_serial_ports};
 use lamina_drivers::{DeviceInfo, DeviceRole, DriverError, Result, Selector, Stage, StageFactory};
 
 use crate::frame::Origin;
@@ -134,36 +134,13 @@ impl GrblStageFactory {
                 .into_iter()
                 .find(|d| d.id == path)
                 .unwrap_or_else(|| info(path)),
-            None => {
-                let mut matching: Vec<DeviceInfo> = self
-                    .list()?
-                    .into_iter()
-                    .filter(|d| selector.matches(d))
-                    .collect();
-                match matching.len() {
-                    0 => {
-                        return Err(DriverError::NotFound {
-                            role: "stage",
-                            selector: selector.to_string(),
-                        });
-                    }
-                    _ if matching.iter().any(|d| d.id == STABLE_PATH) => info(STABLE_PATH),
-                    1 => matching.remove(0),
-                    n => {
-                        return Err(DriverError::BadSelector {
-                            selector: selector.to_string(),
-                            reason: format!(
-                                "{n} serial ports match; name one with grbl:path=… ({})",
-                                matching
-                                    .iter()
-                                    .map(|d| d.id.as_str())
-                                    .collect::<Vec<_>>()
-                                    .join(", ")
-                            ),
-                        });
-                    }
-                }
-            }
+            None => pick_port(
+                selector,
+                self.list()?,
+                DeviceRole::Stage,
+                "grbl",
+                STABLE_PATH,
+            )?,
         };
         let transport =
             SerialTransport::open(&device.id).map_err(|e| match open_error(&device.id, e) {

@@ -46,6 +46,41 @@ fn usb_ports() -> Vec<DeviceInfo> {
     usb_serial_ports(DeviceRole::Trigger, "serial")
 }
 
+/// The one port of `listed` that `selector` matches, for a selector that
+/// names no path: the stable udev name `stable` when it is among them (it
+/// is one of the others too), else the only match. None is
+/// [`DriverError::NotFound`]; several are a [`DriverError::BadSelector`]
+/// listing them.
+pub fn pick_port(
+    selector: &Selector,
+    listed: Vec<DeviceInfo>,
+    role: DeviceRole,
+    backend: &str,
+    stable: &str,
+) -> Result<DeviceInfo> {
+    let mut matching: Vec<DeviceInfo> =
+        listed.into_iter().filter(|d| selector.matches(d)).collect();
+    match matching.len() {
+        0 => Err(DriverError::NotFound {
+            role: role.as_str(),
+            selector: selector.to_string(),
+        }),
+        _ if matching.iter().any(|d| d.id == stable) => Ok(port_info(role, backend, stable)),
+        1 => Ok(matching.remove(0)),
+        n => Err(DriverError::BadSelector {
+            selector: selector.to_string(),
+            reason: format!(
+                "{n} serial ports match; name one with {backend}:path=… ({})",
+                matching
+                    .iter()
+                    .map(|d| d.id.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+        }),
+    }
+}
+
 /// The serial port `path` as a device of `role` for `backend`, known by
 /// its path only.
 pub fn port_info(role: DeviceRole, backend: &str, path: &str) -> DeviceInfo {
@@ -114,34 +149,13 @@ impl TriggerFactory for SerialTriggerFactory {
         };
         let device = match selector.get("path").or_else(|| selector.get("id")) {
             Some(path) => info(path),
-            None => {
-                let listed = self.list()?;
-                let mut matching: Vec<DeviceInfo> =
-                    listed.into_iter().filter(|d| selector.matches(d)).collect();
-                match matching.len() {
-                    0 => {
-                        return Err(DriverError::NotFound {
-                            role: "trigger",
-                            selector: selector.to_string(),
-                        });
-                    }
-                    _ if matching.iter().any(|d| d.id == STABLE_PATH) => info(STABLE_PATH),
-                    1 => matching.remove(0),
-                    n => {
-                        return Err(DriverError::BadSelector {
-                            selector: selector.to_string(),
-                            reason: format!(
-                                "{n} serial ports match; name one with serial:path=… ({})",
-                                matching
-                                    .iter()
-                                    .map(|d| d.id.as_str())
-                                    .collect::<Vec<_>>()
-                                    .join(", ")
-                            ),
-                        });
-                    }
-                }
-            }
+            None => pick_port(
+                selector,
+                self.list()?,
+                DeviceRole::Trigger,
+                "serial",
+                STABLE_PATH,
+            )?,
         };
         let transport = SerialTransport::open(&device.id).map_err(|e| open_error(&device.id, e))?;
         let trigger = SerialTrigger::connect(transport, device, hello_timeout)?;

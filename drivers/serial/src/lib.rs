@@ -96,7 +96,8 @@ mod transport;
 
 pub use controller::{COMMAND_TIMEOUT, HELLO_RETRY, SerialTrigger};
 pub use factory::{
-    DEFAULT_HELLO_TIMEOUT, STABLE_PATH, SerialTriggerFactory, port_info, usb_serial_ports,
+    DEFAULT_HELLO_TIMEOUT, STABLE_PATH, SerialTriggerFactory, pick_port, port_info,
+    usb_serial_ports,
 };
 pub use protocol::{
     BOARD_NAME, BoardError, Command, MAX_ARM, MAX_DELAY_US, MAX_LINE, MAX_WIDTH_US,
