@@ -278,14 +278,21 @@ impl Camera for MockCamera {
     /// (on a painting: the layers of the window it sees now, the truth of
     /// this tile); nothing while the white reference is in front of it.
     fn known_scene(&self) -> Option<KnownScene> {
-        let st = self.shared.lock();
-        if st.target != MockTarget::Scene {
-            return None;
-        }
-        let layers = st.truth_now(&self.shared.scene);
-        drop(st);
-        Some(known_scene_of(&self.shared.scene, &layers))
+        known_scene_now(&self.shared)
     }
+}
+
+/// What the rig's camera sees now: the medium and the layers of the window
+/// (for a painting) or of the scene, or nothing while the white reference
+/// is in front of it.
+pub(crate) fn known_scene_now(shared: &Shared) -> Option<KnownScene> {
+    let st = shared.lock();
+    if st.target != MockTarget::Scene {
+        return None;
+    }
+    let layers = st.truth_now(&shared.scene);
+    drop(st);
+    Some(known_scene_of(&shared.scene, &layers))
 }
 
 /// The ground truth of `scene` as a camera reports it: its medium and its

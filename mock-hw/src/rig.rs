@@ -12,7 +12,7 @@ use lamina_drivers::{
 use lamina_solver::Plane;
 use lamina_solver::forward::{ForwardModel, Layer};
 
-use crate::camera::{MockCamera, known_scene_of};
+use crate::camera::{MockCamera, known_scene_now};
 use crate::clock::RigClock;
 use crate::fault::Fault;
 use crate::painting::{SceneRenderer, WindowModel, window_key};
@@ -164,13 +164,7 @@ impl MockRig {
     /// camera backend that is not the mock's but renders this rig's scene
     /// reports this too.
     pub fn known_scene(&self) -> Option<KnownScene> {
-        let st = self.shared.lock();
-        if st.target != MockTarget::Scene {
-            return None;
-        }
-        let layers = st.truth_now(&self.shared.scene);
-        drop(st);
-        Some(known_scene_of(&self.shared.scene, &layers))
+        known_scene_now(&self.shared)
     }
 
     /// The position of the camera's field of view on a painting: set by

@@ -12,6 +12,19 @@ use super::error::ApiError;
 use crate::daemon::Daemon;
 use crate::store::{JobId, JobKind, JobRecord};
 
+/// `<index>.<extension>` with the index in plain decimal, as the links
+/// spell it (`0`, `12`; never `+0`, `00` or ` 1`, so each file has one
+/// name): the index and the extension.
+pub(super) fn indexed_file(file: &str) -> Option<(usize, &str)> {
+    file.split_once('.')
+        .filter(|(i, _)| {
+            !i.is_empty()
+                && i.bytes().all(|b| b.is_ascii_digit())
+                && (i.len() == 1 || !i.starts_with('0'))
+        })
+        .and_then(|(i, e)| i.parse::<usize>().ok().map(|i| (i, e)))
+}
+
 /// Runs `f` on a blocking thread.
 pub(super) async fn blocking<T: Send + 'static>(
     f: impl FnOnce() -> Result<T, ApiError> + Send + 'static,

@@ -34,7 +34,7 @@ use crate::daemon::{Daemon, Wake};
 use crate::sequencer::plan::{CaptureRequest, SolveRequest};
 use crate::store::{JobId, JobKind, JobRecord, JobState};
 use error::{ApiError, ErrorBody};
-use load::{blocking, load, load_job, send_file};
+use load::{blocking, indexed_file, load, load_job, send_file};
 use strict::ApiJson;
 
 /// The router.
@@ -914,19 +914,9 @@ async fn get_slice(
     Path((id, file)): Path<(String, String)>,
 ) -> Result<Response, ApiError> {
     let r = load(&d, &id).await?;
-    // The index in plain decimal, as the links spell it: `0`, `12`; never
-    // `+0`, `00` or ` 1`, so each slice has one name.
-    let (index, ext) = file
-        .split_once('.')
-        .filter(|(i, _)| {
-            !i.is_empty()
-                && i.bytes().all(|b| b.is_ascii_digit())
-                && (i.len() == 1 || !i.starts_with('0'))
-        })
-        .and_then(|(i, e)| i.parse::<u32>().ok().map(|i| (i, e)))
-        .ok_or_else(|| {
-            ApiError::not_found(format!("'{file}' is not <index>.tiff or <index>.png"))
-        })?;
+    let (index, ext) = indexed_file(&file).ok_or_else(|| {
+        ApiError::not_found(format!("'{file}' is not <index>.tiff or <index>.png"))
+    })?;
     let ct = match ext {
         "tiff" => "image/tiff",
         "png" => "image/png",

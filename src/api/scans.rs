@@ -14,7 +14,7 @@ use serde::Serialize;
 use utoipa::ToSchema;
 
 use super::error::ApiError;
-use super::load::{blocking, load_job, send_file};
+use super::load::{blocking, indexed_file, load_job, send_file};
 use super::strict::ApiJson;
 use crate::daemon::{Daemon, Wake};
 use crate::scan::SCANS_DIR;
@@ -381,17 +381,9 @@ pub async fn mosaic_file(
 ) -> Result<Response, ApiError> {
     let r = load_scan(&d, &id).await?;
     let result = done(&r)?;
-    let (index, kind) = file
-        .split_once('.')
-        .filter(|(i, _)| {
-            !i.is_empty()
-                && i.bytes().all(|b| b.is_ascii_digit())
-                && (i.len() == 1 || !i.starts_with('0'))
-        })
-        .and_then(|(i, e)| i.parse::<usize>().ok().map(|i| (i, e)))
-        .ok_or_else(|| {
-            ApiError::not_found(format!("'{file}' is not <index>.ome.tiff or <index>.png"))
-        })?;
+    let (index, kind) = indexed_file(&file).ok_or_else(|| {
+        ApiError::not_found(format!("'{file}' is not <index>.ome.tiff or <index>.png"))
+    })?;
     let entry = result["mosaics"]
         .as_array()
         .and_then(|m| m.get(index))
