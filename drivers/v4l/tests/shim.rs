@@ -7,6 +7,7 @@
 
 use std::path::PathBuf;
 use std::process::Command;
+use std::sync::OnceLock;
 use std::time::Duration;
 
 use lamina_driver_v4l::V4lFactory;
@@ -14,18 +15,29 @@ use lamina_drivers::{CameraConfig, CameraFactory, TriggerMode};
 
 const CHILD_ENV: &str = "LAMINA_V4L_SHIM_CHILD";
 
+/// Compiles the shim once per test process. The tests of this binary run in
+/// parallel and both need it: each compiling to the same path let one preload
+/// a file the other was still writing ("file too short"). The compiler writes
+/// a name of this process's own, renamed into place when complete.
 fn build_shim() -> PathBuf {
-    let src = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("shim/fake_v4l.c");
-    let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("libfake_v4l.so");
-    let status = Command::new("cc")
-        .args(["-shared", "-fPIC", "-O1", "-Wall", "-Werror", "-o"])
-        .arg(&out)
-        .arg(&src)
-        .arg("-ldl")
-        .status()
-        .expect("cc (gcc) is needed to build the V4L2 shim");
-    assert!(status.success(), "building {} failed", src.display());
-    out
+    static SHIM: OnceLock<PathBuf> = OnceLock::new();
+    SHIM.get_or_init(|| {
+        let src = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("shim/fake_v4l.c");
+        let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR"));
+        let out = dir.join("libfake_v4l.so");
+        let partial = dir.join(format!("libfake_v4l.so.{}.partial", std::process::id()));
+        let status = Command::new("cc")
+            .args(["-shared", "-fPIC", "-O1", "-Wall", "-Werror", "-o"])
+            .arg(&partial)
+            .arg(&src)
+            .arg("-ldl")
+            .status()
+            .expect("cc (gcc) is needed to build the V4L2 shim");
+        assert!(status.success(), "building {} failed", src.display());
+        std::fs::rename(&partial, &out).expect("moving the built shim into place");
+        out
+    })
+    .clone()
 }
 
 /// `test` as libtest names it in this binary: its module path, without the
