@@ -48,6 +48,20 @@ pub struct ScanConfig {
     /// Wait after each move before the tile's first frame, ms (the
     /// gantry's ringing dies down).
     pub settle_ms: u64,
+    /// Run the drift check (`[calibration] drift_threshold_px`) before a
+    /// scan's first tile and then every this many tiles; a drift over the
+    /// threshold pauses the scan (`calibration_drift`). 0: never (a rig
+    /// with no alignment has nothing to check against).
+    pub drift_check_every: u32,
+    /// A scan paused by a full disk resumes by itself once the next tile
+    /// fits above `[store] reserve_mb` again. `false`: it stays paused
+    /// until `POST /api/v1/scans/{id}/resume`. (A stage alarm, a device
+    /// fault or a drift always waits for the operator.)
+    pub resume_when_clear: bool,
+    /// At start, queue again every scan a crash, a power cut or a stop
+    /// left `interrupted`, as `POST …/resume` would: for an unattended
+    /// restart by systemd. `false`: they wait for the operator.
+    pub resume_scans: bool,
 }
 
 impl Default for ScanConfig {
@@ -56,6 +70,9 @@ impl Default for ScanConfig {
             mm_per_px: None,
             max_tiles: 400,
             settle_ms: 200,
+            drift_check_every: 0,
+            resume_when_clear: true,
+            resume_scans: false,
         }
     }
 }

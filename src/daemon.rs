@@ -100,6 +100,8 @@ pub struct Daemon {
     /// streams, a calibration request waiting for its job) watch.
     stopping: watch::Sender<bool>,
     cancels: Mutex<HashMap<String, Arc<AtomicBool>>>,
+    /// Scans asked to pause at their next tile boundary.
+    pauses: Mutex<std::collections::HashSet<String>>,
     /// Counters.
     pub metrics: Metrics,
     /// The sequencer's heartbeat.
@@ -184,6 +186,7 @@ impl Daemon {
             wake: Mutex::new(tx),
             stopping: watch::channel(false).0,
             cancels: Mutex::new(HashMap::new()),
+            pauses: Mutex::new(std::collections::HashSet::new()),
             metrics: Metrics::default(),
             heartbeat: Heartbeat::new(),
             shutting_down: AtomicBool::new(false),
@@ -288,6 +291,20 @@ impl Daemon {
         self.cancel_flag(id).store(true, Ordering::SeqCst);
     }
 
+    /// Asks running scan `id` to pause at its next tile boundary.
+    pub fn request_pause(&self, id: &JobId) {
+        self.pauses
+            .lock()
+            .expect("pause lock")
+            .insert(id.to_string());
+    }
+
+    /// Whether scan `id` was asked to pause; the request is taken (a
+    /// resumed scan runs on until it is asked again).
+    pub fn take_pause(&self, id: &JobId) -> bool {
+        self.pauses.lock().expect("pause lock").remove(id.as_str())
+    }
+
     /// The daemon is stopping: no new captures, every running job is
     /// interrupted, the sequencer is woken to stop, and every async waiter
     /// (event streams) sees it.
@@ -336,8 +353,13 @@ impl Daemon {
     pub fn end_stopped(&self, id: &JobId) {
         let stopped = self.record(id, "stopped", || match self.stopped_state() {
             (JobState::Interrupted, Some(error)) => {
-                self.store
-                    .interrupt(id, error, self.config.store.requeue_interrupted)
+                let scan = matches!(self.store.get(id), Ok(Some(j)) if j.kind == crate::store::JobKind::Scan);
+                let requeue = if scan {
+                    self.config.scan.resume_scans
+                } else {
+                    self.config.store.requeue_interrupted
+                };
+                self.store.interrupt(id, error, requeue)
             }
             (state, error) => self.store.transition(id, state, error),
         });

@@ -368,6 +368,11 @@ pub const ERROR_CODES: &[ErrorCode] = &[
         "a tile of the scan could not be captured or solved; the scan stops there (its captured tiles are kept)",
     ),
     code(
+        "operator_pause",
+        409,
+        "the scan was paused by the operator (POST …/pause); POST …/resume goes on",
+    ),
+    code(
         "scan_outside_travel",
         422,
         "the scan's tiles would go outside the stage's travel",

@@ -47,6 +47,7 @@ pub fn router(daemon: Arc<Daemon>) -> Router {
         .route("/api/v1/jobs/{id}/cancel", post(cancel_job))
         .route("/api/v1/scans", post(scans::create))
         .route("/api/v1/scans/{id}/cancel", post(scans::cancel))
+        .route("/api/v1/scans/{id}/pause", post(scans::pause))
         .route("/api/v1/scans/{id}/resume", post(scans::resume))
         .route("/api/v1/stage/home", post(scans::home_stage))
         .route_layer(middleware::from_fn_with_state(
@@ -1080,7 +1081,7 @@ async fn healthz(State(d): State<Arc<Daemon>>) -> (StatusCode, Json<Health>) {
           get_depth_profile, devices, healthz, list_calibrations, run_calibration,
           list_jobs, get_job, cancel_job, events::stream_job,
           scans::create, scans::list, scans::get, scans::tiles, scans::cancel, scans::mosaics,
-          scans::mosaic_file, scans::home_stage, scans::resume, events::stream_scan),
+          scans::mosaic_file, scans::home_stage, scans::pause, scans::resume, events::stream_scan),
     components(schemas(CaptureRequest, SolveRequest, Created, CaptureStatus, CaptureList, ProgressView, Links,
                        ErrorBody, DeviceList, DeviceView, Health, CalibrationList,
                        crate::calibration::CalibrationRequest, crate::scan::plan::ScanRequest,

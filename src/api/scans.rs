@@ -43,8 +43,11 @@ pub struct ScanStatus {
     pub tiles_done: usize,
     /// Seconds to the last tile at the pace so far, while running.
     pub eta_s: Option<f64>,
-    /// Why it waits, when it is paused.
-    pub paused_reason: Option<String>,
+    /// Why it waits, when it is paused: `operator_pause`, or the
+    /// suspender that tripped (`disk_full`, `stage_alarm` with the
+    /// firmware's meaning, `device_disconnected`, `calibration_drift`, …)
+    /// and what to do about it.
+    pub paused_reason: Option<super::error::ErrorBody>,
     /// Why it failed.
     pub error: Option<super::error::ErrorBody>,
     /// The plan's grid `[columns, rows]`.
@@ -86,11 +89,22 @@ fn status_of(r: &JobRecord, tiles: &[TileRecord], eta_s: Option<f64>) -> ScanSta
         } else {
             None
         },
-        paused_reason: None,
-        error: r.error.as_ref().map(|e| super::error::ErrorBody {
-            error: e.code.clone(),
-            message: e.message.clone(),
-        }),
+        paused_reason: r
+            .error
+            .as_ref()
+            .filter(|_| r.state == JobState::Paused)
+            .map(|e| super::error::ErrorBody {
+                error: e.code.clone(),
+                message: e.message.clone(),
+            }),
+        error: r
+            .error
+            .as_ref()
+            .filter(|_| r.state != JobState::Paused)
+            .map(|e| super::error::ErrorBody {
+                error: e.code.clone(),
+                message: e.message.clone(),
+            }),
         grid,
         result: r.result.clone(),
         links: serde_json::json!({
@@ -98,6 +112,8 @@ fn status_of(r: &JobRecord, tiles: &[TileRecord], eta_s: Option<f64>) -> ScanSta
             "tiles": format!("{base}/tiles"),
             "events": format!("{base}/events"),
             "mosaics": format!("{base}/mosaics"),
+            "pause": format!("{base}/pause"),
+            "resume": format!("{base}/resume"),
             "cancel": format!("{base}/cancel"),
         }),
     }
@@ -310,10 +326,71 @@ pub async fn cancel(
     Ok((status, Json(status_of(&r, &tiles, eta))))
 }
 
-/// Resumes a scan a crash, a power cut or a stop left `interrupted`: it is
-/// queued again, and its next run homes the stage, takes again the tile
-/// that was under way (as a new attempt) and goes on from there; captured
-/// tiles are never taken again.
+/// Pauses a scan at its next tile boundary: a running one finishes the
+/// tile under way (202; its state turns `paused` when the tile is
+/// captured), a queued one is paused at once (200). A paused scan frees the
+/// rig: other jobs run, and the operator may home the stage.
+#[utoipa::path(post, path = "/api/v1/scans/{id}/pause", params(("id" = String, Path)),
+    responses((status = 200, body = ScanStatus), (status = 202, body = ScanStatus), (status = 409, body = super::error::ErrorBody)))]
+pub async fn pause(
+    State(d): State<Arc<Daemon>>,
+    Path(id): Path<String>,
+) -> Result<(StatusCode, Json<ScanStatus>), ApiError> {
+    let r = load_scan(&d, &id).await?;
+    let status = match r.state {
+        JobState::Queued => {
+            let (d2, id) = (d.clone(), r.id.clone());
+            let taken = blocking(move || {
+                Ok(d2.store.transition_from(
+                    &id,
+                    JobState::Queued,
+                    JobState::Paused,
+                    Some(crate::store::JobError::new(
+                        "operator_pause",
+                        "paused by the operator before it started",
+                    )),
+                ))
+            })
+            .await?;
+            match taken {
+                Ok(_) => StatusCode::OK,
+                // The rig took it meanwhile: pause it at its first tile.
+                Err(crate::store::StoreError::InvalidTransition {
+                    from: JobState::Running,
+                    ..
+                }) => {
+                    d.request_pause(&r.id);
+                    StatusCode::ACCEPTED
+                }
+                Err(e) => return Err(e.into()),
+            }
+        }
+        JobState::Running => {
+            d.request_pause(&r.id);
+            StatusCode::ACCEPTED
+        }
+        s => {
+            return Err(ApiError::coded(
+                "job_invalid_transition",
+                format!(
+                    "scan {} is {}; only a queued or running scan pauses",
+                    r.id,
+                    s.as_str()
+                ),
+            ));
+        }
+    };
+    tracing::info!(scan = %r.id, "pause requested");
+    let r = load_scan(&d, r.id.as_str()).await?;
+    let (tiles, eta) = journal(&d, &r).await?;
+    Ok((status, Json(status_of(&r, &tiles, eta))))
+}
+
+/// Resumes a scan that is `paused` (by the operator or a suspender), or
+/// that a crash, a power cut or a stop left `interrupted`: it is queued
+/// again, and its next run homes the stage, takes again the tile that was
+/// under way (as a new attempt) and goes on from there; captured tiles are
+/// never taken again.
 #[utoipa::path(post, path = "/api/v1/scans/{id}/resume", params(("id" = String, Path)),
     responses((status = 202, body = ScanStatus), (status = 409, body = super::error::ErrorBody)))]
 pub async fn resume(
@@ -321,25 +398,27 @@ pub async fn resume(
     Path(id): Path<String>,
 ) -> Result<(StatusCode, Json<ScanStatus>), ApiError> {
     let r = load_scan(&d, &id).await?;
-    if r.state != JobState::Interrupted {
+    if !matches!(r.state, JobState::Interrupted | JobState::Paused) {
         return Err(ApiError::coded(
             "job_invalid_transition",
             format!(
-                "scan {} is {}; only an interrupted scan is resumed",
+                "scan {} is {}; only a paused or interrupted scan is resumed",
                 r.id,
                 r.state.as_str()
             ),
         ));
     }
-    let (d2, id) = (d.clone(), r.id.clone());
+    let (d2, id, from) = (d.clone(), r.id.clone(), r.state);
     blocking(move || {
+        // A pause asked for meanwhile is not carried into the new run.
+        d2.take_pause(&id);
         Ok(d2
             .store
-            .transition_from(&id, JobState::Interrupted, JobState::Queued, None)?)
+            .transition_from(&id, from, JobState::Queued, None)?)
     })
     .await?;
     d.wake(Wake::Job);
-    tracing::info!(scan = %r.id, "scan resumed");
+    tracing::info!(scan = %r.id, from = r.state.as_str(), "scan resumed");
     let r = load_scan(&d, r.id.as_str()).await?;
     let (tiles, eta) = journal(&d, &r).await?;
     Ok((StatusCode::ACCEPTED, Json(status_of(&r, &tiles, eta))))

@@ -56,9 +56,7 @@ fn start(size: u32) -> Result<Running> {
     config.capture.exposure_us = 10_000;
     let (store, _) = Store::open(
         dir.path(),
-        OpenOptions {
-            requeue_interrupted: false,
-        },
+        OpenOptions::default(),
     )
     .map_err(|e| anyhow::anyhow!("{e}"))?;
     let sim = lamina_mock_hw::MockRig::new(scene, Vec::new())?;

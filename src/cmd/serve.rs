@@ -84,11 +84,15 @@ pub fn run(args: Args) -> Result<()> {
         &data_dir,
         crate::store::OpenOptions {
             requeue_interrupted: config.store.requeue_interrupted,
+            resume_scans: config.scan.resume_scans,
         },
     )
     .map_err(|e| anyhow::anyhow!("{e}; {}", e.help()))?;
     for id in &recovery.interrupted {
-        tracing::warn!(job = %id, "capture was interrupted by the last shutdown or crash");
+        tracing::warn!(job = %id, "job was interrupted by the last shutdown or crash");
+    }
+    for id in &recovery.requeued {
+        tracing::info!(job = %id, "queued again ([store] requeue_interrupted, [scan] resume_scans)");
     }
     let rig = crate::rig::open(&config)?;
     let (token, token_file) = match config.token()? {

@@ -40,7 +40,7 @@ use serde_json::json;
 
 use crate::daemon::{Daemon, Wake};
 use crate::store::{JobKind, JobRecord, JobState};
-use job::{Leases, Stop, job_error};
+use job::{Leases, Stop, check_space, frame_bytes, job_error};
 use lockstep::{Lockstep, Take};
 use plan::{CaptureRequest, CaptureSettings, PlannedKind};
 use verify::Rejection;
@@ -104,6 +104,11 @@ fn run_loop(
                 }
                 Ok(None) => {
                     daemon.set_problem(None);
+                    // Idle: a scan a full disk paused goes on once the
+                    // space is back.
+                    if resume_cleared_scans(daemon) {
+                        continue;
+                    }
                     break;
                 }
                 // The index cannot be read or written (a full disk, a
@@ -128,6 +133,34 @@ fn run_loop(
             Ok(Wake::Shutdown) | Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => return,
         }
     }
+}
+
+/// Queues again every scan paused by a cause that has cleared by itself
+/// (`[scan] resume_when_clear`; see [`scan::cause_cleared`]); whether any
+/// was.
+fn resume_cleared_scans(daemon: &Daemon) -> bool {
+    if !daemon.config.scan.resume_when_clear {
+        return false;
+    }
+    let Ok((paused, _)) =
+        daemon
+            .store
+            .list_of(0, 1000, Some(JobState::Paused), Some(JobKind::Scan))
+    else {
+        return false;
+    };
+    let mut resumed = false;
+    for job in paused {
+        if scan::cause_cleared(daemon, &job)
+            && daemon
+                .transition_from(&job.id, JobState::Paused, JobState::Queued)
+                .is_ok()
+        {
+            tracing::info!(scan = %job.id, "the disk has room again: the scan resumes");
+            resumed = true;
+        }
+    }
+    resumed
 }
 
 /// Runs `job`; an error is the job index failing to record its start
@@ -248,6 +281,14 @@ fn stored_pipeline(
 fn stopped(daemon: &Daemon, id: &crate::store::JobId, stop: Stop) {
     match stop {
         Stop::Cancelled => daemon.end_stopped(id),
+        Stop::Paused(e) => {
+            tracing::warn!(code = %e.code, "scan paused: {}", e.message);
+            daemon.record(id, "paused", || {
+                daemon
+                    .store
+                    .transition(id, JobState::Paused, Some(e.clone()))
+            });
+        }
         Stop::Failed(e) => {
             tracing::warn!(code = %e.code, "job failed: {}", e.message);
             // A final state must not be lost: until the index takes it,
@@ -280,10 +321,9 @@ fn capture(
     let id = &job.id;
     let rig = &daemon.rig;
     // Room for the whole capture, before the rig is touched.
-    let frame_bytes = frame_bytes(rig.camera_resolution);
     check_space(
         daemon,
-        settings.frame_count() as u64 * frame_bytes + result_bytes(rig.resolution, settings),
+        job::capture_bytes(daemon, settings),
         "its frames and results",
     )?;
     let mut leases = Leases::acquire(daemon, id.as_str())?;
@@ -548,50 +588,6 @@ fn finish(
         .map_err(|e| job_error(e.code(), e.to_string()))?;
     tracing::info!(frames = accepted, retakes, "capture complete");
     Ok(pipeline)
-}
-
-/// Bytes one stored frame of a `camera`-sized sensor takes (16-bit TIFF,
-/// uncompressed, plus its header).
-fn frame_bytes(camera: (u32, u32)) -> u64 {
-    u64::from(camera.0) * u64::from(camera.1) * 2 + 4096
-}
-
-/// A generous estimate of what a capture's solve writes on a `grid`:
-/// up to eight slices as 32-bit TIFF and PNG, the thickness map and the
-/// depth profile; nothing when the solve is skipped.
-fn result_bytes(grid: (u32, u32), settings: &CaptureSettings) -> u64 {
-    if settings.solve.is_none() {
-        return 0;
-    }
-    let plane = u64::from(grid.0) * u64::from(grid.1) * 4;
-    10 * 2 * plane + (1 << 20)
-}
-
-/// Fails with `disk_full` unless `needed` bytes fit on the data
-/// directory's filesystem above `[store] reserve_mb`.
-fn check_space(daemon: &Daemon, needed: u64, what: &str) -> Result<(), Stop> {
-    let available = match daemon.space.available() {
-        Ok(a) => a,
-        Err(e) => {
-            tracing::warn!("cannot tell the free space of the data directory: {e}");
-            return Ok(());
-        }
-    };
-    let reserve = daemon.config.store.reserve_mb << 20;
-    if available >= reserve.saturating_add(needed) {
-        return Ok(());
-    }
-    let mib = |b: u64| b as f64 / f64::from(1u32 << 20);
-    Err(job_error(
-        "disk_full",
-        format!(
-            "{what} need {:.1} MiB on top of the {} MiB reserve, and {:.1} MiB are free in {}: free some space (or lower [store] reserve_mb)",
-            mib(needed),
-            daemon.config.store.reserve_mb,
-            mib(available),
-            daemon.store.data_dir().display()
-        ),
-    ))
 }
 
 /// The brightness of a shot as verified (on the projector grid when it was

@@ -25,10 +25,11 @@ use std::time::{Duration, Instant};
 
 use serde_json::{Value, json};
 
-use super::job::{Stop, driver_stop, job_error, lease_timeout};
+use super::job::{Stop, capture_bytes, check_space, driver_stop, job_error, lease_timeout};
 use super::plan::{CaptureRequest, SolveRequest};
 use crate::daemon::Daemon;
 use crate::scan::plan::{ScanPlan, ScanRequest};
+use crate::store::JobError;
 use crate::store::{JobId, JobRecord, JobState, TileChange, TileRecord, TileState};
 
 fn store_stop(e: crate::store::StoreError) -> Stop {
@@ -62,17 +63,101 @@ fn selected_depths(daemon: &Daemon, id: &JobId) -> Result<Option<Vec<f64>>, Stop
         .and_then(|e| serde_json::from_value(e.data["depths"].clone()).ok()))
 }
 
-/// The capture request of one tile.
-fn tile_request(request: &ScanRequest, depths: Option<&[f64]>) -> CaptureRequest {
+/// The capture request of one tile; `drift_check` runs the drift check
+/// before its frames (the scan's first tile and every `[scan]
+/// drift_check_every` tiles).
+fn tile_request(
+    request: &ScanRequest,
+    depths: Option<&[f64]>,
+    drift_check: bool,
+) -> CaptureRequest {
     let solve = request.solve.clone().unwrap_or_default();
+    let capture = request.capture.clone().unwrap_or_default();
     CaptureRequest {
         solve: Some(SolveRequest {
             depths: depths.map(<[f64]>::to_vec).or(solve.depths.clone()),
             thickness: request.thickness.or(solve.thickness),
             ..solve
         }),
-        ..request.capture.clone().unwrap_or_default()
+        drift_check: Some(drift_check || capture.drift_check.unwrap_or(false)),
+        ..capture
     }
+}
+
+/// Whether a failure with `code` is one a scan waits out (paused, the tile
+/// taken again on resume) rather than ends on: a disk under its floor, a
+/// device unplugged or misbehaving, a stage alarm or reset, a drift over
+/// the threshold. Everything else (a request the rig cannot serve, a solve
+/// that fails) fails the scan.
+fn suspends(code: &str) -> bool {
+    code == "disk_full"
+        || code == "calibration_drift"
+        || code.starts_with("device_")
+        || code.starts_with("stage_")
+}
+
+/// A device error during a scan: it pauses (see [`suspends`]) unless it is
+/// a cancel.
+fn suspend(e: lamina_drivers::DriverError, what: &str) -> Stop {
+    match driver_stop(e) {
+        Stop::Failed(e) if suspends(&e.code) => Stop::Paused(JobError {
+            code: e.code,
+            message: format!("{what}: {}", e.message),
+        }),
+        stop => stop,
+    }
+}
+
+/// Why a scan pauses before tile `index`, if it does: the operator asked,
+/// or the disk is too full for the tile's frames and results.
+fn pause_before(
+    daemon: &Daemon,
+    id: &JobId,
+    index: u32,
+    request: &CaptureRequest,
+) -> Option<JobError> {
+    if daemon.take_pause(id) {
+        return Some(JobError {
+            code: "operator_pause".into(),
+            message: format!("paused by the operator before tile {index}"),
+        });
+    }
+    let needed = tile_bytes(daemon, request)?;
+    match check_space(
+        daemon,
+        needed,
+        &format!("tile {index}'s frames and results"),
+    ) {
+        Ok(()) => None,
+        Err(Stop::Failed(e)) => Some(e),
+        Err(_) => None,
+    }
+}
+
+/// What one tile's capture needs on disk (`None`: its request does not
+/// resolve, which its capture will report).
+fn tile_bytes(daemon: &Daemon, request: &CaptureRequest) -> Option<u64> {
+    let settings = request
+        .resolve(&daemon.config.capture, daemon.rig.resolution)
+        .ok()?;
+    Some(capture_bytes(daemon, &settings))
+}
+
+/// Whether paused scan `job`'s cause has cleared, so that it may resume by
+/// itself (`[scan] resume_when_clear`): only a full disk clears by itself,
+/// once the next tile fits above the reserve again. A stage alarm, a
+/// device or a drift waits for the operator.
+pub(super) fn cause_cleared(daemon: &Daemon, job: &JobRecord) -> bool {
+    if job.error.as_ref().map(|e| e.code.as_str()) != Some("disk_full") {
+        return false;
+    }
+    let Ok((request, _)) = parse(job) else {
+        return false;
+    };
+    let Some(needed) = tile_bytes(daemon, &tile_request(&request, None, false)) else {
+        return false;
+    };
+    check_space(daemon, needed, "the next tile").is_ok()
 }
 
 /// Waits until every job of `ids` is final; `None` if the scan was
@@ -158,7 +243,7 @@ pub(super) fn run(
     let mut stage = slot
         .acquire(id.as_str(), lease_timeout(daemon))
         .map_err(driver_stop)?;
-    let homed = stage.home().map_err(driver_stop)?;
+    let homed = stage.home().map_err(|e| suspend(e, "homing the stage"))?;
     daemon.event(
         id,
         "stage",
@@ -203,6 +288,7 @@ pub(super) fn run(
         .iter()
         .filter(|t| matches!(t.state, TileState::Captured | TileState::Solved))
         .count();
+    let drift_every = daemon.config.scan.drift_check_every;
     for tile in journal
         .into_iter()
         .filter(|t| t.state == TileState::Pending)
@@ -211,17 +297,22 @@ pub(super) fn run(
             return Err(Stop::Cancelled);
         }
         daemon.heartbeat.beat();
+        // Before the scan's first tile, then every `drift_every` tiles.
+        let drift_check = drift_every > 0 && (done == 0 || taken_now % drift_every as usize == 0);
+        let capture_request = tile_request(&request, depths.as_deref(), drift_check);
+        if let Some(why) = pause_before(daemon, id, tile.index, &capture_request) {
+            return Err(Stop::Paused(why));
+        }
         let tile = step(daemon, id, &tile, TileState::Moving, TileChange::default())?;
         let position = match stage.move_to(tile.planned_mm) {
             Ok(p) => p,
             Err(e) => {
                 step(daemon, id, &tile, TileState::Pending, TileChange::default())?;
-                return Err(driver_stop(e));
+                return Err(suspend(e, &format!("moving to tile {}", tile.index)));
             }
         };
         // The gantry's ringing dies down (a physical wait, not a sync).
         std::thread::sleep(settle);
-        let capture_request = tile_request(&request, depths.as_deref());
         let label = format!(
             "scan {id} tile {} [{}, {}]",
             tile.index, tile.grid[0], tile.grid[1]
@@ -263,6 +354,16 @@ pub(super) fn run(
                     TileState::Captured,
                     TileChange::default(),
                 )?;
+            }
+            JobState::Failed if after.error.as_ref().is_some_and(|e| suspends(&e.code)) => {
+                // Waited out: the tile is taken again (a new attempt) when
+                // the scan resumes.
+                step(daemon, id, &tile, TileState::Pending, TileChange::default())?;
+                let e = after.error.expect("checked above");
+                return Err(Stop::Paused(JobError {
+                    code: e.code,
+                    message: format!("tile {} ({label}): {}", tile.index, e.message),
+                }));
             }
             JobState::Failed => {
                 step(daemon, id, &tile, TileState::Failed, TileChange::default())?;

@@ -2,7 +2,7 @@
 //! disk-space guard before and during a capture.
 
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
 
 use serde_json::json;
@@ -45,13 +45,7 @@ fn daemon_on(
     scene.timing.time_scale = 0.0;
     let mut config = Config::default();
     config.rig.mock = true;
-    let (store, _) = Store::open(
-        dir,
-        OpenOptions {
-            requeue_interrupted: false,
-        },
-    )
-    .unwrap();
+    let (store, _) = Store::open(dir, OpenOptions::default()).unwrap();
     let sim = lamina_mock_hw::MockRig::new(scene, Vec::new()).unwrap();
     let rig = crate::rig::open_with(&config, &crate::simulated::over(sim, &config, &[]).unwrap())
         .unwrap();
@@ -290,6 +284,12 @@ fn a_capture_without_room_is_refused_up_front_and_one_that_fills_the_disk_stops_
 /// Queues the scan `body` (planned as `POST /api/v1/scans` plans it) and
 /// waits until it has ended.
 fn scan(d: &Arc<Daemon>, body: serde_json::Value) -> crate::store::JobRecord {
+    let id = queue_scan(d, body);
+    wait_scan(d, &id, JobState::is_terminal)
+}
+
+/// Queues the scan `body`, planned as `POST /api/v1/scans` plans it.
+fn queue_scan(d: &Arc<Daemon>, body: serde_json::Value) -> JobId {
     let request: crate::scan::plan::ScanRequest = serde_json::from_value(body.clone()).unwrap();
     let plan = request
         .plan(&crate::scan::plan::Geometry {
@@ -308,20 +308,30 @@ fn scan(d: &Arc<Daemon>, body: serde_json::Value) -> crate::store::JobRecord {
             planned_mm: t.planned_mm,
         })
         .collect();
-    let mut rx = d.store.subscribe();
     let job = d
         .store
         .create_scan(None, &body, &serde_json::to_value(&plan).unwrap(), &tiles)
         .unwrap();
     d.wake(Wake::Job);
+    job.id
+}
+
+/// Waits (on the store's live events, at most five minutes) until scan
+/// `id` is in a state `until` accepts.
+fn wait_scan(
+    d: &Arc<Daemon>,
+    id: &JobId,
+    until: impl Fn(JobState) -> bool,
+) -> crate::store::JobRecord {
+    let mut rx = d.store.subscribe();
     let deadline = std::time::Instant::now() + Duration::from_secs(300);
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_time()
         .build()
         .unwrap();
     loop {
-        let r = d.store.get(&job.id).unwrap().unwrap();
-        if r.state.is_terminal() {
+        let r = d.store.get(id).unwrap().unwrap();
+        if until(r.state) {
             return r;
         }
         assert!(
@@ -432,6 +442,118 @@ fn a_scan_captures_every_tile_once_and_stitches_its_slices() {
         "2 × 2 scan of the built-in painting: top-slice mosaic ZNCC {z:.3} against the painting"
     );
     assert!(z > 0.93, "top-slice mosaic ZNCC {z}");
+    d.shutting_down.store(true, Ordering::SeqCst);
+    d.wake(Wake::Shutdown);
+}
+
+/// The suspenders and the operator's pause: a scan asked to pause stops
+/// at its next tile boundary, off the rig (`paused`, `operator_pause`),
+/// and a resume queues it again; a disk that fills under the next tile's
+/// needs pauses it (`disk_full`) before anything moves, and once space is
+/// freed it resumes by itself (`[scan] resume_when_clear`) and completes,
+/// every tile captured in one attempt.
+#[test]
+fn a_scan_pauses_when_asked_or_when_the_disk_fills_and_goes_on_after() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = painting_daemon(dir.path());
+    let body = json!({"region_mm": {"x": [1.0, 9.0], "y": [2.0, 10.0]}, "overlap": 0.2,
+                      "solve": {"depths": [5.0, 15.0]}});
+    // Asked before its first tile: paused there, nothing moved.
+    let id = queue_scan(&d, body.clone());
+    d.request_pause(&id);
+    let r = wait_scan(&d, &id, |s| s == JobState::Paused || s.is_terminal());
+    assert_eq!(r.state, JobState::Paused, "{:?}", r.error);
+    assert_eq!(r.error.as_ref().unwrap().code, "operator_pause");
+    let tiles = d.store.scan_tiles(&id).unwrap();
+    assert!(
+        tiles
+            .iter()
+            .all(|t| t.state == crate::store::TileState::Pending && t.attempts == 0)
+    );
+    // Other jobs run while it waits: the rig is free.
+    let other = capture(&d, json!({"pitches": [4], "solve": {"skip": true}}));
+    assert_eq!(other.state, JobState::Done, "{:?}", other.error);
+
+    // The disk fills once two tiles are captured: the rig thread asks for
+    // the free space before each tile (the stand-in reads the journal).
+    let reserve = d.config.store.reserve_mb << 20;
+    let freed = Arc::new(AtomicBool::new(false));
+    {
+        let (store, id, freed) = (d.store.clone(), id.clone(), freed.clone());
+        d.space.replace(move || {
+            let captured = store
+                .scan_tiles(&id)
+                .map(|t| {
+                    t.iter()
+                        .filter(|t| {
+                            matches!(
+                                t.state,
+                                crate::store::TileState::Captured | crate::store::TileState::Solved
+                            )
+                        })
+                        .count()
+                })
+                .unwrap_or(0);
+            if captured >= 2 && !freed.load(Ordering::SeqCst) {
+                reserve / 2
+            } else {
+                10 << 30
+            }
+        });
+    }
+    d.transition_from(&id, JobState::Paused, JobState::Queued)
+        .unwrap();
+    d.wake(Wake::Job);
+    let r = wait_scan(&d, &id, |s| s == JobState::Paused || s.is_terminal());
+    assert_eq!(r.state, JobState::Paused, "{:?}", r.error);
+    let why = r.error.clone().unwrap();
+    assert_eq!(why.code, "disk_full", "{}", why.message);
+    assert!(why.message.contains("tile 2"), "{}", why.message);
+    let states: Vec<_> = d
+        .store
+        .scan_tiles(&id)
+        .unwrap()
+        .iter()
+        .map(|t| t.state)
+        .collect();
+    use crate::store::TileState::{Captured, Pending, Solved};
+    assert!(
+        states[..2].iter().all(|s| matches!(s, Captured | Solved))
+            && states[2..] == [Pending, Pending],
+        "{states:?}"
+    );
+    // Freed: it goes on by itself and ends with its mosaics.
+    freed.store(true, Ordering::SeqCst);
+    let r = wait_scan(&d, &id, JobState::is_terminal);
+    assert_eq!(r.state, JobState::Done, "{:?}", r.error);
+    let tiles = d.store.scan_tiles(&id).unwrap();
+    for t in &tiles {
+        assert_eq!((t.state, t.attempts), (Solved, 1), "{t:?}");
+    }
+    // Three runs (paused, paused, done), each homed before its first move.
+    let events = d.store.events_after(&id, 0, 1 << 40).unwrap();
+    let runs: Vec<usize> = events
+        .iter()
+        .enumerate()
+        .filter(|(_, e)| e.kind == "state" && e.data["state"] == "running")
+        .map(|(i, _)| i)
+        .collect();
+    assert_eq!(runs.len(), 3, "{runs:?}");
+    let from: Vec<&str> = events
+        .iter()
+        .filter(|e| e.kind == "state" && e.data["state"] == "queued")
+        .filter_map(|e| e.data["from"].as_str())
+        .collect();
+    assert_eq!(from, ["paused", "paused"], "how it was queued again");
+    for &run in &runs {
+        let next_stage = events[run..].iter().position(|e| e.kind == "stage");
+        let next_move = events[run..]
+            .iter()
+            .position(|e| e.kind == "tile" && e.data["state"] == "moving");
+        if let Some(m) = next_move {
+            assert!(next_stage.unwrap() < m, "homed before moving");
+        }
+    }
     d.shutting_down.store(true, Ordering::SeqCst);
     d.wake(Wake::Shutdown);
 }

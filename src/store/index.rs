@@ -366,9 +366,11 @@ impl Store {
     /// Move job `id` to state `to`, recording `error` (replacing any earlier one;
     /// `None` clears it), and append a `state` event `{state, from, error}`.
     ///
-    /// Allowed: `queued → running | cancelled`; `running → solving | failed |
-    /// cancelled | interrupted`; `solving → done | failed | cancelled |
-    /// interrupted`; `interrupted → queued`. Anything else is
+    /// Allowed: `queued → running | cancelled | paused`; `running → solving
+    /// | done | failed | cancelled | interrupted | paused`; `paused → queued
+    /// | failed | cancelled | interrupted` (a paused scan resumes through the
+    /// queue); `solving → done | failed | cancelled | interrupted`;
+    /// `interrupted → queued`. Anything else is
     /// [`StoreError::InvalidTransition`] and changes nothing. Entering
     /// `running` sets `started_at`, adds one to `attempts` and resets the
     /// progress; entering `done`, `failed` or `cancelled` sets `finished_at`.
@@ -741,7 +743,8 @@ impl Store {
                 Some(error),
                 Some(("partial_dir", json!(partial))),
             )?;
-            if requeue {
+            // A tile capture is taken again by its scan, never on its own.
+            if requeue && !is_tile_capture(tx, path, id)? {
                 transition_in(tx, path, id, JobState::Queued, None, None)
             } else {
                 Ok(job)
@@ -822,7 +825,12 @@ impl Store {
                     Some(("partial_dir", json!(partial))),
                 )?;
                 recovery.interrupted.push(job.id.clone());
-                if opts.requeue_interrupted {
+                let requeue = if job.kind == JobKind::Scan {
+                    opts.resume_scans
+                } else {
+                    opts.requeue_interrupted && !is_tile_capture(tx, path, &job.id)?
+                };
+                if requeue {
                     transition_in(tx, path, &job.id, JobState::Queued, None, None)?;
                     recovery.requeued.push(job.id.clone());
                 }
@@ -1042,6 +1050,16 @@ fn exists(conn: &Connection, path: &Path, id: &JobId) -> Result<bool> {
 
 /// The state change of [`Store::transition`] inside transaction `tx`; `extra`
 /// is one more field of the event's data.
+/// Whether job `id` is a tile of a scan (its journal names it).
+fn is_tile_capture(tx: &Tx<'_>, path: &Path, id: &JobId) -> Result<bool> {
+    tx.query_row(
+        "SELECT EXISTS (SELECT 1 FROM scan_tiles WHERE capture = ?1)",
+        [id.as_str()],
+        |r| r.get(0),
+    )
+    .db(path)
+}
+
 fn transition_in(
     tx: &Tx<'_>,
     path: &Path,

@@ -94,8 +94,10 @@ pub enum JobState {
     /// The daemon stopped while the job was running or solving; it can be
     /// requeued.
     Interrupted,
-    /// A scan waiting at a tile boundary: asked to, or stopped by a
-    /// suspender (a full disk, a stage alarm) until its cause clears.
+    /// A scan waiting at a tile boundary, off the rig thread (its devices
+    /// free for other jobs and the operator): asked to, or stopped by a
+    /// suspender (a full disk, a stage alarm) until its cause clears. The
+    /// job's `error` says why. Resuming queues it again.
     Paused,
 }
 
@@ -139,12 +141,12 @@ impl JobState {
         use JobState::*;
         matches!(
             (self, to),
-            (Queued, Running | Cancelled)
+            (Queued, Running | Cancelled | Paused)
                 | (
                     Running,
                     Solving | Done | Failed | Cancelled | Interrupted | Paused
                 )
-                | (Paused, Running | Failed | Cancelled | Interrupted)
+                | (Paused, Queued | Failed | Cancelled | Interrupted)
                 | (Solving, Done | Failed | Cancelled | Interrupted)
                 | (Interrupted, Queued)
         )
@@ -371,9 +373,13 @@ pub struct Event {
 /// Options of [`Store::open`].
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct OpenOptions {
-    /// Put jobs that the previous daemon left running back in the queue
-    /// (otherwise they stay `interrupted` until requeued).
+    /// Put captures and calibrations that the previous daemon left running
+    /// back in the queue (otherwise they stay `interrupted` until
+    /// requeued). A scan's tile capture never is on its own: its scan
+    /// takes the tile again when it resumes.
     pub requeue_interrupted: bool,
+    /// Put scans that the previous daemon left running back in the queue.
+    pub resume_scans: bool,
 }
 
 /// What [`Store::open`] did about jobs a previous daemon left unfinished.

@@ -17,6 +17,7 @@ fn open_requeue(dir: &Path) -> (Store, Recovery) {
         dir,
         OpenOptions {
             requeue_interrupted: true,
+            resume_scans: false,
         },
     )
     .unwrap()
@@ -151,13 +152,14 @@ fn exactly_the_allowed_transitions_work() {
     let allowed = [
         (Queued, Running),
         (Queued, Cancelled),
+        (Queued, Paused),
         (Running, Solving),
         (Running, Done),
         (Running, Failed),
         (Running, Cancelled),
         (Running, Interrupted),
         (Running, Paused),
-        (Paused, Running),
+        (Paused, Queued),
         (Paused, Failed),
         (Paused, Cancelled),
         (Paused, Interrupted),
