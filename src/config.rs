@@ -237,6 +237,12 @@ pub struct RigConfig {
     /// bring-up of a projector before the camera is there (needs the
     /// `dlp-usb` feature).
     pub mock_projector: String,
+    /// The simulated rig's stage: `mock` (the mock stage), or a real
+    /// stage's selector (`grbl:path=/dev/ttyACM0`, or the pty that
+    /// `lamina-grbl-sim` prints) whose read-back position moves the
+    /// simulated camera's window over the painting: the GRBL backend and a
+    /// controller (or its simulator) tried on the simulated painting.
+    pub mock_stage: String,
     /// `[rig.dlp]`: a DLPC350/DLPC900 projector's stored patterns and timing.
     pub dlp: DlpConfig,
 }
@@ -298,6 +304,7 @@ impl Default for RigConfig {
             reference: None,
             lease_timeout_s: 3600,
             mock_projector: "mock".into(),
+            mock_stage: "mock".into(),
             dlp: DlpConfig::default(),
         }
     }
@@ -412,6 +419,7 @@ impl Config {
                 .map_err(|e| anyhow::anyhow!("[rig] mock_faults: {e}"))?;
         }
         self.validate_mock_camera()?;
+        self.validate_mock_stage()?;
         self.validate_dlp()?;
         let c = &self.capture;
         c.validate()
@@ -508,6 +516,32 @@ impl Config {
     /// Whether the projector's TRIG_OUT_1 fires the camera.
     pub fn projector_paces_camera(&self) -> bool {
         self.rig.trigger.as_deref() == Some(TRIGGER_FROM_PROJECTOR)
+    }
+
+    /// `[rig] mock_stage`: `mock`, or a selector of a stage backend built
+    /// in, on a simulated rig.
+    fn validate_mock_stage(&self) -> Result<()> {
+        let stage = self.rig.mock_stage.as_str();
+        if stage == "mock" {
+            return Ok(());
+        }
+        if !self.rig.mock {
+            bail!(
+                "[rig] mock_stage applies to the simulated rig (mock = true); for a real rig set stage"
+            );
+        }
+        let sel: lamina_drivers::Selector = stage
+            .parse()
+            .map_err(|e| anyhow::anyhow!("[rig] mock_stage: {e}"))?;
+        if sel.backend != "grbl" {
+            bail!("[rig] mock_stage = '{stage}': expected mock, or a GRBL stage (grbl:path=…)");
+        }
+        if !cfg!(feature = "grbl") {
+            bail!(
+                "[rig] mock_stage = '{stage}' needs the GRBL backend: rebuild with `cargo build --release --features grbl`"
+            );
+        }
+        Ok(())
     }
 
     /// `[rig] mock_projector`, `trigger = "projector"` and `[rig.dlp]`.

@@ -68,7 +68,7 @@ enum Command {
     Capture(cmd::capture::Args),
     /// Calibrate the rig of a running daemon (align, field, response, drift) or list calibrations.
     Calibrate(cmd::calibrate::Args),
-    /// Unattended scans of a region on the XY stage: `plan` prints the tile grid of a region.
+    /// Unattended scans of a region on the XY stage: `plan` prints a region's tile grid; `start`, `status`, `pause`, `resume`, `cancel` drive a running daemon's scans.
     Scan(cmd::scan::Args),
     /// List the devices every compiled-in backend sees, and what cannot be opened and why.
     Devices(cmd::devices::Args),

@@ -8,8 +8,11 @@
 //!
 //! Two compositions for bring-up and tests live here too: the aravis
 //! camera backend against Aravis's fake GigE Vision camera rendering the
-//! scene (`mock_camera = "aravis-fake"`), and a real DLP projector mirrored
-//! into the simulation (`mock_projector = "dlpc350"`).
+//! scene (`mock_camera = "aravis-fake"`), a real DLP projector mirrored
+//! into the simulation (`mock_projector = "dlpc350"`), and a real stage
+//! (the GRBL backend, against a controller or `lamina-grbl-sim`) carrying
+//! the simulated camera's window over the painting (`mock_stage =
+//! "grbl:path=…"`).
 
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -92,7 +95,20 @@ pub fn over(
         mm_per_px: sim.scene().mm_per_px(),
         ..Backends::default()
     };
-    b.stages.push(Box::new(mock.clone()));
+    if config.rig.mock_stage == "mock" {
+        b.stages.push(Box::new(mock.clone()));
+    } else {
+        let sel: Selector = config
+            .rig
+            .mock_stage
+            .parse()
+            .map_err(|e| anyhow::anyhow!("[rig] mock_stage: {e}"))?;
+        b.stages.push(Box::new(WindowedStageFactory {
+            real: crate::devices::Backends::built_in(),
+            selector: sel,
+            window: sim.window(),
+        }));
+    }
     b.triggers.push(Box::new(mock.clone()));
     b.references.push(Box::new(mock.clone()));
     if config.rig.mock_projector != "mock" {
@@ -125,6 +141,75 @@ pub fn over(
         b.cameras.push(Box::new(mock));
     }
     Ok(b)
+}
+
+/// The `mock` stage of a simulated rig whose stage is real
+/// (`[rig] mock_stage`): it opens the real one and moves the simulated
+/// camera's window to where the real stage reports it arrived.
+struct WindowedStageFactory {
+    real: Backends,
+    selector: Selector,
+    window: lamina_mock_hw::WindowHandle,
+}
+
+impl lamina_drivers::StageFactory for WindowedStageFactory {
+    fn backend(&self) -> &'static str {
+        SELECTOR
+    }
+    fn list(&self) -> lamina_drivers::Result<Vec<DeviceInfo>> {
+        Ok(vec![lamina_mock_hw::info(DeviceRole::Stage)])
+    }
+    fn open(&self, _selector: &Selector) -> lamina_drivers::Result<Box<dyn lamina_drivers::Stage>> {
+        let inner = self.real.open_stage(&self.selector)?;
+        Ok(Box::new(WindowedStage {
+            inner,
+            window: self.window.clone(),
+        }))
+    }
+}
+
+/// A real stage over the simulated painting: each position it reports
+/// after homing or a move is where the simulated camera looks (the
+/// stage's frame is the painting's, in mm).
+struct WindowedStage {
+    inner: Box<dyn lamina_drivers::Stage>,
+    window: lamina_mock_hw::WindowHandle,
+}
+
+impl WindowedStage {
+    fn arrived(&self, p: lamina_drivers::Position) -> lamina_drivers::Position {
+        self.window.set_position_mm(p.xy_mm);
+        p
+    }
+}
+
+impl lamina_drivers::Stage for WindowedStage {
+    fn info(&self) -> DeviceInfo {
+        self.inner.info()
+    }
+    fn home(&mut self) -> lamina_drivers::Result<lamina_drivers::Position> {
+        let p = self.inner.home()?;
+        Ok(self.arrived(p))
+    }
+    fn move_to(&mut self, xy_mm: [f64; 2]) -> lamina_drivers::Result<lamina_drivers::Position> {
+        let p = self.inner.move_to(xy_mm)?;
+        Ok(self.arrived(p))
+    }
+    fn position(&mut self) -> lamina_drivers::Result<lamina_drivers::Position> {
+        self.inner.position()
+    }
+    fn status(&mut self) -> lamina_drivers::Result<lamina_drivers::StageStatus> {
+        self.inner.status()
+    }
+    fn stop(&mut self) -> lamina_drivers::Result<()> {
+        self.inner.stop()
+    }
+    fn unlock(&mut self) -> lamina_drivers::Result<()> {
+        self.inner.unlock()
+    }
+    fn limits(&self) -> Option<lamina_drivers::StageLimits> {
+        self.inner.limits()
+    }
 }
 
 /// A factory that holds one opened device hands it out once.

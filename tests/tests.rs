@@ -18,3 +18,4 @@ mod dlp_replay;
 mod hardware;
 mod hostile;
 mod scan;
+mod scan_cli;

@@ -148,9 +148,7 @@ pub fn run(args: Args) -> Result<()> {
     if let Some(t) = &token {
         req = req.bearer_auth(t);
     }
-    let resp = req.send().with_context(|| {
-        format!("cannot reach the daemon at {base} (is `lamina serve` running?)")
-    })?;
+    let resp = send(req)?;
     if !resp.status().is_success() {
         return Err(api_error(resp));
     }
@@ -198,12 +196,39 @@ pub fn run(args: Args) -> Result<()> {
     Ok(())
 }
 
-fn get_json(client: &reqwest::blocking::Client, url: &str, token: Option<&str>) -> Result<Value> {
+/// Sends a request to the daemon. A connection that cannot be made says
+/// so, with where and how to start a daemon, in one line.
+pub(crate) fn send(req: reqwest::blocking::RequestBuilder) -> Result<reqwest::blocking::Response> {
+    req.send().map_err(|e| {
+        if !e.is_connect() {
+            return anyhow::Error::new(e);
+        }
+        let at = e
+            .url()
+            .map(|u| u.origin().ascii_serialization())
+            .unwrap_or_default();
+        let mut cause: &dyn std::error::Error = &e;
+        while let Some(s) = cause.source() {
+            cause = s;
+        }
+        anyhow::anyhow!(
+            "cannot reach the daemon at {at} ({cause}): is it running? Start one with \
+             `lamina serve`, or `lamina serve --mock` for the simulated rig"
+        )
+    })
+}
+
+/// `GET url` as JSON (an error answer is the error).
+pub(crate) fn get_json(
+    client: &reqwest::blocking::Client,
+    url: &str,
+    token: Option<&str>,
+) -> Result<Value> {
     let mut req = client.get(url).timeout(Duration::from_secs(30));
     if let Some(t) = token {
         req = req.bearer_auth(t);
     }
-    let resp = req.send().with_context(|| format!("GET {url}"))?;
+    let resp = send(req)?;
     if !resp.status().is_success() {
         return Err(api_error(resp));
     }
@@ -220,10 +245,43 @@ fn follow(
     quiet: bool,
 ) -> Result<String> {
     let bar = crate::progress::counter_bar(quiet, 0, "capture");
+    let status_url = format!("{base}/api/v1/captures/{id}");
+    let state = follow_sse(
+        client,
+        &format!("{status_url}/events"),
+        token,
+        |event, data| Ok(handle(&bar, event, data)),
+        || {
+            // The stream ended without a final state: check, then resume.
+            let status = get_json(client, &status_url, token)?;
+            let state = status["state"].as_str().unwrap_or("");
+            Ok(is_final(state).then(|| state.to_string()))
+        },
+    );
+    bar.finish_and_clear();
+    state
+}
+
+/// A state a job never leaves by itself.
+pub(crate) fn is_final(state: &str) -> bool {
+    matches!(state, "done" | "failed" | "cancelled" | "interrupted")
+}
+
+/// Reads the SSE stream at `url`, handing each event to `on_event(kind,
+/// data)` until it returns a state; reconnects with `Last-Event-ID` if the
+/// connection drops, and when a stream ends without one asks `ended()`
+/// whether to stop (with a state) or to reconnect.
+pub(crate) fn follow_sse(
+    client: &reqwest::blocking::Client,
+    url: &str,
+    token: Option<&str>,
+    mut on_event: impl FnMut(&str, &str) -> Result<Option<String>>,
+    mut ended: impl FnMut() -> Result<Option<String>>,
+) -> Result<String> {
     let mut last_id: Option<String> = None;
     let mut failures = 0;
     loop {
-        let mut req = client.get(format!("{base}/api/v1/captures/{id}/events"));
+        let mut req = client.get(url);
         if let Some(t) = token {
             req = req.bearer_auth(t);
         }
@@ -245,8 +303,7 @@ fn follow(
         for line in BufReader::new(resp).lines() {
             let Ok(line) = line else { break };
             if line.is_empty() {
-                if let Some(state) = handle(&bar, &event, &data) {
-                    bar.finish_and_clear();
+                if let Some(state) = on_event(&event, &data)? {
                     return Ok(state);
                 }
                 event.clear();
@@ -259,14 +316,7 @@ fn follow(
                 data.push_str(v.trim_start());
             }
         }
-        // The stream ended without a final state: check, then resume.
-        let status = get_json(client, &format!("{base}/api/v1/captures/{id}"), token)?;
-        let state = status["state"].as_str().unwrap_or("").to_string();
-        if matches!(
-            state.as_str(),
-            "done" | "failed" | "cancelled" | "interrupted"
-        ) {
-            bar.finish_and_clear();
+        if let Some(state) = ended()? {
             return Ok(state);
         }
     }
@@ -289,7 +339,7 @@ fn handle(bar: &indicatif::ProgressBar, event: &str, data: &str) -> Option<Strin
         }
         "state" => {
             let s = v["state"].as_str().unwrap_or("").to_string();
-            if matches!(s.as_str(), "done" | "failed" | "cancelled" | "interrupted") {
+            if is_final(&s) {
                 return Some(s);
             }
             bar.set_message(s);

@@ -298,7 +298,8 @@ pub(super) fn run(
         }
         daemon.heartbeat.beat();
         // Before the scan's first tile, then every `drift_every` tiles.
-        let drift_check = drift_every > 0 && (done == 0 || taken_now % drift_every as usize == 0);
+        let drift_check =
+            drift_every > 0 && (done == 0 || taken_now.is_multiple_of(drift_every as usize));
         let capture_request = tile_request(&request, depths.as_deref(), drift_check);
         if let Some(why) = pause_before(daemon, id, tile.index, &capture_request) {
             return Err(Stop::Paused(why));
