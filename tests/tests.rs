@@ -19,3 +19,5 @@ mod hardware;
 mod hostile;
 mod scan;
 mod scan_cli;
+#[cfg(feature = "grbl")]
+mod scan_grbl;

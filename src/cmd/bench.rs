@@ -49,13 +49,14 @@ use serde_json::json;
 use crate::cache::DiskRatioStore;
 
 /// The case names `--only` accepts.
-const CASES: [&str; 6] = [
+const CASES: [&str; 7] = [
     "lasso",
     "solve-hfi",
     "solve-model",
     "select-model",
     "ratio",
     "capture",
+    "scan",
 ];
 
 /// Arguments of `lamina bench`.
@@ -67,9 +68,11 @@ pub struct Args {
     /// Smaller large cases (N = 256).
     #[arg(long)]
     pub quick: bool,
-    /// Run one case only: lasso, solve-hfi, solve-model, select-model, ratio or
+    /// Run one case only: lasso, solve-hfi, solve-model, select-model, ratio,
     /// capture (the daemon: capture overhead on the mock rig, with and without
-    /// 200 HTTP clients, and last-frame-to-slices latency).
+    /// 200 HTTP clients, and last-frame-to-slices latency), capture-followers,
+    /// or scan (a 3 × 3 scan of the simulated painting: tiles per hour, the
+    /// rig's idle fraction, the ETA's error).
     #[arg(long, value_name = "NAME")]
     pub only: Option<String>,
     /// Print one JSON object instead of a table.
@@ -187,6 +190,11 @@ pub fn run(args: Args) -> Result<()> {
         name: "capture-followers",
         case: "capture",
         size: 256,
+    });
+    jobs.push(Job {
+        name: "scan",
+        case: "scan",
+        size: lamina_mock_hw::BUILTIN_SIZE as usize,
     });
     jobs.retain(|j| args.only.as_deref().is_none_or(|o| o == j.case));
 
@@ -369,6 +377,13 @@ fn run_child(job: &str, n: usize) -> Result<Vec<Row>> {
         "capture-overhead" => Ok(capture_rows(super::bench_capture::overhead()?)),
         "capture-latency" => Ok(capture_rows(super::bench_capture::latency(n)?)),
         "capture-followers" => Ok(capture_rows(super::bench_capture::followers(n as u32)?)),
+        "scan" => Ok(capture_rows(super::bench_scan::scan()?)
+            .into_iter()
+            .map(|r| Row {
+                case: "scan".into(),
+                ..r
+            })
+            .collect()),
         other => bail!("unknown benchmark job '{other}'"),
     }
 }

@@ -3,6 +3,7 @@
 
 pub mod bench;
 pub mod bench_capture;
+pub mod bench_scan;
 pub mod calibrate;
 pub mod capture;
 pub mod config;

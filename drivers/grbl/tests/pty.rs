@@ -387,3 +387,24 @@ fn the_simulator_binary_serves_a_controller_and_its_faults() {
         .unwrap();
     assert_eq!(status.code(), Some(2));
 }
+
+/// The daemon dies while the controller is hung mid-move (a crash at 3
+/// a.m.): the next opening resets it, and the new daemon homes and moves
+/// as if nothing happened.
+#[test]
+fn a_controller_hung_when_its_daemon_died_works_after_the_next_opening() {
+    let sim = spawn(fast(vec![Fault::MuteAtMove(2)]));
+    let mut stage = open_homed(&sim);
+    stage.move_to([10.0, 10.0]).unwrap();
+    let e = stage.move_to([20.0, 10.0]).unwrap_err();
+    assert_eq!(e.code(), "device_timeout", "{e}");
+    drop(stage);
+    let mut stage = open_homed(&sim);
+    for target in [[20.0, 10.0], [30.0, 10.0], [30.0, 20.0]] {
+        let p = stage.move_to(target).unwrap();
+        assert!(
+            (p.xy_mm[0] - target[0]).abs() < 0.01 && (p.xy_mm[1] - target[1]).abs() < 0.01,
+            "{p:?}"
+        );
+    }
+}

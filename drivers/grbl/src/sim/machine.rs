@@ -252,6 +252,9 @@ pub struct SimSnapshot {
     pub critical: bool,
     /// Whether it is booting (deaf).
     pub booting: bool,
+    /// Whether it hangs (a `mute` fault struck): it answers nothing until
+    /// the port is opened again.
+    pub muted: bool,
     /// Motion commands accepted so far.
     pub moves: u32,
     /// Successful homing cycles.
@@ -379,6 +382,7 @@ impl SimulatedGrbl {
             carriage_mm: [0, 1, 2].map(|i| reported[i] + self.offset[i]),
             critical: self.critical,
             booting: self.booting(),
+            muted: self.mute,
             moves: self.moves,
             homed: self.homed,
             resets: self.resets,

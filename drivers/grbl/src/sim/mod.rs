@@ -202,6 +202,31 @@ impl GrblSimulator {
         st.machine.snapshot()
     }
 
+    /// Waits until the controller's state satisfies `done` (checked as
+    /// simulated time passes, at least every 5 ms), at most `timeout`;
+    /// whether it did. For a test that must act while the controller is
+    /// in some state (e.g. hung mid-move, to kill its daemon then).
+    pub fn wait_until(&self, timeout: Duration, done: impl Fn(&SimSnapshot) -> bool) -> bool {
+        let (_, cond) = &*self.shared;
+        let deadline = Instant::now() + timeout;
+        let mut st = self.lock();
+        loop {
+            let now = st.now();
+            st.machine.advance(now);
+            if done(&st.machine.snapshot()) {
+                return true;
+            }
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return false;
+            }
+            st = cond
+                .wait_timeout(st, left.min(Duration::from_millis(5)))
+                .unwrap_or_else(|p| p.into_inner())
+                .0;
+        }
+    }
+
     /// Everything the controller received, in order.
     pub fn received(&self) -> Vec<Received> {
         self.lock().machine.received().to_vec()
