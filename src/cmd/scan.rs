@@ -109,15 +109,12 @@ pub struct StartArgs {
     #[arg(long)]
     pub label: Option<String>,
     /// Depths every tile is solved at, e.g. `5,15`, or `auto` (the default:
-    /// selected on the first tiles, then the same for every tile).
+    /// selected on the first tile, then the same for every tile).
     #[arg(long)]
     pub depths: Option<String>,
     /// Also stitch the relative thickness map.
     #[arg(long)]
     pub thickness: bool,
-    /// Tiles the depths are selected on when not given (default: 1).
-    #[arg(long, value_name = "N")]
-    pub select_tiles: Option<u32>,
     /// Follow the scan to its end with a bar of tiles.
     #[arg(long)]
     pub wait: bool,
@@ -357,7 +354,7 @@ fn start_body(a: &StartArgs) -> Result<Value> {
             depths: Some(d),
             ..SolveRequest::default()
         }),
-        select_tiles: a.select_tiles,
+        select_tiles: None,
         thickness: a.thickness.then_some(true),
     };
     Ok(serde_json::to_value(&request)?)
