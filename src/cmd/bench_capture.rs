@@ -54,11 +54,8 @@ fn start(size: u32) -> Result<Running> {
     let mut config = Config::default();
     config.rig.mock = true;
     config.capture.exposure_us = 10_000;
-    let (store, _) = Store::open(
-        dir.path(),
-        OpenOptions::default(),
-    )
-    .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let (store, _) =
+        Store::open(dir.path(), OpenOptions::default()).map_err(|e| anyhow::anyhow!("{e}"))?;
     let sim = lamina_mock_hw::MockRig::new(scene, Vec::new())?;
     let rig = crate::rig::open_with(&config, &crate::simulated::over(sim, &config, &[])?)?;
     let (daemon, wake) = Daemon::new(
