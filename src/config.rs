@@ -62,6 +62,15 @@ pub struct ScanConfig {
     /// left `interrupted`, as `POST …/resume` would: for an unattended
     /// restart by systemd. `false`: they wait for the operator.
     pub resume_scans: bool,
+    /// When a scan runs again (after a crash, a power cut or a pause) with
+    /// tiles left, the stage first returns to the last captured tile and
+    /// one pitch is taken there again; its frames are compared with the
+    /// tile's stored ones by phase correlation. `false`: no check.
+    pub return_check: bool,
+    /// The largest shift between them, camera px, that still counts as
+    /// back in place; over it (or no correlation) the scan pauses
+    /// (`scan_position_lost`): the stage lost steps, or the painting moved.
+    pub return_tolerance_px: f64,
 }
 
 impl Default for ScanConfig {
@@ -73,6 +82,8 @@ impl Default for ScanConfig {
             drift_check_every: 0,
             resume_when_clear: true,
             resume_scans: false,
+            return_check: true,
+            return_tolerance_px: 1.0,
         }
     }
 }
@@ -241,7 +252,9 @@ pub struct RigConfig {
     /// stage's selector (`grbl:path=/dev/ttyACM0`, or the pty that
     /// `lamina-grbl-sim` prints) whose read-back position moves the
     /// simulated camera's window over the painting: the GRBL backend and a
-    /// controller (or its simulator) tried on the simulated painting.
+    /// controller (or its simulator) tried on the simulated painting; or
+    /// `none`: a simulated rig without a stage (scans are refused with
+    /// `stage_required`, as on a real rig without one).
     pub mock_stage: String,
     /// `[rig.dlp]`: a DLPC350/DLPC900 projector's stored patterns and timing.
     pub dlp: DlpConfig,
@@ -312,6 +325,9 @@ impl Default for RigConfig {
 
 /// The largest `[server] max_connections`.
 pub const MAX_CONNECTIONS_LIMIT: usize = 16_384;
+
+/// `[rig] mock_stage` of a simulated rig without a stage.
+pub const NO_STAGE: &str = "none";
 
 /// The values of `[rig] mock_camera`.
 pub const MOCK_CAMERAS: [&str; 2] = ["mock", "aravis-fake"];
@@ -392,6 +408,10 @@ impl Config {
             && !(s.is_finite() && s > 0.0 && s <= 100.0)
         {
             bail!("[scan] mm_per_px must be in (0, 100] mm per projector pixel");
+        }
+        let tolerance = self.scan.return_tolerance_px;
+        if !(tolerance.is_finite() && tolerance > 0.0 && tolerance <= 100.0) {
+            bail!("[scan] return_tolerance_px must be in (0, 100] camera px");
         }
         if self.scan.max_tiles == 0 {
             bail!("[scan] max_tiles must be at least 1");
@@ -522,7 +542,7 @@ impl Config {
     /// in, on a simulated rig.
     fn validate_mock_stage(&self) -> Result<()> {
         let stage = self.rig.mock_stage.as_str();
-        if stage == "mock" {
+        if stage == "mock" || stage == NO_STAGE {
             return Ok(());
         }
         if !self.rig.mock {
@@ -534,7 +554,9 @@ impl Config {
             .parse()
             .map_err(|e| anyhow::anyhow!("[rig] mock_stage: {e}"))?;
         if sel.backend != "grbl" {
-            bail!("[rig] mock_stage = '{stage}': expected mock, or a GRBL stage (grbl:path=…)");
+            bail!(
+                "[rig] mock_stage = '{stage}': expected mock, none, or a GRBL stage (grbl:path=…)"
+            );
         }
         if !cfg!(feature = "grbl") {
             bail!(

@@ -75,6 +75,7 @@ pub fn open(config: &Config) -> Result<Rig> {
 /// Opens the devices `[rig]` names from `backends`.
 pub fn open_with(config: &Config, backends: &Backends) -> Result<Rig> {
     // The simulated rig's devices need no selectors: each role is `mock`.
+    use crate::config::NO_STAGE;
     let or_mock = |s: &Option<String>| {
         s.clone().or_else(|| {
             config
@@ -123,8 +124,14 @@ pub fn open_with(config: &Config, backends: &Backends) -> Result<Rig> {
         ),
         None => None,
     };
-    // The simulated rig has its stage (a scan runs with no config).
-    let stage = match selector("stage", &or_mock(&config.rig.stage))? {
+    // The simulated rig has its stage (a scan runs with no config), unless
+    // `mock_stage = "none"` (a rig without one, as scans meet it).
+    let stage_selector = if config.rig.mock && config.rig.mock_stage == NO_STAGE {
+        None
+    } else {
+        or_mock(&config.rig.stage)
+    };
+    let stage = match selector("stage", &stage_selector)? {
         Some(sel) => Some(
             backends
                 .open_stage(&sel)

@@ -95,7 +95,9 @@ pub fn over(
         mm_per_px: sim.scene().mm_per_px(),
         ..Backends::default()
     };
-    if config.rig.mock_stage == "mock" {
+    if config.rig.mock_stage == crate::config::NO_STAGE {
+        // No stage: `rig::open` asks for none.
+    } else if config.rig.mock_stage == "mock" {
         b.stages.push(Box::new(mock.clone()));
     } else {
         let sel: Selector = config
@@ -532,7 +534,13 @@ mod tests {
         named.sort();
         assert_eq!(
             named,
-            ["cmd/bench_capture.rs", "config.rs", "simulated.rs"],
+            [
+                "cmd/bench.rs",
+                "cmd/bench_capture.rs",
+                "cmd/bench_scan.rs",
+                "config.rs",
+                "simulated.rs"
+            ],
             "the daemon drives the simulated rig through the factories only"
         );
     }

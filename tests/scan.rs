@@ -252,3 +252,46 @@ fn a_scan_killed_mid_tile_resumes_and_takes_every_tile_once() {
     let mosaics = served.get_json(&format!("/api/v1/scans/{id}/mosaics"));
     assert_eq!(mosaics.as_array().unwrap().len(), 2, "{mosaics}");
 }
+
+/// A rig without a stage (`mock_stage = "none"`) refuses scans with
+/// `409 stage_required` before anything is stored, and says so when asked
+/// to home a stage it has not got.
+#[test]
+fn a_rig_without_a_stage_refuses_scans() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = tmp.path().join("lamina.toml");
+    std::fs::write(&config, "[rig]\nmock = true\nmock_stage = \"none\"\n").unwrap();
+    let served =
+        Served::start_with_config(&tmp.path().join("cache"), &tmp.path().join("data"), &config);
+    let devices = served.get_json("/api/v1/devices");
+    assert!(
+        devices["devices"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|d| d["role"] != "stage"),
+        "{devices}"
+    );
+    let token = served.token.clone();
+    let (code, v) = served.post_raw(
+        "/api/v1/scans",
+        r#"{"region_mm": {"x": [2, 8], "y": [2, 8]}}"#,
+        Some(&token),
+    );
+    assert_eq!(
+        (code, v["error"].as_str()),
+        (409, Some("stage_required")),
+        "{v}"
+    );
+    assert!(
+        v["message"].as_str().unwrap().contains("[rig] stage"),
+        "{v}"
+    );
+    let (code, v) = served.post_raw("/api/v1/stage/home", "{}", Some(&token));
+    assert_eq!(
+        (code, v["error"].as_str()),
+        (409, Some("stage_required")),
+        "{v}"
+    );
+    assert_eq!(served.get_json("/api/v1/jobs")["total"], 0);
+}

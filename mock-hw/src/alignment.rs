@@ -179,6 +179,13 @@ impl Alignment {
     /// What the camera sees of `radiance` (on the projector grid) with
     /// `drift`: a plane at the camera's size (see the module docs).
     pub fn camera_view(&self, radiance: &Plane, drift: [f64; 2]) -> Plane {
+        self.camera_view_moved(radiance, drift, [0.0, 0.0])
+    }
+
+    /// [`camera_view`](Self::camera_view) of a camera knocked by `moved`
+    /// camera px (the `shift` fault): camera pixel `c` sees what pixel
+    /// `c − moved` sees in place, so the image content moves by `moved`.
+    pub fn camera_view_moved(&self, radiance: &Plane, drift: [f64; 2], moved: [f64; 2]) -> Plane {
         let projector = (radiance.width as u32, radiance.height as u32);
         let (cw, ch) = self.camera_size(projector);
         let (cw, ch) = (cw as usize, ch as usize);
@@ -188,8 +195,8 @@ impl Alignment {
             .enumerate()
             .for_each(|(y, row)| {
                 for (x, v) in row.iter_mut().enumerate() {
-                    let p =
-                        self.camera_to_projector(projector, x as f64 + 0.5, y as f64 + 0.5, drift);
+                    let (cx, cy) = (x as f64 + 0.5 - moved[0], y as f64 + 0.5 - moved[1]);
+                    let p = self.camera_to_projector(projector, cx, cy, drift);
                     *v = sample_zero_outside(radiance, p[0] - 0.5, p[1] - 0.5);
                 }
             });
@@ -262,5 +269,32 @@ mod tests {
         // At the corner |d| = 1: the offset from the centre shrinks by 10 %.
         assert!((corner[0] - (53.0 + 50.0 * 0.9)).abs() < 1e-9, "{corner:?}");
         assert!(Alignment { k1: 1.0, ..a }.validate().is_err());
+    }
+
+    #[test]
+    fn a_moved_camera_sees_the_content_moved_by_whole_pixels() {
+        let img = Plane::from_fn(16, 8, |x, y| (1 + x + 100 * y) as f32);
+        for (a, aligned) in [
+            (Alignment::default(), true),
+            (
+                Alignment {
+                    shift_px: [1.0, -2.0],
+                    ..Alignment::default()
+                },
+                false,
+            ),
+        ] {
+            let base = a.camera_view(&img, [0.0, 0.0]);
+            let moved = a.camera_view_moved(&img, [0.0, 0.0], [3.0, 0.0]);
+            for y in 0..8 {
+                for x in 3..16 {
+                    assert_eq!(moved.get(x, y), base.get(x - 3, y), "({x}, {y})");
+                }
+                // Uncovered: beyond the projector's edge.
+                if aligned {
+                    assert!((0..3).all(|x| moved.get(x, y) == 0.0), "row {y}");
+                }
+            }
+        }
     }
 }

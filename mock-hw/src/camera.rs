@@ -64,9 +64,7 @@ impl MockCamera {
         let model = &self.shared.scene.camera;
         let pixels = match prepared {
             Some((id, px)) if id == p.frame_id => px,
-            _ => self
-                .shared
-                .sensor_frame(&p.image, p.drift, p.exposure_us, p.gain, p.frame_id),
+            _ => self.shared.sensor_frame(&p),
         };
         let frame = Frame {
             pixels,
@@ -232,13 +230,15 @@ impl Camera for MockCamera {
                     drop(st);
                     return Ok(self.frame(p, prepared));
                 }
-                let p = &st.camera.queue[i];
-                if prepared.as_ref().is_none_or(|(id, _)| *id != p.frame_id) {
-                    let (image, exposure, gain, id, drift) =
-                        (p.image.clone(), p.exposure_us, p.gain, p.frame_id, p.drift);
+                let id = st.camera.queue[i].frame_id;
+                if prepared
+                    .as_ref()
+                    .is_none_or(|(prepared, _)| *prepared != id)
+                {
+                    // A copy (the image is shared), rendered off the lock.
+                    let p = st.camera.queue[i].clone();
                     drop(st);
-                    let px = self.shared.sensor_frame(&image, drift, exposure, gain, id);
-                    prepared = Some((id, px));
+                    prepared = Some((id, self.shared.sensor_frame(&p)));
                     st = self.shared.lock();
                     continue;
                 }

@@ -42,21 +42,39 @@ pub enum FaultKind {
     IgnoreTrigger,
     /// `slow`: from that exposure on, readout takes 20× longer. Persists.
     Slow,
+    /// `shift`: from that exposure on, the camera sees everything displaced
+    /// by [`FaultKind::SHIFT_PX`] camera px in +x (the image content moves
+    /// right), as if the camera had been knocked relative to the projector
+    /// after the rig was aligned: camera pixel `(x, y)` sees what pixel
+    /// `(x − SHIFT_PX, y)` saw before, and the columns the shift uncovers
+    /// see beyond the projector's field (dark). Counters, timing and the
+    /// other faults are unaffected. Persists, also across re-opening the
+    /// camera; [`MockRig::camera_to_projector`](crate::MockRig::camera_to_projector)
+    /// (the ground truth) includes it once it has fired.
+    Shift,
 }
 
 impl FaultKind {
     /// Every kind, in the order of the help text.
-    pub const ALL: [FaultKind; 6] = [
+    pub const ALL: [FaultKind; 7] = [
         FaultKind::Drop,
         FaultKind::Stale,
         FaultKind::Timeout,
         FaultKind::Disconnect,
         FaultKind::IgnoreTrigger,
         FaultKind::Slow,
+        FaultKind::Shift,
     ];
 
     /// Readout slow-down factor of [`FaultKind::Slow`].
     pub const SLOW_FACTOR: u64 = 20;
+
+    /// How far [`FaultKind::Shift`] moves the camera's image, camera px in
+    /// +x. On a camera of the projector's size that is ten times the
+    /// default drift threshold (0.3 projector px), and inside the range the
+    /// drift check measures exactly (a quarter of its default 16 px phase
+    /// period).
+    pub const SHIFT_PX: f64 = 3.0;
 
     /// The CLI name (`drop`, `ignore-trigger`, …).
     pub fn name(&self) -> &'static str {
@@ -67,12 +85,16 @@ impl FaultKind {
             FaultKind::Disconnect => "disconnect",
             FaultKind::IgnoreTrigger => "ignore-trigger",
             FaultKind::Slow => "slow",
+            FaultKind::Shift => "shift",
         }
     }
 
     /// Whether the fault stays in force after the exposure it fires at.
     pub fn persists(&self) -> bool {
-        matches!(self, FaultKind::Disconnect | FaultKind::Slow)
+        matches!(
+            self,
+            FaultKind::Disconnect | FaultKind::Slow | FaultKind::Shift
+        )
     }
 
     /// Comma-separated list of the kind names, for help texts.
@@ -223,7 +245,7 @@ mod tests {
             assert!(msg.contains(reason), "{input}: {msg}");
             assert!(msg.contains(&format!("'{input}'")), "{msg}");
             assert!(
-                msg.contains("drop, stale, timeout, disconnect, ignore-trigger, slow"),
+                msg.contains("drop, stale, timeout, disconnect, ignore-trigger, slow, shift"),
                 "{msg}"
             );
         }
@@ -236,6 +258,8 @@ mod tests {
         assert!(!d.applies_at(2) && d.applies_at(3) && d.applies_at(9));
         let s = Fault::new(FaultKind::Stale, 3);
         assert!(!s.applies_at(2) && s.applies_at(3) && !s.applies_at(4));
+        let b = Fault::new(FaultKind::Shift, 3);
+        assert!(!b.applies_at(2) && b.applies_at(3) && b.applies_at(9));
     }
 
     #[test]

@@ -8,8 +8,9 @@
 //! `ForwardModel`), through a sensor model ([`CameraModel`]: full well, shot
 //! and read noise, 12-bit ADC), with device timing ([`Timing`]) and injected
 //! faults ([`Fault`]: dropped, stale, late frames, disconnects, ignored
-//! triggers, slow readout). [`MockFactory`] is the `mock` backend of all five
-//! roles (with the white [`MockReference`] target); [`MockConfig`] is how a configuration asks for a rig.
+//! triggers, slow readout, a camera knocked out of alignment).
+//! [`MockFactory`] is the `mock` backend of all five roles (with the white
+//! [`MockReference`] target); [`MockConfig`] is how a configuration asks for a rig.
 //!
 //! A scene is either one field of view, or a [`Painting`] larger than it:
 //! then the layers are the whole painting, the camera sees the window under

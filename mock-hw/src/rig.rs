@@ -110,6 +110,7 @@ impl MockRig {
                 sensor_free_ns: 0,
                 disconnected: false,
                 slow: false,
+                shifted: false,
             },
             stage,
             pulses: 0,
@@ -272,14 +273,22 @@ impl MockRig {
             .drift_at(st.clock.now_ns(), st.injected_drift)
     }
 
+    /// How far a [`shift`](crate::FaultKind::Shift) fault has knocked the
+    /// camera so far, camera px (`[0, 0]` before it fires).
+    pub fn camera_moved(&self) -> [f64; 2] {
+        self.shared.lock().camera.moved()
+    }
+
     /// The ground-truth mapping now: the projector coordinate camera
-    /// coordinate `(x, y)` sees (pixel centres at `i + 0.5`).
+    /// coordinate `(x, y)` sees (pixel centres at `i + 0.5`), knocked
+    /// camera included.
     pub fn camera_to_projector(&self, x: f64, y: f64) -> [f64; 2] {
         let drift = self.drift_now();
+        let moved = self.camera_moved();
         let scene = &self.shared.scene;
         scene
             .alignment
-            .camera_to_projector(scene.size(), x, y, drift)
+            .camera_to_projector(scene.size(), x - moved[0], y - moved[1], drift)
     }
 
     /// The noiseless radiance at the camera under `pattern`, at the window

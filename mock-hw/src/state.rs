@@ -49,23 +49,23 @@ impl Shared {
         self.state.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    /// The counts of one exposure of `image` (radiance on the projector
-    /// grid): seen through the camera's alignment with `drift` (camera
-    /// resolution), then through the sensor model.
-    pub(crate) fn sensor_frame(
-        &self,
-        image: &Plane,
-        drift: [f64; 2],
-        exposure_us: u32,
-        gain: f64,
-        frame_id: u64,
-    ) -> Vec<u16> {
+    /// The counts of one exposure `p` (its radiance on the projector
+    /// grid): seen through the camera's alignment with the exposure's drift
+    /// and knock (camera resolution), then through the sensor model.
+    pub(crate) fn sensor_frame(&self, p: &Pending) -> Vec<u16> {
         let scene = &self.scene;
-        if scene.alignment.is_identity(scene.size()) && drift == [0.0, 0.0] {
-            return scene.camera.expose(image, exposure_us, gain, frame_id);
-        }
-        let view = scene.alignment.camera_view(image, drift);
-        scene.camera.expose(&view, exposure_us, gain, frame_id)
+        let (image, drift, moved) = (&*p.image, p.drift, p.moved);
+        let view;
+        let seen = if scene.alignment.is_identity(scene.size())
+            && drift == [0.0, 0.0]
+            && moved == [0.0, 0.0]
+        {
+            image
+        } else {
+            view = scene.alignment.camera_view_moved(image, drift, moved);
+            &view
+        };
+        scene.camera.expose(seen, p.exposure_us, p.gain, p.frame_id)
     }
 }
 
@@ -109,7 +109,7 @@ pub(crate) struct Latched {
 }
 
 /// One exposure waiting in the camera's output queue.
-#[derive(Debug)]
+#[derive(Clone, Debug)]
 pub(crate) struct Pending {
     pub(crate) frame_id: u64,
     pub(crate) start_ns: u64,
@@ -119,6 +119,8 @@ pub(crate) struct Pending {
     pub(crate) gain: f64,
     /// Misalignment drift at the exposure's start, projector px.
     pub(crate) drift: [f64; 2],
+    /// How far a `shift` fault has knocked the camera, camera px.
+    pub(crate) moved: [f64; 2],
     /// Held back by a `timeout` fault until a later exposure is queued.
     pub(crate) held: bool,
 }
@@ -132,9 +134,21 @@ pub(crate) struct CamState {
     pub(crate) sensor_free_ns: u64,
     pub(crate) disconnected: bool,
     pub(crate) slow: bool,
+    /// A `shift` fault has fired: the camera is knocked by
+    /// [`FaultKind::SHIFT_PX`] from then on.
+    pub(crate) shifted: bool,
 }
 
 impl CamState {
+    /// How far the camera is knocked now (a `shift` fault), camera px.
+    pub(crate) fn moved(&self) -> [f64; 2] {
+        if self.shifted {
+            [FaultKind::SHIFT_PX, 0.0]
+        } else {
+            [0.0, 0.0]
+        }
+    }
+
     /// Position and ready time of the next frame `grab` may return.
     pub(crate) fn deliverable(&self) -> Option<(usize, u64)> {
         let head = self.queue.front()?;
@@ -394,6 +408,9 @@ impl RigState {
         if fires(FaultKind::Slow) {
             self.camera.slow = true;
         }
+        if fires(FaultKind::Shift) {
+            self.camera.shifted = true;
+        }
         if fires(FaultKind::IgnoreTrigger) {
             return Ok(());
         }
@@ -427,6 +444,7 @@ impl RigState {
             exposure_us,
             gain: cam.config.gain,
             drift,
+            moved: cam.moved(),
             held,
         });
         Ok(())

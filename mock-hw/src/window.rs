@@ -38,25 +38,37 @@ use std::sync::{Arc, Mutex};
 /// nothing.
 #[derive(Clone, Debug)]
 pub struct WindowHandle {
-    position_mm: Arc<Mutex<[f64; 2]>>,
+    /// The stage position and how far the painting has moved on its easel
+    /// since the scene began, mm.
+    position_mm: Arc<Mutex<([f64; 2], [f64; 2])>>,
 }
 
 impl WindowHandle {
     pub(crate) fn new(position_mm: [f64; 2]) -> Self {
         Self {
-            position_mm: Arc::new(Mutex::new(position_mm)),
+            position_mm: Arc::new(Mutex::new((position_mm, [0.0; 2]))),
         }
     }
 
-    /// Puts the field of view's top-left corner at `xy_mm` on the painting.
-    /// Any value is accepted: beyond the painting the camera sees its
-    /// background, and a coordinate that is not finite is beyond it.
+    /// Puts the field of view's top-left corner at `xy_mm` on the painting
+    /// (less any [`move_painting_mm`](Self::move_painting_mm)). Any value
+    /// is accepted: beyond the painting the camera sees its background,
+    /// and a coordinate that is not finite is beyond it.
     pub fn set_position_mm(&self, xy_mm: [f64; 2]) {
-        *self.position_mm.lock().unwrap_or_else(|p| p.into_inner()) = xy_mm;
+        self.position_mm.lock().unwrap_or_else(|p| p.into_inner()).0 = xy_mm;
     }
 
-    /// Where the field of view's top-left corner is, mm.
+    /// The painting has been moved on its easel (someone bumped it while
+    /// the rig was off) to `by_mm` from where it was at the start, `x`
+    /// right and `y` down: from now on the camera at stage position `s`
+    /// sees the painting at `s − by_mm`. `[0, 0]` puts it back.
+    pub fn move_painting_mm(&self, by_mm: [f64; 2]) {
+        self.position_mm.lock().unwrap_or_else(|p| p.into_inner()).1 = by_mm;
+    }
+
+    /// Where the field of view's top-left corner is on the painting, mm.
     pub fn position_mm(&self) -> [f64; 2] {
-        *self.position_mm.lock().unwrap_or_else(|p| p.into_inner())
+        let (stage, moved) = *self.position_mm.lock().unwrap_or_else(|p| p.into_inner());
+        [stage[0] - moved[0], stage[1] - moved[1]]
     }
 }

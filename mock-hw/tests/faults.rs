@@ -140,6 +140,50 @@ fn slow_makes_readout_twenty_times_longer_from_then_on() {
     assert_eq!(f0.frame_id, 0);
 }
 
+/// `counts` (a 32×24 frame) moved right by [`FaultKind::SHIFT_PX`]
+/// columns, what it uncovers dark.
+fn moved_right(counts: &[u16]) -> Vec<u16> {
+    let s = lamina_mock_hw::FaultKind::SHIFT_PX as usize;
+    (0..counts.len())
+        .map(|i| {
+            let x = i % 32;
+            if x < s { 0 } else { counts[i - s] }
+        })
+        .collect()
+}
+
+#[test]
+fn shift_moves_the_image_by_shift_px_columns_from_then_on() {
+    let rig = rig(false, "shift@2");
+    let (mut p, mut c) = open(&rig, 1_000);
+    let patterns: Vec<_> = (0..4).map(|i| checker(3 + i, 0)).collect();
+    let frames: Vec<_> = patterns
+        .iter()
+        .map(|pat| shot(p.as_mut(), c.as_mut(), pat))
+        .collect();
+    let ids: Vec<u64> = frames.iter().map(|f| f.frame_id).collect();
+    assert_eq!(ids, [0, 1, 2, 3], "normal counter");
+    for k in 0..2 {
+        assert_eq!(frames[k].pixels, expected(&rig, &patterns[k]), "frame {k}");
+    }
+    // From exposure 2 on, every frame is the rendering moved 3 px right.
+    for k in 2..4 {
+        let want = expected(&rig, &patterns[k]);
+        assert_ne!(frames[k].pixels, want, "frame {k}");
+        assert_eq!(frames[k].pixels, moved_right(&want), "frame {k}");
+    }
+    // The same pattern before and after: the content moved by the shift.
+    let after = shot(p.as_mut(), c.as_mut(), &patterns[0]);
+    assert_eq!(after.pixels, moved_right(&frames[0].pixels));
+    // It persists across re-opening the camera, and the ground truth
+    // knows it.
+    let (mut p, mut c) = open(&rig, 1_000);
+    let again = shot(p.as_mut(), c.as_mut(), &patterns[1]);
+    assert_eq!(again.pixels, moved_right(&frames[1].pixels));
+    assert_eq!(rig.camera_moved(), [3.0, 0.0]);
+    assert_eq!(rig.camera_to_projector(10.5, 4.5), [7.5, 4.5]);
+}
+
 #[test]
 fn faults_count_rig_exposures_across_reopening() {
     let rig = rig(false, "drop@1");

@@ -373,6 +373,11 @@ pub const ERROR_CODES: &[ErrorCode] = &[
         "the scan was paused by the operator (POST …/pause); POST …/resume goes on",
     ),
     code(
+        "scan_position_lost",
+        409,
+        "a resumed scan is not back where it left off (the stage lost steps or the painting moved); check both, home the stage, resume",
+    ),
+    code(
         "scan_outside_travel",
         422,
         "the scan's tiles would go outside the stage's travel",

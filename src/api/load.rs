@@ -73,6 +73,10 @@ pub(super) async fn load_job(d: &Arc<Daemon>, raw: &str) -> Result<JobRecord, Ap
         .ok_or_else(|| ApiError::not_found(format!("no job '{shown}'")))
 }
 
+/// Sends the file at `path`, streamed in 64 KiB chunks (a mosaic of a
+/// large scan may be gigabytes; it is never read into memory whole). Every
+/// file served is written atomically (renamed into place), so the open
+/// handle reads one version to its end.
 pub(super) async fn send_file(
     path: std::path::PathBuf,
     content_type: &'static str,
@@ -81,22 +85,31 @@ pub(super) async fn send_file(
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
-    match tokio::fs::read(&path).await {
-        Ok(bytes) => Ok((
-            [
-                (header::CONTENT_TYPE, HeaderValue::from_static(content_type)),
-                (
-                    header::CONTENT_DISPOSITION,
-                    HeaderValue::from_str(&format!("inline; filename=\"{name}\""))
-                        .unwrap_or(HeaderValue::from_static("inline")),
-                ),
-            ],
-            bytes,
-        )
-            .into_response()),
+    let file = match tokio::fs::File::open(&path).await {
+        Ok(f) => f,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            Err(ApiError::not_found(format!("{name} does not exist (yet)")))
+            return Err(ApiError::not_found(format!("{name} does not exist (yet)")));
         }
-        Err(e) => Err(ApiError::internal(format!("reading {name}: {e}"))),
-    }
+        Err(e) => return Err(ApiError::internal(format!("reading {name}: {e}"))),
+    };
+    let length = file
+        .metadata()
+        .await
+        .map_err(|e| ApiError::internal(format!("reading {name}: {e}")))?
+        .len();
+    let body =
+        axum::body::Body::from_stream(tokio_util::io::ReaderStream::with_capacity(file, 64 << 10));
+    Ok((
+        [
+            (header::CONTENT_TYPE, HeaderValue::from_static(content_type)),
+            (
+                header::CONTENT_DISPOSITION,
+                HeaderValue::from_str(&format!("inline; filename=\"{name}\""))
+                    .unwrap_or(HeaderValue::from_static("inline")),
+            ),
+            (header::CONTENT_LENGTH, HeaderValue::from(length)),
+        ],
+        body,
+    )
+        .into_response())
 }

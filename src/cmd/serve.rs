@@ -30,7 +30,7 @@ pub struct Args {
     #[arg(long, value_name = "FILE")]
     pub mock_scene: Option<PathBuf>,
     /// Inject a fault into the simulated rig, KIND@FRAME (repeatable):
-    /// drop, stale, timeout, disconnect, ignore-trigger, slow.
+    /// drop, stale, timeout, disconnect, ignore-trigger, slow, shift.
     #[arg(long, value_name = "KIND@FRAME")]
     pub mock_fault: Vec<String>,
     /// The simulated camera also writes every frame it delivers to DIR

@@ -9,6 +9,7 @@
 //! The journal of tiles is the store's (`crate::store`, `scan_tiles`); the
 //! runner is the sequencer's (`crate::sequencer::scan`).
 
+pub mod align;
 pub mod mosaic;
 pub mod plan;
 

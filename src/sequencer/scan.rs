@@ -210,6 +210,172 @@ fn wait_final(
     }
 }
 
+/// The painting under even light in the stored capture `dir`: the sum of
+/// its frames of checker pitch `pitch` (its phases together light every
+/// projector pixel about equally), as f64 camera pixels, with its size.
+fn even_light(dir: &std::path::Path, pitch: u32) -> Result<(Vec<f64>, usize, usize), Stop> {
+    let capture =
+        lamina_capture::CaptureDir::open(dir).map_err(|e| job_error(e.code(), e.to_string()))?;
+    let mut sum: Option<(Vec<f64>, usize, usize)> = None;
+    for frame in capture.frames() {
+        let (pattern, plane) = frame.map_err(|e| job_error(e.code(), e.to_string()))?;
+        if pattern.pitch_px != pitch {
+            continue;
+        }
+        let (acc, _, _) = sum.get_or_insert_with(|| {
+            (
+                vec![0.0; plane.width * plane.height],
+                plane.width,
+                plane.height,
+            )
+        });
+        if acc.len() != plane.data.len() {
+            return Err(job_error(
+                "capture_wrong_size",
+                format!("{}: frames of different sizes", dir.display()),
+            ));
+        }
+        for (a, v) in acc.iter_mut().zip(&plane.data) {
+            *a += f64::from(*v);
+        }
+    }
+    sum.ok_or_else(|| {
+        job_error(
+            "capture_no_such_frame",
+            format!("{} has no frame of pitch {pitch}", dir.display()),
+        )
+    })
+}
+
+/// A resumed scan's check that the rig is where it left off: the stage goes
+/// back to the last captured tile, one pitch (the tile's finest) is taken
+/// there again as a capture job of its own (labelled as the check, its
+/// solve skipped), and the painting under even light in it is
+/// phase-correlated with the same in the tile's stored frames. Back within
+/// `[scan] return_tolerance_px`: the `return_check` event says by how much,
+/// and the scan goes on. Otherwise it pauses (`scan_position_lost`): the
+/// stage lost steps or the painting moved, and no tile is taken where it
+/// would not fit the mosaic.
+fn check_return(
+    daemon: &Arc<Daemon>,
+    id: &JobId,
+    request: &ScanRequest,
+    last: &TileRecord,
+    stage: &mut lamina_drivers::Lease<Box<dyn lamina_drivers::Stage>>,
+    cancel: &Arc<AtomicBool>,
+    run_capture: &dyn Fn(JobRecord) -> Result<(), crate::store::StoreError>,
+) -> Result<(), Stop> {
+    let Some(stored_id) = last.capture_id.as_ref() else {
+        return Ok(());
+    };
+    let stored_dir = daemon.store.capture_dir(stored_id);
+    let manifest = lamina_capture::CaptureDir::open(&stored_dir)
+        .map_err(|e| job_error(e.code(), e.to_string()))?
+        .manifest;
+    let patterns: Vec<_> = manifest
+        .frames
+        .iter()
+        .filter(|f| f.kind == lamina_capture::FrameKind::Pattern)
+        .map(|f| f.pattern())
+        .collect();
+    let Some(pitch) = patterns.iter().map(|p| p.pitch_px).min() else {
+        return Ok(());
+    };
+    let phases = patterns.iter().filter(|p| p.pitch_px == pitch).count() as u32;
+    let (reference, width, height) = even_light(&stored_dir, pitch)?;
+    let at = last.measured_mm.unwrap_or(last.planned_mm);
+    stage
+        .move_to(at)
+        .map_err(|e| suspend(e, &format!("returning to tile {}", last.index)))?;
+    std::thread::sleep(Duration::from_millis(daemon.config.scan.settle_ms));
+    let tile = request.capture.clone().unwrap_or_default();
+    let check = CaptureRequest {
+        pitches: Some(vec![pitch]),
+        phases: Some(phases),
+        exposure_us: tile.exposure_us,
+        gain: tile.gain,
+        allow_uncalibrated: tile.allow_uncalibrated,
+        solve: Some(SolveRequest {
+            skip: Some(true),
+            ..SolveRequest::default()
+        }),
+        ..CaptureRequest::default()
+    };
+    let label = format!("scan {id}: return check at tile {}", last.index);
+    let job = daemon
+        .store
+        .create_job(
+            Some(&label),
+            &serde_json::to_value(&check)
+                .map_err(|e| job_error("internal_error", e.to_string()))?,
+        )
+        .map_err(store_stop)?;
+    daemon.share_cancel(&job.id, cancel.clone());
+    run_capture(job.clone()).map_err(store_stop)?;
+    let after = daemon
+        .store
+        .get(&job.id)
+        .map_err(store_stop)?
+        .ok_or_else(|| job_error("job_not_found", format!("check job {} is gone", job.id)))?;
+    match after.state {
+        JobState::Solving | JobState::Done => {}
+        JobState::Failed => {
+            let e = after.error.unwrap_or(JobError {
+                code: "scan_tile_failed".into(),
+                message: "the check capture failed".into(),
+            });
+            return Err(Stop::Paused(JobError {
+                message: format!("{label}: {}", e.message),
+                ..e
+            }));
+        }
+        _ => return Err(Stop::Cancelled),
+    }
+    let (now, w, h) = even_light(&daemon.store.capture_dir(&job.id), pitch)?;
+    let tolerance = daemon.config.scan.return_tolerance_px;
+    let reach = (tolerance * 4.0).ceil().max(4.0) as u32;
+    let found = if (w, h) == (width, height) {
+        crate::scan::align::align(&reference, &now, w, h, reach.min((w.min(h) / 4) as u32))
+    } else {
+        None
+    };
+    daemon.event(
+        id,
+        "return_check",
+        json!({
+            "tile": last.index,
+            "capture": job.id,
+            "shift_px": found.map(|f| f.shift_px),
+            "zncc": found.map(|f| f.zncc),
+            "tolerance_px": tolerance,
+        }),
+    );
+    match found {
+        Some(f) if f.shift_px[0].hypot(f.shift_px[1]) <= tolerance && f.zncc >= MIN_RETURN_ZNCC => {
+            tracing::info!(tile = last.index, shift_px = ?f.shift_px, zncc = f.zncc, "back where the scan left off");
+            Ok(())
+        }
+        _ => Err(Stop::Paused(JobError {
+            code: "scan_position_lost".into(),
+            message: match found {
+                Some(f) if f.zncc >= MIN_RETURN_ZNCC => format!(
+                    "back at tile {} the painting is shifted by ({:.2}, {:.2}) camera px against the tile's stored frames (ZNCC {:.2}; tolerance {tolerance} px): the stage lost steps or the painting moved. Check both, home the stage and resume (or cancel and scan the rest anew; [scan] return_check = false skips the check)",
+                    last.index, f.shift_px[0], f.shift_px[1], f.zncc
+                ),
+                _ => format!(
+                    "back at tile {} the view does not match the tile's stored frames within {reach} px (best ZNCC {}): the painting moved, or the view changed. Check it, then resume (or cancel; [scan] return_check = false skips the check)",
+                    last.index,
+                    found.map_or("none".to_string(), |f| format!("{:.2}", f.zncc))
+                ),
+            },
+        })),
+    }
+}
+
+/// The least ZNCC between a resumed scan's view of its last tile and the
+/// stored one that counts as the same view.
+const MIN_RETURN_ZNCC: f64 = 0.8;
+
 fn step(
     daemon: &Daemon,
     scan: &JobId,
@@ -274,6 +440,20 @@ pub(super) fn run(
             daemon.share_cancel(capture, cancel.clone());
             run_capture(queued).map_err(store_stop)?;
         }
+    }
+    // A run after an earlier one (a crash, a power cut, a pause) with
+    // tiles left checks first that the rig is where that one left off.
+    let journal = daemon.store.scan_tiles(id).map_err(store_stop)?;
+    let last_captured = journal
+        .iter()
+        .filter(|t| matches!(t.state, TileState::Captured | TileState::Solved))
+        .max_by_key(|t| t.index);
+    if daemon.config.scan.return_check
+        && job.attempts > 0
+        && journal.iter().any(|t| t.state == TileState::Pending)
+        && let Some(last) = last_captured
+    {
+        check_return(daemon, id, &request, last, &mut stage, cancel, run_capture)?;
     }
     let mut depths = match request.solve.as_ref().and_then(|s| s.depths.clone()) {
         Some(given) => Some(given),

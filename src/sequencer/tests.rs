@@ -571,3 +571,238 @@ fn zncc(a: &[f32], b: &[f32]) -> f64 {
     }
     ab / (aa * bb).sqrt()
 }
+
+/// [`daemon_on`] with `faults` injected into the simulated rig and the
+/// config `tweak`ed, with its rig threads running; also gives a handle on
+/// the simulated rig (to read its exposure counter).
+fn faulty_daemon_on(
+    dir: &std::path::Path,
+    mut scene: lamina_mock_hw::MockScene,
+    faults: Vec<lamina_mock_hw::Fault>,
+    tweak: impl FnOnce(&mut Config),
+) -> (Arc<Daemon>, lamina_mock_hw::MockRig) {
+    scene.medium.psf_radius_px = 8;
+    scene.timing.time_scale = 0.0;
+    let mut config = Config::default();
+    config.rig.mock = true;
+    tweak(&mut config);
+    let (store, _) = Store::open(dir, OpenOptions::default()).unwrap();
+    let sim = lamina_mock_hw::MockRig::new(scene, faults).unwrap();
+    let rig = crate::rig::open_with(
+        &config,
+        &crate::simulated::over(sim.clone(), &config, &[]).unwrap(),
+    )
+    .unwrap();
+    (
+        running(Daemon::new(config, Arc::new(store), rig, None)),
+        sim,
+    )
+}
+
+/// The drift check of a scan (`[scan] drift_check_every`): the rig is
+/// aligned, the scan's first tile passes its check and is captured, then
+/// the camera is knocked (the simulated rig's `shift` fault, at the first
+/// exposure of the next tile's drift check): that check fails, and the scan
+/// pauses (`calibration_drift`, naming the drift) with the tile back to
+/// `pending`, nothing failed.
+#[test]
+fn a_scan_pauses_when_the_rig_drifts() {
+    use crate::store::TileState::{Captured, Pending, Solved};
+    use lamina_calibration::{CodeOptions, CodeSet, DriftCheck};
+    use lamina_mock_hw::{Fault, FaultKind};
+
+    // Exposures, rig-wide: the alignment's patterns (one frame each),
+    // then per tile its drift check and its capture's frames.
+    let (w, h) = (48, 48);
+    let align = CodeSet::new(w, h, CodeOptions::default()).unwrap().len() as u64;
+    let check = DriftCheck::new(w, h, CodeOptions::default())
+        .unwrap()
+        .patterns()
+        .len() as u64;
+    let frames = super::plan::CaptureRequest::default()
+        .resolve(&Config::default().capture, (w, h))
+        .unwrap()
+        .frame_count() as u64;
+    // Knocked right after tile 0: at the first frame of tile 1's check.
+    let knock = align + check + frames;
+    let dir = tempfile::tempdir().unwrap();
+    let (d, sim) = faulty_daemon_on(
+        dir.path(),
+        lamina_mock_hw::MockScene::builtin_painting(w, h),
+        vec![Fault::new(FaultKind::Shift, knock)],
+        |c| c.scan.drift_check_every = 1,
+    );
+
+    // Aligned first: the drift check compares with the alignment.
+    let cal = d
+        .store
+        .create_job_of(
+            crate::store::JobKind::Calibration,
+            Some("calibrate align"),
+            &json!({"kind": "align"}),
+        )
+        .unwrap();
+    d.wake(Wake::Job);
+    let cal = wait_scan(&d, &cal.id, JobState::is_terminal);
+    assert_eq!(cal.state, JobState::Done, "{:?}", cal.error);
+    assert_eq!(sim.exposure_requests(), align, "one exposure per pattern");
+
+    let id = queue_scan(
+        &d,
+        json!({"region_mm": {"x": [1.0, 9.0], "y": [2.0, 10.0]}, "overlap": 0.2,
+               "solve": {"depths": [5.0, 15.0]}}),
+    );
+    let r = wait_scan(&d, &id, |s| s == JobState::Paused || s.is_terminal());
+    assert_eq!(r.state, JobState::Paused, "{:?}", r.error);
+    let why = r.error.unwrap();
+    assert_eq!(why.code, "calibration_drift", "{}", why.message);
+    // "tile 1 (…): the rig drifted 3.00 projector px since its alignment
+    // (threshold 0.30 px): …"
+    let drift: f64 = why
+        .message
+        .split("the rig drifted ")
+        .nth(1)
+        .and_then(|m| m.split(" projector px").next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no drift in {}", why.message));
+    eprintln!(
+        "knocked at exposure {knock} ({align} alignment + {check} check + {frames} frames); {}",
+        why.message
+    );
+    assert!(why.message.starts_with("tile 1 "), "{}", why.message);
+    assert!(
+        (drift - FaultKind::SHIFT_PX).abs() < 0.5,
+        "measured {drift} px for a {} px knock",
+        FaultKind::SHIFT_PX
+    );
+    // Tile 0's check and capture, then all of tile 1's check: the knock
+    // fell where it was meant to.
+    assert_eq!(sim.exposure_requests(), align + 2 * check + frames);
+    assert_eq!(sim.camera_moved(), [FaultKind::SHIFT_PX, 0.0]);
+
+    let tiles = d.store.scan_tiles(&id).unwrap();
+    let states: Vec<_> = tiles.iter().map(|t| t.state).collect();
+    assert!(
+        matches!(states[0], Captured | Solved) && states[1..] == [Pending, Pending, Pending],
+        "{states:?}"
+    );
+    // Tile 0 asked for the check, passed it and was captured and solved.
+    let first = tiles[0].capture_id.clone().unwrap();
+    let first = wait_scan(&d, &first, JobState::is_terminal);
+    assert_eq!(first.state, JobState::Done, "{:?}", first.error);
+    assert_eq!(first.request["drift_check"], true);
+    // Tile 1's capture failed on its check, before any frame was stored.
+    let second = tiles[1].capture_id.clone().expect("tile 1 was attempted");
+    let second = d.store.get(&second).unwrap().unwrap();
+    assert_eq!(second.state, JobState::Failed);
+    assert_eq!(second.error.unwrap().code, "calibration_drift");
+    assert_eq!(tiles[1].attempts, 1, "{:?}", tiles[1]);
+    d.shutting_down.store(true, Ordering::SeqCst);
+    d.wake(Wake::Shutdown);
+}
+
+/// A resumed scan first returns to its last captured tile and checks the
+/// view there against the tile's stored frames (`[scan] return_check`): a
+/// painting moved on its easel while the scan waited (0.4 mm, 4 px) is
+/// found and pauses the scan (`scan_position_lost`) before any tile is
+/// taken; put back, the next resume's check finds it in place and the scan
+/// completes, every tile captured once.
+#[test]
+fn a_resumed_scan_checks_it_is_back_where_it_left_off() {
+    use crate::store::TileState::{Captured, Pending, Solved};
+    let dir = tempfile::tempdir().unwrap();
+    let (d, sim) = faulty_daemon_on(
+        dir.path(),
+        lamina_mock_hw::MockScene::builtin_painting(48, 48),
+        Vec::new(),
+        |c| c.scan.resume_when_clear = false,
+    );
+    let body = json!({"region_mm": {"x": [1.0, 9.0], "y": [2.0, 10.0]}, "overlap": 0.2,
+                      "solve": {"depths": [5.0, 15.0]}});
+    let id = queue_scan(&d, body);
+    // Paused by a full disk once two tiles are captured (as in the test
+    // above), so that it runs again with tiles left.
+    let reserve = d.config.store.reserve_mb << 20;
+    let freed = Arc::new(AtomicBool::new(false));
+    {
+        let (store, id, freed) = (d.store.clone(), id.clone(), freed.clone());
+        d.space.replace(move || {
+            let captured = store
+                .scan_tiles(&id)
+                .map(|t| {
+                    t.iter()
+                        .filter(|t| matches!(t.state, Captured | Solved))
+                        .count()
+                })
+                .unwrap_or(0);
+            if captured >= 2 && !freed.load(Ordering::SeqCst) {
+                reserve / 2
+            } else {
+                10 << 30
+            }
+        });
+    }
+    let r = wait_scan(&d, &id, |s| s == JobState::Paused || s.is_terminal());
+    assert_eq!(r.error.as_ref().map(|e| e.code.as_str()), Some("disk_full"));
+    freed.store(true, Ordering::SeqCst);
+    let checks = |d: &Daemon| -> Vec<serde_json::Value> {
+        d.store
+            .events_after(&id, 0, 1 << 40)
+            .unwrap()
+            .into_iter()
+            .filter(|e| e.kind == "return_check")
+            .map(|e| e.data)
+            .collect()
+    };
+    assert!(checks(&d).is_empty(), "no check on the first run");
+
+    // Someone moves the painting 0.4 mm to the right while it waits.
+    sim.window().move_painting_mm([0.4, 0.0]);
+    d.transition_from(&id, JobState::Paused, JobState::Queued)
+        .unwrap();
+    d.wake(Wake::Job);
+    let r = wait_scan(&d, &id, |s| s == JobState::Paused || s.is_terminal());
+    let why = r.error.clone().unwrap();
+    assert_eq!(why.code, "scan_position_lost", "{}", why.message);
+    assert!(why.message.contains("tile 1"), "{}", why.message);
+    let found = checks(&d);
+    assert_eq!(found.len(), 1, "{found:?}");
+    assert_eq!(found[0]["tile"], 1);
+    let shift: Vec<f64> = serde_json::from_value(found[0]["shift_px"].clone()).unwrap();
+    eprintln!("painting moved 4 px: the return check found a shift of {shift:?} px");
+    assert!(
+        (3.7..4.3).contains(&shift[0].abs()) && shift[1].abs() < 0.3,
+        "{shift:?}"
+    );
+    let states: Vec<_> = d
+        .store
+        .scan_tiles(&id)
+        .unwrap()
+        .iter()
+        .map(|t| t.state)
+        .collect();
+    assert!(
+        states[2..] == [Pending, Pending]
+            && states[..2].iter().all(|s| matches!(s, Captured | Solved)),
+        "nothing was taken after the failed check: {states:?}"
+    );
+
+    // Put back: the check passes and the scan completes.
+    sim.window().move_painting_mm([0.0, 0.0]);
+    d.transition_from(&id, JobState::Paused, JobState::Queued)
+        .unwrap();
+    d.wake(Wake::Job);
+    let r = wait_scan(&d, &id, |s| s == JobState::Paused || s.is_terminal());
+    assert_eq!(r.state, JobState::Done, "{:?} {:?}", r.error, checks(&d));
+    let found = checks(&d);
+    assert_eq!(found.len(), 2, "{found:?}");
+    let shift: Vec<f64> = serde_json::from_value(found[1]["shift_px"].clone()).unwrap();
+    eprintln!("painting back in place: the return check found a shift of {shift:?} px");
+    assert!(shift[0].hypot(shift[1]) < 0.3, "{shift:?}");
+    assert!(found[1]["zncc"].as_f64().unwrap() > 0.9, "{found:?}");
+    for t in d.store.scan_tiles(&id).unwrap() {
+        assert_eq!((t.state, t.attempts), (Solved, 1), "{t:?}");
+    }
+    d.shutting_down.store(true, Ordering::SeqCst);
+    d.wake(Wake::Shutdown);
+}
