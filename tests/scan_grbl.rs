@@ -74,13 +74,18 @@ fn controller(faults: Vec<Fault>) -> GrblSimulator {
 /// The daemon's configuration: the simulated rig, its stage the GRBL
 /// backend on `sim`'s pty.
 fn config(dir: &Path, sim: &GrblSimulator) -> PathBuf {
+    config_with(dir, sim, "")
+}
+
+/// [`config`] with `scan` added to its `[scan]` table.
+fn config_with(dir: &Path, sim: &GrblSimulator, scan: &str) -> PathBuf {
     let scene = dir.join("painting.toml");
     std::fs::write(&scene, SCENE).unwrap();
     let path = dir.join("lamina.toml");
     std::fs::write(
         &path,
         format!(
-            "[rig]\nmock = true\nmock_scene = \"{}\"\nmock_stage = \"{}\"\n\n[scan]\nsettle_ms = 0\n",
+            "[rig]\nmock = true\nmock_scene = \"{}\"\nmock_stage = \"{}\"\n\n[scan]\nsettle_ms = 0\n{scan}",
             scene.display(),
             sim.selector()
         ),
@@ -428,4 +433,78 @@ fn a_hard_limit_pauses_a_grbl_scan_until_the_operator_homes_and_resumes() {
         3,
         "the scan's two runs and the operator"
     );
+}
+
+/// `[scan] resume_scans = true`: after a SIGKILL mid-capture the restarted
+/// daemon (as systemd restarts it) queues the scan again by itself, and it
+/// completes with nobody there; asked for the thickness map too, the scan
+/// stitches it beside the slices.
+#[test]
+fn an_unattended_restart_resumes_the_scan_by_itself() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (cache, data) = (tmp.path().join("cache"), tmp.path().join("data"));
+    let sim = controller(Vec::new());
+    let config = config_with(tmp.path(), &sim, "resume_scans = true\n");
+    let served = Served::start_with_config(&cache, &data, &config);
+    let mut body: Value = serde_json::from_str(SCAN).unwrap();
+    body["thickness"] = Value::Bool(true);
+    let (code, created) = served.post_raw(
+        "/api/v1/scans",
+        &body.to_string(),
+        Some(&served.token.clone()),
+    );
+    assert_eq!(code, 202, "{created}");
+    let run = Run {
+        scan: created["id"].as_str().unwrap().to_string(),
+        served,
+    };
+    assert!(run.follow_run(1, |k, v| tile_event(k, v, 4, "capturing")));
+    let scan = run.scan.clone();
+    run.kill();
+
+    // Restarted; nobody resumes it.
+    let served = Served::start_with_config(&cache, &data, &config);
+    let run = Run { served, scan };
+    let events = run
+        .served
+        .follow_events_of(&format!("/api/v1/scans/{}/events", run.scan), |_, _| true);
+    let status = run.status();
+    assert_eq!(status["state"], "done", "{status}");
+    assert!(
+        events
+            .iter()
+            .any(|(_, k, v)| k == "state" && v["state"] == "queued" && v["from"] == "interrupted"),
+        "queued again at the restart"
+    );
+    assert_eq!(homed_before_every_first_move(&events), 2);
+    let attempts: Vec<u64> = run
+        .tiles()
+        .iter()
+        .map(|t| t["attempts"].as_u64().unwrap())
+        .collect();
+    assert_eq!(attempts, [1, 1, 1, 1, 2, 1, 1, 1, 1]);
+    // The restart checked it was back at tile 3 before going on.
+    let check = events
+        .iter()
+        .find(|(_, k, _)| k == "return_check")
+        .expect("a return check");
+    assert_eq!(check.2["tile"], 3, "{check:?}");
+    let shift = common::f64s(&check.2["shift_px"]);
+    assert!(shift[0].hypot(shift[1]) < 0.5, "{check:?}");
+    let mosaics = run
+        .served
+        .get_json(&format!("/api/v1/scans/{}/mosaics", run.scan));
+    let names: Vec<&str> = mosaics
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["slice_0", "slice_1", "thickness"], "{mosaics}");
+    let (code, tiff) = run
+        .served
+        .get(&format!("/api/v1/scans/{}/mosaics/2.ome.tiff", run.scan));
+    assert_eq!(code, 200);
+    let thickness = lamina_capture::decode_plane(Path::new("thickness.ome.tiff"), &tiff).unwrap();
+    assert!(thickness.data.iter().filter(|v| v.is_finite()).count() > thickness.data.len() / 2);
 }

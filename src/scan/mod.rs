@@ -4,7 +4,9 @@
 //!
 //! - [`plan`]: the request and its tile plan (serpentine grid of
 //!   overlapping fields of view);
-//! - [`mosaic`]: the finished scan's slices stitched into OME-TIFF mosaics.
+//! - [`mosaic`]: the finished scan's slices stitched into OME-TIFF mosaics;
+//! - [`align`]: whether two views of the painting line up (a resumed scan's
+//!   check that the stage is back where it left off).
 //!
 //! The journal of tiles is the store's (`crate::store`, `scan_tiles`); the
 //! runner is the sequencer's (`crate::sequencer::scan`).
