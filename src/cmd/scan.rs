@@ -115,6 +115,10 @@ pub struct StartArgs {
     /// Also stitch the relative thickness map.
     #[arg(long)]
     pub thickness: bool,
+    /// Tiles the depths are selected on when not given (default 1: the
+    /// first), spread over the region and taken first.
+    #[arg(long, value_name = "N")]
+    pub select_tiles: Option<u32>,
     /// Follow the scan to its end with a bar of tiles.
     #[arg(long)]
     pub wait: bool,
@@ -354,7 +358,7 @@ fn start_body(a: &StartArgs) -> Result<Value> {
             depths: Some(d),
             ..SolveRequest::default()
         }),
-        select_tiles: None,
+        select_tiles: a.select_tiles,
         thickness: a.thickness.then_some(true),
     };
     Ok(serde_json::to_value(&request)?)

@@ -55,9 +55,9 @@ pub struct ScanRequest {
     /// one depth across the mosaic.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub solve: Option<SolveRequest>,
-    /// Tiles the depths are selected on when not given. Only 1 (the
-    /// default: the first tile) for now; more is refused rather than
-    /// ignored.
+    /// Tiles the depths are selected on when not given (default 1: the
+    /// first tile), spread evenly over the acquisition order and taken
+    /// first; the depths found on at least half of them are the scan's.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub select_tiles: Option<u32>,
     /// Also stitch the relative thickness map.
@@ -190,11 +190,6 @@ impl ScanRequest {
         if self.select_tiles == Some(0) {
             return Err(invalid(
                 "select_tiles: at least 1 (the tiles the depths are selected on)",
-            ));
-        }
-        if self.select_tiles.is_some_and(|n| n > 1) {
-            return Err(invalid(
-                "select_tiles: only 1 for now (the depths are selected on the first tile); give solve.depths to skip the selection",
             ));
         }
         if !(geometry.mm_per_px.is_finite() && geometry.mm_per_px > 0.0) {
@@ -427,11 +422,6 @@ mod tests {
                 r#"{"region_mm": {"x": [0, 5], "y": [0, 5]}, "select_tiles": 0}"#,
                 "invalid_request",
                 "select_tiles",
-            ),
-            (
-                r#"{"region_mm": {"x": [0, 5], "y": [0, 5]}, "select_tiles": 3}"#,
-                "invalid_request",
-                "only 1 for now",
             ),
         ] {
             let e = request(body).plan(&g).unwrap_err();

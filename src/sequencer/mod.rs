@@ -186,7 +186,10 @@ fn run_job(
     tracing::info!("{} started", job.kind.as_str());
     if job.kind == JobKind::Scan {
         let run_capture = |tile: JobRecord| run_job(daemon, tile, solver);
-        match scan::run(daemon, &job, &cancel, &run_capture) {
+        let solve_again = |capture: &crate::store::JobId, depths: &[f64]| {
+            solve_again(daemon, capture, depths, &cancel)
+        };
+        match scan::run(daemon, &job, &cancel, &run_capture, &solve_again) {
             Ok(result) => {
                 daemon.record(&id, "done", || daemon.store.complete(&id, &result));
             }
@@ -249,6 +252,68 @@ fn run_job(
             daemon.forget_cancel(&id);
         }
     }
+    Ok(())
+}
+
+/// Solves done capture `id` again from its stored frames at `depths`, on
+/// this thread, replacing its results (atomically: `write_results` swaps
+/// the directory): a scan's sample tile, solved at its own selection, at
+/// the scan's depths. The job stays `done`; a `solved_again` event says so.
+fn solve_again(
+    daemon: &Daemon,
+    id: &crate::store::JobId,
+    depths: &[f64],
+    cancel: &AtomicBool,
+) -> Result<(), Stop> {
+    let job = daemon
+        .store
+        .get(id)
+        .map_err(|e| job_error(e.code(), e.to_string()))?
+        .ok_or_else(|| job_error("job_not_found", format!("capture {id} is gone")))?;
+    let settings = serde_json::from_value::<CaptureRequest>(job.request.clone())
+        .map_err(|e| job_error("invalid_request", e.to_string()))?
+        .resolve(&daemon.config.capture, daemon.rig.resolution)
+        .map_err(|e| job_error("invalid_request", e.message))?;
+    let Some(mut options) = settings.solve else {
+        return Err(job_error(
+            "invalid_request",
+            format!("capture {id} is not solved"),
+        ));
+    };
+    options.depths = lamina_solver::pipeline::DepthChoice::Given(depths.to_vec());
+    let dir = daemon.store.capture_dir(id);
+    let started = std::time::Instant::now();
+    let pipeline = stored_pipeline(daemon, &dir, options.clone())?;
+    let output = pipeline
+        .finish(
+            &crate::cache::DiskRatioStore::new(false),
+            &|| cancel.load(Ordering::SeqCst),
+            &|_, _, _| {},
+        )
+        .map_err(|e| {
+            if e.code() == "cancelled" {
+                Stop::Cancelled
+            } else {
+                job_error(e.code(), format!("{e}; {}", e.help()))
+            }
+        })?;
+    let truth = lamina_capture::CaptureDir::open(&dir)
+        .and_then(|c| c.read_truth())
+        .map_err(|e| job_error(e.code(), e.to_string()))?;
+    let summary = lamina_capture::write_results(
+        &dir.join("results"),
+        &output,
+        &truth,
+        &options,
+        started.elapsed().as_secs_f64(),
+        crate::SOFTWARE,
+    )
+    .map_err(|e| job_error("results_write_failed", e.to_string()))?;
+    daemon.event(
+        id,
+        "solved_again",
+        json!({"depths": summary.depths, "seconds": summary.seconds}),
+    );
     Ok(())
 }
 

@@ -63,6 +63,98 @@ fn selected_depths(daemon: &Daemon, id: &JobId) -> Result<Option<Vec<f64>>, Stop
         .and_then(|e| serde_json::from_value(e.data["depths"].clone()).ok()))
 }
 
+/// What selection chose on each sample tile so far (`tile_selection`
+/// events), by tile index.
+fn tile_selections(
+    daemon: &Daemon,
+    id: &JobId,
+) -> Result<std::collections::BTreeMap<u32, Vec<f64>>, Stop> {
+    let events = daemon
+        .store
+        .events_after(id, 0, u64::MAX >> 1)
+        .map_err(store_stop)?;
+    Ok(events
+        .iter()
+        .filter(|e| e.kind == "tile_selection")
+        .filter_map(|e| {
+            Some((
+                u32::try_from(e.data["tile"].as_u64()?).ok()?,
+                serde_json::from_value(e.data["depths"].clone()).ok()?,
+            ))
+        })
+        .collect())
+}
+
+/// The `n` tiles (of `total`, in acquisition order) depth selection runs
+/// on: spread evenly from the first to the last (one: the first).
+fn sample_tiles(total: usize, n: u32) -> Vec<u32> {
+    let n = (n as usize).clamp(1, total.max(1));
+    if n == 1 || total < 2 {
+        return vec![0];
+    }
+    let mut picked: Vec<u32> = (0..n)
+        .map(|k| ((k * (total - 1)) as f64 / (n - 1) as f64).round() as u32)
+        .collect();
+    picked.dedup();
+    picked
+}
+
+/// Depths within this many units of optical depth T are one layer seen
+/// by several sample tiles.
+const SAME_LAYER_T: f64 = 1.0;
+
+/// The scan's depths from what selection chose on each sample tile: the
+/// depths of every tile pooled and grouped where they lie within
+/// [`SAME_LAYER_T`] of each other; a group found on at least half the
+/// samples is a layer of the scan, at the group's median depth. When no
+/// layer is common to half of them, the first sample's choice.
+fn combine_selections(selections: &[Vec<f64>]) -> Vec<f64> {
+    let Some(first) = selections.first() else {
+        return Vec::new();
+    };
+    if selections.len() == 1 {
+        return first.clone();
+    }
+    let mut pooled: Vec<(f64, usize)> = selections
+        .iter()
+        .enumerate()
+        .flat_map(|(i, d)| d.iter().map(move |&t| (t, i)))
+        .filter(|(t, _)| t.is_finite())
+        .collect();
+    pooled.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let mut groups: Vec<Vec<(f64, usize)>> = Vec::new();
+    for p in pooled {
+        match groups.last_mut() {
+            Some(g) if p.0 - g.last().expect("a group is never empty").0 <= SAME_LAYER_T => {
+                g.push(p)
+            }
+            _ => groups.push(vec![p]),
+        }
+    }
+    let quorum = selections.len().div_ceil(2);
+    let layers: Vec<f64> = groups
+        .iter()
+        .filter(|g| {
+            let mut tiles: Vec<usize> = g.iter().map(|p| p.1).collect();
+            tiles.dedup();
+            tiles.len() >= quorum
+        })
+        .map(|g| {
+            let mid = g.len() / 2;
+            if g.len() % 2 == 1 {
+                g[mid].0
+            } else {
+                0.5 * (g[mid - 1].0 + g[mid].0)
+            }
+        })
+        .collect();
+    if layers.is_empty() {
+        first.clone()
+    } else {
+        layers
+    }
+}
+
 /// The capture request of one tile; `drift_check` runs the drift check
 /// before its frames (the scan's first tile and every `[scan]
 /// drift_check_every` tiles).
@@ -376,6 +468,74 @@ fn check_return(
 /// stored one that counts as the same view.
 const MIN_RETURN_ZNCC: f64 = 0.8;
 
+/// Whether two depth lists are the same depths.
+fn same_depths(a: &[f64], b: &[f64]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-9)
+}
+
+/// The scan's depths once every tile of `samples` is captured: waits for
+/// their solves (each selected its own depths), records each choice
+/// (`tile_selection`, once per tile), combines them
+/// ([`combine_selections`]) and records the result (`depths`). `None`
+/// while a sample is still to be taken.
+fn select_on_samples(
+    daemon: &Daemon,
+    id: &JobId,
+    samples: &[u32],
+    cancel: &AtomicBool,
+) -> Result<Option<Vec<f64>>, Stop> {
+    let journal = daemon.store.scan_tiles(id).map_err(store_stop)?;
+    let mut captures = Vec::new();
+    for &index in samples {
+        let Some(tile) = journal.iter().find(|t| t.index == index) else {
+            continue;
+        };
+        match (&tile.capture_id, tile.state) {
+            (Some(c), TileState::Captured | TileState::Solved) => captures.push((index, c.clone())),
+            _ => return Ok(None),
+        }
+    }
+    let ids: Vec<JobId> = captures.iter().map(|(_, c)| c.clone()).collect();
+    let Some(solved) = wait_final(daemon, &ids, cancel)? else {
+        return Err(Stop::Cancelled);
+    };
+    let recorded = tile_selections(daemon, id)?;
+    let mut selections = Vec::new();
+    for ((index, capture), record) in captures.iter().zip(&solved) {
+        if record.state != JobState::Done {
+            return Err(job_error(
+                "scan_tile_failed",
+                format!(
+                    "sample tile {index} (capture {capture}) could not be solved, so no depths were selected"
+                ),
+            ));
+        }
+        let chosen = match recorded.get(index) {
+            Some(d) => d.clone(),
+            None => {
+                let summary = lamina_capture::read_summary(
+                    &daemon.store.capture_dir(capture).join("results"),
+                )
+                .map_err(|e| job_error(e.code(), e.to_string()))?;
+                daemon.event(
+                    id,
+                    "tile_selection",
+                    json!({"tile": index, "capture": capture, "depths": summary.depths}),
+                );
+                summary.depths
+            }
+        };
+        selections.push(chosen);
+    }
+    let depths = combine_selections(&selections);
+    daemon.event(
+        id,
+        "depths",
+        json!({"depths": depths, "selected_on": samples, "per_tile": selections}),
+    );
+    Ok(Some(depths))
+}
+
 fn step(
     daemon: &Daemon,
     scan: &JobId,
@@ -389,6 +549,10 @@ fn step(
         .map_err(store_stop)
 }
 
+/// Solves a done tile capture again from its frames at the given depths,
+/// replacing its results (the sequencer's `solve_again`).
+pub(super) type SolveAgain<'a> = dyn Fn(&JobId, &[f64]) -> Result<(), Stop> + 'a;
+
 /// Runs scan `job` to its mosaics; the result is the scan's summary.
 /// `run_capture` runs one tile's capture job as the queue runs any (its
 /// capture on this thread, its solve handed to the solver).
@@ -397,6 +561,7 @@ pub(super) fn run(
     job: &JobRecord,
     cancel: &Arc<AtomicBool>,
     run_capture: &dyn Fn(JobRecord) -> Result<(), crate::store::StoreError>,
+    solve_again: &SolveAgain<'_>,
 ) -> Result<Value, Stop> {
     let id = &job.id;
     let (request, plan) = parse(job)?;
@@ -459,6 +624,16 @@ pub(super) fn run(
         Some(given) => Some(given),
         None => selected_depths(daemon, id)?,
     };
+    // Without depths, selection runs on the sample tiles, taken first.
+    let samples = if depths.is_none() {
+        sample_tiles(plan.tiles.len(), request.select_tiles.unwrap_or(1))
+    } else {
+        Vec::new()
+    };
+    if depths.is_none() {
+        // An earlier run may have taken every sample already.
+        depths = select_on_samples(daemon, id, &samples, cancel)?;
+    }
     let settle = Duration::from_millis(daemon.config.scan.settle_ms);
     let total = plan.tiles.len();
     let started = Instant::now();
@@ -469,10 +644,12 @@ pub(super) fn run(
         .filter(|t| matches!(t.state, TileState::Captured | TileState::Solved))
         .count();
     let drift_every = daemon.config.scan.drift_check_every;
-    for tile in journal
+    let mut pending: Vec<TileRecord> = journal
         .into_iter()
         .filter(|t| t.state == TileState::Pending)
-    {
+        .collect();
+    pending.sort_by_key(|t| (!samples.contains(&t.index), t.index));
+    for tile in pending {
         if cancel.load(Ordering::SeqCst) {
             return Err(Stop::Cancelled);
         }
@@ -566,31 +743,10 @@ pub(super) fn run(
         }
         done += 1;
         taken_now += 1;
-        // The first tile without given depths chooses them for the scan.
-        if depths.is_none() {
-            let Some(solved) = wait_final(daemon, std::slice::from_ref(&capture.id), cancel)?
-            else {
-                return Err(Stop::Cancelled);
-            };
-            if solved[0].state != JobState::Done {
-                return Err(job_error(
-                    "scan_tile_failed",
-                    format!(
-                        "tile {} could not be solved, so no depths were selected",
-                        tile.index
-                    ),
-                ));
-            }
-            let summary = lamina_capture::read_summary(
-                &daemon.store.capture_dir(&capture.id).join("results"),
-            )
-            .map_err(|e| job_error(e.code(), e.to_string()))?;
-            daemon.event(
-                id,
-                "depths",
-                json!({"depths": summary.depths, "selected_on": [tile.index]}),
-            );
-            depths = Some(summary.depths);
+        // The last sample tile without given depths: their selections
+        // choose the scan's depths.
+        if depths.is_none() && samples.contains(&tile.index) {
+            depths = select_on_samples(daemon, id, &samples, cancel)?;
         }
         let per_tile = started.elapsed().as_secs_f64() / taken_now as f64;
         let eta_s = per_tile * (total - done) as f64;
@@ -626,15 +782,37 @@ pub(super) fn run(
     let Some(finals) = wait_final(daemon, &captures, cancel)? else {
         return Err(Stop::Cancelled);
     };
+    let depths = depths.unwrap_or_default();
     for (tile, record) in journal.iter().zip(&finals) {
         if tile.state != TileState::Captured {
             continue;
         }
-        let to = if record.state == JobState::Done {
+        let mut to = if record.state == JobState::Done {
             TileState::Solved
         } else {
             TileState::Failed
         };
+        // A sample tile was solved at its own selection (and a tile a crash
+        // cut short may have been too): every slice i of the mosaic is one
+        // depth, so such a tile is solved again at the scan's, from its
+        // frames.
+        if to == TileState::Solved {
+            let summary =
+                lamina_capture::read_summary(&daemon.store.capture_dir(&record.id).join("results"))
+                    .map_err(|e| job_error(e.code(), e.to_string()))?;
+            if !same_depths(&summary.depths, &depths) {
+                tracing::info!(tile = tile.index, from = ?summary.depths, to = ?depths, "solving the tile again at the scan's depths");
+                if let Err(stop) = solve_again(&record.id, &depths) {
+                    match stop {
+                        Stop::Failed(e) => {
+                            tracing::warn!(tile = tile.index, "{}: {}", e.code, e.message);
+                            to = TileState::Failed;
+                        }
+                        other => return Err(other),
+                    }
+                }
+            }
+        }
         step(daemon, id, tile, to, TileChange::default())?;
         if to == TileState::Failed {
             return Err(job_error(
@@ -648,7 +826,6 @@ pub(super) fn run(
             ));
         }
     }
-    let depths = depths.unwrap_or_default();
     let tiles: Vec<crate::scan::mosaic::TileResults> = journal
         .iter()
         .map(|t| crate::scan::mosaic::TileResults {
@@ -684,4 +861,40 @@ pub(super) fn run(
         "max_residual_px": stitched.max_residual_px,
         "seconds": started.elapsed().as_secs_f64(),
     }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sample_tiles_spread_from_the_first_to_the_last() {
+        assert_eq!(sample_tiles(9, 1), [0]);
+        assert_eq!(sample_tiles(9, 2), [0, 8]);
+        assert_eq!(sample_tiles(9, 3), [0, 4, 8]);
+        assert_eq!(sample_tiles(4, 3), [0, 2, 3]);
+        assert_eq!(sample_tiles(2, 5), [0, 1], "no more than there are");
+        assert_eq!(sample_tiles(1, 3), [0]);
+    }
+
+    #[test]
+    fn the_depths_found_on_half_the_samples_are_the_scan_s() {
+        // One sample: its choice.
+        assert_eq!(combine_selections(&[vec![5.0, 15.0]]), [5.0, 15.0]);
+        // Three samples agree on two layers within 1 T; a third depth seen
+        // on one sample only is left out; each layer at its median.
+        let got = combine_selections(&[vec![5.0, 15.0], vec![5.4, 14.6, 9.0], vec![4.8, 15.2]]);
+        assert_eq!(got, [5.0, 15.0]);
+        // Two samples: a layer on either one is on half of them.
+        assert_eq!(
+            combine_selections(&[vec![5.0], vec![5.5, 12.0]]),
+            [5.25, 12.0]
+        );
+        // Nothing common to half of three: the first sample's choice.
+        assert_eq!(
+            combine_selections(&[vec![3.0], vec![9.0], vec![16.0]]),
+            [3.0]
+        );
+        assert!(combine_selections(&[]).is_empty());
+    }
 }

@@ -806,3 +806,66 @@ fn a_resumed_scan_checks_it_is_back_where_it_left_off() {
     d.shutting_down.store(true, Ordering::SeqCst);
     d.wake(Wake::Shutdown);
 }
+
+/// Depths selected on two sample tiles (`select_tiles`), taken first: the
+/// first and the last of the plan are captured before the others, each
+/// records what selection chose on it, the scan's depths are those found
+/// on half of them, and every tile ends solved at the scan's depths (a
+/// sample whose own choice differed is solved again from its frames).
+#[test]
+fn a_scan_selects_its_depths_on_sample_tiles_taken_first() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = painting_daemon(dir.path());
+    let r = scan(
+        &d,
+        json!({"region_mm": {"x": [1.0, 9.0], "y": [2.0, 10.0]}, "overlap": 0.2,
+               "select_tiles": 2}),
+    );
+    assert_eq!(r.state, JobState::Done, "{:?}", r.error);
+    let events = d.store.events_after(&r.id, 0, 1 << 40).unwrap();
+    let order: Vec<u64> = events
+        .iter()
+        .filter(|e| e.kind == "tile" && e.data["state"] == "capturing")
+        .map(|e| e.data["index"].as_u64().unwrap())
+        .collect();
+    assert_eq!(order, [0, 3, 1, 2], "the samples first");
+    let selections: Vec<&serde_json::Value> = events
+        .iter()
+        .filter(|e| e.kind == "tile_selection")
+        .map(|e| &e.data)
+        .collect();
+    assert_eq!(selections.len(), 2, "{selections:?}");
+    let chosen = events
+        .iter()
+        .find(|e| e.kind == "depths")
+        .expect("the scan's depths");
+    assert_eq!(chosen.data["selected_on"], json!([0, 3]));
+    let depths: Vec<f64> = serde_json::from_value(chosen.data["depths"].clone()).unwrap();
+    let result: Vec<f64> = serde_json::from_value(r.result.unwrap()["depths"].clone()).unwrap();
+    assert_eq!(depths, result);
+    eprintln!(
+        "selected on tiles 0 and 3: {} and {}; the scan's depths {depths:?}",
+        selections[0]["depths"], selections[1]["depths"]
+    );
+    for t in d.store.scan_tiles(&r.id).unwrap() {
+        let capture = t.capture_id.as_ref().unwrap();
+        let summary =
+            lamina_capture::read_summary(&d.store.capture_dir(capture).join("results")).unwrap();
+        assert_eq!(summary.depths, depths, "tile {}", t.index);
+        let own: Option<Vec<f64>> = selections
+            .iter()
+            .find(|s| s["tile"] == t.index)
+            .map(|s| serde_json::from_value(s["depths"].clone()).unwrap());
+        let again = d
+            .store
+            .events_after(capture, 0, 1 << 40)
+            .unwrap()
+            .iter()
+            .filter(|e| e.kind == "solved_again")
+            .count();
+        let differed = own.is_some_and(|o| o != depths);
+        assert_eq!(again, usize::from(differed), "tile {}", t.index);
+    }
+    d.shutting_down.store(true, Ordering::SeqCst);
+    d.wake(Wake::Shutdown);
+}
