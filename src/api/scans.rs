@@ -19,7 +19,7 @@ use super::strict::ApiJson;
 use crate::daemon::{Daemon, Wake};
 use crate::scan::SCANS_DIR;
 use crate::scan::plan::{Geometry, ScanRequest};
-use crate::store::{JobKind, JobRecord, JobState, NewTile, TileRecord, TileState};
+use crate::store::{JobKind, JobRecord, JobState, TileRecord, TileState};
 
 /// A scan as `GET /api/v1/scans/{id}` shows it.
 #[derive(Debug, Serialize, ToSchema)]
@@ -206,15 +206,7 @@ pub async fn create(
     if let Err(f) = d.calibrations.for_capture(allow) {
         return Err(ApiError::coded(&f.code, f.message));
     }
-    let tiles: Vec<NewTile> = plan
-        .tiles
-        .iter()
-        .map(|t| NewTile {
-            index: t.index,
-            grid: t.grid,
-            planned_mm: t.planned_mm,
-        })
-        .collect();
+    let tiles = plan.journal();
     let request = serde_json::to_value(&req).map_err(|e| ApiError::internal(e.to_string()))?;
     let plan_json = serde_json::to_value(&plan).map_err(|e| ApiError::internal(e.to_string()))?;
     let (d2, label) = (d.clone(), req.label.clone());

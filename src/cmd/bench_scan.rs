@@ -298,15 +298,7 @@ fn queue_scan(d: &Daemon, body: &Value) -> Result<(JobId, [u32; 2])> {
             max_tiles: d.config.scan.max_tiles,
         })
         .map_err(|e| anyhow::anyhow!("{}: {}", e.code, e.message))?;
-    let tiles: Vec<crate::store::NewTile> = plan
-        .tiles
-        .iter()
-        .map(|t| crate::store::NewTile {
-            index: t.index,
-            grid: t.grid,
-            planned_mm: t.planned_mm,
-        })
-        .collect();
+    let tiles = plan.journal();
     let job = d
         .store
         .create_scan(None, body, &serde_json::to_value(&plan)?, &tiles)?;

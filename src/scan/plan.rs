@@ -113,6 +113,21 @@ pub struct ScanPlan {
     pub tiles: Vec<PlannedTile>,
 }
 
+impl ScanPlan {
+    /// The journal rows of its tiles, as the store takes them before
+    /// anything moves.
+    pub fn journal(&self) -> Vec<crate::store::NewTile> {
+        self.tiles
+            .iter()
+            .map(|t| crate::store::NewTile {
+                index: t.index,
+                grid: t.grid,
+                planned_mm: t.planned_mm,
+            })
+            .collect()
+    }
+}
+
 /// A field of a scan request that is out of range, or a plan the rig
 /// cannot carry out.
 #[derive(Debug, Clone, PartialEq, Eq)]

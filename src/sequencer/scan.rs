@@ -394,21 +394,9 @@ fn check_return(
         ..CaptureRequest::default()
     };
     let label = format!("scan {id}: return check at tile {}", last.index);
-    let job = daemon
-        .store
-        .create_job(
-            Some(&label),
-            &serde_json::to_value(&check)
-                .map_err(|e| job_error("internal_error", e.to_string()))?,
-        )
-        .map_err(store_stop)?;
-    daemon.share_cancel(&job.id, cancel.clone());
+    let job = child_job(daemon, &label, &check, cancel)?;
     run_capture(job.clone()).map_err(store_stop)?;
-    let after = daemon
-        .store
-        .get(&job.id)
-        .map_err(store_stop)?
-        .ok_or_else(|| job_error("job_not_found", format!("check job {} is gone", job.id)))?;
+    let after = reload(daemon, &job.id)?;
     match after.state {
         JobState::Solving | JobState::Done => {}
         JobState::Failed => {
@@ -534,6 +522,33 @@ fn select_on_samples(
         json!({"depths": depths, "selected_on": samples, "per_tile": selections}),
     );
     Ok(Some(depths))
+}
+
+/// A capture job of the scan (a tile, or the return check) labelled
+/// `label`: cancelling the scan stops it, and the other way.
+fn child_job(
+    daemon: &Daemon,
+    label: &str,
+    request: &CaptureRequest,
+    cancel: &Arc<AtomicBool>,
+) -> Result<JobRecord, Stop> {
+    let body =
+        serde_json::to_value(request).map_err(|e| job_error("internal_error", e.to_string()))?;
+    let job = daemon
+        .store
+        .create_job(Some(label), &body)
+        .map_err(store_stop)?;
+    daemon.share_cancel(&job.id, cancel.clone());
+    Ok(job)
+}
+
+/// Job `id` as the store has it now.
+fn reload(daemon: &Daemon, id: &JobId) -> Result<JobRecord, Stop> {
+    daemon
+        .store
+        .get(id)
+        .map_err(store_stop)?
+        .ok_or_else(|| job_error("job_not_found", format!("job {id} of the scan is gone")))
 }
 
 fn step(
@@ -675,16 +690,7 @@ pub(super) fn run(
             "scan {id} tile {} [{}, {}]",
             tile.index, tile.grid[0], tile.grid[1]
         );
-        let capture = daemon
-            .store
-            .create_job(
-                Some(&label),
-                &serde_json::to_value(&capture_request)
-                    .map_err(|e| job_error("internal_error", e.to_string()))?,
-            )
-            .map_err(store_stop)?;
-        // Cancelling the scan stops its tile's capture, and the other way.
-        daemon.share_cancel(&capture.id, cancel.clone());
+        let capture = child_job(daemon, &label, &capture_request, cancel)?;
         let tile = step(
             daemon,
             id,
@@ -696,13 +702,7 @@ pub(super) fn run(
             },
         )?;
         run_capture(capture.clone()).map_err(store_stop)?;
-        let after = daemon
-            .store
-            .get(&capture.id)
-            .map_err(store_stop)?
-            .ok_or_else(|| {
-                job_error("job_not_found", format!("tile job {} is gone", capture.id))
-            })?;
+        let after = reload(daemon, &capture.id)?;
         match after.state {
             JobState::Solving | JobState::Done => {
                 step(

@@ -299,15 +299,7 @@ fn queue_scan(d: &Arc<Daemon>, body: serde_json::Value) -> JobId {
             max_tiles: 400,
         })
         .unwrap();
-    let tiles: Vec<crate::store::NewTile> = plan
-        .tiles
-        .iter()
-        .map(|t| crate::store::NewTile {
-            index: t.index,
-            grid: t.grid,
-            planned_mm: t.planned_mm,
-        })
-        .collect();
+    let tiles = plan.journal();
     let job = d
         .store
         .create_scan(None, &body, &serde_json::to_value(&plan).unwrap(), &tiles)
@@ -446,6 +438,33 @@ fn a_scan_captures_every_tile_once_and_stitches_its_slices() {
     d.wake(Wake::Shutdown);
 }
 
+/// The disk under scan `id` is full (under `[store] reserve_mb`) once two
+/// of its tiles are captured, until the flag returned is set: the rig
+/// thread asks for the free space before each tile, and the stand-in
+/// reads the journal.
+fn fill_disk_after_two_tiles(d: &Arc<Daemon>, id: &JobId) -> Arc<AtomicBool> {
+    use crate::store::TileState::{Captured, Solved};
+    let reserve = d.config.store.reserve_mb << 20;
+    let freed = Arc::new(AtomicBool::new(false));
+    let (store, id, flag) = (d.store.clone(), id.clone(), freed.clone());
+    d.space.replace(move || {
+        let captured = store
+            .scan_tiles(&id)
+            .map(|t| {
+                t.iter()
+                    .filter(|t| matches!(t.state, Captured | Solved))
+                    .count()
+            })
+            .unwrap_or(0);
+        if captured >= 2 && !flag.load(Ordering::SeqCst) {
+            reserve / 2
+        } else {
+            10 << 30
+        }
+    });
+    freed
+}
+
 /// The suspenders and the operator's pause: a scan asked to pause stops
 /// at its next tile boundary, off the rig (`paused`, `operator_pause`),
 /// and a resume queues it again; a disk that fills under the next tile's
@@ -474,33 +493,8 @@ fn a_scan_pauses_when_asked_or_when_the_disk_fills_and_goes_on_after() {
     let other = capture(&d, json!({"pitches": [4], "solve": {"skip": true}}));
     assert_eq!(other.state, JobState::Done, "{:?}", other.error);
 
-    // The disk fills once two tiles are captured: the rig thread asks for
-    // the free space before each tile (the stand-in reads the journal).
-    let reserve = d.config.store.reserve_mb << 20;
-    let freed = Arc::new(AtomicBool::new(false));
-    {
-        let (store, id, freed) = (d.store.clone(), id.clone(), freed.clone());
-        d.space.replace(move || {
-            let captured = store
-                .scan_tiles(&id)
-                .map(|t| {
-                    t.iter()
-                        .filter(|t| {
-                            matches!(
-                                t.state,
-                                crate::store::TileState::Captured | crate::store::TileState::Solved
-                            )
-                        })
-                        .count()
-                })
-                .unwrap_or(0);
-            if captured >= 2 && !freed.load(Ordering::SeqCst) {
-                reserve / 2
-            } else {
-                10 << 30
-            }
-        });
-    }
+    // The disk fills once two tiles are captured.
+    let freed = fill_disk_after_two_tiles(&d, &id);
     d.transition_from(&id, JobState::Paused, JobState::Queued)
         .unwrap();
     d.wake(Wake::Job);
@@ -720,28 +714,9 @@ fn a_resumed_scan_checks_it_is_back_where_it_left_off() {
     let body = json!({"region_mm": {"x": [1.0, 9.0], "y": [2.0, 10.0]}, "overlap": 0.2,
                       "solve": {"depths": [5.0, 15.0]}});
     let id = queue_scan(&d, body);
-    // Paused by a full disk once two tiles are captured (as in the test
-    // above), so that it runs again with tiles left.
-    let reserve = d.config.store.reserve_mb << 20;
-    let freed = Arc::new(AtomicBool::new(false));
-    {
-        let (store, id, freed) = (d.store.clone(), id.clone(), freed.clone());
-        d.space.replace(move || {
-            let captured = store
-                .scan_tiles(&id)
-                .map(|t| {
-                    t.iter()
-                        .filter(|t| matches!(t.state, Captured | Solved))
-                        .count()
-                })
-                .unwrap_or(0);
-            if captured >= 2 && !freed.load(Ordering::SeqCst) {
-                reserve / 2
-            } else {
-                10 << 30
-            }
-        });
-    }
+    // Paused by a full disk once two tiles are captured, so that it runs
+    // again with tiles left.
+    let freed = fill_disk_after_two_tiles(&d, &id);
     let r = wait_scan(&d, &id, |s| s == JobState::Paused || s.is_terminal());
     assert_eq!(r.error.as_ref().map(|e| e.code.as_str()), Some("disk_full"));
     freed.store(true, Ordering::SeqCst);
