@@ -52,33 +52,11 @@ fn daemon_on(
     Daemon::new(config, Arc::new(store), rig, None)
 }
 
-/// Queues a capture and waits (on the store's live events, at most a
-/// minute) until it has ended.
+/// Queues a capture and waits until it has ended.
 fn capture(d: &Daemon, request: serde_json::Value) -> crate::store::JobRecord {
-    let mut rx = d.store.subscribe();
     let job = d.store.create_job(None, &request).unwrap();
     d.wake(Wake::Job);
-    let id: JobId = job.id;
-    let deadline = std::time::Instant::now() + Duration::from_secs(60);
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_time()
-        .build()
-        .unwrap();
-    loop {
-        let r = d.store.get(&id).unwrap().unwrap();
-        if r.state.is_terminal() {
-            return r;
-        }
-        assert!(
-            std::time::Instant::now() < deadline,
-            "job still {}",
-            r.state
-        );
-        // Woken by the job's next event (or, at worst, polled each 200 ms).
-        rt.block_on(async {
-            let _ = tokio::time::timeout(Duration::from_millis(200), rx.recv()).await;
-        });
-    }
+    wait_job(d, &job.id, JobState::is_terminal)
 }
 
 /// `GET /api/v1/healthz` through the router.
@@ -285,7 +263,7 @@ fn a_capture_without_room_is_refused_up_front_and_one_that_fills_the_disk_stops_
 /// waits until it has ended.
 fn scan(d: &Arc<Daemon>, body: serde_json::Value) -> crate::store::JobRecord {
     let id = queue_scan(d, body);
-    wait_scan(d, &id, JobState::is_terminal)
+    wait_job(d, &id, JobState::is_terminal)
 }
 
 /// Queues the scan `body`, planned as `POST /api/v1/scans` plans it.
@@ -308,13 +286,9 @@ fn queue_scan(d: &Arc<Daemon>, body: serde_json::Value) -> JobId {
     job.id
 }
 
-/// Waits (on the store's live events, at most five minutes) until scan
+/// Waits (on the store's live events, at most five minutes) until job
 /// `id` is in a state `until` accepts.
-fn wait_scan(
-    d: &Arc<Daemon>,
-    id: &JobId,
-    until: impl Fn(JobState) -> bool,
-) -> crate::store::JobRecord {
+fn wait_job(d: &Daemon, id: &JobId, until: impl Fn(JobState) -> bool) -> crate::store::JobRecord {
     let mut rx = d.store.subscribe();
     let deadline = std::time::Instant::now() + Duration::from_secs(300);
     let rt = tokio::runtime::Builder::new_current_thread()
@@ -328,7 +302,7 @@ fn wait_scan(
         }
         assert!(
             std::time::Instant::now() < deadline,
-            "scan still {}",
+            "job still {}",
             r.state
         );
         rt.block_on(async {
@@ -480,7 +454,7 @@ fn a_scan_pauses_when_asked_or_when_the_disk_fills_and_goes_on_after() {
     // Asked before its first tile: paused there, nothing moved.
     let id = queue_scan(&d, body.clone());
     d.request_pause(&id);
-    let r = wait_scan(&d, &id, |s| s == JobState::Paused || s.is_terminal());
+    let r = wait_job(&d, &id, |s| s == JobState::Paused || s.is_terminal());
     assert_eq!(r.state, JobState::Paused, "{:?}", r.error);
     assert_eq!(r.error.as_ref().unwrap().code, "operator_pause");
     let tiles = d.store.scan_tiles(&id).unwrap();
@@ -498,7 +472,7 @@ fn a_scan_pauses_when_asked_or_when_the_disk_fills_and_goes_on_after() {
     d.transition_from(&id, JobState::Paused, JobState::Queued)
         .unwrap();
     d.wake(Wake::Job);
-    let r = wait_scan(&d, &id, |s| s == JobState::Paused || s.is_terminal());
+    let r = wait_job(&d, &id, |s| s == JobState::Paused || s.is_terminal());
     assert_eq!(r.state, JobState::Paused, "{:?}", r.error);
     let why = r.error.clone().unwrap();
     assert_eq!(why.code, "disk_full", "{}", why.message);
@@ -518,7 +492,7 @@ fn a_scan_pauses_when_asked_or_when_the_disk_fills_and_goes_on_after() {
     );
     // Freed: it goes on by itself and ends with its mosaics.
     freed.store(true, Ordering::SeqCst);
-    let r = wait_scan(&d, &id, JobState::is_terminal);
+    let r = wait_job(&d, &id, JobState::is_terminal);
     assert_eq!(r.state, JobState::Done, "{:?}", r.error);
     let tiles = d.store.scan_tiles(&id).unwrap();
     for t in &tiles {
@@ -637,7 +611,7 @@ fn a_scan_pauses_when_the_rig_drifts() {
         )
         .unwrap();
     d.wake(Wake::Job);
-    let cal = wait_scan(&d, &cal.id, JobState::is_terminal);
+    let cal = wait_job(&d, &cal.id, JobState::is_terminal);
     assert_eq!(cal.state, JobState::Done, "{:?}", cal.error);
     assert_eq!(sim.exposure_requests(), align, "one exposure per pattern");
 
@@ -646,7 +620,7 @@ fn a_scan_pauses_when_the_rig_drifts() {
         json!({"region_mm": {"x": [1.0, 9.0], "y": [2.0, 10.0]}, "overlap": 0.2,
                "solve": {"depths": [5.0, 15.0]}}),
     );
-    let r = wait_scan(&d, &id, |s| s == JobState::Paused || s.is_terminal());
+    let r = wait_job(&d, &id, |s| s == JobState::Paused || s.is_terminal());
     assert_eq!(r.state, JobState::Paused, "{:?}", r.error);
     let why = r.error.unwrap();
     assert_eq!(why.code, "calibration_drift", "{}", why.message);
@@ -682,7 +656,7 @@ fn a_scan_pauses_when_the_rig_drifts() {
     );
     // Tile 0 asked for the check, passed it and was captured and solved.
     let first = tiles[0].capture_id.clone().unwrap();
-    let first = wait_scan(&d, &first, JobState::is_terminal);
+    let first = wait_job(&d, &first, JobState::is_terminal);
     assert_eq!(first.state, JobState::Done, "{:?}", first.error);
     assert_eq!(first.request["drift_check"], true);
     // Tile 1's capture failed on its check, before any frame was stored.
@@ -717,7 +691,7 @@ fn a_resumed_scan_checks_it_is_back_where_it_left_off() {
     // Paused by a full disk once two tiles are captured, so that it runs
     // again with tiles left.
     let freed = fill_disk_after_two_tiles(&d, &id);
-    let r = wait_scan(&d, &id, |s| s == JobState::Paused || s.is_terminal());
+    let r = wait_job(&d, &id, |s| s == JobState::Paused || s.is_terminal());
     assert_eq!(r.error.as_ref().map(|e| e.code.as_str()), Some("disk_full"));
     freed.store(true, Ordering::SeqCst);
     let checks = |d: &Daemon| -> Vec<serde_json::Value> {
@@ -736,7 +710,7 @@ fn a_resumed_scan_checks_it_is_back_where_it_left_off() {
     d.transition_from(&id, JobState::Paused, JobState::Queued)
         .unwrap();
     d.wake(Wake::Job);
-    let r = wait_scan(&d, &id, |s| s == JobState::Paused || s.is_terminal());
+    let r = wait_job(&d, &id, |s| s == JobState::Paused || s.is_terminal());
     let why = r.error.clone().unwrap();
     assert_eq!(why.code, "scan_position_lost", "{}", why.message);
     assert!(why.message.contains("tile 1"), "{}", why.message);
@@ -767,7 +741,7 @@ fn a_resumed_scan_checks_it_is_back_where_it_left_off() {
     d.transition_from(&id, JobState::Paused, JobState::Queued)
         .unwrap();
     d.wake(Wake::Job);
-    let r = wait_scan(&d, &id, |s| s == JobState::Paused || s.is_terminal());
+    let r = wait_job(&d, &id, |s| s == JobState::Paused || s.is_terminal());
     assert_eq!(r.state, JobState::Done, "{:?} {:?}", r.error, checks(&d));
     let found = checks(&d);
     assert_eq!(found.len(), 2, "{found:?}");
