@@ -71,6 +71,12 @@ pub struct ScanConfig {
     /// back in place; over it (or no correlation) the scan pauses
     /// (`scan_position_lost`): the stage lost steps, or the painting moved.
     pub return_tolerance_px: f64,
+    /// When a scan selects its depths (on its sample tiles), every other
+    /// tile runs the selection as well, for the record: the scan's result
+    /// lists what it would have chosen alone on each tile
+    /// (`selection_per_tile`). It costs a selection per tile on the solver
+    /// thread; the slices do not change.
+    pub record_selection: bool,
 }
 
 impl Default for ScanConfig {
@@ -84,6 +90,7 @@ impl Default for ScanConfig {
             resume_scans: false,
             return_check: true,
             return_tolerance_px: 1.0,
+            record_selection: true,
         }
     }
 }

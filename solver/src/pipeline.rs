@@ -32,6 +32,27 @@ pub enum DepthChoice {
     Auto,
     /// These optical depths, as given.
     Given(Vec<f64>),
+    /// These optical depths, as given, and the selection run as well for
+    /// the record: what it would have chosen alone goes into the
+    /// diagnostics (`selection_alone`, or `selection_alone_error` when it
+    /// finds nothing), and does not change the slices. A scan solves its
+    /// tiles so at the depths chosen on its sample tiles.
+    GivenRecordingSelection(Vec<f64>),
+}
+
+impl DepthChoice {
+    /// The depths given, if any.
+    pub fn given(&self) -> Option<&[f64]> {
+        match self {
+            Self::Auto => None,
+            Self::Given(d) | Self::GivenRecordingSelection(d) => Some(d),
+        }
+    }
+
+    /// Whether the selection runs.
+    pub fn selects(&self) -> bool {
+        !matches!(self, Self::Given(_))
+    }
 }
 
 /// How depths are selected when [`DepthChoice::Auto`].
@@ -203,7 +224,7 @@ impl Pipeline {
     /// A pipeline for frames of `medium` solved with `opts`.
     pub fn new(medium: Medium, opts: SolveOptions) -> Result<Self> {
         medium.validate()?;
-        if let DepthChoice::Given(d) = &opts.depths {
+        if let Some(d) = opts.depths.given() {
             if d.is_empty() {
                 return Err(SolverError::InvalidParameter("no depths given".into()));
             }
@@ -215,7 +236,7 @@ impl Pipeline {
             return Err(SolverError::InvalidParameter("empty candidate grid".into()));
         }
         let keep_frames = opts.method == Method::Model
-            || (opts.depths == DepthChoice::Auto && opts.select == SelectMethod::Model);
+            || (opts.depths.selects() && opts.select == SelectMethod::Model);
         Ok(Self {
             medium,
             opts,
@@ -277,10 +298,10 @@ impl Pipeline {
 
         // Which candidate grid the ratio matrix needs.
         let needs_lasso = opts.thickness_patch.is_some()
-            || (opts.depths == DepthChoice::Auto && opts.select == SelectMethod::Paper);
+            || (opts.depths.selects() && opts.select == SelectMethod::Paper);
         let started = Instant::now();
         progress(Stage::Ratio, 0, 1);
-        let a_full = if needs_lasso || opts.depths == DepthChoice::Auto {
+        let a_full = if needs_lasso || opts.depths.selects() {
             Some(ratio_matrix(
                 &RatioInputs {
                     medium,
@@ -320,13 +341,13 @@ impl Pipeline {
         check()?;
 
         let started = Instant::now();
-        let (depths, profile, profile_score) = match &opts.depths {
-            DepthChoice::Given(d) => {
-                let mut d = d.clone();
-                d.sort_by(f64::total_cmp);
-                (d, None, String::new())
-            }
-            DepthChoice::Auto => match opts.select {
+        let sorted = |d: &[f64]| {
+            let mut d = d.to_vec();
+            d.sort_by(f64::total_cmp);
+            d
+        };
+        let mut select = || -> Result<(Vec<f64>, Option<DepthProfile>, String)> {
+            Ok(match opts.select {
                 SelectMethod::Paper => {
                     progress(Stage::Select, 0, 1);
                     let counts = supports.as_ref().expect("lasso ran").counts_per_candidate();
@@ -411,8 +432,28 @@ impl Pipeline {
                     let score = sel.score_name.clone();
                     (sel.profile.selected_depths(), Some(sel.profile), score)
                 }
-            },
+            })
         };
+        let selected = match &opts.depths {
+            DepthChoice::Given(d) => Ok((sorted(d), None, String::new())),
+            DepthChoice::Auto => select(),
+            DepthChoice::GivenRecordingSelection(d) => {
+                let alone = select();
+                let given = sorted(d);
+                match alone {
+                    Ok((chosen, profile, score)) => {
+                        diag.insert("selection_alone".into(), serde_json::json!(chosen));
+                        Ok((given, profile, score))
+                    }
+                    Err(SolverError::Cancelled) => Err(SolverError::Cancelled),
+                    Err(e) => {
+                        diag.insert("selection_alone_error".into(), e.to_string().into());
+                        Ok((given, None, String::new()))
+                    }
+                }
+            }
+        };
+        let (depths, profile, profile_score) = selected?;
         diag.insert(
             "select_seconds".into(),
             started.elapsed().as_secs_f64().into(),

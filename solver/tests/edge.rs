@@ -63,3 +63,27 @@ fn the_range_is_widened_and_the_layer_found() {
     assert_eq!(out.depths.len(), 1, "{:?}", out.depths);
     assert!((out.depths[0] - 12.0).abs() < 1.2, "{:?}", out.depths);
 }
+
+/// `DepthChoice::GivenRecordingSelection`: the slices are those of the
+/// given depths, exactly as with `Given`, and what selection alone would
+/// have chosen is on record in the diagnostics (a scan's tiles at the
+/// depths chosen on its sample tiles).
+#[test]
+fn given_depths_recording_the_selection_recover_the_same_slices() {
+    use lamina_solver::pipeline::DepthChoice;
+    let capture = capture();
+    let mut given = options(16.01, 1);
+    given.depths = DepthChoice::Given(vec![10.0]);
+    let mut recording = given.clone();
+    recording.depths = DepthChoice::GivenRecordingSelection(vec![10.0]);
+    let plain = solve_capture(&capture, &given).unwrap();
+    let recorded = solve_capture(&capture, &recording).unwrap();
+    assert_eq!(recorded.depths, [10.0]);
+    assert_eq!(recorded.slices[0].data, plain.slices[0].data);
+    assert!(plain.diagnostics.get("selection_alone").is_none());
+    let alone: Vec<f64> =
+        serde_json::from_value(recorded.diagnostics["selection_alone"].clone()).unwrap();
+    // The scene's one layer is at T = 12.
+    assert_eq!(alone.len(), 1, "{alone:?}");
+    assert!((alone[0] - 12.0).abs() < 1.0, "{alone:?}");
+}

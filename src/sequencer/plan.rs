@@ -143,6 +143,12 @@ pub struct SolveRequest {
     /// Skip the solve: store the raw capture only.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub skip: Option<bool>,
+    /// With `depths`: run the depth selection as well and record what it
+    /// would have chosen alone (the summary's diagnostics,
+    /// `selection_alone`), without changing the slices. A scan asks it of
+    /// its tiles when it selected their depths on sample tiles.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub record_selection: Option<bool>,
 }
 
 /// Which kind of frame a planned frame is.
@@ -404,7 +410,16 @@ fn solve_options(s: Option<&SolveRequest>) -> Result<SolveOptions, InvalidField>
         }
         let mut sorted = d.clone();
         sorted.sort_by(f64::total_cmp);
-        opts.depths = DepthChoice::Given(sorted);
+        opts.depths = if s.record_selection == Some(true) {
+            DepthChoice::GivenRecordingSelection(sorted)
+        } else {
+            DepthChoice::Given(sorted)
+        };
+    } else if s.record_selection == Some(true) {
+        return Err(invalid(
+            "solve.record_selection",
+            "needs solve.depths (without depths the selection chooses them anyway)".to_string(),
+        ));
     }
     if let Some(m) = s.method {
         opts.method = m;

@@ -155,19 +155,23 @@ fn combine_selections(selections: &[Vec<f64>]) -> Vec<f64> {
     }
 }
 
-/// The capture request of one tile; `drift_check` runs the drift check
-/// before its frames (the scan's first tile and every `[scan]
-/// drift_check_every` tiles).
+/// The capture request of one tile at `depths` (`None`: selected on it);
+/// `drift_check` runs the drift check before its frames (the scan's first
+/// tile and every `[scan] drift_check_every` tiles); `record_selection`
+/// runs the selection too, for the record (depths chosen on the samples).
 fn tile_request(
     request: &ScanRequest,
     depths: Option<&[f64]>,
     drift_check: bool,
+    record_selection: bool,
 ) -> CaptureRequest {
     let solve = request.solve.clone().unwrap_or_default();
     let capture = request.capture.clone().unwrap_or_default();
+    let depths = depths.map(<[f64]>::to_vec).or(solve.depths.clone());
     CaptureRequest {
         solve: Some(SolveRequest {
-            depths: depths.map(<[f64]>::to_vec).or(solve.depths.clone()),
+            record_selection: (record_selection && depths.is_some()).then_some(true),
+            depths,
             thickness: request.thickness.or(solve.thickness),
             ..solve
         }),
@@ -246,7 +250,7 @@ pub(super) fn cause_cleared(daemon: &Daemon, job: &JobRecord) -> bool {
     let Ok((request, _)) = parse(job) else {
         return false;
     };
-    let Some(needed) = tile_bytes(daemon, &tile_request(&request, None, false)) else {
+    let Some(needed) = tile_bytes(daemon, &tile_request(&request, None, false, false)) else {
         return false;
     };
     check_space(daemon, needed, "the next tile").is_ok()
@@ -639,6 +643,14 @@ pub(super) fn run(
         Some(given) => Some(given),
         None => selected_depths(daemon, id)?,
     };
+    // The other tiles record what selection alone would choose on them
+    // when the scan's depths were selected (not given).
+    let record_selection = daemon.config.scan.record_selection
+        && request
+            .solve
+            .as_ref()
+            .and_then(|s| s.depths.as_ref())
+            .is_none();
     // Without depths, selection runs on the sample tiles, taken first.
     let samples = if depths.is_none() {
         sample_tiles(plan.tiles.len(), request.select_tiles.unwrap_or(1))
@@ -672,7 +684,8 @@ pub(super) fn run(
         // Before the scan's first tile, then every `drift_every` tiles.
         let drift_check =
             drift_every > 0 && (done == 0 || taken_now.is_multiple_of(drift_every as usize));
-        let capture_request = tile_request(&request, depths.as_deref(), drift_check);
+        let capture_request =
+            tile_request(&request, depths.as_deref(), drift_check, record_selection);
         if let Some(why) = pause_before(daemon, id, tile.index, &capture_request) {
             return Err(Stop::Paused(why));
         }
@@ -783,6 +796,10 @@ pub(super) fn run(
         return Err(Stop::Cancelled);
     };
     let depths = depths.unwrap_or_default();
+    // What selection chose (or would have chosen) on each tile: the
+    // samples' own choices, the others' from their solves' diagnostics.
+    let sample_choices = tile_selections(daemon, id)?;
+    let mut selection_per_tile = Vec::new();
     for (tile, record) in journal.iter().zip(&finals) {
         if tile.state != TileState::Captured {
             continue;
@@ -800,6 +817,17 @@ pub(super) fn run(
             let summary =
                 lamina_capture::read_summary(&daemon.store.capture_dir(&record.id).join("results"))
                     .map_err(|e| job_error(e.code(), e.to_string()))?;
+            let alone = sample_choices
+                .get(&tile.index)
+                .map(|d| json!(d))
+                .or_else(|| summary.diagnostics.get("selection_alone").cloned());
+            if let Some(alone) = alone {
+                selection_per_tile.push(json!({
+                    "tile": tile.index,
+                    "depths": alone,
+                    "sample": sample_choices.contains_key(&tile.index),
+                }));
+            }
             if !same_depths(&summary.depths, &depths) {
                 tracing::info!(tile = tile.index, from = ?summary.depths, to = ?depths, "solving the tile again at the scan's depths");
                 if let Err(stop) = solve_again(&record.id, &depths) {
@@ -859,6 +887,7 @@ pub(super) fn run(
         "report": stitched.report,
         "overlaps": {"accepted": stitched.overlaps_accepted, "found": stitched.overlaps},
         "max_residual_px": stitched.max_residual_px,
+        "selection_per_tile": selection_per_tile,
         "seconds": started.elapsed().as_secs_f64(),
     }))
 }

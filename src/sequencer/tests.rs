@@ -526,6 +526,10 @@ fn a_scan_pauses_when_asked_or_when_the_disk_fills_and_goes_on_after() {
     d.wake(Wake::Shutdown);
 }
 
+fn depth_list(v: &serde_json::Value) -> Vec<f64> {
+    serde_json::from_value(v.clone()).unwrap_or_default()
+}
+
 fn zncc(a: &[f32], b: &[f32]) -> f64 {
     let n = a.len() as f64;
     let mean = |v: &[f32]| v.iter().map(|&x| f64::from(x)).sum::<f64>() / n;
@@ -790,8 +794,24 @@ fn a_scan_selects_its_depths_on_sample_tiles_taken_first() {
         .expect("the scan's depths");
     assert_eq!(chosen.data["selected_on"], json!([0, 3]));
     let depths: Vec<f64> = serde_json::from_value(chosen.data["depths"].clone()).unwrap();
-    let result: Vec<f64> = serde_json::from_value(r.result.unwrap()["depths"].clone()).unwrap();
-    assert_eq!(depths, result);
+    let result = r.result.unwrap();
+    let scan_depths: Vec<f64> = serde_json::from_value(result["depths"].clone()).unwrap();
+    assert_eq!(depths, scan_depths);
+    // Every tile's own choice is on record: the samples' from their
+    // selections, the others' from a selection run beside their solve.
+    let per_tile = result["selection_per_tile"].as_array().unwrap();
+    eprintln!("selection per tile: {per_tile:?}");
+    let tiles: Vec<(u64, bool)> = per_tile
+        .iter()
+        .map(|t| (t["tile"].as_u64().unwrap(), t["sample"].as_bool().unwrap()))
+        .collect();
+    assert_eq!(tiles, [(0, true), (1, false), (2, false), (3, true)]);
+    assert!(
+        per_tile
+            .iter()
+            .all(|t| !depth_list(&t["depths"]).is_empty()),
+        "{per_tile:?}"
+    );
     eprintln!(
         "selected on tiles 0 and 3: {} and {}; the scan's depths {depths:?}",
         selections[0]["depths"], selections[1]["depths"]
