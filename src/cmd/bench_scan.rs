@@ -354,6 +354,48 @@ fn mean_tile_solve(d: &Daemon, id: &JobId) -> Result<f64> {
     Ok(all.iter().sum::<f64>() / all.len().max(1) as f64)
 }
 
+/// Each slice mosaic of the done scan in `scan_dir` (its `result`)
+/// against the built-in painting's layer at the same depth, over the
+/// scanned area inside a 2-px margin: `(name, depth, ZNCC)`.
+fn mosaic_scores(scan_dir: &std::path::Path, result: &Value) -> Result<Vec<(String, f64, f64)>> {
+    let size = lamina_mock_hw::BUILTIN_SIZE;
+    let painting = lamina_mock_hw::MockScene::builtin_painting(size, size);
+    let layers = painting
+        .painting_truth()
+        .context("the built-in painting's layers")?;
+    let mut out = Vec::new();
+    for m in result["mosaics"].as_array().into_iter().flatten() {
+        let Some(depth) = m["depth_t"].as_f64() else {
+            continue; // the thickness map
+        };
+        let Some(layer) = layers.iter().find(|l| (l.depth_t - depth).abs() < 1e-9) else {
+            continue;
+        };
+        let file = m["ome_tiff"].as_str().context("a mosaic's file")?;
+        let mosaic = lamina_capture::read_plane(&scan_dir.join(file))?;
+        let origin: [f64; 2] = serde_json::from_value(m["origin_mm"].clone())?;
+        let at = origin.map(|v| (v * lamina_mock_hw::BUILTIN_PX_PER_MM).round() as usize);
+        let truth = &layer.radiance;
+        let (mut got, mut want) = (Vec::new(), Vec::new());
+        for y in 2..mosaic.height.saturating_sub(2) {
+            for x in 2..mosaic.width.saturating_sub(2) {
+                let (tx, ty) = (at[0] + x, at[1] + y);
+                if tx < truth.width && ty < truth.height {
+                    got.push(mosaic.data[y * mosaic.width + x]);
+                    want.push(truth.data[ty * truth.width + tx]);
+                }
+            }
+        }
+        let name = m["name"].as_str().unwrap_or("slice").to_string();
+        out.push((
+            name,
+            depth,
+            lamina_solver::metrics::zncc_slices(&got, &want),
+        ));
+    }
+    Ok(out)
+}
+
 /// The scan's figures.
 pub fn scan() -> Result<Vec<Figure>> {
     let dir = tempfile::tempdir()?;
@@ -380,7 +422,27 @@ pub fn scan() -> Result<Vec<Figure>> {
     let result_s = result["seconds"].as_f64().unwrap_or(f64::NAN);
     let size = lamina_mock_hw::BUILTIN_SIZE as usize;
     let per_tile = rig.busy_s / rig.tiles.max(1) as f64;
+    let scores = mosaic_scores(
+        &dir.path().join(crate::scan::SCANS_DIR).join(id.as_str()),
+        &result,
+    )?;
     Ok(vec![
+        Figure {
+            variant: format!("{label}: mosaic ZNCC against the painting"),
+            size,
+            seconds: result_s,
+            extra: scores
+                .iter()
+                .map(|(name, depth, z)| format!("{name} (T = {depth}) {z:.3}"))
+                .collect::<Vec<_>>()
+                .join(", "),
+            details: json!(
+                scores
+                    .iter()
+                    .map(|(name, depth, z)| json!({"mosaic": name, "depth_t": depth, "zncc": z}))
+                    .collect::<Vec<_>>()
+            ),
+        },
         Figure {
             variant: format!("{label}, depths given: running → done"),
             size,
