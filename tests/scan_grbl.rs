@@ -124,6 +124,17 @@ impl Run {
         stopped
     }
 
+    /// Follows the scan's events to its end; it must end `done`. Returns
+    /// every event of every run.
+    fn follow_to_done(&self) -> Vec<(u64, String, Value)> {
+        let events = self
+            .served
+            .follow_events_of(&format!("/api/v1/scans/{}/events", self.scan), |_, _| true);
+        let status = self.status();
+        assert_eq!(status["state"], "done", "{status}");
+        events
+    }
+
     fn kill(mut self) {
         self.served.child.kill().unwrap();
         self.served.child.wait().unwrap();
@@ -306,11 +317,7 @@ fn a_grbl_scan_survives_kills_during_a_move_a_capture_and_a_solve_and_a_power_cu
     let run = Run { served, scan };
     assert_eq!(run.status()["state"], "interrupted");
     run.resume();
-    let events = run
-        .served
-        .follow_events_of(&format!("/api/v1/scans/{}/events", run.scan), |_, _| true);
-    let status = run.status();
-    assert_eq!(status["state"], "done", "{status}");
+    let events = run.follow_to_done();
 
     // Four runs, each homed before it moved; the first controller homed
     // once per run it served (three), the new one once.
@@ -410,11 +417,7 @@ fn a_hard_limit_pauses_a_grbl_scan_until_the_operator_homes_and_resumes() {
     assert_eq!(code, 200, "{homed}");
     assert_eq!(homed["homed"], true);
     run.resume();
-    let events = run
-        .served
-        .follow_events_of(&format!("/api/v1/scans/{}/events", run.scan), |_, _| true);
-    let status = run.status();
-    assert_eq!(status["state"], "done", "{status}");
+    let events = run.follow_to_done();
     assert_eq!(homed_before_every_first_move(&events), 2);
     let tiles = run.tiles();
     for t in &tiles {
@@ -465,11 +468,7 @@ fn an_unattended_restart_resumes_the_scan_by_itself() {
     // Restarted; nobody resumes it.
     let served = Served::start_with_config(&cache, &data, &config);
     let run = Run { served, scan };
-    let events = run
-        .served
-        .follow_events_of(&format!("/api/v1/scans/{}/events", run.scan), |_, _| true);
-    let status = run.status();
-    assert_eq!(status["state"], "done", "{status}");
+    let events = run.follow_to_done();
     assert!(
         events
             .iter()

@@ -50,13 +50,17 @@ fn parse(job: &JobRecord) -> Result<(ScanRequest, ScanPlan), Stop> {
     Ok((request, plan))
 }
 
-/// The depths an earlier run of this scan selected, if any.
-fn selected_depths(daemon: &Daemon, id: &JobId) -> Result<Option<Vec<f64>>, Stop> {
-    let events = daemon
+/// Every event of scan `id` so far.
+fn scan_events(daemon: &Daemon, id: &JobId) -> Result<Vec<crate::store::Event>, Stop> {
+    daemon
         .store
         .events_after(id, 0, u64::MAX >> 1)
-        .map_err(store_stop)?;
-    Ok(events
+        .map_err(store_stop)
+}
+
+/// The depths an earlier run of this scan selected, if any.
+fn selected_depths(daemon: &Daemon, id: &JobId) -> Result<Option<Vec<f64>>, Stop> {
+    Ok(scan_events(daemon, id)?
         .iter()
         .rev()
         .find(|e| e.kind == "depths")
@@ -69,11 +73,7 @@ fn tile_selections(
     daemon: &Daemon,
     id: &JobId,
 ) -> Result<std::collections::BTreeMap<u32, Vec<f64>>, Stop> {
-    let events = daemon
-        .store
-        .events_after(id, 0, u64::MAX >> 1)
-        .map_err(store_stop)?;
-    Ok(events
+    Ok(scan_events(daemon, id)?
         .iter()
         .filter(|e| e.kind == "tile_selection")
         .filter_map(|e| {

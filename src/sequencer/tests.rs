@@ -477,13 +477,7 @@ fn a_scan_pauses_when_asked_or_when_the_disk_fills_and_goes_on_after() {
     let why = r.error.clone().unwrap();
     assert_eq!(why.code, "disk_full", "{}", why.message);
     assert!(why.message.contains("tile 2"), "{}", why.message);
-    let states: Vec<_> = d
-        .store
-        .scan_tiles(&id)
-        .unwrap()
-        .iter()
-        .map(|t| t.state)
-        .collect();
+    let states = tile_states(&d, &id);
     use crate::store::TileState::{Captured, Pending, Solved};
     assert!(
         states[..2].iter().all(|s| matches!(s, Captured | Solved))
@@ -524,6 +518,16 @@ fn a_scan_pauses_when_asked_or_when_the_disk_fills_and_goes_on_after() {
     }
     d.shutting_down.store(true, Ordering::SeqCst);
     d.wake(Wake::Shutdown);
+}
+
+/// The journal's tile states of scan `id`, in tile order.
+fn tile_states(d: &Daemon, id: &JobId) -> Vec<crate::store::TileState> {
+    d.store
+        .scan_tiles(id)
+        .unwrap()
+        .iter()
+        .map(|t| t.state)
+        .collect()
 }
 
 fn depth_list(v: &serde_json::Value) -> Vec<f64> {
@@ -727,13 +731,7 @@ fn a_resumed_scan_checks_it_is_back_where_it_left_off() {
         (3.7..4.3).contains(&shift[0].abs()) && shift[1].abs() < 0.3,
         "{shift:?}"
     );
-    let states: Vec<_> = d
-        .store
-        .scan_tiles(&id)
-        .unwrap()
-        .iter()
-        .map(|t| t.state)
-        .collect();
+    let states = tile_states(&d, &id);
     assert!(
         states[2..] == [Pending, Pending]
             && states[..2].iter().all(|s| matches!(s, Captured | Solved)),
