@@ -29,6 +29,11 @@ use crate::rig::Rig;
 /// Data-directory folder of the artefacts.
 pub const DIR: &str = "calibrations";
 
+/// Frames averaged per dark and flat of a field calibration by default.
+pub const DEFAULT_FIELD_FRAMES: usize = 16;
+/// The most frames a field calibration averages.
+pub const MAX_FIELD_FRAMES: usize = 256;
+
 /// `POST /api/v1/calibrations`.
 #[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
@@ -331,7 +336,7 @@ impl Calibrations {
                 self.current.lock().expect("calibration lock").align = Some(loaded);
             }
             ArtefactKind::Field => {
-                let n = req.frames.unwrap_or(16).clamp(1, 256);
+                let n = req.frames.unwrap_or(DEFAULT_FIELD_FRAMES);
                 let f = procedure::run_field(cal, n)?;
                 artefact.field = Some(f.stats);
                 let bytes = f.to_bytes();

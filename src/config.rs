@@ -166,6 +166,11 @@ pub struct ServerConfig {
     /// the name a reverse proxy on this machine passes on. Other names are
     /// refused (421), against DNS rebinding from a browser.
     pub allowed_hosts: Vec<String>,
+    /// `POST /api/v1/calibrations` waits at most this many ms for its job
+    /// (queued behind captures, then run) before answering 202 with the job
+    /// to follow, as `?wait=false` does at once: no request is held open
+    /// for as long as a queue may take.
+    pub calibration_wait_ms: u64,
 }
 
 impl Default for ServerConfig {
@@ -181,6 +186,7 @@ impl Default for ServerConfig {
             stall_timeout_ms: 60_000,
             shutdown_timeout_ms: 3_000,
             allowed_hosts: Vec::new(),
+            calibration_wait_ms: 300_000,
         }
     }
 }

@@ -108,6 +108,13 @@ fn main() {
     }
 }
 
+/// Whether log lines carry ANSI colour: only on a terminal, and never when
+/// `NO_COLOR` is set to anything but the empty string (no-color.org). A log
+/// written to a file, a pipe or journald is plain text.
+fn colour_on_stderr(stderr_is_terminal: bool, no_color: Option<&std::ffi::OsStr>) -> bool {
+    stderr_is_terminal && no_color.is_none_or(|v| v.is_empty())
+}
+
 fn init_logging(verbose: u8, json: bool) {
     use tracing_subscriber::EnvFilter;
     let default = match verbose {
@@ -118,10 +125,29 @@ fn init_logging(verbose: u8, json: bool) {
     let filter = EnvFilter::try_from_env("LAMINA_LOG").unwrap_or_else(|_| EnvFilter::new(default));
     let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
+        .with_ansi(colour_on_stderr(
+            std::io::IsTerminal::is_terminal(&std::io::stderr()),
+            std::env::var_os("NO_COLOR").as_deref(),
+        ))
         .with_writer(std::io::stderr);
     if json {
         builder.json().init();
     } else {
         builder.init();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::colour_on_stderr;
+    use std::ffi::OsStr;
+
+    #[test]
+    fn colour_only_on_a_terminal_and_never_under_no_color() {
+        assert!(colour_on_stderr(true, None));
+        assert!(colour_on_stderr(true, Some(OsStr::new(""))));
+        assert!(!colour_on_stderr(true, Some(OsStr::new("1"))));
+        assert!(!colour_on_stderr(false, None));
+        assert!(!colour_on_stderr(false, Some(OsStr::new(""))));
     }
 }

@@ -990,3 +990,59 @@ fn a_trigger_controller_fires_each_exposure_of_a_hardware_triggered_camera() {
         "{rig_devices:?}"
     );
 }
+
+/// Issue 20: a log written to a file (journald, `2>file`) is plain text:
+/// no ANSI escape byte, whatever the level, and `NO_COLOR` is not needed
+/// for it.
+#[test]
+fn logs_to_a_file_carry_no_colour_codes() {
+    use std::io::BufRead;
+    let tmp = tempfile::tempdir().unwrap();
+    let log_path = tmp.path().join("stderr.log");
+    let log = std::fs::File::create(&log_path).unwrap();
+    let mut child = common::lamina(&tmp.path().join("cache"))
+        .args([
+            "-v",
+            "serve",
+            "--mock",
+            "--listen",
+            "127.0.0.1:0",
+            "--data-dir",
+        ])
+        .arg(tmp.path().join("data"))
+        .env_remove("NO_COLOR")
+        .stdout(std::process::Stdio::piped())
+        .stderr(log)
+        .spawn()
+        .unwrap();
+    let banner = std::io::BufReader::new(child.stdout.take().unwrap())
+        .lines()
+        .next()
+        .expect("a banner")
+        .unwrap();
+    let base = banner
+        .split_whitespace()
+        .find(|w| w.starts_with("http://"))
+        .unwrap_or_else(|| panic!("no URL in {banner}"));
+    // Up and answering (its signal handlers are in place by then), and a
+    // request logged.
+    let health = reqwest::blocking::get(format!("{base}/api/v1/healthz")).unwrap();
+    assert!(health.status().is_success());
+    let pid = child.id().to_string();
+    assert!(
+        std::process::Command::new("kill")
+            .args(["-TERM", &pid])
+            .status()
+            .unwrap()
+            .success()
+    );
+    assert!(child.wait().unwrap().success());
+    let bytes = std::fs::read(&log_path).unwrap();
+    let text = String::from_utf8_lossy(&bytes);
+    assert!(
+        text.lines().filter(|l| l.contains("INFO")).count() >= 2,
+        "info lines were logged with -v:\n{text}"
+    );
+    let escapes = bytes.iter().filter(|&&b| b == 0x1b).count();
+    assert_eq!(escapes, 0, "escape bytes in the log:\n{text:?}");
+}

@@ -15,12 +15,7 @@ fn a_scan_over_http_is_planned_runs_and_serves_its_mosaics() {
     // Refused with the reason, and no job is created.
     for (body, status, code) in [
         (
-            r#"{"region_mm": {"x": [5, 5], "y": [2, 8]}}"#,
-            422,
-            "invalid_request",
-        ),
-        (
-            r#"{"region_mm": {"x": [5, 1], "y": [2, 8]}}"#,
+            r#"{"region_mm": {"x": [5], "y": [2, 8]}}"#,
             422,
             "invalid_request",
         ),
@@ -36,7 +31,7 @@ fn a_scan_over_http_is_planned_runs_and_serves_its_mosaics() {
         ),
         (
             r#"{"region_mm": {"x": [2, 80], "y": [2, 8]}}"#,
-            422,
+            409,
             "scan_outside_travel",
         ),
         (

@@ -10,6 +10,7 @@ mod common;
 mod aravis;
 mod calibration;
 mod cli;
+mod clients;
 mod daemon;
 #[cfg(feature = "dlp-usb")]
 mod dlp_capture;

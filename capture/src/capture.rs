@@ -101,6 +101,18 @@ impl CaptureDir {
             .map(|(i, e)| self.read_frame(i).map(|p| (e.pattern(), p)))
     }
 
+    /// What this capture's results record of where they came from: its id
+    /// (`metadata.job`) and scale (`metadata.mm_per_px`) when the daemon
+    /// recorded them, and the writer `software`.
+    pub fn provenance(&self, software: &str) -> crate::Provenance {
+        let metadata = &self.manifest.metadata;
+        crate::Provenance {
+            software: software.to_string(),
+            capture_id: metadata["job"].as_str().map(str::to_string),
+            mm_per_px: metadata["mm_per_px"].as_f64().filter(|mm| *mm > 0.0),
+        }
+    }
+
     /// All ground-truth layers `(depth_t, radiance)` (empty for real captures).
     pub fn read_truth(&self) -> Result<Vec<(f64, Plane)>> {
         self.manifest
@@ -145,9 +157,20 @@ impl FrameFormat {
 
     /// Encode a plane in this format.
     pub fn encode(&self, path: &Path, plane: &Plane) -> Result<Vec<u8>> {
+        self.encode_described(path, plane, None)
+    }
+
+    /// Encode a plane in this format, with `description` as the TIFF
+    /// formats' `ImageDescription` (PNG frames carry none).
+    pub fn encode_described(
+        &self,
+        path: &Path,
+        plane: &Plane,
+        description: Option<&str>,
+    ) -> Result<Vec<u8>> {
         match self {
-            Self::Tiff32Float => image_io::encode_tiff_f32(path, plane),
-            Self::Tiff16 => image_io::encode_tiff_u16(path, plane),
+            Self::Tiff32Float => image_io::encode_tiff_f32_described(path, plane, description),
+            Self::Tiff16 => image_io::encode_tiff_u16_described(path, plane, description),
             Self::Png16 => image_io::encode_png_u16(path, plane),
         }
     }
@@ -293,7 +316,19 @@ impl CaptureWriter {
         }
         self.check_size(&path, plane, self.manifest.frame_size())?;
         ensure_parent(&path)?;
-        let bytes = self.frame_format.encode(&path, plane)?;
+        // The frame's own record in its file, for tools that read TIFF tags
+        // and not the manifest: the manifest entry as one line of JSON
+        // (kind, pitch, shift, frame counter, timestamp, exposure).
+        let description = serde_json::to_value(&entry)
+            .and_then(|mut v| {
+                // The manifest leaves out the default kind; a lone file says it.
+                v["kind"] = serde_json::to_value(entry.kind)?;
+                serde_json::to_string(&v)
+            })
+            .map_err(|e| CaptureError::invalid(&path, format!("describing the frame: {e}")))?;
+        let bytes = self
+            .frame_format
+            .encode_described(&path, plane, Some(&description))?;
         write_atomic(&path, &bytes).map_err(|e| CaptureError::io(&path, e))?;
         self.manifest.frames.push(entry);
         Ok(())
@@ -374,6 +409,46 @@ pub fn dark_corrected(mut frame: Plane, dark: Option<&Plane>) -> Plane {
 mod tests {
     use super::*;
     use crate::atomic::durability;
+
+    /// A TIFF frame carries its own record: its manifest entry as JSON in
+    /// `ImageDescription`, and its pixels exactly as given.
+    #[test]
+    fn a_tiff_frame_describes_its_pattern_counter_and_timestamp() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("c");
+        let mut w = CaptureWriter::create(&dir, 4, 3, FrameFormat::Tiff16).unwrap();
+        let plane = Plane::from_fn(4, 3, |x, y| (x + 4 * y) as f32 * 100.0);
+        let mut entry = FrameEntry::new(
+            CheckerPattern {
+                pitch_px: 6,
+                shift_px: [2, 2],
+            },
+            "",
+        );
+        entry.frame_id = Some(41);
+        entry.timestamp_ns = Some(1_234_567_890);
+        entry.exposure_us = Some(5000.0);
+        w.add_frame_entry(entry, &plane).unwrap();
+        let manifest = w.finish().unwrap();
+        let path = dir.join(&manifest.frames[0].file);
+        let mut d = tiff::decoder::Decoder::new(std::fs::File::open(&path).unwrap()).unwrap();
+        let description = d
+            .get_tag_ascii_string(tiff::tags::Tag::ImageDescription)
+            .unwrap();
+        let v: serde_json::Value = serde_json::from_str(&description).unwrap();
+        assert_eq!(v["pitch_px"], 6, "{v}");
+        assert_eq!(v["shift_px"], serde_json::json!([2, 2]));
+        assert_eq!(v["frame_id"], 41);
+        assert_eq!(v["timestamp_ns"], 1_234_567_890u64);
+        assert_eq!(v["kind"], "pattern");
+        match d.read_image().unwrap() {
+            tiff::decoder::DecodingResult::U16(px) => {
+                let want: Vec<u16> = plane.data.iter().map(|v| *v as u16).collect();
+                assert_eq!(px, want);
+            }
+            other => panic!("not 16-bit: {other:?}"),
+        }
+    }
 
     /// A capture directory's entry in `captures/` is fsynced when it is
     /// created, and the directory itself (holding `frames/`) before the

@@ -10,6 +10,7 @@ use std::path::Path;
 use lamina_solver::Plane;
 use tiff::decoder::{Decoder, DecodingResult};
 use tiff::encoder::{TiffEncoder, colortype};
+use tiff::tags::Tag;
 
 use crate::atomic::write_atomic;
 use crate::error::{CaptureError, Result};
@@ -182,21 +183,51 @@ fn encode_err(path: &Path, e: impl std::fmt::Display) -> CaptureError {
 
 /// Encode as an uncompressed 32-bit float grayscale TIFF.
 pub fn encode_tiff_f32(path: &Path, plane: &Plane) -> Result<Vec<u8>> {
+    encode_tiff_f32_described(path, plane, None)
+}
+
+/// [`encode_tiff_f32`] with an `ImageDescription` tag.
+pub fn encode_tiff_f32_described(
+    path: &Path,
+    plane: &Plane,
+    description: Option<&str>,
+) -> Result<Vec<u8>> {
     let (w, h) = dims(path, plane)?;
     let mut buf = Cursor::new(Vec::new());
     TiffEncoder::new(&mut buf)
-        .and_then(|mut enc| enc.write_image::<colortype::Gray32Float>(w, h, &plane.data))
+        .and_then(|mut enc| {
+            let mut image = enc.new_image::<colortype::Gray32Float>(w, h)?;
+            if let Some(d) = description {
+                image.encoder().write_tag(Tag::ImageDescription, d)?;
+            }
+            image.write_data(&plane.data)
+        })
         .map_err(|e| encode_err(path, e))?;
     Ok(buf.into_inner())
 }
 
 /// Encode as an uncompressed 16-bit grayscale TIFF (see [`quantize_u16`]).
 pub fn encode_tiff_u16(path: &Path, plane: &Plane) -> Result<Vec<u8>> {
+    encode_tiff_u16_described(path, plane, None)
+}
+
+/// [`encode_tiff_u16`] with an `ImageDescription` tag.
+pub fn encode_tiff_u16_described(
+    path: &Path,
+    plane: &Plane,
+    description: Option<&str>,
+) -> Result<Vec<u8>> {
     let (w, h) = dims(path, plane)?;
     let data: Vec<u16> = plane.data.iter().map(|&v| quantize_u16(v)).collect();
     let mut buf = Cursor::new(Vec::new());
     TiffEncoder::new(&mut buf)
-        .and_then(|mut enc| enc.write_image::<colortype::Gray16>(w, h, &data))
+        .and_then(|mut enc| {
+            let mut image = enc.new_image::<colortype::Gray16>(w, h)?;
+            if let Some(d) = description {
+                image.encoder().write_tag(Tag::ImageDescription, d)?;
+            }
+            image.write_data(&data)
+        })
         .map_err(|e| encode_err(path, e))?;
     Ok(buf.into_inner())
 }

@@ -76,6 +76,7 @@ mod capture;
 mod error;
 mod image_io;
 mod manifest;
+mod ome_stack;
 mod results;
 mod run_results;
 
@@ -90,12 +91,13 @@ pub use manifest::{
     ArtefactFile, ArtefactUse, CalibrationUse, CameraFrames, FrameEntry, FrameKind, Manifest,
     TruthEntry,
 };
+pub use ome_stack::{Provenance, VALUE_MEANING, encode_ome_stack, write_ome_stack};
 pub use results::{
     DepthProfile, depth_profile_svg, thickness_image, viridis, write_depth_profile, write_slice,
     write_thickness,
 };
 pub use run_results::{
-    SUMMARY_FILE, Summary, TruthScore, read_summary, truth_scores, write_results,
+    SLICE_STACK_FILE, SUMMARY_FILE, Summary, TruthScore, read_summary, truth_scores, write_results,
 };
 
 /// The capture format of frames on the projector grid (simulations, rigs

@@ -16,17 +16,30 @@ use crate::error::{CaptureError, Result};
 use crate::image_io::{
     encode_png, robust_range, write_bytes, write_png_u8_preview, write_tiff_f32,
 };
+use crate::ome_stack::{Provenance, write_ome_stack};
 
 fn ensure_dir(dir: &Path) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|e| CaptureError::io(dir, e))
 }
 
-/// Write recovered slice `index` as `slice_<index>.tiff` (32-bit float, exact)
-/// and `slice_<index>.png` (8-bit preview over [`robust_range`]). Creates
-/// `results_dir` if needed.
-pub fn write_slice(results_dir: &Path, index: usize, plane: &Plane) -> Result<()> {
+/// Write recovered slice `index`, at optical depth `depth`, as
+/// `slice_<index>.tiff` (a one-plane OME-TIFF, 32-bit float, exact, with the
+/// metadata of [`crate::ome_stack`]) and `slice_<index>.png` (8-bit preview
+/// over [`robust_range`]). Creates `results_dir` if needed.
+pub fn write_slice(
+    results_dir: &Path,
+    index: usize,
+    plane: &Plane,
+    depth: f64,
+    provenance: &Provenance,
+) -> Result<()> {
     ensure_dir(results_dir)?;
-    write_tiff_f32(&results_dir.join(format!("slice_{index}.tiff")), plane)?;
+    write_ome_stack(
+        &results_dir.join(format!("slice_{index}.tiff")),
+        &[plane],
+        &[depth],
+        provenance,
+    )?;
     write_png_u8_preview(
         &results_dir.join(format!("slice_{index}.png")),
         plane,
@@ -416,7 +429,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let res = dir.path().join("results");
         let plane = Plane::from_fn(50, 40, |x, y| (x + 50 * y) as f32 * 0.25 - 3.0);
-        write_slice(&res, 2, &plane).unwrap();
+        write_slice(&res, 2, &plane, 7.5, &Provenance::default()).unwrap();
         let back = read_plane(&res.join("slice_2.tiff")).unwrap();
         assert_eq!(back.data, plane.data);
         let png = image::open(res.join("slice_2.png")).unwrap();

@@ -7,7 +7,9 @@
 //!
 //! ```text
 //! results/summary.json        Summary
-//! results/slice_<i>.tiff      slice i (32-bit float), shallow to deep
+//! results/slices.ome.tiff     every slice, shallow to deep: one OME-TIFF
+//!                             stack (float32, optical depths, scale)
+//! results/slice_<i>.tiff      slice i alone (one-plane OME-TIFF, float32)
 //! results/slice_<i>.png       its 8-bit preview
 //! results/depth_profile.json  (+ .svg) what the depth selection scored
 //! results/thickness.tiff      (+ .png) the relative thickness map, if asked
@@ -22,10 +24,14 @@ use serde::{Deserialize, Serialize};
 
 use crate::atomic::{sync_dir, write_atomic};
 use crate::error::{CaptureError, Result};
+use crate::ome_stack::{Provenance, VALUE_MEANING, write_ome_stack};
 use crate::results::{DepthProfile, write_depth_profile, write_slice, write_thickness};
 
 /// The summary file's name in a results directory.
 pub const SUMMARY_FILE: &str = "summary.json";
+
+/// The OME-TIFF stack of every slice in a results directory.
+pub const SLICE_STACK_FILE: &str = "slices.ome.tiff";
 
 /// `results/summary.json`: what a solve found and how.
 #[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
@@ -34,6 +40,16 @@ pub struct Summary {
     pub depths: Vec<f64>,
     /// The slice files, in the order of `depths`.
     pub slices: Vec<String>,
+    /// Every slice in one OME-TIFF stack, in the order of `depths`
+    /// (absent in results written before it existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stack: Option<String>,
+    /// What the slices' values are.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub values: Option<String>,
+    /// Millimetres per pixel on the painting, when the rig's scale was known.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mm_per_px: Option<f64>,
     /// How the slices were recovered (`model`, `hfi`).
     pub method: String,
     /// How the depths were chosen (`model`, `paper`, or `given`).
@@ -85,15 +101,16 @@ pub fn truth_scores(output: &SolveOutput, truth: &[(f64, Plane)]) -> Vec<TruthSc
 /// Everything is written into a staging directory beside `out`, which then
 /// replaces `out` in two renames: a failed write leaves earlier results as
 /// they were, and no stale file of an earlier run (more slices, a thickness
-/// map) survives next to the new summary. `software` is the writer's name
-/// and version (`lamina 0.1.0`). Returns the summary written.
+/// map) survives next to the new summary. `provenance` names the writer
+/// (`lamina 0.1.0`), the capture and its scale, for the slices' metadata.
+/// Returns the summary written.
 pub fn write_results(
     out: &Path,
     output: &SolveOutput,
     truth: &[(f64, Plane)],
     options: &SolveOptions,
     seconds: f64,
-    software: &str,
+    provenance: &Provenance,
 ) -> Result<Summary> {
     let staging = sibling(out, "partial");
     let io = |path: &Path| {
@@ -104,7 +121,7 @@ pub fn write_results(
         std::fs::remove_dir_all(&staging).map_err(io(&staging))?;
     }
     std::fs::create_dir_all(&staging).map_err(io(&staging))?;
-    let written = write_into(&staging, output, truth, options, seconds, software);
+    let written = write_into(&staging, output, truth, options, seconds, provenance);
     if written.is_err() {
         let _ = std::fs::remove_dir_all(&staging);
         return written;
@@ -156,11 +173,24 @@ fn write_into(
     truth: &[(f64, Plane)],
     options: &SolveOptions,
     seconds: f64,
-    software: &str,
+    provenance: &Provenance,
 ) -> Result<Summary> {
     for (i, s) in output.slices.iter().enumerate() {
-        write_slice(out, i, s)?;
+        let depth = output.depths.get(i).copied().unwrap_or(f64::NAN);
+        write_slice(out, i, s, depth, provenance)?;
     }
+    let stack = if output.slices.is_empty() {
+        None
+    } else {
+        let planes: Vec<&Plane> = output.slices.iter().collect();
+        write_ome_stack(
+            &out.join(SLICE_STACK_FILE),
+            &planes,
+            &output.depths,
+            provenance,
+        )?;
+        Some(SLICE_STACK_FILE.to_string())
+    };
     if let Some(p) = &output.profile {
         let profile = DepthProfile {
             candidates: p.candidates.clone(),
@@ -180,6 +210,9 @@ fn write_into(
         slices: (0..output.slices.len())
             .map(|i| format!("slice_{i}.tiff"))
             .collect(),
+        stack,
+        values: Some(VALUE_MEANING.to_string()),
+        mm_per_px: provenance.mm_per_px,
         method: format!("{:?}", options.method).to_lowercase(),
         select: match options.depths {
             DepthChoice::Auto => format!("{:?}", options.select).to_lowercase(),
@@ -188,7 +221,7 @@ fn write_into(
         seconds,
         truth_zncc: truth_scores(output, truth),
         diagnostics: output.diagnostics.clone(),
-        software: software.to_string(),
+        software: provenance.software.clone(),
     };
     let path = out.join(SUMMARY_FILE);
     let text = serde_json::to_string_pretty(&summary).map_err(|e| CaptureError::InvalidInput {

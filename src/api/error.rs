@@ -379,13 +379,13 @@ pub const ERROR_CODES: &[ErrorCode] = &[
     ),
     code(
         "scan_outside_travel",
-        422,
-        "the scan's tiles would go outside the stage's travel",
+        409,
+        "the scan's tiles would go outside this stage's travel",
     ),
     code(
         "scan_too_many_tiles",
-        422,
-        "the region needs more tiles than [scan] max_tiles",
+        409,
+        "the region needs more tiles than this daemon's [scan] max_tiles",
     ),
     code(
         "scan_not_calibrated",
@@ -500,13 +500,13 @@ pub const ERROR_CODES: &[ErrorCode] = &[
     ),
     code(
         "calibration_not_enough_data",
-        422,
-        "too few usable points or frames for the fit",
+        409,
+        "too few usable points or frames for the fit (what the rig showed: is the target in place and lit?)",
     ),
     code(
         "calibration_fit_failed",
-        422,
-        "the fit did not converge or is implausible",
+        409,
+        "the fit did not converge or is implausible (what the rig showed: is the target in place and lit?)",
     ),
     code(
         "calibration_io",
@@ -807,7 +807,7 @@ mod tests {
 
     #[test]
     fn the_openapi_document_lists_every_code() {
-        let doc = serde_json::to_value(crate::api::openapi_doc()).unwrap();
+        let doc = serde_json::to_value(crate::api::openapi_doc(false)).unwrap();
         let error = &doc["components"]["schemas"]["ErrorBody"]["properties"]["error"];
         let listed: Vec<&str> = error["enum"]
             .as_array()

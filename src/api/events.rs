@@ -30,9 +30,11 @@ use crate::store::{Event, JobId, JobState};
 
 /// Query of the events route.
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct EventsQuery {
     /// Replay events after this sequence number (like `Last-Event-ID`).
+    #[param(minimum = 0, maximum = 9_223_372_036_854_775_807_u64)]
     pub after: Option<u64>,
 }
 
@@ -100,7 +102,7 @@ fn shutdown_event() -> Result<SseEvent, Infallible> {
 
 /// Stream a capture's events.
 #[utoipa::path(get, path = "/api/v1/captures/{id}/events",
-    params(("id" = String, Path), EventsQuery, ("Last-Event-ID" = Option<u64>, Header, description = "resume after this event")),
+    params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$", description = "job id"), EventsQuery, ("Last-Event-ID" = Option<u64>, Header, maximum = 9_223_372_036_854_775_807_u64, description = "resume after this event (the `id:` of the last event received)")),
     responses((status = 200, content_type = "text/event-stream", body = String), (status = 404, body = super::error::ErrorBody)))]
 pub async fn stream(
     State(d): State<Arc<Daemon>>,
@@ -109,6 +111,7 @@ pub async fn stream(
     headers: HeaderMap,
 ) -> Result<Sse<impl Stream<Item = Result<SseEvent, Infallible>>>, ApiError> {
     let Query(query) = query?;
+    resume_point(&query, &headers)?;
     // Subscribe before reading the backlog, so nothing falls in between.
     let rx = d.store.subscribe();
     let record = load(&d, &id).await?;
@@ -118,7 +121,7 @@ pub async fn stream(
 /// Stream the events of a job of any kind (a calibration's state changes,
 /// `calibration_frame` and `retake` events).
 #[utoipa::path(get, path = "/api/v1/jobs/{id}/events",
-    params(("id" = String, Path), EventsQuery, ("Last-Event-ID" = Option<u64>, Header, description = "resume after this event")),
+    params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$", description = "job id"), EventsQuery, ("Last-Event-ID" = Option<u64>, Header, maximum = 9_223_372_036_854_775_807_u64, description = "resume after this event (the `id:` of the last event received)")),
     responses((status = 200, content_type = "text/event-stream", body = String), (status = 404, body = super::error::ErrorBody)))]
 pub async fn stream_job(
     State(d): State<Arc<Daemon>>,
@@ -127,6 +130,7 @@ pub async fn stream_job(
     headers: HeaderMap,
 ) -> Result<Sse<impl Stream<Item = Result<SseEvent, Infallible>>>, ApiError> {
     let Query(query) = query?;
+    resume_point(&query, &headers)?;
     let rx = d.store.subscribe();
     let record = load_job(&d, &id).await?;
     Ok(stream_of(d, record, rx, query, &headers))
@@ -136,7 +140,7 @@ pub async fn stream_job(
 /// (`tile`), `scan_progress` (tiles done of total, ETA) and the `depths`
 /// it selected.
 #[utoipa::path(get, path = "/api/v1/scans/{id}/events",
-    params(("id" = String, Path), EventsQuery, ("Last-Event-ID" = Option<u64>, Header, description = "resume after this event")),
+    params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$", description = "job id"), EventsQuery, ("Last-Event-ID" = Option<u64>, Header, maximum = 9_223_372_036_854_775_807_u64, description = "resume after this event (the `id:` of the last event received)")),
     responses((status = 200, content_type = "text/event-stream", body = String), (status = 404, body = super::error::ErrorBody)))]
 pub async fn stream_scan(
     state: State<Arc<Daemon>>,
@@ -147,6 +151,34 @@ pub async fn stream_scan(
     stream_job(state, id, query, headers).await
 }
 
+/// The event sequence number to resume after: `Last-Event-ID`, else
+/// `?after=`, else 0. Either must be a whole number the job index can hold
+/// (0 to 2^63 − 1): anything else is `400 invalid_query`, never read as 0.
+fn resume_point(query: &EventsQuery, headers: &HeaderMap) -> Result<u64, ApiError> {
+    const MAX: u64 = i64::MAX as u64;
+    let invalid = |what: &str, value: &str| {
+        let value: String = value.chars().take(40).collect();
+        ApiError::coded(
+            "invalid_query",
+            format!("{what} must be an event sequence number, 0 to {MAX}; got '{value}'"),
+        )
+    };
+    if let Some(v) = headers.get("last-event-id") {
+        let text = v
+            .to_str()
+            .map_err(|_| invalid("Last-Event-ID", "(not ASCII)"))?;
+        return match text.trim().parse::<u64>() {
+            Ok(n) if n <= MAX => Ok(n),
+            _ => Err(invalid("Last-Event-ID", text)),
+        };
+    }
+    match query.after {
+        Some(n) if n > MAX => Err(invalid("after", &n.to_string())),
+        Some(n) => Ok(n),
+        None => Ok(0),
+    }
+}
+
 fn stream_of(
     d: Arc<Daemon>,
     record: crate::store::JobRecord,
@@ -154,12 +186,7 @@ fn stream_of(
     query: EventsQuery,
     headers: &HeaderMap,
 ) -> Sse<impl Stream<Item = Result<SseEvent, Infallible>> + use<>> {
-    let after = headers
-        .get("last-event-id")
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.trim().parse::<u64>().ok())
-        .or(query.after)
-        .unwrap_or(0);
+    let after = resume_point(&query, headers).unwrap_or(0);
     let cursor = Cursor {
         daemon: d,
         id: record.id,

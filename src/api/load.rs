@@ -113,3 +113,12 @@ pub(super) async fn send_file(
     )
         .into_response())
 }
+
+/// The `Location` header of a 202: where the new job's status is.
+pub(super) fn location(path: &str) -> [(header::HeaderName, HeaderValue); 1] {
+    // Job ids are a-z, 0-9 and '-': always a valid header value.
+    [(
+        header::LOCATION,
+        HeaderValue::from_str(path).unwrap_or(HeaderValue::from_static("/api/v1/jobs")),
+    )]
+}

@@ -15,6 +15,7 @@ pub mod error;
 mod events;
 mod load;
 mod metrics;
+mod openapi;
 mod scans;
 mod strict;
 
@@ -34,7 +35,8 @@ use crate::daemon::{Daemon, Wake};
 use crate::sequencer::plan::{CaptureRequest, SolveRequest};
 use crate::store::{JobId, JobKind, JobRecord, JobState};
 use error::{ApiError, ErrorBody};
-use load::{blocking, indexed_file, load, load_job, send_file};
+use load::{blocking, indexed_file, load, load_job, location, send_file};
+use openapi::{BearerAuth, ErrorCodes, FileBytes};
 use strict::ApiJson;
 
 /// The router.
@@ -64,6 +66,10 @@ pub fn router(daemon: Arc<Daemon>) -> Router {
         )
         .route("/api/v1/captures/{id}/slices/{file}", get(get_slice))
         .route(
+            "/api/v1/captures/{id}/slices.ome.tiff",
+            get(get_slice_stack),
+        )
+        .route(
             "/api/v1/captures/{id}/depth-profile",
             get(get_depth_profile),
         )
@@ -90,10 +96,12 @@ pub fn router(daemon: Arc<Daemon>) -> Router {
         .route("/api/v1/openapi.json", get(openapi))
         .route(
             "/api/v1/metrics",
-            get(move |State(d): State<Arc<Daemon>>| {
-                let m = metrics.clone();
-                async move { m.render(d).await }
-            }),
+            get(
+                move |State(d): State<Arc<Daemon>>, headers: axum::http::HeaderMap| {
+                    let m = metrics.clone();
+                    async move { m.render(d, &headers).await }
+                },
+            ),
         )
         .route(
             "/metrics",
@@ -304,6 +312,8 @@ pub struct Links {
     pub events: String,
     /// Slices, once done (`.tiff` and `.png`).
     pub slices: Vec<String>,
+    /// Every slice in one OME-TIFF stack, once done.
+    pub stack: Option<String>,
     /// The depth profile, once done (when depths were selected).
     pub depth_profile: Option<String>,
 }
@@ -348,6 +358,7 @@ fn status_of(d: &Daemon, r: JobRecord) -> CaptureStatus {
     let mut result = None;
     let mut slices = Vec::new();
     let mut depth_profile = None;
+    let mut stack = None;
     let gone = deleted(d, &r);
     if r.state == JobState::Done && gone.is_none() {
         let results = d.store.capture_dir(&r.id).join("results");
@@ -356,10 +367,15 @@ fn status_of(d: &Daemon, r: JobRecord) -> CaptureStatus {
                 slices.push(format!("{base}/slices/{i}.tiff"));
                 slices.push(format!("{base}/slices/{i}.png"));
             }
+            if summary.stack.is_some() {
+                stack = Some(format!("{base}/slices.ome.tiff"));
+            }
             result = Some(serde_json::json!({
                 "depths": summary.depths,
                 "truth_zncc": summary.truth_zncc,
                 "seconds": summary.seconds,
+                "values": summary.values,
+                "mm_per_px": summary.mm_per_px,
             }));
         }
         if results.join("depth_profile.json").exists() {
@@ -399,6 +415,7 @@ fn status_of(d: &Daemon, r: JobRecord) -> CaptureStatus {
             status: base.clone(),
             events: format!("{base}/events"),
             slices,
+            stack,
             depth_profile,
         },
     }
@@ -419,13 +436,22 @@ pub struct Created {
 
 /// Start a capture.
 #[utoipa::path(post, path = "/api/v1/captures", request_body = CaptureRequest,
-    responses((status = 202, body = Created), (status = 400, body = ErrorBody), (status = 401, body = ErrorBody),
+    responses((status = 202, description = "queued", body = Created,
+               headers(("Location" = String, description = "the capture's status, `/api/v1/captures/{id}`"))),
+              (status = 400, body = ErrorBody), (status = 401, body = ErrorBody),
               (status = 413, body = ErrorBody), (status = 415, body = ErrorBody), (status = 422, body = ErrorBody)),
     security(("bearer" = [])))]
 async fn create_capture(
     State(d): State<Arc<Daemon>>,
     ApiJson(req): ApiJson<CaptureRequest>,
-) -> Result<(StatusCode, Json<Created>), ApiError> {
+) -> Result<
+    (
+        StatusCode,
+        [(header::HeaderName, HeaderValue); 1],
+        Json<Created>,
+    ),
+    ApiError,
+> {
     if d.shutting_down.load(std::sync::atomic::Ordering::SeqCst) {
         return Err(ApiError::new(
             StatusCode::SERVICE_UNAVAILABLE,
@@ -454,6 +480,7 @@ async fn create_capture(
     let id = rec.id.to_string();
     Ok((
         StatusCode::ACCEPTED,
+        location(&format!("/api/v1/captures/{id}")),
         Json(Created {
             status: format!("/api/v1/captures/{id}"),
             events: format!("/api/v1/captures/{id}/events"),
@@ -493,6 +520,7 @@ async fn list_calibrations(
 
 /// `?wait=` of `POST /calibrations`.
 #[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct CalibrationQuery {
     /// Wait for the calibration to end and answer with its artefact
@@ -506,19 +534,33 @@ pub struct CalibrationQuery {
 /// /api/v1/jobs/{id}/cancel`).
 #[utoipa::path(post, path = "/api/v1/calibrations", request_body = crate::calibration::CalibrationRequest,
     params(CalibrationQuery),
-    responses((status = 201, body = Object), (status = 202, body = Object), (status = 409, body = ErrorBody),
+    responses((status = 201, description = "the calibration's artefact, plus `job`", body = Object),
+        (status = 202, description = "queued (`?wait=false`), or not done within `[server] calibration_wait_ms`: the job", body = Object,
+         headers(("Location" = String, description = "the job's status, `/api/v1/jobs/{id}`"))),
+        (status = 409, body = ErrorBody),
         (status = 422, body = ErrorBody), (status = 503, body = ErrorBody)),
     security(("bearer" = [])))]
 async fn run_calibration(
     State(d): State<Arc<Daemon>>,
     q: Result<Query<CalibrationQuery>, axum::extract::rejection::QueryRejection>,
     ApiJson(req): ApiJson<crate::calibration::CalibrationRequest>,
-) -> Result<(StatusCode, Json<serde_json::Value>), ApiError> {
+) -> Result<Response, ApiError> {
     let Query(q) = q?;
     if d.shutting_down.load(std::sync::atomic::Ordering::SeqCst) {
         return Err(ApiError::coded(
             "shutting_down",
             "the daemon is shutting down; retry once it is back",
+        ));
+    }
+    if let Some(n) = req.frames
+        && !(1..=crate::calibration::MAX_FIELD_FRAMES).contains(&n)
+    {
+        return Err(ApiError::coded(
+            "invalid_request",
+            format!(
+                "frames: {n} is out of range: a field calibration averages 1 to {} frames",
+                crate::calibration::MAX_FIELD_FRAMES
+            ),
         ));
     }
     let exposure = req.exposure_us.unwrap_or(d.config.capture.exposure_us);
@@ -536,14 +578,26 @@ async fn run_calibration(
     d.wake(Wake::Job);
     tracing::info!(job = %rec.id, kind = req.kind.as_str(), "calibration queued");
     if q.wait == Some(false) {
-        return Ok((StatusCode::ACCEPTED, Json(job_json(&rec))));
+        let location = location(&format!("/api/v1/jobs/{}", rec.id));
+        return Ok((StatusCode::ACCEPTED, location, Json(job_json(&rec))).into_response());
     }
-    let rec = wait_until_final(&d, &rec.id).await?;
+    let limit = std::time::Duration::from_millis(d.config.server.calibration_wait_ms);
+    let rec = match tokio::time::timeout(limit, wait_until_final(&d, &rec.id)).await {
+        Ok(rec) => rec?,
+        Err(_) => {
+            // Still queued or running: the job to follow, as `?wait=false`.
+            let d2 = d.clone();
+            let id = rec.id.clone();
+            let now = blocking(move || Ok(d2.store.get(&id)?.unwrap_or(rec))).await?;
+            let location = location(&format!("/api/v1/jobs/{}", now.id));
+            return Ok((StatusCode::ACCEPTED, location, Json(job_json(&now))).into_response());
+        }
+    };
     match (rec.state, &rec.result, &rec.error) {
         (JobState::Done, Some(result), _) => {
             let mut v = result.clone();
             v["job"] = rec.id.to_string().into();
-            Ok((StatusCode::CREATED, Json(v)))
+            Ok((StatusCode::CREATED, Json(v)).into_response())
         }
         (_, _, Some(e)) => Err(ApiError::from(e)),
         (state, _, None) => Err(ApiError::coded(
@@ -604,16 +658,21 @@ fn job_json(r: &JobRecord) -> serde_json::Value {
 
 /// `GET /jobs`: the query of `GET /captures` plus `kind`.
 #[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct JobListQuery {
     /// Skip this many (newest first). Default 0.
     #[serde(default)]
+    #[param(minimum = 0, maximum = 9_223_372_036_854_775_807_u64)]
     pub offset: u64,
     /// At most this many, 1 to 500. Default 50.
+    #[param(minimum = 1, maximum = 500)]
     pub limit: Option<u64>,
     /// Only this state.
+    #[param(value_type = Option<JobState>)]
     pub state: Option<String>,
-    /// Only this kind: `capture` or `calibration`.
+    /// Only this kind.
+    #[param(value_type = Option<JobKind>)]
     pub kind: Option<String>,
 }
 
@@ -629,6 +688,7 @@ async fn list_jobs(
     if !(1..=500).contains(&limit) {
         return Err(ApiError::coded("invalid_query", "limit must be 1 to 500"));
     }
+    check_offset(q.offset)?;
     let state = match &q.state {
         Some(s) => Some(
             JobState::from_str(s)
@@ -654,7 +714,7 @@ async fn list_jobs(
 }
 
 /// One job of any kind: state, progress, error, result.
-#[utoipa::path(get, path = "/api/v1/jobs/{id}", params(("id" = String, Path, description = "job id")),
+#[utoipa::path(get, path = "/api/v1/jobs/{id}", params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$", description = "job id")),
     responses((status = 200, body = Object), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody)))]
 async fn get_job(
     State(d): State<Arc<Daemon>>,
@@ -666,7 +726,7 @@ async fn get_job(
 
 /// Cancel a queued or running job of any kind. A running job stops within
 /// a frame; it ends `cancelled`.
-#[utoipa::path(post, path = "/api/v1/jobs/{id}/cancel", params(("id" = String, Path, description = "job id")),
+#[utoipa::path(post, path = "/api/v1/jobs/{id}/cancel", params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$", description = "job id")),
     responses((status = 200, body = Object), (status = 202, body = Object), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)),
     security(("bearer" = [])))]
 async fn cancel_job(
@@ -716,16 +776,31 @@ async fn cancel(d: &Arc<Daemon>, r: JobRecord) -> Result<(StatusCode, JobRecord)
     }
 }
 
+/// `offset` as the job index counts: 0 to 2^63 − 1.
+fn check_offset(offset: u64) -> Result<(), ApiError> {
+    if offset > i64::MAX as u64 {
+        return Err(ApiError::coded(
+            "invalid_query",
+            format!("offset must be 0 to {}", i64::MAX),
+        ));
+    }
+    Ok(())
+}
+
 /// Paging of `GET /captures`.
 #[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct ListQuery {
     /// Skip this many (newest first). Default 0.
     #[serde(default)]
+    #[param(minimum = 0, maximum = 9_223_372_036_854_775_807_u64)]
     pub offset: u64,
     /// At most this many, 1 to 500. Default 50.
+    #[param(minimum = 1, maximum = 500)]
     pub limit: Option<u64>,
     /// Only this state.
+    #[param(value_type = Option<JobState>)]
     pub state: Option<String>,
 }
 
@@ -758,6 +833,7 @@ async fn list_captures(
             "limit must be 1 to 500",
         ));
     }
+    check_offset(q.offset)?;
     let state = match &q.state {
         Some(s) => Some(JobState::from_str(s).map_err(|_| {
             ApiError::new(
@@ -790,7 +866,7 @@ async fn list_captures(
 }
 
 /// A capture's state, progress, error and result links.
-#[utoipa::path(get, path = "/api/v1/captures/{id}", params(("id" = String, Path, description = "capture id")),
+#[utoipa::path(get, path = "/api/v1/captures/{id}", params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$", description = "capture id")),
     responses((status = 200, body = CaptureStatus), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody)))]
 async fn get_capture(
     State(d): State<Arc<Daemon>>,
@@ -807,8 +883,10 @@ async fn status(d: &Arc<Daemon>, r: JobRecord) -> Result<CaptureStatus, ApiError
 }
 
 /// Cancel a queued or running capture.
-#[utoipa::path(post, path = "/api/v1/captures/{id}/cancel", params(("id" = String, Path, description = "capture id")),
-    responses((status = 202, body = CaptureStatus), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)),
+#[utoipa::path(post, path = "/api/v1/captures/{id}/cancel", params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$", description = "capture id")),
+    responses((status = 200, description = "cancelled at once (it was queued)", body = CaptureStatus),
+              (status = 202, description = "the rig thread stops it at the next frame", body = CaptureStatus),
+              (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)),
     security(("bearer" = [])))]
 async fn cancel_capture(
     State(d): State<Arc<Daemon>>,
@@ -858,8 +936,11 @@ fn require_done(d: &Daemon, r: &JobRecord, what: &str) -> Result<(), ApiError> {
 /// One raw frame (16-bit TIFF, exactly as the camera gave it) by pitch and
 /// phase number (0-based, in acquisition order), looked up in the manifest.
 #[utoipa::path(get, path = "/api/v1/captures/{id}/frames/{pitch}/{phase}",
-    params(("id" = String, Path), ("pitch" = u32, Path, description = "pitch, px"), ("phase" = u32, Path, description = "phase, 0-based")),
-    responses((status = 200, content_type = "image/tiff", body = Vec<u8>), (status = 404, body = ErrorBody)))]
+    params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$", description = "capture id"), ("pitch" = u32, Path, description = "pitch, px"), ("phase" = u32, Path, description = "phase, 0-based")),
+    responses((status = 200, description = "the raw frame, 16-bit TIFF", content_type = "image/tiff", body = FileBytes),
+              (status = 404, description = "no such capture, or no frame at that pitch and phase", body = ErrorBody),
+              (status = 409, description = "`job_not_done`: the manifest is not written yet", body = ErrorBody),
+              (status = 410, description = "`capture_deleted`", body = ErrorBody)))]
 async fn get_frame(
     State(d): State<Arc<Daemon>>,
     p: Result<Path<(String, u32, u32)>, axum::extract::rejection::PathRejection>,
@@ -908,8 +989,12 @@ async fn get_frame(
 
 /// One recovered slice, `{i}.tiff` (32-bit float) or `{i}.png` (8-bit preview).
 #[utoipa::path(get, path = "/api/v1/captures/{id}/slices/{file}",
-    params(("id" = String, Path), ("file" = String, Path, description = "`0.tiff`, `0.png`, …")),
-    responses((status = 200, content_type = "image/tiff", body = Vec<u8>), (status = 404, body = ErrorBody)))]
+    params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$", description = "capture id"), ("file" = String, Path, pattern = "^(0|[1-9][0-9]{0,8})\\.(tiff|png)$", description = "`0.tiff`, `0.png`, …: the slice's index in depth order, then its format")),
+    responses((status = 200, description = "the slice: 32-bit float TIFF, or an 8-bit PNG preview",
+               content((FileBytes = "image/tiff"), (FileBytes = "image/png"))),
+              (status = 404, description = "no such capture or slice", body = ErrorBody),
+              (status = 409, description = "`job_not_done`", body = ErrorBody),
+              (status = 410, description = "`capture_deleted`", body = ErrorBody)))]
 async fn get_slice(
     State(d): State<Arc<Daemon>>,
     Path((id, file)): Path<(String, String)>,
@@ -935,9 +1020,34 @@ async fn get_slice(
     send_file(path, ct).await
 }
 
+/// Every slice of a capture in one OME-TIFF stack (`slices.ome.tiff`):
+/// float32 planes in depth order with each plane's optical depth, the
+/// capture id, the software and the physical pixel size when known, and
+/// ImageJ's description of the z-stack.
+#[utoipa::path(get, path = "/api/v1/captures/{id}/slices.ome.tiff",
+    params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$", description = "capture id")),
+    responses((status = 200, description = "the OME-TIFF stack", content_type = "image/tiff", body = FileBytes),
+              (status = 404, description = "no such capture, or results written before stacks existed", body = ErrorBody),
+              (status = 409, description = "`job_not_done`", body = ErrorBody),
+              (status = 410, description = "`capture_deleted`", body = ErrorBody)))]
+async fn get_slice_stack(
+    State(d): State<Arc<Daemon>>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let r = load(&d, &id).await?;
+    require_done(&d, &r, "the slice stack exists")?;
+    let path = d
+        .store
+        .capture_dir(&r.id)
+        .join("results")
+        .join(lamina_capture::SLICE_STACK_FILE);
+    send_file(path, "image/tiff").await
+}
+
 /// The depth profile (`depth_profile.json`: candidates, score, selected depths).
-#[utoipa::path(get, path = "/api/v1/captures/{id}/depth-profile", params(("id" = String, Path)),
-    responses((status = 200, content_type = "application/json", body = Object), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
+#[utoipa::path(get, path = "/api/v1/captures/{id}/depth-profile", params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$", description = "capture id")),
+    responses((status = 200, content_type = "application/json", body = Object), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody),
+              (status = 410, description = "`capture_deleted`", body = ErrorBody)))]
 async fn get_depth_profile(
     State(d): State<Arc<Daemon>>,
     Path(id): Path<String>,
@@ -1076,71 +1186,48 @@ async fn healthz(State(d): State<Arc<Daemon>>) -> (StatusCode, Json<Health>) {
 
 #[derive(OpenApi)]
 #[openapi(
-    info(title = "lamina", description = "Multi-frequency illumination capture daemon"),
-    paths(create_capture, list_captures, get_capture, cancel_capture, events::stream, get_frame, get_slice,
-          get_depth_profile, devices, healthz, list_calibrations, run_calibration,
+    info(title = "lamina", description = "Multi-frequency illumination capture daemon: captures, calibrations, scans and their results. Every error is JSON `{\"error\": code, \"message\": …}`; the codes are listed under `ErrorBody`."),
+    paths(create_capture, list_captures, get_capture, cancel_capture,
+          events::stream, get_frame, get_slice, get_slice_stack, get_depth_profile,
+          devices, healthz, list_calibrations, run_calibration,
           list_jobs, get_job, cancel_job, events::stream_job,
           scans::create, scans::list, scans::get, scans::tiles, scans::cancel, scans::mosaics,
           scans::mosaic_file, scans::home_stage, scans::pause, scans::resume, events::stream_scan),
-    components(schemas(CaptureRequest, SolveRequest, Created, CaptureStatus, CaptureList, ProgressView, Links,
-                       ErrorBody, DeviceList, DeviceView, Health, CalibrationList,
-                       crate::calibration::CalibrationRequest, crate::scan::plan::ScanRequest,
-                       crate::scan::plan::Region, scans::ScanStatus, scans::ScanCreated,
-                       crate::store::TileRecord, crate::store::TileState,
-                       crate::scan::mosaic::MosaicFile, scans::StageHomed)),
+    components(schemas(CaptureRequest, SolveRequest, Created, CaptureStatus,
+                       CaptureList, ProgressView, Links, ErrorBody,
+                       DeviceList, DeviceView, Health, CalibrationList,
+                       crate::calibration::CalibrationRequest, crate::scan::plan::ScanRequest, crate::scan::plan::Region, scans::ScanStatus, scans::ScanCreated,
+                       crate::store::TileRecord, crate::store::TileState, crate::scan::mosaic::MosaicFile, scans::StageHomed, JobState, JobKind,
+                       FileBytes)),
     modifiers(&BearerAuth, &ErrorCodes)
 )]
 struct ApiDoc;
 
-/// `ErrorBody.error` lists every code of [`error::ERROR_CODES`], each with
-/// its status, so a client generated from the document knows them all.
-struct ErrorCodes;
-
-impl utoipa::Modify for ErrorCodes {
-    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
-        use utoipa::openapi::RefOr;
-        use utoipa::openapi::schema::{ObjectBuilder, Schema, Type};
-        let Some(RefOr::T(Schema::Object(body))) = openapi
-            .components
-            .as_mut()
-            .and_then(|c| c.schemas.get_mut("ErrorBody"))
-        else {
-            return;
-        };
-        let listing: Vec<String> = error::ERROR_CODES
-            .iter()
-            .map(|c| format!("`{}` ({}): {}", c.code, c.status, c.meaning))
-            .collect();
-        let code = ObjectBuilder::new()
-            .schema_type(Type::String)
-            .description(Some(format!(
-                "Stable machine-readable code; the HTTP status of the answer follows from it:\n\n- {}",
-                listing.join("\n- ")
-            )))
-            .enum_values(Some(error::ERROR_CODES.iter().map(|c| c.code)))
-            .build();
-        body.properties.insert("error".into(), code.into());
-    }
+/// The OpenAPI description (reads marked as needing the token when
+/// `auth_reads` is set).
+pub fn openapi_doc(auth_reads: bool) -> utoipa::openapi::OpenApi {
+    let mut doc = ApiDoc::openapi();
+    openapi::CommonResponses { auth_reads }.apply(&mut doc);
+    doc
 }
 
-struct BearerAuth;
-
-impl utoipa::Modify for BearerAuth {
-    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
-        use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
-        let components = openapi.components.get_or_insert_with(Default::default);
-        components.add_security_scheme(
-            "bearer",
-            SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
-        );
-    }
+/// The document this daemon serves: [`openapi_doc`] with its request
+/// limits ([`openapi::constrain_requests`]) for this rig and config.
+pub fn served_openapi(d: &Daemon) -> serde_json::Value {
+    let mut doc = serde_json::to_value(openapi_doc(d.config.server.auth_reads))
+        .unwrap_or_else(|e| serde_json::json!({"error": e.to_string()}));
+    let (w, h) = d.rig.resolution;
+    openapi::constrain_requests(
+        &mut doc,
+        openapi::RequestLimits {
+            max_pitch_px: crate::sequencer::plan::MAX_PITCH_PX.min(w.min(h) / 2),
+            default_phases: d.config.capture.phases,
+            max_tiles: d.config.scan.max_tiles,
+        },
+    );
+    doc
 }
 
-/// The OpenAPI description.
-pub fn openapi_doc() -> utoipa::openapi::OpenApi {
-    ApiDoc::openapi()
-}
-
-async fn openapi() -> Json<utoipa::openapi::OpenApi> {
-    Json(openapi_doc())
+async fn openapi(State(d): State<Arc<Daemon>>) -> Json<serde_json::Value> {
+    Json(served_openapi(&d))
 }

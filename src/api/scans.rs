@@ -172,11 +172,20 @@ pub struct ScanCreated {
 /// Plans a scan of a region and queues it. Nothing moves before the whole
 /// plan is stored.
 #[utoipa::path(post, path = "/api/v1/scans", request_body = ScanRequest,
-    responses((status = 202, body = ScanCreated), (status = 409, body = super::error::ErrorBody), (status = 422, body = super::error::ErrorBody)))]
+    responses((status = 202, description = "queued", body = ScanCreated,
+               headers(("Location" = String, description = "the scan's status, `/api/v1/scans/{id}`"))), (status = 409, body = super::error::ErrorBody), (status = 422, body = super::error::ErrorBody)),
+    security(("bearer" = [])))]
 pub async fn create(
     State(d): State<Arc<Daemon>>,
     ApiJson(req): ApiJson<ScanRequest>,
-) -> Result<(StatusCode, Json<ScanCreated>), ApiError> {
+) -> Result<
+    (
+        StatusCode,
+        [(axum::http::header::HeaderName, axum::http::HeaderValue); 1],
+        Json<ScanCreated>,
+    ),
+    ApiError,
+> {
     if d.shutting_down.load(std::sync::atomic::Ordering::SeqCst) {
         return Err(ApiError::coded(
             "shutting_down",
@@ -198,6 +207,17 @@ pub async fn create(
     let plan = req
         .plan(&geometry)
         .map_err(|e| ApiError::coded(e.code, e.message))?;
+    // Every tile's capture and solve, checked now as a capture request is:
+    // a bad field must be refused before anything moves, not fail each
+    // tile overnight.
+    crate::sequencer::scan::tile_request(&req, None, false, false)
+        .resolve(&d.config.capture, d.rig.resolution)
+        .map_err(|e| {
+            ApiError::coded(
+                "invalid_request",
+                format!("{}: {}", scan_field(e.field), e.message),
+            )
+        })?;
     let allow = req
         .capture
         .as_ref()
@@ -221,6 +241,7 @@ pub async fn create(
     let id = rec.id.to_string();
     Ok((
         StatusCode::ACCEPTED,
+        super::load::location(&format!("/api/v1/scans/{id}")),
         Json(ScanCreated {
             tiles: plan.tiles.len(),
             grid: plan.grid,
@@ -233,6 +254,16 @@ pub async fn create(
             id,
         }),
     ))
+}
+
+/// Where a tile capture's field is in the scan request: `solve.*` is the
+/// scan's own, everything else is under `capture`.
+fn scan_field(field: &str) -> String {
+    if field.starts_with("solve") {
+        field.to_string()
+    } else {
+        format!("capture.{field}")
+    }
 }
 
 /// The scans, newest first.
@@ -253,7 +284,7 @@ pub async fn list(State(d): State<Arc<Daemon>>) -> Result<Json<Vec<ScanStatus>>,
 }
 
 /// One scan.
-#[utoipa::path(get, path = "/api/v1/scans/{id}", params(("id" = String, Path)),
+#[utoipa::path(get, path = "/api/v1/scans/{id}", params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$", description = "job id")),
     responses((status = 200, body = ScanStatus), (status = 404, body = super::error::ErrorBody)))]
 pub async fn get(
     State(d): State<Arc<Daemon>>,
@@ -265,7 +296,7 @@ pub async fn get(
 }
 
 /// The scan's tiles, from its journal, in acquisition order.
-#[utoipa::path(get, path = "/api/v1/scans/{id}/tiles", params(("id" = String, Path)),
+#[utoipa::path(get, path = "/api/v1/scans/{id}/tiles", params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$", description = "job id")),
     responses((status = 200, body = [TileRecord]), (status = 404, body = super::error::ErrorBody)))]
 pub async fn tiles(
     State(d): State<Arc<Daemon>>,
@@ -278,8 +309,9 @@ pub async fn tiles(
 /// Cancels a scan: a queued or paused one at once, a running one at its
 /// current tile (the tile's capture stops with it; captured tiles and their
 /// slices are kept).
-#[utoipa::path(post, path = "/api/v1/scans/{id}/cancel", params(("id" = String, Path)),
-    responses((status = 200, body = ScanStatus), (status = 202, body = ScanStatus), (status = 409, body = super::error::ErrorBody)))]
+#[utoipa::path(post, path = "/api/v1/scans/{id}/cancel", params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$", description = "job id")),
+    responses((status = 200, body = ScanStatus), (status = 202, body = ScanStatus), (status = 409, body = super::error::ErrorBody)),
+    security(("bearer" = [])))]
 pub async fn cancel(
     State(d): State<Arc<Daemon>>,
     Path(id): Path<String>,
@@ -322,8 +354,9 @@ pub async fn cancel(
 /// tile under way (202; its state turns `paused` when the tile is
 /// captured), a queued one is paused at once (200). A paused scan frees the
 /// rig: other jobs run, and the operator may home the stage.
-#[utoipa::path(post, path = "/api/v1/scans/{id}/pause", params(("id" = String, Path)),
-    responses((status = 200, body = ScanStatus), (status = 202, body = ScanStatus), (status = 409, body = super::error::ErrorBody)))]
+#[utoipa::path(post, path = "/api/v1/scans/{id}/pause", params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$", description = "job id")),
+    responses((status = 200, body = ScanStatus), (status = 202, body = ScanStatus), (status = 409, body = super::error::ErrorBody)),
+    security(("bearer" = [])))]
 pub async fn pause(
     State(d): State<Arc<Daemon>>,
     Path(id): Path<String>,
@@ -383,8 +416,9 @@ pub async fn pause(
 /// again, and its next run homes the stage, takes again the tile that was
 /// under way (as a new attempt) and goes on from there; captured tiles are
 /// never taken again.
-#[utoipa::path(post, path = "/api/v1/scans/{id}/resume", params(("id" = String, Path)),
-    responses((status = 202, body = ScanStatus), (status = 409, body = super::error::ErrorBody)))]
+#[utoipa::path(post, path = "/api/v1/scans/{id}/resume", params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$", description = "job id")),
+    responses((status = 202, body = ScanStatus), (status = 409, body = super::error::ErrorBody)),
+    security(("bearer" = [])))]
 pub async fn resume(
     State(d): State<Arc<Daemon>>,
     Path(id): Path<String>,
@@ -417,7 +451,7 @@ pub async fn resume(
 }
 
 /// The mosaics of a done scan.
-#[utoipa::path(get, path = "/api/v1/scans/{id}/mosaics", params(("id" = String, Path)),
+#[utoipa::path(get, path = "/api/v1/scans/{id}/mosaics", params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$", description = "job id")),
     responses((status = 200, body = [crate::scan::mosaic::MosaicFile]), (status = 409, body = super::error::ErrorBody)))]
 pub async fn mosaics(
     State(d): State<Arc<Daemon>>,
@@ -444,8 +478,11 @@ fn done(r: &JobRecord) -> Result<&serde_json::Value, ApiError> {
 
 /// One mosaic: `{index}.ome.tiff` (the pyramidal OME-TIFF) or
 /// `{index}.png` (its preview).
-#[utoipa::path(get, path = "/api/v1/scans/{id}/mosaics/{file}", params(("id" = String, Path), ("file" = String, Path, description = "`0.ome.tiff`, `0.png`, …")),
-    responses((status = 200, content_type = "image/tiff", body = Vec<u8>), (status = 404, body = super::error::ErrorBody)))]
+#[utoipa::path(get, path = "/api/v1/scans/{id}/mosaics/{file}", params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$", description = "scan id"), ("file" = String, Path, pattern = "^(0|[1-9][0-9]{0,8})\\.(ome\\.tiff?|png)$", description = "`0.ome.tiff`, `0.png`, …: the mosaic's index in `GET /scans/{id}/mosaics`, then its format")),
+    responses((status = 200, description = "the mosaic: pyramidal OME-TIFF, or a PNG preview",
+               content((super::openapi::FileBytes = "image/tiff"), (super::openapi::FileBytes = "image/png"))),
+              (status = 404, description = "no such scan or mosaic", body = super::error::ErrorBody),
+              (status = 409, description = "`job_not_done`: the scan has not stitched its mosaics yet", body = super::error::ErrorBody)))]
 pub async fn mosaic_file(
     State(d): State<Arc<Daemon>>,
     Path((id, file)): Path<(String, String)>,
@@ -491,7 +528,8 @@ pub struct StageHomed {
 /// with `409 device_busy` while a scan holds the stage; the stage's own
 /// timeout bounds the call.
 #[utoipa::path(post, path = "/api/v1/stage/home",
-    responses((status = 200, body = StageHomed), (status = 409, body = super::error::ErrorBody), (status = 503, body = super::error::ErrorBody)))]
+    responses((status = 200, body = StageHomed), (status = 409, body = super::error::ErrorBody), (status = 503, body = super::error::ErrorBody)),
+    security(("bearer" = [])))]
 pub async fn home_stage(State(d): State<Arc<Daemon>>) -> Result<Json<StageHomed>, ApiError> {
     if d.rig.stage.is_none() {
         return Err(ApiError::coded(

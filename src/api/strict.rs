@@ -57,6 +57,29 @@ pub fn from_value<T: de::DeserializeOwned>(
     serde_path_to_error::deserialize(Strict(value))
 }
 
+/// A JSON number written with a fraction part of zero (`1342.0`, `2e3`).
+enum Whole {
+    Unsigned(u64),
+    Signed(i64),
+}
+
+/// `n` as a whole number when it is one written as a float: JSON Schema
+/// (and the OpenAPI document) call `1342.0` an integer, so an integer field
+/// takes it. Beyond ±2^53 a float is not exact, and stays a float (which an
+/// integer field refuses).
+fn whole_number(n: &serde_json::Number) -> Option<Whole> {
+    const EXACT: f64 = 9_007_199_254_740_992.0; // 2^53
+    let f = n.as_f64().filter(|_| n.is_f64())?;
+    if f.fract() != 0.0 || f.abs() > EXACT {
+        return None;
+    }
+    Some(if f >= 0.0 {
+        Whole::Unsigned(f as u64)
+    } else {
+        Whole::Signed(f as i64)
+    })
+}
+
 /// A [`Value`] that fills structs only from objects.
 #[derive(Clone, Copy)]
 struct Strict<'a>(&'a Value);
@@ -68,9 +91,28 @@ impl<'de> Deserializer<'de> for Strict<'_> {
         match self.0 {
             Value::Null => visitor.visit_unit(),
             Value::Bool(b) => visitor.visit_bool(*b),
-            Value::Number(n) => n.deserialize_any(visitor),
+            Value::Number(n) => match whole_number(n) {
+                Some(Whole::Unsigned(u)) => visitor.visit_u64(u),
+                Some(Whole::Signed(i)) => visitor.visit_i64(i),
+                None => n.deserialize_any(visitor),
+            },
             Value::String(s) => visitor.visit_str(s),
-            Value::Array(items) => visitor.visit_seq(Items(items.iter())),
+            Value::Array(items) => {
+                // As serde_json's own: a visitor that stops early (a
+                // fixed-size array, a tuple) leaves elements over, which is
+                // an error, not a silent truncation.
+                let mut seq = Items(items.iter());
+                let value = visitor.visit_seq(&mut seq)?;
+                let left = seq.0.len();
+                if left == 0 {
+                    Ok(value)
+                } else {
+                    Err(de::Error::invalid_length(
+                        items.len(),
+                        &format!("an array of {} elements", items.len() - left).as_str(),
+                    ))
+                }
+            }
             Value::Object(map) => visitor.visit_map(Fields::new(map)),
         }
     }
@@ -235,6 +277,37 @@ mod tests {
         label: Option<String>,
         inner: Option<Inner>,
         list: Option<Vec<Inner>>,
+    }
+
+    #[test]
+    fn a_fixed_size_array_refuses_extra_elements() {
+        #[derive(Debug, Deserialize)]
+        struct Span {
+            #[allow(dead_code)]
+            x: [f64; 2],
+        }
+        assert!(from_value::<Span>(&json!({"x": [1.0, 2.0]})).is_ok());
+        for bad in [json!([1.0, 2.0, 3.0]), json!([1.0])] {
+            assert!(from_value::<Span>(&json!({ "x": bad })).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn a_whole_number_written_as_a_float_fills_an_integer_field() {
+        let v: Outer = from_value(
+            &json!({"pitches": [3.0, 4e0], "label": null, "inner": {"depth": 2.0},
+                                          "list": null}),
+        )
+        .unwrap();
+        assert_eq!(v.pitches, vec![3, 4]);
+        assert_eq!(v.inner, Some(Inner { depth: 2.0 }));
+        // A fraction, a negative or a float beyond 2^53 is still refused.
+        for bad in [json!([3.5]), json!([-3.0]), json!([1e300])] {
+            let e = from_value::<Outer>(
+                &json!({"pitches": bad, "label": null, "inner": null, "list": null}),
+            );
+            assert!(e.is_err(), "{bad} was taken");
+        }
     }
 
     #[test]

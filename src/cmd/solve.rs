@@ -231,8 +231,14 @@ pub fn run(args: Args) -> Result<()> {
     bars.finish();
     let elapsed = started.elapsed().as_secs_f64();
     let truth = capture.read_truth()?;
-    let summary =
-        lamina_capture::write_results(&out_dir, &output, &truth, &opts, elapsed, crate::SOFTWARE)?;
+    let summary = lamina_capture::write_results(
+        &out_dir,
+        &output,
+        &truth,
+        &opts,
+        elapsed,
+        &capture.provenance(crate::SOFTWARE),
+    )?;
     print_summary(
         &args.dir,
         &out_dir,

@@ -27,9 +27,10 @@ pub const MAX_OVERLAP: f64 = 0.9;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Region {
-    /// `[x0, x1]`, x0 < x1.
+    /// `[x0, x1]`: the region spans x0 to x1, in either order; equal ends
+    /// are a line (one field of view wide).
     pub x: [f64; 2],
-    /// `[y0, y1]`, y0 < y1.
+    /// `[y0, y1]`, as `x`.
     pub y: [f64; 2],
 }
 
@@ -156,7 +157,15 @@ fn axis(start: f64, end: f64, field: f64, overlap: f64) -> (u32, f64) {
     let max_step = field * (1.0 - overlap);
     // A hair of tolerance so that a region of exactly k steps is k + 1
     // tiles, not k + 2.
-    let n = ((width - field) / max_step - 1e-9).ceil().max(1.0) as u32 + 1;
+    // Saturating: a region of astronomical size (or one whose width
+    // overflows to infinity) plans u32::MAX tiles along the axis, which the
+    // tile limit then refuses, instead of overflowing.
+    let steps = ((width - field) / max_step - 1e-9).ceil().max(1.0);
+    let n = if steps.is_finite() && steps < f64::from(u32::MAX - 1) {
+        steps as u32 + 1
+    } else {
+        u32::MAX
+    };
     (n, (width - field) / f64::from(n - 1))
 }
 
@@ -168,15 +177,18 @@ impl ScanRequest {
 
     /// Checks the request and compiles its tile plan against `geometry`.
     pub fn plan(&self, geometry: &Geometry) -> Result<ScanPlan, PlanError> {
-        let Region { x, y } = &self.region_mm;
+        // A region is the span between two coordinates on each axis, in
+        // either order; a span shorter than a field of view (a point, a
+        // line) is one tile along that axis.
+        let ordered = |[a, b]: [f64; 2]| [a.min(b), a.max(b)];
+        let region = Region {
+            x: ordered(self.region_mm.x),
+            y: ordered(self.region_mm.y),
+        };
+        let Region { x, y } = &region;
         for (name, [a, b]) in [("x", x), ("y", y)] {
             if !a.is_finite() || !b.is_finite() {
                 return Err(invalid(format!("region_mm.{name}: not a number")));
-            }
-            if b <= a {
-                return Err(invalid(format!(
-                    "region_mm.{name} = [{a}, {b}]: the region must have a positive size ([start, end] with start < end)"
-                )));
             }
         }
         let overlap = self.overlap();
@@ -186,9 +198,12 @@ impl ScanRequest {
             )));
         }
         if let Some(label) = &self.label
-            && label.chars().count() > 200
+            && !crate::sequencer::plan::label_ok(label)
         {
-            return Err(invalid("label: at most 200 characters"));
+            return Err(invalid(format!(
+                "label: at most {} characters, without control characters",
+                crate::sequencer::plan::MAX_LABEL_CHARS
+            )));
         }
         if let Some(c) = &self.capture {
             if c.solve.is_some() {
@@ -202,10 +217,13 @@ impl ScanRequest {
                 ));
             }
         }
-        if self.select_tiles == Some(0) {
-            return Err(invalid(
-                "select_tiles: at least 1 (the tiles the depths are selected on)",
-            ));
+        if let Some(k) = self.select_tiles
+            && !(1..=geometry.max_tiles).contains(&k)
+        {
+            return Err(invalid(format!(
+                "select_tiles: {k} is out of range: 1 to [scan] max_tiles = {} (the tiles the depths are selected on)",
+                geometry.max_tiles
+            )));
         }
         if !(geometry.mm_per_px.is_finite() && geometry.mm_per_px > 0.0) {
             return Err(PlanError {
@@ -268,7 +286,7 @@ impl ScanRequest {
             }
         }
         Ok(ScanPlan {
-            region_mm: self.region_mm.clone(),
+            region_mm: region.clone(),
             overlap,
             grid: [nx, ny],
             tile_mm,
@@ -283,6 +301,30 @@ impl ScanRequest {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_astronomical_region_is_too_many_tiles_not_an_overflow() {
+        for x in [
+            [-1.7976931348623157e308, 1.7976931348623157e308],
+            [-2.1e194, 1.0],
+        ] {
+            let req = ScanRequest {
+                region_mm: Region { x, y: [0.0, 1.0] },
+                overlap: None,
+                label: None,
+                capture: None,
+                solve: None,
+                select_tiles: None,
+                thickness: None,
+            };
+            let unbounded = Geometry {
+                travel_mm: None,
+                ..geometry()
+            };
+            let e = req.plan(&unbounded).unwrap_err();
+            assert_eq!(e.code, "scan_too_many_tiles", "{e:?}");
+        }
+    }
 
     fn geometry() -> Geometry {
         // 100 × 80 px at 0.1 mm/px: a 10 × 8 mm field of view.
@@ -385,19 +427,26 @@ mod tests {
     }
 
     #[test]
+    fn a_region_is_a_span_in_either_order_and_a_point_is_one_tile() {
+        let g = geometry();
+        let forward = request(r#"{"region_mm": {"x": [0, 30], "y": [0, 8]}}"#)
+            .plan(&g)
+            .unwrap();
+        let reversed = request(r#"{"region_mm": {"x": [30, 0], "y": [8, 0]}}"#)
+            .plan(&g)
+            .unwrap();
+        assert_eq!(forward, reversed);
+        let point = request(r#"{"region_mm": {"x": [12, 12], "y": [7, 7]}}"#)
+            .plan(&g)
+            .unwrap();
+        assert_eq!(point.grid, [1, 1]);
+        assert_eq!(point.tiles[0].planned_mm, [12.0, 7.0]);
+    }
+
+    #[test]
     fn bad_requests_are_refused_with_the_reason() {
         let g = geometry();
         for (body, code, says) in [
-            (
-                r#"{"region_mm": {"x": [10, 10], "y": [0, 5]}}"#,
-                "invalid_request",
-                "positive size",
-            ),
-            (
-                r#"{"region_mm": {"x": [10, 5], "y": [0, 5]}}"#,
-                "invalid_request",
-                "positive size",
-            ),
             (
                 r#"{"region_mm": {"x": [0, 5], "y": [0, 5]}, "overlap": 0.95}"#,
                 "invalid_request",

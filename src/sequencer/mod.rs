@@ -21,7 +21,7 @@ pub mod calibrate;
 mod job;
 pub mod lockstep;
 pub mod plan;
-mod scan;
+pub(crate) mod scan;
 pub mod solve;
 #[cfg(test)]
 mod tests;
@@ -297,8 +297,8 @@ fn solve_again(
                 job_error(e.code(), format!("{e}; {}", e.help()))
             }
         })?;
-    let truth = lamina_capture::CaptureDir::open(&dir)
-        .and_then(|c| c.read_truth())
+    let (truth, provenance) = lamina_capture::CaptureDir::open(&dir)
+        .and_then(|c| Ok((c.read_truth()?, c.provenance(crate::SOFTWARE))))
         .map_err(|e| job_error(e.code(), e.to_string()))?;
     let summary = lamina_capture::write_results(
         &dir.join("results"),
@@ -306,7 +306,7 @@ fn solve_again(
         &truth,
         &options,
         started.elapsed().as_secs_f64(),
-        crate::SOFTWARE,
+        &provenance,
     )
     .map_err(|e| job_error("results_write_failed", e.to_string()))?;
     daemon.event(
@@ -634,6 +634,7 @@ fn finish(
         "software": crate::SOFTWARE,
         "job": id.as_str(),
         "label": settings.label,
+        "mm_per_px": rig.mm_per_px,
         "rig": { "kind": rig.kind, "devices": rig.devices },
         "camera_mode": mode,
         "settings": {

@@ -17,6 +17,25 @@ pub const PHASES_RANGE: (u32, u32) = (2, 8);
 pub const EXPOSURE_RANGE_US: (u32, u32) = (1, 10_000_000);
 /// Gain range (linear).
 pub const GAIN_RANGE: (f64, f64) = (0.1, 64.0);
+/// Largest pitch of the plan (a projector may hold less: half its shorter side).
+pub const MAX_PITCH_PX: u32 = 1024;
+/// Most pitches in a capture.
+pub const MAX_PITCHES: usize = 64;
+/// Most depths a solve recovers.
+pub const MAX_DEPTHS: usize = 8;
+/// Longest label, characters.
+pub const MAX_LABEL_CHARS: usize = 200;
+
+/// A label as the API document states it: no control characters (what
+/// `char::is_control` finds: U+0000 to U+001F and U+007F to U+009F).
+pub fn label_pattern() -> &'static str {
+    "^[^\\u0000-\\u001F\\u007F-\\u009F]*$"
+}
+
+/// Whether `label` is one a capture or scan takes.
+pub fn label_ok(label: &str) -> bool {
+    label.chars().count() <= MAX_LABEL_CHARS && !label.chars().any(char::is_control)
+}
 
 /// `[capture]`: what a capture request gets for each field it leaves out.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -288,15 +307,15 @@ pub fn check_pitches(pitches: &[u32], phases: u32) -> Result<(), InvalidField> {
     if pitches.is_empty() {
         return Err(invalid("pitches", "at least one pitch is needed"));
     }
-    if pitches.len() > 64 {
-        return Err(invalid("pitches", "at most 64 pitches"));
+    if pitches.len() > MAX_PITCHES {
+        return Err(invalid("pitches", format!("at most {MAX_PITCHES} pitches")));
     }
     for (i, &p) in pitches.iter().enumerate() {
-        if p < MIN_PITCH_PX.max(phases) || p > 1024 {
+        if p < MIN_PITCH_PX.max(phases) || p > MAX_PITCH_PX {
             return Err(invalid(
                 "pitches",
                 format!(
-                    "pitch {p} px is out of range: pitches must be {} to 1024 px (at least the number of phases, {phases})",
+                    "pitch {p} px is out of range: pitches must be {} to {MAX_PITCH_PX} px (at least the number of phases, {phases})",
                     MIN_PITCH_PX.max(phases)
                 ),
             ));
@@ -340,11 +359,19 @@ impl CaptureRequest {
         defaults: &CaptureDefaults,
         projector: (u32, u32),
     ) -> Result<CaptureSettings, InvalidField> {
-        let pitches = self
-            .pitches
-            .clone()
-            .unwrap_or_else(|| defaults.pitches.clone());
         let phases = self.phases.unwrap_or(defaults.phases);
+        // Without pitches, the default ones this phase count and this
+        // projector allow (more phases than a pitch has pixels would repeat
+        // shifts; a pitch over half the projector has no checker).
+        let pitches = self.pitches.clone().unwrap_or_else(|| {
+            let side = projector.0.min(projector.1);
+            defaults
+                .pitches
+                .iter()
+                .copied()
+                .filter(|&p| p >= MIN_PITCH_PX.max(phases) && 2 * p <= side)
+                .collect()
+        });
         check_pitches(&pitches, phases)?;
         let side = projector.0.min(projector.1);
         if let Some(&p) = pitches.iter().find(|&&p| 2 * p > side) {
@@ -362,11 +389,13 @@ impl CaptureRequest {
         let gain = self.gain.unwrap_or(defaults.gain);
         check_exposure(exposure_us, gain)?;
         if let Some(l) = &self.label
-            && (l.chars().count() > 200 || l.chars().any(char::is_control))
+            && !label_ok(l)
         {
             return Err(invalid(
                 "label",
-                "a label is at most 200 characters, without control characters",
+                format!(
+                    "a label is at most {MAX_LABEL_CHARS} characters, without control characters"
+                ),
             ));
         }
         let solve = match &self.solve {
@@ -394,10 +423,10 @@ fn solve_options(s: Option<&SolveRequest>) -> Result<SolveOptions, InvalidField>
     let mut opts = SolveOptions::default();
     let Some(s) = s else { return Ok(opts) };
     if let Some(d) = &s.depths {
-        if d.is_empty() || d.len() > 8 {
+        if d.is_empty() || d.len() > MAX_DEPTHS {
             return Err(invalid(
                 "solve.depths",
-                "give 1 to 8 depths, or leave it out",
+                format!("give 1 to {MAX_DEPTHS} depths, or leave it out"),
             ));
         }
         if let Some(t) = d.iter().find(|&&t| !(t > 1.0 && t <= 1000.0)) {
@@ -415,12 +444,9 @@ fn solve_options(s: Option<&SolveRequest>) -> Result<SolveOptions, InvalidField>
         } else {
             DepthChoice::Given(sorted)
         };
-    } else if s.record_selection == Some(true) {
-        return Err(invalid(
-            "solve.record_selection",
-            "needs solve.depths (without depths the selection chooses them anyway)".to_string(),
-        ));
     }
+    // `record_selection` without depths asks for nothing more: the
+    // selection chooses the depths anyway, and its choice is the result.
     if let Some(m) = s.method {
         opts.method = m;
     }

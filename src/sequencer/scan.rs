@@ -159,7 +159,7 @@ fn combine_selections(selections: &[Vec<f64>]) -> Vec<f64> {
 /// `drift_check` runs the drift check before its frames (the scan's first
 /// tile and every `[scan] drift_check_every` tiles); `record_selection`
 /// runs the selection too, for the record (depths chosen on the samples).
-fn tile_request(
+pub(crate) fn tile_request(
     request: &ScanRequest,
     depths: Option<&[f64]>,
     drift_check: bool,

@@ -141,8 +141,8 @@ fn solve(daemon: &Arc<Daemon>, task: SolveTask) -> Result<serde_json::Value, Job
     let output = pipeline
         .finish(&store, &|| cancel.load(Ordering::SeqCst), &progress)
         .map_err(|e| err(e.code(), format!("{e}; {}", e.help())))?;
-    let truth = CaptureDir::open(&task.dir)
-        .and_then(|c| c.read_truth())
+    let (truth, provenance) = CaptureDir::open(&task.dir)
+        .and_then(|c| Ok((c.read_truth()?, c.provenance(crate::SOFTWARE))))
         .map_err(|e| err(e.code(), e.to_string()))?;
     let elapsed = started.elapsed().as_secs_f64();
     let summary = lamina_capture::write_results(
@@ -151,7 +151,7 @@ fn solve(daemon: &Arc<Daemon>, task: SolveTask) -> Result<serde_json::Value, Job
         &truth,
         &options,
         elapsed,
-        crate::SOFTWARE,
+        &provenance,
     )
     .map_err(|e| err("results_write_failed", e.to_string()))?;
     Ok(json!({

@@ -9,6 +9,7 @@ use std::process::{Command, Output};
 use serde_json::Value;
 
 pub mod daemon;
+pub mod python;
 
 /// The grid of every simulated test scene: small enough to keep the suite fast.
 pub const SIZE: &str = "64x64";
