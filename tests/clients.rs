@@ -63,6 +63,9 @@ fn schemathesis_with_every_check_finds_no_failure() {
     // cannot read: they are left out here (their routes, statuses and ids
     // are still checked by the spec validator and the daemon tests).
     let out = std::process::Command::new(python::bin_dir(&py).join("schemathesis"))
+        // It keeps a cache of what it found in `.schemathesis/` of its
+        // working directory: the test's own, not the repository.
+        .current_dir(tmp.path())
         .args(["run", &format!("{}/api/v1/openapi.json", served.base)])
         .args([
             "--checks",
