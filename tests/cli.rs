@@ -56,6 +56,7 @@ fn hfi_at_given_depths_writes_complete_results_and_recovers_the_top_layer() {
             "slice_0.tiff",
             "slice_1.png",
             "slice_1.tiff",
+            "slices.ome.tiff",
             "summary.json"
         ],
         "results/ holds exactly the slices and the summary (no temp files, no profile)"
@@ -506,6 +507,7 @@ fn rerunning_solve_replaces_the_results() {
             "slice_0.tiff",
             "slice_1.png",
             "slice_1.tiff",
+            "slices.ome.tiff",
             "summary.json"
         ],
         "no temp files are left behind"
@@ -537,6 +539,7 @@ fn rerunning_solve_with_fewer_depths_leaves_no_stale_files() {
             "slice_0.tiff",
             "slice_1.png",
             "slice_1.tiff",
+            "slices.ome.tiff",
             "summary.json"
         ],
         "results/ should hold only what the last run wrote"

@@ -317,6 +317,41 @@ print("imagej", ij.get("slices"), ij.get("unit"))
     assert!(line("capture").starts_with(&id), "{out}");
     assert_eq!(line("depths"), "[5.0, 15.0]", "{out}");
     assert_eq!(line("imagej"), "2 mm", "{out}");
+
+    // The capture's manifest and summary validate against the JSON Schemas
+    // the daemon serves (a third-party validator, draft 2020-12).
+    let dir = served.data_dir.join("captures").join(&id);
+    let mut args = Vec::new();
+    for (name, file) in [
+        ("manifest", dir.join("manifest.json")),
+        ("summary", dir.join("results/summary.json")),
+    ] {
+        let (code, schema) = served.get(&format!("/api/v1/schemas/{name}.schema.json"));
+        assert_eq!(code, 200);
+        let path = tmp.path().join(format!("{name}.schema.json"));
+        std::fs::write(&path, schema).unwrap();
+        args.push(path.to_str().unwrap().to_string());
+        args.push(file.to_str().unwrap().to_string());
+    }
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let out = python::run(
+        &py,
+        r#"
+import sys, json, jsonschema
+pairs = sys.argv[1:]
+for schema, doc in zip(pairs[::2], pairs[1::2]):
+    s = json.load(open(schema))
+    jsonschema.Draft202012Validator.check_schema(s)
+    jsonschema.Draft202012Validator(s).validate(json.load(open(doc)))
+    # and a wrong one is refused: a field of the wrong type
+    bad = json.load(open(doc))
+    bad["width" if "width" in bad else "depths"] = "not a number"
+    assert not jsonschema.Draft202012Validator(s).is_valid(bad), schema
+print("valid", len(pairs) // 2)
+"#,
+        &args,
+    );
+    assert_eq!(out.trim(), "valid 2", "{out}");
 }
 
 /// ImageJ's own TIFF reader (Debian's libij-java, no Bio-Formats), run in a

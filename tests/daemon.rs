@@ -134,6 +134,30 @@ fn capture_over_http_recovers_the_scene_like_lamina_solve() {
         frame.max() > 100.0 && frame.max() <= 4095.0,
         "12-bit counts"
     );
+    // Files are served with ranges, conditional requests and HEAD.
+    let url = format!("{}/api/v1/captures/{id}/frames/3/1", served.base);
+    let part = served
+        .http
+        .get(&url)
+        .header("Range", "bytes=0-3")
+        .send()
+        .unwrap();
+    assert_eq!(part.status(), 206);
+    assert_eq!(part.bytes().unwrap().as_ref(), &bytes[..4]);
+    let head = served.http.head(&url).send().unwrap();
+    assert_eq!(head.status(), 200);
+    assert_eq!(
+        head.headers()["content-length"],
+        bytes.len().to_string().as_str()
+    );
+    let modified = head.headers()["last-modified"].clone();
+    let unchanged = served
+        .http
+        .get(&url)
+        .header("If-Modified-Since", modified)
+        .send()
+        .unwrap();
+    assert_eq!(unchanged.status(), 304);
     let manifest: Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap();
     let ids: Vec<u64> = manifest["frames"]

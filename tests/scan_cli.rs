@@ -122,9 +122,14 @@ fn scan_start_waits_for_the_scan_and_status_cancel_pause_report_it() {
     let o = scan(&cache, &served, &["resume", &id]);
     common::assert_error(&o, "resume a done scan", &["409", "job_invalid_transition"]);
 
-    // A region of zero width: the daemon refuses it, nothing is queued.
-    let o = scan(&cache, &served, &["start", "--region", "5,2:5,8"]);
-    common::assert_error(&o, "zero width", &["422", "invalid_request"]);
+    // An overlap the plan cannot use: the daemon refuses it, nothing is
+    // queued.
+    let o = scan(
+        &cache,
+        &served,
+        &["start", "--region", "2,2:8,8", "--overlap", "0.95"],
+    );
+    common::assert_error(&o, "overlap 0.95", &["422", "invalid_request"]);
     assert!(o.stdout.is_empty(), "no id printed for a refused scan");
     let scans = served.get_json("/api/v1/scans");
     assert_eq!(scans.as_array().unwrap().len(), 1, "{scans}");

@@ -79,6 +79,7 @@ mod manifest;
 mod ome_stack;
 mod results;
 mod run_results;
+mod schemas;
 
 pub use atomic::write_atomic;
 pub use capture::{CaptureDir, CaptureWriter, FrameFormat, MANIFEST_FILE, dark_corrected};
@@ -99,6 +100,7 @@ pub use results::{
 pub use run_results::{
     SLICE_STACK_FILE, SUMMARY_FILE, Summary, TruthScore, read_summary, truth_scores, write_results,
 };
+pub use schemas::{manifest_schema, published_schemas, summary_schema};
 
 /// The capture format of frames on the projector grid (simulations, rigs
 /// that need no correction).

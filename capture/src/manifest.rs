@@ -15,7 +15,7 @@ use crate::{FORMAT, FORMAT_RAW};
 /// Unknown fields are refused, at the top level and in every frame, truth and
 /// medium entry, so that a misspelt field is an error rather than silently
 /// ignored; free-form data goes under `metadata`, which may hold anything.
-#[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Manifest {
     /// Always [`FORMAT`] (`"lamina.capture/1"`).
@@ -47,7 +47,7 @@ pub struct Manifest {
 }
 
 /// The size and depth of a capture's raw camera frames.
-#[derive(Serialize, Deserialize, Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Serialize, Deserialize, Debug, Clone, Copy, PartialEq, Eq, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct CameraFrames {
     /// Frame width, camera pixels.
@@ -59,7 +59,7 @@ pub struct CameraFrames {
 }
 
 /// One file of a calibration artefact, by checksum.
-#[derive(Serialize, Deserialize, Debug, Clone, PartialEq, Eq)]
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq, Eq, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ArtefactFile {
     /// Its name inside the artefact's directory.
@@ -69,7 +69,7 @@ pub struct ArtefactFile {
 }
 
 /// A calibration artefact a capture's frames need.
-#[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ArtefactUse {
     /// The artefact's id (its directory under `<data dir>/calibrations/`).
@@ -86,7 +86,7 @@ pub struct ArtefactUse {
 
 /// The calibration that puts a capture's raw frames on the projector grid:
 /// field correction (per camera pixel), then resampling.
-#[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct CalibrationUse {
     /// The alignment (camera → projector map); `None`: no map (camera and
@@ -109,7 +109,9 @@ pub struct CalibrationUse {
 }
 
 /// What a frame shows.
-#[derive(Serialize, Deserialize, Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+#[derive(
+    Serialize, Deserialize, Debug, Clone, Copy, PartialEq, Eq, Hash, Default, schemars::JsonSchema,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum FrameKind {
     /// A checker pattern of the entry's pitch and shift (the default).
@@ -132,7 +134,7 @@ impl FrameKind {
 /// `frame_id`, `timestamp_ns`, `exposure_us` and `kind` are optional
 /// acquisition fields (filled in by the capture daemon); they are omitted from
 /// the JSON when absent (`kind` when it is `"pattern"`) and round-trip exactly.
-#[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct FrameEntry {
     /// Checker square size in projector pixels (≥ 1 for pattern frames).
@@ -179,7 +181,7 @@ impl FrameEntry {
 }
 
 /// One ground-truth layer of a simulated capture.
-#[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct TruthEntry {
     /// Optical depth `T` of the layer.

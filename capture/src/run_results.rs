@@ -34,7 +34,7 @@ pub const SUMMARY_FILE: &str = "summary.json";
 pub const SLICE_STACK_FILE: &str = "slices.ome.tiff";
 
 /// `results/summary.json`: what a solve found and how.
-#[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq, schemars::JsonSchema)]
 pub struct Summary {
     /// The depths of the slices, optical depth `T`, shallow to deep.
     pub depths: Vec<f64>,
@@ -67,7 +67,7 @@ pub struct Summary {
 }
 
 /// One ground-truth layer against the slice nearest its depth.
-#[derive(Serialize, Deserialize, Debug, Clone, Copy, PartialEq)]
+#[derive(Serialize, Deserialize, Debug, Clone, Copy, PartialEq, schemars::JsonSchema)]
 pub struct TruthScore {
     /// The layer's depth.
     pub truth_depth: f64,

@@ -37,6 +37,7 @@ pub const SERIES_MAX_TERMS: usize = 20_000_000;
 
 /// How a sampled kernel is scaled.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+#[cfg_attr(feature = "schemars", derive(schemars::JsonSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum PsfNormalization {
     /// Scaled so that its samples sum to 1 (default): a layer's brightness is its radiance.
@@ -49,6 +50,7 @@ pub enum PsfNormalization {
 /// The scattering medium: forward-scattering `q`, lateral scale `σ` and the
 /// kernel sampling.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "schemars", derive(schemars::JsonSchema))]
 #[serde(deny_unknown_fields)]
 pub struct Medium {
     /// Forward-scattering parameter `q` of Eq. 4, in (−1, 1). Default 0.9.

@@ -6,7 +6,7 @@ use std::str::FromStr;
 use std::sync::Arc;
 
 use axum::http::{HeaderValue, StatusCode, header};
-use axum::response::{IntoResponse, Response};
+use axum::response::Response;
 
 use super::error::ApiError;
 use crate::daemon::Daemon;
@@ -73,45 +73,49 @@ pub(super) async fn load_job(d: &Arc<Daemon>, raw: &str) -> Result<JobRecord, Ap
         .ok_or_else(|| ApiError::not_found(format!("no job '{shown}'")))
 }
 
-/// Sends the file at `path`, streamed in 64 KiB chunks (a mosaic of a
-/// large scan may be gigabytes; it is never read into memory whole). Every
-/// file served is written atomically (renamed into place), so the open
-/// handle reads one version to its end.
+/// Sends the file at `path` through `tower_http::services::ServeFile`:
+/// streamed in chunks (a mosaic of a large scan may be gigabytes; it is
+/// never read into memory whole), with `Content-Length`, `Last-Modified`,
+/// `If-Modified-Since` (304), `Range` (206, 416) and `HEAD`, as `headers`
+/// (the request's) ask. Every file served is written atomically (renamed
+/// into place), so the open handle reads one version to its end.
 pub(super) async fn send_file(
     path: std::path::PathBuf,
     content_type: &'static str,
+    headers: &axum::http::HeaderMap,
 ) -> Result<Response, ApiError> {
+    use tower::ServiceExt;
     let name = path
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
-    let file = match tokio::fs::File::open(&path).await {
-        Ok(f) => f,
+    // ServeFile answers a missing file with an empty 404: ours is JSON.
+    match tokio::fs::metadata(&path).await {
+        Ok(m) if m.is_file() => {}
+        Ok(_) => return Err(ApiError::not_found(format!("{name} is not a file"))),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
             return Err(ApiError::not_found(format!("{name} does not exist (yet)")));
         }
         Err(e) => return Err(ApiError::internal(format!("reading {name}: {e}"))),
-    };
-    let length = file
-        .metadata()
-        .await
-        .map_err(|e| ApiError::internal(format!("reading {name}: {e}")))?
-        .len();
-    let body =
-        axum::body::Body::from_stream(tokio_util::io::ReaderStream::with_capacity(file, 64 << 10));
-    Ok((
-        [
-            (header::CONTENT_TYPE, HeaderValue::from_static(content_type)),
-            (
-                header::CONTENT_DISPOSITION,
-                HeaderValue::from_str(&format!("inline; filename=\"{name}\""))
-                    .unwrap_or(HeaderValue::from_static("inline")),
-            ),
-            (header::CONTENT_LENGTH, HeaderValue::from(length)),
-        ],
-        body,
-    )
-        .into_response())
+    }
+    let mime: mime::Mime = content_type
+        .parse()
+        .map_err(|e| ApiError::internal(format!("content type {content_type}: {e}")))?;
+    let mut request = axum::http::Request::new(axum::body::Body::empty());
+    *request.headers_mut() = headers.clone();
+    let Ok(answer) = tower_http::services::ServeFile::new_with_mime(&path, &mime)
+        .oneshot(request)
+        .await;
+    if answer.status().is_server_error() {
+        return Err(ApiError::internal(format!("reading {name} failed")));
+    }
+    let mut answer = answer.map(axum::body::Body::new);
+    answer.headers_mut().insert(
+        header::CONTENT_DISPOSITION,
+        HeaderValue::from_str(&format!("inline; filename=\"{name}\""))
+            .unwrap_or(HeaderValue::from_static("inline")),
+    );
+    Ok(answer)
 }
 
 /// The `Location` header of a 202: where the new job's status is.

@@ -94,6 +94,7 @@ pub fn router(daemon: Arc<Daemon>) -> Router {
         .route("/api/v1/healthz", get(healthz))
         .route("/healthz", get(healthz))
         .route("/api/v1/openapi.json", get(openapi))
+        .route("/api/v1/schemas/{name}", get(json_schema))
         .route(
             "/api/v1/metrics",
             get(
@@ -944,6 +945,7 @@ fn require_done(d: &Daemon, r: &JobRecord, what: &str) -> Result<(), ApiError> {
 async fn get_frame(
     State(d): State<Arc<Daemon>>,
     p: Result<Path<(String, u32, u32)>, axum::extract::rejection::PathRejection>,
+    headers: axum::http::HeaderMap,
 ) -> Result<Response, ApiError> {
     let Path((id, pitch, phase)) = p?;
     let r = load(&d, &id).await?;
@@ -984,7 +986,7 @@ async fn get_frame(
         }
     })
     .await?;
-    send_file(path, "image/tiff").await
+    send_file(path, "image/tiff", &headers).await
 }
 
 /// One recovered slice, `{i}.tiff` (32-bit float) or `{i}.png` (8-bit preview).
@@ -998,6 +1000,7 @@ async fn get_frame(
 async fn get_slice(
     State(d): State<Arc<Daemon>>,
     Path((id, file)): Path<(String, String)>,
+    headers: axum::http::HeaderMap,
 ) -> Result<Response, ApiError> {
     let r = load(&d, &id).await?;
     let (index, ext) = indexed_file(&file).ok_or_else(|| {
@@ -1017,7 +1020,7 @@ async fn get_slice(
         .store
         .capture_dir(&r.id)
         .join(format!("results/slice_{index}.{ext}"));
-    send_file(path, ct).await
+    send_file(path, ct, &headers).await
 }
 
 /// Every slice of a capture in one OME-TIFF stack (`slices.ome.tiff`):
@@ -1033,6 +1036,7 @@ async fn get_slice(
 async fn get_slice_stack(
     State(d): State<Arc<Daemon>>,
     Path(id): Path<String>,
+    headers: axum::http::HeaderMap,
 ) -> Result<Response, ApiError> {
     let r = load(&d, &id).await?;
     require_done(&d, &r, "the slice stack exists")?;
@@ -1041,7 +1045,7 @@ async fn get_slice_stack(
         .capture_dir(&r.id)
         .join("results")
         .join(lamina_capture::SLICE_STACK_FILE);
-    send_file(path, "image/tiff").await
+    send_file(path, "image/tiff", &headers).await
 }
 
 /// The depth profile (`depth_profile.json`: candidates, score, selected depths).
@@ -1051,6 +1055,7 @@ async fn get_slice_stack(
 async fn get_depth_profile(
     State(d): State<Arc<Daemon>>,
     Path(id): Path<String>,
+    headers: axum::http::HeaderMap,
 ) -> Result<Response, ApiError> {
     let r = load(&d, &id).await?;
     require_done(&d, &r, "the depth profile exists")?;
@@ -1058,7 +1063,7 @@ async fn get_depth_profile(
         .store
         .capture_dir(&r.id)
         .join("results/depth_profile.json");
-    send_file(path, "application/json").await
+    send_file(path, "application/json", &headers).await
 }
 
 /// One device of the rig.
@@ -1189,7 +1194,7 @@ async fn healthz(State(d): State<Arc<Daemon>>) -> (StatusCode, Json<Health>) {
     info(title = "lamina", description = "Multi-frequency illumination capture daemon: captures, calibrations, scans and their results. Every error is JSON `{\"error\": code, \"message\": …}`; the codes are listed under `ErrorBody`."),
     paths(create_capture, list_captures, get_capture, cancel_capture,
           events::stream, get_frame, get_slice, get_slice_stack, get_depth_profile,
-          devices, healthz, list_calibrations, run_calibration,
+          devices, healthz, json_schema, list_calibrations, run_calibration,
           list_jobs, get_job, cancel_job, events::stream_job,
           scans::create, scans::list, scans::get, scans::tiles, scans::cancel, scans::mosaics,
           scans::mosaic_file, scans::home_stage, scans::pause, scans::resume, events::stream_scan),
@@ -1209,6 +1214,34 @@ pub fn openapi_doc(auth_reads: bool) -> utoipa::openapi::OpenApi {
     let mut doc = ApiDoc::openapi();
     openapi::CommonResponses { auth_reads }.apply(&mut doc);
     doc
+}
+
+/// The JSON Schema (draft 2020-12) of a file of the capture directory:
+/// `manifest.schema.json` (`manifest.json`) or `summary.schema.json`
+/// (`results/summary.json`), generated from the types lamina writes them
+/// with; the same files are in the repository under `capture/schemas/`.
+#[utoipa::path(get, path = "/api/v1/schemas/{name}",
+    params(("name" = String, Path, pattern = "^(manifest|summary)\\.schema\\.json$", description = "`manifest.schema.json` or `summary.schema.json`")),
+    responses((status = 200, description = "the JSON Schema", content_type = "application/schema+json", body = Object),
+              (status = 404, description = "no such schema", body = ErrorBody)))]
+async fn json_schema(Path(name): Path<String>) -> Result<Response, ApiError> {
+    let schema = lamina_capture::published_schemas()
+        .into_iter()
+        .find(|(n, _)| *n == name)
+        .map(|(_, s)| s)
+        .ok_or_else(|| {
+            ApiError::not_found(format!(
+                "no schema '{name}': manifest.schema.json or summary.schema.json"
+            ))
+        })?;
+    Ok((
+        [(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static("application/schema+json"),
+        )],
+        schema.to_string(),
+    )
+        .into_response())
 }
 
 /// The document this daemon serves: [`openapi_doc`] with its request

@@ -72,7 +72,7 @@ impl utoipa::Modify for BearerAuth {
 }
 
 /// Routes that answer without a token whatever `auth_reads` says.
-const OPEN_ROUTES: [&str; 1] = ["/api/v1/healthz"];
+const OPEN_ROUTES: [&str; 2] = ["/api/v1/healthz", "/api/v1/schemas/{name}"];
 
 /// The answers every route shares (see the module documentation).
 pub struct CommonResponses {
@@ -142,6 +142,34 @@ fn offer_bytes(op: &mut Operation) {
                 .entry("application/octet-stream".to_string())
                 .or_insert(content);
         }
+    }
+    // Files are served with ranges and conditional requests (ServeFile).
+    let file = op
+        .responses
+        .responses
+        .get("200")
+        .and_then(|r| match r {
+            RefOr::T(r) => Some(r.content.clone()),
+            RefOr::Ref(_) => None,
+        })
+        .filter(|c| c.contains_key("application/octet-stream"));
+    if let Some(content) = file {
+        let mut partial = ResponseBuilder::new()
+            .description("the requested `Range` of the file")
+            .build();
+        partial.content = content;
+        let responses = &mut op.responses.responses;
+        responses.entry("206".into()).or_insert(RefOr::T(partial));
+        responses.entry("304".into()).or_insert(RefOr::T(
+            ResponseBuilder::new()
+                .description("not modified since `If-Modified-Since`")
+                .build(),
+        ));
+        responses.entry("416".into()).or_insert(RefOr::T(
+            ResponseBuilder::new()
+                .description("the `Range` is outside the file")
+                .build(),
+        ));
     }
 }
 

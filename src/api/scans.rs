@@ -486,6 +486,7 @@ fn done(r: &JobRecord) -> Result<&serde_json::Value, ApiError> {
 pub async fn mosaic_file(
     State(d): State<Arc<Daemon>>,
     Path((id, file)): Path<(String, String)>,
+    headers: axum::http::HeaderMap,
 ) -> Result<Response, ApiError> {
     let r = load_scan(&d, &id).await?;
     let result = done(&r)?;
@@ -512,7 +513,7 @@ pub async fn mosaic_file(
         .join(SCANS_DIR)
         .join(r.id.as_str())
         .join(relative);
-    send_file(path, content_type).await
+    send_file(path, content_type, &headers).await
 }
 
 /// Where the stage is after homing.

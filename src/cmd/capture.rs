@@ -5,7 +5,6 @@
 //! The token comes from `--token`, `LAMINA_TOKEN`, or the `token` file a
 //! local daemon keeps in its data directory, in that order.
 
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -269,8 +268,14 @@ pub(crate) fn is_final(state: &str) -> bool {
 
 /// Reads the SSE stream at `url`, handing each event to `on_event(kind,
 /// data)` until it returns a state; reconnects with `Last-Event-ID` if the
-/// connection drops, and when a stream ends without one asks `ended()`
-/// whether to stop (with a state) or to reconnect.
+/// connection drops (after the server's `retry:` delay, 1 s until it sends
+/// one), and when a stream ends without one asks `ended()` whether to stop
+/// (with a state) or to reconnect.
+///
+/// The event stream format (multi-line `data:`, the one space after a
+/// colon, `retry:`, comments) is parsed by `eventsource-stream`, over the
+/// blocking response read in chunks and driven by `futures-executor`: the
+/// CLI needs no async runtime for it.
 pub(crate) fn follow_sse(
     client: &reqwest::blocking::Client,
     url: &str,
@@ -278,7 +283,9 @@ pub(crate) fn follow_sse(
     mut on_event: impl FnMut(&str, &str) -> Result<Option<String>>,
     mut ended: impl FnMut() -> Result<Option<String>>,
 ) -> Result<String> {
+    use eventsource_stream::Eventsource;
     let mut last_id: Option<String> = None;
+    let mut retry = Duration::from_secs(1);
     let mut failures = 0;
     loop {
         let mut req = client.get(url);
@@ -293,31 +300,49 @@ pub(crate) fn follow_sse(
             Ok(r) => return Err(api_error(r)),
             Err(e) if failures < 5 => {
                 failures += 1;
-                tracing::warn!("event stream: {e}; reconnecting");
-                std::thread::sleep(Duration::from_secs(1));
+                tracing::warn!("event stream: {e}; reconnecting in {retry:?}");
+                std::thread::sleep(retry);
                 continue;
             }
             Err(e) => return Err(e).context("following the event stream"),
         };
-        let (mut event, mut data) = (String::new(), String::new());
-        for line in BufReader::new(resp).lines() {
-            let Ok(line) = line else { break };
-            if line.is_empty() {
-                if let Some(state) = on_event(&event, &data)? {
-                    return Ok(state);
-                }
-                event.clear();
-                data.clear();
-            } else if let Some(v) = line.strip_prefix("id:") {
-                last_id = Some(v.trim().to_string());
-            } else if let Some(v) = line.strip_prefix("event:") {
-                event = v.trim().to_string();
-            } else if let Some(v) = line.strip_prefix("data:") {
-                data.push_str(v.trim_start());
+        let events = futures_util::stream::iter(Chunks(resp)).eventsource();
+        for event in futures_executor::block_on_stream(events) {
+            // A broken connection or a malformed stream: resume after the
+            // last event received.
+            let Ok(event) = event else { break };
+            if !event.id.is_empty() {
+                last_id = Some(event.id.clone());
+            }
+            if let Some(r) = event.retry {
+                retry = r;
+            }
+            if let Some(state) = on_event(&event.event, &event.data)? {
+                return Ok(state);
             }
         }
         if let Some(state) = ended()? {
             return Ok(state);
+        }
+    }
+}
+
+/// A blocking response as the chunks it arrives in.
+struct Chunks(reqwest::blocking::Response);
+
+impl Iterator for Chunks {
+    type Item = std::io::Result<Vec<u8>>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        use std::io::Read;
+        let mut buf = vec![0u8; 8192];
+        match self.0.read(&mut buf) {
+            Ok(0) => None,
+            Ok(n) => {
+                buf.truncate(n);
+                Some(Ok(buf))
+            }
+            Err(e) => Some(Err(e)),
         }
     }
 }
@@ -392,4 +417,74 @@ fn download(
     let summary = serde_json::to_string_pretty(status)?;
     lamina_capture::write_atomic(&out.join("capture.json"), summary.as_bytes())?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::io::{BufRead, BufReader, Write};
+    use std::net::TcpListener;
+
+    /// Serves two connections of a hand-written event stream: the first
+    /// with a multi-line `data:`, a value with a leading space kept, a
+    /// comment, `retry:` and a connection cut after event 2; the second (the
+    /// client's resume) must carry `Last-Event-ID: 2`, and ends with a final
+    /// state.
+    #[test]
+    fn follow_sse_reads_the_format_and_resumes_after_the_last_id() {
+        let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+        let url = format!("http://{}/events", listener.local_addr().unwrap());
+        let server = std::thread::spawn(move || {
+            let mut resumed_after = None;
+            for (n, conn) in listener.incoming().take(2).enumerate() {
+                let mut conn = conn.unwrap();
+                let mut reader = BufReader::new(conn.try_clone().unwrap());
+                let mut line = String::new();
+                loop {
+                    line.clear();
+                    reader.read_line(&mut line).unwrap();
+                    if let Some(v) = line.to_ascii_lowercase().strip_prefix("last-event-id:") {
+                        resumed_after = Some(v.trim().to_string());
+                    }
+                    if line == "\r\n" {
+                        break;
+                    }
+                }
+                let body = if n == 0 {
+                    ": a comment\nretry: 10\n\nid: 1\nevent: frame\ndata: {\"k\":\ndata: 1}\n\nid: 2\nevent: note\ndata:  two spaces\n\n"
+                } else {
+                    "id: 3\nevent: state\ndata: {\"state\":\"done\"}\n\n"
+                };
+                write!(
+                    conn,
+                    "HTTP/1.1 200 OK\r\ncontent-type: text/event-stream\r\nconnection: close\r\n\r\n{body}"
+                )
+                .unwrap();
+            }
+            resumed_after
+        });
+        let client = reqwest::blocking::Client::new();
+        let mut seen = Vec::new();
+        let state = follow_sse(
+            &client,
+            &url,
+            None,
+            |kind, data| {
+                seen.push((kind.to_string(), data.to_string()));
+                Ok((kind == "state").then(|| "done".to_string()))
+            },
+            || Ok(None),
+        )
+        .unwrap();
+        assert_eq!(state, "done");
+        assert_eq!(
+            seen,
+            vec![
+                ("frame".to_string(), "{\"k\":\n1}".to_string()),
+                ("note".to_string(), " two spaces".to_string()),
+                ("state".to_string(), "{\"state\":\"done\"}".to_string()),
+            ]
+        );
+        assert_eq!(server.join().unwrap().as_deref(), Some("2"));
+    }
 }

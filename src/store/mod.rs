@@ -198,11 +198,7 @@ impl JobId {
     /// e.g. `c20260301-140509-3fa9c2`.
     pub fn generate() -> JobId {
         let r: u32 = rand::random();
-        JobId(format!(
-            "c{}-{:06x}",
-            clock::Utc::now().compact(),
-            r & 0xff_ffff
-        ))
+        JobId(format!("c{}-{:06x}", clock::now_compact(), r & 0xff_ffff))
     }
 
     /// The id as a string.
