@@ -15,6 +15,11 @@ fn a_scan_over_http_is_planned_runs_and_serves_its_mosaics() {
     // Refused with the reason, and no job is created.
     for (body, status, code) in [
         (
+            r#"{"region_mm": {"x": [5, 5], "y": [2, 8]}}"#,
+            422,
+            "invalid_request",
+        ),
+        (
             r#"{"region_mm": {"x": [5], "y": [2, 8]}}"#,
             422,
             "invalid_request",

@@ -122,8 +122,11 @@ fn scan_start_waits_for_the_scan_and_status_cancel_pause_report_it() {
     let o = scan(&cache, &served, &["resume", &id]);
     common::assert_error(&o, "resume a done scan", &["409", "job_invalid_transition"]);
 
-    // An overlap the plan cannot use: the daemon refuses it, nothing is
-    // queued.
+    // A region of zero width, and an overlap the plan cannot use: the
+    // daemon refuses both, nothing is queued.
+    let o = scan(&cache, &served, &["start", "--region", "5,2:5,8"]);
+    common::assert_error(&o, "zero width", &["422", "invalid_request"]);
+    assert!(o.stdout.is_empty(), "no id printed for a refused scan");
     let o = scan(
         &cache,
         &served,

@@ -316,8 +316,14 @@ pub fn constrain_requests(doc: &mut Value, limits: RequestLimits) {
         schemas,
         "Region",
         &[
-            ("x", json!({"minItems": 2, "maxItems": 2})),
-            ("y", json!({"minItems": 2, "maxItems": 2})),
+            (
+                "x",
+                json!({"minItems": 2, "maxItems": 2, "uniqueItems": true}),
+            ),
+            (
+                "y",
+                json!({"minItems": 2, "maxItems": 2, "uniqueItems": true}),
+            ),
         ],
     );
     merge(

@@ -27,8 +27,8 @@ pub const MAX_OVERLAP: f64 = 0.9;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Region {
-    /// `[x0, x1]`: the region spans x0 to x1, in either order; equal ends
-    /// are a line (one field of view wide).
+    /// `[x0, x1]`: the region spans x0 to x1, two different coordinates in
+    /// either order.
     pub x: [f64; 2],
     /// `[y0, y1]`, as `x`.
     pub y: [f64; 2],
@@ -177,9 +177,9 @@ impl ScanRequest {
 
     /// Checks the request and compiles its tile plan against `geometry`.
     pub fn plan(&self, geometry: &Geometry) -> Result<ScanPlan, PlanError> {
-        // A region is the span between two coordinates on each axis, in
-        // either order; a span shorter than a field of view (a point, a
-        // line) is one tile along that axis.
+        // A region is the span between two different coordinates on each
+        // axis, in either order (the document says so with `uniqueItems`;
+        // "start < end" is not something JSON Schema can state).
         let ordered = |[a, b]: [f64; 2]| [a.min(b), a.max(b)];
         let region = Region {
             x: ordered(self.region_mm.x),
@@ -189,6 +189,11 @@ impl ScanRequest {
         for (name, [a, b]) in [("x", x), ("y", y)] {
             if !a.is_finite() || !b.is_finite() {
                 return Err(invalid(format!("region_mm.{name}: not a number")));
+            }
+            if a == b {
+                return Err(invalid(format!(
+                    "region_mm.{name} = [{a}, {b}]: the region must have a size (two different coordinates)"
+                )));
             }
         }
         let overlap = self.overlap();
@@ -427,7 +432,7 @@ mod tests {
     }
 
     #[test]
-    fn a_region_is_a_span_in_either_order_and_a_point_is_one_tile() {
+    fn a_region_is_a_span_in_either_order_but_never_of_zero_size() {
         let g = geometry();
         let forward = request(r#"{"region_mm": {"x": [0, 30], "y": [0, 8]}}"#)
             .plan(&g)
@@ -436,11 +441,11 @@ mod tests {
             .plan(&g)
             .unwrap();
         assert_eq!(forward, reversed);
-        let point = request(r#"{"region_mm": {"x": [12, 12], "y": [7, 7]}}"#)
+        let e = request(r#"{"region_mm": {"x": [12, 12], "y": [7, 9]}}"#)
             .plan(&g)
-            .unwrap();
-        assert_eq!(point.grid, [1, 1]);
-        assert_eq!(point.tiles[0].planned_mm, [12.0, 7.0]);
+            .unwrap_err();
+        assert_eq!(e.code, "invalid_request");
+        assert!(e.message.contains("must have a size"), "{}", e.message);
     }
 
     #[test]
