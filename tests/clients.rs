@@ -28,6 +28,20 @@ fn serve(tmp: &Path) -> Served {
     Served::start_with_config(&tmp.join("cache"), &tmp.join("data"), &config)
 }
 
+/// A capture solved at T = 5 and 15: its id, its status, and the path of
+/// its `slices.ome.tiff`.
+fn solved_capture(served: &Served) -> (String, serde_json::Value, std::path::PathBuf) {
+    let id = served.start_capture(r#"{"pitches": [3, 4, 5, 6, 8], "solve": {"depths": [5, 15]}}"#);
+    let status = served.wait(&id);
+    assert_eq!(status["state"], "done", "{status}");
+    let stack = served
+        .data_dir
+        .join("captures")
+        .join(&id)
+        .join("results/slices.ome.tiff");
+    (id, status, stack)
+}
+
 fn served_document(served: &Served, dir: &Path) -> std::path::PathBuf {
     let (status, body) = served.get("/api/v1/openapi.json");
     assert_eq!(status, 200);
@@ -261,14 +275,7 @@ fn tifffile_reads_the_slice_stack_with_its_depths_and_scale_and_ome_types_valida
     };
     let tmp = tempfile::tempdir().unwrap();
     let served = serve(tmp.path());
-    let id = served.start_capture(r#"{"pitches": [3, 4, 5, 6, 8], "solve": {"depths": [5, 15]}}"#);
-    let status = served.wait(&id);
-    assert_eq!(status["state"], "done", "{status}");
-    let stack = served
-        .data_dir
-        .join("captures")
-        .join(&id)
-        .join("results/slices.ome.tiff");
+    let (id, status, stack) = solved_capture(&served);
     let (code, body) = served.get(&format!("/api/v1/captures/{id}/slices.ome.tiff"));
     assert_eq!(code, 200);
     assert_eq!(body, std::fs::read(&stack).unwrap());
@@ -371,14 +378,7 @@ fn imagej_opens_the_slice_stack_as_z_slices_with_a_calibrated_unit() {
     }
     let tmp = tempfile::tempdir().unwrap();
     let served = serve(tmp.path());
-    let id = served.start_capture(r#"{"pitches": [3, 4, 5, 6, 8], "solve": {"depths": [5, 15]}}"#);
-    let status = served.wait(&id);
-    assert_eq!(status["state"], "done", "{status}");
-    let stack = served
-        .data_dir
-        .join("captures")
-        .join(&id)
-        .join("results/slices.ome.tiff");
+    let (_, status, stack) = solved_capture(&served);
     let macro_file = tmp.path().join("open.ijm");
     std::fs::write(
         &macro_file,

@@ -383,6 +383,15 @@ fn cancel_raced_against_the_capture_always_agrees_with_the_files() {
 }
 
 /// The roles of the rig's devices in a `GET /api/v1/devices` answer.
+/// Sends SIGTERM to process `pid`.
+fn sigterm(pid: &str) {
+    let sent = std::process::Command::new("kill")
+        .args(["-TERM", pid])
+        .status()
+        .unwrap();
+    assert!(sent.success(), "kill -TERM {pid}");
+}
+
 fn device_roles(devices: &Value) -> Vec<&str> {
     devices["devices"]
         .as_array()
@@ -810,11 +819,7 @@ fn cancel_and_sigterm_end_a_capture_as_asked() {
         !(kind == "frame" && v["k"].as_u64() >= Some(5))
     });
     let pid = served.child.id().to_string();
-    let killed = std::process::Command::new("kill")
-        .args(["-TERM", &pid])
-        .status()
-        .unwrap();
-    assert!(killed.success());
+    sigterm(&pid);
     let exit = served.child.wait().unwrap();
     assert!(exit.success(), "daemon exited {exit}: {}", served.stderr());
     drop(served);
@@ -854,13 +859,7 @@ fn cancel_and_sigterm_end_a_capture_as_asked() {
         !(kind == "frame" && v["k"].as_u64() >= Some(5))
     });
     let pid = served.child.id().to_string();
-    assert!(
-        std::process::Command::new("kill")
-            .args(["-TERM", &pid])
-            .status()
-            .unwrap()
-            .success()
-    );
+    sigterm(&pid);
     assert!(served.child.wait().unwrap().success());
     drop(served);
     let served = Served::start_with_config(&cache, &data, &config);
@@ -1053,13 +1052,7 @@ fn logs_to_a_file_carry_no_colour_codes() {
     let health = reqwest::blocking::get(format!("{base}/api/v1/healthz")).unwrap();
     assert!(health.status().is_success());
     let pid = child.id().to_string();
-    assert!(
-        std::process::Command::new("kill")
-            .args(["-TERM", &pid])
-            .status()
-            .unwrap()
-            .success()
-    );
+    sigterm(&pid);
     assert!(child.wait().unwrap().success());
     let bytes = std::fs::read(&log_path).unwrap();
     let text = String::from_utf8_lossy(&bytes);

@@ -193,17 +193,7 @@ pub fn encode_tiff_f32_described(
     description: Option<&str>,
 ) -> Result<Vec<u8>> {
     let (w, h) = dims(path, plane)?;
-    let mut buf = Cursor::new(Vec::new());
-    TiffEncoder::new(&mut buf)
-        .and_then(|mut enc| {
-            let mut image = enc.new_image::<colortype::Gray32Float>(w, h)?;
-            if let Some(d) = description {
-                image.encoder().write_tag(Tag::ImageDescription, d)?;
-            }
-            image.write_data(&plane.data)
-        })
-        .map_err(|e| encode_err(path, e))?;
-    Ok(buf.into_inner())
+    encode_tiff::<colortype::Gray32Float>(path, w, h, &plane.data, description)
 }
 
 /// Encode as an uncompressed 16-bit grayscale TIFF (see [`quantize_u16`]).
@@ -219,14 +209,29 @@ pub fn encode_tiff_u16_described(
 ) -> Result<Vec<u8>> {
     let (w, h) = dims(path, plane)?;
     let data: Vec<u16> = plane.data.iter().map(|&v| quantize_u16(v)).collect();
+    encode_tiff::<colortype::Gray16>(path, w, h, &data, description)
+}
+
+/// One uncompressed image of colour type `C`, with `description` as its
+/// `ImageDescription` when given.
+fn encode_tiff<C: colortype::ColorType>(
+    path: &Path,
+    width: u32,
+    height: u32,
+    data: &[C::Inner],
+    description: Option<&str>,
+) -> Result<Vec<u8>>
+where
+    [C::Inner]: tiff::encoder::TiffValue,
+{
     let mut buf = Cursor::new(Vec::new());
     TiffEncoder::new(&mut buf)
         .and_then(|mut enc| {
-            let mut image = enc.new_image::<colortype::Gray16>(w, h)?;
+            let mut image = enc.new_image::<C>(width, height)?;
             if let Some(d) = description {
                 image.encoder().write_tag(Tag::ImageDescription, d)?;
             }
-            image.write_data(&data)
+            image.write_data(data)
         })
         .map_err(|e| encode_err(path, e))?;
     Ok(buf.into_inner())
