@@ -407,3 +407,93 @@ fn imagej_opens_the_slice_stack_as_z_slices_with_a_calibrated_unit() {
     assert!(text.contains(&format!("unit mm {mm_per_px}")), "{text}");
     assert!(text.contains("bits 32"), "{text}");
 }
+
+/// Every event of a capture, a calibration and a two-tile scan validates
+/// (jsonschema, draft 2020-12) against the schema the served document names
+/// for its kind under its stream's `x-events`; a kind a stream does not
+/// name there fails.
+#[test]
+fn every_event_matches_the_schema_the_document_names_for_its_kind() {
+    let Some(py) = python::python("every_event_matches_the_schema_the_document_names_for_its_kind")
+    else {
+        return;
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let served = serve(tmp.path());
+    let doc = served_document(&served, tmp.path());
+    let mut events = Vec::new();
+    // A capture with depth selection (state, frame, solve, result).
+    let id = served.start_capture(r#"{"pitches": [3, 4, 5, 6, 8]}"#);
+    for (_, kind, data) in served.follow(&id, |_, _| true) {
+        events.push(serde_json::json!({"route": "/api/v1/captures/{id}/events", "kind": kind, "data": data}));
+    }
+    // A calibration (calibration_frame).
+    let (status, job) = served.post_raw(
+        "/api/v1/calibrations?wait=false",
+        r#"{"kind": "field", "frames": 2}"#,
+        Some(&served.token),
+    );
+    assert_eq!(status, 202, "{job}");
+    let job = job["id"].as_str().unwrap().to_string();
+    for (_, kind, data) in served.follow_job(&job, |_, _| true) {
+        events.push(
+            serde_json::json!({"route": "/api/v1/jobs/{id}/events", "kind": kind, "data": data}),
+        );
+    }
+    // A scan of two tiles, depths selected on the first (tile,
+    // tile_selection, depths, scan_progress).
+    let (status, scan) = served.post_raw(
+        "/api/v1/scans",
+        r#"{"region_mm": {"x": [2, 14], "y": [2, 8]}, "capture": {"pitches": [3, 4, 5, 6, 8]}}"#,
+        Some(&served.token),
+    );
+    assert_eq!(status, 202, "{scan}");
+    let scan = scan["id"].as_str().unwrap().to_string();
+    for (_, kind, data) in
+        served.follow_events_of(&format!("/api/v1/scans/{scan}/events"), |_, _| true)
+    {
+        events.push(
+            serde_json::json!({"route": "/api/v1/scans/{id}/events", "kind": kind, "data": data}),
+        );
+    }
+    let file = tmp.path().join("events.json");
+    std::fs::write(&file, serde_json::to_vec(&events).unwrap()).unwrap();
+    let out = python::run(
+        &py,
+        r#"
+import sys, json, collections, jsonschema
+doc = json.load(open(sys.argv[1]))
+events = json.load(open(sys.argv[2]))
+seen = collections.Counter()
+for e in events:
+    named = doc["paths"][e["route"]]["get"]["responses"]["200"]["content"]["text/event-stream"]["x-events"]
+    assert e["kind"] in named, f"{e['route']} does not name {e['kind']}"
+    root = {"components": doc["components"], "$ref": named[e["kind"]]["$ref"]}
+    jsonschema.Draft202012Validator(root).validate(e["data"])
+    seen[e["kind"]] += 1
+print("kinds", " ".join(sorted(seen)))
+"#,
+        &[doc.to_str().unwrap(), file.to_str().unwrap()],
+    );
+    let kinds = out
+        .lines()
+        .find_map(|l| l.strip_prefix("kinds "))
+        .unwrap_or_else(|| panic!("{out}"));
+    for kind in [
+        "calibration_frame",
+        "depths",
+        "frame",
+        "result",
+        "scan_progress",
+        "solve",
+        "stage",
+        "state",
+        "tile",
+        "tile_selection",
+    ] {
+        assert!(
+            kinds.split(' ').any(|k| k == kind),
+            "{kind} not seen: {kinds}"
+        );
+    }
+}

@@ -1038,11 +1038,10 @@ fn logs_to_a_file_carry_no_colour_codes() {
         .stderr(log)
         .spawn()
         .unwrap();
-    let banner = std::io::BufReader::new(child.stdout.take().unwrap())
-        .lines()
-        .next()
-        .expect("a banner")
-        .unwrap();
+    let mut stdout = std::io::BufReader::new(child.stdout.take().unwrap()).lines();
+    let banner = stdout.next().expect("a banner").unwrap();
+    // Keep reading stdout: a closed pipe would fail the daemon's next line.
+    std::thread::spawn(move || for _ in stdout {});
     let base = banner
         .split_whitespace()
         .find(|w| w.starts_with("http://"))

@@ -12,6 +12,7 @@
 //! when `auth_reads` is set.
 
 pub mod error;
+mod event_schemas;
 mod events;
 mod load;
 mod metrics;
@@ -1203,7 +1204,14 @@ async fn healthz(State(d): State<Arc<Daemon>>) -> (StatusCode, Json<Health>) {
                        DeviceList, DeviceView, Health, CalibrationList,
                        crate::calibration::CalibrationRequest, crate::scan::plan::ScanRequest, crate::scan::plan::Region, scans::ScanStatus, scans::ScanCreated,
                        crate::store::TileRecord, crate::store::TileState, crate::scan::mosaic::MosaicFile, scans::StageHomed, JobState, JobKind,
-                       FileBytes)),
+                       FileBytes, event_schemas::JobErrorData, event_schemas::StateEventData,
+                       event_schemas::FrameEventData, event_schemas::RetakeEventData,
+                       event_schemas::SolveEventData, event_schemas::ResultEventData,
+                       event_schemas::CalibrationFrameEventData, event_schemas::TileEventData,
+                       event_schemas::ScanProgressEventData, event_schemas::TileSelectionEventData,
+                       event_schemas::DepthsEventData, event_schemas::SolvedAgainEventData,
+                       event_schemas::ReturnCheckEventData, event_schemas::StageEventData,
+                       event_schemas::ShutdownEventData)),
     modifiers(&BearerAuth, &ErrorCodes)
 )]
 struct ApiDoc;
@@ -1258,6 +1266,7 @@ pub fn served_openapi(d: &Daemon) -> serde_json::Value {
             max_tiles: d.config.scan.max_tiles,
         },
     );
+    event_schemas::describe_event_streams(&mut doc);
     doc
 }
 
