@@ -1016,12 +1016,7 @@ async fn get_slice(
             )));
         }
     };
-    require_done(&d, &r, "slices exist")?;
-    let path = d
-        .store
-        .capture_dir(&r.id)
-        .join(format!("results/slice_{index}.{ext}"));
-    send_file(path, ct, &headers).await
+    send_result(&d, &r, &format!("slice_{index}.{ext}"), ct, &headers).await
 }
 
 /// Every slice of a capture in one OME-TIFF stack (`slices.ome.tiff`):
@@ -1040,13 +1035,14 @@ async fn get_slice_stack(
     headers: axum::http::HeaderMap,
 ) -> Result<Response, ApiError> {
     let r = load(&d, &id).await?;
-    require_done(&d, &r, "the slice stack exists")?;
-    let path = d
-        .store
-        .capture_dir(&r.id)
-        .join("results")
-        .join(lamina_capture::SLICE_STACK_FILE);
-    send_file(path, "image/tiff", &headers).await
+    send_result(
+        &d,
+        &r,
+        lamina_capture::SLICE_STACK_FILE,
+        "image/tiff",
+        &headers,
+    )
+    .await
 }
 
 /// The depth profile (`depth_profile.json`: candidates, score, selected depths).
@@ -1059,12 +1055,21 @@ async fn get_depth_profile(
     headers: axum::http::HeaderMap,
 ) -> Result<Response, ApiError> {
     let r = load(&d, &id).await?;
-    require_done(&d, &r, "the depth profile exists")?;
-    let path = d
-        .store
-        .capture_dir(&r.id)
-        .join("results/depth_profile.json");
-    send_file(path, "application/json", &headers).await
+    send_result(&d, &r, "depth_profile.json", "application/json", &headers).await
+}
+
+/// Sends `results/<file>` of capture `r` once it is done (`job_not_done`
+/// before; `capture_deleted` when its directory is gone).
+async fn send_result(
+    d: &Daemon,
+    r: &JobRecord,
+    file: &str,
+    content_type: &'static str,
+    headers: &axum::http::HeaderMap,
+) -> Result<Response, ApiError> {
+    require_done(d, r, &format!("its {file} exists"))?;
+    let path = d.store.capture_dir(&r.id).join("results").join(file);
+    send_file(path, content_type, headers).await
 }
 
 /// One device of the rig.
