@@ -42,6 +42,15 @@ fn solved_capture(served: &Served) -> (String, serde_json::Value, std::path::Pat
     (id, status, stack)
 }
 
+/// What a script printed after `key ` on its line of that name.
+fn printed_value(printed: &str, key: &str) -> String {
+    printed
+        .lines()
+        .find_map(|l| l.strip_prefix(&format!("{key} ")))
+        .unwrap_or_else(|| panic!("no {key} in:\n{printed}"))
+        .to_string()
+}
+
 fn served_document(served: &Served, dir: &Path) -> std::path::PathBuf {
     let (status, body) = served.get("/api/v1/openapi.json");
     assert_eq!(status, 200);
@@ -176,13 +185,7 @@ fn a_client_generated_by_openapi_python_client_follows_a_capture_to_its_files() 
         GENERATED_CLIENT_SCRIPT,
         &[package.to_str().unwrap(), &served.base, &served.token],
     );
-    let line = |key: &str| {
-        printed
-            .lines()
-            .find_map(|l| l.strip_prefix(&format!("{key} ")))
-            .unwrap_or_else(|| panic!("no {key} in:\n{printed}"))
-            .to_string()
-    };
+    let line = |key: &str| printed_value(&printed, key);
     assert_eq!(line("listed"), "0 1", "{printed}");
     // Little-endian TIFF magic, and as many bytes as the files on disk.
     assert!(line("frame").starts_with("49492a00 "), "{printed}");
@@ -306,12 +309,7 @@ print("imagej", ij.get("slices"), ij.get("unit"))
 "#,
         &[stack.to_str().unwrap()],
     );
-    let line = |key: &str| {
-        out.lines()
-            .find_map(|l| l.strip_prefix(&format!("{key} ")))
-            .unwrap_or_else(|| panic!("no {key} in:\n{out}"))
-            .to_string()
-    };
+    let line = |key: &str| printed_value(&out, key);
     assert_eq!(line("ome"), "True imagej True", "{out}");
     let grid = &served.get_json("/api/v1/devices")["resolution"];
     let (w, h) = (grid[0].as_u64().unwrap(), grid[1].as_u64().unwrap());

@@ -186,7 +186,7 @@ fn add_error_response(op: &mut Operation, status: u16) {
 
 /// A response of `status` whose body is an `ErrorBody`, described by the
 /// codes that answer with it.
-pub fn error_response(status: u16) -> utoipa::openapi::Response {
+fn error_response(status: u16) -> utoipa::openapi::Response {
     let codes: Vec<String> = ERROR_CODES
         .iter()
         .filter(|c| c.status == status)
