@@ -305,7 +305,7 @@ for a in ome.structured_annotations.map_annotations:
     if "capture_id" in kv:
         print("capture", kv["capture_id"], kv["software"])
 print("depths", [depths[k] for k in sorted(depths)])
-print("imagej", ij.get("slices"), ij.get("unit"))
+print("imagej", ij.get("slices"), ij.get("hyperstack"), ij.get("unit"))
 "#,
         &[stack.to_str().unwrap()],
     );
@@ -321,7 +321,7 @@ print("imagej", ij.get("slices"), ij.get("unit"))
     assert_eq!(line("physical"), format!("{mm_per_px} mm"), "{out}");
     assert!(line("capture").starts_with(&id), "{out}");
     assert_eq!(line("depths"), "[5.0, 15.0]", "{out}");
-    assert_eq!(line("imagej"), "2 mm", "{out}");
+    assert_eq!(line("imagej"), "2 True mm", "{out}");
 
     // The capture's manifest and summary validate against the JSON Schemas
     // the daemon serves (a third-party validator, draft 2020-12).

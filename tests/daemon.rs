@@ -158,6 +158,39 @@ fn capture_over_http_recovers_the_scene_like_lamina_solve() {
         .send()
         .unwrap();
     assert_eq!(unchanged.status(), 304);
+    // Entity tags: a strong ETag, If-None-Match (which overrides
+    // If-Modified-Since) and If-Range with a tag.
+    let etag = head.headers()["etag"].to_str().unwrap().to_string();
+    assert!(etag.starts_with('"') && etag.ends_with('"'), "{etag}");
+    let get_with = |pairs: &[(&str, &str)]| {
+        let mut request = served.http.get(&url);
+        for (name, value) in pairs {
+            request = request.header(*name, *value);
+        }
+        request.send().unwrap()
+    };
+    let tagged = get_with(&[("If-None-Match", &format!("\"other\", W/{etag}"))]);
+    assert_eq!(tagged.status(), 304);
+    assert_eq!(tagged.headers()["etag"], etag.as_str());
+    assert!(tagged.headers().contains_key("last-modified"));
+    assert!(tagged.bytes().unwrap().is_empty());
+    let modified = head.headers()["last-modified"].to_str().unwrap();
+    let stale = get_with(&[
+        ("If-None-Match", "\"other\""),
+        ("If-Modified-Since", modified),
+    ]);
+    assert_eq!(stale.status(), 200, "If-None-Match decides");
+    assert_eq!(stale.bytes().unwrap().as_ref(), &bytes[..]);
+    let same = get_with(&[("Range", "bytes=0-3"), ("If-Range", &etag)]);
+    assert_eq!(same.status(), 206);
+    assert_eq!(same.bytes().unwrap().as_ref(), &bytes[..4]);
+    let changed = get_with(&[("Range", "bytes=0-3"), ("If-Range", "\"old\"")]);
+    assert_eq!(
+        changed.status(),
+        200,
+        "a stale If-Range tag sends the whole file"
+    );
+    assert_eq!(changed.bytes().unwrap().as_ref(), &bytes[..]);
     let manifest: Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap();
     let ids: Vec<u64> = manifest["frames"]

@@ -6,9 +6,11 @@
 //!   rig's scale is known, and structured annotations with the capture id,
 //!   the software, what the values mean and each plane's optical depth `T`
 //!   (the `Plane` of slice i links the annotation `Annotation:depth:i`);
-//! - ImageJ's own description (`ImageJ=…`, `images=`, `slices=`, `unit=`)
-//!   in a second `ImageDescription` of IFD 0, so ImageJ without Bio-Formats
-//!   opens the file as a z-stack with a calibrated unit. ImageJ reads the
+//! - ImageJ's own description (`ImageJ=…`, `images=`, `slices=`,
+//!   `hyperstack=true`, `unit=`) in a second `ImageDescription` of IFD 0, so
+//!   ImageJ without Bio-Formats opens the file as a hyperstack of one channel,
+//!   n z-slices and one frame, with a calibrated unit (the description
+//!   tifffile writes for a ZYX stack). ImageJ reads the
 //!   last `ImageDescription` of the first IFD; OME readers and tifffile
 //!   (`description`, `description1`) read the first. This is the layout
 //!   Micro-Manager's OME-TIFF stacks use;
@@ -241,7 +243,7 @@ fn imagej_description(slices: &[&Plane], p: &Provenance) -> String {
         _ => "",
     };
     format!(
-        "ImageJ=1.11a\nimages={n}\nslices={n}\n{unit}loop=false\nmin={min}\nmax={max}\n",
+        "ImageJ=1.11a\nimages={n}\nslices={n}\nhyperstack=true\nmode=grayscale\n{unit}loop=false\nmin={min}\nmax={max}\n",
         n = slices.len()
     )
 }
@@ -284,7 +286,9 @@ mod tests {
         let description = &descriptions[0];
         assert!(description.starts_with("<?xml"), "{description}");
         assert!(
-            descriptions[1].starts_with("ImageJ=1.11a\nimages=2\nslices=2\nunit=mm\n"),
+            descriptions[1].starts_with(
+                "ImageJ=1.11a\nimages=2\nslices=2\nhyperstack=true\nmode=grayscale\nunit=mm\n"
+            ),
             "{}",
             descriptions[1]
         );

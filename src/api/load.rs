@@ -79,6 +79,12 @@ pub(super) async fn load_job(d: &Arc<Daemon>, raw: &str) -> Result<JobRecord, Ap
 /// `If-Modified-Since` (304), `Range` (206, 416) and `HEAD`, as `headers`
 /// (the request's) ask. Every file served is written atomically (renamed
 /// into place), so the open handle reads one version to its end.
+///
+/// ServeFile has no entity tags, so this adds them: a strong `ETag` from the
+/// file's length, modification time and inode (a file renamed into place is
+/// a new inode), `If-None-Match` (304, and it overrides
+/// `If-Modified-Since`, RFC 9110 §13.1.3) and `If-Range` with a tag (a
+/// stale tag sends the whole file instead of the range).
 pub(super) async fn send_file(
     path: std::path::PathBuf,
     content_type: &'static str,
@@ -90,19 +96,34 @@ pub(super) async fn send_file(
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
     // ServeFile answers a missing file with an empty 404: ours is JSON.
-    match tokio::fs::metadata(&path).await {
-        Ok(m) if m.is_file() => {}
+    let metadata = match tokio::fs::metadata(&path).await {
+        Ok(m) if m.is_file() => m,
         Ok(_) => return Err(ApiError::not_found(format!("{name} is not a file"))),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
             return Err(ApiError::not_found(format!("{name} does not exist (yet)")));
         }
         Err(e) => return Err(ApiError::internal(format!("reading {name}: {e}"))),
+    };
+    let etag = entity_tag(&metadata);
+    let mut headers = headers.clone();
+    if let Some(wanted) = headers.get(header::IF_NONE_MATCH) {
+        if tag_listed(wanted, &etag) {
+            return Ok(not_modified(&etag, &metadata));
+        }
+        headers.remove(header::IF_MODIFIED_SINCE);
+    }
+    if let Some(range_tag) = headers.get(header::IF_RANGE)
+        && range_tag.as_bytes().starts_with(b"\"")
+        && range_tag.as_bytes() != etag.as_bytes()
+    {
+        headers.remove(header::RANGE);
+        headers.remove(header::IF_RANGE);
     }
     let mime: mime::Mime = content_type
         .parse()
         .map_err(|e| ApiError::internal(format!("content type {content_type}: {e}")))?;
     let mut request = axum::http::Request::new(axum::body::Body::empty());
-    *request.headers_mut() = headers.clone();
+    *request.headers_mut() = headers;
     let Ok(answer) = tower_http::services::ServeFile::new_with_mime(&path, &mime)
         .oneshot(request)
         .await;
@@ -110,12 +131,57 @@ pub(super) async fn send_file(
         return Err(ApiError::internal(format!("reading {name} failed")));
     }
     let mut answer = answer.map(axum::body::Body::new);
+    if let Ok(value) = HeaderValue::from_str(&etag) {
+        answer.headers_mut().insert(header::ETAG, value);
+    }
     answer.headers_mut().insert(
         header::CONTENT_DISPOSITION,
         HeaderValue::from_str(&format!("inline; filename=\"{name}\""))
             .unwrap_or(HeaderValue::from_static("inline")),
     );
     Ok(answer)
+}
+
+/// The strong entity tag of a file as it is now: `"<length>-<mtime ns>-<inode>"`
+/// in hex. Files are replaced by renaming a new one into place, which
+/// changes the inode even when length and time match.
+fn entity_tag(metadata: &std::fs::Metadata) -> String {
+    use std::os::unix::fs::MetadataExt;
+    let nanos = metadata
+        .modified()
+        .ok()
+        .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+        .map_or(0, |d| d.as_nanos());
+    format!("\"{:x}-{nanos:x}-{:x}\"", metadata.len(), metadata.ino())
+}
+
+/// Whether an `If-None-Match` value lists `etag` (or is `*`). Comparison is
+/// weak, as RFC 9110 §13.1.2 asks: a `W/` prefix is ignored.
+fn tag_listed(wanted: &HeaderValue, etag: &str) -> bool {
+    let Ok(wanted) = wanted.to_str() else {
+        return false;
+    };
+    wanted.trim() == "*"
+        || wanted
+            .split(',')
+            .map(|t| t.trim().trim_start_matches("W/"))
+            .any(|t| t == etag)
+}
+
+/// The 304 of a matched `If-None-Match`: the tag and the file's
+/// `Last-Modified` (in ServeFile's format, the HTTP date), no body.
+fn not_modified(etag: &str, metadata: &std::fs::Metadata) -> Response {
+    let mut answer = Response::new(axum::body::Body::empty());
+    *answer.status_mut() = axum::http::StatusCode::NOT_MODIFIED;
+    if let Ok(modified) = metadata.modified()
+        && let Ok(value) = HeaderValue::from_str(&httpdate::fmt_http_date(modified))
+    {
+        answer.headers_mut().insert(header::LAST_MODIFIED, value);
+    }
+    if let Ok(value) = HeaderValue::from_str(etag) {
+        answer.headers_mut().insert(header::ETAG, value);
+    }
+    answer
 }
 
 /// The `Location` header of a 202: where the new job's status is.

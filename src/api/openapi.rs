@@ -162,7 +162,7 @@ fn offer_bytes(op: &mut Operation) {
         responses.entry("206".into()).or_insert(RefOr::T(partial));
         responses.entry("304".into()).or_insert(RefOr::T(
             ResponseBuilder::new()
-                .description("not modified since `If-Modified-Since`")
+                .description("not modified: `If-None-Match` lists its `ETag`, or it is unchanged since `If-Modified-Since`")
                 .build(),
         ));
         responses.entry("416".into()).or_insert(RefOr::T(
