@@ -27,6 +27,8 @@ use crate::store::{JobError, JobId, JobRecord, JobState, Store};
 pub enum Wake {
     /// A job was queued.
     Job,
+    /// The console asked the idle rig for a preview or a test pattern.
+    Rig,
     /// Stop after the current step.
     Shutdown,
 }
@@ -94,6 +96,10 @@ pub struct Daemon {
     pub calibrations: crate::calibration::Calibrations,
     /// The API token, if any.
     pub token: Option<String>,
+    /// The console's signed-in browser sessions.
+    pub sessions: crate::session::Sessions,
+    /// The console's requests to the idle rig (preview, test patterns).
+    pub rig_requests: crate::sequencer::preview::RigRequests,
     /// Wakes the sequencer.
     wake: Mutex<std::sync::mpsc::Sender<Wake>>,
     /// `true` once the daemon is stopping: what async waiters (event
@@ -183,6 +189,8 @@ impl Daemon {
             rig,
             calibrations,
             token,
+            sessions: crate::session::Sessions::default(),
+            rig_requests: Default::default(),
             wake: Mutex::new(tx),
             stopping: watch::channel(false).0,
             cancels: Mutex::new(HashMap::new()),

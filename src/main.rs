@@ -26,6 +26,7 @@ mod rig;
 mod scan;
 mod sequencer;
 mod server;
+mod session;
 mod simulated;
 mod store;
 

@@ -113,6 +113,20 @@ pub enum MosaicError {
         source: serde_json::Error,
     },
     /// An internal consistency check failed (a bug in lamina-mosaic).
+    #[error("{}: cannot read the mosaic ({reason})", path.display())]
+    Unreadable {
+        /// The file.
+        path: std::path::PathBuf,
+        /// What failed.
+        reason: String,
+    },
+
+    #[error("no such {what}")]
+    OutOfRange {
+        /// What was asked for, and what there is.
+        what: String,
+    },
+
     #[error("internal error: {reason}")]
     Internal {
         /// Which check failed.
@@ -134,6 +148,8 @@ impl MosaicError {
             Self::Tiff { .. } => "mosaic_tiff",
             Self::Png { .. } => "mosaic_png",
             Self::Report { .. } => "mosaic_report",
+            Self::Unreadable { .. } => "mosaic_unreadable",
+            Self::OutOfRange { .. } => "mosaic_out_of_range",
             Self::Internal { .. } => "mosaic_internal",
         }
     }
@@ -171,6 +187,14 @@ impl MosaicError {
             Self::Tiff { .. } | Self::Png { .. } | Self::Report { .. } => {
                 "Encoding failed, which usually follows a write error: check the disk. Nothing was \
                  left at the destination."
+            }
+            Self::Unreadable { .. } => {
+                "The file is not a mosaic lamina wrote, or it is damaged; the tiles' own results \
+                 are in the scan's capture directories."
+            }
+            Self::OutOfRange { .. } => {
+                "Ask for a level and tile the mosaic has: its levels and their tile counts are in \
+                 the pyramid description."
             }
             Self::Internal { .. } => {
                 "This is a bug in lamina-mosaic: report it with the tile layout that triggers it."

@@ -77,6 +77,7 @@ mod ome_tiff;
 mod phase;
 mod preview;
 mod pyramid;
+mod reader;
 mod register;
 mod source;
 mod writer;
@@ -88,6 +89,7 @@ pub use image::Image;
 pub use layout::{MAX_MOSAIC_SIDE, MosaicGeometry, Placement, TileGeometry, TileLayout};
 pub use ome_tiff::Deflate;
 pub use pyramid::downsample_2x2;
+pub use reader::{PyramidLevel, PyramidReader};
 pub use register::{
     OverlapReport, OverlapStatus, REPORT_FORMAT, Registration, RegistrationParams,
     RegistrationReport, TileReport, register,

@@ -23,6 +23,9 @@ use lamina_solver::psf::depth_psf;
 use lamina_solver::ratio::NoStore;
 use lamina_solver::simulate::{Noise, add_noise};
 
+/// A named scene: its frames and its two true layers.
+type Scene = (String, Vec<(CheckerPattern, Plane)>, [Plane; 2]);
+
 const DEPTHS: [f64; 2] = [5.0, 15.0];
 const NOISE: Noise = Noise::Gaussian {
     relative_std: 0.002,
@@ -136,7 +139,7 @@ fn main() {
         (NaturalTexture::Pink, NaturalTexture::DiscOverGravel),
         (NaturalTexture::DiscOverGravel, NaturalTexture::Pink),
     ];
-    let mut scenes: Vec<(String, Vec<(CheckerPattern, Plane)>, [Plane; 2])> = Vec::new();
+    let mut scenes: Vec<Scene> = Vec::new();
     for (physics, kernels) in [("analytic", &analytic), ("Monte Carlo", &monte_carlo)] {
         for (n, (top, bottom)) in pairs.iter().enumerate() {
             let (frames, truths) = natural_scene(kernels, *top, *bottom, size, 100 + 2 * n as u64);

@@ -168,6 +168,11 @@ pub const ERROR_CODES: &[ErrorCode] = &[
     ),
     code("wrong_token", 401, "the bearer token is not the daemon's"),
     code(
+        "cross_origin",
+        403,
+        "a write on the console's session cookie came from another page's `Origin`",
+    ),
+    code(
         "host_not_allowed",
         421,
         "the `Host` header names another machine (on a loopback listener)",
@@ -435,6 +440,16 @@ pub const ERROR_CODES: &[ErrorCode] = &[
         "mosaic_report",
         500,
         "the registration report cannot be written",
+    ),
+    code(
+        "mosaic_unreadable",
+        500,
+        "a stored mosaic cannot be read back (damaged, or not lamina's)",
+    ),
+    code(
+        "mosaic_out_of_range",
+        404,
+        "no such level or tile in the mosaic's pyramid",
     ),
     code(
         "mosaic_internal",

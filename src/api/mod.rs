@@ -11,12 +11,14 @@
 //! Auth: a bearer token is required on every mutating route, and on reads
 //! when `auth_reads` is set.
 
+mod console;
 pub mod error;
 mod event_schemas;
 mod events;
 mod load;
 mod metrics;
 mod openapi;
+mod rig;
 mod scans;
 mod strict;
 
@@ -53,6 +55,7 @@ pub fn router(daemon: Arc<Daemon>) -> Router {
         .route("/api/v1/scans/{id}/pause", post(scans::pause))
         .route("/api/v1/scans/{id}/resume", post(scans::resume))
         .route("/api/v1/stage/home", post(scans::home_stage))
+        .route("/api/v1/projector/pattern", post(rig::show_pattern))
         .route_layer(middleware::from_fn_with_state(
             daemon.clone(),
             require_token,
@@ -71,10 +74,19 @@ pub fn router(daemon: Arc<Daemon>) -> Router {
             get(get_slice_stack),
         )
         .route(
+            "/api/v1/captures/{id}/thickness.png",
+            get(get_thickness_png),
+        )
+        .route(
+            "/api/v1/captures/{id}/thickness.tiff",
+            get(get_thickness_tiff),
+        )
+        .route(
             "/api/v1/captures/{id}/depth-profile",
             get(get_depth_profile),
         )
         .route("/api/v1/devices", get(devices))
+        .route("/api/v1/camera/preview.png", get(rig::preview))
         .route("/api/v1/calibrations", get(list_calibrations))
         .route("/api/v1/jobs", get(list_jobs))
         .route("/api/v1/jobs/{id}", get(get_job))
@@ -84,7 +96,15 @@ pub fn router(daemon: Arc<Daemon>) -> Router {
         .route("/api/v1/scans/{id}/tiles", get(scans::tiles))
         .route("/api/v1/scans/{id}/events", get(events::stream_scan))
         .route("/api/v1/scans/{id}/mosaics", get(scans::mosaics))
-        .route("/api/v1/scans/{id}/mosaics/{file}", get(scans::mosaic_file));
+        .route("/api/v1/scans/{id}/mosaics/{file}", get(scans::mosaic_file))
+        .route(
+            "/api/v1/scans/{id}/mosaics/{index}/pyramid",
+            get(scans::pyramid),
+        )
+        .route(
+            "/api/v1/scans/{id}/mosaics/{index}/tiles/{level}/{col}/{file}",
+            get(scans::pyramid_tile),
+        );
     if daemon.config.server.auth_reads {
         reads = reads.route_layer(middleware::from_fn_with_state(
             daemon.clone(),
@@ -95,6 +115,14 @@ pub fn router(daemon: Arc<Daemon>) -> Router {
         .route("/api/v1/healthz", get(healthz))
         .route("/healthz", get(healthz))
         .route("/api/v1/openapi.json", get(openapi))
+        .route(
+            "/api/v1/session",
+            get(console::state)
+                .post(console::sign_in)
+                .delete(console::sign_out),
+        )
+        .route("/", get(console::index))
+        .route("/console/{file}", get(console::asset))
         .route("/api/v1/schemas/{name}", get(json_schema))
         .route(
             "/api/v1/metrics",
@@ -250,44 +278,85 @@ fn is_local_host(authority: &str, allowed: &[String]) -> bool {
         || allowed.iter().any(|a| a.eq_ignore_ascii_case(&lower))
 }
 
-/// Compares in time independent of where the strings differ.
-fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
-    if a.len() != b.len() {
-        return false;
+/// Who a request is, as [`require_token`] sees it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Credential {
+    /// A bearer token equal to the daemon's.
+    Bearer,
+    /// A live console session cookie.
+    Session,
+    /// A bearer token that is not the daemon's.
+    WrongToken,
+    /// Neither.
+    Missing,
+}
+
+/// The request's credential against the daemon's token and sessions.
+fn credential(d: &Daemon, headers: &axum::http::HeaderMap, want: &str) -> Credential {
+    use crate::session::constant_time_eq;
+    // RFC 9110 §11.1: the scheme is case-insensitive (`bearer`, `BEARER`),
+    // one or more spaces before the credentials.
+    let bearer = headers
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.trim_start().split_once(' '))
+        .filter(|(scheme, _)| scheme.eq_ignore_ascii_case("bearer"))
+        .map(|(_, token)| token);
+    if let Some(t) = bearer {
+        return if constant_time_eq(t.trim().as_bytes(), want.as_bytes()) {
+            Credential::Bearer
+        } else {
+            Credential::WrongToken
+        };
     }
-    a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+    match console::session_of(headers) {
+        Some(id) if d.sessions.is_live(id) => Credential::Session,
+        _ => Credential::Missing,
+    }
+}
+
+/// Whether the request's `Origin` is the daemon's own (same scheme, host
+/// and port as the `Host` it was sent to): what a write on a session
+/// cookie must show, so that no other page can post with the cookie.
+fn same_origin(headers: &axum::http::HeaderMap) -> bool {
+    let origin = headers.get(header::ORIGIN).and_then(|v| v.to_str().ok());
+    let host = headers.get(header::HOST).and_then(|v| v.to_str().ok());
+    match (origin, host) {
+        (Some(origin), Some(host)) => origin
+            .strip_prefix("http://")
+            .or_else(|| origin.strip_prefix("https://"))
+            .is_some_and(|authority| authority.eq_ignore_ascii_case(host.trim())),
+        _ => false,
+    }
 }
 
 async fn require_token(State(d): State<Arc<Daemon>>, req: Request, next: Next) -> Response {
     let Some(want) = d.token.as_deref() else {
         return next.run(req).await;
     };
-    // RFC 9110 §11.1: the scheme is case-insensitive (`bearer`, `BEARER`),
-    // one or more spaces before the credentials.
-    let got = req
-        .headers()
-        .get(header::AUTHORIZATION)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.trim_start().split_once(' '))
-        .filter(|(scheme, _)| scheme.eq_ignore_ascii_case("bearer"))
-        .map(|(_, token)| token);
-    match got {
-        Some(t) if constant_time_eq(t.trim().as_bytes(), want.as_bytes()) => next.run(req).await,
-        other => {
-            let (code, message) = if other.is_none() {
-                (
-                    "missing_token",
-                    "this route needs `Authorization: Bearer <token>` (the token is in the config, LAMINA_TOKEN, or <data_dir>/token)",
-                )
-            } else {
-                ("wrong_token", "the bearer token is not the daemon's")
-            };
-            let mut r = ApiError::new(StatusCode::UNAUTHORIZED, code, message).into_response();
-            r.headers_mut()
-                .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
-            r
+    let (code, message) = match credential(&d, req.headers(), want) {
+        Credential::Bearer => return next.run(req).await,
+        Credential::Session if req.method().is_safe() || same_origin(req.headers()) => {
+            return next.run(req).await;
         }
-    }
+        Credential::Session => {
+            return ApiError::new(
+                StatusCode::FORBIDDEN,
+                "cross_origin",
+                "a write with the console's session cookie must come from the console's own page (its Origin header must be this daemon's address)",
+            )
+            .into_response();
+        }
+        Credential::Missing => (
+            "missing_token",
+            "this route needs `Authorization: Bearer <token>` (the token is in the config, LAMINA_TOKEN, or <data_dir>/token), or the console's session cookie",
+        ),
+        Credential::WrongToken => ("wrong_token", "the bearer token is not the daemon's"),
+    };
+    let mut r = ApiError::new(StatusCode::UNAUTHORIZED, code, message).into_response();
+    r.headers_mut()
+        .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+    r
 }
 
 /// Progress of a capture.
@@ -318,6 +387,9 @@ pub struct Links {
     pub stack: Option<String>,
     /// The depth profile, once done (when depths were selected).
     pub depth_profile: Option<String>,
+    /// The thickness map (`.png` colour-mapped, `.tiff` exact), once done,
+    /// when the solve computed it.
+    pub thickness: Vec<String>,
 }
 
 /// A capture's status.
@@ -360,6 +432,7 @@ fn status_of(d: &Daemon, r: JobRecord) -> CaptureStatus {
     let mut result = None;
     let mut slices = Vec::new();
     let mut depth_profile = None;
+    let mut thickness = Vec::new();
     let mut stack = None;
     let gone = deleted(d, &r);
     if r.state == JobState::Done && gone.is_none() {
@@ -382,6 +455,12 @@ fn status_of(d: &Daemon, r: JobRecord) -> CaptureStatus {
         }
         if results.join("depth_profile.json").exists() {
             depth_profile = Some(format!("{base}/depth-profile"));
+        }
+        if results.join("thickness.tiff").exists() {
+            thickness = vec![
+                format!("{base}/thickness.png"),
+                format!("{base}/thickness.tiff"),
+            ];
         }
     }
     CaptureStatus {
@@ -419,6 +498,7 @@ fn status_of(d: &Daemon, r: JobRecord) -> CaptureStatus {
             slices,
             stack,
             depth_profile,
+            thickness,
         },
     }
 }
@@ -1019,6 +1099,40 @@ async fn get_slice(
     send_result(&d, &r, &format!("slice_{index}.{ext}"), ct, &headers).await
 }
 
+/// The relative thickness map as a colour-mapped PNG (viridis, with a
+/// colour bar), when the capture's solve asked for it (`"thickness": true`).
+#[utoipa::path(get, path = "/api/v1/captures/{id}/thickness.png",
+    params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$", description = "capture id")),
+    responses((status = 200, description = "the thickness map", content_type = "image/png", body = FileBytes),
+              (status = 404, description = "no such capture, or its solve did not compute the thickness map", body = ErrorBody),
+              (status = 409, description = "`job_not_done`", body = ErrorBody),
+              (status = 410, description = "`capture_deleted`", body = ErrorBody)))]
+async fn get_thickness_png(
+    State(d): State<Arc<Daemon>>,
+    Path(id): Path<String>,
+    headers: axum::http::HeaderMap,
+) -> Result<Response, ApiError> {
+    let r = load(&d, &id).await?;
+    send_result(&d, &r, "thickness.png", "image/png", &headers).await
+}
+
+/// The relative thickness map as a 32-bit float TIFF (exact values), when
+/// the capture's solve asked for it.
+#[utoipa::path(get, path = "/api/v1/captures/{id}/thickness.tiff",
+    params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$", description = "capture id")),
+    responses((status = 200, description = "the thickness map", content_type = "image/tiff", body = FileBytes),
+              (status = 404, description = "no such capture, or its solve did not compute the thickness map", body = ErrorBody),
+              (status = 409, description = "`job_not_done`", body = ErrorBody),
+              (status = 410, description = "`capture_deleted`", body = ErrorBody)))]
+async fn get_thickness_tiff(
+    State(d): State<Arc<Daemon>>,
+    Path(id): Path<String>,
+    headers: axum::http::HeaderMap,
+) -> Result<Response, ApiError> {
+    let r = load(&d, &id).await?;
+    send_result(&d, &r, "thickness.tiff", "image/tiff", &headers).await
+}
+
 /// Every slice of a capture in one OME-TIFF stack (`slices.ome.tiff`):
 /// float32 planes in depth order with each plane's optical depth, the
 /// capture id, the software and the physical pixel size when known, and
@@ -1199,12 +1313,13 @@ async fn healthz(State(d): State<Arc<Daemon>>) -> (StatusCode, Json<Health>) {
 #[openapi(
     info(title = "lamina", description = "Multi-frequency illumination capture daemon: captures, calibrations, scans and their results. Every error is JSON `{\"error\": code, \"message\": …}`; the codes are listed under `ErrorBody`."),
     paths(create_capture, list_captures, get_capture, cancel_capture,
-          events::stream, get_frame, get_slice, get_slice_stack, get_depth_profile,
+          events::stream, get_frame, get_slice, get_slice_stack, get_thickness_png, get_thickness_tiff, get_depth_profile,
           devices, healthz, json_schema, list_calibrations, run_calibration,
           list_jobs, get_job, cancel_job, events::stream_job,
           scans::create, scans::list, scans::get, scans::tiles, scans::cancel, scans::mosaics,
-          scans::mosaic_file, scans::home_stage, scans::pause, scans::resume, events::stream_scan),
-    components(schemas(CaptureRequest, SolveRequest, Created, CaptureStatus,
+          scans::mosaic_file, scans::home_stage, scans::pause, scans::resume, events::stream_scan,
+          console::state, console::sign_in, console::sign_out, scans::pyramid, scans::pyramid_tile, rig::preview, rig::show_pattern),
+    components(schemas(rig::TestPattern, rig::TestPatternKind, scans::PyramidView, scans::PyramidLevelView, console::SessionState, console::SignIn, CaptureRequest, SolveRequest, Created, CaptureStatus,
                        CaptureList, ProgressView, Links, ErrorBody,
                        DeviceList, DeviceView, Health, CalibrationList,
                        crate::calibration::CalibrationRequest, crate::scan::plan::ScanRequest, crate::scan::plan::Region, scans::ScanStatus, scans::ScanCreated,

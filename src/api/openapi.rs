@@ -72,7 +72,11 @@ impl utoipa::Modify for BearerAuth {
 }
 
 /// Routes that answer without a token whatever `auth_reads` says.
-const OPEN_ROUTES: [&str; 2] = ["/api/v1/healthz", "/api/v1/schemas/{name}"];
+const OPEN_ROUTES: [&str; 3] = [
+    "/api/v1/healthz",
+    "/api/v1/schemas/{name}",
+    "/api/v1/session",
+];
 
 /// The answers every route shares (see the module documentation).
 pub struct CommonResponses {
@@ -106,6 +110,10 @@ impl CommonResponses {
                 let mut statuses = vec![400, 421, 500, 503];
                 if secured {
                     statuses.push(401);
+                }
+                if secured && mutating {
+                    // A write on the console's cookie from another page.
+                    statuses.push(403);
                 }
                 if has_path_params {
                     statuses.push(404);

@@ -556,3 +556,146 @@ pub async fn home_stage(State(d): State<Arc<Daemon>>) -> Result<Json<StageHomed>
         homed: homed.homed,
     }))
 }
+
+/// The OME-TIFF of mosaic `index` of a done scan.
+fn mosaic_path(d: &Daemon, r: &JobRecord, index: usize) -> Result<std::path::PathBuf, ApiError> {
+    let result = done(r)?;
+    let entry = result["mosaics"]
+        .as_array()
+        .and_then(|m| m.get(index))
+        .ok_or_else(|| ApiError::not_found(format!("scan {} has no mosaic {index}", r.id)))?;
+    let relative = entry["ome_tiff"].as_str().unwrap_or_default();
+    Ok(d.store
+        .data_dir()
+        .join(SCANS_DIR)
+        .join(r.id.as_str())
+        .join(relative))
+}
+
+fn mosaic_error(e: lamina_mosaic::MosaicError) -> ApiError {
+    let status = if matches!(e, lamina_mosaic::MosaicError::OutOfRange { .. }) {
+        StatusCode::NOT_FOUND
+    } else {
+        StatusCode::INTERNAL_SERVER_ERROR
+    };
+    ApiError::new(status, e.code(), format!("{e}; {}", e.help()))
+}
+
+/// One level of a mosaic's pyramid.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct PyramidLevelView {
+    /// Width, px.
+    pub width: u32,
+    /// Height, px.
+    pub height: u32,
+    /// Tiles across.
+    pub columns: u32,
+    /// Tiles down.
+    pub rows: u32,
+}
+
+/// A mosaic's pyramid, for a deep-zoom viewer.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct PyramidView {
+    /// The tile edge, px (tiles at the right and bottom edges are smaller).
+    pub tile_px: u32,
+    /// The levels, full resolution first, each half the one before.
+    pub levels: Vec<PyramidLevelView>,
+    /// mm of painting per full-resolution pixel, when the rig's scale is known.
+    pub pixel_size_mm: Option<f64>,
+    /// The sample values the PNG tiles map to black and white (the 0.5 and
+    /// 99.5 percentiles of the smallest level).
+    pub range: Option<[f32; 2]>,
+}
+
+/// The pyramid of mosaic `index`: its levels and tile size, to draw it
+/// from `…/tiles/{level}/{col}/{row}.png`.
+#[utoipa::path(get, path = "/api/v1/scans/{id}/mosaics/{index}/pyramid", tag = "scans",
+    params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$", description = "scan id"),
+           ("index" = u32, Path, description = "the mosaic's index in `GET /scans/{id}/mosaics`")),
+    responses((status = 200, body = PyramidView),
+              (status = 404, description = "no such scan or mosaic", body = super::error::ErrorBody),
+              (status = 409, description = "`job_not_done`", body = super::error::ErrorBody),
+              (status = 500, description = "`mosaic_unreadable`", body = super::error::ErrorBody)))]
+pub async fn pyramid(
+    State(d): State<Arc<Daemon>>,
+    Path((id, index)): Path<(String, String)>,
+) -> Result<Json<PyramidView>, ApiError> {
+    let index = plain_index(&index)?;
+    let r = load_scan(&d, &id).await?;
+    let path = mosaic_path(&d, &r, index)?;
+    let pixel_size_mm = d.rig.mm_per_px;
+    blocking(move || {
+        let reader = lamina_mosaic::PyramidReader::open(&path).map_err(mosaic_error)?;
+        Ok(Json(PyramidView {
+            tile_px: reader.tile_px(),
+            levels: reader
+                .levels()
+                .iter()
+                .map(|l| PyramidLevelView {
+                    width: l.width,
+                    height: l.height,
+                    columns: l.columns,
+                    rows: l.rows,
+                })
+                .collect(),
+            pixel_size_mm,
+            range: reader.range(),
+        }))
+    })
+    .await
+}
+
+fn plain_index(raw: &str) -> Result<usize, ApiError> {
+    indexed_file(&format!("{raw}.x"))
+        .map(|(i, _)| i)
+        .ok_or_else(|| ApiError::not_found(format!("'{raw}' is not an index (0, 1, …)")))
+}
+
+/// One deep-zoom tile of mosaic `index`: 8-bit grayscale PNG over the
+/// pyramid's `range`, read from the pyramidal OME-TIFF's level `level`.
+#[utoipa::path(get, path = "/api/v1/scans/{id}/mosaics/{index}/tiles/{level}/{col}/{file}", tag = "scans",
+    params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$", description = "scan id"),
+           ("index" = u32, Path, description = "the mosaic's index"),
+           ("level" = u32, Path, description = "pyramid level, 0 = full resolution"),
+           ("col" = u32, Path, description = "tile column"),
+           ("file" = String, Path, pattern = "^(0|[1-9][0-9]{0,8})\\.png$", description = "`{row}.png`")),
+    responses((status = 200, description = "the tile", content((super::openapi::FileBytes = "image/png"))),
+              (status = 404, description = "no such scan, mosaic, level or tile", body = super::error::ErrorBody),
+              (status = 409, description = "`job_not_done`", body = super::error::ErrorBody),
+              (status = 500, description = "`mosaic_unreadable`", body = super::error::ErrorBody)))]
+pub async fn pyramid_tile(
+    State(d): State<Arc<Daemon>>,
+    Path((id, index, level, col, file)): Path<(String, String, String, String, String)>,
+) -> Result<Response, ApiError> {
+    use axum::response::IntoResponse;
+    let index = plain_index(&index)?;
+    let level = plain_index(&level)?;
+    let col = plain_index(&col)?;
+    let row = match indexed_file(&file) {
+        Some((row, "png")) => row,
+        _ => {
+            return Err(ApiError::not_found(format!("'{file}' is not <row>.png")));
+        }
+    };
+    let (Ok(col), Ok(row)) = (u32::try_from(col), u32::try_from(row)) else {
+        return Err(ApiError::not_found("no such tile"));
+    };
+    let r = load_scan(&d, &id).await?;
+    let path = mosaic_path(&d, &r, index)?;
+    let png = blocking(move || {
+        lamina_mosaic::PyramidReader::open(&path)
+            .and_then(|reader| reader.tile_png(level, col, row))
+            .map_err(mosaic_error)
+    })
+    .await?;
+    Ok((
+        [
+            (axum::http::header::CONTENT_TYPE, "image/png"),
+            // A done scan's mosaic changes only if it is stitched again.
+            (axum::http::header::CACHE_CONTROL, "private, max-age=300"),
+        ],
+        png,
+    )
+        .into_response())
+}

@@ -21,6 +21,7 @@ pub mod calibrate;
 mod job;
 pub mod lockstep;
 pub mod plan;
+pub mod preview;
 pub(crate) mod scan;
 pub mod solve;
 #[cfg(test)]
@@ -128,8 +129,10 @@ fn run_loop(
             }
             daemon.heartbeat.beat();
         }
+        // Idle: the console's preview and test patterns, never during a job.
+        preview::serve_pending(daemon);
         match wake.recv_timeout(backoff.unwrap_or(Duration::from_secs(1))) {
-            Ok(Wake::Job) | Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+            Ok(Wake::Job | Wake::Rig) | Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
             Ok(Wake::Shutdown) | Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => return,
         }
     }
