@@ -11,6 +11,7 @@ mod aravis;
 mod calibration;
 mod cli;
 mod clients;
+mod console;
 mod daemon;
 #[cfg(feature = "dlp-usb")]
 mod dlp_capture;

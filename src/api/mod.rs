@@ -1113,7 +1113,7 @@ async fn get_thickness_png(
     headers: axum::http::HeaderMap,
 ) -> Result<Response, ApiError> {
     let r = load(&d, &id).await?;
-    send_result(&d, &r, "thickness.png", "image/png", &headers).await
+    send_thickness(&d, &r, "thickness.png", "image/png", &headers).await
 }
 
 /// The relative thickness map as a 32-bit float TIFF (exact values), when
@@ -1130,7 +1130,26 @@ async fn get_thickness_tiff(
     headers: axum::http::HeaderMap,
 ) -> Result<Response, ApiError> {
     let r = load(&d, &id).await?;
-    send_result(&d, &r, "thickness.tiff", "image/tiff", &headers).await
+    send_thickness(&d, &r, "thickness.tiff", "image/tiff", &headers).await
+}
+
+/// A thickness file of a done capture, or 404 saying how to get one.
+async fn send_thickness(
+    d: &Daemon,
+    r: &JobRecord,
+    file: &str,
+    content_type: &'static str,
+    headers: &axum::http::HeaderMap,
+) -> Result<Response, ApiError> {
+    require_done(d, r, &format!("its {file} exists"))?;
+    let path = d.store.capture_dir(&r.id).join("results").join(file);
+    if !tokio::fs::try_exists(&path).await.unwrap_or(false) {
+        return Err(ApiError::not_found(format!(
+            "capture {} has no thickness map: its solve did not ask for one (\"solve\": {{\"thickness\": true}})",
+            r.id
+        )));
+    }
+    send_file(path, content_type, headers).await
 }
 
 /// Every slice of a capture in one OME-TIFF stack (`slices.ome.tiff`):
