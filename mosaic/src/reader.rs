@@ -112,9 +112,8 @@ impl PyramidReader {
                 "not a little-endian BigTIFF",
             ));
         }
-        let mut dec =
-            Decoder::new(&file).map_err(|e| tiff_error(path, "not a readable TIFF", e))?;
         let main_ifd = u64::from_le_bytes(header[8..16].try_into().expect("8 bytes"));
+        let mut dec = Self::decoder_at(path, &file, main_ifd)?;
         let tile_px = dec.chunk_dimensions().0;
         let mut ifds = vec![main_ifd];
         ifds.extend(

@@ -204,3 +204,53 @@ fn preview_and_report_are_written() {
     names.sort();
     assert_eq!(names, ["mosaic.ome.tif", "mosaic.png", "registration.json"]);
 }
+
+#[test]
+fn the_pyramid_reader_gives_every_level_tile_by_tile_as_the_tiff_crate_decodes_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let _ = stitch_standard_scan(dir.path());
+    let path = dir.path().join("mosaic.ome.tif");
+    let (levels, _, _) = decode_all_levels(&std::fs::read(&path).unwrap());
+    let reader = lamina_mosaic::PyramidReader::open(&path).unwrap();
+    assert_eq!(reader.tile_px(), 64);
+    assert_eq!(reader.levels().len(), levels.len());
+    for (k, (got, want)) in reader.levels().iter().zip(&levels).enumerate() {
+        assert_eq!(
+            (got.width, got.height),
+            (want.width, want.height),
+            "level {k}"
+        );
+        assert_eq!(got.columns, want.width.div_ceil(64), "level {k}");
+        let mut pixels = vec![f32::NAN; (want.width * want.height) as usize];
+        for row in 0..got.rows {
+            for col in 0..got.columns {
+                let (w, h, tile) = reader.read_tile(k, col, row).unwrap();
+                assert_eq!(
+                    w,
+                    64.min(want.width - col * 64),
+                    "level {k} tile {col},{row}"
+                );
+                assert_eq!(
+                    h,
+                    64.min(want.height - row * 64),
+                    "level {k} tile {col},{row}"
+                );
+                for y in 0..h {
+                    for x in 0..w {
+                        let at = ((row * 64 + y) * want.width + col * 64 + x) as usize;
+                        pixels[at] = tile[(y * w + x) as usize];
+                    }
+                }
+            }
+        }
+        assert_eq!(pixels, want.pixels, "level {k} reassembled from its tiles");
+    }
+    let last = reader.levels().len() - 1;
+    assert!(reader.read_tile(last + 1, 0, 0).is_err());
+    assert!(reader.read_tile(0, reader.levels()[0].columns, 0).is_err());
+    let range = reader.range().expect("a covered mosaic has a range");
+    assert!(range[0] < range[1], "{range:?}");
+    let png = reader.tile_png(0, 0, 0).unwrap();
+    let gray = image::load_from_memory(&png).unwrap().into_luma8();
+    assert_eq!(gray.dimensions(), (64, 64));
+}
