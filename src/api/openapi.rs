@@ -63,10 +63,20 @@ pub struct BearerAuth;
 impl utoipa::Modify for BearerAuth {
     fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
         use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
+        use utoipa::openapi::security::{ApiKey, ApiKeyValue};
         let components = openapi.components.get_or_insert_with(Default::default);
         components.add_security_scheme(
             "bearer",
             SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
+        );
+        // The console's sign-in cookie (`POST /api/v1/session`) is the
+        // other way in: wherever the token is asked for, it will do.
+        components.add_security_scheme(
+            "session",
+            SecurityScheme::ApiKey(ApiKey::Cookie(ApiKeyValue::with_description(
+                crate::session::COOKIE,
+                "the console's session, from `POST /api/v1/session`; a write on it must carry this daemon's `Origin`",
+            ))),
         );
     }
 }
@@ -106,6 +116,9 @@ impl CommonResponses {
                     )]);
                 }
                 let secured = op.security.as_ref().is_some_and(|s| !s.is_empty());
+                if secured && let Some(requirements) = op.security.as_mut() {
+                    requirements.push(SecurityRequirement::new("session", Vec::<String>::new()));
+                }
                 let has_body = op.request_body.is_some();
                 let mut statuses = vec![400, 421, 500, 503];
                 if secured {
