@@ -351,6 +351,7 @@ fn the_preview_is_a_camera_frame_under_the_test_pattern_taken_only_while_the_rig
 
     for (body, code) in [
         (r#"{"kind": "white", "pitch": 4}"#, "invalid_request"),
+        (r#"{"pitch": 4}"#, "invalid_request"),
         (r#"{"kind": "checker", "pitch": 0}"#, "invalid_request"),
         (r#"{"kind": "grey"}"#, "invalid_request"),
         (r#"[{"kind": "white"}]"#, "invalid_request"),

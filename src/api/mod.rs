@@ -1338,7 +1338,7 @@ async fn healthz(State(d): State<Arc<Daemon>>) -> (StatusCode, Json<Health>) {
           scans::create, scans::list, scans::get, scans::tiles, scans::cancel, scans::mosaics,
           scans::mosaic_file, scans::home_stage, scans::pause, scans::resume, events::stream_scan,
           console::state, console::sign_in, console::sign_out, scans::pyramid, scans::pyramid_tile, rig::preview, rig::show_pattern),
-    components(schemas(rig::TestPattern, rig::TestPatternKind, scans::PyramidView, scans::PyramidLevelView, console::SessionState, console::SignIn, CaptureRequest, SolveRequest, Created, CaptureStatus,
+    components(schemas(rig::TestPattern, scans::PyramidView, scans::PyramidLevelView, console::SessionState, console::SignIn, CaptureRequest, SolveRequest, Created, CaptureStatus,
                        CaptureList, ProgressView, Links, ErrorBody,
                        DeviceList, DeviceView, Health, CalibrationList,
                        crate::calibration::CalibrationRequest, crate::scan::plan::ScanRequest, crate::scan::plan::Region, scans::ScanStatus, scans::ScanCreated,

@@ -62,8 +62,8 @@ pub struct BearerAuth;
 
 impl utoipa::Modify for BearerAuth {
     fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
-        use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
         use utoipa::openapi::security::{ApiKey, ApiKeyValue};
+        use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
         let components = openapi.components.get_or_insert_with(Default::default);
         components.add_security_scheme(
             "bearer",
@@ -252,7 +252,8 @@ pub struct RequestLimits {
 ///   there are phases, as JSON Schema `if`/`then` per phase count (absent
 ///   `phases` means `default_phases`);
 /// - a scan's tile capture: a capture request without `label` and `solve`
-///   (`TileCaptureRequest`).
+///   (`TileCaptureRequest`);
+/// - no unknown field in a test pattern's variants (`TestPattern`).
 ///
 /// utoipa's attributes take literals only; these limits are constants of
 /// the plan and of this rig, so they are written into the generated
@@ -359,6 +360,17 @@ pub fn constrain_requests(doc: &mut Value, limits: RequestLimits) {
             ),
         ],
     );
+    // An internally tagged request enum (`deny_unknown_fields`): utoipa
+    // closes a struct's schema but not its variants'.
+    if let Some(variants) = schemas
+        .get_mut("TestPattern")
+        .and_then(|s| s.get_mut("oneOf"))
+        .and_then(Value::as_array_mut)
+    {
+        for variant in variants {
+            variant["additionalProperties"] = false.into();
+        }
+    }
     // A tile's capture: the capture request without the fields the scan
     // holds itself.
     if let Some(mut tile) = schemas.get("CaptureRequest").cloned() {

@@ -23,7 +23,7 @@ use crate::sequencer::preview::{RigAnswer, RigRequest, RigRequests, checker, pre
 use crate::store::JobError;
 
 /// How long a console request waits for the rig thread.
-const RIG_WAIT: Duration = Duration::from_secs(10);
+const RIG_WAIT: Duration = Duration::from_secs(5);
 
 fn rig_error(e: JobError) -> ApiError {
     ApiError::coded(&e.code, e.message)
@@ -62,27 +62,55 @@ pub async fn preview(State(d): State<Arc<Daemon>>) -> Result<Response, ApiError>
     Ok(r)
 }
 
-/// A test pattern's kind.
+/// A test pattern to leave on the projector: `{"kind": "white"}`,
+/// `{"kind": "black"}` or `{"kind": "checker", "pitch": 8}`.
+///
+/// Read through [`TestPatternBody`]: serde's tagged enums take a variant's
+/// index (`{"kind": 0}`) for its name, which the document does not allow.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
-#[serde(rename_all = "snake_case")]
-pub enum TestPatternKind {
+#[serde(tag = "kind", rename_all = "snake_case", try_from = "TestPatternBody")]
+pub enum TestPattern {
     /// Every pixel on.
-    White,
+    White {},
     /// Every pixel off.
+    Black {},
+    /// A checker of `pitch` px squares (default 8).
+    Checker {
+        /// The square's side, px.
+        #[schema(minimum = 1, maximum = 512)]
+        pitch: Option<u32>,
+    },
+}
+
+/// A test pattern's kind.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+enum TestPatternKind {
+    White,
     Black,
-    /// A checker of `pitch` px.
     Checker,
 }
 
-/// A test pattern to leave on the projector.
-#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct TestPattern {
-    /// `white`, `black` or `checker`.
-    pub kind: TestPatternKind,
-    /// The checker's square, px (a checker only; default 8).
-    #[schema(minimum = 1, maximum = 512)]
-    pub pitch: Option<u32>,
+/// What a [`TestPattern`] is read from: a kind by name, and a pitch for a
+/// checker only.
+#[derive(Debug, Deserialize)]
+#[serde(rename = "TestPattern", deny_unknown_fields)]
+struct TestPatternBody {
+    kind: TestPatternKind,
+    pitch: Option<u32>,
+}
+
+impl TryFrom<TestPatternBody> for TestPattern {
+    type Error = &'static str;
+
+    fn try_from(body: TestPatternBody) -> Result<Self, Self::Error> {
+        match (body.kind, body.pitch) {
+            (TestPatternKind::White, None) => Ok(Self::White {}),
+            (TestPatternKind::Black, None) => Ok(Self::Black {}),
+            (TestPatternKind::Checker, pitch) => Ok(Self::Checker { pitch }),
+            (_, Some(_)) => Err("pitch: only a checker has a pitch"),
+        }
+    }
 }
 
 /// Shows a test pattern (white, black, or a checker of a pitch) and leaves
@@ -97,10 +125,10 @@ pub async fn show_pattern(
     State(d): State<Arc<Daemon>>,
     ApiJson(body): ApiJson<TestPattern>,
 ) -> Result<Json<TestPattern>, ApiError> {
-    let pattern = match (body.kind, body.pitch) {
-        (TestPatternKind::White, None) => lamina_drivers::Pattern::White,
-        (TestPatternKind::Black, None) => lamina_drivers::Pattern::Black,
-        (TestPatternKind::Checker, pitch) => {
+    let (pattern, shown) = match body {
+        TestPattern::White {} => (lamina_drivers::Pattern::White, body),
+        TestPattern::Black {} => (lamina_drivers::Pattern::Black, body),
+        TestPattern::Checker { pitch } => {
             let pitch = pitch.unwrap_or(8);
             if !(1..=512).contains(&pitch) {
                 return Err(ApiError::new(
@@ -109,24 +137,14 @@ pub async fn show_pattern(
                     format!("pitch: {pitch} px is out of range (1 to 512)"),
                 ));
             }
-            checker(pitch)
-        }
-        (_, Some(_)) => {
-            return Err(ApiError::new(
-                StatusCode::UNPROCESSABLE_ENTITY,
-                "invalid_request",
-                "pitch: only a checker has a pitch",
-            ));
+            (checker(pitch), TestPattern::Checker { pitch: Some(pitch) })
         }
     };
     match RigRequests::ask(&d, RigRequest::Show(pattern), RIG_WAIT)
         .await
         .map_err(rig_error)?
     {
-        RigAnswer::Shown => Ok(Json(TestPattern {
-            pitch: (body.kind == TestPatternKind::Checker).then(|| body.pitch.unwrap_or(8)),
-            ..body
-        })),
+        RigAnswer::Shown => Ok(Json(shown)),
         RigAnswer::Frame(_) => Err(ApiError::internal(
             "the rig answered a pattern with a frame",
         )),

@@ -94,10 +94,15 @@ fn run_loop(
             if daemon.shutting_down.load(Ordering::SeqCst) {
                 return;
             }
-            let outcome = daemon
-                .store
-                .next_queued()
-                .and_then(|job| job.map(|job| run_job(daemon, job, solver)).transpose());
+            // Between jobs: the console's preview and test patterns.
+            preview::serve_pending(daemon);
+            let outcome = daemon.store.next_queued().and_then(|job| {
+                job.map(|job| {
+                    let _running = preview::RigBusy::mark(daemon);
+                    run_job(daemon, job, solver)
+                })
+                .transpose()
+            });
             match outcome {
                 Ok(Some(())) => {
                     backoff = None;
@@ -129,7 +134,6 @@ fn run_loop(
             }
             daemon.heartbeat.beat();
         }
-        // Idle: the console's preview and test patterns, never during a job.
         preview::serve_pending(daemon);
         match wake.recv_timeout(backoff.unwrap_or(Duration::from_secs(1))) {
             Ok(Wake::Job | Wake::Rig) | Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}

@@ -1,14 +1,15 @@
 //! The console's rig requests: a live camera preview (one frame under the
 //! projector's current test pattern) and test patterns (white, black, a
 //! checker of a chosen pitch) left on the projector for focusing and
-//! framing. They are served on the rig thread, between jobs only: the
-//! sequencer takes them when its queue is empty ([`serve_pending`]), so a
+//! framing. They are served on the rig thread, between jobs only
+//! ([`serve_pending`], before the sequencer takes the next queued job), so a
 //! preview never exposes during a capture, a calibration or a scan. An API
 //! handler queues one with [`RigRequests::ask`] and waits for the answer
-//! with a timeout.
+//! with a timeout; while a job runs it is refused at once.
 
 use std::collections::VecDeque;
 use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use lamina_drivers::{CheckerPattern, Frame, Pattern};
@@ -47,6 +48,25 @@ struct Pending {
 pub struct RigRequests {
     pending: Mutex<VecDeque<Pending>>,
     pattern: Mutex<Pattern>,
+    /// A job runs on the rig thread now.
+    busy: AtomicBool,
+}
+
+/// Marks the rig thread busy with a job while it lives.
+pub struct RigBusy<'d>(&'d Daemon);
+
+impl<'d> RigBusy<'d> {
+    /// The rig thread starts a job.
+    pub fn mark(daemon: &'d Daemon) -> Self {
+        daemon.rig_requests.busy.store(true, Ordering::SeqCst);
+        Self(daemon)
+    }
+}
+
+impl Drop for RigBusy<'_> {
+    fn drop(&mut self) {
+        self.0.rig_requests.busy.store(false, Ordering::SeqCst);
+    }
 }
 
 impl Default for RigRequests {
@@ -54,6 +74,7 @@ impl Default for RigRequests {
         Self {
             pending: Mutex::new(VecDeque::new()),
             pattern: Mutex::new(Pattern::White),
+            busy: AtomicBool::new(false),
         }
     }
 }
@@ -82,7 +103,10 @@ impl RigRequests {
             .holder()
             .or_else(|| daemon.rig.projector.holder())
         {
-            return Err(busy(&holder));
+            return Err(busy(&format!("held by {holder}")));
+        }
+        if daemon.rig_requests.busy.load(Ordering::SeqCst) {
+            return Err(busy("a job is running"));
         }
         let (reply, answer) = oneshot::channel();
         {
@@ -110,11 +134,11 @@ impl RigRequests {
     }
 }
 
-fn busy(holder: &str) -> JobError {
+fn busy(why: &str) -> JobError {
     JobError {
         code: "device_busy".into(),
         message: format!(
-            "the rig is busy ({holder}); the preview and test patterns wait until it is idle"
+            "the rig is busy ({why}); the preview and test patterns wait until it is idle"
         ),
     }
 }
