@@ -676,6 +676,8 @@ function rigPage({ scope, main, onReconnect }) {
   const img = el('img', { id: 'preview', alt: 'Live camera preview', width: 480, hidden: true });
   const noPicture = el('div', { class: 'no-picture', text: 'no picture yet' });
   const pstatus = el('p', { id: 'preview-status', class: 'muted', role: 'status', text: 'starting the preview…' });
+  const exposure = el('input', { id: 'preview-exposure', type: 'number', min: 1, max: 1000000, step: 1, placeholder: 'the capture default' });
+  const saturation = el('p', { id: 'preview-saturation', class: 'muted', role: 'status' });
   const pitch = el('input', { id: 'pattern-pitch', type: 'number', min: 1, step: 1, value: 8 });
   const patErr = el('p', { id: 'pattern-error', class: 'error', role: 'alert', hidden: true });
   const patOk = el('p', { id: 'pattern-status', class: 'muted', role: 'status' });
@@ -683,7 +685,8 @@ function rigPage({ scope, main, onReconnect }) {
   main.append(el('h1', { text: 'Rig' }),
     el('div', { class: 'columns' },
       el('section', { 'aria-labelledby': 'h-preview' }, el('h2', { id: 'h-preview', text: 'Camera preview' }),
-        el('div', { class: 'preview' }, img, noPicture), pstatus),
+        el('div', { class: 'preview' }, img, noPicture), pstatus, saturation,
+        field('Preview exposure (µs)', exposure)),
       el('section', { 'aria-labelledby': 'h-pattern' }, el('h2', { id: 'h-pattern', text: 'Projector test pattern' }),
         el('div', { class: 'row' }, patButton('white', 'White'), patButton('black', 'Black'), patButton('checker', 'Checker')),
         field('Checker pitch (px)', pitch), patOk, patErr)),
@@ -756,8 +759,19 @@ function rigPage({ scope, main, onReconnect }) {
     if (document.visibilityState !== 'visible') { scope.timeout(preview, 1000); return; }
     let next = 1000;
     try {
-      const res = await api('/api/v1/camera/preview.png', { raw: true });
+      const e = Number(exposure.value);
+      const query = exposure.value !== '' && Number.isInteger(e) && e >= 1 ? `?exposure_us=${e}` : '';
+      const res = await api(`/api/v1/camera/preview.png${query}`, { raw: true });
       const blob = await res.blob();
+      const clipped = Number(res.headers.get('x-saturated-fraction'));
+      const at = res.headers.get('x-exposure-us');
+      if (clipped > 0) {
+        saturation.textContent = `${(clipped * 100).toFixed(1)} % of the pixels are clipped at ${at} µs: shorten the exposure`;
+        saturation.className = 'busy';
+      } else {
+        saturation.textContent = `no pixel clipped at ${at} µs`;
+        saturation.className = 'muted';
+      }
       if (!scope.alive) return;
       const u = URL.createObjectURL(blob);
       img.src = u;

@@ -341,6 +341,56 @@ fn the_preview_is_a_camera_frame_under_the_test_pattern_taken_only_while_the_rig
     let [white, black, checker] = mean_of[..] else {
         unreachable!()
     };
+    // Under white at the default exposure the simulated camera clips; the
+    // preview says how much, and a shorter exposure (a query) clears it.
+    show(&served, r#"{"kind": "white"}"#);
+    let clipped_at = |query: &str| {
+        let r = served
+            .http
+            .get(format!("{}/api/v1/camera/preview.png{query}", served.base))
+            .send()
+            .unwrap();
+        assert_eq!(r.status().as_u16(), 200, "{query}");
+        let id: u64 = r.headers()["x-frame-id"].to_str().unwrap().parse().unwrap();
+        let exposure: u32 = r.headers()["x-exposure-us"]
+            .to_str()
+            .unwrap()
+            .parse()
+            .unwrap();
+        let fraction: f64 = r.headers()["x-saturated-fraction"]
+            .to_str()
+            .unwrap()
+            .parse()
+            .unwrap();
+        let raw = tapped(&tap, id);
+        let counted = raw.iter().filter(|&&v| v == 4095).count() as f64 / raw.len() as f64;
+        assert!(
+            (fraction - counted).abs() < 1e-3,
+            "{query}: {fraction} vs {counted}"
+        );
+        (exposure, fraction)
+    };
+    let (default_exposure, default_clipped) = clipped_at("");
+    assert_eq!(default_exposure, 10_000);
+    let (short, short_clipped) = clipped_at("?exposure_us=2000");
+    assert_eq!(short, 2000);
+    assert!(
+        short_clipped < default_clipped,
+        "clipped {default_clipped} at 10 ms, {short_clipped} at 2 ms"
+    );
+    for query in [
+        "?exposure_us=0",
+        "?exposure_us=2000000",
+        "?gain=100",
+        "?exposure=5",
+    ] {
+        let (status, body) = served.get(&format!("/api/v1/camera/preview.png{query}"));
+        assert_eq!(
+            (status, json(&body)["error"].clone()),
+            (400, "invalid_query".into()),
+            "{query}"
+        );
+    }
     assert!(white > 4.0 * black.max(1.0), "white {white}, black {black}");
     assert!(checker < white && checker > black, "checker {checker}");
     assert_eq!(

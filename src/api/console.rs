@@ -20,7 +20,8 @@ use super::strict::ApiJson;
 use crate::daemon::Daemon;
 use crate::session::{COOKIE, LIFETIME, constant_time_eq, from_cookie_header};
 
-/// The console's files (`rust-embed`: compiled into release builds).
+/// The console's files, compiled into the binary (`rust-embed`, with
+/// `debug-embed`: debug builds too, so the tests serve what ships).
 #[derive(rust_embed::Embed)]
 #[folder = "console/"]
 struct Assets;

@@ -23,8 +23,14 @@ use crate::store::JobError;
 /// What the console asks of the idle rig.
 #[derive(Debug, Clone)]
 pub enum RigRequest {
-    /// One camera frame under the current test pattern.
-    Preview,
+    /// One camera frame under the current test pattern, at this exposure
+    /// (µs) and gain.
+    Preview {
+        /// Exposure, µs.
+        exposure_us: u32,
+        /// Camera gain (linear).
+        gain: f64,
+    },
     /// Show this pattern and leave it on.
     Show(Pattern),
 }
@@ -197,16 +203,16 @@ fn serve(daemon: &Daemon, request: &RigRequest) -> Result<RigAnswer, Stop> {
             *daemon.rig_requests.pattern.lock().expect("rig pattern") = pattern.clone();
             Ok(RigAnswer::Shown)
         }
-        RigRequest::Preview => {
+        RigRequest::Preview { exposure_us, gain } => {
             let pattern = daemon.rig_requests.pattern();
             let settings = &daemon.config.capture;
             let cancel = std::sync::atomic::AtomicBool::new(false);
-            let timeout = Duration::from_micros(u64::from(settings.exposure_us))
+            let timeout = Duration::from_micros(u64::from(*exposure_us))
                 + Duration::from_millis(settings.frame_timeout_ms);
             let size = daemon.rig.camera_resolution;
             let frame = {
                 let mut step = Lockstep::over(&mut leases, daemon, timeout, &cancel);
-                step.configure(settings.exposure_us, settings.gain)?;
+                step.configure(*exposure_us, *gain)?;
                 step.start()?;
                 let taken = step.take(&pattern, &|_| Ok(None), size, false);
                 // Stop blanks the projector: the test pattern goes back on.
@@ -232,6 +238,13 @@ fn serve(daemon: &Daemon, request: &RigRequest) -> Result<RigAnswer, Stop> {
             Ok(RigAnswer::Frame(frame))
         }
     }
+}
+
+/// The share of `frame`'s pixels at the camera's largest code (clipped).
+pub fn saturated_fraction(frame: &Frame) -> f64 {
+    let top = ((1u32 << frame.bit_depth.clamp(1, 16)) - 1) as u16;
+    let clipped = frame.pixels.iter().filter(|&&v| v >= top).count();
+    clipped as f64 / frame.pixels.len().max(1) as f64
 }
 
 /// `frame` as an 8-bit grayscale PNG, contrast-stretched between its 0.5
@@ -283,5 +296,13 @@ mod tests {
         assert_eq!(raw[0], 0);
         assert_eq!(raw[99], 255);
         assert!(raw.windows(2).all(|w| w[0] <= w[1]), "monotone");
+        assert_eq!(saturated_fraction(&frame), 0.0);
+        let clipped = Frame {
+            pixels: vec![4095, 4095, 100, 4095],
+            width: 2,
+            height: 2,
+            ..frame
+        };
+        assert_eq!(saturated_fraction(&clipped), 0.75);
     }
 }
