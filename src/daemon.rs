@@ -99,7 +99,7 @@ pub struct Daemon {
     /// The console's signed-in browser sessions.
     pub sessions: crate::session::Sessions,
     /// The console's requests to the idle rig (preview, test patterns).
-    pub rig_requests: crate::sequencer::preview::RigRequests,
+    pub rig_requests: crate::rig_requests::RigRequests,
     /// Wakes the sequencer.
     wake: Mutex<std::sync::mpsc::Sender<Wake>>,
     /// `true` once the daemon is stopping: what async waiters (event

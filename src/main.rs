@@ -23,6 +23,7 @@ mod daemon;
 mod devices;
 mod progress;
 mod rig;
+mod rig_requests;
 mod scan;
 mod sequencer;
 mod server;

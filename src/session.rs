@@ -67,6 +67,25 @@ pub fn from_cookie_header(value: &str) -> Option<&str> {
         .filter(|v| !v.is_empty())
 }
 
+/// Whether the request's `Origin` is the daemon's own (same scheme, host
+/// and port as the `Host` it was sent to): what a write on a session
+/// cookie must show, so that no other page can post with the cookie.
+pub fn same_origin(headers: &axum::http::HeaderMap) -> bool {
+    let origin = headers
+        .get(axum::http::header::ORIGIN)
+        .and_then(|v| v.to_str().ok());
+    let host = headers
+        .get(axum::http::header::HOST)
+        .and_then(|v| v.to_str().ok());
+    match (origin, host) {
+        (Some(origin), Some(host)) => origin
+            .strip_prefix("http://")
+            .or_else(|| origin.strip_prefix("https://"))
+            .is_some_and(|authority| authority.eq_ignore_ascii_case(host.trim())),
+        _ => false,
+    }
+}
+
 /// Compares in time independent of where the strings differ.
 pub fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
     if a.len() != b.len() {

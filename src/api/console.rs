@@ -166,7 +166,7 @@ pub async fn sign_in(
     ApiJson(body): ApiJson<SignIn>,
 ) -> Result<Response, ApiError> {
     // A sign-in from another page would plant its session in this browser.
-    if headers.contains_key(header::ORIGIN) && !super::same_origin(&headers) {
+    if headers.contains_key(header::ORIGIN) && !crate::session::same_origin(&headers) {
         return Err(ApiError::coded(
             "cross_origin",
             "sign in from the console's own page (the request's Origin is another site's)",
@@ -207,7 +207,7 @@ pub async fn sign_out(
     State(d): State<Arc<Daemon>>,
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
-    if headers.contains_key(header::ORIGIN) && !super::same_origin(&headers) {
+    if headers.contains_key(header::ORIGIN) && !crate::session::same_origin(&headers) {
         return Err(ApiError::coded(
             "cross_origin",
             "sign out from the console's own page",

@@ -315,28 +315,15 @@ fn credential(d: &Daemon, headers: &axum::http::HeaderMap, want: &str) -> Creden
     }
 }
 
-/// Whether the request's `Origin` is the daemon's own (same scheme, host
-/// and port as the `Host` it was sent to): what a write on a session
-/// cookie must show, so that no other page can post with the cookie.
-fn same_origin(headers: &axum::http::HeaderMap) -> bool {
-    let origin = headers.get(header::ORIGIN).and_then(|v| v.to_str().ok());
-    let host = headers.get(header::HOST).and_then(|v| v.to_str().ok());
-    match (origin, host) {
-        (Some(origin), Some(host)) => origin
-            .strip_prefix("http://")
-            .or_else(|| origin.strip_prefix("https://"))
-            .is_some_and(|authority| authority.eq_ignore_ascii_case(host.trim())),
-        _ => false,
-    }
-}
-
 async fn require_token(State(d): State<Arc<Daemon>>, req: Request, next: Next) -> Response {
     let Some(want) = d.token.as_deref() else {
         return next.run(req).await;
     };
     let (code, message) = match credential(&d, req.headers(), want) {
         Credential::Bearer => return next.run(req).await,
-        Credential::Session if req.method().is_safe() || same_origin(req.headers()) => {
+        Credential::Session
+            if req.method().is_safe() || crate::session::same_origin(req.headers()) =>
+        {
             return next.run(req).await;
         }
         Credential::Session => {

@@ -19,9 +19,8 @@ use super::load::blocking;
 use super::openapi::FileBytes;
 use super::strict::ApiJson;
 use crate::daemon::Daemon;
-use crate::sequencer::preview::{
-    RigAnswer, RigRequest, RigRequests, checker, preview_png, saturated_fraction,
-};
+use crate::rig_requests::{RigAnswer, RigRequest};
+use crate::sequencer::preview::{ask, checker, preview_png, saturated_fraction};
 use crate::store::JobError;
 
 /// How long a console request waits for the rig thread.
@@ -78,7 +77,7 @@ pub async fn preview(
             "gain: {gain} is out of range ({low} to {high})"
         )));
     }
-    let frame = match RigRequests::ask(&d, RigRequest::Preview { exposure_us, gain }, RIG_WAIT)
+    let frame = match ask(&d, RigRequest::Preview { exposure_us, gain }, RIG_WAIT)
         .await
         .map_err(rig_error)?
     {
@@ -181,7 +180,7 @@ pub async fn show_pattern(
             (checker(pitch), TestPattern::Checker { pitch: Some(pitch) })
         }
     };
-    match RigRequests::ask(&d, RigRequest::Show(pattern), RIG_WAIT)
+    match ask(&d, RigRequest::Show(pattern), RIG_WAIT)
         .await
         .map_err(rig_error)?
     {

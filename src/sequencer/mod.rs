@@ -98,7 +98,7 @@ fn run_loop(
             preview::serve_pending(daemon);
             let outcome = daemon.store.next_queued().and_then(|job| {
                 job.map(|job| {
-                    let _running = preview::RigBusy::mark(daemon);
+                    let _running = crate::rig_requests::RigBusy::mark(&daemon.rig_requests);
                     run_job(daemon, job, solver)
                 })
                 .transpose()

@@ -4,148 +4,44 @@
 //! framing. They are served on the rig thread, between jobs only
 //! ([`serve_pending`], before the sequencer takes the next queued job), so a
 //! preview never exposes during a capture, a calibration or a scan. An API
-//! handler queues one with [`RigRequests::ask`] and waits for the answer
+//! handler queues one with [`ask`] and waits for the answer
 //! with a timeout; while a job runs it is refused at once.
 
-use std::collections::VecDeque;
-use std::sync::Mutex;
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use lamina_drivers::{CheckerPattern, Frame, Pattern};
-use tokio::sync::oneshot;
 
 use super::job::{Leases, Stop, job_error};
 use super::lockstep::{Lockstep, Take};
 use crate::daemon::{Daemon, Wake};
+use crate::rig_requests::{RigAnswer, RigRequest, busy};
 use crate::store::JobError;
 
-/// What the console asks of the idle rig.
-#[derive(Debug, Clone)]
-pub enum RigRequest {
-    /// One camera frame under the current test pattern, at this exposure
-    /// (µs) and gain.
-    Preview {
-        /// Exposure, µs.
-        exposure_us: u32,
-        /// Camera gain (linear).
-        gain: f64,
-    },
-    /// Show this pattern and leave it on.
-    Show(Pattern),
-}
-
-/// What the rig answered.
-#[derive(Debug)]
-pub enum RigAnswer {
-    /// The preview frame, exactly as the camera gave it.
-    Frame(Frame),
-    /// The pattern is on the projector.
-    Shown,
-}
-
-struct Pending {
+/// Queues `request` for the rig thread and waits up to `timeout` for its
+/// answer. `device_busy` when a job holds the rig now, or took it before
+/// the request's turn came.
+pub async fn ask(
+    daemon: &Daemon,
     request: RigRequest,
-    reply: oneshot::Sender<Result<RigAnswer, JobError>>,
-}
-
-/// The queue of console requests, and the test pattern now on the
-/// projector (a preview is taken under it; white until one is chosen).
-pub struct RigRequests {
-    pending: Mutex<VecDeque<Pending>>,
-    pattern: Mutex<Pattern>,
-    /// A job runs on the rig thread now.
-    busy: AtomicBool,
-}
-
-/// Marks the rig thread busy with a job while it lives.
-pub struct RigBusy<'d>(&'d Daemon);
-
-impl<'d> RigBusy<'d> {
-    /// The rig thread starts a job.
-    pub fn mark(daemon: &'d Daemon) -> Self {
-        daemon.rig_requests.busy.store(true, Ordering::SeqCst);
-        Self(daemon)
+    timeout: Duration,
+) -> Result<RigAnswer, JobError> {
+    if let Some(holder) = daemon
+        .rig
+        .camera
+        .holder()
+        .or_else(|| daemon.rig.projector.holder())
+    {
+        return Err(busy(&format!("held by {holder}")));
     }
-}
-
-impl Drop for RigBusy<'_> {
-    fn drop(&mut self) {
-        self.0.rig_requests.busy.store(false, Ordering::SeqCst);
-    }
-}
-
-impl Default for RigRequests {
-    fn default() -> Self {
-        Self {
-            pending: Mutex::new(VecDeque::new()),
-            pattern: Mutex::new(Pattern::White),
-            busy: AtomicBool::new(false),
-        }
-    }
-}
-
-impl std::fmt::Debug for RigRequests {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("RigRequests").finish_non_exhaustive()
-    }
-}
-
-/// At most this many requests wait at once (a console polls once a second).
-const MOST_PENDING: usize = 8;
-
-impl RigRequests {
-    /// Queues `request` for the rig thread and waits up to `timeout` for
-    /// its answer. `device_busy` when a job holds the rig now, or took it
-    /// before the request's turn came.
-    pub async fn ask(
-        daemon: &Daemon,
-        request: RigRequest,
-        timeout: Duration,
-    ) -> Result<RigAnswer, JobError> {
-        if let Some(holder) = daemon
-            .rig
-            .camera
-            .holder()
-            .or_else(|| daemon.rig.projector.holder())
-        {
-            return Err(busy(&format!("held by {holder}")));
-        }
-        if daemon.rig_requests.busy.load(Ordering::SeqCst) {
-            return Err(busy("a job is running"));
-        }
-        let (reply, answer) = oneshot::channel();
-        {
-            let mut pending = daemon.rig_requests.pending.lock().expect("rig requests");
-            pending.retain(|p| !p.reply.is_closed());
-            if pending.len() >= MOST_PENDING {
-                return Err(busy("earlier console requests"));
-            }
-            pending.push_back(Pending { request, reply });
-        }
-        daemon.wake(Wake::Rig);
-        match tokio::time::timeout(timeout, answer).await {
-            Ok(Ok(answer)) => answer,
-            Ok(Err(_)) => Err(JobError {
-                code: "shutting_down".into(),
-                message: "the daemon is stopping".into(),
-            }),
-            Err(_) => Err(busy("a job that started first")),
-        }
-    }
-
-    /// The test pattern now on the projector.
-    pub fn pattern(&self) -> Pattern {
-        self.pattern.lock().expect("rig pattern").clone()
-    }
-}
-
-fn busy(why: &str) -> JobError {
-    JobError {
-        code: "device_busy".into(),
-        message: format!(
-            "the rig is busy ({why}); the preview and test patterns wait until it is idle"
-        ),
+    let answer = daemon.rig_requests.push(request)?;
+    daemon.wake(Wake::Rig);
+    match tokio::time::timeout(timeout, answer).await {
+        Ok(Ok(answer)) => answer,
+        Ok(Err(_)) => Err(JobError {
+            code: "shutting_down".into(),
+            message: "the daemon is stopping".into(),
+        }),
+        Err(_) => Err(busy("a job that started first")),
     }
 }
 
@@ -159,19 +55,7 @@ pub fn checker(pitch_px: u32) -> Pattern {
 
 /// Serves every waiting console request (on the rig thread, idle).
 pub fn serve_pending(daemon: &Daemon) {
-    loop {
-        let next = daemon
-            .rig_requests
-            .pending
-            .lock()
-            .expect("rig requests")
-            .pop_front();
-        let Some(Pending { request, reply }) = next else {
-            return;
-        };
-        if reply.is_closed() {
-            continue; // its handler gave up
-        }
+    while let Some((request, reply)) = daemon.rig_requests.pop() {
         let answer = serve(daemon, &request).map_err(|stop| match stop {
             Stop::Failed(e) | Stop::Paused(e) => e,
             Stop::Cancelled => JobError {
@@ -200,7 +84,7 @@ fn serve(daemon: &Daemon, request: &RigRequest) -> Result<RigAnswer, Stop> {
                 .projector
                 .show(pattern, super::lockstep::SHOW_TIMEOUT)
                 .map_err(super::job::driver_stop)?;
-            *daemon.rig_requests.pattern.lock().expect("rig pattern") = pattern.clone();
+            daemon.rig_requests.set_pattern(pattern.clone());
             Ok(RigAnswer::Shown)
         }
         RigRequest::Preview { exposure_us, gain } => {
