@@ -1538,7 +1538,9 @@ function mosaicViewer(scope, box, base, m) {
       if (!pyr) return;
       const px = view.ox + x / view.scale, py = view.oy + y / view.scale;
       const L0 = pyr.levels[0];
-      const minScale = Math.min(canvas.clientWidth / L0.width, canvas.clientHeight / L0.height) / 4;
+      // A quarter of the fit, or far enough out for the coarsest level to be drawn.
+      const fitScale = Math.min(canvas.clientWidth / L0.width, canvas.clientHeight / L0.height);
+      const minScale = Math.min(fitScale / 4, 1 / 2 ** (pyr.levels.length - 1) / (window.devicePixelRatio || 1));
       view.scale = Math.min(32, Math.max(minScale, view.scale * f));
       view.ox = px - x / view.scale;
       view.oy = py - y / view.scale;

@@ -77,6 +77,10 @@ pub struct ScanConfig {
     /// (`selection_per_tile`). It costs a selection per tile on the solver
     /// thread; the slices do not change.
     pub record_selection: bool,
+    /// The TIFF tile edge of a scan's mosaics, px (a multiple of 16, 16 to
+    /// 8192): the pyramid halves each level until one tile holds it, and the
+    /// console's deep-zoom viewer loads it tile by tile.
+    pub mosaic_tile_px: u32,
 }
 
 impl Default for ScanConfig {
@@ -91,6 +95,7 @@ impl Default for ScanConfig {
             return_check: true,
             return_tolerance_px: 1.0,
             record_selection: true,
+            mosaic_tile_px: 512,
         }
     }
 }
@@ -428,6 +433,10 @@ impl Config {
         }
         if self.scan.max_tiles == 0 {
             bail!("[scan] max_tiles must be at least 1");
+        }
+        let tile = self.scan.mosaic_tile_px;
+        if !(16..=8192).contains(&tile) || !tile.is_multiple_of(16) {
+            bail!("[scan] mosaic_tile_px must be a multiple of 16 from 16 to 8192 (it is {tile})");
         }
         self.validate_server_limits()?;
         if !self.rig.mock && (self.rig.projector.is_none() || self.rig.camera.is_none()) {

@@ -98,14 +98,17 @@ fn tile_source<'a>(
 }
 
 /// Stitches `depths.len()` slices (and the thickness map if `thickness`) of
-/// `tiles`, each `size` px at `mm_per_px`, into `dir/mosaics/`; `name`
-/// names the images (the scan's id).
+/// `tiles`, each `size` px at `mm_per_px`, into `dir/mosaics/` as
+/// pyramidal OME-TIFFs tiled `tile_px`; `name` names the images (the scan's
+/// id).
+#[allow(clippy::too_many_arguments)]
 pub fn stitch(
     tiles: &[TileResults],
     size: [u32; 2],
     mm_per_px: f64,
     depths: &[f64],
     thickness: bool,
+    tile_px: u32,
     dir: &Path,
     name: &str,
 ) -> Result<Stitched> {
@@ -159,6 +162,7 @@ pub fn stitch(
                 Some(d) => format!("T={d}"),
                 None => "thickness".into(),
             }),
+            tile_size: tile_px,
             ..WriteOptions::default()
         };
         let summary = lamina_mosaic::write_mosaic(

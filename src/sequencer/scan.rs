@@ -876,6 +876,7 @@ pub(super) fn run(
         plan.mm_per_px,
         &depths,
         request.thickness.unwrap_or(false),
+        daemon.config.scan.mosaic_tile_px,
         &dir,
         id.as_str(),
     )

@@ -1,5 +1,6 @@
-"""The daemon under test for console_test.py: `lamina serve --mock` on a fixed
-loopback port and data directory, started, SIGKILLed and started again."""
+"""The daemon under test for console_test.py: `lamina serve` on the simulated
+rig with a fixed loopback port, data directory and config, started, SIGKILLed
+and started again."""
 
 import os
 import signal
@@ -18,8 +19,9 @@ def free_port():
 
 
 class Daemon:
-    def __init__(self, lamina, port, data_dir, log_dir, env):
+    def __init__(self, lamina, port, data_dir, log_dir, env, config):
         self.lamina = os.path.abspath(lamina)
+        self.config = config
         self.port = port
         self.data_dir = data_dir
         self.log_dir = log_dir
@@ -37,7 +39,7 @@ class Daemon:
             self.starts += 1
             log = open(os.path.join(self.log_dir, f"daemon-{self.starts}.log"), "wb")
             self.proc = subprocess.Popen(
-                [self.lamina, "serve", "--mock", "--listen", f"127.0.0.1:{self.port}", "--data-dir", self.data_dir],
+                [self.lamina, "serve", "--config", self.config, "--listen", f"127.0.0.1:{self.port}", "--data-dir", self.data_dir],
                 stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=self.env)
             log.close()
             while time.monotonic() < end:
@@ -80,3 +82,8 @@ class Daemon:
         req = urllib.request.Request(self.base + path, headers={"Authorization": f"Bearer {self.token}"})
         with urllib.request.urlopen(req, timeout=60) as r:
             return r.read()
+
+    def get_json(self, path):
+        """GET with the bearer token → the parsed JSON body."""
+        import json
+        return json.loads(self.get(path))

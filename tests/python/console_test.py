@@ -182,7 +182,12 @@ def main():
     env = dict(os.environ)
     env.setdefault("LAMINA_CACHE_DIR", os.path.join(tmp, "cache"))
     env.pop("LAMINA_TOKEN", None)
-    daemon = Daemon(args.lamina, port, data, args.artefacts, env)
+    # The simulated rig; mosaics tiled 64 px, so that even a 2 x 2 scan's
+    # mosaic has a pyramid of several levels for the deep-zoom viewer.
+    config = os.path.join(tmp, "lamina.toml")
+    with open(config, "w") as f:
+        f.write("[rig]\nmock = true\n[scan]\nmosaic_tile_px = 64\n")
+    daemon = Daemon(args.lamina, port, data, args.artefacts, env, config)
     browser = None
     try:
         daemon.start()
@@ -193,7 +198,7 @@ def main():
         traceback.print_exc()
     finally:
         if browser:
-            step("requests stay on the daemon's origin and paths", check_requests, browser, base)
+            step("requests stay on the daemon's origin and its public API", check_requests, browser, base, daemon)
             with open(os.path.join(args.artefacts, "requests.txt"), "w") as f:
                 for url, method, doc in browser.requests:
                     f.write(f"{method} {url} {browser.responses.get(url, '')} (from {doc})\n")
@@ -323,6 +328,25 @@ def run(browser, daemon, base, artefacts, downloads):
         assert pyramid and all(s == 200 for s in pyramid.values()), f"the mosaic's pyramid was not served: {pyramid}"
         tile_ok = [u for u, s in browser.responses.items() if "/mosaics/" in u and "/tiles/" in u and s == 200]
         assert tile_ok, "no pyramid tile request (…/mosaics/{i}/tiles/{level}/{col}/{row}.png) answered 200"
+        # The viewer draws the level its zoom needs (data-level): zoomed out
+        # with the keyboard it takes a coarser one, and that level's tiles
+        # are served.
+        first_level = viewer.get_attribute("data-level")
+        pyr = daemon.get_json(f"/api/v1/scans/{sid}/mosaics/0/pyramid")
+        coarsest = str(len(pyr["levels"]) - 1)
+        assert coarsest != "0", f"the test mosaic has one level only: {pyr}"
+        for _ in range(20):
+            if viewer.get_attribute("data-level") == coarsest:
+                break
+            viewer.send_keys("-")
+        browser.wait(10, lambda d: viewer.get_attribute("data-level") == coarsest,
+                     f"the viewer to draw level {coarsest} when zoomed out (it drew {first_level} at first)")
+
+        def coarse_tile(_):
+            browser.drain()
+            return [u for u, s in browser.responses.items() if f"/tiles/{coarsest}/" in u and s == 200]
+        browser.wait(30, coarse_tile, f"a tile of level {coarsest} answered 200")
+        note(f"mosaic: {len(pyr['levels'])} levels; drew level {first_level}, then {coarsest} zoomed out")
         note(f"mosaic: {len(tile_ok)} tile request(s) answered 200, e.g. {tile_ok[0]}")
         browser.shot(artefacts, "mosaic.png")
 
@@ -356,8 +380,11 @@ def run(browser, daemon, base, artefacts, downloads):
     step("SIGKILL mid-capture: reconnecting, then interrupted", interrupt)
 
 
-def check_requests(browser, base):
+def check_requests(browser, base, daemon):
     browser.drain()
+    import re
+    doc = daemon.get_json("/api/v1/openapi.json")
+    public = [re.compile("^" + re.sub(r"\\\{[^/]+?\\\}", "[^/]+", re.escape(p)) + "$") for p in doc["paths"]]
     assert browser.requests, "no request was recorded (performance log empty)"
     bad = []
     ours = 0
@@ -377,9 +404,11 @@ def check_requests(browser, base):
             bad.append(f"{method} {url} (another origin)")
         elif not (path == "/" or path.startswith("/console/") or path.startswith("/api/v1/")):
             bad.append(f"{method} {url} (outside /, /console/, /api/v1/)")
+        elif path.startswith("/api/v1/") and not any(p.match(path) for p in public):
+            bad.append(f"{method} {url} (not a route of the OpenAPI document)")
     assert not bad, f"{len(bad)} request(s) off limits: " + "; ".join(sorted(set(bad))[:10])
     assert ours, "no request of the console was recorded"
-    note(f"{ours} requests, all to {base} under /, /console/, /api/v1/")
+    note(f"{ours} requests, all to {base} under /, /console/, /api/v1/ (each API one a route of the OpenAPI document)")
 
 
 if __name__ == "__main__":
