@@ -1003,21 +1003,48 @@ function downloads(base, id, depths, n, c) {
 }
 
 function settings(c) {
-  const rows = [];
-  const walk = (prefix, v) => {
-    if (v && typeof v === 'object' && !Array.isArray(v)) {
-      for (const [k, x] of Object.entries(v)) walk(prefix ? `${prefix}.${k}` : k, x);
-    } else {
-      rows.push(el('tr', {}, el('th', { scope: 'row', text: prefix }), el('td', { text: Array.isArray(v) ? v.map((x) => (typeof x === 'object' ? JSON.stringify(x) : fmt(x, 4))).join(', ') : fmt(v, 4) })));
-    }
+  const rowsOf = (root) => {
+    const rows = [];
+    const walk = (prefix, v) => {
+      if (v && typeof v === 'object' && !Array.isArray(v)) {
+        for (const [k, x] of Object.entries(v)) walk(prefix ? `${prefix}.${k}` : k, x);
+      } else {
+        rows.push(el('tr', {}, el('th', { scope: 'row', text: prefix }), el('td', { text: Array.isArray(v) ? v.map((x) => (typeof x === 'object' ? JSON.stringify(x) : fmt(x, 4))).join(', ') : fmt(v, 4) })));
+      }
+    };
+    walk('', root);
+    return rows;
   };
-  walk('', c.request || {});
-  const manifest = c.manifest || c.settings || null;
-  if (manifest) walk('manifest', manifest);
-  return el('section', { id: 'settings', 'aria-labelledby': 'h-settings' }, el('h2', { id: 'h-settings', text: 'Settings' }),
-    rows.length ? el('table', { class: 'table settings' }, el('tbody', {}, rows))
-      : el('p', { class: 'muted', text: 'The capture was requested with the daemon\'s defaults (an empty request).' }),
-    el('p', { class: 'muted' }, 'As requested; ', el('code', { text: 'manifest.json' }), ' in the capture directory records every resolved setting.'));
+  const table = (rows) => el('table', { class: 'table settings' }, el('tbody', {}, rows));
+  const requested = rowsOf(c.request || {});
+  const box = el('div', {}, el('p', { class: 'muted', text: 'Loading the manifest…' }));
+  const section = el('section', { id: 'settings', 'aria-labelledby': 'h-settings' }, el('h2', { id: 'h-settings', text: 'Settings' }),
+    el('h3', { text: 'Requested' }),
+    requested.length ? table(requested) : el('p', { class: 'muted', text: 'The daemon\'s defaults (an empty request).' }),
+    el('h3', { text: 'Recorded in manifest.json' }), box);
+  const link = c.links && c.links.manifest;
+  if (!link) {
+    box.replaceChildren(el('p', { class: 'muted', text: 'No manifest (the capture did not finish its frames).' }));
+    return section;
+  }
+  (async () => {
+    try {
+      const m = await api(link);
+      const md = m.metadata || {};
+      // What was resolved and recorded: settings, camera, medium, calibration, devices, software; not the per-frame lists.
+      const summary = {
+        format: m.format, grid_px: `${m.width} × ${m.height}`, frames: (m.frames || []).length,
+        settings: md.settings, camera: m.camera, camera_mode: md.camera_mode, medium: m.medium,
+        calibration: m.calibration, mm_per_px: md.mm_per_px, retakes: md.retakes, software: md.software,
+        devices: ((md.rig && md.rig.devices) || []).map((d) => `${d.role}: ${d.vendor || ''} ${d.model || ''} (${d.backend} ${d.id})`),
+      };
+      box.replaceChildren(table(rowsOf(summary)),
+        el('p', {}, el('a', { href: link, download: `${c.id}-manifest.json`, text: 'manifest.json' }), ' (every frame\'s counter and timestamps)'));
+    } catch (e) {
+      box.replaceChildren(el('p', { class: 'error', role: 'alert', text: `manifest: ${e}` }));
+    }
+  })();
+  return section;
 }
 
 /** The slices side by side plus the selected one large, one view (zoom, pan, contrast) for all. */

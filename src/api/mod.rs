@@ -73,6 +73,7 @@ pub fn router(daemon: Arc<Daemon>) -> Router {
             "/api/v1/captures/{id}/slices.ome.tiff",
             get(get_slice_stack),
         )
+        .route("/api/v1/captures/{id}/manifest", get(get_manifest))
         .route(
             "/api/v1/captures/{id}/thickness.png",
             get(get_thickness_png),
@@ -377,6 +378,8 @@ pub struct Links {
     /// The thickness map (`.png` colour-mapped, `.tiff` exact), once done,
     /// when the solve computed it.
     pub thickness: Vec<String>,
+    /// `manifest.json`, once the last frame is in.
+    pub manifest: Option<String>,
 }
 
 /// A capture's status.
@@ -421,6 +424,12 @@ fn status_of(d: &Daemon, r: JobRecord) -> CaptureStatus {
     let mut depth_profile = None;
     let mut thickness = Vec::new();
     let mut stack = None;
+    let manifest = d
+        .store
+        .capture_dir(&r.id)
+        .join(lamina_capture::MANIFEST_FILE)
+        .exists()
+        .then(|| format!("{base}/manifest"));
     let gone = deleted(d, &r);
     if r.state == JobState::Done && gone.is_none() {
         let results = d.store.capture_dir(&r.id).join("results");
@@ -486,6 +495,7 @@ fn status_of(d: &Daemon, r: JobRecord) -> CaptureStatus {
             stack,
             depth_profile,
             thickness,
+            manifest,
         },
     }
 }
@@ -1086,6 +1096,38 @@ async fn get_slice(
     send_result(&d, &r, &format!("slice_{index}.{ext}"), ct, &headers).await
 }
 
+/// The capture's `manifest.json` (format `lamina.capture/2`, its JSON
+/// Schema at `/api/v1/schemas/manifest.schema.json`): every resolved
+/// setting, the devices, the calibration artefacts, each frame's counter
+/// and timestamps, the software. Written last, once the last frame is in.
+#[utoipa::path(get, path = "/api/v1/captures/{id}/manifest",
+    params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$", description = "capture id")),
+    responses((status = 200, description = "the manifest", content_type = "application/json", body = Object),
+              (status = 404, description = "no such capture, or its frames are not all in yet", body = ErrorBody),
+              (status = 410, description = "`capture_deleted`", body = ErrorBody)))]
+async fn get_manifest(
+    State(d): State<Arc<Daemon>>,
+    Path(id): Path<String>,
+    headers: axum::http::HeaderMap,
+) -> Result<Response, ApiError> {
+    let r = load(&d, &id).await?;
+    if let Some(e) = deleted(&d, &r) {
+        return Err(e);
+    }
+    let path = d
+        .store
+        .capture_dir(&r.id)
+        .join(lamina_capture::MANIFEST_FILE);
+    if !tokio::fs::try_exists(&path).await.unwrap_or(false) {
+        return Err(ApiError::not_found(format!(
+            "capture {} has no manifest yet: it is written once the last frame is in (the capture is {})",
+            r.id,
+            r.state.as_str()
+        )));
+    }
+    send_file(path, "application/json", &headers).await
+}
+
 /// The relative thickness map as a colour-mapped PNG (viridis, with a
 /// colour bar), when the capture's solve asked for it (`"thickness": true`).
 #[utoipa::path(get, path = "/api/v1/captures/{id}/thickness.png",
@@ -1319,7 +1361,7 @@ async fn healthz(State(d): State<Arc<Daemon>>) -> (StatusCode, Json<Health>) {
 #[openapi(
     info(title = "lamina", description = "Multi-frequency illumination capture daemon: captures, calibrations, scans and their results. Every error is JSON `{\"error\": code, \"message\": …}`; the codes are listed under `ErrorBody`."),
     paths(create_capture, list_captures, get_capture, cancel_capture,
-          events::stream, get_frame, get_slice, get_slice_stack, get_thickness_png, get_thickness_tiff, get_depth_profile,
+          events::stream, get_frame, get_slice, get_slice_stack, get_thickness_png, get_thickness_tiff, get_manifest, get_depth_profile,
           devices, healthz, json_schema, list_calibrations, run_calibration,
           list_jobs, get_job, cancel_job, events::stream_job,
           scans::create, scans::list, scans::get, scans::tiles, scans::cancel, scans::mosaics,

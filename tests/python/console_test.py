@@ -121,6 +121,33 @@ class Browser:
             pass
 
 
+UNLABELLED_JS = """
+return [...document.querySelectorAll('input, select, textarea, button')]
+  .filter((e) => e.offsetParent !== null)
+  .filter((e) => e.tagName === 'BUTTON'
+    ? !(e.textContent.trim() || e.getAttribute('aria-label'))
+    : !((e.labels && e.labels.length) || e.getAttribute('aria-label') || e.getAttribute('aria-labelledby')))
+  .map((e) => e.id || e.outerHTML.slice(0, 80));
+"""
+
+
+def labelled_and_fits_a_tablet(browser, artefacts, page):
+    """Every visible control has a label; at a tablet's 820 x 1180 the page
+    needs no sideways scrolling (and a screenshot shows it)."""
+    drv = browser.driver
+    unlabelled = drv.execute_script(UNLABELLED_JS)
+    assert not unlabelled, f"{page}: controls without a label: {unlabelled}"
+    drv.set_window_size(820, 1180)
+    try:
+        browser.wait(5, lambda d: d.execute_script("return window.innerWidth") <= 820, "the tablet viewport")
+        overflow = drv.execute_script("return document.documentElement.scrollWidth - window.innerWidth")
+        browser.shot(artefacts, f"{page}-tablet.png")
+        assert overflow <= 1, f"{page}: {overflow} px wider than a tablet's viewport"
+    finally:
+        drv.set_window_size(1280, 800)
+        browser.wait(5, lambda d: d.execute_script("return window.innerWidth") > 820, "the desktop viewport again")
+
+
 def job_state(browser, job_id):
     """The text of the job row's `.job-state`, or None."""
     els = browser.driver.find_elements(By.CSS_SELECTOR, f'[data-job-id="{job_id}"] .job-state')
@@ -243,6 +270,7 @@ def run(browser, daemon, base, artefacts, downloads):
                      "a preview status")
         note(f"preview: {drv.find_element(By.ID, 'preview-status').text!r}")
         browser.shot(artefacts, "rig.png")
+        labelled_and_fits_a_tablet(browser, artefacts, "rig")
 
     def fast_capture():
         drv.find_element(By.ID, "nav-capture").click()
@@ -259,6 +287,7 @@ def run(browser, daemon, base, artefacts, downloads):
         fill(browser, "depths", "5,15")
         fill(browser, "label", "console test, fast")
         browser.shot(artefacts, "capture-form.png")
+        labelled_and_fits_a_tablet(browser, artefacts, "capture-form")
         drv.find_element(By.ID, "start-capture").click()
         cid = id_from_hash(browser, "/jobs/")
         note(f"capture {cid}")
@@ -283,7 +312,10 @@ def run(browser, daemon, base, artefacts, downloads):
         browser.wait(20, lambda d: "selected" in d.find_element(By.ID, "depth-profile").text.lower()
                      or "no depth profile" in d.find_element(By.ID, "depth-profile").text.lower(), "the depth-profile section")
         browser.wait(20, lambda d: "Loading" not in d.find_element(By.ID, "thickness").text, "the thickness section")
+        browser.wait(20, lambda d: "lamina 0." in d.find_element(By.ID, "settings").text
+                     and "exposure_us" in d.find_element(By.ID, "settings").text, "the manifest's settings (software, exposure)")
         browser.shot(artefacts, "result.png")
+        labelled_and_fits_a_tablet(browser, artefacts, "result")
         for f in os.listdir(downloads):
             os.remove(os.path.join(downloads, f))
         drv.find_element(By.ID, "download-slice-0").click()
@@ -315,6 +347,7 @@ def run(browser, daemon, base, artefacts, downloads):
             return len(d.find_elements(By.CSS_SELECTOR, '#tile-grid [data-tile][data-state="solved"]')) == 4
         browser.wait(600, solved, "all 4 tiles solved")
         browser.shot(artefacts, "scan.png")
+        labelled_and_fits_a_tablet(browser, artefacts, "scan")
         viewer = browser.wait(300, EC.visibility_of_element_located((By.ID, "mosaic-viewer")), "#mosaic-viewer")
         drv.execute_script("arguments[0].scrollIntoView({block: 'center'})", viewer)
         browser.wait(60, lambda d: int(viewer.get_attribute("data-tiles-loaded") or 0) >= 1, "a mosaic tile loaded")
