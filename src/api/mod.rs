@@ -1103,7 +1103,8 @@ async fn get_slice(
 #[utoipa::path(get, path = "/api/v1/captures/{id}/manifest",
     params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$", description = "capture id")),
     responses((status = 200, description = "the manifest", content_type = "application/json", body = Object),
-              (status = 404, description = "no such capture, or its frames are not all in yet", body = ErrorBody),
+              (status = 404, description = "no such capture, or one that ended before its last frame", body = ErrorBody),
+              (status = 409, description = "`job_not_done`: the capture is queued or taking its frames", body = ErrorBody),
               (status = 410, description = "`capture_deleted`", body = ErrorBody)))]
 async fn get_manifest(
     State(d): State<Arc<Daemon>>,
@@ -1119,11 +1120,15 @@ async fn get_manifest(
         .capture_dir(&r.id)
         .join(lamina_capture::MANIFEST_FILE);
     if !tokio::fs::try_exists(&path).await.unwrap_or(false) {
-        return Err(ApiError::not_found(format!(
-            "capture {} has no manifest yet: it is written once the last frame is in (the capture is {})",
+        let message = format!(
+            "capture {} has no manifest: it is written once the last frame is in (the capture is {})",
             r.id,
             r.state.as_str()
-        )));
+        );
+        return Err(match r.state {
+            JobState::Queued | JobState::Running => ApiError::coded("job_not_done", message),
+            _ => ApiError::not_found(message),
+        });
     }
     send_file(path, "application/json", &headers).await
 }
