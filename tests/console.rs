@@ -596,7 +596,7 @@ fn a_scan_mosaic_is_served_as_deep_zoom_tiles_equal_to_its_ome_tiff() {
 }
 
 #[test]
-fn a_capture_without_thickness_answers_404_for_its_map() {
+fn a_capture_without_thickness_answers_404_for_its_map_and_serves_its_manifest() {
     let tmp = tempfile::tempdir().unwrap();
     let served = served(tmp.path(), &[]);
     let id = served.start_capture(r#"{"pitches": [4, 8], "solve": {"depths": [5, 15]}}"#);
@@ -607,6 +607,24 @@ fn a_capture_without_thickness_answers_404_for_its_map() {
         serde_json::json!([]),
         "{status}"
     );
+    // Its manifest, as written.
+    let link = status["links"]["manifest"]
+        .as_str()
+        .expect("a manifest link");
+    let (code, manifest) = served.get(link);
+    assert_eq!(code, 200);
+    assert_eq!(
+        manifest,
+        std::fs::read(
+            served
+                .data_dir
+                .join("captures")
+                .join(&id)
+                .join("manifest.json")
+        )
+        .unwrap()
+    );
+    assert_eq!(json(&manifest)["format"], "lamina.capture/2");
     let (code, body) = served.get(&format!("/api/v1/captures/{id}/thickness.png"));
     let body = json(&body);
     assert_eq!((code, body["error"].clone()), (404, "not_found".into()));
