@@ -654,20 +654,29 @@ function capturePage({ main }) {
       showError(err, e.message);
       return;
     }
-    submit.disabled = true;
-    try {
-      const created = await api('/api/v1/captures', { method: 'POST', body });
-      location.hash = `#/jobs/${enc(created.id)}`;
-    } catch (e) {
-      showError(err, e);
-    } finally {
-      submit.disabled = false;
-    }
+    await create(submit, err, '/api/v1/captures', body, '#/jobs/');
   });
   main.append(el('h1', { text: 'New capture' }), form);
 }
 
 // ---------------------------------------------------------------- rig
+
+/**
+ * POSTs a form's `body` to `route` (a capture or a scan), then goes to the
+ * new job's page at `page<id>`; the API's error is shown in `err`. The submit
+ * button is disabled meanwhile.
+ */
+async function create(submit, err, route, body, page) {
+  submit.disabled = true;
+  try {
+    const created = await api(route, { method: 'POST', body });
+    location.hash = `${page}${enc(created.id)}`;
+  } catch (e) {
+    showError(err, e);
+  } finally {
+    submit.disabled = false;
+  }
+}
 
 /** #/rig: devices, calibrations, the live preview and the projector's test patterns. */
 function rigPage({ scope, main, onReconnect }) {
@@ -1286,15 +1295,7 @@ function scansPage({ scope, main, onReconnect }) {
       showError(err, e.message);
       return;
     }
-    submit.disabled = true;
-    try {
-      const created = await api('/api/v1/scans', { method: 'POST', body });
-      location.hash = `#/scans/${enc(created.id)}`;
-    } catch (e) {
-      showError(err, e);
-    } finally {
-      submit.disabled = false;
-    }
+    await create(submit, err, '/api/v1/scans', body, '#/scans/');
   });
   main.append(el('h1', { text: 'Scans' }), el('div', { class: 'columns' },
     el('section', { 'aria-labelledby': 'h-scanlist' }, el('h2', { id: 'h-scanlist', text: 'Scans' }), listBox), form));

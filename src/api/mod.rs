@@ -1150,6 +1150,27 @@ async fn get_thickness_png(
     send_thickness(&d, &r, "thickness.png", "image/png", &headers).await
 }
 
+/// A thickness file of a done capture, or 404 saying how to get one.
+async fn send_thickness(
+    d: &Daemon,
+    r: &JobRecord,
+    file: &str,
+    content_type: &'static str,
+    headers: &axum::http::HeaderMap,
+) -> Result<Response, ApiError> {
+    let path = d.store.capture_dir(&r.id).join("results").join(file);
+    if r.state == JobState::Done
+        && deleted(d, r).is_none()
+        && !tokio::fs::try_exists(&path).await.unwrap_or(false)
+    {
+        return Err(ApiError::not_found(format!(
+            "capture {} has no thickness map: its solve did not ask for one (\"solve\": {{\"thickness\": true}})",
+            r.id
+        )));
+    }
+    send_result(d, r, file, content_type, headers).await
+}
+
 /// The relative thickness map as a 32-bit float TIFF (exact values), when
 /// the capture's solve asked for it.
 #[utoipa::path(get, path = "/api/v1/captures/{id}/thickness.tiff",
@@ -1165,25 +1186,6 @@ async fn get_thickness_tiff(
 ) -> Result<Response, ApiError> {
     let r = load(&d, &id).await?;
     send_thickness(&d, &r, "thickness.tiff", "image/tiff", &headers).await
-}
-
-/// A thickness file of a done capture, or 404 saying how to get one.
-async fn send_thickness(
-    d: &Daemon,
-    r: &JobRecord,
-    file: &str,
-    content_type: &'static str,
-    headers: &axum::http::HeaderMap,
-) -> Result<Response, ApiError> {
-    require_done(d, r, &format!("its {file} exists"))?;
-    let path = d.store.capture_dir(&r.id).join("results").join(file);
-    if !tokio::fs::try_exists(&path).await.unwrap_or(false) {
-        return Err(ApiError::not_found(format!(
-            "capture {} has no thickness map: its solve did not ask for one (\"solve\": {{\"thickness\": true}})",
-            r.id
-        )));
-    }
-    send_file(path, content_type, headers).await
 }
 
 /// Every slice of a capture in one OME-TIFF stack (`slices.ome.tiff`):
