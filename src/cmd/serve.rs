@@ -140,6 +140,10 @@ pub fn run(args: Args) -> Result<()> {
             env!("CARGO_PKG_VERSION")
         )?;
         writeln!(out, "  {rig_desc}")?;
+        writeln!(
+            out,
+            "  console http://{local}/ (in a browser; sign in with the token)"
+        )?;
         writeln!(out, "  data dir {}", data_dir.display())?;
         if let Some(f) = &token_file {
             writeln!(
