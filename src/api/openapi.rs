@@ -12,7 +12,9 @@
 //! - `application/octet-stream` beside every image answer, for clients
 //!   that hand over bytes for that type only;
 //! - bearer security on the reads too when `[server] auth_reads` is set, so
-//!   the served document says what this daemon asks for;
+//!   the served document says what this daemon asks for, and the console's
+//!   session cookie as the alternative wherever the token is asked for
+//!   (with `403` on the writes, for a foreign `Origin`);
 //! - every code of [`super::error::ERROR_CODES`] as the enum of `ErrorBody.error`.
 
 use serde_json::{Value, json};
@@ -360,8 +362,9 @@ pub fn constrain_requests(doc: &mut Value, limits: RequestLimits) {
             ),
         ],
     );
-    // An internally tagged request enum (`deny_unknown_fields`): utoipa
-    // closes a struct's schema but not its variants'.
+    // A test pattern is an internally tagged enum in the document, read
+    // through a closed struct (`rig::TestPatternBody`, unknown fields
+    // refused): utoipa closes a struct's schema but not an enum variant's.
     if let Some(variants) = schemas
         .get_mut("TestPattern")
         .and_then(|s| s.get_mut("oneOf"))
