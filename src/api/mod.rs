@@ -1103,8 +1103,8 @@ async fn get_slice(
 #[utoipa::path(get, path = "/api/v1/captures/{id}/manifest",
     params(("id" = String, Path, pattern = "^[a-z0-9-]{1,64}$", description = "capture id")),
     responses((status = 200, description = "the manifest", content_type = "application/json", body = Object),
-              (status = 404, description = "no such capture, or one that ended before its last frame", body = ErrorBody),
-              (status = 409, description = "`job_not_done`: the capture is queued or taking its frames", body = ErrorBody),
+              (status = 404, description = "no such capture", body = ErrorBody),
+              (status = 409, description = "`job_not_done`: the capture is queued or taking its frames, or ended before its last frame", body = ErrorBody),
               (status = 410, description = "`capture_deleted`", body = ErrorBody)))]
 async fn get_manifest(
     State(d): State<Arc<Daemon>>,
@@ -1125,10 +1125,9 @@ async fn get_manifest(
             r.id,
             r.state.as_str()
         );
-        return Err(match r.state {
-            JobState::Queued | JobState::Running => ApiError::coded("job_not_done", message),
-            _ => ApiError::not_found(message),
-        });
+        // Not yet, or never (a capture cancelled or failed before its last
+        // frame): the capture exists, its manifest does not.
+        return Err(ApiError::coded("job_not_done", message));
     }
     send_file(path, "application/json", &headers).await
 }
