@@ -155,7 +155,20 @@ fn a_scan_killed_mid_tile_resumes_and_takes_every_tile_once() {
     let tmp = tempfile::tempdir().unwrap();
     let cache = tmp.path().join("cache");
     let data = tmp.path().join("data");
-    let mut served = Served::start(&cache, &data, &[]);
+    // The built-in painting with a slow readout (54 frames take ~10 s), so
+    // the kill lands among tile 1's frames however late the event that
+    // triggers it is read on a loaded machine.
+    let scene = tmp.path().join("painting.toml");
+    std::fs::write(
+        &scene,
+        format!(
+            "{}\n[timing]\nreadout_us = 160000\n",
+            include_str!("../mock-hw/scenes/painting.toml")
+        ),
+    )
+    .unwrap();
+    let scene_arg = ["--mock-scene", scene.to_str().unwrap()];
+    let mut served = Served::start(&cache, &data, &scene_arg);
     let (got, created) = served.post_raw(
         "/api/v1/scans",
         r#"{"region_mm": {"x": [2, 26], "y": [3, 12.6]}, "solve": {"depths": [5, 15]}}"#,
@@ -172,11 +185,17 @@ fn a_scan_killed_mid_tile_resumes_and_takes_every_tile_once() {
     served.child.wait().unwrap();
     drop(served);
 
-    let served = Served::start(&cache, &data, &[]);
+    let served = Served::start(&cache, &data, &scene_arg);
     let status = served.get_json(&format!("/api/v1/scans/{id}"));
     assert_eq!(status["state"], "interrupted", "{status}");
     let before: Value = served.get_json(&format!("/api/v1/scans/{id}/tiles"));
-    assert_eq!(before[0]["state"], "captured", "{before}");
+    // Tile 0 is captured; its solve may or may not have finished by the
+    // kill (one cut short is solved again from its frames: `scan_grbl`
+    // kills during a solve on purpose).
+    assert!(
+        ["captured", "solved"].contains(&before[0]["state"].as_str().unwrap_or("")),
+        "{before}"
+    );
     assert_eq!(before[1]["state"], "capturing", "{before}");
     assert_eq!(before[2]["state"], "pending", "{before}");
     let killed_capture = before[1]["capture_id"].as_str().unwrap().to_string();

@@ -601,9 +601,20 @@ pub(super) fn run(
     );
     // Tiles an earlier run left under way are taken again; a captured
     // tile whose solve was cut short is solved again from its frames.
-    for tile in daemon.store.scan_tiles(id).map_err(store_stop)? {
+    for mut tile in daemon.store.scan_tiles(id).map_err(store_stop)? {
         if matches!(tile.state, TileState::Moving | TileState::Capturing) {
-            step(daemon, id, &tile, TileState::Pending, TileChange::default())?;
+            // A capture whose frames all reached disk before the crash
+            // (it came between the capture's end and the journal's step)
+            // keeps the tile captured: it is solved, never taken again.
+            let capture = match tile.capture_id.as_ref() {
+                Some(c) => daemon.store.get(c).map_err(store_stop)?.map(|r| {
+                    let complete = daemon.store.capture_is_complete(c);
+                    (r.state, complete)
+                }),
+                None => None,
+            };
+            let to = resumed_tile_state(tile.state, capture);
+            tile = step(daemon, id, &tile, to, TileChange::default())?;
         }
         if tile.state != TileState::Captured {
             continue;
@@ -893,9 +904,54 @@ pub(super) fn run(
     }))
 }
 
+/// Where a resumed run puts a tile an earlier run left `moving` or
+/// `capturing`, given its capture's state and whether that capture's
+/// frames are complete on disk (its manifest written): `captured` when the
+/// frames are all there and the capture did not fail, so the tile is only
+/// solved (again); `pending` (a new attempt) otherwise.
+fn resumed_tile_state(tile: TileState, capture: Option<(JobState, bool)>) -> TileState {
+    match (tile, capture) {
+        (
+            TileState::Capturing,
+            Some((JobState::Solving | JobState::Done | JobState::Interrupted, true)),
+        ) => TileState::Captured,
+        _ => TileState::Pending,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_tile_whose_frames_are_all_on_disk_is_not_taken_again() {
+        use JobState as J;
+        use TileState as T;
+        // Killed after its last frame: solved from disk.
+        for state in [J::Done, J::Interrupted, J::Solving] {
+            assert_eq!(
+                resumed_tile_state(T::Capturing, Some((state, true))),
+                T::Captured
+            );
+        }
+        // Killed during its frames (no manifest), failed, cancelled, or
+        // never created: a new attempt.
+        for capture in [
+            Some((J::Interrupted, false)),
+            Some((J::Running, false)),
+            Some((J::Failed, true)),
+            Some((J::Cancelled, true)),
+            Some((J::Queued, false)),
+            None,
+        ] {
+            assert_eq!(resumed_tile_state(T::Capturing, capture), T::Pending);
+        }
+        // A tile left moving has no frames of this attempt.
+        assert_eq!(
+            resumed_tile_state(T::Moving, Some((J::Done, true))),
+            T::Pending
+        );
+    }
 
     #[test]
     fn sample_tiles_spread_from_the_first_to_the_last() {
