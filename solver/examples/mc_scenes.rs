@@ -8,16 +8,21 @@
 //! Prints per scene the depths found, ZNCC of the slices nearest to T = 5 and
 //! 15 with their truths, and the crosstalk (ZNCC of a slice with the *other*
 //! layer's truth). `--analytic` renders the same scenes with the solver's own
-//! PSF instead, as the baseline.
+//! PSF instead, as the baseline. `--fit` fits the medium to each capture
+//! (`MediumChoice::Fit`, issue 22) before the automatic selection, and solves
+//! the given depths with the fitted medium (as a scan reuses it); the fitted
+//! depths are in the family's own units, so the slices are then matched to
+//! the layers by order (shallowest = top, deepest = bottom) rather than by
+//! their nearness to T = 5 and 15.
 //!
-//! `cargo run --release -p lamina-solver --example mc_scenes -- [SIZE] [G] [--analytic]`
+//! `cargo run --release -p lamina-solver --example mc_scenes -- [SIZE] [G] [--analytic] [--fit]`
 use lamina_montecarlo::render::{LayeredScene, SceneLayer};
 use lamina_montecarlo::textures::NaturalTexture;
 use lamina_montecarlo::{KernelShape, PixelKernel, SlabMedium, SlabRun, monte_carlo_psf};
 use lamina_solver::Medium;
 use lamina_solver::metrics::zncc;
 use lamina_solver::pattern::{PhaseScheme, default_pitches};
-use lamina_solver::pipeline::{DepthChoice, Pipeline, SolveOptions, SolveOutput};
+use lamina_solver::pipeline::{DepthChoice, MediumChoice, Pipeline, SolveOptions, SolveOutput};
 use lamina_solver::plane::Plane;
 use lamina_solver::psf::depth_psf;
 use lamina_solver::ratio::NoStore;
@@ -34,12 +39,15 @@ const SCENES: [(NaturalTexture, NaturalTexture); 4] = [
 fn solve(
     frames: &[(lamina_solver::pattern::CheckerPattern, Plane)],
     depths: DepthChoice,
+    medium: Medium,
+    medium_choice: MediumChoice,
 ) -> SolveOutput {
     let opts = SolveOptions {
         depths,
+        medium: medium_choice,
         ..SolveOptions::default()
     };
-    let mut p = Pipeline::new(Medium::new(0.9, 4.0), opts).expect("pipeline");
+    let mut p = Pipeline::new(medium, opts).expect("pipeline");
     for (pat, f) in frames {
         p.push(*pat, f.clone()).expect("frame");
     }
@@ -47,17 +55,23 @@ fn solve(
 }
 
 /// ZNCC of the slice nearest to each true depth with each truth: `[i][j]` =
-/// slice nearest to layer i against truth j.
-fn scores(out: &SolveOutput, truths: &[Plane]) -> [[f64; 2]; 2] {
+/// slice nearest to layer i against truth j; `by_order`: the shallowest and
+/// the deepest slice instead.
+fn scores(out: &SolveOutput, truths: &[Plane], by_order: bool) -> [[f64; 2]; 2] {
     let mut s = [[0.0; 2]; 2];
     for (i, &t) in DEPTHS.iter().enumerate() {
-        let k = (0..out.depths.len())
+        let by_nearness = (0..out.depths.len())
             .min_by(|&a, &b| {
                 (out.depths[a] - t)
                     .abs()
                     .total_cmp(&(out.depths[b] - t).abs())
             })
             .expect("a slice");
+        let k = match (by_order, i) {
+            (true, 0) => 0,
+            (true, _) => out.depths.len() - 1,
+            (false, _) => by_nearness,
+        };
         for (j, truth) in truths.iter().enumerate() {
             s[i][j] = zncc(&out.slices[k], truth);
         }
@@ -68,6 +82,7 @@ fn scores(out: &SolveOutput, truths: &[Plane]) -> [[f64; 2]; 2] {
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let analytic = args.iter().any(|a| a == "--analytic");
+    let fit = args.iter().any(|a| a == "--fit");
     let nums: Vec<f64> = args.iter().filter_map(|a| a.parse().ok()).collect();
     let size = nums.first().copied().unwrap_or(128.0) as usize;
     let g = nums.get(1).copied().unwrap_or(0.9);
@@ -91,7 +106,7 @@ fn main() {
         })
         .collect();
     println!(
-        "{} PSFs{} (FWHM {:.2} / {:.2} px at T = 5 / 15, {:.1} s), {size}², 54 frames, noise 0.002, solved with σ = 4, q = 0.9",
+        "{} PSFs{} (FWHM {:.2} / {:.2} px at T = 5 / 15, {:.1} s), {size}², 54 frames, noise 0.002, solved with {}",
         if analytic {
             "analytic (Eq. 4-5, σ = 4, q = 0.9)"
         } else {
@@ -104,12 +119,21 @@ fn main() {
         },
         kernels[0].fwhm_px(),
         kernels[1].fwhm_px(),
-        started.elapsed().as_secs_f64()
+        started.elapsed().as_secs_f64(),
+        if fit {
+            "the medium fitted to each capture (given: σ = 4, q = 0.9); given depths solved with the fitted medium"
+        } else {
+            "σ = 4, q = 0.9"
+        }
     );
     println!(
-        "| scene (top / bottom) | given: top | given: bottom | given: crosstalk t→b / b→t | auto depths | auto: top | auto: bottom | auto: crosstalk t→b / b→t | ill-fitted | s |"
+        "| scene (top / bottom) | given: top | given: bottom | given: crosstalk t→b / b→t | auto depths | auto: top | auto: bottom | auto: crosstalk t→b / b→t | ill-fitted | s |{}",
+        if fit { " fitted medium | fit s |" } else { "" }
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|");
+    println!(
+        "|---|---|---|---|---|---|---|---|---|---|{}",
+        if fit { "---|---|" } else { "" }
+    );
     let plan = PhaseScheme::Diagonal3.plan(&default_pitches());
     let margin = LayeredScene::margin_for(32);
     let domain = size + 2 * margin;
@@ -138,9 +162,53 @@ fn main() {
         )
         .expect("noise");
         let frames: Vec<_> = plan.iter().copied().zip(rendered).collect();
-        let given = solve(&frames, DepthChoice::Given(DEPTHS.to_vec()));
-        let auto = solve(&frames, DepthChoice::Auto);
-        let (sg, sa) = (scores(&given, &truths), scores(&auto, &truths));
+        let operator_medium = Medium::new(0.9, 4.0);
+        let (given, auto) = if fit {
+            let auto = solve(
+                &frames,
+                DepthChoice::Auto,
+                operator_medium,
+                MediumChoice::Fit(Default::default()),
+            );
+            // The fitted medium reused, as a scan does.
+            let given = solve(
+                &frames,
+                DepthChoice::Given(DEPTHS.to_vec()),
+                auto.medium,
+                MediumChoice::Given,
+            );
+            (given, auto)
+        } else {
+            (
+                solve(
+                    &frames,
+                    DepthChoice::Given(DEPTHS.to_vec()),
+                    operator_medium,
+                    MediumChoice::Given,
+                ),
+                solve(
+                    &frames,
+                    DepthChoice::Auto,
+                    operator_medium,
+                    MediumChoice::Given,
+                ),
+            )
+        };
+        let (sg, sa) = (
+            scores(&given, &truths, false),
+            scores(&auto, &truths, fit && auto.depths.len() >= 2),
+        );
+        let fitted = auto
+            .medium_fit
+            .as_ref()
+            .map(|f| {
+                format!(
+                    " {} | {:.1} |",
+                    serde_json::to_string(&f.medium.psf_family).unwrap_or_default(),
+                    f.seconds
+                )
+            })
+            .unwrap_or_default();
         let depths: Vec<String> = auto.depths.iter().map(|t| format!("{t:.2}")).collect();
         let ill = auto
             .diagnostics
@@ -148,7 +216,7 @@ fn main() {
             .map(|v| v.to_string())
             .unwrap_or_else(|| "-".into());
         println!(
-            "| {} / {} | {:.3} | {:.3} | {:.3} / {:.3} | {} | {:.3} | {:.3} | {:.3} / {:.3} | {ill} | {:.0} |",
+            "| {} / {} | {:.3} | {:.3} | {:.3} / {:.3} | {} | {:.3} | {:.3} | {:.3} / {:.3} | {ill} | {:.0} |{fitted}",
             top.name(),
             bottom.name(),
             sg[0][0],

@@ -8,7 +8,8 @@
 //!
 //! | module | paper | what it owns |
 //! |---|---|---|
-//! | [`psf`] | Eq. 4–5 | the RTE series and the depth-dependent PSF `h_T`, with a kernel cache |
+//! | [`psf`] | Eq. 4–5 | the RTE series and the depth-dependent PSF `h_T`, with a kernel cache; a core-tail PSF family for media that are not Eq. 4 |
+//! | [`medium_fit`] | beyond (Eq. 19) | the medium's PSF family and parameters fitted from the capture by the depth search's misfit |
 //! | [`pattern`] | §5 | checker patterns, their shifts and the phase schemes |
 //! | [`forward`] | Eq. 18–19 | the image-formation model, FFT convolutions with mirror padding |
 //! | [`separate`] | Eq. 6 | streaming direct/global separation per pitch |
@@ -29,6 +30,7 @@ pub mod experiments;
 pub mod fft;
 pub mod forward;
 pub mod lasso;
+pub mod medium_fit;
 pub mod metrics;
 pub mod model;
 pub mod pattern;
@@ -45,4 +47,4 @@ pub mod thickness;
 
 pub use error::{Result, SolverError};
 pub use plane::Plane;
-pub use psf::{Medium, PsfNormalization};
+pub use psf::{CoreTailPsf, Medium, PsfFamily, PsfNormalization};

@@ -2,7 +2,9 @@
 //! frames arrive; `finish` builds the ratio matrix (Eq. 14), selects the
 //! informative depths (Eq. 15–16, or the model-based search), recovers the slices
 //! (Eq. 17, optionally refined by the model-based inversion of Eq. 19) and the
-//! relative thickness map.
+//! relative thickness map. Asked to ([`MediumChoice::Fit`]), it first fits the
+//! medium's PSF family to the capture ([`crate::medium_fit`]) and solves with
+//! the fitted medium.
 //!
 //! The daemon and `lamina solve` both drive this type, so a capture solves the
 //! same way whether it streams off a rig or is read from disk.
@@ -14,6 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, SolverError};
 use crate::lasso::{DEFAULT_RELATIVE_LAMBDA, NonNegativeLasso, PixelSupports, solve_image};
+use crate::medium_fit::{FitInput, MediumFit, MediumFitOptions, fit_medium};
 use crate::model::{ModelOptions, invert};
 use crate::pattern::CheckerPattern;
 use crate::plane::Plane;
@@ -77,9 +80,25 @@ pub enum Method {
     Model,
 }
 
+/// Which medium a solve uses.
+#[derive(Clone, Debug, PartialEq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MediumChoice {
+    /// The medium the pipeline was made with (default). A scan reuses a
+    /// fitted medium so: the [`SolveOutput::medium`] of a fit, given.
+    #[default]
+    Given,
+    /// Fitted from the capture before the depths are selected (see
+    /// [`crate::medium_fit`]); the given medium supplies `σ` and the kernel
+    /// sampling, and is one of the trials.
+    Fit(MediumFitOptions),
+}
+
 /// What a solve does.
 #[derive(Clone, Debug)]
 pub struct SolveOptions {
+    /// The medium: as given, or fitted from the capture.
+    pub medium: MediumChoice,
     /// Candidate depths for selection (default `T = 1.01 … 20.01` step 0.05).
     pub candidates: Vec<f64>,
     /// Depths: automatic or given.
@@ -152,6 +171,7 @@ fn widened_candidates(candidates: &[f64], edge_depths: &[f64], max_t: f64) -> Op
 impl Default for SolveOptions {
     fn default() -> Self {
         Self {
+            medium: MediumChoice::Given,
             candidates: default_candidates(),
             depths: DepthChoice::Auto,
             select: SelectMethod::default(),
@@ -207,6 +227,10 @@ pub struct SolveOutput {
     pub separations: Vec<Separation>,
     /// Diagnostics (timings, residuals, counts) as JSON.
     pub diagnostics: serde_json::Value,
+    /// The medium the slices were solved with: the given one, or the fitted.
+    pub medium: Medium,
+    /// The medium fit with its trials, when [`MediumChoice::Fit`].
+    pub medium_fit: Option<MediumFit>,
 }
 
 /// One capture's solve, fed frame by frame.
@@ -236,7 +260,8 @@ impl Pipeline {
             return Err(SolverError::InvalidParameter("empty candidate grid".into()));
         }
         let keep_frames = opts.method == Method::Model
-            || (opts.depths.selects() && opts.select == SelectMethod::Model);
+            || (opts.depths.selects() && opts.select == SelectMethod::Model)
+            || matches!(opts.medium, MediumChoice::Fit(_));
         Ok(Self {
             medium,
             opts,
@@ -295,6 +320,38 @@ impl Pipeline {
                 Ok(())
             }
         };
+
+        // The medium: as given, or fitted to this capture.
+        let mut medium_fit = None;
+        let medium = match &opts.medium {
+            MediumChoice::Given => medium,
+            MediumChoice::Fit(fit_opts) => {
+                let started = Instant::now();
+                let fit = fit_medium(
+                    FitInput {
+                        frames: &frames,
+                        direct: &direct,
+                        pitches: &pitches,
+                    },
+                    &medium,
+                    fit_opts,
+                    cancel,
+                    &|done, total| progress(Stage::Select, done, total),
+                )?;
+                diag.insert(
+                    "medium_fit_seconds".into(),
+                    started.elapsed().as_secs_f64().into(),
+                );
+                diag.insert(
+                    "medium_fit_misfit".into(),
+                    serde_json::to_value(fit.misfit).unwrap_or_default(),
+                );
+                let fitted = fit.medium;
+                medium_fit = Some(fit);
+                fitted
+            }
+        };
+        check()?;
 
         // Which candidate grid the ratio matrix needs.
         let needs_lasso = opts.thickness_patch.is_some()
@@ -542,6 +599,8 @@ impl Pipeline {
             thickness,
             separations,
             diagnostics: serde_json::Value::Object(diag),
+            medium,
+            medium_fit,
         })
     }
 }

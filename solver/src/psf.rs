@@ -21,6 +21,15 @@
 //!
 //! Kernels are point-sampled at pixel centres on a disc of radius
 //! `psf_radius_px` and normalised to unit sum (or not), and cached process-wide.
+//!
+//! **Beyond Eq. 4 (issue 22).** Real media are not the analytic model: a Monte
+//! Carlo slab of Henyey–Greenstein scatterers gives PSFs much sharper than
+//! Eq. 5 with no `1/r²` tail. [`Medium::psf_family`] selects the radial profile:
+//! [`PsfFamily::Rte`] (Eq. 4–5, the default) or [`PsfFamily::CoreTail`], a
+//! few-parameter profile of forward scattering (see [`CoreTailPsf`]) whose
+//! parameters are fitted from the capture by [`crate::medium_fit`]. Every
+//! consumer samples kernels through [`depth_psf`], so the forward model, the
+//! ratio matrix, the selection and the inversion all follow the family.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex, OnceLock};
@@ -65,6 +74,150 @@ pub struct Medium {
     /// Kernel scaling. Default unit sum.
     #[serde(default)]
     pub psf_normalization: PsfNormalization,
+    /// The radial profile of the depth PSFs. Default (and left out of the JSON
+    /// when it is the default) Eq. 4–5, so manifests and cache keys written
+    /// before it existed read and hash the same.
+    #[serde(default, skip_serializing_if = "PsfFamily::is_rte")]
+    pub psf_family: PsfFamily,
+}
+
+/// The radial profile a [`Medium`]'s depth PSFs follow.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, Default)]
+#[cfg_attr(feature = "schemars", derive(schemars::JsonSchema))]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum PsfFamily {
+    /// Eq. 4–5 with the medium's `q` and `σ` (the paper's model).
+    #[default]
+    Rte,
+    /// A Gaussian core with an exponential tail whose width grows with depth as
+    /// a power law (see [`CoreTailPsf`]); `q` is not used.
+    CoreTail(CoreTailPsf),
+}
+
+impl PsfFamily {
+    /// Whether this is the default Eq. 4–5 family.
+    pub fn is_rte(&self) -> bool {
+        matches!(self, Self::Rte)
+    }
+
+    /// Bits that identify the family's parameters, for kernel caches.
+    pub fn cache_bits(&self) -> [u64; 5] {
+        match self {
+            Self::Rte => [0; 5],
+            Self::CoreTail(c) => [
+                1,
+                c.core_px.to_bits(),
+                c.growth.to_bits(),
+                c.tail_weight.to_bits(),
+                c.tail_ratio.to_bits(),
+            ],
+        }
+    }
+}
+
+/// A radial PSF of forward scattering with few parameters, for media that do
+/// not follow Eq. 4 (issue 22: Monte Carlo slabs of Henyey–Greenstein
+/// scatterers). A layer at optical depth `T` lies `d = T/σ` px deep; of the
+/// light reaching it the share `e^{−T}` is unscattered (a delta at the centre)
+/// and the rest spreads with the radial density
+///
+/// `p(r) = (1 − w) · exp(−r²/2s²) / (2π s²) + w · exp(−r/ℓ) / (2π ℓ²)`,
+/// `s = core_px · d^growth`, `ℓ = tail_ratio · s`, `w = tail_weight`,
+///
+/// integrated over each pixel (the Gaussian exactly, the tail on a 5 × 5
+/// sub-grid). Its FWHM grows with depth as `d^growth`, unlike Eq. 5 whose
+/// shape is fixed by `q`; the tail is exponential, not `1/r²`.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "schemars", derive(schemars::JsonSchema))]
+pub struct CoreTailPsf {
+    /// Standard deviation `s` [px] of the Gaussian core at `d = 1` px.
+    pub core_px: f64,
+    /// Exponent of the core's growth with depth, `s ∝ d^growth`.
+    pub growth: f64,
+    /// Share `w` of the scattered light in the exponential tail, in `[0, 1)`.
+    pub tail_weight: f64,
+    /// Decay length of the tail in units of the core's `s`, `ℓ = tail_ratio · s`.
+    pub tail_ratio: f64,
+}
+
+impl CoreTailPsf {
+    /// Smallest core width [px]: narrower cores are all in the centre pixel.
+    pub const MIN_CORE_PX: f64 = 0.05;
+
+    /// The core's standard deviation [px] at `d` px deep.
+    pub fn core_width_px(&self, depth_px: f64) -> f64 {
+        (self.core_px * depth_px.max(1e-6).powf(self.growth)).max(Self::MIN_CORE_PX)
+    }
+
+    /// Fails with a clear message when a parameter is out of its domain.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |what: &str, v: f64, domain: &str| {
+            Err(SolverError::InvalidParameter(format!(
+                "psf_family.{what} = {v} must be {domain}"
+            )))
+        };
+        if !(self.core_px.is_finite() && self.core_px > 0.0) {
+            return bad("core_px", self.core_px, "a positive number");
+        }
+        if !(self.growth.is_finite() && (0.0..=3.0).contains(&self.growth)) {
+            return bad("growth", self.growth, "in [0, 3]");
+        }
+        if !(self.tail_weight >= 0.0 && self.tail_weight < 1.0) {
+            return bad("tail_weight", self.tail_weight, "in [0, 1)");
+        }
+        if !(self.tail_ratio.is_finite() && self.tail_ratio >= 1.0) {
+            return bad("tail_ratio", self.tail_ratio, "a number >= 1");
+        }
+        Ok(())
+    }
+
+    /// The scattered light's radial density `p(r)` [1/px²] at `d` px deep.
+    pub fn scattered_density(&self, depth_px: f64, r_px: f64) -> f64 {
+        let s = self.core_width_px(depth_px);
+        let l = self.tail_ratio * s;
+        let w = self.tail_weight;
+        let tau = std::f64::consts::TAU;
+        (1.0 - w) * (-(r_px * r_px) / (2.0 * s * s)).exp() / (tau * s * s)
+            + w * (-r_px / l).exp() / (tau * l * l)
+    }
+
+    /// Light of a layer at optical depth `depth_t` in the pixel `(dx, dy)`.
+    fn pixel_value(&self, depth_t: f64, sigma_per_px: f64, dx: i64, dy: i64) -> f64 {
+        let d = depth_t / sigma_per_px;
+        let s = self.core_width_px(d);
+        let l = self.tail_ratio * s;
+        let w = self.tail_weight;
+        let unscattered = (-depth_t).exp();
+        // The Gaussian's mass over the pixel is separable.
+        let gauss_1d = |c: i64| {
+            let k = 1.0 / (s * std::f64::consts::SQRT_2);
+            0.5 * (erf((c as f64 + 0.5) * k) - erf((c as f64 - 0.5) * k))
+        };
+        let core = gauss_1d(dx) * gauss_1d(dy);
+        const SUB: usize = 5;
+        let mut tail = 0.0;
+        for i in 0..SUB {
+            for j in 0..SUB {
+                let x = dx as f64 - 0.5 + (i as f64 + 0.5) / SUB as f64;
+                let y = dy as f64 - 0.5 + (j as f64 + 0.5) / SUB as f64;
+                tail += (-(x * x + y * y).sqrt() / l).exp();
+            }
+        }
+        tail /= (SUB * SUB) as f64 * std::f64::consts::TAU * l * l;
+        let centre = if dx == 0 && dy == 0 { unscattered } else { 0.0 };
+        centre + (1.0 - unscattered) * ((1.0 - w) * core + w * tail)
+    }
+}
+
+/// The error function (Abramowitz & Stegun 7.1.26, |error| < 1.5e-7).
+fn erf(x: f64) -> f64 {
+    let t = 1.0 / (1.0 + 0.327_591_1 * x.abs());
+    let poly = t
+        * (0.254_829_592
+            + t * (-0.284_496_736
+                + t * (1.421_413_741 + t * (-1.453_152_027 + t * 1.061_405_429))));
+    let y = 1.0 - poly * (-x * x).exp();
+    if x >= 0.0 { y } else { -y }
 }
 
 fn default_q() -> f64 {
@@ -84,6 +237,7 @@ impl Default for Medium {
             sigma_per_px: default_sigma(),
             psf_radius_px: default_radius(),
             psf_normalization: PsfNormalization::UnitSum,
+            psf_family: PsfFamily::Rte,
         }
     }
 }
@@ -118,7 +272,27 @@ impl Medium {
                 self.psf_radius_px
             )));
         }
+        if let PsfFamily::CoreTail(c) = &self.psf_family {
+            c.validate()?;
+        }
         Ok(())
+    }
+
+    /// This medium with its PSFs of `family`.
+    pub fn with_family(self, family: PsfFamily) -> Self {
+        Self {
+            psf_family: family,
+            ..self
+        }
+    }
+
+    /// Optical depths below which this medium's PSF is undefined: Eq. 4 needs
+    /// `T > 1`; the core-tail profile any `T > 0`.
+    pub fn min_depth_t(&self) -> f64 {
+        match self.psf_family {
+            PsfFamily::Rte => 1.0,
+            PsfFamily::CoreTail(_) => 0.0,
+        }
     }
 }
 
@@ -209,7 +383,14 @@ pub fn rte_intensity(t: f64, mu: f64, q: f64) -> Result<f64> {
 }
 
 /// Eq. 5, unsampled: `h_T(r)` at lateral distance `r` px (no normalisation).
+/// For the core-tail family, the scattered light's density `p(r)`.
 pub fn psf_value(depth_t: f64, r_px: f64, medium: &Medium) -> Result<f64> {
+    if let PsfFamily::CoreTail(c) = &medium.psf_family {
+        if !(depth_t > 0.0) {
+            return Err(SolverError::DepthTooShallow(depth_t));
+        }
+        return Ok(c.scattered_density(depth_t / medium.sigma_per_px, r_px));
+    }
     let sigma = medium.sigma_per_px;
     let d = depth_t / sigma;
     let dist = (r_px * r_px + d * d).sqrt();
@@ -269,10 +450,11 @@ impl Kernel {
     }
 }
 
-/// Sample Eq. 5 for a layer at optical depth `depth_t` (uncached).
+/// Sample the PSF of a layer at optical depth `depth_t` (uncached): Eq. 5
+/// point-sampled, or the core-tail profile integrated over pixels.
 pub fn sample_psf(depth_t: f64, medium: &Medium) -> Result<Kernel> {
     medium.validate()?;
-    if !(depth_t > 1.0) {
+    if !(depth_t > medium.min_depth_t()) || !depth_t.is_finite() {
         return Err(SolverError::DepthTooShallow(depth_t));
     }
     let r = medium.psf_radius_px as i64;
@@ -286,6 +468,8 @@ pub fn sample_psf(depth_t: f64, medium: &Medium) -> Result<Kernel> {
                     let rr = (dx * dx + dy * dy) as f64;
                     if rr > r2 {
                         Ok(0.0)
+                    } else if let PsfFamily::CoreTail(c) = &medium.psf_family {
+                        Ok(c.pixel_value(depth_t, medium.sigma_per_px, dx, dy))
                     } else {
                         psf_value(depth_t, rr.sqrt(), medium)
                     }
@@ -312,6 +496,7 @@ struct KernelKey {
     sigma_bits: u64,
     radius: usize,
     normalization: PsfNormalization,
+    family: [u64; 5],
 }
 
 fn cache() -> &'static Mutex<HashMap<KernelKey, Arc<Kernel>>> {
@@ -319,7 +504,8 @@ fn cache() -> &'static Mutex<HashMap<KernelKey, Arc<Kernel>>> {
     CACHE.get_or_init(|| Mutex::new(HashMap::new()))
 }
 
-/// Eq. 5 sampled, from the process-wide kernel cache.
+/// The medium's PSF sampled ([`sample_psf`]), from the process-wide kernel
+/// cache (keyed by every parameter of the medium, its family's included).
 pub fn depth_psf(depth_t: f64, medium: &Medium) -> Result<Arc<Kernel>> {
     let key = KernelKey {
         depth_bits: depth_t.to_bits(),
@@ -327,6 +513,7 @@ pub fn depth_psf(depth_t: f64, medium: &Medium) -> Result<Arc<Kernel>> {
         sigma_bits: medium.sigma_per_px.to_bits(),
         radius: medium.psf_radius_px,
         normalization: medium.psf_normalization,
+        family: medium.psf_family.cache_bits(),
     };
     if let Some(k) = cache().lock().expect("kernel cache poisoned").get(&key) {
         return Ok(k.clone());
@@ -440,6 +627,7 @@ mod tests {
             sigma_per_px: 1.0,
             psf_radius_px: 32,
             psf_normalization: PsfNormalization::None,
+            psf_family: PsfFamily::Rte,
         };
         let v = psf_value(1.01, 1.0, &m).unwrap();
         assert!((v - 1.0144).abs() < 5e-5, "{v}");

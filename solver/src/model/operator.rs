@@ -31,6 +31,7 @@ struct IllumKey {
     sigma_bits: u64,
     radius: usize,
     normalization: crate::psf::PsfNormalization,
+    family: [u64; 5],
 }
 
 #[derive(Default)]
@@ -66,6 +67,7 @@ fn blurred_illumination(
         sigma_bits: medium.sigma_per_px.to_bits(),
         radius: r,
         normalization: medium.psf_normalization,
+        family: medium.psf_family.cache_bits(),
     };
     let mut out: Vec<Option<Arc<Vec<f32>>>> = {
         let c = illum_cache().lock().expect("illumination cache poisoned");
