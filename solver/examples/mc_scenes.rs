@@ -22,7 +22,9 @@ use lamina_montecarlo::{KernelShape, PixelKernel, SlabMedium, SlabRun, monte_car
 use lamina_solver::Medium;
 use lamina_solver::metrics::zncc;
 use lamina_solver::pattern::{PhaseScheme, default_pitches};
-use lamina_solver::pipeline::{DepthChoice, MediumChoice, Pipeline, SolveOptions, SolveOutput};
+use lamina_solver::pipeline::{
+    DepthChoice, MediumChoice, Pipeline, SolveOptions, SolveOutput, Stage,
+};
 use lamina_solver::plane::Plane;
 use lamina_solver::psf::depth_psf;
 use lamina_solver::ratio::NoStore;
@@ -51,7 +53,20 @@ fn solve(
     for (pat, f) in frames {
         p.push(*pat, f.clone()).expect("frame");
     }
-    p.finish(&NoStore, &|| false, &|_, _, _| {}).expect("solve")
+    // Progress of the medium fit and the stages on stderr, with the time.
+    let started = std::time::Instant::now();
+    let last = std::sync::Mutex::new(None);
+    p.finish(&NoStore, &|| false, &|stage, done, total| {
+        let mut last = last.lock().expect("progress");
+        if stage != Stage::Model && *last != Some((stage, done)) {
+            *last = Some((stage, done));
+            eprintln!(
+                "  {:7.1} s {stage:?} {done}/{total}",
+                started.elapsed().as_secs_f64()
+            );
+        }
+    })
+    .expect("solve")
 }
 
 /// ZNCC of the slice nearest to each true depth with each truth: `[i][j]` =
@@ -198,6 +213,21 @@ fn main() {
             scores(&given, &truths, false),
             scores(&auto, &truths, fit && auto.depths.len() >= 2),
         );
+        if let Some(f) = &auto.medium_fit {
+            for t in &f.trials {
+                if t.stage != "search" {
+                    eprintln!(
+                        "  trial {:7} Eq. 12 {:.4e} at {:?}, Eq. 19 {:?} at {:?}: {}",
+                        t.stage,
+                        t.subspace_residual,
+                        t.subspace_depths,
+                        t.model_misfit,
+                        t.model_depths,
+                        serde_json::to_string(&t.medium.psf_family).unwrap_or_default()
+                    );
+                }
+            }
+        }
         let fitted = auto
             .medium_fit
             .as_ref()

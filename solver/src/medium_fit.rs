@@ -1,105 +1,147 @@
 //! Fitting the scattering medium from the capture itself (issue 22, beyond the
 //! paper): real media are not Eq. 4. The PSF family of the medium
-//! ([`crate::psf::PsfFamily`]; the paper's Eq. 4–5 or the core-tail profile of
-//! forward scattering) and its parameters are chosen by the misfit the
-//! model-based depth search minimises: for each trial medium the depths are
-//! selected on a central crop ([`crate::select::select_model`], Eq. 19 fitted
-//! to the raw frames), and the medium whose selected depth set explains the
-//! frames best is kept. A coarse grid is tried first, then the best one is
-//! refined parameter by parameter.
+//! ([`crate::psf::PsfFamily`]: the paper's Eq. 4–5, or the core-tail profile of
+//! forward scattering, [`CoreTailPsf`]) and its parameters are chosen by the
+//! misfits the model-based depth search minimises ([`crate::select::model`]):
+//!
+//! 1. **Screening by Eq. 12.** The direct components of every pixel are
+//!    `D(c) = Σ_i α_c(T_i) x_i` (Eq. 12–14): a medium fits when the ratio
+//!    columns of two of its depths span them. For a trial medium the ratio
+//!    matrix is computed on a coarse depth grid and scored by the residual of
+//!    its best pair ([`best_subspace_fit`], the search's stage 1). The
+//!    core-tail parameters are fitted by a Nelder–Mead search on that score
+//!    from a few starting shapes; the given medium is scored too.
+//! 2. **Confirmation by Eq. 19.** The best core-tail medium and the given one
+//!    are compared by the misfit of the model-based selection on a central
+//!    crop ([`select_model`], the raw frames fitted with Eq. 19), and the lower
+//!    one is kept.
 //!
 //! **What the data can tell.** Two layers of unknown depths can be matched by
-//! any monotone growth of PSF width with depth: only the *shape* of the
-//! profile (core against tail, their change with depth) is identified by the
-//! misfit, not the absolute scale of the width-depth law. The depths of a
-//! fitted core-tail medium are therefore in its own units: they order the
-//! layers and are consistent within a capture (and across the tiles of a scan
-//! that reuses the fitted medium), but are not physical optical depths.
+//! any monotone growth of PSF width with depth: the misfits identify the
+//! *shape* of the profile (core against tail, their change with depth), not
+//! the absolute scale of the width-depth law. The depths of a fitted
+//! core-tail medium are in its own units: they order the layers and are
+//! consistent within a capture (and across the tiles of a scan that reuses the
+//! fitted medium), but need not be physical optical depths.
 
 use std::time::Instant;
 
+use nalgebra::DMatrix;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, SolverError};
 use crate::pattern::CheckerPattern;
 use crate::plane::Plane;
-use crate::psf::{CoreTailPsf, Medium, PsfFamily, depth_grid};
-use crate::ratio::{NoStore, PitchShifts, RatioInputs, ratio_matrix};
-use crate::select::{ModelSelection, select_model};
+use crate::psf::{CoreTailPsf, Medium, PsfFamily, depth_grid, sample_psf};
+use crate::ratio::{NoStore, PitchShifts, RatioInputs, direct_component_ratio, ratio_matrix};
+use crate::select::{ModelSelection, best_subspace_fit, select_model};
 
 /// What [`fit_medium`] tries.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct MediumFitOptions {
-    /// Side of the central crop the trial selections fit the model on, px
-    /// (default 64).
-    pub crop_px: usize,
-    /// Candidate depths of the trial selections (default `T = 1.01 … 40.01`
-    /// step 0.1: the core-tail depths are in the family's own units and may lie
-    /// beyond the default grid of the solve).
-    pub candidates: Vec<f64>,
-    /// Also try the given medium unchanged (default true).
+    /// Depth grid of the Eq. 12 screening (default `T = 1.01 … 40.01` step
+    /// 0.5; its first and last depths are never part of a scored pair).
+    pub screen_candidates: Vec<f64>,
+    /// Depths of a scored pair are at least this far apart (default 1).
+    pub min_separation: f64,
+    /// Starting shapes of the Nelder–Mead searches (default: a sharp core
+    /// whose tail takes over with depth, and a broad, slowly growing one).
+    pub starts: Vec<CoreTailPsf>,
+    /// Evaluations of each Nelder–Mead search (default 90).
+    pub evaluations_per_start: usize,
+    /// Score the given medium unchanged as well (default true).
     pub try_given: bool,
-    /// Core widths `s` at `d = 1` px of the coarse grid.
-    pub core_px: Vec<f64>,
-    /// Growth exponents of the coarse grid.
-    pub growths: Vec<f64>,
-    /// Tail weights of the coarse grid.
-    pub tail_weights: Vec<f64>,
-    /// Tail-to-core length ratios of the coarse grid.
-    pub tail_ratios: Vec<f64>,
-    /// Rounds of the refinement around the best trial: each round tries every
-    /// parameter one step up and down, and halves the steps (default 1).
-    pub refine_rounds: usize,
-    /// Options of the trial selections (the crop is [`Self::crop_px`]; no
-    /// careful pass and no exact regime, so that every trial's misfit comes
-    /// from fits with the same settings).
+    /// Confirm the choice between the best core-tail medium and the given one
+    /// by the model-based selection's misfit (default true; else the Eq. 12
+    /// residual decides).
+    pub confirm: bool,
+    /// Side of the central crop of the confirmation, px (default 64).
+    pub confirm_crop_px: usize,
+    /// Candidate depths of the confirmation's selections (default `T = 1.01 …
+    /// 40.01` step 0.2).
+    pub confirm_candidates: Vec<f64>,
+    /// Options of the confirmation's selections (default: at most two layers,
+    /// 60 iterations per fit; no careful pass and no exact regime, so that both
+    /// misfits come from fits with the same settings).
     pub selection: ModelSelection,
+}
+
+/// The default starting shapes of the core-tail search.
+pub fn default_starts() -> Vec<CoreTailPsf> {
+    vec![
+        CoreTailPsf {
+            core_px: 0.25,
+            core_growth: 1.1,
+            tail_px: 0.7,
+            tail_growth: 0.5,
+            tail_weight: 0.07,
+            weight_growth: 2.0,
+        },
+        CoreTailPsf {
+            core_px: 0.6,
+            core_growth: 0.8,
+            tail_px: 2.0,
+            tail_growth: 0.8,
+            tail_weight: 0.3,
+            weight_growth: 0.5,
+        },
+    ]
 }
 
 impl Default for MediumFitOptions {
     fn default() -> Self {
         Self {
-            crop_px: 64,
-            candidates: depth_grid(1.01, 40.01, 0.1).expect("valid grid"),
+            screen_candidates: depth_grid(1.01, 40.01, 0.5).expect("valid grid"),
+            min_separation: 1.0,
+            starts: default_starts(),
+            evaluations_per_start: 90,
             try_given: true,
-            core_px: vec![0.25],
-            growths: vec![1.0, 1.5],
-            tail_weights: vec![0.0, 0.3, 0.6],
-            tail_ratios: vec![3.0, 6.0],
-            refine_rounds: 1,
+            confirm: true,
+            confirm_crop_px: 64,
+            confirm_candidates: depth_grid(1.01, 40.01, 0.2).expect("valid grid"),
             selection: ModelSelection {
-                max_layers: 3,
+                max_layers: 2,
+                fit_iterations: 60,
                 ..ModelSelection::default()
             },
         }
     }
 }
 
-/// One medium tried by the fit.
+/// One medium scored by the fit.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct MediumTrial {
     /// The medium.
     pub medium: Medium,
-    /// The depths its selection chose on the crop (empty: none off the edges).
-    pub depths: Vec<f64>,
-    /// Relative residual of Eq. 19 at those depths on the crop (infinite when
-    /// no depth was chosen): the fit's score, lower is better.
-    pub misfit: f64,
-    /// Which stage tried it: `given`, `grid` or `refine`.
+    /// Which stage scored it: `given`, `start`, `search` or `confirm`.
     pub stage: String,
+    /// The best pair of the Eq. 12 screening.
+    pub subspace_depths: Vec<f64>,
+    /// Its Eq. 12 residual (fraction of `Σ ||D||²` unexplained).
+    pub subspace_residual: f64,
+    /// The depths the confirmation's selection chose, when confirmed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model_depths: Option<Vec<f64>>,
+    /// Relative residual of Eq. 19 at those depths on the crop, when confirmed
+    /// (infinite when no depth off the grid's edges was chosen).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model_misfit: Option<f64>,
 }
 
 /// What [`fit_medium`] found.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct MediumFit {
-    /// The medium of the lowest misfit.
+    /// The medium chosen.
     pub medium: Medium,
-    /// Its misfit.
-    pub misfit: f64,
-    /// The depths its selection chose on the crop.
+    /// Its Eq. 12 residual.
+    pub subspace_residual: f64,
+    /// Its Eq. 19 misfit, when confirmed.
+    pub model_misfit: Option<f64>,
+    /// The depths its confirmation (else screening) chose.
     pub depths: Vec<f64>,
-    /// Every medium tried, in order.
+    /// Every medium scored, in order (the confirmed ones last).
     pub trials: Vec<MediumTrial>,
     /// Wall time of the fit [s].
     pub seconds: f64,
@@ -116,57 +158,130 @@ pub struct FitInput<'a> {
     pub pitches: &'a [PitchShifts],
 }
 
-/// Misfit of the trial selection with `medium` (see the module doc).
-fn score(
-    input: FitInput<'_>,
+/// The ratio matrix of `medium` on `candidates`, from uncached kernels (the
+/// search samples many media once each).
+fn screening_matrix(
     medium: &Medium,
-    opts: &MediumFitOptions,
-    selection: &ModelSelection,
-    cancel: &(dyn Fn() -> bool + Sync),
-) -> Result<(Vec<f64>, f64)> {
-    let a = ratio_matrix(
-        &RatioInputs {
-            medium: *medium,
-            candidates: opts.candidates.clone(),
-            pitches: input.pitches.to_vec(),
-        },
-        &NoStore,
-    )?;
-    let sel = select_model(
-        input.frames,
-        input.direct,
-        &a,
-        &opts.candidates,
-        medium,
-        selection,
-        cancel,
-        &|_, _| {},
-    )?;
-    let depths = sel.profile.selected_depths();
-    let misfit = sel
-        .by_layer_count
-        .iter()
-        .find(|fit| {
-            fit.depths.len() == depths.len()
-                && fit
-                    .depths
-                    .iter()
-                    .zip(&depths)
-                    .all(|(a, b)| (a - b).abs() < 1e-6)
+    candidates: &[f64],
+    pitches: &[PitchShifts],
+) -> Result<DMatrix<f64>> {
+    let columns: Vec<Vec<f64>> = candidates
+        .par_iter()
+        .map(|&t| {
+            let kernel = sample_psf(t, medium)?;
+            pitches
+                .iter()
+                .map(|p| direct_component_ratio(&kernel, p))
+                .collect::<Result<Vec<f64>>>()
         })
-        .map(|fit| fit.misfit)
-        .unwrap_or(f64::INFINITY);
-    Ok((depths, misfit))
+        .collect::<Result<_>>()?;
+    Ok(DMatrix::from_fn(pitches.len(), candidates.len(), |i, j| {
+        columns[j][i]
+    }))
 }
 
-/// The core-tail medium with `c` on the given medium's scale and sampling.
-fn core_tail(given: &Medium, c: CoreTailPsf) -> Medium {
-    given.with_family(PsfFamily::CoreTail(c))
+/// The core-tail shape of search coordinates `x` (log widths, logit weight).
+fn decode(x: &[f64; 6]) -> CoreTailPsf {
+    let logistic = |v: f64| 1.0 / (1.0 + (-v).exp());
+    CoreTailPsf {
+        core_px: x[0].clamp(-4.0, 2.5).exp(),
+        core_growth: x[1].clamp(0.0, 4.0),
+        tail_px: x[2].clamp(-4.0, 2.5).exp(),
+        tail_growth: x[3].clamp(0.0, 4.0),
+        tail_weight: logistic(x[4]).clamp(1e-4, 0.99),
+        weight_growth: x[5].clamp(0.0, 4.0),
+    }
+}
+
+/// Search coordinates of a core-tail shape (inverse of [`decode`]).
+fn encode(c: &CoreTailPsf) -> [f64; 6] {
+    let w = c.tail_weight.clamp(1e-4, 0.99);
+    [
+        c.core_px.ln(),
+        c.core_growth,
+        c.tail_px.ln(),
+        c.tail_growth,
+        (w / (1.0 - w)).ln(),
+        c.weight_growth,
+    ]
+}
+
+/// Nelder–Mead minimisation of `f` from `x0` with initial steps `step`, at most
+/// `evaluations` calls; returns the best point and value.
+fn nelder_mead(
+    x0: [f64; 6],
+    step: [f64; 6],
+    evaluations: usize,
+    f: &mut dyn FnMut(&[f64; 6]) -> Result<f64>,
+) -> Result<([f64; 6], f64)> {
+    const N: usize = 6;
+    let mut simplex: Vec<([f64; N], f64)> = Vec::with_capacity(N + 1);
+    simplex.push((x0, f(&x0)?));
+    for i in 0..N {
+        let mut x = x0;
+        x[i] += step[i];
+        simplex.push((x, f(&x)?));
+    }
+    let mut used = N + 1;
+    let towards = |a: &[f64; N], b: &[f64; N], t: f64| {
+        let mut x = [0.0; N];
+        for i in 0..N {
+            x[i] = a[i] + t * (b[i] - a[i]);
+        }
+        x
+    };
+    while used < evaluations {
+        simplex.sort_by(|a, b| a.1.total_cmp(&b.1));
+        let mut centroid = [0.0; N];
+        for (x, _) in &simplex[..N] {
+            for i in 0..N {
+                centroid[i] += x[i] / N as f64;
+            }
+        }
+        let (worst, worst_value) = simplex[N];
+        let reflected = towards(&centroid, &worst, -1.0);
+        let fr = f(&reflected)?;
+        used += 1;
+        if fr < simplex[0].1 {
+            let expanded = towards(&centroid, &worst, -2.0);
+            let fe = f(&expanded)?;
+            used += 1;
+            simplex[N] = if fe < fr {
+                (expanded, fe)
+            } else {
+                (reflected, fr)
+            };
+        } else if fr < simplex[N - 1].1 {
+            simplex[N] = (reflected, fr);
+        } else {
+            let contracted = if fr < worst_value {
+                towards(&centroid, &reflected, 0.5)
+            } else {
+                towards(&centroid, &worst, 0.5)
+            };
+            let fc = f(&contracted)?;
+            used += 1;
+            if fc < worst_value.min(fr) {
+                simplex[N] = (contracted, fc);
+            } else {
+                // Shrink towards the best point.
+                let best = simplex[0].0;
+                for k in 1..=N {
+                    let x = towards(&best, &simplex[k].0, 0.5);
+                    simplex[k] = (x, f(&x)?);
+                    used += 1;
+                }
+            }
+        }
+    }
+    simplex.sort_by(|a, b| a.1.total_cmp(&b.1));
+    Ok(simplex[0])
 }
 
 /// Fit the medium's PSF family and parameters to a capture (see the module
 /// doc). `given` supplies `σ` (the depth scale `d = T/σ`), the kernel radius
-/// and normalisation, and is itself tried when [`MediumFitOptions::try_given`].
+/// and normalisation, and is itself a candidate when
+/// [`MediumFitOptions::try_given`].
 pub fn fit_medium(
     input: FitInput<'_>,
     given: &Medium,
@@ -185,126 +300,177 @@ pub fn fit_medium(
             "one direct component per pitch is needed".into(),
         ));
     }
-    if opts.candidates.len() < 3 {
+    if opts.screen_candidates.len() < 4 || opts.starts.is_empty() {
         return Err(SolverError::InvalidParameter(
-            "the medium fit needs at least three candidate depths".into(),
+            "the medium fit needs at least four screening depths and one start".into(),
         ));
     }
     let started = Instant::now();
-    let selection = ModelSelection {
-        crop_px: opts.crop_px,
-        noisy_misfit: f64::INFINITY,
-        exact_regime_ratio: 0.0,
-        ..opts.selection.clone()
-    };
-    let grid: Vec<CoreTailPsf> = {
-        let mut g = Vec::new();
-        for &core_px in &opts.core_px {
-            for &growth in &opts.growths {
-                for &tail_weight in &opts.tail_weights {
-                    // Without a tail its length does not matter: one ratio.
-                    let ratios = if tail_weight == 0.0 {
-                        &opts.tail_ratios[..opts.tail_ratios.len().min(1)]
-                    } else {
-                        &opts.tail_ratios[..]
-                    };
-                    for &tail_ratio in ratios {
-                        g.push(CoreTailPsf {
-                            core_px,
-                            growth,
-                            tail_weight,
-                            tail_ratio,
-                        });
-                    }
-                }
-            }
-        }
-        g
-    };
-    let total = (grid.len() + usize::from(opts.try_given) + 8 * opts.refine_rounds) as u64;
+    // Pairs touching the grid's first or last depth are not scored.
+    let interior = &opts.screen_candidates[1..opts.screen_candidates.len() - 1];
+    let total = (opts.starts.len() * opts.evaluations_per_start
+        + usize::from(opts.try_given)
+        + 2 * usize::from(opts.confirm)) as u64;
     let mut trials: Vec<MediumTrial> = Vec::new();
-    let run = |medium: Medium, stage: &str, trials: &mut Vec<MediumTrial>| -> Result<f64> {
+    let screen = |medium: Medium, stage: &str, trials: &mut Vec<MediumTrial>| -> Result<f64> {
         if cancel() {
             return Err(SolverError::Cancelled);
         }
-        if let Some(done) = trials.iter().find(|t| t.medium == medium) {
-            return Ok(done.misfit);
-        }
-        let (depths, misfit) = match medium.validate() {
-            Ok(()) => score(input, &medium, opts, &selection, cancel)?,
-            Err(_) => (Vec::new(), f64::INFINITY),
-        };
+        let a = screening_matrix(&medium, interior, input.pitches)?;
+        let (depths, residual) =
+            best_subspace_fit(&a, input.direct, interior, 2, opts.min_separation)?;
         trials.push(MediumTrial {
             medium,
-            depths,
-            misfit,
             stage: stage.to_string(),
+            subspace_depths: depths,
+            subspace_residual: residual,
+            model_depths: None,
+            model_misfit: None,
         });
         progress(trials.len() as u64, total.max(trials.len() as u64));
-        Ok(misfit)
+        Ok(residual)
     };
     if opts.try_given {
-        run(*given, "given", &mut trials)?;
+        screen(*given, "given", &mut trials)?;
     }
-    for &c in &grid {
-        run(core_tail(given, c), "grid", &mut trials)?;
+    let mut best_core: Option<(CoreTailPsf, f64)> = None;
+    for start in &opts.starts {
+        start.validate()?;
+        let mut first = true;
+        let (x, value) = nelder_mead(
+            encode(start),
+            [0.4, 0.3, 0.4, 0.3, 1.0, 0.5],
+            opts.evaluations_per_start,
+            &mut |x| {
+                let stage = if first { "start" } else { "search" };
+                first = false;
+                screen(
+                    given.with_family(PsfFamily::CoreTail(decode(x))),
+                    stage,
+                    &mut trials,
+                )
+            },
+        )?;
+        if best_core.is_none_or(|(_, v)| value < v) {
+            best_core = Some((decode(&x), value));
+        }
     }
-    // Refinement: coordinate steps around the best core-tail trial.
-    let best_core_tail = |trials: &[MediumTrial]| {
-        trials
-            .iter()
-            .filter_map(|t| match t.medium.psf_family {
-                PsfFamily::CoreTail(c) => Some((c, t.misfit)),
-                PsfFamily::Rte => None,
-            })
-            .min_by(|a, b| a.1.total_cmp(&b.1))
-    };
-    let mut steps = [1.4_f64, 0.2, 0.15, 1.4]; // × core, + growth, + weight, × ratio
-    for _ in 0..opts.refine_rounds {
-        let Some((centre, _)) = best_core_tail(&trials) else {
-            break;
+    let (core, core_residual) = best_core.expect("at least one start");
+    let core_medium = given.with_family(PsfFamily::CoreTail(core));
+    let given_trial = trials.iter().find(|t| t.stage == "given").cloned();
+    let mut finalists = vec![(core_medium, core_residual)];
+    if let Some(g) = &given_trial {
+        finalists.push((g.medium, g.subspace_residual));
+    }
+    let mut chosen: Option<MediumTrial> = None;
+    if opts.confirm {
+        let selection = ModelSelection {
+            crop_px: opts.confirm_crop_px,
+            noisy_misfit: f64::INFINITY,
+            exact_regime_ratio: 0.0,
+            ..opts.selection.clone()
         };
-        for param in 0..4 {
-            for up in [false, true] {
-                let mut c = centre;
-                match (param, up) {
-                    (0, true) => c.core_px *= steps[0],
-                    (0, false) => c.core_px /= steps[0],
-                    (1, true) => c.growth += steps[1],
-                    (1, false) => c.growth -= steps[1],
-                    (2, true) => c.tail_weight += steps[2],
-                    (2, false) => c.tail_weight = (c.tail_weight - steps[2]).max(0.0),
-                    (3, true) => c.tail_ratio *= steps[3],
-                    _ => c.tail_ratio = (c.tail_ratio / steps[3]).max(1.0),
-                }
-                if param == 3 && centre.tail_weight == 0.0 {
-                    continue;
-                }
-                run(core_tail(given, c), "refine", &mut trials)?;
+        for (medium, residual) in finalists {
+            if cancel() {
+                return Err(SolverError::Cancelled);
+            }
+            let a = ratio_matrix(
+                &RatioInputs {
+                    medium,
+                    candidates: opts.confirm_candidates.clone(),
+                    pitches: input.pitches.to_vec(),
+                },
+                &NoStore,
+            )?;
+            let sel = select_model(
+                input.frames,
+                input.direct,
+                &a,
+                &opts.confirm_candidates,
+                &medium,
+                &selection,
+                cancel,
+                &|_, _| {},
+            )?;
+            let depths = sel.profile.selected_depths();
+            let misfit = sel
+                .by_layer_count
+                .iter()
+                .find(|fit| {
+                    fit.depths.len() == depths.len()
+                        && fit.depths.iter().zip(&depths).all(|(a, b)| (a - b).abs() < 1e-6)
+                })
+                .map(|fit| fit.misfit)
+                .unwrap_or(f64::INFINITY);
+            let screened = trials
+                .iter()
+                .find(|t| t.medium == medium)
+                .map(|t| t.subspace_depths.clone())
+                .unwrap_or_default();
+            let trial = MediumTrial {
+                medium,
+                stage: "confirm".into(),
+                subspace_depths: screened,
+                subspace_residual: residual,
+                model_depths: Some(depths),
+                model_misfit: Some(misfit),
+            };
+            trials.push(trial.clone());
+            progress(trials.len() as u64, total.max(trials.len() as u64));
+            if chosen
+                .as_ref()
+                .is_none_or(|c| misfit < c.model_misfit.unwrap_or(f64::INFINITY))
+            {
+                chosen = Some(trial);
             }
         }
-        steps = [
-            steps[0].sqrt(),
-            steps[1] / 2.0,
-            steps[2] / 2.0,
-            steps[3].sqrt(),
-        ];
+    } else {
+        chosen = trials
+            .iter()
+            .filter(|t| finalists.iter().any(|(m, _)| *m == t.medium))
+            .min_by(|a, b| a.subspace_residual.total_cmp(&b.subspace_residual))
+            .cloned();
     }
-    let best = trials
-        .iter()
-        .min_by(|a, b| a.misfit.total_cmp(&b.misfit))
-        .cloned()
-        .ok_or_else(|| SolverError::NotEnoughData("no medium was tried".into()))?;
-    if !best.misfit.is_finite() {
+    let chosen = chosen.ok_or_else(|| SolverError::NotEnoughData("no medium was scored".into()))?;
+    if chosen.model_misfit.is_some_and(|m| !m.is_finite()) {
         return Err(SolverError::NotEnoughData(
             "no trial medium gave a depth off the candidate grid's edges".into(),
         ));
     }
     Ok(MediumFit {
-        medium: best.medium,
-        misfit: best.misfit,
-        depths: best.depths,
+        medium: chosen.medium,
+        subspace_residual: chosen.subspace_residual,
+        model_misfit: chosen.model_misfit,
+        depths: chosen
+            .model_depths
+            .clone()
+            .unwrap_or_else(|| chosen.subspace_depths.clone()),
         trials,
         seconds: started.elapsed().as_secs_f64(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nelder_mead_finds_the_bottom_of_a_bowl() {
+        let target = [0.3, -1.0, 2.0, 0.5, -0.2, 1.5];
+        let (x, v) = nelder_mead([0.0; 6], [0.5; 6], 2000, &mut |x| {
+            Ok(x.iter().zip(&target).map(|(a, b)| (a - b).powi(2)).sum())
+        })
+        .unwrap();
+        assert!(v < 1e-6, "{v} at {x:?}");
+    }
+
+    #[test]
+    fn search_coordinates_round_trip() {
+        for c in default_starts() {
+            let back = decode(&encode(&c));
+            assert!((back.core_px - c.core_px).abs() < 1e-12);
+            assert!((back.tail_weight - c.tail_weight).abs() < 1e-12);
+            assert_eq!(back.weight_growth, c.weight_growth);
+        }
+    }
 }

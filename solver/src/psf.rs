@@ -101,15 +101,17 @@ impl PsfFamily {
     }
 
     /// Bits that identify the family's parameters, for kernel caches.
-    pub fn cache_bits(&self) -> [u64; 5] {
+    pub fn cache_bits(&self) -> [u64; 7] {
         match self {
-            Self::Rte => [0; 5],
+            Self::Rte => [0; 7],
             Self::CoreTail(c) => [
                 1,
                 c.core_px.to_bits(),
-                c.growth.to_bits(),
+                c.core_growth.to_bits(),
+                c.tail_px.to_bits(),
+                c.tail_growth.to_bits(),
                 c.tail_weight.to_bits(),
-                c.tail_ratio.to_bits(),
+                c.weight_growth.to_bits(),
             ],
         }
     }
@@ -121,32 +123,47 @@ impl PsfFamily {
 /// light reaching it the share `e^{−T}` is unscattered (a delta at the centre)
 /// and the rest spreads with the radial density
 ///
-/// `p(r) = (1 − w) · exp(−r²/2s²) / (2π s²) + w · exp(−r/ℓ) / (2π ℓ²)`,
-/// `s = core_px · d^growth`, `ℓ = tail_ratio · s`, `w = tail_weight`,
+/// `p(r) = (1 − w) · exp(−r²/2s²) / (2π s²) + w · exp(−r/ℓ) / (2π ℓ²)`:
 ///
-/// integrated over each pixel (the Gaussian exactly, the tail on a 5 × 5
-/// sub-grid). Its FWHM grows with depth as `d^growth`, unlike Eq. 5 whose
-/// shape is fixed by `q`; the tail is exponential, not `1/r²`.
+/// a Gaussian core of the light deflected by small angles, `s = core_px ·
+/// d^core_growth`, and an exponential tail of the light scattered more often
+/// or by large angles, `ℓ = tail_px · d^tail_growth`, whose share grows with
+/// depth, `w = 1 − (1 − tail_weight)^(d^weight_growth)` (`tail_weight` at
+/// `d = 1` px, towards 1 deep down). Both are integrated over each pixel (the
+/// Gaussian exactly, the tail on a 5 × 5 sub-grid). Unlike Eq. 5, whose shape
+/// is fixed by `q` and whose tail falls like `1/r²`, the shape changes with
+/// depth and the tail is exponential.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "schemars", derive(schemars::JsonSchema))]
 pub struct CoreTailPsf {
     /// Standard deviation `s` [px] of the Gaussian core at `d = 1` px.
     pub core_px: f64,
-    /// Exponent of the core's growth with depth, `s ∝ d^growth`.
-    pub growth: f64,
-    /// Share `w` of the scattered light in the exponential tail, in `[0, 1)`.
+    /// Exponent of the core's growth with depth, `s ∝ d^core_growth`.
+    pub core_growth: f64,
+    /// Decay length `ℓ` [px] of the exponential tail at `d = 1` px.
+    pub tail_px: f64,
+    /// Exponent of the tail's growth with depth, `ℓ ∝ d^tail_growth`.
+    pub tail_growth: f64,
+    /// Share `w` of the scattered light in the tail at `d = 1` px, in `[0, 1)`.
     pub tail_weight: f64,
-    /// Decay length of the tail in units of the core's `s`, `ℓ = tail_ratio · s`.
-    pub tail_ratio: f64,
+    /// How fast the tail's share grows with depth (0: constant).
+    pub weight_growth: f64,
 }
 
 impl CoreTailPsf {
-    /// Smallest core width [px]: narrower cores are all in the centre pixel.
-    pub const MIN_CORE_PX: f64 = 0.05;
+    /// Smallest core and tail width [px]: narrower ones are all in the centre pixel.
+    pub const MIN_WIDTH_PX: f64 = 0.05;
+    /// Largest share of the tail.
+    pub const MAX_TAIL_WEIGHT: f64 = 0.999;
 
-    /// The core's standard deviation [px] at `d` px deep.
-    pub fn core_width_px(&self, depth_px: f64) -> f64 {
-        (self.core_px * depth_px.max(1e-6).powf(self.growth)).max(Self::MIN_CORE_PX)
+    /// The core's standard deviation `s` [px], the tail's length `ℓ` [px] and
+    /// the tail's share `w` at `d` px deep.
+    pub fn shape_at(&self, depth_px: f64) -> (f64, f64, f64) {
+        let d = depth_px.max(1e-6);
+        let s = (self.core_px * d.powf(self.core_growth)).max(Self::MIN_WIDTH_PX);
+        let l = (self.tail_px * d.powf(self.tail_growth)).max(Self::MIN_WIDTH_PX);
+        let w = 1.0 - (1.0 - self.tail_weight).powf(d.powf(self.weight_growth));
+        (s, l, w.clamp(0.0, Self::MAX_TAIL_WEIGHT))
     }
 
     /// Fails with a clear message when a parameter is out of its domain.
@@ -156,26 +173,29 @@ impl CoreTailPsf {
                 "psf_family.{what} = {v} must be {domain}"
             )))
         };
-        if !(self.core_px.is_finite() && self.core_px > 0.0) {
-            return bad("core_px", self.core_px, "a positive number");
+        for (what, v) in [("core_px", self.core_px), ("tail_px", self.tail_px)] {
+            if !(v.is_finite() && v > 0.0) {
+                return bad(what, v, "a positive number");
+            }
         }
-        if !(self.growth.is_finite() && (0.0..=3.0).contains(&self.growth)) {
-            return bad("growth", self.growth, "in [0, 3]");
+        for (what, v) in [
+            ("core_growth", self.core_growth),
+            ("tail_growth", self.tail_growth),
+            ("weight_growth", self.weight_growth),
+        ] {
+            if !(v.is_finite() && (0.0..=4.0).contains(&v)) {
+                return bad(what, v, "in [0, 4]");
+            }
         }
         if !(self.tail_weight >= 0.0 && self.tail_weight < 1.0) {
             return bad("tail_weight", self.tail_weight, "in [0, 1)");
-        }
-        if !(self.tail_ratio.is_finite() && self.tail_ratio >= 1.0) {
-            return bad("tail_ratio", self.tail_ratio, "a number >= 1");
         }
         Ok(())
     }
 
     /// The scattered light's radial density `p(r)` [1/px²] at `d` px deep.
     pub fn scattered_density(&self, depth_px: f64, r_px: f64) -> f64 {
-        let s = self.core_width_px(depth_px);
-        let l = self.tail_ratio * s;
-        let w = self.tail_weight;
+        let (s, l, w) = self.shape_at(depth_px);
         let tau = std::f64::consts::TAU;
         (1.0 - w) * (-(r_px * r_px) / (2.0 * s * s)).exp() / (tau * s * s)
             + w * (-r_px / l).exp() / (tau * l * l)
@@ -183,10 +203,7 @@ impl CoreTailPsf {
 
     /// Light of a layer at optical depth `depth_t` in the pixel `(dx, dy)`.
     fn pixel_value(&self, depth_t: f64, sigma_per_px: f64, dx: i64, dy: i64) -> f64 {
-        let d = depth_t / sigma_per_px;
-        let s = self.core_width_px(d);
-        let l = self.tail_ratio * s;
-        let w = self.tail_weight;
+        let (s, l, w) = self.shape_at(depth_t / sigma_per_px);
         let unscattered = (-depth_t).exp();
         // The Gaussian's mass over the pixel is separable.
         let gauss_1d = |c: i64| {
@@ -204,7 +221,11 @@ impl CoreTailPsf {
             }
         }
         tail /= (SUB * SUB) as f64 * std::f64::consts::TAU * l * l;
-        let centre = if dx == 0 && dy == 0 { unscattered } else { 0.0 };
+        let centre = if dx == 0 && dy == 0 {
+            unscattered
+        } else {
+            0.0
+        };
         centre + (1.0 - unscattered) * ((1.0 - w) * core + w * tail)
     }
 }
@@ -496,7 +517,7 @@ struct KernelKey {
     sigma_bits: u64,
     radius: usize,
     normalization: PsfNormalization,
-    family: [u64; 5],
+    family: [u64; 7],
 }
 
 fn cache() -> &'static Mutex<HashMap<KernelKey, Arc<Kernel>>> {

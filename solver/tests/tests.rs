@@ -2,4 +2,5 @@
 //! and one `[[test]]` in Cargo.toml): each file is a module of it.
 
 mod edge;
+mod medium_fit;
 mod paper;

@@ -31,7 +31,7 @@ struct IllumKey {
     sigma_bits: u64,
     radius: usize,
     normalization: crate::psf::PsfNormalization,
-    family: [u64; 5],
+    family: [u64; 7],
 }
 
 #[derive(Default)]

@@ -338,6 +338,44 @@ impl SubspaceScorer {
     }
 }
 
+/// Stage 1 alone: the depth set of `layers` (1 or 2) candidates, at least
+/// `min_separation` apart, whose ratio columns best span the direct
+/// components (Eq. 12), with its residual (the fraction of `Σ ||D||²` left
+/// outside the span). The medium fit scores PSF families by it.
+pub fn best_subspace_fit(
+    a_full: &DMatrix<f64>,
+    direct: &[Plane],
+    candidates: &[f64],
+    layers: usize,
+    min_separation: f64,
+) -> Result<(Vec<f64>, f64)> {
+    if a_full.ncols() != candidates.len() || a_full.nrows() != direct.len() || direct.is_empty() {
+        return Err(SolverError::SizeMismatch(
+            "ratio matrix does not match candidates and pitches".into(),
+        ));
+    }
+    let scorer = SubspaceScorer::new(a_full, direct);
+    let n = candidates.len();
+    let best = match layers {
+        1 => (0..n)
+            .map(|i| (vec![i], scorer.residual(&[i])))
+            .min_by(|a, b| a.1.total_cmp(&b.1)),
+        2 => (0..n)
+            .flat_map(|i| (i + 1..n).map(move |j| (i, j)))
+            .filter(|&(i, j)| candidates[j] - candidates[i] >= min_separation)
+            .map(|(i, j)| (vec![i, j], scorer.residual(&[i, j])))
+            .min_by(|a, b| a.1.total_cmp(&b.1)),
+        _ => {
+            return Err(SolverError::InvalidParameter(format!(
+                "the Eq. 12 fit takes 1 or 2 layers, not {layers}"
+            )));
+        }
+    };
+    let (set, residual) =
+        best.ok_or_else(|| SolverError::NotEnoughData("no depth set to score".into()))?;
+    Ok((set.iter().map(|&i| candidates[i]).collect(), residual))
+}
+
 /// The crop and frame subset the model fits run on.
 fn selection_data(
     frames: &[(CheckerPattern, Plane)],
