@@ -48,9 +48,11 @@ fn main() {
                 for &tail_ratio in &[2.0, 3.0, 4.0, 6.0, 10.0] {
                     let c = CoreTailPsf {
                         core_px,
-                        growth,
+                        core_growth: growth,
+                        tail_px: core_px * tail_ratio,
+                        tail_growth: growth,
                         tail_weight,
-                        tail_ratio,
+                        weight_growth: 0.0,
                     };
                     let m = Medium {
                         psf_radius_px: 32,

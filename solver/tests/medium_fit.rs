@@ -149,9 +149,11 @@ fn an_analytic_capture_is_fitted_with_a_psf_close_to_its_own() {
     // must find the shape from the data.
     let truth = operator_medium().with_family(PsfFamily::CoreTail(CoreTailPsf {
         core_px: 0.25,
-        growth: 1.3,
+        core_growth: 1.3,
+        tail_px: 1.0,
+        tail_growth: 1.3,
         tail_weight: 0.45,
-        tail_ratio: 4.0,
+        weight_growth: 0.0,
     }));
     let kernels = DEPTHS.map(|t| {
         let k = depth_psf(t, &truth).unwrap();
@@ -192,9 +194,11 @@ fn media_written_before_the_psf_family_read_as_eq_4() {
     assert!(json.get("psf_family").is_none(), "{json}");
     let fitted = m.with_family(PsfFamily::CoreTail(CoreTailPsf {
         core_px: 0.25,
-        growth: 1.5,
+        core_growth: 1.5,
+        tail_px: 0.75,
+        tail_growth: 1.5,
         tail_weight: 0.3,
-        tail_ratio: 3.0,
+        weight_growth: 0.0,
     }));
     let json = serde_json::to_string(&fitted).unwrap();
     assert!(json.contains(r#""kind":"core_tail""#), "{json}");
@@ -209,9 +213,11 @@ fn the_kernel_cache_tells_families_apart() {
     let rte = operator_medium();
     let core = rte.with_family(PsfFamily::CoreTail(CoreTailPsf {
         core_px: 0.25,
-        growth: 1.5,
+        core_growth: 1.5,
+        tail_px: 0.75,
+        tail_growth: 1.5,
         tail_weight: 0.3,
-        tail_ratio: 3.0,
+        weight_growth: 0.0,
     }));
     let (a, b) = (depth_psf(5.0, &rte).unwrap(), depth_psf(5.0, &core).unwrap());
     assert!(kernel_distance(&a.values, &b.values) > 0.1);
