@@ -99,6 +99,18 @@ fn main() {
     let analytic = args.iter().any(|a| a == "--analytic");
     let fit = args.iter().any(|a| a == "--fit");
     let nums: Vec<f64> = args.iter().filter_map(|a| a.parse().ok()).collect();
+    // `--medium=<JSON>`: the operator's medium (default σ = 4, q = 0.9).
+    let operator_medium: Medium = args
+        .iter()
+        .find_map(|a| a.strip_prefix("--medium="))
+        .map(|j| serde_json::from_str(j).expect("--medium=<Medium JSON>"))
+        .unwrap_or_else(|| Medium::new(0.9, 4.0));
+    // `--scenes=N`: only the first N scenes.
+    let n_scenes: usize = args
+        .iter()
+        .find_map(|a| a.strip_prefix("--scenes="))
+        .map(|n| n.parse().expect("--scenes=N"))
+        .unwrap_or(SCENES.len());
     let size = nums.first().copied().unwrap_or(128.0) as usize;
     let g = nums.get(1).copied().unwrap_or(0.9);
     let slab = SlabMedium {
@@ -152,7 +164,7 @@ fn main() {
     let plan = PhaseScheme::Diagonal3.plan(&default_pitches());
     let margin = LayeredScene::margin_for(32);
     let domain = size + 2 * margin;
-    for (n, (top, bottom)) in SCENES.iter().enumerate() {
+    for (n, (top, bottom)) in SCENES.iter().enumerate().take(n_scenes) {
         let t0 = std::time::Instant::now();
         let seed = 100 + 2 * n as u64;
         let layers = vec![
@@ -177,7 +189,6 @@ fn main() {
         )
         .expect("noise");
         let frames: Vec<_> = plan.iter().copied().zip(rendered).collect();
-        let operator_medium = Medium::new(0.9, 4.0);
         let (given, auto) = if fit {
             let auto = solve(
                 &frames,
@@ -217,12 +228,10 @@ fn main() {
             for t in &f.trials {
                 if t.stage != "search" {
                     eprintln!(
-                        "  trial {:7} Eq. 12 {:.4e} at {:?}, Eq. 19 {:?} at {:?}: {}",
+                        "  trial {:7} misfit {:.4e} at {:?}: {}",
                         t.stage,
-                        t.subspace_residual,
-                        t.subspace_depths,
-                        t.model_misfit,
-                        t.model_depths,
+                        t.misfit,
+                        t.depths,
                         serde_json::to_string(&t.medium.psf_family).unwrap_or_default()
                     );
                 }

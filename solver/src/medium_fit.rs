@@ -2,27 +2,33 @@
 //! paper): real media are not Eq. 4. The PSF family of the medium
 //! ([`crate::psf::PsfFamily`]: the paper's Eq. 4–5, or the core-tail profile of
 //! forward scattering, [`CoreTailPsf`]) and its parameters are chosen by the
-//! misfits the model-based depth search minimises ([`crate::select::model`]):
+//! misfit the model-based depth search minimises ([`crate::select::model`]:
+//! the raw frames of a central crop fitted with Eq. 19):
 //!
-//! 1. **Screening by Eq. 12.** The direct components of every pixel are
-//!    `D(c) = Σ_i α_c(T_i) x_i` (Eq. 12–14): a medium fits when the ratio
-//!    columns of two of its depths span them. For a trial medium the ratio
-//!    matrix is computed on a coarse depth grid and scored by the residual of
-//!    its best pair ([`best_subspace_fit`], the search's stage 1). The
-//!    core-tail parameters are fitted by a Nelder–Mead search on that score
-//!    from a few starting shapes; the given medium is scored too.
-//! 2. **Confirmation by Eq. 19.** The best core-tail medium and the given one
-//!    are compared by the misfit of the model-based selection on a central
-//!    crop ([`select_model`], the raw frames fitted with Eq. 19), and the lower
-//!    one is kept.
+//! 1. **The given medium.** The model-based selection (at most two layers) is
+//!    run on the crop with the medium as given; its depth pair and misfit are
+//!    recorded. (Without the confirmation, the best pair of the Eq. 12
+//!    screening stands in for the pair.)
+//! 2. **The shape at those depths.** The core-tail parameters are fitted by
+//!    Nelder–Mead searches (from a few starting shapes) on the Eq. 19 misfit
+//!    of the crop with the layers held at that pair (fits of a fixed number of
+//!    iterations from the Eq. 17 start, so that every shape is scored alike).
+//! 3. **Confirmation.** The model-based selection is run again with the best
+//!    core-tail medium, and the medium with the lower selection misfit is kept.
 //!
 //! **What the data can tell.** Two layers of unknown depths can be matched by
 //! any monotone growth of PSF width with depth: the misfits identify the
 //! *shape* of the profile (core against tail, their change with depth), not
-//! the absolute scale of the width-depth law. The depths of a fitted
+//! the absolute scale of the width-depth law. That is why the depths are held
+//! (step 2 fixes the gauge at the given medium's pair). The depths of a fitted
 //! core-tail medium are in its own units: they order the layers and are
 //! consistent within a capture (and across the tiles of a scan that reuses the
 //! fitted medium), but need not be physical optical depths.
+//!
+//! Measured on 128² Monte Carlo slabs (g = 0.9, T = 5 / 15, 54 frames,
+//! noise 0.002): the Eq. 12 residual of the best pair was 0.113–0.116 for
+//! every medium tried, Eq. 4 included, too flat to choose a shape by; the
+//! Eq. 19 misfit separated them (3.2e-4 against 4.7e-4 for Eq. 4).
 
 use std::time::Instant;
 
@@ -31,18 +37,22 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, SolverError};
+use crate::model::{ModelOptions, invert};
 use crate::pattern::CheckerPattern;
 use crate::plane::Plane;
 use crate::psf::{CoreTailPsf, Medium, PsfFamily, depth_grid, sample_psf};
 use crate::ratio::{NoStore, PitchShifts, RatioInputs, direct_component_ratio, ratio_matrix};
+use crate::recover::{Recovery, recover_slices};
+use crate::select::model::selection_data;
 use crate::select::{ModelSelection, best_subspace_fit, select_model};
 
 /// What [`fit_medium`] tries.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct MediumFitOptions {
-    /// Depth grid of the Eq. 12 screening (default `T = 1.01 … 40.01` step
-    /// 0.5; its first and last depths are never part of a scored pair).
+    /// Depth grid of the Eq. 12 screening of the given medium (default `T =
+    /// 1.01 … 40.01` step 0.5; its first and last depths are never part of a
+    /// scored pair).
     pub screen_candidates: Vec<f64>,
     /// Depths of a scored pair are at least this far apart (default 1).
     pub min_separation: f64,
@@ -51,13 +61,18 @@ pub struct MediumFitOptions {
     pub starts: Vec<CoreTailPsf>,
     /// Evaluations of each Nelder–Mead search (default 90).
     pub evaluations_per_start: usize,
-    /// Score the given medium unchanged as well (default true).
+    /// Iterations of each fit of the shape search (default 30).
+    pub shape_fit_iterations: usize,
+    /// Keep the given medium when its selection misfit is the lower one
+    /// (default true; else the core-tail medium is always returned).
     pub try_given: bool,
-    /// Confirm the choice between the best core-tail medium and the given one
-    /// by the model-based selection's misfit (default true; else the Eq. 12
-    /// residual decides).
+    /// Run the model-based selection with the given medium for the depth pair
+    /// of the shape search and with the best core-tail medium to choose
+    /// between them (default true; else the Eq. 12 pair of the given medium
+    /// is held and the core-tail medium returned).
     pub confirm: bool,
-    /// Side of the central crop of the confirmation, px (default 64).
+    /// Side of the central crop of the shape search and the confirmation, px
+    /// (default 64).
     pub confirm_crop_px: usize,
     /// Candidate depths of the confirmation's selections (default `T = 1.01 …
     /// 40.01` step 0.2).
@@ -97,6 +112,7 @@ impl Default for MediumFitOptions {
             min_separation: 1.0,
             starts: default_starts(),
             evaluations_per_start: 90,
+            shape_fit_iterations: 30,
             try_given: true,
             confirm: true,
             confirm_crop_px: 64,
@@ -115,19 +131,18 @@ impl Default for MediumFitOptions {
 pub struct MediumTrial {
     /// The medium.
     pub medium: Medium,
-    /// Which stage scored it: `given`, `start`, `search` or `confirm`.
+    /// Which step scored it: `screen` (Eq. 12, the given medium), `given`
+    /// and `confirm` (the model-based selection), `start` and `search` (the
+    /// shape search at the held depths).
     pub stage: String,
-    /// The best pair of the Eq. 12 screening.
-    pub subspace_depths: Vec<f64>,
-    /// Its Eq. 12 residual (fraction of `Σ ||D||²` unexplained).
-    pub subspace_residual: f64,
-    /// The depths the confirmation's selection chose, when confirmed.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub model_depths: Option<Vec<f64>>,
-    /// Relative residual of Eq. 19 at those depths on the crop, when confirmed
-    /// (infinite when no depth off the grid's edges was chosen).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub model_misfit: Option<f64>,
+    /// The depths: the best pair (`screen`), those chosen (`given`,
+    /// `confirm`; none when every set had a depth on the grid's edges), the
+    /// held pair (`start`, `search`).
+    pub depths: Vec<f64>,
+    /// Its score: the Eq. 12 residual (fraction of `Σ ||D||²` unexplained,
+    /// `screen`), else the relative residual of Eq. 19 on the crop (infinite
+    /// when the selection chose no depth off the grid's edges).
+    pub misfit: f64,
 }
 
 /// What [`fit_medium`] found.
@@ -135,13 +150,13 @@ pub struct MediumTrial {
 pub struct MediumFit {
     /// The medium chosen.
     pub medium: Medium,
-    /// Its Eq. 12 residual.
-    pub subspace_residual: f64,
-    /// Its Eq. 19 misfit, when confirmed.
-    pub model_misfit: Option<f64>,
-    /// The depths its confirmation (else screening) chose.
+    /// Its Eq. 19 misfit in the confirmation (else in the shape search).
+    pub model_misfit: f64,
+    /// The depths its confirmation chose (else the held pair).
     pub depths: Vec<f64>,
-    /// Every medium scored, in order (the confirmed ones last).
+    /// The depth pair the shape search held.
+    pub held_depths: Vec<f64>,
+    /// Every medium scored, in order.
     pub trials: Vec<MediumTrial>,
     /// Wall time of the fit [s].
     pub seconds: f64,
@@ -306,33 +321,135 @@ pub fn fit_medium(
         ));
     }
     let started = Instant::now();
-    // Pairs touching the grid's first or last depth are not scored.
-    let interior = &opts.screen_candidates[1..opts.screen_candidates.len() - 1];
-    let total = (opts.starts.len() * opts.evaluations_per_start
-        + usize::from(opts.try_given)
+    let total = (1
+        + opts.starts.len() * opts.evaluations_per_start
         + 2 * usize::from(opts.confirm)) as u64;
     let mut trials: Vec<MediumTrial> = Vec::new();
-    let screen = |medium: Medium, stage: &str, trials: &mut Vec<MediumTrial>| -> Result<f64> {
-        if cancel() {
-            return Err(SolverError::Cancelled);
-        }
-        let a = screening_matrix(&medium, interior, input.pitches)?;
-        let (depths, residual) =
-            best_subspace_fit(&a, input.direct, interior, 2, opts.min_separation)?;
+    let record = |trials: &mut Vec<MediumTrial>, medium: Medium, stage: &str, depths, misfit| {
         trials.push(MediumTrial {
             medium,
             stage: stage.to_string(),
-            subspace_depths: depths,
-            subspace_residual: residual,
-            model_depths: None,
-            model_misfit: None,
+            depths,
+            misfit,
         });
         progress(trials.len() as u64, total.max(trials.len() as u64));
-        Ok(residual)
     };
-    if opts.try_given {
-        screen(*given, "given", &mut trials)?;
+    let check = || {
+        if cancel() {
+            Err(SolverError::Cancelled)
+        } else {
+            Ok(())
+        }
+    };
+
+    // The Eq. 12 screening of the given medium (pairs touching the grid's
+    // first or last depth are not scored).
+    let interior = &opts.screen_candidates[1..opts.screen_candidates.len() - 1];
+    let a = screening_matrix(given, interior, input.pitches)?;
+    let (screen_pair, screen_residual) =
+        best_subspace_fit(&a, input.direct, interior, 2, opts.min_separation)?;
+    record(
+        &mut trials,
+        *given,
+        "screen",
+        screen_pair.clone(),
+        screen_residual,
+    );
+
+    // The model-based selection's misfit of a medium on the crop.
+    let selection = ModelSelection {
+        crop_px: opts.confirm_crop_px,
+        noisy_misfit: f64::INFINITY,
+        exact_regime_ratio: 0.0,
+        ..opts.selection.clone()
+    };
+    let confirm = |medium: &Medium| -> Result<(Vec<f64>, f64)> {
+        check()?;
+        let a = ratio_matrix(
+            &RatioInputs {
+                medium: *medium,
+                candidates: opts.confirm_candidates.clone(),
+                pitches: input.pitches.to_vec(),
+            },
+            &NoStore,
+        )?;
+        let sel = select_model(
+            input.frames,
+            input.direct,
+            &a,
+            &opts.confirm_candidates,
+            medium,
+            &selection,
+            cancel,
+            &|_, _| {},
+        )?;
+        let depths = sel.profile.selected_depths();
+        let misfit = sel
+            .by_layer_count
+            .iter()
+            .find(|fit| {
+                fit.depths.len() == depths.len()
+                    && fit.depths.iter().zip(&depths).all(|(a, b)| (a - b).abs() < 1e-6)
+            })
+            .map(|fit| fit.misfit)
+            .unwrap_or(f64::INFINITY);
+        Ok((depths, misfit))
+    };
+    let mut given_result = None;
+    let held = if opts.confirm {
+        let (depths, misfit) = confirm(given)?;
+        record(&mut trials, *given, "given", depths.clone(), misfit);
+        given_result = Some(misfit);
+        if depths.len() == 2 {
+            depths
+        } else {
+            screen_pair.clone()
+        }
+    } else {
+        screen_pair.clone()
+    };
+
+    // The shape search at the held depths, on the crop's frames.
+    let (crop_frames, crop_direct) = selection_data(input.frames, input.direct, &selection);
+    let mut shifts: std::collections::BTreeMap<u32, Vec<[i64; 2]>> = Default::default();
+    for (p, _) in &crop_frames {
+        shifts.entry(p.pitch_px).or_default().push(p.shift_px);
     }
+    let crop_pitches: Vec<PitchShifts> = shifts
+        .into_iter()
+        .map(|(pitch_px, shifts)| PitchShifts { pitch_px, shifts })
+        .collect();
+    let cropped = crop_direct[0].width < input.direct[0].width
+        || crop_direct[0].height < input.direct[0].height;
+    let fit_opts = ModelOptions {
+        max_iterations: opts.shape_fit_iterations.max(1),
+        stall_tolerance: 0.0,
+        regularization: selection.fit_regularization,
+        warm_up_pitch_stride: 1,
+        ignore_border_px: if cropped {
+            selection
+                .crop_border_px
+                .min(crop_direct[0].width.min(crop_direct[0].height) / 4)
+        } else {
+            0
+        },
+        ..ModelOptions::default()
+    };
+    let shape_misfit = |medium: &Medium| -> Result<f64> {
+        check()?;
+        let a = screening_matrix(medium, &held, &crop_pitches)?;
+        let init = recover_slices(&a, &crop_direct, Recovery::LeastSquares)?;
+        let fit = invert(
+            &crop_frames,
+            &held,
+            medium,
+            Some(&init),
+            &fit_opts,
+            cancel,
+            &|_, _| {},
+        )?;
+        Ok(fit.relative_residual * fit.relative_residual)
+    };
     let mut best_core: Option<(CoreTailPsf, f64)> = None;
     for start in &opts.starts {
         start.validate()?;
@@ -344,107 +461,41 @@ pub fn fit_medium(
             &mut |x| {
                 let stage = if first { "start" } else { "search" };
                 first = false;
-                screen(
-                    given.with_family(PsfFamily::CoreTail(decode(x))),
-                    stage,
-                    &mut trials,
-                )
+                let medium = given.with_family(PsfFamily::CoreTail(decode(x)));
+                let misfit = shape_misfit(&medium)?;
+                record(&mut trials, medium, stage, held.clone(), misfit);
+                Ok(misfit)
             },
         )?;
         if best_core.is_none_or(|(_, v)| value < v) {
             best_core = Some((decode(&x), value));
         }
     }
-    let (core, core_residual) = best_core.expect("at least one start");
+    let (core, core_shape_misfit) = best_core.expect("at least one start");
     let core_medium = given.with_family(PsfFamily::CoreTail(core));
-    let given_trial = trials.iter().find(|t| t.stage == "given").cloned();
-    let mut finalists = vec![(core_medium, core_residual)];
-    if let Some(g) = &given_trial {
-        finalists.push((g.medium, g.subspace_residual));
-    }
-    let mut chosen: Option<MediumTrial> = None;
-    if opts.confirm {
-        let selection = ModelSelection {
-            crop_px: opts.confirm_crop_px,
-            noisy_misfit: f64::INFINITY,
-            exact_regime_ratio: 0.0,
-            ..opts.selection.clone()
-        };
-        for (medium, residual) in finalists {
-            if cancel() {
-                return Err(SolverError::Cancelled);
-            }
-            let a = ratio_matrix(
-                &RatioInputs {
-                    medium,
-                    candidates: opts.confirm_candidates.clone(),
-                    pitches: input.pitches.to_vec(),
-                },
-                &NoStore,
-            )?;
-            let sel = select_model(
-                input.frames,
-                input.direct,
-                &a,
-                &opts.confirm_candidates,
-                &medium,
-                &selection,
-                cancel,
-                &|_, _| {},
-            )?;
-            let depths = sel.profile.selected_depths();
-            let misfit = sel
-                .by_layer_count
-                .iter()
-                .find(|fit| {
-                    fit.depths.len() == depths.len()
-                        && fit.depths.iter().zip(&depths).all(|(a, b)| (a - b).abs() < 1e-6)
-                })
-                .map(|fit| fit.misfit)
-                .unwrap_or(f64::INFINITY);
-            let screened = trials
-                .iter()
-                .find(|t| t.medium == medium)
-                .map(|t| t.subspace_depths.clone())
-                .unwrap_or_default();
-            let trial = MediumTrial {
-                medium,
-                stage: "confirm".into(),
-                subspace_depths: screened,
-                subspace_residual: residual,
-                model_depths: Some(depths),
-                model_misfit: Some(misfit),
-            };
-            trials.push(trial.clone());
-            progress(trials.len() as u64, total.max(trials.len() as u64));
-            if chosen
-                .as_ref()
-                .is_none_or(|c| misfit < c.model_misfit.unwrap_or(f64::INFINITY))
-            {
-                chosen = Some(trial);
-            }
+
+    // Confirmation: the lower selection misfit wins.
+    let (medium, model_misfit, depths) = if opts.confirm {
+        let (depths, misfit) = confirm(&core_medium)?;
+        record(&mut trials, core_medium, "confirm", depths.clone(), misfit);
+        let given_trial = trials.iter().find(|t| t.stage == "given").cloned();
+        match (given_result, given_trial) {
+            (Some(g), Some(t)) if opts.try_given && g < misfit => (*given, g, t.depths),
+            _ => (core_medium, misfit, depths),
         }
     } else {
-        chosen = trials
-            .iter()
-            .filter(|t| finalists.iter().any(|(m, _)| *m == t.medium))
-            .min_by(|a, b| a.subspace_residual.total_cmp(&b.subspace_residual))
-            .cloned();
-    }
-    let chosen = chosen.ok_or_else(|| SolverError::NotEnoughData("no medium was scored".into()))?;
-    if chosen.model_misfit.is_some_and(|m| !m.is_finite()) {
+        (core_medium, core_shape_misfit, held.clone())
+    };
+    if !model_misfit.is_finite() {
         return Err(SolverError::NotEnoughData(
             "no trial medium gave a depth off the candidate grid's edges".into(),
         ));
     }
     Ok(MediumFit {
-        medium: chosen.medium,
-        subspace_residual: chosen.subspace_residual,
-        model_misfit: chosen.model_misfit,
-        depths: chosen
-            .model_depths
-            .clone()
-            .unwrap_or_else(|| chosen.subspace_depths.clone()),
+        medium,
+        model_misfit,
+        depths,
+        held_depths: held,
         trials,
         seconds: started.elapsed().as_secs_f64(),
     })

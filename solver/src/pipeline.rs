@@ -343,10 +343,6 @@ impl Pipeline {
                     started.elapsed().as_secs_f64().into(),
                 );
                 diag.insert(
-                    "medium_fit_subspace_residual".into(),
-                    serde_json::to_value(fit.subspace_residual).unwrap_or_default(),
-                );
-                diag.insert(
                     "medium_fit_model_misfit".into(),
                     serde_json::to_value(fit.model_misfit).unwrap_or_default(),
                 );

@@ -377,7 +377,7 @@ pub fn best_subspace_fit(
 }
 
 /// The crop and frame subset the model fits run on.
-fn selection_data(
+pub(crate) fn selection_data(
     frames: &[(CheckerPattern, Plane)],
     direct: &[Plane],
     opts: &ModelSelection,
