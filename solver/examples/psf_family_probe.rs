@@ -76,6 +76,35 @@ fn main() {
             }
         }
     }
+    // Then all six parameters by Nelder–Mead on the same error.
+    let err_of = |c: CoreTailPsf| -> f64 {
+        let m = Medium::new(0.9, 4.0).with_family(PsfFamily::CoreTail(c));
+        depths
+            .iter()
+            .zip(&mc)
+            .map(|(t, k)| {
+                let f = sample_psf(*t, &m).unwrap();
+                let (mut e, mut n) = (0.0, 0.0);
+                for (a, b) in f.values.iter().zip(&k.values) {
+                    e += (a - b) * (a - b);
+                    n += b * b;
+                }
+                e / n
+            })
+            .sum()
+    };
+    let (x, v) = lamina_solver::medium_fit::nelder_mead(
+        lamina_solver::medium_fit::encode(&best.1.unwrap()),
+        [0.3, 0.3, 0.3, 0.3, 0.8, 0.4],
+        1500,
+        &mut |x| Ok(err_of(lamina_solver::medium_fit::decode(x))),
+    )
+    .unwrap();
+    let best = (v, Some(lamina_solver::medium_fit::decode(&x)));
+    println!(
+        "medium {}",
+        serde_json::to_string(&Medium::new(0.9, 4.0).with_family(PsfFamily::CoreTail(best.1.unwrap()))).unwrap()
+    );
     println!("best {:?}", best);
     let m = Medium::new(0.9, 4.0).with_family(PsfFamily::CoreTail(best.1.unwrap()));
     for t in depths {

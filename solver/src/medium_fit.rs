@@ -59,7 +59,7 @@ pub struct MediumFitOptions {
     /// Starting shapes of the Nelder–Mead searches (default: a sharp core
     /// whose tail takes over with depth, and a broad, slowly growing one).
     pub starts: Vec<CoreTailPsf>,
-    /// Evaluations of each Nelder–Mead search (default 90).
+    /// Evaluations of each Nelder–Mead search (default 70).
     pub evaluations_per_start: usize,
     /// Iterations of each fit of the shape search (default 30).
     pub shape_fit_iterations: usize,
@@ -83,16 +83,37 @@ pub struct MediumFitOptions {
     pub selection: ModelSelection,
 }
 
-/// The default starting shapes of the core-tail search.
+/// The default starting shapes of the core-tail search: the shapes of
+/// Henyey–Greenstein slabs (`μs = 4/px`, `μa = 0.01/px`; g = 0.8, 0.9, 0.95)
+/// fitted to their Monte Carlo kernels (`lamina-montecarlo`, the energy
+/// first reaching the plane) at `T = 5` and 15 with `σ = 4` (relative L2
+/// error 5e-4, 2e-4, 1.2e-3; `examples/psf_family_probe.rs`), and a broad,
+/// slowly growing one.
 pub fn default_starts() -> Vec<CoreTailPsf> {
     vec![
         CoreTailPsf {
-            core_px: 0.25,
-            core_growth: 1.1,
-            tail_px: 0.7,
-            tail_growth: 0.5,
-            tail_weight: 0.07,
-            weight_growth: 2.0,
+            core_px: 0.211,
+            core_growth: 1.174,
+            tail_px: 0.521,
+            tail_growth: 0.865,
+            tail_weight: 0.259,
+            weight_growth: 1.329,
+        },
+        CoreTailPsf {
+            core_px: 0.220,
+            core_growth: 1.569,
+            tail_px: 0.509,
+            tail_growth: 0.956,
+            tail_weight: 0.528,
+            weight_growth: 0.356,
+        },
+        CoreTailPsf {
+            core_px: 0.194,
+            core_growth: 0.902,
+            tail_px: 0.534,
+            tail_growth: 0.661,
+            tail_weight: 0.123,
+            weight_growth: 1.754,
         },
         CoreTailPsf {
             core_px: 0.6,
@@ -111,7 +132,7 @@ impl Default for MediumFitOptions {
             screen_candidates: depth_grid(1.01, 40.01, 0.5).expect("valid grid"),
             min_separation: 1.0,
             starts: default_starts(),
-            evaluations_per_start: 90,
+            evaluations_per_start: 70,
             shape_fit_iterations: 30,
             try_given: true,
             confirm: true,
@@ -195,8 +216,84 @@ fn screening_matrix(
     }))
 }
 
+/// Eq. 19 fits of a central crop with the layers held at given depths (the
+/// shape search of [`fit_medium`]): fits of a fixed number of iterations from
+/// the Eq. 17 start, so that every medium is scored alike.
+#[derive(Debug)]
+pub struct HeldDepthFit {
+    frames: Vec<(CheckerPattern, Plane)>,
+    direct: Vec<Plane>,
+    pitches: Vec<PitchShifts>,
+    opts: ModelOptions,
+}
+
+impl HeldDepthFit {
+    /// The crop and frames of `selection` (its crop, pitch stride, phases and
+    /// penalty), fits of `iterations` iterations.
+    pub fn new(
+        frames: &[(CheckerPattern, Plane)],
+        direct: &[Plane],
+        selection: &ModelSelection,
+        iterations: usize,
+    ) -> Self {
+        let (crop_frames, crop_direct) = selection_data(frames, direct, selection);
+        let mut shifts: std::collections::BTreeMap<u32, Vec<[i64; 2]>> = Default::default();
+        for (p, _) in &crop_frames {
+            shifts.entry(p.pitch_px).or_default().push(p.shift_px);
+        }
+        let pitches = shifts
+            .into_iter()
+            .map(|(pitch_px, shifts)| PitchShifts { pitch_px, shifts })
+            .collect();
+        let cropped =
+            crop_direct[0].width < direct[0].width || crop_direct[0].height < direct[0].height;
+        let opts = ModelOptions {
+            max_iterations: iterations.max(1),
+            stall_tolerance: 0.0,
+            regularization: selection.fit_regularization,
+            warm_up_pitch_stride: 1,
+            ignore_border_px: if cropped {
+                selection
+                    .crop_border_px
+                    .min(crop_direct[0].width.min(crop_direct[0].height) / 4)
+            } else {
+                0
+            },
+            ..ModelOptions::default()
+        };
+        Self {
+            frames: crop_frames,
+            direct: crop_direct,
+            pitches,
+            opts,
+        }
+    }
+
+    /// Relative residual `||model − frames||² / ||frames||²` of the fit with
+    /// `medium` and the layers at `depths`.
+    pub fn misfit(
+        &self,
+        medium: &Medium,
+        depths: &[f64],
+        cancel: &(dyn Fn() -> bool + Sync),
+    ) -> Result<f64> {
+        let a = screening_matrix(medium, depths, &self.pitches)?;
+        let init = recover_slices(&a, &self.direct, Recovery::LeastSquares)?;
+        let fit = invert(
+            &self.frames,
+            depths,
+            medium,
+            Some(&init),
+            &self.opts,
+            cancel,
+            &|_, _| {},
+        )?;
+        Ok(fit.relative_residual * fit.relative_residual)
+    }
+}
+
 /// The core-tail shape of search coordinates `x` (log widths, logit weight).
-fn decode(x: &[f64; 6]) -> CoreTailPsf {
+pub fn decode(x: &[f64; 6]) -> CoreTailPsf {
     let logistic = |v: f64| 1.0 / (1.0 + (-v).exp());
     CoreTailPsf {
         core_px: x[0].clamp(-4.0, 2.5).exp(),
@@ -209,7 +306,7 @@ fn decode(x: &[f64; 6]) -> CoreTailPsf {
 }
 
 /// Search coordinates of a core-tail shape (inverse of [`decode`]).
-fn encode(c: &CoreTailPsf) -> [f64; 6] {
+pub fn encode(c: &CoreTailPsf) -> [f64; 6] {
     let w = c.tail_weight.clamp(1e-4, 0.99);
     [
         c.core_px.ln(),
@@ -223,7 +320,7 @@ fn encode(c: &CoreTailPsf) -> [f64; 6] {
 
 /// Nelder–Mead minimisation of `f` from `x0` with initial steps `step`, at most
 /// `evaluations` calls; returns the best point and value.
-fn nelder_mead(
+pub fn nelder_mead(
     x0: [f64; 6],
     step: [f64; 6],
     evaluations: usize,
@@ -410,45 +507,10 @@ pub fn fit_medium(
     };
 
     // The shape search at the held depths, on the crop's frames.
-    let (crop_frames, crop_direct) = selection_data(input.frames, input.direct, &selection);
-    let mut shifts: std::collections::BTreeMap<u32, Vec<[i64; 2]>> = Default::default();
-    for (p, _) in &crop_frames {
-        shifts.entry(p.pitch_px).or_default().push(p.shift_px);
-    }
-    let crop_pitches: Vec<PitchShifts> = shifts
-        .into_iter()
-        .map(|(pitch_px, shifts)| PitchShifts { pitch_px, shifts })
-        .collect();
-    let cropped = crop_direct[0].width < input.direct[0].width
-        || crop_direct[0].height < input.direct[0].height;
-    let fit_opts = ModelOptions {
-        max_iterations: opts.shape_fit_iterations.max(1),
-        stall_tolerance: 0.0,
-        regularization: selection.fit_regularization,
-        warm_up_pitch_stride: 1,
-        ignore_border_px: if cropped {
-            selection
-                .crop_border_px
-                .min(crop_direct[0].width.min(crop_direct[0].height) / 4)
-        } else {
-            0
-        },
-        ..ModelOptions::default()
-    };
+    let crop = HeldDepthFit::new(input.frames, input.direct, &selection, opts.shape_fit_iterations);
     let shape_misfit = |medium: &Medium| -> Result<f64> {
         check()?;
-        let a = screening_matrix(medium, &held, &crop_pitches)?;
-        let init = recover_slices(&a, &crop_direct, Recovery::LeastSquares)?;
-        let fit = invert(
-            &crop_frames,
-            &held,
-            medium,
-            Some(&init),
-            &fit_opts,
-            cancel,
-            &|_, _| {},
-        )?;
-        Ok(fit.relative_residual * fit.relative_residual)
+        crop.misfit(medium, &held, cancel)
     };
     let mut best_core: Option<(CoreTailPsf, f64)> = None;
     for start in &opts.starts {
