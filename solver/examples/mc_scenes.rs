@@ -164,7 +164,13 @@ fn main() {
     let plan = PhaseScheme::Diagonal3.plan(&default_pitches());
     let margin = LayeredScene::margin_for(32);
     let domain = size + 2 * margin;
-    for (n, (top, bottom)) in SCENES.iter().enumerate().take(n_scenes) {
+    // `--from=K`: start at scene K (0-based).
+    let from: usize = args
+        .iter()
+        .find_map(|a| a.strip_prefix("--from="))
+        .map(|n| n.parse().expect("--from=K"))
+        .unwrap_or(0);
+    for (n, (top, bottom)) in SCENES.iter().enumerate().take(n_scenes).skip(from) {
         let t0 = std::time::Instant::now();
         let seed = 100 + 2 * n as u64;
         let layers = vec![

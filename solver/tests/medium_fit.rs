@@ -119,12 +119,14 @@ fn the_fitted_medium_recovers_the_bottom_layer_of_a_monte_carlo_slab() {
         bottom_zncc(&analytic, &truths),
         bottom_zncc(&fitted, &truths),
     );
+    let top = zncc(&fitted.slices[0], &truths[0]);
+    // The acceptance: top >= 0.90, bottom >= 0.60.
     assert!(
-        after > before + 0.3,
-        "bottom ZNCC {before:.3} with σ = 4, {after:.3} fitted ({:?})",
+        top >= 0.90 && after >= 0.60,
+        "top {top:.3}, bottom {after:.3} fitted ({:?}); bottom {before:.3} with σ = 4",
         fit.medium.psf_family
     );
-    assert!(zncc(&fitted.slices[0], &truths[0]) > 0.8);
+    assert!(after > before + 0.3, "bottom {before:.3} with σ = 4, {after:.3} fitted");
     // A scan reuses the fitted medium as given: the same depths solve the same.
     let reused = solve(
         &frames,
@@ -181,6 +183,46 @@ fn an_analytic_capture_is_fitted_with_a_psf_close_to_its_own() {
         );
     }
     assert!(bottom_zncc(&out, &truths) > 0.6);
+}
+
+/// Frames rendered with the solver's own Eq. 4–5 PSF (σ = 4, q = 0.9): the
+/// fitted medium (core-tail or Eq. 4 itself, whichever the selection's misfit
+/// prefers) recovers the layers as well as the true medium does.
+#[test]
+fn fitting_the_medium_does_not_regress_on_an_analytic_capture() {
+    let kernels = DEPTHS.map(|t| {
+        let k = depth_psf(t, &operator_medium()).unwrap();
+        PixelKernel {
+            radius: k.radius,
+            values: k.values.clone(),
+        }
+    });
+    let (frames, truths) = capture(kernels);
+    let given = solve(
+        &frames,
+        operator_medium(),
+        MediumChoice::Given,
+        DepthChoice::Auto,
+    );
+    let fitted = solve(
+        &frames,
+        operator_medium(),
+        MediumChoice::Fit(MediumFitOptions::default()),
+        DepthChoice::Auto,
+    );
+    assert_eq!(fitted.depths.len(), 2, "depths {:?}", fitted.depths);
+    let z = |out: &SolveOutput| {
+        (
+            zncc(&out.slices[0], &truths[0]),
+            zncc(out.slices.last().unwrap(), &truths[1]),
+        )
+    };
+    let ((gt, gb), (ft, fb)) = (z(&given), z(&fitted));
+    assert!(
+        ft >= gt - 0.02 && fb >= gb - 0.05,
+        "given medium {gt:.3} / {gb:.3}, fitted {ft:.3} / {fb:.3} ({:?})",
+        fitted.medium.psf_family
+    );
 }
 
 #[test]
