@@ -38,14 +38,28 @@ fn main() {
         .collect();
     let scene = LayeredScene::new(size, size, layers).unwrap();
     let mut rendered = scene.render_capture(&plan);
-    add_noise(&mut rendered, Noise::Gaussian { relative_std: 0.002 }, 100).unwrap();
+    add_noise(
+        &mut rendered,
+        Noise::Gaussian {
+            relative_std: 0.002,
+        },
+        100,
+    )
+    .unwrap();
     let frames: Vec<_> = plan.iter().copied().zip(rendered).collect();
     let mut sep = StreamingSeparator::new();
     for (p, f) in &frames {
         sep.push(p, f).unwrap();
     }
-    let direct: Vec<_> = sep.finish().unwrap().into_iter().map(|s| s.direct).collect();
-    let crop: usize = std::env::var("CROP").map(|v| v.parse().unwrap()).unwrap_or(64);
+    let direct: Vec<_> = sep
+        .finish()
+        .unwrap()
+        .into_iter()
+        .map(|s| s.direct)
+        .collect();
+    let crop: usize = std::env::var("CROP")
+        .map(|v| v.parse().unwrap())
+        .unwrap_or(64);
     let sel = ModelSelection {
         crop_px: crop,
         ..MediumFitOptions::default().selection
@@ -57,6 +71,9 @@ fn main() {
         let depths: Vec<f64> = d.split(',').map(|v| v.parse().unwrap()).collect();
         let t = std::time::Instant::now();
         let v = fit.misfit(&medium, &depths, &|| false).unwrap();
-        println!("{v:.4e} ({:.2} s) {depths:?} {m}", t.elapsed().as_secs_f64());
+        println!(
+            "{v:.4e} ({:.2} s) {depths:?} {m}",
+            t.elapsed().as_secs_f64()
+        );
     }
 }

@@ -103,7 +103,10 @@ fn main() {
     let best = (v, Some(lamina_solver::medium_fit::decode(&x)));
     println!(
         "medium {}",
-        serde_json::to_string(&Medium::new(0.9, 4.0).with_family(PsfFamily::CoreTail(best.1.unwrap()))).unwrap()
+        serde_json::to_string(
+            &Medium::new(0.9, 4.0).with_family(PsfFamily::CoreTail(best.1.unwrap()))
+        )
+        .unwrap()
     );
     println!("best {:?}", best);
     let m = Medium::new(0.9, 4.0).with_family(PsfFamily::CoreTail(best.1.unwrap()));

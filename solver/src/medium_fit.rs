@@ -9,12 +9,15 @@
 //!    run on the crop with the medium as given; its depth pair and misfit are
 //!    recorded. (Without the confirmation, the best pair of the Eq. 12
 //!    screening stands in for the pair.)
-//! 2. **The shape at those depths.** The core-tail parameters are fitted by
+//! 2. **The shape at held depths.** The core-tail parameters are fitted by
 //!    Nelder–Mead searches (from a few starting shapes) on the Eq. 19 misfit
-//!    of the crop with the layers held at that pair (fits of a fixed number of
-//!    iterations from the Eq. 17 start, so that every shape is scored alike).
+//!    of the crop with the layers held at a pair (fits of a fixed number of
+//!    iterations from the Eq. 17 start, so that every shape is scored alike):
+//!    the given medium's pair, and a nominal one
+//!    ([`MediumFitOptions::nominal_pair`]).
 //! 3. **Confirmation.** The model-based selection is run again with the best
-//!    core-tail medium, and the medium with the lower selection misfit is kept.
+//!    core-tail medium of each pair, and the medium with the lowest selection
+//!    misfit (the given one included) is kept.
 //!
 //! **What the data can tell.** Two layers of unknown depths can be matched by
 //! any monotone growth of PSF width with depth: the misfits identify the
@@ -59,8 +62,12 @@ pub struct MediumFitOptions {
     /// Starting shapes of the Nelder–Mead searches (default: a sharp core
     /// whose tail takes over with depth, and a broad, slowly growing one).
     pub starts: Vec<CoreTailPsf>,
-    /// Evaluations of each Nelder–Mead search (default 70).
+    /// Evaluations of each Nelder–Mead search (default 60).
     pub evaluations_per_start: usize,
+    /// A second depth pair the shape search holds besides the given medium's
+    /// (default `T = 4, 12`: the gauge is free, see the module doc, but the
+    /// given medium's pair can crowd the shallow end of the grid).
+    pub nominal_pair: Vec<f64>,
     /// Iterations of each fit of the shape search (default 30).
     pub shape_fit_iterations: usize,
     /// Keep the given medium when its selection misfit is the lower one
@@ -132,7 +139,8 @@ impl Default for MediumFitOptions {
             screen_candidates: depth_grid(1.01, 40.01, 0.5).expect("valid grid"),
             min_separation: 1.0,
             starts: default_starts(),
-            evaluations_per_start: 70,
+            evaluations_per_start: 60,
+            nominal_pair: vec![4.0, 12.0],
             shape_fit_iterations: 30,
             try_given: true,
             confirm: true,
@@ -153,8 +161,8 @@ pub struct MediumTrial {
     /// The medium.
     pub medium: Medium,
     /// Which step scored it: `screen` (Eq. 12, the given medium), `given`
-    /// and `confirm` (the model-based selection), `start` and `search` (the
-    /// shape search at the held depths).
+    /// and `confirm` (the model-based selection), `start`, `search` and
+    /// `best` (the shape search at the held depths).
     pub stage: String,
     /// The depths: the best pair (`screen`), those chosen (`given`,
     /// `confirm`; none when every set had a depth on the grid's edges), the
@@ -419,8 +427,8 @@ pub fn fit_medium(
     }
     let started = Instant::now();
     let total = (1
-        + opts.starts.len() * opts.evaluations_per_start
-        + 2 * usize::from(opts.confirm)) as u64;
+        + 2 * (opts.starts.len() * opts.evaluations_per_start + 1)
+        + 3 * usize::from(opts.confirm)) as u64;
     let mut trials: Vec<MediumTrial> = Vec::new();
     let record = |trials: &mut Vec<MediumTrial>, medium: Medium, stage: &str, depths, misfit| {
         trials.push(MediumTrial {
@@ -486,17 +494,22 @@ pub fn fit_medium(
             .iter()
             .find(|fit| {
                 fit.depths.len() == depths.len()
-                    && fit.depths.iter().zip(&depths).all(|(a, b)| (a - b).abs() < 1e-6)
+                    && fit
+                        .depths
+                        .iter()
+                        .zip(&depths)
+                        .all(|(a, b)| (a - b).abs() < 1e-6)
             })
             .map(|fit| fit.misfit)
             .unwrap_or(f64::INFINITY);
         Ok((depths, misfit))
     };
+    // The held pairs: the given medium's, and the nominal one.
     let mut given_result = None;
-    let held = if opts.confirm {
+    let given_pair = if opts.confirm {
         let (depths, misfit) = confirm(given)?;
         record(&mut trials, *given, "given", depths.clone(), misfit);
-        given_result = Some(misfit);
+        given_result = Some((misfit, depths.clone()));
         if depths.len() == 2 {
             depths
         } else {
@@ -505,49 +518,75 @@ pub fn fit_medium(
     } else {
         screen_pair.clone()
     };
+    let mut held_pairs = vec![given_pair];
+    if opts.nominal_pair.len() == 2
+        && held_pairs[0]
+            .iter()
+            .zip(&opts.nominal_pair)
+            .any(|(a, b)| (a - b).abs() > 0.5)
+    {
+        held_pairs.push(opts.nominal_pair.clone());
+    }
 
-    // The shape search at the held depths, on the crop's frames.
-    let crop = HeldDepthFit::new(input.frames, input.direct, &selection, opts.shape_fit_iterations);
-    let shape_misfit = |medium: &Medium| -> Result<f64> {
-        check()?;
-        crop.misfit(medium, &held, cancel)
-    };
-    let mut best_core: Option<(CoreTailPsf, f64)> = None;
-    for start in &opts.starts {
-        start.validate()?;
-        let mut first = true;
-        let (x, value) = nelder_mead(
-            encode(start),
-            [0.4, 0.3, 0.4, 0.3, 1.0, 0.5],
-            opts.evaluations_per_start,
-            &mut |x| {
-                let stage = if first { "start" } else { "search" };
-                first = false;
-                let medium = given.with_family(PsfFamily::CoreTail(decode(x)));
-                let misfit = shape_misfit(&medium)?;
-                record(&mut trials, medium, stage, held.clone(), misfit);
-                Ok(misfit)
-            },
-        )?;
-        if best_core.is_none_or(|(_, v)| value < v) {
-            best_core = Some((decode(&x), value));
+    // The shape search at each held pair, on the crop's frames.
+    let crop = HeldDepthFit::new(
+        input.frames,
+        input.direct,
+        &selection,
+        opts.shape_fit_iterations,
+    );
+    // (medium, misfit, depths, held pair) of each finalist.
+    let mut finalists: Vec<(Medium, f64, Vec<f64>, Vec<f64>)> = Vec::new();
+    if let Some((misfit, depths)) = &given_result
+        && opts.try_given
+    {
+        finalists.push((*given, *misfit, depths.clone(), held_pairs[0].clone()));
+    }
+    for held in &held_pairs {
+        let mut best_core: Option<(CoreTailPsf, f64)> = None;
+        for start in &opts.starts {
+            start.validate()?;
+            let mut first = true;
+            let (x, value) = nelder_mead(
+                encode(start),
+                [0.4, 0.3, 0.4, 0.3, 1.0, 0.5],
+                opts.evaluations_per_start,
+                &mut |x| {
+                    check()?;
+                    let stage = if first { "start" } else { "search" };
+                    first = false;
+                    let medium = given.with_family(PsfFamily::CoreTail(decode(x)));
+                    let misfit = crop.misfit(&medium, held, cancel)?;
+                    record(&mut trials, medium, stage, held.clone(), misfit);
+                    Ok(misfit)
+                },
+            )?;
+            if best_core.is_none_or(|(_, v)| value < v) {
+                best_core = Some((decode(&x), value));
+            }
+        }
+        let (core, core_shape_misfit) = best_core.expect("at least one start");
+        let core_medium = given.with_family(PsfFamily::CoreTail(core));
+        record(
+            &mut trials,
+            core_medium,
+            "best",
+            held.clone(),
+            core_shape_misfit,
+        );
+        if opts.confirm {
+            let (depths, misfit) = confirm(&core_medium)?;
+            record(&mut trials, core_medium, "confirm", depths.clone(), misfit);
+            finalists.push((core_medium, misfit, depths, held.clone()));
+        } else {
+            finalists.push((core_medium, core_shape_misfit, held.clone(), held.clone()));
         }
     }
-    let (core, core_shape_misfit) = best_core.expect("at least one start");
-    let core_medium = given.with_family(PsfFamily::CoreTail(core));
-
-    // Confirmation: the lower selection misfit wins.
-    let (medium, model_misfit, depths) = if opts.confirm {
-        let (depths, misfit) = confirm(&core_medium)?;
-        record(&mut trials, core_medium, "confirm", depths.clone(), misfit);
-        let given_trial = trials.iter().find(|t| t.stage == "given").cloned();
-        match (given_result, given_trial) {
-            (Some(g), Some(t)) if opts.try_given && g < misfit => (*given, g, t.depths),
-            _ => (core_medium, misfit, depths),
-        }
-    } else {
-        (core_medium, core_shape_misfit, held.clone())
-    };
+    // The lowest misfit wins (the selection's, else the shape search's).
+    let (medium, model_misfit, depths, held) = finalists
+        .into_iter()
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .expect("a finalist");
     if !model_misfit.is_finite() {
         return Err(SolverError::NotEnoughData(
             "no trial medium gave a depth off the candidate grid's edges".into(),

@@ -221,11 +221,7 @@ impl CoreTailPsf {
             }
         }
         tail /= (SUB * SUB) as f64 * std::f64::consts::TAU * l * l;
-        let centre = if dx == 0 && dy == 0 {
-            unscattered
-        } else {
-            0.0
-        };
+        let centre = if dx == 0 && dy == 0 { unscattered } else { 0.0 };
         centre + (1.0 - unscattered) * ((1.0 - w) * core + w * tail)
     }
 }

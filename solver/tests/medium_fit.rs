@@ -104,11 +104,7 @@ fn the_fitted_medium_recovers_the_bottom_layer_of_a_monte_carlo_slab() {
     );
     let fit = fitted.medium_fit.as_ref().expect("a fit");
     assert_eq!(fitted.medium, fit.medium);
-    assert!(
-        fit.trials.len() > 3,
-        "{} media tried",
-        fit.trials.len()
-    );
+    assert!(fit.trials.len() > 3, "{} media tried", fit.trials.len());
     assert_eq!(fitted.depths.len(), 2, "depths {:?}", fitted.depths);
     assert!(
         depths_at_edge(&SolveOptions::default().candidates, &fitted.depths).is_empty(),
@@ -126,7 +122,10 @@ fn the_fitted_medium_recovers_the_bottom_layer_of_a_monte_carlo_slab() {
         "top {top:.3}, bottom {after:.3} fitted ({:?}); bottom {before:.3} with σ = 4",
         fit.medium.psf_family
     );
-    assert!(after > before + 0.3, "bottom {before:.3} with σ = 4, {after:.3} fitted");
+    assert!(
+        after > before + 0.3,
+        "bottom {before:.3} with σ = 4, {after:.3} fitted"
+    );
     // A scan reuses the fitted medium as given: the same depths solve the same.
     let reused = solve(
         &frames,
@@ -227,7 +226,8 @@ fn fitting_the_medium_does_not_regress_on_an_analytic_capture() {
 
 #[test]
 fn media_written_before_the_psf_family_read_as_eq_4() {
-    let old = r#"{"q": 0.9, "sigma_per_px": 4.0, "psf_radius_px": 32, "psf_normalization": "unit_sum"}"#;
+    let old =
+        r#"{"q": 0.9, "sigma_per_px": 4.0, "psf_radius_px": 32, "psf_normalization": "unit_sum"}"#;
     let m: Medium = serde_json::from_str(old).unwrap();
     assert_eq!(m, Medium::new(0.9, 4.0));
     assert_eq!(m.psf_family, PsfFamily::Rte);
@@ -261,7 +261,10 @@ fn the_kernel_cache_tells_families_apart() {
         tail_weight: 0.3,
         weight_growth: 0.0,
     }));
-    let (a, b) = (depth_psf(5.0, &rte).unwrap(), depth_psf(5.0, &core).unwrap());
+    let (a, b) = (
+        depth_psf(5.0, &rte).unwrap(),
+        depth_psf(5.0, &core).unwrap(),
+    );
     assert!(kernel_distance(&a.values, &b.values) > 0.1);
     assert!((b.sum() - 1.0).abs() < 1e-12);
     // Wider with depth.

@@ -30,7 +30,8 @@ pub mod paper;
 pub mod profile;
 
 pub use model::{
-    Evaluation, LayerCountFit, ModelSelection, ModelSelectionResult, best_subspace_fit, select_model,
+    Evaluation, LayerCountFit, ModelSelection, ModelSelectionResult, best_subspace_fit,
+    select_model,
 };
 pub use paper::{PaperSelection, local_maxima, select_paper, smooth};
 pub use profile::{DepthProfile, IllFitted, depths_at_edge};
