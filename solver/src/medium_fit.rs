@@ -386,9 +386,9 @@ pub fn nelder_mead(
             } else {
                 // Shrink towards the best point.
                 let best = simplex[0].0;
-                for k in 1..=N {
-                    let x = towards(&best, &simplex[k].0, 0.5);
-                    simplex[k] = (x, f(&x)?);
+                for vertex in simplex.iter_mut().skip(1) {
+                    let x = towards(&best, &vertex.0, 0.5);
+                    *vertex = (x, f(&x)?);
                     used += 1;
                 }
             }

@@ -81,6 +81,8 @@ pub enum Method {
 }
 
 /// Which medium a solve uses.
+// The fit's options are large, but a solve holds one choice: no box.
+#[allow(clippy::large_enum_variant)]
 #[derive(Clone, Debug, PartialEq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum MediumChoice {
