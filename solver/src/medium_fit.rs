@@ -28,10 +28,17 @@
 //! consistent within a capture (and across the tiles of a scan that reuses the
 //! fitted medium), but need not be physical optical depths.
 //!
-//! Measured on 128² Monte Carlo slabs (g = 0.9, T = 5 / 15, 54 frames,
-//! noise 0.002): the Eq. 12 residual of the best pair was 0.113–0.116 for
-//! every medium tried, Eq. 4 included, too flat to choose a shape by; the
-//! Eq. 19 misfit separated them (3.2e-4 against 4.7e-4 for Eq. 4).
+//! Measured on 128² Monte Carlo slabs (`examples/mc_scenes.rs --fit`: T = 5
+//! / 15, 54 frames, noise 0.002, σ = 4 given): the Eq. 12 residual of the
+//! best pair was 0.113–0.116 for every medium tried, Eq. 4 included, too flat
+//! to choose a shape by; the Eq. 19 misfit separates them. With the fit, the
+//! pipeline's automatic selection gave two depths in each of the four g = 0.9
+//! scenes (3.86–3.91 and 11.66–12.01, near the nominal pair: the depths are
+//! in the family's gauge), top ZNCC 1.000 and bottom 0.894–0.993, where the
+//! operator's Eq. 4 medium gave three depths and a bottom of 0.212 on the
+//! first; g = 0.8 and 0.95 (first scene): bottom 0.888 and 0.936. The given
+//! medium's pair alone was not enough: in one scene the core-tail medium
+//! fitted at it (misfit 3.0e-5) led the selection to (3.01, 32.61).
 
 use std::time::Instant;
 
