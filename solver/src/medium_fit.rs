@@ -36,7 +36,10 @@
 //! scenes (3.86–3.91 and 11.66–12.01, near the nominal pair: the depths are
 //! in the family's gauge), top ZNCC 1.000 and bottom 0.894–0.993, where the
 //! operator's Eq. 4 medium gave three depths and a bottom of 0.212 on the
-//! first; g = 0.8 and 0.95 (first scene): bottom 0.888 and 0.936. The given
+//! first; g = 0.8 (two scenes): bottom 0.888, 0.992; g = 0.95: 0.936 on the
+//! first scene, but on the second the selections with both fitted media
+//! missed their held pairs ((2.41) alone, (4.81, 39.61)), Eq. 4 was kept and
+//! the pipeline returned three depths with a bottom of −0.960. The given
 //! medium's pair alone was not enough: in one scene the core-tail medium
 //! fitted at it (misfit 3.0e-5) led the selection to (3.01, 32.61).
 
