@@ -361,6 +361,12 @@ pub struct MediumConfig {
     pub sigma_per_px: f64,
     /// Radius of the sampled PSF, px.
     pub psf_radius_px: usize,
+    /// Fit the medium's PSF to each capture's frames before its depths are
+    /// selected (only solves that select them; a request's `solve.medium`
+    /// overrides it; a scan fits once, on its first tile, and reuses the
+    /// fit): for media Eq. 4 does not describe. Minutes per capture.
+    /// Default false.
+    pub fit: bool,
 }
 
 impl Default for MediumConfig {
@@ -370,6 +376,7 @@ impl Default for MediumConfig {
             q: m.q,
             sigma_per_px: m.sigma_per_px,
             psf_radius_px: m.psf_radius_px,
+            fit: false,
         }
     }
 }

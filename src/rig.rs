@@ -199,6 +199,7 @@ pub fn medium_of(known: &lamina_drivers::KnownMedium) -> lamina_solver::Medium {
         } else {
             lamina_solver::PsfNormalization::None
         },
+        ..lamina_solver::Medium::default()
     }
 }
 

@@ -19,6 +19,7 @@ mod dlp_capture;
 mod dlp_replay;
 mod hardware;
 mod hostile;
+mod medium;
 mod scan;
 mod scan_cli;
 #[cfg(feature = "grbl")]

@@ -62,8 +62,49 @@ pub struct Summary {
     /// The solver's diagnostics (free JSON).
     #[serde(default)]
     pub diagnostics: serde_json::Value,
+    /// The medium the slices were solved with, and whether it was fitted to
+    /// this capture (absent in results written before it existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub medium: Option<SummaryMedium>,
     /// `lamina <version>`.
     pub software: String,
+}
+
+/// `summary.json`'s `medium`: the PSF model behind the slices.
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq, schemars::JsonSchema)]
+pub struct SummaryMedium {
+    /// The medium (`q`, `σ`, the kernel sampling and its PSF family: Eq. 4–5
+    /// unless `psf_family` says `core_tail`).
+    pub parameters: lamina_solver::Medium,
+    /// Fitted to this capture's frames (`lamina solve --medium fit`, a
+    /// request's `"medium": "fit"` or `[medium] fit = true`); false when it
+    /// was given (the manifest's or the config's, or a medium a scan fitted
+    /// on an earlier tile).
+    pub fitted: bool,
+    /// Whether the depths are optical depths `T = σ·d` of the medium (true
+    /// for Eq. 4–5). False for a fitted core-tail family: its depths are
+    /// only an ordering (any pair of them fits as well with a rescaled
+    /// shape), so compare slices and layer counts, never their `T`.
+    pub depths_are_optical: bool,
+    /// What the fit tried and scored (every trial medium with its misfit),
+    /// when it was fitted.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fit: Option<serde_json::Value>,
+}
+
+impl SummaryMedium {
+    /// The record of `output`'s medium.
+    pub fn of(output: &SolveOutput) -> Self {
+        Self {
+            parameters: output.medium,
+            fitted: output.medium_fit.is_some(),
+            depths_are_optical: output.medium.psf_family.is_rte(),
+            fit: output
+                .medium_fit
+                .as_ref()
+                .and_then(|f| serde_json::to_value(f).ok()),
+        }
+    }
 }
 
 /// One ground-truth layer against the slice nearest its depth.
@@ -221,6 +262,7 @@ fn write_into(
         seconds,
         truth_zncc: truth_scores(output, truth),
         diagnostics: output.diagnostics.clone(),
+        medium: Some(SummaryMedium::of(output)),
         software: provenance.software.clone(),
     };
     let path = out.join(SUMMARY_FILE);

@@ -210,7 +210,7 @@ pub async fn create(
     // Every tile's capture and solve, checked now as a capture request is:
     // a bad field must be refused before anything moves, not fail each
     // tile overnight.
-    crate::sequencer::scan::tile_request(&req, None, false, false)
+    crate::sequencer::scan::tile_request(&req, None, None, false, false)
         .resolve(&d.config.capture, d.rig.resolution)
         .map_err(|e| {
             ApiError::coded(

@@ -48,6 +48,10 @@ pub struct Args {
     /// `model` or `hfi` (default: model).
     #[arg(long)]
     pub method: Option<String>,
+    /// `given` (the daemon's medium) or `fit` (fit the medium to the
+    /// capture's frames first, minutes; default: the daemon's `[medium] fit`).
+    #[arg(long, value_enum)]
+    pub medium: Option<crate::sequencer::plan::MediumMode>,
     /// Store the raw capture only; do not solve.
     #[arg(long)]
     pub no_solve: bool,
@@ -110,6 +114,9 @@ fn request_body(args: &Args) -> Result<Value> {
     }
     if let Some(m) = &args.method {
         solve["method"] = json!(m);
+    }
+    if let Some(m) = args.medium {
+        solve["medium"] = json!(m);
     }
     if args.no_solve {
         solve["skip"] = json!(true);

@@ -76,6 +76,7 @@ pub fn run(args: Args) -> Result<()> {
         iterations: None,
         preconditioner: None,
         warm_up_pitch_stride: lamina_solver::model::ModelOptions::default().warm_up_pitch_stride,
+        medium: crate::sequencer::plan::MediumMode::Given,
         sigma: None,
         q: None,
         select_crop: args.select_crop,

@@ -115,6 +115,11 @@ pub struct StartArgs {
     /// Also stitch the relative thickness map.
     #[arg(long)]
     pub thickness: bool,
+    /// `given` (the daemon's medium) or `fit` (fitted on the first tile,
+    /// minutes, and reused by every tile; default: the daemon's `[medium]
+    /// fit`).
+    #[arg(long, value_enum)]
+    pub medium: Option<crate::sequencer::plan::MediumMode>,
     /// Tiles the depths are selected on when not given (default 1: the
     /// first), spread over the region and taken first.
     #[arg(long, value_name = "N")]
@@ -354,8 +359,9 @@ fn start_body(a: &StartArgs) -> Result<Value> {
         overlap: a.overlap,
         label: a.label.clone(),
         capture: None,
-        solve: depths.map(|d| SolveRequest {
-            depths: Some(d),
+        solve: (depths.is_some() || a.medium.is_some()).then(|| SolveRequest {
+            depths,
+            medium: a.medium,
             ..SolveRequest::default()
         }),
         select_tiles: a.select_tiles,

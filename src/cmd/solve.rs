@@ -68,6 +68,12 @@ pub struct Args {
     /// than six pitches).
     #[arg(long, default_value_t = lamina_solver::model::ModelOptions::default().warm_up_pitch_stride)]
     pub warm_up_pitch_stride: usize,
+    /// `given` (the manifest's medium, with --sigma/--q) or `fit`: fit the
+    /// medium's PSF to the frames first (a six-parameter core-tail family,
+    /// chosen by the misfit of the model to the frames; minutes), for media
+    /// Eq. 4 does not describe. The fitted medium is in summary.json.
+    #[arg(long, value_enum, default_value = "given")]
+    pub medium: crate::sequencer::plan::MediumMode,
     /// Override the medium's σ [1/px] (else the manifest's, else 4).
     #[arg(long)]
     pub sigma: Option<f64>,
@@ -186,6 +192,16 @@ pub fn options(args: &Args) -> Result<SolveOptions> {
     if let Some(it) = args.iterations {
         opts.model.max_iterations = it;
     }
+    if args.medium == crate::sequencer::plan::MediumMode::Fit {
+        if !opts.depths.selects() {
+            bail!(
+                "--medium fit selects the depths itself (a fitted medium's depths are not the optical depths of Eq. 4): leave out --depths, or use --medium given"
+            );
+        }
+        opts.medium = lamina_solver::pipeline::MediumChoice::Fit(
+            lamina_solver::medium_fit::MediumFitOptions::default(),
+        );
+    }
     Ok(opts)
 }
 
@@ -290,6 +306,24 @@ fn print_summary(
             let (t, d, z) = (score.truth_depth, score.slice_depth, score.zncc);
             println!("truth     T={t:<6.2} vs slice T={d:<6.2} ZNCC {z:.4}");
         }
+    }
+    if let Some(fit) = &output.medium_fit {
+        let m = &fit.medium;
+        let what = match &m.psf_family {
+            lamina_solver::PsfFamily::Rte => format!(
+                "Eq. 4 kept (q = {}, sigma = {}/px): no fitted shape explained the frames better",
+                m.q, m.sigma_per_px
+            ),
+            lamina_solver::PsfFamily::CoreTail(c) => format!(
+                "core-tail PSF (core {:.2} px ^{:.2}, tail {:.2} px ^{:.2}, tail share {:.2} ^{:.2}); \
+                 its depths order the layers but are not optical depths",
+                c.core_px, c.core_growth, c.tail_px, c.tail_growth, c.tail_weight, c.weight_growth
+            ),
+        };
+        println!(
+            "medium    fitted in {:.0} s, misfit {:.3e}: {what}",
+            fit.seconds, fit.model_misfit
+        );
     }
     println!("results   {}", out.display());
     println!("time      {elapsed:.2} s");

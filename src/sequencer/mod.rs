@@ -193,8 +193,10 @@ fn run_job(
     tracing::info!("{} started", job.kind.as_str());
     if job.kind == JobKind::Scan {
         let run_capture = |tile: JobRecord| run_job(daemon, tile, solver);
-        let solve_again = |capture: &crate::store::JobId, depths: &[f64]| {
-            solve_again(daemon, capture, depths, &cancel)
+        let solve_again = |capture: &crate::store::JobId,
+                           depths: &[f64],
+                           medium: Option<lamina_solver::Medium>| {
+            solve_again(daemon, capture, depths, medium, &cancel)
         };
         match scan::run(daemon, &job, &cancel, &run_capture, &solve_again) {
             Ok(result) => {
@@ -228,11 +230,7 @@ fn run_job(
                 // cut short (a crash, a stop): solve them again from disk.
                 tracing::info!("the frames of an earlier attempt are complete: solving them again");
                 let dir = daemon.store.capture_dir(&id);
-                let pipeline = settings
-                    .solve
-                    .clone()
-                    .map(|opts| stored_pipeline(daemon, &dir, opts))
-                    .transpose()?;
+                let pipeline = stored_pipeline(daemon, &dir, &settings)?;
                 return Ok((settings, pipeline));
             }
             capture(daemon, &job, &settings, &cancel).map(|p| (settings, p))
@@ -266,10 +264,13 @@ fn run_job(
 /// this thread, replacing its results (atomically: `write_results` swaps
 /// the directory): a scan's sample tile, solved at its own selection, at
 /// the scan's depths. The job stays `done`; a `solved_again` event says so.
+/// The medium is `medium` (the scan's fitted one), else the one its results
+/// were solved with: never fitted again.
 fn solve_again(
     daemon: &Daemon,
     id: &crate::store::JobId,
     depths: &[f64],
+    medium: Option<lamina_solver::Medium>,
     cancel: &AtomicBool,
 ) -> Result<(), Stop> {
     let job = daemon
@@ -277,20 +278,28 @@ fn solve_again(
         .get(id)
         .map_err(|e| job_error(e.code(), e.to_string()))?
         .ok_or_else(|| job_error("job_not_found", format!("capture {id} is gone")))?;
-    let settings = serde_json::from_value::<CaptureRequest>(job.request.clone())
+    let mut settings = serde_json::from_value::<CaptureRequest>(job.request.clone())
         .map_err(|e| job_error("invalid_request", e.to_string()))?
         .resolve(&daemon.config.capture, daemon.rig.resolution)
         .map_err(|e| job_error("invalid_request", e.message))?;
-    let Some(mut options) = settings.solve else {
+    let Some(options) = settings.solve.as_mut() else {
         return Err(job_error(
             "invalid_request",
             format!("capture {id} is not solved"),
         ));
     };
     options.depths = lamina_solver::pipeline::DepthChoice::Given(depths.to_vec());
+    let options = options.clone();
     let dir = daemon.store.capture_dir(id);
+    let solved_with = lamina_capture::read_summary(&dir.join("results"))
+        .ok()
+        .and_then(|s| s.medium)
+        .map(|m| m.parameters);
+    settings.medium = Some(plan::MediumMode::Given);
+    settings.medium_parameters = medium.or(solved_with).or(settings.medium_parameters);
     let started = std::time::Instant::now();
-    let pipeline = stored_pipeline(daemon, &dir, options.clone())?;
+    let pipeline = stored_pipeline(daemon, &dir, &settings)?
+        .ok_or_else(|| job_error("invalid_request", format!("capture {id} is not solved")))?;
     let output = pipeline
         .finish(
             &crate::cache::DiskRatioStore::new(false),
@@ -327,14 +336,18 @@ fn solve_again(
 /// A pipeline fed the stored frames of the complete capture in `dir`, put
 /// on the grid with the calibration its manifest names, as `lamina solve`
 /// feeds it (and as the rig thread fed it while the frames came in).
+/// `None` when `settings` do not solve.
 fn stored_pipeline(
     daemon: &Daemon,
     dir: &std::path::Path,
-    opts: lamina_solver::pipeline::SolveOptions,
-) -> Result<Pipeline, Stop> {
+    settings: &plan::CaptureSettings,
+) -> Result<Option<Pipeline>, Stop> {
     let capture =
         lamina_capture::CaptureDir::open(dir).map_err(|e| job_error(e.code(), e.to_string()))?;
-    let medium = capture.manifest.medium.unwrap_or(daemon.rig.medium);
+    let recorded = capture.manifest.medium.unwrap_or(daemon.rig.medium);
+    let Some((medium, opts)) = settings.solve_with(recorded, daemon.config.medium.fit) else {
+        return Ok(None);
+    };
     let mut pipeline =
         Pipeline::new(medium, opts).map_err(|e| job_error(e.code(), e.to_string()))?;
     let calibrations = daemon.store.data_dir().join(crate::calibration::DIR);
@@ -346,7 +359,7 @@ fn stored_pipeline(
             .push(pattern, frame)
             .map_err(|e| job_error(e.code(), e.to_string()))?;
     }
-    Ok(pipeline)
+    Ok(Some(pipeline))
 }
 
 /// Records why job `id` stopped early.
@@ -455,11 +468,10 @@ fn capture(
                 .map_err(|e| job_error(e.code(), e.to_string()))?;
         }
     }
-    let pipeline = match &settings.solve {
-        Some(opts) => Some(
-            Pipeline::new(rig.medium, opts.clone())
-                .map_err(|e| job_error(e.code(), e.to_string()))?,
-        ),
+    let pipeline = match settings.solve_with(rig.medium, daemon.config.medium.fit) {
+        Some((medium, opts)) => {
+            Some(Pipeline::new(medium, opts).map_err(|e| job_error(e.code(), e.to_string()))?)
+        }
         None => None,
     };
     ls.start()?;

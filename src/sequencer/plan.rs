@@ -4,8 +4,10 @@
 //! together, re-taken as a unit).
 
 use lamina_drivers::Pattern;
+use lamina_solver::Medium;
+use lamina_solver::medium_fit::MediumFitOptions;
 use lamina_solver::pattern::CheckerPattern;
-use lamina_solver::pipeline::{DepthChoice, Method, SelectMethod, SolveOptions};
+use lamina_solver::pipeline::{DepthChoice, MediumChoice, Method, SelectMethod, SolveOptions};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
@@ -168,6 +170,31 @@ pub struct SolveRequest {
     /// its tiles when it selected their depths on sample tiles.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub record_selection: Option<bool>,
+    /// `given` (solve with the rig's medium, or `medium_parameters`) or
+    /// `fit` (fit the medium's PSF to this capture's frames first, which
+    /// takes minutes: see the README's "Fitting the medium"; the fit selects
+    /// the depths, so not with `depths`). Absent: `fit` when the config says
+    /// `[medium] fit = true` and the depths are selected, else `given`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(value_type = Option<String>)]
+    pub medium: Option<MediumMode>,
+    /// The medium to solve with instead of the rig's: a `summary.json`'s
+    /// `medium.parameters` (`q`, `sigma_per_px`, `psf_radius_px`, and
+    /// `psf_family` for a fitted one). A scan passes the medium it fitted
+    /// on its first tile to every other tile so.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(value_type = Option<Object>)]
+    pub medium_parameters: Option<Medium>,
+}
+
+/// `solve.medium`: which medium a solve uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum MediumMode {
+    /// The rig's (or the request's `medium_parameters`).
+    Given,
+    /// Fitted to the capture's frames before the depths are selected.
+    Fit,
 }
 
 /// Which kind of frame a planned frame is.
@@ -234,9 +261,38 @@ pub struct CaptureSettings {
     pub allow_uncalibrated: bool,
     /// Drift check before the patterns.
     pub drift_check: bool,
+    /// The request's `solve.medium` (absent: the config decides).
+    pub medium: Option<MediumMode>,
+    /// The request's `solve.medium_parameters`.
+    pub medium_parameters: Option<Medium>,
 }
 
 impl CaptureSettings {
+    /// The medium a solve of this capture starts from, and its options
+    /// (`None` when it is not solved): the request's `medium_parameters`,
+    /// else `recorded` (the capture's or the rig's); the medium is fitted
+    /// first when the request asks, or, when it says nothing and selects
+    /// its depths, when `fit_by_default` (`[medium] fit`): given depths are
+    /// optical depths of the given medium.
+    pub fn solve_with(
+        &self,
+        recorded: Medium,
+        fit_by_default: bool,
+    ) -> Option<(Medium, SolveOptions)> {
+        let mut opts = self.solve.clone()?;
+        let fit = match self.medium {
+            Some(MediumMode::Fit) => true,
+            Some(MediumMode::Given) => false,
+            None => fit_by_default && opts.depths == DepthChoice::Auto,
+        };
+        opts.medium = if fit {
+            MediumChoice::Fit(MediumFitOptions::default())
+        } else {
+            MediumChoice::Given
+        };
+        Some((self.medium_parameters.unwrap_or(recorded), opts))
+    }
+
     /// The frames, stack by stack: dark and flat (one stack each), then one
     /// stack per pitch.
     pub fn stacks(&self) -> Vec<Vec<PlannedFrame>> {
@@ -402,6 +458,21 @@ impl CaptureRequest {
             Some(s) if s.skip == Some(true) => None,
             s => Some(solve_options(s.as_ref())?),
         };
+        if let Some(s) = &self.solve
+            && s.medium == Some(MediumMode::Fit)
+            && s.depths.is_some()
+        {
+            return Err(invalid(
+                "solve.medium",
+                "a fitted medium selects the depths itself (its depths are not the optical \
+                 depths of Eq. 4): leave out solve.depths, or solve with medium \"given\"",
+            ));
+        }
+        let medium_parameters = self.solve.as_ref().and_then(|s| s.medium_parameters);
+        if let Some(m) = &medium_parameters {
+            m.validate()
+                .map_err(|e| invalid("solve.medium_parameters", e.to_string()))?;
+        }
         Ok(CaptureSettings {
             pitches,
             phases,
@@ -415,6 +486,8 @@ impl CaptureRequest {
             max_retakes: defaults.max_retakes,
             allow_uncalibrated: self.allow_uncalibrated.unwrap_or(false),
             drift_check: self.drift_check.unwrap_or(false),
+            medium: self.solve.as_ref().and_then(|s| s.medium),
+            medium_parameters,
         })
     }
 }
@@ -543,6 +616,43 @@ mod tests {
                 "{json}"
             );
         }
+    }
+
+    #[test]
+    fn the_medium_is_fitted_when_the_request_or_else_the_config_asks() {
+        let rig = Medium::default();
+        let fit = |json: &str, by_default: bool| {
+            let (medium, opts) = resolve(json).unwrap().solve_with(rig, by_default).unwrap();
+            (medium, matches!(opts.medium, MediumChoice::Fit(_)))
+        };
+        assert_eq!(fit("{}", false), (rig, false));
+        assert_eq!(fit("{}", true), (rig, true), "[medium] fit = true");
+        assert_eq!(fit(r#"{"solve": {"medium": "given"}}"#, true), (rig, false));
+        assert_eq!(fit(r#"{"solve": {"medium": "fit"}}"#, false), (rig, true));
+        // Given depths are optical depths of the given medium.
+        assert_eq!(fit(r#"{"solve": {"depths": [5, 15]}}"#, true), (rig, false));
+        let both = resolve(r#"{"solve": {"medium": "fit", "depths": [5, 15]}}"#).unwrap_err();
+        assert_eq!(both.field, "solve.medium");
+        // A scan's tile solved with the medium fitted on its first tile.
+        let fitted = r#"{"solve": {"medium": "given", "medium_parameters": {"q": 0.5,
+            "sigma_per_px": 2.0, "psf_family": {"kind": "core_tail", "core_px": 0.4,
+            "core_growth": 0.6, "tail_px": 1.5, "tail_growth": 0.8, "tail_weight": 0.3,
+            "weight_growth": 0.5}}}}"#;
+        let (medium, fitting) = fit(fitted, true);
+        assert!(!fitting);
+        assert_eq!((medium.q, medium.sigma_per_px), (0.5, 2.0));
+        assert!(!medium.psf_family.is_rte());
+        // Not solved: nothing to fit.
+        assert!(
+            resolve(r#"{"solve": {"skip": true}}"#)
+                .unwrap()
+                .solve_with(rig, true)
+                .is_none()
+        );
+        // A medium out of range is refused with the field.
+        let bad = resolve(r#"{"solve": {"medium_parameters": {"q": 1.5}}}"#).unwrap_err();
+        assert_eq!(bad.field, "solve.medium_parameters");
+        assert!(bad.message.contains("q = 1.5"), "{}", bad.message);
     }
 
     #[test]

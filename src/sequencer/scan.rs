@@ -26,11 +26,12 @@ use std::time::{Duration, Instant};
 use serde_json::{Value, json};
 
 use super::job::{Stop, capture_bytes, check_space, driver_stop, job_error, lease_timeout};
-use super::plan::{CaptureRequest, SolveRequest};
+use super::plan::{CaptureRequest, MediumMode, SolveRequest};
 use crate::daemon::Daemon;
 use crate::scan::plan::{ScanPlan, ScanRequest};
 use crate::store::JobError;
 use crate::store::{JobId, JobRecord, JobState, TileChange, TileRecord, TileState};
+use lamina_solver::Medium;
 
 fn store_stop(e: crate::store::StoreError) -> Stop {
     job_error(e.code(), e.to_string())
@@ -59,6 +60,32 @@ fn scan_events(daemon: &Daemon, id: &JobId) -> Result<Vec<crate::store::Event>, 
 }
 
 /// The depths an earlier run of this scan selected, if any.
+/// The medium fitted on the scan's sample tiles (its `medium` event), so a
+/// resumed scan keeps it.
+fn fitted_medium(daemon: &Daemon, id: &JobId) -> Result<Option<Medium>, Stop> {
+    Ok(scan_events(daemon, id)?
+        .iter()
+        .rev()
+        .find(|e| e.kind == "medium")
+        .and_then(|e| serde_json::from_value(e.data["medium"].clone()).ok()))
+}
+
+/// Whether the scan fits its medium (on its sample tiles): the request's
+/// `solve.medium`, else `[medium] fit`, and only when the depths are
+/// selected (a request with both is refused; given depths are optical
+/// depths of the given medium).
+fn fits_medium(daemon: &Daemon, request: &ScanRequest) -> bool {
+    let solve = request.solve.as_ref();
+    if solve.is_some_and(|s| s.depths.is_some()) {
+        return false;
+    }
+    match solve.and_then(|s| s.medium) {
+        Some(MediumMode::Fit) => true,
+        Some(MediumMode::Given) => false,
+        None => daemon.config.medium.fit,
+    }
+}
+
 fn selected_depths(daemon: &Daemon, id: &JobId) -> Result<Option<Vec<f64>>, Stop> {
     Ok(scan_events(daemon, id)?
         .iter()
@@ -162,17 +189,25 @@ fn combine_selections(selections: &[Vec<f64>]) -> Vec<f64> {
 pub(crate) fn tile_request(
     request: &ScanRequest,
     depths: Option<&[f64]>,
+    medium: Option<&Medium>,
     drift_check: bool,
     record_selection: bool,
 ) -> CaptureRequest {
     let solve = request.solve.clone().unwrap_or_default();
     let capture = request.capture.clone().unwrap_or_default();
     let depths = depths.map(<[f64]>::to_vec).or(solve.depths.clone());
+    // The scan's fitted medium, once it has one: given, never fitted again.
+    let (medium_mode, medium_parameters) = match medium {
+        Some(m) => (Some(MediumMode::Given), Some(*m)),
+        None => (solve.medium, solve.medium_parameters),
+    };
     CaptureRequest {
         solve: Some(SolveRequest {
             record_selection: (record_selection && depths.is_some()).then_some(true),
             depths,
             thickness: request.thickness.or(solve.thickness),
+            medium: medium_mode,
+            medium_parameters,
             ..solve
         }),
         drift_check: Some(drift_check || capture.drift_check.unwrap_or(false)),
@@ -250,7 +285,7 @@ pub(super) fn cause_cleared(daemon: &Daemon, job: &JobRecord) -> bool {
     let Ok((request, _)) = parse(job) else {
         return false;
     };
-    let Some(needed) = tile_bytes(daemon, &tile_request(&request, None, false, false)) else {
+    let Some(needed) = tile_bytes(daemon, &tile_request(&request, None, None, false, false)) else {
         return false;
     };
     check_space(daemon, needed, "the next tile").is_ok()
@@ -568,9 +603,80 @@ fn step(
         .map_err(store_stop)
 }
 
-/// Solves a done tile capture again from its frames at the given depths,
-/// replacing its results (the sequencer's `solve_again`).
-pub(super) type SolveAgain<'a> = dyn Fn(&JobId, &[f64]) -> Result<(), Stop> + 'a;
+/// Solves a done tile capture again from its frames at the given depths
+/// with the given medium (else the one it was solved with), replacing its
+/// results (the sequencer's `solve_again`).
+pub(super) type SolveAgain<'a> = dyn Fn(&JobId, &[f64], Option<Medium>) -> Result<(), Stop> + 'a;
+
+/// The medium the sample tiles fitted: the one of lowest misfit among
+/// their solves' (`None` until every sample is captured). Recorded as the
+/// scan's `medium` event.
+fn medium_on_samples(
+    daemon: &Daemon,
+    id: &JobId,
+    samples: &[u32],
+    cancel: &AtomicBool,
+) -> Result<Option<Medium>, Stop> {
+    let journal = daemon.store.scan_tiles(id).map_err(store_stop)?;
+    let mut captures = Vec::new();
+    for &index in samples {
+        match journal.iter().find(|t| t.index == index) {
+            Some(TileRecord {
+                capture_id: Some(c),
+                state: TileState::Captured | TileState::Solved,
+                ..
+            }) => captures.push((index, c.clone())),
+            _ => return Ok(None),
+        }
+    }
+    let ids: Vec<JobId> = captures.iter().map(|(_, c)| c.clone()).collect();
+    let Some(solved) = wait_final(daemon, &ids, cancel)? else {
+        return Err(Stop::Cancelled);
+    };
+    let mut best: Option<(f64, u32, lamina_capture::SummaryMedium)> = None;
+    for ((index, capture), record) in captures.iter().zip(&solved) {
+        if record.state != JobState::Done {
+            return Err(job_error(
+                "scan_tile_failed",
+                format!(
+                    "sample tile {index} (capture {capture}) could not be solved, so no medium was fitted"
+                ),
+            ));
+        }
+        let summary =
+            lamina_capture::read_summary(&daemon.store.capture_dir(capture).join("results"))
+                .map_err(|e| job_error(e.code(), e.to_string()))?;
+        let Some(medium) = summary.medium else {
+            continue;
+        };
+        let misfit = medium
+            .fit
+            .as_ref()
+            .and_then(|f| f["model_misfit"].as_f64())
+            .unwrap_or(f64::INFINITY);
+        if best.as_ref().is_none_or(|(m, _, _)| misfit < *m) {
+            best = Some((misfit, *index, medium));
+        }
+    }
+    let Some((misfit, tile, medium)) = best else {
+        return Err(job_error(
+            "scan_tile_failed",
+            "the sample tiles' results record no medium, so none was fitted",
+        ));
+    };
+    daemon.event(
+        id,
+        "medium",
+        json!({
+            "medium": medium.parameters,
+            "fitted_on": tile,
+            "fitted": medium.fitted,
+            "model_misfit": misfit.is_finite().then_some(misfit),
+            "depths_are_optical": medium.depths_are_optical,
+        }),
+    );
+    Ok(Some(medium.parameters))
+}
 
 /// Runs scan `job` to its mosaics; the result is the scan's summary.
 /// `run_capture` runs one tile's capture job as the queue runs any (its
@@ -662,14 +768,25 @@ pub(super) fn run(
             .as_ref()
             .and_then(|s| s.depths.as_ref())
             .is_none();
-    // Without depths, selection runs on the sample tiles, taken first.
+    // A fitted medium is fitted on the sample tiles and reused by the rest.
+    let fits = fits_medium(daemon, &request);
+    let mut medium = if fits {
+        fitted_medium(daemon, id)?
+    } else {
+        None
+    };
+    // Without depths, selection (and the medium's fit) runs on the sample
+    // tiles, taken first.
     let samples = if depths.is_none() {
         sample_tiles(plan.tiles.len(), request.select_tiles.unwrap_or(1))
     } else {
         Vec::new()
     };
+    // An earlier run may have taken every sample already.
+    if fits && medium.is_none() {
+        medium = medium_on_samples(daemon, id, &samples, cancel)?;
+    }
     if depths.is_none() {
-        // An earlier run may have taken every sample already.
         depths = select_on_samples(daemon, id, &samples, cancel)?;
     }
     let settle = Duration::from_millis(daemon.config.scan.settle_ms);
@@ -695,8 +812,13 @@ pub(super) fn run(
         // Before the scan's first tile, then every `drift_every` tiles.
         let drift_check =
             drift_every > 0 && (done == 0 || taken_now.is_multiple_of(drift_every as usize));
-        let capture_request =
-            tile_request(&request, depths.as_deref(), drift_check, record_selection);
+        let capture_request = tile_request(
+            &request,
+            depths.as_deref(),
+            medium.as_ref(),
+            drift_check,
+            record_selection,
+        );
         if let Some(why) = pause_before(daemon, id, tile.index, &capture_request) {
             return Err(Stop::Paused(why));
         }
@@ -769,8 +891,13 @@ pub(super) fn run(
         taken_now += 1;
         // The last sample tile without given depths: their selections
         // choose the scan's depths.
-        if depths.is_none() && samples.contains(&tile.index) {
-            depths = select_on_samples(daemon, id, &samples, cancel)?;
+        if samples.contains(&tile.index) {
+            if fits && medium.is_none() {
+                medium = medium_on_samples(daemon, id, &samples, cancel)?;
+            }
+            if depths.is_none() {
+                depths = select_on_samples(daemon, id, &samples, cancel)?;
+            }
         }
         let per_tile = started.elapsed().as_secs_f64() / taken_now as f64;
         let eta_s = per_tile * (total - done) as f64;
@@ -839,9 +966,13 @@ pub(super) fn run(
                     "sample": sample_choices.contains_key(&tile.index),
                 }));
             }
-            if !same_depths(&summary.depths, &depths) {
-                tracing::info!(tile = tile.index, from = ?summary.depths, to = ?depths, "solving the tile again at the scan's depths");
-                if let Err(stop) = solve_again(&record.id, &depths) {
+            // A sample tile that fitted a medium other than the scan's
+            // (one of several samples) is solved again with the scan's.
+            let other_medium =
+                medium.is_some() && summary.medium.as_ref().map(|m| m.parameters) != medium;
+            if !same_depths(&summary.depths, &depths) || other_medium {
+                tracing::info!(tile = tile.index, from = ?summary.depths, to = ?depths, other_medium, "solving the tile again at the scan's depths and medium");
+                if let Err(stop) = solve_again(&record.id, &depths, medium) {
                     match stop {
                         Stop::Failed(e) => {
                             tracing::warn!(tile = tile.index, "{}: {}", e.code, e.message);
@@ -900,6 +1031,7 @@ pub(super) fn run(
         "overlaps": {"accepted": stitched.overlaps_accepted, "found": stitched.overlaps},
         "max_residual_px": stitched.max_residual_px,
         "selection_per_tile": selection_per_tile,
+        "medium": medium,
         "seconds": started.elapsed().as_secs_f64(),
     }))
 }
