@@ -367,6 +367,12 @@ pub struct MediumConfig {
     /// fit): for media Eq. 4 does not describe. Minutes per capture.
     /// Default false.
     pub fit: bool,
+    /// Side of the central crop the fit works on, px (at least 32; default
+    /// 64): smaller is faster, larger sees more of the painting's texture.
+    pub fit_crop_px: usize,
+    /// Evaluations of each of the fit's shape searches (at least 1; default
+    /// 60): fewer is faster and coarser.
+    pub fit_evaluations: usize,
 }
 
 impl Default for MediumConfig {
@@ -377,11 +383,25 @@ impl Default for MediumConfig {
             sigma_per_px: m.sigma_per_px,
             psf_radius_px: m.psf_radius_px,
             fit: false,
+            fit_crop_px: FIT_DEFAULTS.0,
+            fit_evaluations: FIT_DEFAULTS.1,
         }
     }
 }
 
+/// The fit's default crop side and evaluations per search (the solver's).
+const FIT_DEFAULTS: (usize, usize) = (64, 60);
+
 impl MediumConfig {
+    /// What the medium fit does with `fit_crop_px` and `fit_evaluations`.
+    pub fn fit_options(&self) -> lamina_solver::medium_fit::MediumFitOptions {
+        lamina_solver::medium_fit::MediumFitOptions {
+            confirm_crop_px: self.fit_crop_px,
+            evaluations_per_start: self.fit_evaluations,
+            ..Default::default()
+        }
+    }
+
     /// As the solver's medium.
     pub fn to_medium(&self) -> lamina_solver::Medium {
         lamina_solver::Medium {
@@ -480,6 +500,15 @@ impl Config {
             .to_medium()
             .validate()
             .map_err(|e| anyhow::anyhow!("[medium] {e}"))?;
+        if self.medium.fit_crop_px < 32 {
+            bail!(
+                "[medium] fit_crop_px = {} is too small (at least 32 px: the largest checker square must fit)",
+                self.medium.fit_crop_px
+            );
+        }
+        if self.medium.fit_evaluations == 0 {
+            bail!("[medium] fit_evaluations must be at least 1");
+        }
         Ok(())
     }
 
@@ -779,6 +808,12 @@ mod tests {
         assert_eq!(c.store, StoreConfig::default());
         assert_eq!(c.capture, CaptureDefaults::default());
         assert_eq!(c.medium, MediumConfig::default());
+        let solver = lamina_solver::medium_fit::MediumFitOptions::default();
+        assert_eq!(
+            FIT_DEFAULTS,
+            (solver.confirm_crop_px, solver.evaluations_per_start),
+            "the config's fit defaults are the solver's"
+        );
         assert_eq!(c.calibration, CalibrationConfig::default());
         assert_eq!(c.scan, ScanConfig::default());
         assert!(c.rig.mock);

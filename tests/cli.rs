@@ -80,6 +80,12 @@ fn hfi_at_given_depths_writes_complete_results_and_recovers_the_top_layer() {
         serde_json::json!(["slice_0.tiff", "slice_1.tiff"])
     );
     assert!(summary["seconds"].as_f64().unwrap() >= 0.0);
+    // The medium the slices were solved with: the manifest's, Eq. 4, given.
+    let medium = &summary["medium"];
+    assert_eq!(medium["fitted"], false, "{medium}");
+    assert_eq!(medium["depths_are_optical"], true, "{medium}");
+    assert_eq!(medium["parameters"]["sigma_per_px"], 4.0, "{medium}");
+    assert!(medium["parameters"].get("psf_family").is_none(), "{medium}");
 
     // Our own ZNCC of the written slices against the truth files agrees with the
     // summary's, and the top layer is recovered well.
@@ -389,6 +395,12 @@ fn bad_solve_options_are_refused_before_anything_is_written() {
         &cap,
         &["--warm-up-pitch-stride", "0"],
         &["--warm-up-pitch-stride", "at least 1"],
+    );
+    solve_fails(
+        &cache,
+        &cap,
+        &["--medium", "fit", "--depths", "5,15"],
+        &["--medium fit selects the depths itself", "--medium given"],
     );
     // Nothing at all was added to the capture.
     assert_eq!(names(&cap), ["frames", "manifest.json", "truth"]);

@@ -48,18 +48,26 @@ fn a_fit_with_given_depths_is_refused_before_anything_moves() {
     assert_eq!(jobs["total"], 0, "a refused request created a job: {jobs}");
 }
 
-/// A two-tile scan with `"medium": "fit"`: tile 0 is fitted (its summary
-/// lists the trials), the scan records that medium as its `medium` event,
-/// and tile 1 is solved with exactly it, not fitted again.
+/// A two-tile scan on a daemon whose config says `[medium] fit = true`
+/// (a small, quick fit: what is checked is where the medium goes): tile 0
+/// is fitted (its summary lists the trials), the scan records that medium
+/// as its `medium` event, and tile 1 is solved with exactly it, not fitted
+/// again.
 #[test]
 fn a_scan_fits_its_medium_on_the_first_tile_and_reuses_it() {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("data");
-    let served = Served::start(&tmp.path().join("cache"), &data, &[]);
+    let config = tmp.path().join("lamina.toml");
+    std::fs::write(
+        &config,
+        "[rig]\nmock = true\n[medium]\nfit = true\nfit_crop_px = 32\nfit_evaluations = 4\n",
+    )
+    .unwrap();
+    let served = Served::start_with_config(&tmp.path().join("cache"), &data, &config);
     let token = served.token.clone();
     let (got, created) = served.post_raw(
         "/api/v1/scans",
-        r#"{"region_mm": {"x": [2, 18], "y": [3, 12.6]}, "solve": {"medium": "fit"}}"#,
+        r#"{"region_mm": {"x": [2, 18], "y": [3, 12.6]}}"#,
         Some(&token),
     );
     assert_eq!(got, 202, "{created}");

@@ -175,6 +175,28 @@ pub struct DepthsEventData {
     at: String,
 }
 
+/// `medium`: the medium every tile of the scan is solved with, fitted on
+/// its sample tiles (`"solve": {"medium": "fit"}` or `[medium] fit`).
+#[derive(ToSchema)]
+pub struct MediumEventData {
+    /// The medium (`q`, `sigma_per_px`, `psf_radius_px`, `psf_normalization`,
+    /// and `psf_family` when it is not Eq. 4–5), as `summary.json`'s
+    /// `medium.parameters`.
+    #[schema(value_type = Object)]
+    medium: Value,
+    /// The sample tile whose fit it is.
+    fitted_on: u32,
+    /// Whether that tile's solve fitted it.
+    fitted: bool,
+    /// Its misfit (the Eq. 19 relative residual of the fit's selection).
+    model_misfit: Option<f64>,
+    /// False for a fitted core-tail family: the depths then only order the
+    /// layers.
+    depths_are_optical: bool,
+    /// When, RFC 3339.
+    at: String,
+}
+
 /// `solved_again`: a tile was solved again from its frames at the scan's
 /// depths.
 #[derive(ToSchema)]
@@ -227,7 +249,7 @@ pub struct ShutdownEventData {
 
 /// Each event kind, the schema of its data, and the streams it occurs on
 /// (`c` captures, `j` jobs of any kind, `s` scans).
-pub const EVENT_KINDS: [(&str, &str, &str); 14] = [
+pub const EVENT_KINDS: [(&str, &str, &str); 15] = [
     ("state", "StateEventData", "cjs"),
     ("frame", "FrameEventData", "cj"),
     ("retake", "RetakeEventData", "cj"),
@@ -238,6 +260,7 @@ pub const EVENT_KINDS: [(&str, &str, &str); 14] = [
     ("scan_progress", "ScanProgressEventData", "js"),
     ("tile_selection", "TileSelectionEventData", "js"),
     ("depths", "DepthsEventData", "js"),
+    ("medium", "MediumEventData", "js"),
     ("solved_again", "SolvedAgainEventData", "cj"),
     ("return_check", "ReturnCheckEventData", "js"),
     ("stage", "StageEventData", "js"),

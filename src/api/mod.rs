@@ -1383,7 +1383,7 @@ async fn healthz(State(d): State<Arc<Daemon>>) -> (StatusCode, Json<Health>) {
                        event_schemas::SolveEventData, event_schemas::ResultEventData,
                        event_schemas::CalibrationFrameEventData, event_schemas::TileEventData,
                        event_schemas::ScanProgressEventData, event_schemas::TileSelectionEventData,
-                       event_schemas::DepthsEventData, event_schemas::SolvedAgainEventData,
+                       event_schemas::DepthsEventData, event_schemas::MediumEventData, event_schemas::SolvedAgainEventData,
                        event_schemas::ReturnCheckEventData, event_schemas::StageEventData,
                        event_schemas::ShutdownEventData)),
     modifiers(&BearerAuth, &ErrorCodes)

@@ -77,6 +77,9 @@ pub fn run(args: Args) -> Result<()> {
         preconditioner: None,
         warm_up_pitch_stride: lamina_solver::model::ModelOptions::default().warm_up_pitch_stride,
         medium: crate::sequencer::plan::MediumMode::Given,
+        fit_crop: lamina_solver::medium_fit::MediumFitOptions::default().confirm_crop_px,
+        fit_evaluations: lamina_solver::medium_fit::MediumFitOptions::default()
+            .evaluations_per_start,
         sigma: None,
         q: None,
         select_crop: args.select_crop,

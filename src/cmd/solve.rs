@@ -74,6 +74,12 @@ pub struct Args {
     /// Eq. 4 does not describe. The fitted medium is in summary.json.
     #[arg(long, value_enum, default_value = "given")]
     pub medium: crate::sequencer::plan::MediumMode,
+    /// Side of the central crop the medium fit works on, px (at least 32).
+    #[arg(long, default_value_t = lamina_solver::medium_fit::MediumFitOptions::default().confirm_crop_px)]
+    pub fit_crop: usize,
+    /// Evaluations of each of the medium fit's shape searches (fewer is faster and coarser).
+    #[arg(long, default_value_t = lamina_solver::medium_fit::MediumFitOptions::default().evaluations_per_start)]
+    pub fit_evaluations: usize,
     /// Override the medium's σ [1/px] (else the manifest's, else 4).
     #[arg(long)]
     pub sigma: Option<f64>,
@@ -198,8 +204,18 @@ pub fn options(args: &Args) -> Result<SolveOptions> {
                 "--medium fit selects the depths itself (a fitted medium's depths are not the optical depths of Eq. 4): leave out --depths, or use --medium given"
             );
         }
+        if args.fit_crop < 32 {
+            bail!("--fit-crop {} is too small (at least 32 px)", args.fit_crop);
+        }
+        if args.fit_evaluations == 0 {
+            bail!("--fit-evaluations must be at least 1");
+        }
         opts.medium = lamina_solver::pipeline::MediumChoice::Fit(
-            lamina_solver::medium_fit::MediumFitOptions::default(),
+            lamina_solver::medium_fit::MediumFitOptions {
+                confirm_crop_px: args.fit_crop,
+                evaluations_per_start: args.fit_evaluations,
+                ..Default::default()
+            },
         );
     }
     Ok(opts)

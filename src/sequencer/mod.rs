@@ -345,7 +345,11 @@ fn stored_pipeline(
     let capture =
         lamina_capture::CaptureDir::open(dir).map_err(|e| job_error(e.code(), e.to_string()))?;
     let recorded = capture.manifest.medium.unwrap_or(daemon.rig.medium);
-    let Some((medium, opts)) = settings.solve_with(recorded, daemon.config.medium.fit) else {
+    let Some((medium, opts)) = settings.solve_with(
+        recorded,
+        daemon.config.medium.fit,
+        &daemon.config.medium.fit_options(),
+    ) else {
         return Ok(None);
     };
     let mut pipeline =
@@ -468,7 +472,11 @@ fn capture(
                 .map_err(|e| job_error(e.code(), e.to_string()))?;
         }
     }
-    let pipeline = match settings.solve_with(rig.medium, daemon.config.medium.fit) {
+    let pipeline = match settings.solve_with(
+        rig.medium,
+        daemon.config.medium.fit,
+        &daemon.config.medium.fit_options(),
+    ) {
         Some((medium, opts)) => {
             Some(Pipeline::new(medium, opts).map_err(|e| job_error(e.code(), e.to_string()))?)
         }

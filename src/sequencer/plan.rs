@@ -278,15 +278,16 @@ impl CaptureSettings {
         &self,
         recorded: Medium,
         fit_by_default: bool,
+        fit: &MediumFitOptions,
     ) -> Option<(Medium, SolveOptions)> {
         let mut opts = self.solve.clone()?;
-        let fit = match self.medium {
+        let fits = match self.medium {
             Some(MediumMode::Fit) => true,
             Some(MediumMode::Given) => false,
             None => fit_by_default && opts.depths == DepthChoice::Auto,
         };
-        opts.medium = if fit {
-            MediumChoice::Fit(MediumFitOptions::default())
+        opts.medium = if fits {
+            MediumChoice::Fit(fit.clone())
         } else {
             MediumChoice::Given
         };
@@ -622,7 +623,10 @@ mod tests {
     fn the_medium_is_fitted_when_the_request_or_else_the_config_asks() {
         let rig = Medium::default();
         let fit = |json: &str, by_default: bool| {
-            let (medium, opts) = resolve(json).unwrap().solve_with(rig, by_default).unwrap();
+            let (medium, opts) = resolve(json)
+                .unwrap()
+                .solve_with(rig, by_default, &MediumFitOptions::default())
+                .unwrap();
             (medium, matches!(opts.medium, MediumChoice::Fit(_)))
         };
         assert_eq!(fit("{}", false), (rig, false));
@@ -646,7 +650,7 @@ mod tests {
         assert!(
             resolve(r#"{"solve": {"skip": true}}"#)
                 .unwrap()
-                .solve_with(rig, true)
+                .solve_with(rig, true, &MediumFitOptions::default())
                 .is_none()
         );
         // A medium out of range is refused with the field.
