@@ -8,12 +8,16 @@
 //! crash the next run takes exactly the tiles that were not captured: a
 //! tile left `moving` or `capturing` goes back to `pending` and is taken
 //! again as a new attempt (the old one's directory is in
-//! `captures/.partial/`), a `captured` one never.
+//! `captures/.partial/`), a `captured` one never; nor one left `capturing`
+//! whose capture's frames were all on disk (the crash came between its
+//! last frame and the journal's step): it is captured, and solved.
 //!
 //! Depths: a mosaic means slice *i* is one depth in every tile. Given
 //! depths are used for every tile; otherwise the first tile is solved with
 //! depth selection first, and every other tile at the depths it chose
 //! (recorded as the scan's `depths` event, so a resumed scan keeps them).
+//! A fitted medium (issue 22) goes the same way: fitted on the sample
+//! tiles, recorded as the `medium` event, given to every other tile.
 //!
 //! When every tile is captured the scan is `solving`: it waits for the
 //! tiles' solves, then stitches each slice into a mosaic
