@@ -18,7 +18,7 @@
 const FINAL = new Set(['done', 'failed', 'cancelled', 'interrupted']);
 const ACTIVE = new Set(['running', 'solving']);
 const EVENT_KINDS = ['state', 'frame', 'retake', 'solve', 'result', 'calibration_frame', 'tile',
-  'scan_progress', 'tile_selection', 'depths', 'solved_again', 'return_check', 'stage', 'shutdown'];
+  'scan_progress', 'tile_selection', 'depths', 'medium', 'solved_again', 'return_check', 'stage', 'shutdown'];
 /** Event streams open at once (a browser has 6 HTTP/1.1 connections per host). */
 const MAX_FOLLOWERS = 3;
 

@@ -76,6 +76,7 @@ fn style() -> ProgressStyle {
 
 fn stage_name(stage: Stage) -> &'static str {
     match stage {
+        Stage::MediumFit => "fitting the medium",
         Stage::Ratio => "ratio matrix (Eq. 14)",
         Stage::Lasso => "lasso (Eq. 15)",
         Stage::Select => "depth selection",

@@ -193,6 +193,8 @@ impl Default for SolveOptions {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Stage {
+    /// Fitting the medium ([`MediumChoice::Fit`]).
+    MediumFit,
     /// Building the ratio matrix `A` (Eq. 14).
     Ratio,
     /// Per-pixel lasso (Eq. 15).
@@ -338,7 +340,7 @@ impl Pipeline {
                     &medium,
                     fit_opts,
                     cancel,
-                    &|done, total| progress(Stage::Select, done, total),
+                    &|done, total| progress(Stage::MediumFit, done, total),
                 )?;
                 diag.insert(
                     "medium_fit_seconds".into(),

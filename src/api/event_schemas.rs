@@ -75,7 +75,7 @@ pub struct RetakeEventData {
 /// `solve`: the solver's progress.
 #[derive(ToSchema)]
 pub struct SolveEventData {
-    /// The stage (`ratio`, `select`, `model`, …).
+    /// The stage (`medium_fit`, `ratio`, `lasso`, `select`, `recover`, `model`, `thickness`).
     stage: String,
     /// Work done in it.
     done: u64,

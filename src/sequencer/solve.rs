@@ -91,6 +91,7 @@ fn run(daemon: &Arc<Daemon>, task: SolveTask) {
 
 fn stage_name(s: Stage) -> &'static str {
     match s {
+        Stage::MediumFit => "medium_fit",
         Stage::Ratio => "ratio",
         Stage::Lasso => "lasso",
         Stage::Select => "select",
