@@ -478,8 +478,16 @@ pub fn fit_medium(
         exact_regime_ratio: 0.0,
         ..opts.selection.clone()
     };
-    let confirm = |medium: &Medium| -> Result<(Vec<f64>, f64)> {
+    // `seed`: a pair the selection's pair search also starts from.
+    let confirm = |medium: &Medium, seed: Option<&[f64]>| -> Result<(Vec<f64>, f64)> {
         check()?;
+        let selection = ModelSelection {
+            seed_pairs: seed
+                .filter(|pair| pair.len() == 2)
+                .map(|pair| vec![[pair[0], pair[1]]])
+                .unwrap_or_default(),
+            ..selection.clone()
+        };
         let a = ratio_matrix(
             &RatioInputs {
                 medium: *medium,
@@ -517,7 +525,7 @@ pub fn fit_medium(
     // The held pairs: the given medium's, and the nominal one.
     let mut given_result = None;
     let given_pair = if opts.confirm {
-        let (depths, misfit) = confirm(given)?;
+        let (depths, misfit) = confirm(given, None)?;
         record(&mut trials, *given, "given", depths.clone(), misfit);
         given_result = Some((misfit, depths.clone()));
         if depths.len() == 2 {
@@ -585,7 +593,7 @@ pub fn fit_medium(
             core_shape_misfit,
         );
         if opts.confirm {
-            let (depths, misfit) = confirm(&core_medium)?;
+            let (depths, misfit) = confirm(&core_medium, Some(held))?;
             record(&mut trials, core_medium, "confirm", depths.clone(), misfit);
             finalists.push((core_medium, misfit, depths, held.clone()));
         } else {

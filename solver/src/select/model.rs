@@ -139,6 +139,14 @@ pub struct ModelSelection {
     /// information criterion asks for about 50% with the default crop and frames).
     #[serde(default = "default_third_layer_gain")]
     pub third_layer_gain: f64,
+    /// Depth pairs the pair search also starts from (default none): each is
+    /// moved to the nearest candidates, fitted and pattern-searched like the
+    /// best pair along the Eq. 12 valley, and the lowest misfit of all is the
+    /// pair's. The medium fit's confirmation seeds the selection with the pair
+    /// it fitted the shape at ([`crate::medium_fit`]), so that a medium is never
+    /// scored worse than at the depths it was fitted for.
+    #[serde(default)]
+    pub seed_pairs: Vec<[f64; 2]>,
 }
 
 fn default_noisy_misfit() -> f64 {
@@ -216,6 +224,7 @@ impl Default for ModelSelection {
             warm_start: true,
             noisy_misfit: default_noisy_misfit(),
             careful_stall_tolerance: default_careful_stall_tolerance(),
+            seed_pairs: Vec::new(),
         }
     }
 }
@@ -861,6 +870,22 @@ fn search(
         let start = [candidates[valley[k].0], candidates[valley[k].1]];
         let (mut pair, mut value) =
             ev.pattern_search(candidates, sep, &opts.pattern_steps, false, start, value)?;
+        // The seeds, each searched the same way.
+        for seed in &opts.seed_pairs {
+            let (lo, hi) = (seed[0].min(seed[1]), seed[0].max(seed[1]));
+            let from = [
+                candidates[nearest_index(candidates, lo)],
+                candidates[nearest_index(candidates, hi)],
+            ];
+            if from[1] - from[0] < sep || from == pair {
+                continue;
+            }
+            let v = ev.misfit(&from)?;
+            let (p, v) = ev.pattern_search(candidates, sep, &opts.pattern_steps, false, from, v)?;
+            if v < value {
+                (pair, value) = (p, v);
+            }
+        }
         // The regime test: the best pair fitted without the penalty.
         let penalised_value = value;
         ev.set_fit_options(exact);
