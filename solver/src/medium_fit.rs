@@ -98,6 +98,12 @@ pub struct MediumFitOptions {
     /// 60 iterations per fit; no careful pass and no exact regime, so that both
     /// misfits come from fits with the same settings).
     pub selection: ModelSelection,
+    /// The confirmation's selection with a core-tail medium also searches from
+    /// the pair its shape was fitted at ([`ModelSelection::seed_pairs`];
+    /// default true). Without it, a search from the Eq. 12 valley can miss
+    /// that pair's basin, and a shape that explains the data far better than
+    /// the given medium is rejected (see the module doc).
+    pub seed_held_pair: bool,
 }
 
 /// The default starting shapes of the core-tail search: the shapes of
@@ -161,6 +167,7 @@ impl Default for MediumFitOptions {
                 fit_iterations: 60,
                 ..ModelSelection::default()
             },
+            seed_held_pair: true,
         }
     }
 }
@@ -593,7 +600,8 @@ pub fn fit_medium(
             core_shape_misfit,
         );
         if opts.confirm {
-            let (depths, misfit) = confirm(&core_medium, Some(held))?;
+            let seed = opts.seed_held_pair.then_some(held.as_slice());
+            let (depths, misfit) = confirm(&core_medium, seed)?;
             record(&mut trials, core_medium, "confirm", depths.clone(), misfit);
             finalists.push((core_medium, misfit, depths, held.clone()));
         } else {

@@ -23,26 +23,42 @@ const DEPTHS: [f64; 2] = [5.0, 15.0];
 /// A two-layer capture (piecewise-smooth over 1/f noise) rendered with
 /// `kernels`, the design's 54 frames, noise 0.002, and its two truths.
 fn capture(kernels: [PixelKernel; 2]) -> (Vec<(CheckerPattern, Plane)>, [Plane; 2]) {
+    capture_of(
+        SIZE,
+        [NaturalTexture::PiecewiseSmooth, NaturalTexture::Pink],
+        [100, 101, 7],
+        kernels,
+    )
+}
+
+/// A `size`² two-layer capture of `textures` (top, bottom) rendered with
+/// `kernels`, the design's 54 frames, noise 0.002; `seeds`: the textures' and
+/// the noise's.
+fn capture_of(
+    size: usize,
+    textures: [NaturalTexture; 2],
+    seeds: [u64; 3],
+    kernels: [PixelKernel; 2],
+) -> (Vec<(CheckerPattern, Plane)>, [Plane; 2]) {
     let plan = PhaseScheme::Diagonal3.plan(&default_pitches());
-    let domain = SIZE + 2 * LayeredScene::margin_for(32);
-    let textures = [NaturalTexture::PiecewiseSmooth, NaturalTexture::Pink];
+    let domain = size + 2 * LayeredScene::margin_for(32);
     let layers = kernels
         .into_iter()
         .zip(textures)
         .enumerate()
         .map(|(i, (kernel, texture))| SceneLayer {
             kernel,
-            radiance: texture.render(domain, domain, 100 + i as u64),
+            radiance: texture.render(domain, domain, seeds[i]),
         })
         .collect();
-    let scene = LayeredScene::new(SIZE, SIZE, layers).unwrap();
+    let scene = LayeredScene::new(size, size, layers).unwrap();
     let mut frames = scene.render_capture(&plan);
     add_noise(
         &mut frames,
         Noise::Gaussian {
             relative_std: 0.002,
         },
-        7,
+        seeds[2],
     )
     .unwrap();
     (
@@ -135,6 +151,74 @@ fn the_fitted_medium_recovers_the_bottom_layer_of_a_monte_carlo_slab() {
     );
     assert!(reused.medium_fit.is_none());
     assert!((bottom_zncc(&reused, &truths) - after).abs() < 1e-6);
+}
+
+/// g = 0.95, the second scene of `examples/mc_scenes.rs` (128², 1/f noise
+/// over piecewise-smooth): the core-tail shapes fitted at the held pairs
+/// explain the crop far better than Eq. 4 (misfit 2.4e-5 against 1.7e-4), but
+/// the confirming selections searched from the Eq. 12 valley ended at (2.41)
+/// alone and (4.81, 39.61), 1e-3 and worse; Eq. 4 was kept and the pipeline
+/// returned three depths with a bottom ZNCC of −0.960. Seeded with the held
+/// pair, the confirmation keeps a fitted shape.
+#[test]
+fn a_fitted_shape_is_confirmed_at_the_pair_it_was_fitted_for() {
+    let slab = SlabMedium {
+        g: 0.95,
+        ..SlabMedium::ISSUE_22
+    };
+    let kernels = DEPTHS.map(|t| monte_carlo_psf(&slab, t, 32, &SlabRun::default()).kernel);
+    let (frames, truths) = capture_of(
+        128,
+        [NaturalTexture::Pink, NaturalTexture::PiecewiseSmooth],
+        [102, 103, 102],
+        kernels,
+    );
+    let out = solve(
+        &frames,
+        operator_medium(),
+        MediumChoice::Fit(MediumFitOptions::default()),
+        DepthChoice::Auto,
+    );
+    let fit = out.medium_fit.as_ref().expect("a fit");
+    assert!(
+        matches!(fit.medium.psf_family, PsfFamily::CoreTail(_)),
+        "the given medium was kept: {:?}",
+        fit.trials
+            .iter()
+            .filter(|t| t.stage != "search")
+            .map(|t| (t.stage.as_str(), t.misfit, t.depths.clone()))
+            .collect::<Vec<_>>()
+    );
+    // Not scored worse than at the pair it was fitted at (the two fits'
+    // settings differ a little: the shape search's run a fixed count).
+    let held_best = fit
+        .trials
+        .iter()
+        .filter(|t| t.stage == "best" && t.medium == fit.medium)
+        .map(|t| t.misfit)
+        .fold(f64::INFINITY, f64::min);
+    assert!(
+        fit.model_misfit <= 2.0 * held_best,
+        "confirmed at {:.3e} ({:?}), {held_best:.3e} at the held pair",
+        fit.model_misfit,
+        fit.depths
+    );
+    assert_eq!(out.depths.len(), 2, "depths {:?}", out.depths);
+    assert!(
+        depths_at_edge(&SolveOptions::default().candidates, &out.depths).is_empty(),
+        "{:?}",
+        out.depths
+    );
+    let (top, bottom) = (
+        zncc(&out.slices[0], &truths[0]),
+        bottom_zncc(&out, &truths),
+    );
+    assert!(
+        top >= 0.90 && bottom >= 0.60,
+        "top {top:.3}, bottom {bottom:.3} at {:?} ({:?})",
+        out.depths,
+        fit.medium.psf_family
+    );
 }
 
 /// Relative L2 distance of two kernels.
