@@ -16,8 +16,13 @@
 //!    the given medium's pair, and a nominal one
 //!    ([`MediumFitOptions::nominal_pair`]).
 //! 3. **Confirmation.** The model-based selection is run again with the best
-//!    core-tail medium of each pair, and the medium with the lowest selection
-//!    misfit (the given one included) is kept.
+//!    core-tail medium of each pair, its pair search also started from that
+//!    held pair ([`MediumFitOptions::seed_held_pair`]), and the medium with
+//!    the lowest selection misfit (the given one included) is kept. The seed
+//!    makes the confirmation score a shape no worse than at the pair it was
+//!    fitted for: searched from the Eq. 12 valley alone, the selection can
+//!    miss that pair's basin (one g = 0.95 capture: held misfits 2.4e-5, the
+//!    selections ended at 3.0e-3 and 1.0e-3, and Eq. 4 at 1.7e-4 was kept).
 //!
 //! **What the data can tell.** Two layers of unknown depths can be matched by
 //! any monotone growth of PSF width with depth: the misfits identify the
