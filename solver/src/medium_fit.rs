@@ -109,6 +109,18 @@ pub struct MediumFitOptions {
     /// that pair's basin, and a shape that explains the data far better than
     /// the given medium is rejected (see the module doc).
     pub seed_held_pair: bool,
+    /// A core-tail medium replaces the given one only when its confirmation's
+    /// misfit is below this fraction of the given medium's (default 0.75).
+    /// The selections' misfits are those of stall-stopped fits at the pairs
+    /// each search landed on: on captures rendered with Eq. 4 itself, core-tail
+    /// shapes came out up to 14% lower than the true medium (see the module
+    /// doc), on the Monte Carlo slabs they were 3–10 times lower.
+    #[serde(default = "default_given_margin")]
+    pub given_margin: f64,
+}
+
+fn default_given_margin() -> f64 {
+    0.75
 }
 
 /// The default starting shapes of the core-tail search: the shapes of
@@ -173,6 +185,7 @@ impl Default for MediumFitOptions {
                 ..ModelSelection::default()
             },
             seed_held_pair: true,
+            given_margin: default_given_margin(),
         }
     }
 }
@@ -613,10 +626,18 @@ pub fn fit_medium(
             finalists.push((core_medium, core_shape_misfit, held.clone(), held.clone()));
         }
     }
-    // The lowest misfit wins (the selection's, else the shape search's).
+    // The lowest misfit wins (the selection's, else the shape search's); the
+    // given medium's counts at `given_margin` of its value.
+    let score = |f: &(Medium, f64, Vec<f64>, Vec<f64>)| {
+        if f.0 == *given {
+            f.1 * opts.given_margin.clamp(0.0, 1.0)
+        } else {
+            f.1
+        }
+    };
     let (medium, model_misfit, depths, held) = finalists
         .into_iter()
-        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .min_by(|a, b| score(a).total_cmp(&score(b)))
         .expect("a finalist");
     if !model_misfit.is_finite() {
         return Err(SolverError::NotEnoughData(
