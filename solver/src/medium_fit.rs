@@ -36,17 +36,45 @@
 //! Measured on 128² Monte Carlo slabs (`examples/mc_scenes.rs --fit`: T = 5
 //! / 15, 54 frames, noise 0.002, σ = 4 given): the Eq. 12 residual of the
 //! best pair was 0.113–0.116 for every medium tried, Eq. 4 included, too flat
-//! to choose a shape by; the Eq. 19 misfit separates them. With the fit, the
-//! pipeline's automatic selection gave two depths in each of the four g = 0.9
-//! scenes (3.86–3.91 and 11.66–12.01, near the nominal pair: the depths are
-//! in the family's gauge), top ZNCC 1.000 and bottom 0.894–0.993, where the
-//! operator's Eq. 4 medium gave three depths and a bottom of 0.212 on the
-//! first; g = 0.8 (two scenes): bottom 0.888, 0.992; g = 0.95: 0.936 on the
-//! first scene, but on the second the selections with both fitted media
-//! missed their held pairs ((2.41) alone, (4.81, 39.61)), Eq. 4 was kept and
-//! the pipeline returned three depths with a bottom of −0.960. The given
-//! medium's pair alone was not enough: in one scene the core-tail medium
-//! fitted at it (misfit 3.0e-5) led the selection to (3.01, 32.61).
+//! to choose a shape by; the Eq. 19 misfit separates them. The pipeline's
+//! automatic selection with the fitted medium (top / bottom ZNCC of the
+//! shallowest / deepest slice; fit seconds with two captures sharing the
+//! machine's two cores):
+//!
+//! | frames | scene (top / bottom) | medium kept | depths | top | bottom | fit s |
+//! |---|---|---|---|---|---|---|
+//! | g = 0.9 | piecewise / pink | core-tail | 3.86, 12.01 | 1.000 | 0.900 | 209 |
+//! | g = 0.9 | pink / piecewise | core-tail | 3.91, 11.66 | 1.000 | 0.993 | 318 |
+//! | g = 0.9 | pink / disc-gravel | core-tail | 2.01, 9.01 | 0.998 | 0.983 | 199 |
+//! | g = 0.9 | disc-gravel / pink | core-tail | 3.91, 11.76 | 1.000 | 0.894 | 149 |
+//! | g = 0.8 | piecewise / pink | core-tail | 4.36, 12.26 | 1.000 | 0.888 | 230 |
+//! | g = 0.8 | pink / piecewise | core-tail | 3.96, 12.01 | 0.996 | 0.992 | 187 |
+//! | g = 0.8 | pink / disc-gravel | core-tail | 2.56, 12.01 | 0.999 | 0.984 | 157 |
+//! | g = 0.8 | disc-gravel / pink | core-tail | 4.11, 12.36 | 1.000 | 0.874 | 218 |
+//! | g = 0.95 | piecewise / pink | core-tail | 3.06, 11.36 | 1.000 | 0.936 | 212 |
+//! | g = 0.95 | pink / piecewise | core-tail | 3.96, 12.01 | 0.998 | 0.997 | 113 |
+//! | g = 0.95 | pink / disc-gravel | core-tail | 3.96, 11.66 | 0.994 | 0.988 | 198 |
+//! | g = 0.95 | disc-gravel / pink | core-tail | 3.86, 11.71 | 1.000 | 0.935 | 109 |
+//! | Eq. 4 | piecewise / pink | Eq. 4 | 4.96, 15.01 | 0.998 | 0.750 | 122 |
+//! | Eq. 4 | pink / piecewise | Eq. 4 | 4.76, 14.01 | 0.925 | 0.947 | 58 |
+//! | Eq. 4 | pink / disc-gravel | Eq. 4 | 4.66, 14.01 | 0.936 | 0.952 | 123 |
+//! | Eq. 4 | disc-gravel / pink | Eq. 4 | 4.76, 14.01 | 0.980 | 0.754 | 156 |
+//!
+//! Every Monte Carlo scene gave two depths off the candidate range's edges
+//! (near the nominal pair: the depths are in the family's gauge). The
+//! operator's Eq. 4 medium alone gave three depths and a bottom of 0.212 on
+//! the first g = 0.9 scene. The core-tail confirmations' misfits were
+//! 0.07–0.34 of the given medium's on the slabs; on the frames rendered with
+//! Eq. 4 itself they were 0.86–1.05 of it (the searches land on different
+//! pairs), hence [`MediumFitOptions::given_margin`], and there the fit keeps
+//! Eq. 4 and solves exactly as the given medium does (same depths and
+//! ZNCCs). Before the confirmation was seeded with the held pair, the g =
+//! 0.95 pink / piecewise scene was lost: the selections with the fitted
+//! shapes (held misfits 2.4e-5) ended at (2.41) alone and (4.81, 39.61),
+//! Eq. 4 (1.7e-4) was kept, and the pipeline returned 1.56, 6.66, 18.01 with
+//! a bottom of −0.960. The given medium's pair alone was not enough either:
+//! in one scene the core-tail medium fitted at it (misfit 3.0e-5) led the
+//! selection to (3.01, 32.61), hence the nominal pair.
 
 use std::time::Instant;
 
@@ -114,7 +142,7 @@ pub struct MediumFitOptions {
     /// The selections' misfits are those of stall-stopped fits at the pairs
     /// each search landed on: on captures rendered with Eq. 4 itself, core-tail
     /// shapes came out up to 14% lower than the true medium (see the module
-    /// doc), on the Monte Carlo slabs they were 3–10 times lower.
+    /// doc), on the Monte Carlo slabs they were 3–15 times lower.
     #[serde(default = "default_given_margin")]
     pub given_margin: f64,
 }
