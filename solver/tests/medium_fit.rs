@@ -209,10 +209,7 @@ fn a_fitted_shape_is_confirmed_at_the_pair_it_was_fitted_for() {
         "{:?}",
         out.depths
     );
-    let (top, bottom) = (
-        zncc(&out.slices[0], &truths[0]),
-        bottom_zncc(&out, &truths),
-    );
+    let (top, bottom) = (zncc(&out.slices[0], &truths[0]), bottom_zncc(&out, &truths));
     assert!(
         top >= 0.90 && bottom >= 0.60,
         "top {top:.3}, bottom {bottom:.3} at {:?} ({:?})",
