@@ -135,6 +135,7 @@ impl PsfFamily {
 /// depth and the tail is exponential.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "schemars", derive(schemars::JsonSchema))]
+#[serde(deny_unknown_fields)]
 pub struct CoreTailPsf {
     /// Standard deviation `s` [px] of the Gaussian core at `d = 1` px.
     pub core_px: f64,
@@ -573,6 +574,25 @@ pub fn paper_candidates() -> Vec<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_core_tail_family_with_unknown_fields_is_refused() {
+        let read = |json: &str| serde_json::from_str::<PsfFamily>(json);
+        assert_eq!(read(r#"{"kind": "rte"}"#).unwrap(), PsfFamily::Rte);
+        // Eq. 4 has no parameters of its own (serde ignores any beside the tag).
+        assert_eq!(
+            read(r#"{"kind": "rte", "core_px": 1}"#).unwrap(),
+            PsfFamily::Rte
+        );
+        let core_tail = r#"{"kind": "core_tail", "core_px": 0.2, "core_growth": 1.2,
+            "tail_px": 0.5, "tail_growth": 0.9, "tail_weight": 0.3, "weight_growth": 1.0"#;
+        assert!(matches!(
+            read(&format!("{core_tail}}}")).unwrap(),
+            PsfFamily::CoreTail(_)
+        ));
+        let err = read(&format!(r#"{core_tail}, "colour": 1}}"#)).unwrap_err();
+        assert!(err.to_string().contains("colour"), "{err}");
+    }
 
     #[test]
     fn series_matches_reference_value_near_divergence() {

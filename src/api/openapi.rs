@@ -316,8 +316,26 @@ pub fn constrain_requests(doc: &mut Value, limits: RequestLimits) {
             ),
             ("method", json!({"enum": ["model", "hfi", null]})),
             ("select", json!({"enum": ["model", "paper", null]})),
+            ("medium", json!({"enum": ["given", "fit", null]})),
         ],
     );
+    // A fitted medium selects the depths itself: `fit` never with `depths`.
+    // `medium_parameters` is a `Medium` (solver/src/psf.rs; `Medium::validate`
+    // holds the same domains).
+    if let Some(solve) = schemas.get_mut("SolveRequest") {
+        solve["allOf"] = json!([{
+            "if": {"properties": {"medium": {"const": "fit"}}, "required": ["medium"]},
+            "then": {"properties": {"depths": {"type": "null"}}},
+        }]);
+        if let Some(p) = solve.pointer_mut("/properties/medium_parameters") {
+            let description = p.get("description").cloned();
+            *p = json!({"oneOf": [{"type": "null"}, {"$ref": "#/components/schemas/Medium"}]});
+            if let Some(d) = description {
+                p["description"] = d;
+            }
+        }
+    }
+    schemas.insert("Medium".into(), medium_schema());
     merge(
         schemas,
         "CalibrationRequest",
@@ -391,6 +409,53 @@ pub fn constrain_requests(doc: &mut Value, limits: RequestLimits) {
             *capture = json!({"oneOf": [{"type": "null"}, {"$ref": "#/components/schemas/TileCaptureRequest"}]});
         }
     }
+}
+
+/// The schema of a `lamina_solver::Medium` as a request carries it (every
+/// field optional, unknown ones refused), with the domains
+/// `Medium::validate` checks.
+fn medium_schema() -> Value {
+    let number = |extra: Value| {
+        let mut n = json!({"type": "number"});
+        for (k, v) in extra.as_object().into_iter().flatten() {
+            n[k] = v.clone();
+        }
+        n
+    };
+    let growth = number(json!({"minimum": 0.0, "maximum": 4.0}));
+    json!({
+        "type": "object",
+        "description": "A scattering medium: Eq. 4-5 with `q` and `sigma_per_px`, or (`psf_family`) a fitted core-tail PSF family; as `summary.json`'s `medium.parameters`.",
+        "additionalProperties": false,
+        "properties": {
+            "q": number(json!({"exclusiveMinimum": -1.0, "exclusiveMaximum": 1.0, "description": "Forward-scattering q of Eq. 4 (default 0.9)."})),
+            "sigma_per_px": number(json!({"exclusiveMinimum": 0.0, "description": "Extinction per projector pixel, 1/px (default 4)."})),
+            "psf_radius_px": {"type": "integer", "minimum": 1, "maximum": 256, "description": "Radius of the sampled kernel, px (default 32)."},
+            "psf_normalization": {"enum": ["unit_sum", "none"]},
+            "psf_family": {"oneOf": [
+                {
+                    "type": "object",
+                    "description": "Eq. 4-5 (any other field is ignored).",
+                    "required": ["kind"],
+                    "properties": {"kind": {"const": "rte"}},
+                },
+                {
+                    "type": "object",
+                    "additionalProperties": false,
+                    "required": ["kind", "core_px", "core_growth", "tail_px", "tail_growth", "tail_weight", "weight_growth"],
+                    "properties": {
+                        "kind": {"const": "core_tail"},
+                        "core_px": number(json!({"exclusiveMinimum": 0.0})),
+                        "core_growth": growth,
+                        "tail_px": number(json!({"exclusiveMinimum": 0.0})),
+                        "tail_growth": growth,
+                        "tail_weight": number(json!({"minimum": 0.0, "exclusiveMaximum": 1.0})),
+                        "weight_growth": growth,
+                    },
+                },
+            ]},
+        },
+    })
 }
 
 /// `if phases = k then every pitch ≥ k`, for each phase count above the
