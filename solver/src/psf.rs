@@ -81,8 +81,11 @@ pub struct Medium {
     pub psf_family: PsfFamily,
 }
 
-/// The radial profile a [`Medium`]'s depth PSFs follow.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, Default)]
+/// The radial profile a [`Medium`]'s depth PSFs follow. Read strictly (by
+/// hand: serde's internally tagged enums take a variant's index for its
+/// tag, `"kind": 0`, and ignore fields beside a unit variant's tag): `kind`
+/// is `"rte"` (nothing else) or `"core_tail"` (exactly its six parameters).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Default)]
 #[cfg_attr(feature = "schemars", derive(schemars::JsonSchema))]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum PsfFamily {
@@ -92,6 +95,29 @@ pub enum PsfFamily {
     /// A Gaussian core with an exponential tail whose width grows with depth as
     /// a power law (see [`CoreTailPsf`]); `q` is not used.
     CoreTail(CoreTailPsf),
+}
+
+impl<'de> Deserialize<'de> for PsfFamily {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        use serde::de::Error;
+        let mut fields = serde_json::Map::<String, serde_json::Value>::deserialize(d)?;
+        let kind = fields.remove("kind");
+        match kind.as_ref().and_then(serde_json::Value::as_str) {
+            Some("rte") => match fields.keys().next() {
+                None => Ok(Self::Rte),
+                Some(k) => Err(D::Error::custom(format!(
+                    "psf_family of kind \"rte\" has no field `{k}`"
+                ))),
+            },
+            Some("core_tail") => CoreTailPsf::deserialize(serde_json::Value::Object(fields))
+                .map(Self::CoreTail)
+                .map_err(D::Error::custom),
+            _ => Err(D::Error::custom(format!(
+                "psf_family.kind must be \"rte\" or \"core_tail\", not {}",
+                kind.map_or("absent".to_string(), |k| k.to_string())
+            ))),
+        }
+    }
 }
 
 impl PsfFamily {
@@ -576,14 +602,14 @@ mod tests {
     use super::*;
 
     #[test]
-    fn a_core_tail_family_with_unknown_fields_is_refused() {
+    fn a_psf_family_is_read_strictly() {
         let read = |json: &str| serde_json::from_str::<PsfFamily>(json);
         assert_eq!(read(r#"{"kind": "rte"}"#).unwrap(), PsfFamily::Rte);
-        // Eq. 4 has no parameters of its own (serde ignores any beside the tag).
-        assert_eq!(
-            read(r#"{"kind": "rte", "core_px": 1}"#).unwrap(),
-            PsfFamily::Rte
-        );
+        // Eq. 4 has no parameters of its own; a tag is a name, not an index.
+        assert!(read(r#"{"kind": "rte", "core_px": 1}"#).is_err());
+        assert!(read(r#"{"kind": 0}"#).is_err());
+        assert!(read(r#"{"kind": "fancy"}"#).is_err());
+        assert!(read(r#"{}"#).is_err());
         let core_tail = r#"{"kind": "core_tail", "core_px": 0.2, "core_growth": 1.2,
             "tail_px": 0.5, "tail_growth": 0.9, "tail_weight": 0.3, "weight_growth": 1.0"#;
         assert!(matches!(

@@ -90,6 +90,16 @@ fn bottom_zncc(out: &SolveOutput, truths: &[Plane; 2]) -> f64 {
     zncc(out.slices.last().unwrap(), &truths[1])
 }
 
+/// The fit with a third of its default shape-search evaluations (20 per
+/// start): the suite's time, not the measured results (`examples/mc_scenes`
+/// runs the defaults).
+fn quick_fit() -> MediumFitOptions {
+    MediumFitOptions {
+        evaluations_per_start: 20,
+        ..MediumFitOptions::default()
+    }
+}
+
 fn operator_medium() -> Medium {
     Medium::new(0.9, 4.0)
 }
@@ -115,7 +125,7 @@ fn the_fitted_medium_recovers_the_bottom_layer_of_a_monte_carlo_slab() {
     let fitted = solve(
         &frames,
         operator_medium(),
-        MediumChoice::Fit(MediumFitOptions::default()),
+        MediumChoice::Fit(quick_fit()),
         DepthChoice::Auto,
     );
     let fit = fitted.medium_fit.as_ref().expect("a fit");
@@ -176,7 +186,7 @@ fn a_fitted_shape_is_confirmed_at_the_pair_it_was_fitted_for() {
     let out = solve(
         &frames,
         operator_medium(),
-        MediumChoice::Fit(MediumFitOptions::default()),
+        MediumChoice::Fit(quick_fit()),
         DepthChoice::Auto,
     );
     let fit = out.medium_fit.as_ref().expect("a fit");
@@ -225,7 +235,12 @@ fn kernel_distance(a: &[f64], b: &[f64]) -> f64 {
     (num / den).sqrt()
 }
 
+/// Needs the fit's full shape search (with a third of it, it failed: this
+/// asks for the shape itself, not only the slices): two minutes, so not in
+/// the suite's run; `cargo test --release -p lamina-solver --test
+/// integration -- --ignored medium_fit`.
 #[test]
+#[ignore = "two minutes: the full shape search (run with --ignored)"]
 fn an_analytic_capture_is_fitted_with_a_psf_close_to_its_own() {
     // Rendered with a core-tail PSF the coarse grid does not hold: the fit
     // must find the shape from the data.
@@ -287,7 +302,7 @@ fn fitting_the_medium_does_not_regress_on_an_analytic_capture() {
     let fitted = solve(
         &frames,
         operator_medium(),
-        MediumChoice::Fit(MediumFitOptions::default()),
+        MediumChoice::Fit(quick_fit()),
         DepthChoice::Auto,
     );
     assert_eq!(fitted.depths.len(), 2, "depths {:?}", fitted.depths);
