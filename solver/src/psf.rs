@@ -201,8 +201,8 @@ impl CoreTailPsf {
             )))
         };
         for (what, v) in [("core_px", self.core_px), ("tail_px", self.tail_px)] {
-            if !(v.is_finite() && v > 0.0) {
-                return bad(what, v, "a positive number");
+            if !(v.is_finite() && v > 0.0 && v <= 1e3) {
+                return bad(what, v, "in (0, 1000] px");
             }
         }
         for (what, v) in [
@@ -304,9 +304,11 @@ impl Medium {
                 self.q
             )));
         }
-        if !(self.sigma_per_px.is_finite() && self.sigma_per_px > 0.0) {
+        // Bounded: at 1e-3 /px a layer at T = 2 is 2000 px deep, at 1e3 it
+        // is in the surface pixel; beyond, kernels under- or overflow.
+        if !(self.sigma_per_px.is_finite() && (1e-3..=1e3).contains(&self.sigma_per_px)) {
             return Err(SolverError::InvalidParameter(format!(
-                "sigma_per_px = {} must be a positive number",
+                "sigma_per_px = {} must be in [0.001, 1000] per px",
                 self.sigma_per_px
             )));
         }

@@ -429,13 +429,14 @@ fn medium_schema() -> Value {
         "additionalProperties": false,
         "properties": {
             "q": number(json!({"exclusiveMinimum": -1.0, "exclusiveMaximum": 1.0, "description": "Forward-scattering q of Eq. 4 (default 0.9)."})),
-            "sigma_per_px": number(json!({"exclusiveMinimum": 0.0, "description": "Extinction per projector pixel, 1/px (default 4)."})),
+            "sigma_per_px": number(json!({"minimum": 1e-3, "maximum": 1e3, "description": "Extinction per projector pixel, 1/px (default 4)."})),
             "psf_radius_px": {"type": "integer", "minimum": 1, "maximum": 256, "description": "Radius of the sampled kernel, px (default 32)."},
             "psf_normalization": {"enum": ["unit_sum", "none"]},
             "psf_family": {"oneOf": [
                 {
                     "type": "object",
-                    "description": "Eq. 4-5 (any other field is ignored).",
+                    "description": "Eq. 4-5.",
+                    "additionalProperties": false,
                     "required": ["kind"],
                     "properties": {"kind": {"const": "rte"}},
                 },
@@ -445,9 +446,9 @@ fn medium_schema() -> Value {
                     "required": ["kind", "core_px", "core_growth", "tail_px", "tail_growth", "tail_weight", "weight_growth"],
                     "properties": {
                         "kind": {"const": "core_tail"},
-                        "core_px": number(json!({"exclusiveMinimum": 0.0})),
+                        "core_px": number(json!({"exclusiveMinimum": 0.0, "maximum": 1e3})),
                         "core_growth": growth,
-                        "tail_px": number(json!({"exclusiveMinimum": 0.0})),
+                        "tail_px": number(json!({"exclusiveMinimum": 0.0, "maximum": 1e3})),
                         "tail_growth": growth,
                         "tail_weight": number(json!({"minimum": 0.0, "exclusiveMaximum": 1.0})),
                         "weight_growth": growth,
