@@ -98,8 +98,8 @@ pub use results::{
     write_thickness,
 };
 pub use run_results::{
-    SLICE_STACK_FILE, SUMMARY_FILE, Summary, SummaryMedium, TruthScore, read_summary, truth_scores,
-    write_results,
+    SLICE_STACK_FILE, SUMMARY_FILE, Summary, SummaryMedium, SummarySelection, TruthScore,
+    read_summary, truth_scores, write_results,
 };
 pub use schemas::{manifest_schema, published_schemas, summary_schema};
 

@@ -67,6 +67,12 @@ pub struct DepthProfile {
     /// Anything else worth keeping (thresholds, timings).
     #[serde(default)]
     pub extra: serde_json::Value,
+    /// The model-based selection's evidence: for each selected depth, the
+    /// model misfit as that depth moves with the others held, and whether it
+    /// pins the depth. When present, the SVG plots these curves instead of
+    /// `score` (absent for `--select paper` and in older results).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub confidence: Vec<lamina_solver::select::DepthConfidence>,
 }
 
 fn nullable_f64s<'de, D: Deserializer<'de>>(d: D) -> std::result::Result<Vec<f64>, D::Error> {
@@ -131,9 +137,13 @@ fn nice_ticks(lo: f64, hi: f64, target: usize) -> (Vec<f64>, usize) {
     (ticks, decimals)
 }
 
-/// The SVG text of [`write_depth_profile`]'s plot; fails when `candidates` and
-/// `score` differ in length.
+/// The SVG text of [`write_depth_profile`]'s plot: the misfit curves of
+/// [`DepthProfile::confidence`] when there are any, else the score over the
+/// candidates. Fails when `candidates` and `score` differ in length.
 pub fn depth_profile_svg(p: &DepthProfile) -> std::result::Result<String, String> {
+    if !p.confidence.is_empty() {
+        return misfit_curves_svg(p);
+    }
     if p.candidates.len() != p.score.len() {
         return Err(format!(
             "{} candidates but {} scores",
@@ -161,9 +171,8 @@ pub fn depth_profile_svg(p: &DepthProfile) -> std::result::Result<String, String
         r#"<?xml version="1.0" encoding="UTF-8"?>
 <svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H}" viewBox="0 0 {W} {H}" font-family="sans-serif" font-size="12">
 <rect width="100%" height="100%" fill="white"/>
-<text x="{}" y="24" text-anchor="middle" font-size="15">Depth profile: {} ({})</text>"#,
+<text class="title" x="{}" y="24" text-anchor="middle" font-size="15">Which depths the pixels use: the peaks are the layers ({})</text>"#,
         W / 2.0,
-        xml_escape(&p.score_name),
         xml_escape(&p.method)
     );
     // Axes box and ticks, as paths (lines are reserved for the selected depths).
@@ -239,6 +248,160 @@ pub fn depth_profile_svg(p: &DepthProfile) -> std::result::Result<String, String
 <text class="selected-label" x="{:.2}" y="{}" fill="#d62728">T = {d:.2}</text>"##,
             x + 3.0,
             bt + 14.0
+        );
+    }
+    s.push_str("</svg>\n");
+    Ok(s)
+}
+
+/// Colours of the misfit curves, one per selected depth (matplotlib's tab10).
+const CURVE_COLOURS: [&str; 4] = ["#1f77b4", "#ff7f0e", "#2ca02c", "#9467bd"];
+
+/// The plot of the model-based selection's evidence: for each selected depth
+/// the model misfit (log scale) as that depth moves with the others held, the
+/// selected minima marked, each with its interval and verdict.
+fn misfit_curves_svg(p: &DepthProfile) -> std::result::Result<String, String> {
+    for c in &p.confidence {
+        if c.moved_to.len() != c.misfit.len() {
+            return Err(format!(
+                "the curve of T = {:.2} has {} depths but {} misfits",
+                c.depth,
+                c.moved_to.len(),
+                c.misfit.len()
+            ));
+        }
+    }
+    const W: f64 = 720.0;
+    const H: f64 = 460.0;
+    const ML: f64 = 80.0;
+    const MR: f64 = 30.0;
+    const MT: f64 = 62.0;
+    const MB: f64 = 60.0;
+    let log = |j: f64| if j > 0.0 { j.log10() } else { f64::NAN };
+    let (x0, x1) = span(
+        p.confidence
+            .iter()
+            .flat_map(|c| c.moved_to.iter().copied().chain([c.depth])),
+    );
+    let (x0, x1) = (x0 - 0.02 * (x1 - x0), x1 + 0.02 * (x1 - x0));
+    let (y0, y1) = span(
+        p.confidence
+            .iter()
+            .flat_map(|c| c.misfit.iter().map(|&j| log(j))),
+    );
+    let (y0, y1) = (y0.floor().min(y1 - 1.0), y1.ceil().max(y0 + 1.0));
+    let px = |x: f64| ML + (x - x0) / (x1 - x0) * (W - ML - MR);
+    let py = |y: f64| H - MB - (y - y0) / (y1 - y0) * (H - MT - MB);
+    let (bl, br, bt, bb) = (ML, W - MR, MT, H - MB);
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        r#"<?xml version="1.0" encoding="UTF-8"?>
+<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H}" viewBox="0 0 {W} {H}" font-family="sans-serif" font-size="12">
+<rect width="100%" height="100%" fill="white"/>
+<text class="title" x="{0}" y="22" text-anchor="middle" font-size="15">How firmly the frames fix each selected depth</text>
+<text class="subtitle" x="{0}" y="40" text-anchor="middle">model misfit as one depth moves with the others held: a sharp dip at the marked depth means it is well determined</text>"#,
+        W / 2.0
+    );
+    let _ = writeln!(
+        s,
+        r#"<path class="axes" d="M{bl},{bt} L{bl},{bb} L{br},{bb}" fill="none" stroke="black"/>"#
+    );
+    let mut ticks_d = String::new();
+    let (xt, xd) = nice_ticks(x0, x1, 8);
+    for t in xt {
+        let x = px(t);
+        let _ = write!(ticks_d, "M{x:.2},{bb} L{x:.2},{} ", bb + 5.0);
+        let _ = writeln!(
+            s,
+            r#"<text class="tick" x="{x:.2}" y="{}" text-anchor="middle">{t:.xd$}</text>"#,
+            bb + 18.0
+        );
+    }
+    let decades = (y1 - y0).round() as i64;
+    let every = (decades / 6).max(1);
+    for k in (0..=decades).step_by(every as usize) {
+        let e = y0 as i64 + k;
+        let y = py(e as f64);
+        let _ = write!(ticks_d, "M{bl},{y:.2} L{},{y:.2} ", bl - 5.0);
+        let _ = writeln!(
+            s,
+            r#"<text class="tick" x="{}" y="{:.2}" text-anchor="end">1e{e}</text>"#,
+            bl - 8.0,
+            y + 4.0
+        );
+    }
+    let _ = writeln!(
+        s,
+        r#"<path class="ticks" d="{}" stroke="black"/>"#,
+        ticks_d.trim_end()
+    );
+    let _ = writeln!(
+        s,
+        r#"<text class="axis-label" x="{}" y="{}" text-anchor="middle">optical depth T the layer is moved to</text>"#,
+        (bl + br) / 2.0,
+        H - 18.0
+    );
+    let _ = writeln!(
+        s,
+        r#"<text class="axis-label" x="20" y="{0}" text-anchor="middle" transform="rotate(-90 20 {0})">model misfit (share of the frames unexplained, log scale)</text>"#,
+        (bt + bb) / 2.0
+    );
+    for (i, c) in p.confidence.iter().enumerate() {
+        let colour = CURVE_COLOURS[i % CURVE_COLOURS.len()];
+        // The interval where the misfit stays near its minimum.
+        if let [Some(lo), Some(hi)] = c.interval {
+            let (a, b) = (px(lo.max(x0)), px(hi.min(x1)));
+            let _ = writeln!(
+                s,
+                r#"<rect class="confidence-interval" x="{a:.2}" y="{bt}" width="{:.2}" height="{}" fill="{colour}" fill-opacity="0.15"/>"#,
+                (b - a).max(1.0),
+                bb - bt
+            );
+        }
+        let points: Vec<String> = c
+            .moved_to
+            .iter()
+            .zip(&c.misfit)
+            .filter(|(t, j)| t.is_finite() && log(**j).is_finite())
+            .map(|(&t, &j)| format!("{:.2},{:.2}", px(t), py(log(j))))
+            .collect();
+        let _ = writeln!(
+            s,
+            r#"<polyline class="misfit-curve" points="{}" fill="none" stroke="{colour}" stroke-width="1.5"/>"#,
+            points.join(" ")
+        );
+        let at = c
+            .moved_to
+            .iter()
+            .zip(&c.misfit)
+            .find(|(t, _)| (**t - c.depth).abs() < 1e-6)
+            .map(|(_, &j)| log(j));
+        if let Some(y) = at.filter(|y| y.is_finite()) {
+            let _ = writeln!(
+                s,
+                r#"<circle class="selected-minimum" cx="{:.2}" cy="{:.2}" r="4" fill="{colour}"/>"#,
+                px(c.depth),
+                py(y)
+            );
+        }
+        let verdict = if c.well_determined {
+            match c.interval {
+                [Some(lo), Some(hi)] => format!("well determined ({lo:.2} to {hi:.2})"),
+                _ => "well determined".to_string(),
+            }
+        } else {
+            "ILL-DETERMINED".to_string()
+        };
+        let x = px(c.depth);
+        let _ = writeln!(
+            s,
+            r##"<line class="selected-depth" x1="{x:.2}" y1="{bt}" x2="{x:.2}" y2="{bb}" stroke="{colour}" stroke-dasharray="5 3"/>
+<text class="selected-label" x="{:.2}" y="{}" fill="{colour}">T = {:.2}: {}</text>"##,
+            x + 3.0,
+            bt + 14.0 + 14.0 * i as f64,
+            c.depth,
+            xml_escape(&verdict)
         );
     }
     s.push_str("</svg>\n");
@@ -458,7 +621,59 @@ mod tests {
             selected: vec![3.01, 5.01],
             method: "peaks & threshold".into(),
             extra: serde_json::json!({"threshold": 0.1}),
+            confidence: Vec::new(),
         }
+    }
+
+    #[test]
+    fn a_model_selection_plots_the_misfit_around_each_depth() {
+        use lamina_solver::select::{ConfidenceOptions, DepthConfidence};
+        let curve = |depth: f64, width: f64| {
+            let samples: Vec<(f64, f64)> = [-2.0, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0]
+                .iter()
+                .map(|o| (depth + o, 1e-6 * (1.0 + (o / width) * (o / width))))
+                .collect();
+            DepthConfidence::from_samples(depth, &samples, &ConfidenceOptions::default())
+        };
+        let mut p = profile();
+        // A sharp dip at 5, and a flat curve at 15.
+        p.confidence = vec![curve(5.0, 0.1), curve(15.0, 50.0)];
+        let svg = depth_profile_svg(&p).unwrap();
+        assert_eq!(svg.matches(r#"class="misfit-curve""#).count(), 2);
+        assert_eq!(svg.matches(r#"class="selected-minimum""#).count(), 2);
+        assert_eq!(svg.matches(r#"class="selected-depth""#).count(), 2);
+        assert!(svg.contains("T = 5.00: well determined"), "{svg}");
+        assert!(svg.contains("T = 15.00: ILL-DETERMINED"), "{svg}");
+        // Only the pinned depth has a bounded interval to shade.
+        assert_eq!(svg.matches(r#"class="confidence-interval""#).count(), 1);
+        assert!(svg.contains("How firmly the frames fix each selected depth"));
+        assert!(!svg.contains("f(T)"), "the score is not plotted");
+        // The minimum sits at the lowest point of its curve (largest y).
+        let ys: Vec<f64> = svg
+            .lines()
+            .find(|l| l.contains(r#"class="misfit-curve""#))
+            .and_then(|l| l.split('"').nth(3))
+            .unwrap()
+            .split(' ')
+            .map(|xy| xy.split(',').nth(1).unwrap().parse().unwrap())
+            .collect();
+        let dip = ys.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        let circle = svg
+            .lines()
+            .find(|l| l.contains(r#"class="selected-minimum""#))
+            .unwrap();
+        assert!(
+            circle.contains(&format!(r#"cy="{dip:.2}""#)),
+            "{circle} vs {dip}"
+        );
+        // The JSON keeps the curves.
+        let dir = tempfile::tempdir().unwrap();
+        write_depth_profile(dir.path(), &p).unwrap();
+        let back: DepthProfile = serde_json::from_str(
+            &std::fs::read_to_string(dir.path().join("depth_profile.json")).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(back.confidence, p.confidence);
     }
 
     #[test]

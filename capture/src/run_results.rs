@@ -66,8 +66,43 @@ pub struct Summary {
     /// this capture (absent in results written before it existed).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub medium: Option<SummaryMedium>,
+    /// How firmly the frames fix the automatically selected depths (absent
+    /// when the depths were given, for `--select paper`, and in results
+    /// written before it existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub selection: Option<SummarySelection>,
     /// `lamina <version>`.
     pub software: String,
+}
+
+/// `summary.json`'s `selection`: the confidence of the model-based depth
+/// selection (`depth_profile.svg` plots the same curves).
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq, schemars::JsonSchema)]
+pub struct SummarySelection {
+    /// Every selected depth is pinned by the frames; when false, do not
+    /// trust the depths (or the slices' assignment to them) without checking.
+    pub well_determined: bool,
+    /// Why not, in one sentence for the operator (absent when well determined).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub message: Option<String>,
+    /// Per selected depth: the misfit curve, its curvature and interval.
+    pub depths: Vec<lamina_solver::select::DepthConfidence>,
+}
+
+impl SummarySelection {
+    /// The record of `output`'s selection, when it has confidence curves.
+    pub fn of(output: &SolveOutput) -> Option<Self> {
+        let profile = output.profile.as_ref()?;
+        if profile.confidence.is_empty() {
+            return None;
+        }
+        let message = profile.ill_determined();
+        Some(Self {
+            well_determined: message.is_none(),
+            message,
+            depths: profile.confidence.clone(),
+        })
+    }
 }
 
 /// `summary.json`'s `medium`: the PSF model behind the slices.
@@ -240,6 +275,7 @@ fn write_into(
             selected: p.selected_depths(),
             method: format!("{:?}", options.select).to_lowercase(),
             extra: serde_json::json!({ "smoothed": p.smoothed }),
+            confidence: p.confidence.clone(),
         };
         write_depth_profile(out, &profile)?;
     }
@@ -263,6 +299,10 @@ fn write_into(
         truth_zncc: truth_scores(output, truth),
         diagnostics: output.diagnostics.clone(),
         medium: Some(SummaryMedium::of(output)),
+        selection: match options.depths {
+            DepthChoice::Auto => SummarySelection::of(output),
+            _ => None,
+        },
         software: provenance.software.clone(),
     };
     let path = out.join(SUMMARY_FILE);

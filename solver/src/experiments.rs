@@ -39,13 +39,29 @@ pub fn simulate_textures(
     noise: Noise,
     seed: u64,
 ) -> Result<SimulatedCapture> {
+    let planes: Vec<(Plane, f64)> = layers
+        .iter()
+        .map(|&(id, t)| (texture(id, size, size), t))
+        .collect();
+    simulate_planes(&planes, medium, scheme, noise, seed)
+}
+
+/// Render a capture of `layers` (radiance, T), all of one size: scenes from
+/// images other than the built-in textures (photographs, in the tests).
+pub fn simulate_planes(
+    layers: &[(Plane, f64)],
+    medium: Medium,
+    scheme: PhaseScheme,
+    noise: Noise,
+    seed: u64,
+) -> Result<SimulatedCapture> {
     let scene = Scene {
         medium,
         layers: layers
             .iter()
-            .map(|&(id, t)| Layer {
-                depth_t: t,
-                radiance: texture(id, size, size),
+            .map(|(radiance, t)| Layer {
+                depth_t: *t,
+                radiance: radiance.clone(),
             })
             .collect(),
     };

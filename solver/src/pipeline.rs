@@ -490,6 +490,19 @@ impl Pipeline {
                         serde_json::to_value(&sel.by_layer_count).unwrap_or_default(),
                     );
                     diag.insert("selection_careful_pass".into(), sel.careful_pass.into());
+                    diag.insert(
+                        "selection_confidence".into(),
+                        serde_json::to_value(&sel.profile.confidence).unwrap_or_default(),
+                    );
+                    if let Some(other) = &sel.other_basin {
+                        diag.insert(
+                            "selection_other_basin".into(),
+                            serde_json::to_value(other).unwrap_or_default(),
+                        );
+                    }
+                    if let Some(why) = sel.profile.ill_determined() {
+                        diag.insert("selection_ill_determined".into(), why.into());
+                    }
                     let score = sel.score_name.clone();
                     (sel.profile.selected_depths(), Some(sel.profile), score)
                 }

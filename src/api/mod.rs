@@ -409,7 +409,9 @@ pub struct CaptureStatus {
     /// The request as accepted.
     #[schema(value_type = Object)]
     pub request: serde_json::Value,
-    /// Result summary (depths, slice count, ZNCC against truth on the mock rig).
+    /// Result summary (depths, slice count, ZNCC against truth on the mock
+    /// rig, and `selection`: whether the frames pin automatically selected
+    /// depths, `{"well_determined": bool, "message": string|null}`).
     #[schema(value_type = Option<Object>)]
     pub result: Option<serde_json::Value>,
     /// Links.
@@ -447,6 +449,12 @@ fn status_of(d: &Daemon, r: JobRecord) -> CaptureStatus {
                 "seconds": summary.seconds,
                 "values": summary.values,
                 "mm_per_px": summary.mm_per_px,
+                // Whether the frames pin the selected depths (issue 19); the
+                // curves are in summary.json and depth_profile.svg.
+                "selection": summary.selection.as_ref().map(|s| serde_json::json!({
+                    "well_determined": s.well_determined,
+                    "message": s.message,
+                })),
             }));
         }
         if results.join("depth_profile.json").exists() {

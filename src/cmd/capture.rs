@@ -184,6 +184,14 @@ pub fn run(args: Args) -> Result<()> {
     }
     if let Some(r) = status.get("result").filter(|r| !r.is_null()) {
         println!("depths  {}", r["depths"]);
+        if r["selection"]["well_determined"] == false {
+            println!(
+                "warning {}",
+                r["selection"]["message"]
+                    .as_str()
+                    .unwrap_or("the selected depths are ill-determined")
+            );
+        }
         if let Some(z) = r["truth_zncc"].as_array() {
             for s in z {
                 println!(

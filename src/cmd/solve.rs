@@ -278,6 +278,10 @@ pub fn run(args: Args) -> Result<()> {
         &truth,
         &summary.truth_zncc,
         elapsed,
+        summary
+            .selection
+            .as_ref()
+            .and_then(|s| s.message.as_deref()),
     );
     Ok(())
 }
@@ -298,6 +302,7 @@ fn print_summary(
     truth: &[(f64, lamina_solver::Plane)],
     scores: &[lamina_capture::TruthScore],
     elapsed: f64,
+    warning: Option<&str>,
 ) {
     println!("capture   {}", dir.display());
     println!(
@@ -340,6 +345,9 @@ fn print_summary(
             "medium    fitted in {:.0} s, misfit {:.3e}: {what}",
             fit.seconds, fit.model_misfit
         );
+    }
+    if let Some(why) = warning {
+        println!("warning   {why}");
     }
     println!("results   {}", out.display());
     println!("time      {elapsed:.2} s");

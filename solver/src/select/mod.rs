@@ -21,14 +21,22 @@
 //! [`DepthProfile::ill_fitted`] ([`IllFitted`]). The pipeline first widens
 //! the range and searches again when it can (`SolveOptions::max_candidate_t`).
 //!
+//! **How sure** (issue 19). The model-based search refits each selected
+//! depth moved with the others held and reports the misfit curve, its
+//! curvature and interval per depth ([`DepthConfidence`]); a depth the curve
+//! does not pin, or whose curve is lower elsewhere, makes the selection
+//! ill-determined ([`DepthProfile::ill_determined`]).
+//!
 //! The module's rooms: [`profile`] (what a selection returns, and the edge
-//! rule both selections share), [`paper`] (Eq. 16 counting) and [`model`]
-//! (the model-based search).
+//! rule both selections share), [`paper`] (Eq. 16 counting), [`model`]
+//! (the model-based search) and [`confidence`] (its misfit curves).
 
+pub mod confidence;
 pub mod model;
 pub mod paper;
 pub mod profile;
 
+pub use confidence::{ConfidenceOptions, DepthConfidence};
 pub use model::{
     Evaluation, LayerCountFit, ModelSelection, ModelSelectionResult, best_subspace_fit,
     select_model,

@@ -5,6 +5,7 @@
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 
+use super::confidence::{ConfidenceOptions, DepthConfidence};
 use super::profile::{DepthProfile, IllFitted, depths_at_edge};
 use crate::error::{Result, SolverError};
 
@@ -147,6 +148,34 @@ pub struct ModelSelection {
     /// scored worse than at the depths it was fitted for.
     #[serde(default)]
     pub seed_pairs: Vec<[f64; 2]>,
+    /// The confidence scan of the selected depths ([`DepthConfidence`]): where
+    /// each is refitted, and when it counts as pinned.
+    #[serde(default)]
+    pub confidence: ConfidenceOptions,
+    /// Pairs of other basins searched besides the best one's (default 2): see
+    /// the search's comment on other valleys.
+    #[serde(default = "default_alternative_basins")]
+    pub alternative_basins: usize,
+    /// A penalised pair within this factor of the best pair's misfit starts a
+    /// search of its basin (default 3).
+    #[serde(default = "default_alternative_basin_ratio")]
+    pub alternative_basin_ratio: f64,
+    /// Pairs farther apart than this in either depth are in other basins
+    /// (default 1.5 in `T`).
+    #[serde(default = "default_alternative_basin_distance")]
+    pub alternative_basin_distance: f64,
+}
+
+fn default_alternative_basins() -> usize {
+    2
+}
+
+fn default_alternative_basin_ratio() -> f64 {
+    3.0
+}
+
+fn default_alternative_basin_distance() -> f64 {
+    1.5
 }
 
 fn default_noisy_misfit() -> f64 {
@@ -225,6 +254,10 @@ impl Default for ModelSelection {
             noisy_misfit: default_noisy_misfit(),
             careful_stall_tolerance: default_careful_stall_tolerance(),
             seed_pairs: Vec::new(),
+            confidence: ConfidenceOptions::default(),
+            alternative_basins: default_alternative_basins(),
+            alternative_basin_ratio: default_alternative_basin_ratio(),
+            alternative_basin_distance: default_alternative_basin_distance(),
         }
     }
 }
@@ -257,6 +290,9 @@ pub struct ModelSelectionResult {
     pub by_layer_count: Vec<LayerCountFit>,
     /// Whether this is the careful pass's result ([`ModelSelection::noisy_misfit`]).
     pub careful_pass: bool,
+    /// The best pair found in another basin than the selected pair's (see
+    /// [`ModelSelection::alternative_basins`]), with its misfit.
+    pub other_basin: Option<LayerCountFit>,
 }
 
 /// The best depth set of one size.
@@ -627,6 +663,7 @@ impl Evaluator<'_> {
             while moved && sweeps < 6 {
                 moved = false;
                 sweeps += 1;
+                let sweep_start = pair;
                 for &(a, b) in directions {
                     for sign in [-1.0, 1.0] {
                         loop {
@@ -647,10 +684,101 @@ impl Evaluator<'_> {
                         }
                     }
                 }
+                // Hooke–Jeeves' pattern move: the sweep's whole displacement,
+                // repeated while it helps. A sweep moves along the valley floor,
+                // so this follows a long curved valley in a few fits where the
+                // joint moves crawl (moon over gravel, Table-1 protocol: the
+                // sweeps stopped at (4.46, 13.36) for the truth (5, 15)).
+                let mut shift = [pair[0] - sweep_start[0], pair[1] - sweep_start[1]];
+                while moved && (shift[0] != 0.0 || shift[1] != 0.0) {
+                    let trial = [
+                        candidates[nearest_index(candidates, pair[0] + shift[0])],
+                        candidates[nearest_index(candidates, pair[1] + shift[1])],
+                    ];
+                    if trial == pair || trial[1] - trial[0] < min_separation {
+                        break;
+                    }
+                    let v = self.misfit(&trial)?;
+                    if v >= value {
+                        break;
+                    }
+                    shift = [trial[0] - pair[0], trial[1] - pair[1]];
+                    pair = trial;
+                    value = v;
+                }
             }
         }
         Ok((pair, value))
     }
+}
+
+/// Starting pairs in other basins: pairs fitted with `settings` whose misfit
+/// is at most `ceiling`, farther than `distance` (in either depth) from
+/// `best` and from each other, lowest first, at most `count`.
+fn alternative_starts(
+    ev: &Evaluator<'_>,
+    settings: (f64, f64),
+    best: [f64; 2],
+    ceiling: f64,
+    distance: f64,
+    count: usize,
+) -> Vec<[f64; 2]> {
+    let mut pairs: Vec<(&[f64], f64)> = ev
+        .scored
+        .iter()
+        .filter(|s| s.settings == settings && s.depths.len() == 2 && s.misfit <= ceiling)
+        .map(|s| (s.depths.as_slice(), s.misfit))
+        .collect();
+    pairs.sort_by(|a, b| a.1.total_cmp(&b.1));
+    let apart = |a: &[f64], b: &[f64]| (a[0] - b[0]).abs().max((a[1] - b[1]).abs()) > distance;
+    let mut starts: Vec<[f64; 2]> = Vec::new();
+    for (d, _) in pairs {
+        if starts.len() >= count {
+            break;
+        }
+        if apart(d, &best) && starts.iter().all(|s| apart(d, s)) {
+            starts.push([d[0], d[1]]);
+        }
+    }
+    starts
+}
+
+/// The misfit curve of each depth of `chosen` ([`DepthConfidence`]): the set
+/// refitted with that depth moved by each of `opts.offsets` (to the nearest
+/// candidate, inside the range and `sep` from the others), with the
+/// evaluator's current fit settings, which scored `chosen`.
+fn confidence_scan(
+    ev: &mut Evaluator<'_>,
+    candidates: &[f64],
+    chosen: &[f64],
+    sep: f64,
+    opts: &ConfidenceOptions,
+) -> Result<Vec<DepthConfidence>> {
+    let at = ev.misfit(chosen)?;
+    let (t_lo, t_hi) = (candidates[0], candidates[candidates.len() - 1]);
+    let mut out = Vec::with_capacity(chosen.len());
+    for layer in 0..chosen.len() {
+        let mut samples = vec![(chosen[layer], at)];
+        for &offset in &opts.offsets {
+            let t = chosen[layer] + offset;
+            if t < t_lo - 1e-9 || t > t_hi + 1e-9 {
+                continue;
+            }
+            let t = candidates[nearest_index(candidates, t)];
+            let clear = chosen
+                .iter()
+                .enumerate()
+                .all(|(other, &d)| other == layer || (d - t).abs() >= sep - 1e-9);
+            if !clear || samples.iter().any(|s| (s.0 - t).abs() < 1e-9) {
+                continue;
+            }
+            let mut trial = chosen.to_vec();
+            trial[layer] = t;
+            samples.push((t, ev.misfit(&trial)?));
+        }
+        out.push(DepthConfidence::from_samples(chosen[layer], &samples, opts));
+    }
+    Ok(out)
 }
 
 /// Index of the candidate nearest to `t` (`candidates` non-empty).
@@ -694,23 +822,25 @@ pub fn select_model(
         medium,
         cancel,
     };
-    let fast = search(input, opts, progress)?;
-    let noisy = fast
-        .by_layer_count
-        .get(1)
-        .is_some_and(|pair| pair.misfit > opts.noisy_misfit);
     let careful_opts = ModelSelection {
         pitch_stride: 1,
         warm_start: false,
         fit_stall_tolerance: opts.careful_stall_tolerance,
         ..opts.clone()
     };
+    let fast = search(input, opts, careful_opts != *opts, progress)?;
+    let noisy = fast
+        .by_layer_count
+        .get(1)
+        .is_some_and(|pair| pair.misfit > opts.noisy_misfit);
     if !noisy || careful_opts == *opts {
         return Ok(without_edge_depths(fast, candidates));
     }
     // The careful pass: every pitch, cold starts, fits run closer to convergence.
     let done = fast.trace.len() as u64;
-    let mut careful = search(input, &careful_opts, &|d, t| progress(done + d, done + t))?;
+    let mut careful = search(input, &careful_opts, false, &|d, t| {
+        progress(done + d, done + t)
+    })?;
     careful.careful_pass = true;
     let mut trace = fast.trace;
     trace.append(&mut careful.trace);
@@ -742,6 +872,8 @@ fn without_edge_depths(
         .map(|&t| nearest_index(candidates, t))
         .collect();
     result.profile.ill_fitted = Some(IllFitted::new(edge, candidates, fallback));
+    // The curves were of the set with the edge depth.
+    result.profile.confidence.clear();
     result
 }
 
@@ -757,9 +889,12 @@ struct SearchInput<'a> {
 }
 
 /// One pass of the model-based search with `opts` (see [`select_model`]).
+/// The confidence scan of its result is skipped when `redone_when_noisy`
+/// and the capture is noisy: the careful pass then replaces this result.
 fn search(
     input: SearchInput<'_>,
     opts: &ModelSelection,
+    redone_when_noisy: bool,
     progress: &(dyn Fn(u64, u64) + Sync),
 ) -> Result<ModelSelectionResult> {
     let SearchInput {
@@ -853,6 +988,8 @@ fn search(
 
     // Two layers: along the Eq. 12 valley, then a pattern search.
     let mut exact_regime = false;
+    // The best pair of another basin, when one was searched.
+    let mut runner_up: Option<(Vec<f64>, f64)> = None;
     if max_layers >= 2 && j1 > opts.exact_misfit {
         let valley: Vec<(usize, usize)> = (0..n)
             .filter_map(|i| {
@@ -888,6 +1025,8 @@ fn search(
         }
         // The regime test: the best pair fitted without the penalty.
         let penalised_value = value;
+        let penalised_pair = pair;
+        let penalised_settings = ev.settings();
         ev.set_fit_options(exact);
         let exact_value = ev.misfit(&pair)?;
         if exact_value < opts.exact_regime_ratio * penalised_value {
@@ -906,6 +1045,40 @@ fn search(
         } else {
             ev.set_fit_options(penalised);
             value = penalised_value;
+        }
+        // Other valleys (issue 19): on photographs with large smooth regions
+        // the misfit along the Eq. 12 valley has more than one basin, and the
+        // golden-section search can settle in the wrong one (moon over brick,
+        // Table-1 protocol: (1.56, 9.56) fitted exactly to 9.8e-7, the truth
+        // (5, 15) to 1e-8; the penalised fits had put (5.26, 16.01) at 2.3×
+        // the best). Pairs of the penalised search far from the best and
+        // within `alternative_basin_ratio` of its misfit are searched too.
+        let starts = alternative_starts(
+            &ev,
+            penalised_settings,
+            penalised_pair,
+            penalised_value * opts.alternative_basin_ratio,
+            opts.alternative_basin_distance,
+            opts.alternative_basins,
+        );
+        for start in starts {
+            let v = ev.misfit(&start)?;
+            let steps = if exact_regime {
+                &opts.exact_pattern_steps
+            } else {
+                &opts.pattern_steps
+            };
+            let (p, v) = ev.pattern_search(candidates, sep, steps, exact_regime, start, v)?;
+            let far = (p[0] - pair[0]).abs().max((p[1] - pair[1]).abs())
+                > opts.alternative_basin_distance;
+            if v < value {
+                if far {
+                    runner_up = Some((pair.to_vec(), value));
+                }
+                (pair, value) = (p, v);
+            } else if far && runner_up.as_ref().is_none_or(|r| v < r.1) {
+                runner_up = Some((p.to_vec(), v));
+            }
         }
         best.push((pair.to_vec(), value));
     }
@@ -998,6 +1171,12 @@ fn search(
         .iter()
         .map(|&t| nearest_index(candidates, t))
         .collect();
+    let noisy = best.get(1).is_some_and(|pair| pair.1 > opts.noisy_misfit);
+    let confidence = if redone_when_noisy && noisy {
+        Vec::new()
+    } else {
+        confidence_scan(&mut ev, candidates, &chosen, sep, &opts.confidence)?
+    };
     // The plotted score: Eq. 12 fit of the chosen set with one depth moved to T.
     let score: Vec<f64> = (0..n)
         .map(|i| {
@@ -1026,11 +1205,17 @@ fn search(
             score,
             selected: chosen_idx,
             ill_fitted: None,
+            confidence,
         },
         score_name: "-log10 Eq. 12 residual with one selected depth moved to T".into(),
         trace: ev.trace,
         by_layer_count,
         careful_pass: false,
+        other_basin: runner_up.map(|(d, j)| LayerCountFit {
+            bic: bic(d.len(), j),
+            depths: d,
+            misfit: j,
+        }),
     })
 }
 

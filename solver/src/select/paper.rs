@@ -126,6 +126,7 @@ pub fn select_paper(
         smoothed,
         selected: peaks,
         ill_fitted,
+        confidence: Vec::new(),
     })
 }
 

@@ -4,6 +4,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::confidence::DepthConfidence;
+
 /// `f(T)` and what was picked from it.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct DepthProfile {
@@ -19,6 +21,11 @@ pub struct DepthProfile {
     /// (which is then not among `selected`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ill_fitted: Option<IllFitted>,
+    /// The model-based search's misfit curve around each selected depth and
+    /// whether it pins the depth ([`DepthConfidence`]); empty for the paper's
+    /// selection.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub confidence: Vec<DepthConfidence>,
 }
 
 /// Why a selection is not trusted: it put depths on the edge of its range.
@@ -100,6 +107,12 @@ impl DepthProfile {
     /// The selected optical depths.
     pub fn selected_depths(&self) -> Vec<f64> {
         self.selected.iter().map(|&i| self.candidates[i]).collect()
+    }
+
+    /// One sentence when a selected depth is ill-determined
+    /// ([`DepthConfidence::well_determined`]), else `None`.
+    pub fn ill_determined(&self) -> Option<String> {
+        super::confidence::ill_determined_message(&self.confidence)
     }
 }
 
