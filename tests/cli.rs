@@ -687,6 +687,30 @@ fn demo_runs_end_to_end_and_replaces_an_earlier_demo() {
         summary["truth_zncc"]
     );
     assert!((slice_vs_truth(&dir, &results, 0, 0) - summary_zncc(&summary, 5.0)).abs() < 1e-3);
+    // The selection's evidence (issue 19): a misfit curve per selected depth,
+    // the same in summary.json and the plot, and a warning on stdout exactly
+    // when a depth is not pinned.
+    let selection = &summary["selection"];
+    let curves = selection["depths"].as_array().expect("summary.selection");
+    assert_eq!(curves.len(), depths.len(), "{selection}");
+    for (c, &d) in curves.iter().zip(&depths) {
+        assert_eq!(c["depth"].as_f64(), Some(d), "{c}");
+        let moved = f64s(&c["moved_to"]);
+        assert!(moved.len() >= 5 && moved.contains(&d), "{c}");
+        assert_eq!(f64s(&c["misfit"]).len(), moved.len(), "{c}");
+    }
+    let well = selection["well_determined"].as_bool().expect("a verdict");
+    assert_eq!(
+        well,
+        curves.iter().all(|c| c["well_determined"] == true),
+        "{selection}"
+    );
+    assert_eq!(stdout.contains("ill-determined"), !well, "{stdout}");
+    let profile = read_json(&results.join("depth_profile.json"));
+    assert_eq!(&profile["confidence"], &selection["depths"]);
+    let svg = std::fs::read_to_string(results.join("depth_profile.svg")).unwrap();
+    assert_eq!(svg.matches(r#"class="misfit-curve""#).count(), depths.len());
+    assert!(svg.contains("How firmly the frames fix each selected depth"));
 }
 
 #[test]

@@ -35,6 +35,10 @@ fn main() {
         ),
         other => panic!("unknown protocol {other} (t1 or s4)"),
     };
+    let size = std::env::var("LAMINA_PHOTO_SIZE")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(size);
     let truth = [5.0, 15.0];
     let mut opts = SolveOptions::default();
     if let Some(mu) = std::env::var("LAMINA_SEL_MU")

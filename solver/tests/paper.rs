@@ -193,6 +193,48 @@ fn model_selection_finds_both_depths_on_a_noise_free_table1_scene() {
         .expect("the chosen pair was fitted");
     assert_eq!(chosen.2, 0.0, "the chosen pair was scored with a penalty");
     assert!(chosen.1 < 1e-6, "exact regime misfit {}", chosen.1);
+    // The evidence (issue 19): each selected depth refitted moved with the
+    // other held, with the search's own (unpenalised) fits; the curve is
+    // lowest at the depth and pins it.
+    let profile = out.profile.as_ref().expect("a profile");
+    assert_eq!(profile.confidence.len(), 2);
+    assert!(
+        profile.ill_determined().is_none(),
+        "{:?}",
+        profile.confidence
+    );
+    for (c, &depth) in profile.confidence.iter().zip(&out.depths) {
+        assert_eq!(c.depth, depth);
+        assert!(c.well_determined && c.reason.is_none(), "{c:?}");
+        assert!(c.moved_to.len() >= 5, "{:?}", c.moved_to);
+        let lowest = c
+            .moved_to
+            .iter()
+            .zip(&c.misfit)
+            .min_by(|a, b| a.1.total_cmp(b.1))
+            .unwrap();
+        assert_eq!(*lowest.0, depth, "{c:?}");
+        assert_eq!(*lowest.1, chosen.1, "the curve's minimum is the chosen fit");
+        // Every refit is one the search recorded, at the moved depth.
+        for (&t, &j) in c.moved_to.iter().zip(&c.misfit) {
+            let mut set = out.depths.clone();
+            let i = out.depths.iter().position(|&d| d == depth).unwrap();
+            set[i] = t;
+            set.sort_by(f64::total_cmp);
+            assert!(
+                fits.iter()
+                    .any(|(d, m, mu)| *d == set && *m == j && *mu == 0.0),
+                "no unpenalised fit of {set:?} at {j}"
+            );
+        }
+        let [lo, hi] = c.interval;
+        let (lo, hi) = (lo.unwrap(), hi.unwrap());
+        assert!(
+            lo < depth && hi > depth && hi - lo < 0.2 * depth,
+            "{lo}..{hi}"
+        );
+        assert!(c.curvature > 0.0, "{c:?}");
+    }
 }
 
 /// Automatic selection on the noisy 54-frame diagonal3 protocol (σ = 4, noise
