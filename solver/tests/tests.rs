@@ -4,3 +4,5 @@
 mod edge;
 mod medium_fit;
 mod paper;
+mod photographs;
+mod photos;

@@ -158,6 +158,12 @@ pub struct TileSelectionEventData {
     capture: String,
     /// The depths selected on it.
     depths: Vec<f64>,
+    /// Whether the frames pin them (`summary.json`'s
+    /// `selection.well_determined`; null when the tile's results have no
+    /// selection record).
+    well_determined: Option<bool>,
+    /// Why not, in one sentence (null when well determined).
+    message: Option<String>,
     /// When, RFC 3339.
     at: String,
 }

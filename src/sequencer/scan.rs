@@ -548,10 +548,17 @@ fn select_on_samples(
                     &daemon.store.capture_dir(capture).join("results"),
                 )
                 .map_err(|e| job_error(e.code(), e.to_string()))?;
+                let selection = summary.selection.as_ref();
                 daemon.event(
                     id,
                     "tile_selection",
-                    json!({"tile": index, "capture": capture, "depths": summary.depths}),
+                    json!({
+                        "tile": index,
+                        "capture": capture,
+                        "depths": summary.depths,
+                        "well_determined": selection.map(|s| s.well_determined),
+                        "message": selection.and_then(|s| s.message.clone()),
+                    }),
                 );
                 summary.depths
             }

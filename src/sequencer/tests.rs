@@ -786,6 +786,23 @@ fn a_scan_selects_its_depths_on_sample_tiles_taken_first() {
         .map(|e| &e.data)
         .collect();
     assert_eq!(selections.len(), 2, "{selections:?}");
+    // Each sample tile's verdict on its depths is its summary's.
+    for sel in &selections {
+        let capture = sel["capture"].as_str().unwrap();
+        let summary = lamina_capture::read_summary(
+            &d.store
+                .capture_dir(&capture.parse().unwrap())
+                .join("results"),
+        )
+        .unwrap();
+        let verdict = summary.selection.expect("a selection record");
+        assert_eq!(
+            sel["well_determined"],
+            json!(verdict.well_determined),
+            "{sel}"
+        );
+        assert_eq!(sel["message"], json!(verdict.message), "{sel}");
+    }
     let chosen = events
         .iter()
         .find(|e| e.kind == "depths")

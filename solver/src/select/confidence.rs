@@ -166,10 +166,39 @@ fn parabola_curvature(points: &[(f64, f64)]) -> Option<f64> {
     m.lu().solve(&v).map(|c| 2.0 * c[2])
 }
 
+/// A depth set of another basin of the search that fits about as well as the
+/// selected one (within [`ConfidenceOptions::rise`]): the frames cannot tell
+/// the two apart.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "schemars", derive(schemars::JsonSchema))]
+pub struct RivalDepths {
+    /// Its depths.
+    pub depths: Vec<f64>,
+    /// Its misfit.
+    pub misfit: f64,
+    /// The selected set's misfit.
+    pub selected_misfit: f64,
+}
+
 /// One sentence on a set of depth confidences when any is not well
-/// determined (`None` when all are).
-pub fn ill_determined_message(confidence: &[DepthConfidence]) -> Option<String> {
-    let bad: Vec<String> = confidence.iter().filter_map(|c| c.reason.clone()).collect();
+/// determined or a rival set fits as well (`None` otherwise).
+pub fn ill_determined_message(
+    confidence: &[DepthConfidence],
+    rival: Option<&RivalDepths>,
+) -> Option<String> {
+    let mut bad: Vec<String> = confidence.iter().filter_map(|c| c.reason.clone()).collect();
+    if let Some(r) = rival {
+        bad.push(format!(
+            "another depth set, T = {}, fits about as well (misfit {:.3e} against {:.3e})",
+            r.depths
+                .iter()
+                .map(|t| format!("{t:.2}"))
+                .collect::<Vec<_>>()
+                .join(", "),
+            r.misfit,
+            r.selected_misfit
+        ));
+    }
     (!bad.is_empty()).then(|| {
         format!(
             "the selected depths are ill-determined: {}; check the depth profile, or give \
@@ -216,6 +245,24 @@ mod tests {
     }
 
     #[test]
+    fn a_rival_set_that_fits_as_well_makes_the_selection_ill_determined() {
+        let sharp = DepthConfidence::from_samples(
+            5.0,
+            &samples(5.0, |t| 1e-6 * (1.0 + 3.0 * (t - 5.0).powi(2))),
+            &ConfidenceOptions::default(),
+        );
+        let one = std::slice::from_ref(&sharp);
+        assert_eq!(ill_determined_message(one, None), None);
+        let rival = RivalDepths {
+            depths: vec![2.5, 11.0],
+            misfit: 1.01e-6,
+            selected_misfit: 1e-6,
+        };
+        let why = ill_determined_message(one, Some(&rival)).unwrap();
+        assert!(why.contains("T = 2.50, 11.00"), "{why}");
+    }
+
+    #[test]
     fn a_flat_curve_is_ill_determined() {
         // Rises by 1% over 2 T: never reaches the 2% bound.
         let c = DepthConfidence::from_samples(
@@ -241,7 +288,7 @@ mod tests {
         assert!(!c.well_determined);
         let reason = c.reason.clone().unwrap();
         assert!(reason.contains("at T = 6.00"), "{reason}");
-        assert!(ill_determined_message(std::slice::from_ref(&c)).is_some());
+        assert!(ill_determined_message(std::slice::from_ref(&c), None).is_some());
     }
 
     #[test]

@@ -36,7 +36,7 @@ pub mod model;
 pub mod paper;
 pub mod profile;
 
-pub use confidence::{ConfidenceOptions, DepthConfidence};
+pub use confidence::{ConfidenceOptions, DepthConfidence, RivalDepths};
 pub use model::{
     Evaluation, LayerCountFit, ModelSelection, ModelSelectionResult, best_subspace_fit,
     select_model,

@@ -5,7 +5,7 @@
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 
-use super::confidence::{ConfidenceOptions, DepthConfidence};
+use super::confidence::{ConfidenceOptions, DepthConfidence, RivalDepths};
 use super::profile::{DepthProfile, IllFitted, depths_at_edge};
 use crate::error::{Result, SolverError};
 
@@ -874,6 +874,7 @@ fn without_edge_depths(
     result.profile.ill_fitted = Some(IllFitted::new(edge, candidates, fallback));
     // The curves were of the set with the edge depth.
     result.profile.confidence.clear();
+    result.profile.rival = None;
     result
 }
 
@@ -1053,7 +1054,7 @@ fn search(
         // (5, 15) to 1e-8; the penalised fits had put (5.26, 16.01) at 2.3×
         // the best). Pairs of the penalised search far from the best and
         // within `alternative_basin_ratio` of its misfit are searched too.
-        let starts = alternative_starts(
+        let mut starts = alternative_starts(
             &ev,
             penalised_settings,
             penalised_pair,
@@ -1061,6 +1062,23 @@ fn search(
             opts.alternative_basin_distance,
             opts.alternative_basins,
         );
+        // In the exact regime the valley itself is searched again without the
+        // penalty: the penalty favours pairs whose slices are smoother, which
+        // are shallower when the bottom layer is finely textured (moon over
+        // gravel: the penalised fits ranked (1.91, 10.81) first at 4.5e-6 and
+        // the truth (5, 15) at 6.3e-6).
+        if exact_regime {
+            let (k, _) = ev.golden(valley.len(), coarse_stop, |e, k| {
+                let (i, j) = valley[k];
+                e.misfit(&[candidates[i], candidates[j]])
+            })?;
+            let start = [candidates[valley[k].0], candidates[valley[k].1]];
+            if (start[0] - pair[0]).abs().max((start[1] - pair[1]).abs())
+                > opts.alternative_basin_distance
+            {
+                starts.insert(0, start);
+            }
+        }
         for start in starts {
             let v = ev.misfit(&start)?;
             let steps = if exact_regime {
@@ -1177,6 +1195,17 @@ fn search(
     } else {
         confidence_scan(&mut ev, candidates, &chosen, sep, &opts.confidence)?
     };
+    // Another basin's pair that fits as well, when the pair was chosen.
+    let rival = runner_up
+        .as_ref()
+        .filter(|(d, j)| {
+            chosen.len() == 2 && *d != chosen && *j <= best[1].1 * (1.0 + opts.confidence.rise)
+        })
+        .map(|(d, j)| RivalDepths {
+            depths: d.clone(),
+            misfit: *j,
+            selected_misfit: best[1].1,
+        });
     // The plotted score: Eq. 12 fit of the chosen set with one depth moved to T.
     let score: Vec<f64> = (0..n)
         .map(|i| {
@@ -1206,6 +1235,7 @@ fn search(
             selected: chosen_idx,
             ill_fitted: None,
             confidence,
+            rival,
         },
         score_name: "-log10 Eq. 12 residual with one selected depth moved to T".into(),
         trace: ev.trace,

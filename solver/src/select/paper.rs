@@ -127,6 +127,7 @@ pub fn select_paper(
         selected: peaks,
         ill_fitted,
         confidence: Vec::new(),
+        rival: None,
     })
 }
 

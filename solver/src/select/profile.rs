@@ -4,7 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::confidence::DepthConfidence;
+use super::confidence::{DepthConfidence, RivalDepths};
 
 /// `f(T)` and what was picked from it.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -26,6 +26,10 @@ pub struct DepthProfile {
     /// selection.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub confidence: Vec<DepthConfidence>,
+    /// A depth set of another basin that fits within the confidence scan's
+    /// rise of the selected one, if the search found one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rival: Option<RivalDepths>,
 }
 
 /// Why a selection is not trusted: it put depths on the edge of its range.
@@ -112,7 +116,7 @@ impl DepthProfile {
     /// One sentence when a selected depth is ill-determined
     /// ([`DepthConfidence::well_determined`]), else `None`.
     pub fn ill_determined(&self) -> Option<String> {
-        super::confidence::ill_determined_message(&self.confidence)
+        super::confidence::ill_determined_message(&self.confidence, self.rival.as_ref())
     }
 }
 

@@ -6,6 +6,9 @@
 //!
 //! Shared by the natural-scene tests and the `photo_scenes` example.
 
+// Shared by the `photo_scenes` example and the tests; each uses a part.
+#![allow(dead_code)]
+
 use lamina_solver::Plane;
 use std::path::PathBuf;
 
