@@ -137,6 +137,12 @@ fn nice_ticks(lo: f64, hi: f64, target: usize) -> (Vec<f64>, usize) {
     (ticks, decimals)
 }
 
+/// Width and left, right and bottom margins of the depth-profile plots, px.
+const W: f64 = 720.0;
+const ML: f64 = 80.0;
+const MR: f64 = 30.0;
+const MB: f64 = 60.0;
+
 /// The SVG text of [`write_depth_profile`]'s plot: the misfit curves of
 /// [`DepthProfile::confidence`] when there are any, else the score over the
 /// candidates. Fails when `candidates` and `score` differ in length.
@@ -151,12 +157,8 @@ pub fn depth_profile_svg(p: &DepthProfile) -> std::result::Result<String, String
             p.score.len()
         ));
     }
-    const W: f64 = 720.0;
     const H: f64 = 440.0;
-    const ML: f64 = 80.0;
-    const MR: f64 = 30.0;
     const MT: f64 = 50.0;
-    const MB: f64 = 60.0;
     let (x0, x1) = span(p.candidates.iter().chain(&p.selected).copied());
     let (y0, y1) = {
         let (a, b) = span(p.score.iter().copied());
@@ -177,48 +179,19 @@ pub fn depth_profile_svg(p: &DepthProfile) -> std::result::Result<String, String
     );
     // Axes box and ticks, as paths (lines are reserved for the selected depths).
     let (bl, br, bt, bb) = (ML, W - MR, MT, H - MB);
-    let _ = writeln!(
-        s,
-        r#"<path class="axes" d="M{bl},{bt} L{bl},{bb} L{br},{bb}" fill="none" stroke="black"/>"#
-    );
-    let mut ticks_d = String::new();
     let (xt, xd) = nice_ticks(x0, x1, 8);
-    for t in xt {
-        let x = px(t);
-        let _ = write!(ticks_d, "M{x:.2},{bb} L{x:.2},{} ", bb + 5.0);
-        let _ = writeln!(
-            s,
-            r#"<text class="tick" x="{x:.2}" y="{}" text-anchor="middle">{t:.xd$}</text>"#,
-            bb + 18.0
-        );
-    }
     let (yt, yd) = nice_ticks(y0, y1, 6);
-    for t in yt {
-        let y = py(t);
-        let _ = write!(ticks_d, "M{bl},{y:.2} L{},{y:.2} ", bl - 5.0);
-        let _ = writeln!(
-            s,
-            r#"<text class="tick" x="{}" y="{:.2}" text-anchor="end">{t:.yd$}</text>"#,
-            bl - 8.0,
-            y + 4.0
-        );
-    }
-    let _ = writeln!(
-        s,
-        r#"<path class="ticks" d="{}" stroke="black"/>"#,
-        ticks_d.trim_end()
-    );
-    let _ = writeln!(
-        s,
-        r#"<text class="axis-label" x="{}" y="{}" text-anchor="middle">candidate optical depth T</text>"#,
-        (bl + br) / 2.0,
-        H - 18.0
-    );
-    let _ = writeln!(
-        s,
-        r#"<text class="axis-label" x="20" y="{0}" text-anchor="middle" transform="rotate(-90 20 {0})">{1}</text>"#,
-        (bt + bb) / 2.0,
-        xml_escape(&p.score_name)
+    write_axes(
+        &mut s,
+        [bl, br, bt, bb, H],
+        &xt.iter()
+            .map(|&t| (px(t), format!("{t:.xd$}")))
+            .collect::<Vec<_>>(),
+        &yt.iter()
+            .map(|&t| (py(t), format!("{t:.yd$}")))
+            .collect::<Vec<_>>(),
+        "candidate optical depth T",
+        &p.score_name,
     );
     // The curve, broken where the score is not finite.
     let mut run: Vec<String> = Vec::new();
@@ -254,6 +227,58 @@ pub fn depth_profile_svg(p: &DepthProfile) -> std::result::Result<String, String
     Ok(s)
 }
 
+/// The axes box of a plot whose box is `[left, right, top, bottom]` in an
+/// image `height` tall, its ticks at `(position, label)` and axis labels.
+fn write_axes(
+    s: &mut String,
+    [bl, br, bt, bb, height]: [f64; 5],
+    x_ticks: &[(f64, String)],
+    y_ticks: &[(f64, String)],
+    x_label: &str,
+    y_label: &str,
+) {
+    let _ = writeln!(
+        s,
+        r#"<path class="axes" d="M{bl},{bt} L{bl},{bb} L{br},{bb}" fill="none" stroke="black"/>"#
+    );
+    let mut ticks_d = String::new();
+    for (x, label) in x_ticks {
+        let _ = write!(ticks_d, "M{x:.2},{bb} L{x:.2},{} ", bb + 5.0);
+        let _ = writeln!(
+            s,
+            r#"<text class="tick" x="{x:.2}" y="{}" text-anchor="middle">{label}</text>"#,
+            bb + 18.0
+        );
+    }
+    for (y, label) in y_ticks {
+        let _ = write!(ticks_d, "M{bl},{y:.2} L{},{y:.2} ", bl - 5.0);
+        let _ = writeln!(
+            s,
+            r#"<text class="tick" x="{}" y="{:.2}" text-anchor="end">{label}</text>"#,
+            bl - 8.0,
+            y + 4.0
+        );
+    }
+    let _ = writeln!(
+        s,
+        r#"<path class="ticks" d="{}" stroke="black"/>"#,
+        ticks_d.trim_end()
+    );
+    let _ = writeln!(
+        s,
+        r#"<text class="axis-label" x="{}" y="{}" text-anchor="middle">{}</text>"#,
+        (bl + br) / 2.0,
+        height - 18.0,
+        xml_escape(x_label)
+    );
+    let _ = writeln!(
+        s,
+        r#"<text class="axis-label" x="20" y="{0}" text-anchor="middle" transform="rotate(-90 20 {0})">{1}</text>"#,
+        (bt + bb) / 2.0,
+        xml_escape(y_label)
+    );
+}
+
 /// Colours of the misfit curves, one per selected depth (matplotlib's tab10).
 const CURVE_COLOURS: [&str; 4] = ["#1f77b4", "#ff7f0e", "#2ca02c", "#9467bd"];
 
@@ -271,12 +296,8 @@ fn misfit_curves_svg(p: &DepthProfile) -> std::result::Result<String, String> {
             ));
         }
     }
-    const W: f64 = 720.0;
     const H: f64 = 460.0;
-    const ML: f64 = 80.0;
-    const MR: f64 = 30.0;
     const MT: f64 = 62.0;
-    const MB: f64 = 60.0;
     let log = |j: f64| if j > 0.0 { j.log10() } else { f64::NAN };
     let (x0, x1) = span(
         p.confidence
@@ -303,49 +324,25 @@ fn misfit_curves_svg(p: &DepthProfile) -> std::result::Result<String, String> {
 <text class="subtitle" x="{0}" y="40" text-anchor="middle">model misfit as one depth moves with the others held: a sharp dip at the marked depth means it is well determined</text>"#,
         W / 2.0
     );
-    let _ = writeln!(
-        s,
-        r#"<path class="axes" d="M{bl},{bt} L{bl},{bb} L{br},{bb}" fill="none" stroke="black"/>"#
-    );
-    let mut ticks_d = String::new();
     let (xt, xd) = nice_ticks(x0, x1, 8);
-    for t in xt {
-        let x = px(t);
-        let _ = write!(ticks_d, "M{x:.2},{bb} L{x:.2},{} ", bb + 5.0);
-        let _ = writeln!(
-            s,
-            r#"<text class="tick" x="{x:.2}" y="{}" text-anchor="middle">{t:.xd$}</text>"#,
-            bb + 18.0
-        );
-    }
     let decades = (y1 - y0).round() as i64;
-    let every = (decades / 6).max(1);
-    for k in (0..=decades).step_by(every as usize) {
-        let e = y0 as i64 + k;
-        let y = py(e as f64);
-        let _ = write!(ticks_d, "M{bl},{y:.2} L{},{y:.2} ", bl - 5.0);
-        let _ = writeln!(
-            s,
-            r#"<text class="tick" x="{}" y="{:.2}" text-anchor="end">1e{e}</text>"#,
-            bl - 8.0,
-            y + 4.0
-        );
-    }
-    let _ = writeln!(
-        s,
-        r#"<path class="ticks" d="{}" stroke="black"/>"#,
-        ticks_d.trim_end()
-    );
-    let _ = writeln!(
-        s,
-        r#"<text class="axis-label" x="{}" y="{}" text-anchor="middle">optical depth T the layer is moved to</text>"#,
-        (bl + br) / 2.0,
-        H - 18.0
-    );
-    let _ = writeln!(
-        s,
-        r#"<text class="axis-label" x="20" y="{0}" text-anchor="middle" transform="rotate(-90 20 {0})">model misfit (share of the frames unexplained, log scale)</text>"#,
-        (bt + bb) / 2.0
+    let every = (decades / 6).max(1) as usize;
+    let y_ticks: Vec<(f64, String)> = (0..=decades)
+        .step_by(every)
+        .map(|k| {
+            let e = y0 as i64 + k;
+            (py(e as f64), format!("1e{e}"))
+        })
+        .collect();
+    write_axes(
+        &mut s,
+        [bl, br, bt, bb, H],
+        &xt.iter()
+            .map(|&t| (px(t), format!("{t:.xd$}")))
+            .collect::<Vec<_>>(),
+        &y_ticks,
+        "optical depth T the layer is moved to",
+        "model misfit (share of the frames unexplained, log scale)",
     );
     for (i, c) in p.confidence.iter().enumerate() {
         let colour = CURVE_COLOURS[i % CURVE_COLOURS.len()];
