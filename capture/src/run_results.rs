@@ -90,16 +90,19 @@ pub struct SummarySelection {
 }
 
 impl SummarySelection {
-    /// The record of `output`'s selection, when it has confidence curves.
+    /// The record of `output`'s selection, when it has confidence curves or
+    /// was ill-fitted (a depth on the edge of the range: then no curves, and
+    /// never well determined).
     pub fn of(output: &SolveOutput) -> Option<Self> {
         let profile = output.profile.as_ref()?;
-        if profile.confidence.is_empty() {
+        let edge = profile.ill_fitted.as_ref().map(|ill| ill.message.clone());
+        if profile.confidence.is_empty() && edge.is_none() {
             return None;
         }
-        let message = profile.ill_determined();
+        let reasons: Vec<String> = edge.into_iter().chain(profile.ill_determined()).collect();
         Some(Self {
-            well_determined: message.is_none(),
-            message,
+            well_determined: reasons.is_empty(),
+            message: (!reasons.is_empty()).then(|| reasons.join("; ")),
             depths: profile.confidence.clone(),
         })
     }

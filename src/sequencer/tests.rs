@@ -786,22 +786,13 @@ fn a_scan_selects_its_depths_on_sample_tiles_taken_first() {
         .map(|e| &e.data)
         .collect();
     assert_eq!(selections.len(), 2, "{selections:?}");
-    // Each sample tile's verdict on its depths is its summary's.
+    // Each sample tile's verdict on the depths selected on it (its summary
+    // then is the re-solve's at the scan's depths, which records none): a
+    // message exactly when they are not well determined.
     for sel in &selections {
-        let capture = sel["capture"].as_str().unwrap();
-        let summary = lamina_capture::read_summary(
-            &d.store
-                .capture_dir(&capture.parse().unwrap())
-                .join("results"),
-        )
-        .unwrap();
-        let verdict = summary.selection.expect("a selection record");
-        assert_eq!(
-            sel["well_determined"],
-            json!(verdict.well_determined),
-            "{sel}"
-        );
-        assert_eq!(sel["message"], json!(verdict.message), "{sel}");
+        let well = sel["well_determined"].as_bool();
+        assert!(well.is_some(), "{sel}");
+        assert_eq!(sel["message"].is_string(), well == Some(false), "{sel}");
     }
     let chosen = events
         .iter()
