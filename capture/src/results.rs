@@ -310,7 +310,8 @@ fn misfit_curves_svg(p: &DepthProfile) -> std::result::Result<String, String> {
             .iter()
             .flat_map(|c| c.misfit.iter().map(|&j| log(j))),
     );
-    let (y0, y1) = (y0.floor().min(y1 - 1.0), y1.ceil().max(y0 + 1.0));
+    // Whole decades, at least one.
+    let (y0, y1) = (y0.floor(), y1.ceil().max(y0.floor() + 1.0));
     let px = |x: f64| ML + (x - x0) / (x1 - x0) * (W - ML - MR);
     let py = |y: f64| H - MB - (y - y0) / (y1 - y0) * (H - MT - MB);
     let (bl, br, bt, bb) = (ML, W - MR, MT, H - MB);
@@ -645,6 +646,11 @@ mod tests {
         assert_eq!(svg.matches(r#"class="confidence-interval""#).count(), 1);
         assert!(svg.contains("How firmly the frames fix each selected depth"));
         assert!(!svg.contains("f(T)"), "the score is not plotted");
+        // The misfit axis spans whole decades: the lowest (1e-6) on the axis.
+        assert!(
+            svg.contains(r#"y="404.00" text-anchor="end">1e-6</text>"#),
+            "{svg}"
+        );
         // The minimum sits at the lowest point of its curve (largest y).
         let ys: Vec<f64> = svg
             .lines()
