@@ -184,12 +184,8 @@ pub fn depth_profile_svg(p: &DepthProfile) -> std::result::Result<String, String
     write_axes(
         &mut s,
         [bl, br, bt, bb, H],
-        &xt.iter()
-            .map(|&t| (px(t), format!("{t:.xd$}")))
-            .collect::<Vec<_>>(),
-        &yt.iter()
-            .map(|&t| (py(t), format!("{t:.yd$}")))
-            .collect::<Vec<_>>(),
+        &labelled(&xt, xd, px),
+        &labelled(&yt, yd, py),
         "candidate optical depth T",
         &p.score_name,
     );
@@ -225,6 +221,15 @@ pub fn depth_profile_svg(p: &DepthProfile) -> std::result::Result<String, String
     }
     s.push_str("</svg>\n");
     Ok(s)
+}
+
+/// Ticks `values` at their plot positions `at(value)`, labelled with
+/// `decimals` decimals.
+fn labelled(values: &[f64], decimals: usize, at: impl Fn(f64) -> f64) -> Vec<(f64, String)> {
+    values
+        .iter()
+        .map(|&t| (at(t), format!("{t:.decimals$}")))
+        .collect()
 }
 
 /// The axes box of a plot whose box is `[left, right, top, bottom]` in an
@@ -338,9 +343,7 @@ fn misfit_curves_svg(p: &DepthProfile) -> std::result::Result<String, String> {
     write_axes(
         &mut s,
         [bl, br, bt, bb, H],
-        &xt.iter()
-            .map(|&t| (px(t), format!("{t:.xd$}")))
-            .collect::<Vec<_>>(),
+        &labelled(&xt, xd, px),
         &y_ticks,
         "optical depth T the layer is moved to",
         "model misfit (share of the frames unexplained, log scale)",
