@@ -164,6 +164,14 @@ pub struct ModelSelection {
     /// (default 1.5 in `T`).
     #[serde(default = "default_alternative_basin_distance")]
     pub alternative_basin_distance: f64,
+    /// How many times the search may move to a better point its confidence
+    /// scan found and search again from there (default 3; 0 turns it off).
+    #[serde(default = "default_confidence_moves")]
+    pub confidence_moves: usize,
+}
+
+fn default_confidence_moves() -> usize {
+    3
 }
 
 fn default_alternative_basins() -> usize {
@@ -258,6 +266,7 @@ impl Default for ModelSelection {
             alternative_basins: default_alternative_basins(),
             alternative_basin_ratio: default_alternative_basin_ratio(),
             alternative_basin_distance: default_alternative_basin_distance(),
+            confidence_moves: default_confidence_moves(),
         }
     }
 }
@@ -781,6 +790,30 @@ fn confidence_scan(
     Ok(out)
 }
 
+/// The scan's best fit below `value` whose moved depth stays in order: which
+/// layer moved, where to, and its misfit.
+fn better_point_of_scan(
+    confidence: &[DepthConfidence],
+    chosen: &[f64],
+    value: f64,
+) -> Option<(usize, f64, f64)> {
+    confidence
+        .iter()
+        .enumerate()
+        .flat_map(|(layer, c)| {
+            c.moved_to
+                .iter()
+                .zip(&c.misfit)
+                .map(move |(&t, &j)| (layer, t, j))
+        })
+        .filter(|&(layer, t, j)| {
+            let below = layer == 0 || chosen[layer - 1] < t;
+            let above = layer + 1 == chosen.len() || t < chosen[layer + 1];
+            j < value * (1.0 - 1e-9) && below && above
+        })
+        .min_by(|a, b| a.2.total_cmp(&b.2))
+}
+
 /// Index of the candidate nearest to `t` (`candidates` non-empty).
 fn nearest_index(candidates: &[f64], t: f64) -> usize {
     (0..candidates.len())
@@ -1184,22 +1217,55 @@ fn search(
     while k_best + 1 < best.len() && accept(&best[k_best], &best[k_best + 1]) {
         k_best += 1;
     }
-    let chosen = best[k_best].0.clone();
-    let chosen_idx: Vec<usize> = chosen
-        .iter()
-        .map(|&t| nearest_index(candidates, t))
-        .collect();
+    let mut chosen = best[k_best].0.clone();
     let noisy = best.get(1).is_some_and(|pair| pair.1 > opts.noisy_misfit);
-    let confidence = if redone_when_noisy && noisy {
+    let mut confidence = if redone_when_noisy && noisy {
         Vec::new()
     } else {
         confidence_scan(&mut ev, candidates, &chosen, sep, &opts.confidence)?
     };
+    // The scan refits each depth with the others held. When one of those fits
+    // is better than the selected set, the search stopped short: move there,
+    // search again from it, and scan again (`lamina demo --size 64x64`: the
+    // search stopped at (4.21, 12.36), the scan fitted (4.21, 12.86) better).
+    let steps = if exact_regime {
+        &opts.exact_pattern_steps
+    } else {
+        &opts.pattern_steps
+    };
+    for _ in 0..opts.confidence_moves {
+        let value = best[k_best].1;
+        let Some((layer, t, v)) = better_point_of_scan(&confidence, &chosen, value) else {
+            break;
+        };
+        let mut set = chosen.clone();
+        set[layer] = t;
+        let (mut set, mut v) = (set, v);
+        if set.len() == 2 {
+            let (p, pv) =
+                ev.pattern_search(candidates, sep, steps, exact_regime, [set[0], set[1]], v)?;
+            (set, v) = (p.to_vec(), pv);
+        }
+        if v >= value {
+            break;
+        }
+        best[k_best] = (set.clone(), v);
+        chosen = set;
+        confidence = confidence_scan(&mut ev, candidates, &chosen, sep, &opts.confidence)?;
+    }
+    let chosen_idx: Vec<usize> = chosen
+        .iter()
+        .map(|&t| nearest_index(candidates, t))
+        .collect();
     // Another basin's pair that fits as well, when the pair was chosen.
     let rival = runner_up
         .as_ref()
         .filter(|(d, j)| {
-            chosen.len() == 2 && *d != chosen && *j <= best[1].1 * (1.0 + opts.confidence.rise)
+            let far = d
+                .iter()
+                .zip(&chosen)
+                .any(|(a, b)| (a - b).abs() > opts.alternative_basin_distance);
+            chosen.len() == 2 && far && *j <= best[1].1 * (1.0 + opts.confidence.rise)
         })
         .map(|(d, j)| RivalDepths {
             depths: d.clone(),
