@@ -146,6 +146,25 @@ pub fn torus_responses(kernel: &Kernel, pitch: &PitchShifts) -> Vec<Vec<f64>> {
         .collect()
 }
 
+/// `l * h` on the `2p × 2p` torus for the unshifted pattern of `pitch_px`
+/// (row-major): one period of the blurred illumination, exact on any domain.
+pub(crate) fn torus_blurred_pattern(kernel: &Kernel, pitch_px: u32) -> Vec<f64> {
+    let n = 2 * pitch_px as usize;
+    let mut h = fold_kernel(kernel, n);
+    dft2(&mut h, n, false);
+    let pat = CheckerPattern {
+        pitch_px,
+        shift_px: [0, 0],
+    };
+    let mut l: Vec<Complex64> = (0..n * n)
+        .map(|i| Complex64::new(pat.value((i % n) as i64, (i / n) as i64) as f64, 0.0))
+        .collect();
+    dft2(&mut l, n, false);
+    l.iter_mut().zip(&h).for_each(|(a, b)| *a *= b);
+    dft2(&mut l, n, true);
+    l.iter().map(|v| v.re).collect()
+}
+
 /// `α(h, p)` for one kernel and one pitch with its shifts (Eq. 14 as Eq. 6 measures it).
 pub fn direct_component_ratio(kernel: &Kernel, pitch: &PitchShifts) -> Result<f64> {
     if pitch.shifts.len() < 2 {

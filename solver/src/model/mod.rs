@@ -82,11 +82,12 @@
 //! (The 256² times are from a loaded machine; unloaded, the same fits take
 //! 1.70 s and 0.94 s.)
 //!
-//! `l * h` (the blurred illumination `P`) is cached process-wide per domain size,
-//! pitch, reduced shift, depth and medium, bounded by [`ILLUMINATION_CACHE_BYTES`].
+//! `l * h` (the blurred illumination `P`) is periodic with the pattern, so it is
+//! kept as one `2p × 2p` period per pitch and layer (a few MB in all) and read
+//! at each frame's shift.
 //!
 //! The module's rooms: `operator` (the linear operator `F` of Eq. 19 for fixed
-//! depths, its adjoint and normal operator, the illumination cache and the
+//! depths, its adjoint and normal operator, the blurred illuminations and the
 //! gradient penalty), `preconditioner` (the frequency-block preconditioner),
 //! and here the options, the checks of the input and the conjugate gradients
 //! of [`invert`].
@@ -95,8 +96,6 @@ mod operator;
 mod preconditioner;
 #[cfg(test)]
 mod tests;
-
-pub use operator::ILLUMINATION_CACHE_BYTES;
 
 use rayon::prelude::*;
 
@@ -269,15 +268,6 @@ fn check_slices(slices: &[Plane], depths: &[f64], w: usize, h: usize, what: &str
     Ok(())
 }
 
-fn norm2_frames(fr: &[Vec<f32>]) -> f64 {
-    ordered_sum(fr.par_iter().map(|f| dot(f, f)).collect())
-}
-
-/// Sum in index order (rayon's `sum` order depends on scheduling).
-fn ordered_sum(v: Vec<f64>) -> f64 {
-    v.iter().sum()
-}
-
 /// Iterations over which [`ModelOptions::stall_tolerance`] averages the
 /// residual's decrease.
 const STALL_WINDOW: usize = 3;
@@ -364,15 +354,10 @@ pub fn invert(
                 .collect()
         });
 
-    let observed: Vec<Vec<f32>> = frames
-        .iter()
-        .map(|(_, f)| {
-            let mut d = f.data.clone();
-            op.mask_border(&mut d);
-            d
-        })
-        .collect();
-    let b_norm = norm2_frames(&observed).sqrt();
+    // The observed frames are read where they are (masked on the fly by the
+    // operator): a copy of the capture was a frame-sized array per frame.
+    let observed = |f: usize| &frames[f].1.data[..];
+    let b_norm = op.residual(None, &observed, false).1.sqrt();
     let mut x: Vec<Vec<f32>> = match init {
         Some(s) => s
             .iter()
@@ -388,37 +373,31 @@ pub fn invert(
     };
     let mut history = Vec::new();
     let mut iterations = 0usize;
-    let mut q: Vec<Vec<f32>> = vec![vec![0.0; n]; frames.len()];
     // Restart interval of the projected variant.
     let restart = if opts.non_negative { 10 } else { usize::MAX };
     let mut gamma0: Option<f64> = None;
+    let rel = |r2: f64| {
+        if b_norm > 0.0 {
+            r2.max(0.0).sqrt() / b_norm
+        } else {
+            0.0
+        }
+    };
 
     'outer: loop {
-        // Residual frames r = b − F x and gradient s = Fᵀ r − λ DᵀD x.
-        let mut res: Vec<Vec<f32>> = if x.iter().all(|xi| xi.iter().all(|&v| v == 0.0)) {
-            observed.clone()
-        } else {
-            let fx = op.forward(&x);
-            observed
-                .par_iter()
-                .zip(fx)
-                .map(|(o, m)| o.iter().zip(m).map(|(&a, b)| a - b).collect())
-                .collect()
-        };
-        let rel = |res: &[Vec<f32>]| {
-            if b_norm > 0.0 {
-                norm2_frames(res).sqrt() / b_norm
-            } else {
-                0.0
-            }
-        };
+        // The residual r = b − F x is never stored: `data_gradient` is Fᵀ r
+        // and `r2` = ‖r‖², both exact here and then updated along each step
+        // (‖r − α q‖² = ‖r‖² − 2α ⟨Fᵀ r, p⟩ + α² ‖q‖² with q = F p).
+        let start = (!x.iter().all(|xi| xi.iter().all(|&v| v == 0.0))).then_some(&x[..]);
+        let (gradient, mut r2) = op.residual(start, &observed, b_norm > 0.0);
         if history.is_empty() {
-            history.push(rel(&res));
+            history.push(rel(r2));
         }
-        if b_norm == 0.0 {
+        let Some(mut data_gradient) = gradient else {
             break;
-        }
-        let mut s = op.adjoint(&res);
+        };
+        // The gradient s = Fᵀ r − λ DᵀD x.
+        let mut s = data_gradient.clone();
         if lambda > 0.0 {
             for (si, xi) in s.iter_mut().zip(&x) {
                 add_gradient_penalty(xi, w, h, -lambda, si);
@@ -476,8 +455,10 @@ pub fn invert(
             if gamma.is_nan() || gamma <= 0.0 {
                 break 'outer;
             }
-            let mut t = op.normal(&p, &mut q);
-            let mut delta: f64 = norm2_frames(&q);
+            let (mut t, q2) = op.normal(&p);
+            let residual_along_p: f64 = data_gradient.iter().zip(&p).map(|(a, b)| dot(a, b)).sum();
+            let mut delta = q2;
+            let data_step = t.clone();
             if lambda > 0.0 {
                 for (ti, pi) in t.iter_mut().zip(&p) {
                     add_gradient_penalty(pi, w, h, lambda, ti);
@@ -493,9 +474,10 @@ pub fn invert(
             for (xi, pi) in x.iter_mut().zip(&p) {
                 xi.iter_mut().zip(pi).for_each(|(a, &b)| *a += af * b);
             }
-            res.par_iter_mut().zip(&q).for_each(|(ri, qi)| {
-                ri.iter_mut().zip(qi).for_each(|(a, &b)| *a -= af * b);
-            });
+            r2 += alpha * (alpha * q2 - 2.0 * residual_along_p);
+            for (gi, ti) in data_gradient.iter_mut().zip(&data_step) {
+                gi.iter_mut().zip(ti).for_each(|(a, &b)| *a -= af * b);
+            }
             for (si, ti) in s.iter_mut().zip(&t) {
                 si.iter_mut().zip(ti).for_each(|(a, &b)| *a -= af * b);
             }
@@ -508,7 +490,7 @@ pub fn invert(
             }
             iterations += 1;
             inner += 1;
-            let rr = rel(&res);
+            let rr = rel(r2);
             history.push(rr);
             progress(iterations, rr);
             let g0 = gamma0.unwrap_or(0.0);
@@ -537,21 +519,9 @@ pub fn invert(
             }
             if clamped {
                 // Exact residual of the projected slices.
-                let fx = op.forward(&x);
-                let r2 = ordered_sum(
-                    observed
-                        .par_iter()
-                        .zip(fx)
-                        .map(|(o, m)| {
-                            o.iter()
-                                .zip(m)
-                                .map(|(&a, b)| ((a - b) as f64).powi(2))
-                                .sum::<f64>()
-                        })
-                        .collect(),
-                );
+                let r2 = op.residual(Some(&x), &observed, false).1;
                 if let Some(last) = history.last_mut() {
-                    *last = r2.sqrt() / b_norm;
+                    *last = rel(r2);
                 }
             }
         }

@@ -3,12 +3,11 @@
 //! root) for fixed depths: the forward operator `F`,
 //! `x ↦ (Σ_i F_{i,f} x_i)_f` with `F_{i,f} R = crop(h_i * (P_{i,f} ∘ pad(R)))`,
 //! its adjoint, the fused normal operator `Σ_f F_fᵀ F_f` and its Jacobi
-//! diagonal, the process-wide cache of the blurred illuminations
-//! `P_{i,f} = l_f * h_i`, and the gradient penalty `λ Σ_i ‖∇R_i‖²` with its
+//! diagonal, the blurred illuminations `P_{i,f} = l_f * h_i` (one period
+//! per pitch and layer), and the gradient penalty `λ Σ_i ‖∇R_i‖²` with its
 //! gradient.
 
-use std::collections::HashMap;
-use std::sync::{Arc, Mutex, OnceLock};
+use std::sync::{Arc, Mutex};
 
 use rayon::prelude::*;
 
@@ -17,108 +16,49 @@ use crate::fft::{Fft2d, Spectrum, fast_len};
 use crate::pattern::CheckerPattern;
 use crate::psf::{Medium, depth_psf};
 
-/// Upper bound of the process-wide cache of blurred illuminations `l * h`.
-pub const ILLUMINATION_CACHE_BYTES: usize = 512 << 20;
-
-#[derive(Clone, Copy, PartialEq, Eq, Hash)]
-struct IllumKey {
-    width: usize,
-    height: usize,
-    pitch: u32,
-    shift: [i64; 2],
-    depth_bits: u64,
-    q_bits: u64,
-    sigma_bits: u64,
-    radius: usize,
-    normalization: crate::psf::PsfNormalization,
-    family: [u64; 7],
+/// The blurred illumination `P = l * h` of one pitch and one layer, for the
+/// unshifted pattern, on its period: the checker is periodic with period `2p`
+/// in both axes and so is its convolution with `h`, so one `2p × 2p` torus
+/// (the kernel folded onto it, as the ratio matrix does) gives `P` everywhere
+/// exactly, and every phase of the pitch is the same torus translated by its
+/// shift. This replaced a process-wide cache of `P` on the whole padded
+/// domain, one grid per frame and layer (511 MB at 1024² with 54 frames and
+/// two layers, and one large FFT per frame to fill it).
+struct IlluminationTorus {
+    /// The period `2p`.
+    period: usize,
+    /// `period` rows of `row_len = padded width + period` samples, each row
+    /// the torus row repeated, so that the padded domain's row at any phase is
+    /// one contiguous slice.
+    row_len: usize,
+    data: Vec<f32>,
 }
 
-#[derive(Default)]
-struct IllumCache {
-    map: HashMap<IllumKey, Arc<Vec<f32>>>,
-    bytes: usize,
+impl IlluminationTorus {
+    fn new(kernel: &crate::psf::Kernel, pitch_px: u32, padded_width: usize) -> Self {
+        let period = 2 * pitch_px as usize;
+        let torus = crate::ratio::torus_blurred_pattern(kernel, pitch_px);
+        let row_len = padded_width + period;
+        let mut data = Vec::with_capacity(period * row_len);
+        for y in 0..period {
+            let row = &torus[y * period..(y + 1) * period];
+            data.extend((0..row_len).map(|x| row[x % period] as f32));
+        }
+        Self {
+            period,
+            row_len,
+            data,
+        }
+    }
 }
 
-fn illum_cache() -> &'static Mutex<IllumCache> {
-    static CACHE: OnceLock<Mutex<IllumCache>> = OnceLock::new();
-    CACHE.get_or_init(|| Mutex::new(IllumCache::default()))
-}
-
-/// `P = l * h` on the domain padded by `r`, `(W + 2r) × (H + 2r)` row-major, for
-/// several depths at once (one FFT of the pattern shared by the depths).
-fn blurred_illumination(
-    pattern: &CheckerPattern,
-    depths: &[f64],
-    medium: &Medium,
-    width: usize,
-    height: usize,
-    fft4: &Fft2d,
-    kspec4: &[Spectrum],
-) -> Vec<Arc<Vec<f32>>> {
-    let r = medium.psf_radius_px;
-    let key = |d: f64| IllumKey {
-        width,
-        height,
-        pitch: pattern.pitch_px,
-        shift: pattern.reduced_shift(),
-        depth_bits: d.to_bits(),
-        q_bits: medium.q.to_bits(),
-        sigma_bits: medium.sigma_per_px.to_bits(),
-        radius: r,
-        normalization: medium.psf_normalization,
-        family: medium.psf_family.cache_bits(),
-    };
-    let mut out: Vec<Option<Arc<Vec<f32>>>> = {
-        let c = illum_cache().lock().expect("illumination cache poisoned");
-        depths
-            .iter()
-            .map(|&d| c.map.get(&key(d)).cloned())
-            .collect()
-    };
-    if out.iter().all(Option::is_some) {
-        return out.into_iter().map(Option::unwrap).collect();
-    }
-    let (pw, ph) = (width + 2 * r, height + 2 * r);
-    let gw = fft4.width();
-    let mut grid = fft4.grid_zeros();
-    let off = -2 * r as i64;
-    for (y, row) in grid.chunks_exact_mut(gw).take(height + 4 * r).enumerate() {
-        for (x, v) in row[..width + 4 * r].iter_mut().enumerate() {
-            *v = pattern.value(off + x as i64, off + y as i64);
-        }
-    }
-    let mut spec = fft4.spectrum_zeros();
-    fft4.forward_seq(&grid, &mut spec);
-    let mut tmp = fft4.spectrum_zeros();
-    let mut fresh = Vec::new();
-    for (i, slot) in out.iter_mut().enumerate() {
-        if slot.is_some() {
-            continue;
-        }
-        tmp.data.copy_from_slice(&spec.data);
-        tmp.mul_assign(&kspec4[i]);
-        fft4.inverse_seq(&mut tmp, &mut grid);
-        let mut p = Vec::with_capacity(pw * ph);
-        for y in 0..ph {
-            p.extend_from_slice(&grid[(y + r) * gw + r..(y + r) * gw + r + pw]);
-        }
-        let p = Arc::new(p);
-        fresh.push((key(depths[i]), p.clone()));
-        *slot = Some(p);
-    }
-    let mut c = illum_cache().lock().expect("illumination cache poisoned");
-    for (k, p) in fresh {
-        let bytes = p.len() * 4;
-        if c.bytes + bytes > ILLUMINATION_CACHE_BYTES {
-            c.map.clear();
-            c.bytes = 0;
-        }
-        if bytes <= ILLUMINATION_CACHE_BYTES && c.map.insert(k, p).is_none() {
-            c.bytes += bytes;
-        }
-    }
-    out.into_iter().map(Option::unwrap).collect()
+/// Where one frame's illumination of one layer is read: the torus and the
+/// torus coordinates of the padded domain's origin.
+#[derive(Clone, Copy)]
+struct IlluminationView {
+    torus: usize,
+    x0: usize,
+    y0: usize,
 }
 
 // ---------------------------------------------------------------------------
@@ -145,8 +85,10 @@ pub(super) struct Operator {
     pub(super) patterns: Vec<CheckerPattern>,
     /// The layers' PSFs.
     pub(super) kernels: Vec<Arc<crate::psf::Kernel>>,
-    /// `illum[f][i]`: `P_{i,f}` on the padded domain.
-    illum: Vec<Vec<Arc<Vec<f32>>>>,
+    /// One torus per (pitch, layer) of the frames.
+    tori: Vec<IlluminationTorus>,
+    /// `views[f][i]`: where `P_{i,f}` is read.
+    views: Vec<Vec<IlluminationView>>,
     /// Source index of each padded column / row (mirror padding).
     src_x: Vec<usize>,
     src_y: Vec<usize>,
@@ -211,11 +153,45 @@ impl Operator {
             fast_len((h + 2 * r).max(4 * r + 1)),
         );
         let kspec: Vec<Spectrum> = kernels.iter().map(|k| fft.kernel_spectrum(k)).collect();
-        let fft4 = Fft2d::new(fast_len(w + 4 * r), fast_len(h + 4 * r));
-        let kspec4: Vec<Spectrum> = kernels.iter().map(|k| fft4.kernel_spectrum(k)).collect();
-        let illum: Vec<Vec<Arc<Vec<f32>>>> = patterns
+        let pw = w + 2 * r;
+        // One torus per distinct (pitch, layer), in order of first use.
+        let mut pitch_index: Vec<u32> = Vec::new();
+        for p in patterns {
+            if !pitch_index.contains(&p.pitch_px) {
+                pitch_index.push(p.pitch_px);
+            }
+        }
+        let layers = depths.len();
+        let tori: Vec<IlluminationTorus> = pitch_index
             .par_iter()
-            .map(|p| blurred_illumination(p, depths, medium, w, h, &fft4, &kspec4))
+            .flat_map_iter(|&p| {
+                kernels
+                    .iter()
+                    .map(move |k| IlluminationTorus::new(k, p, pw))
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        let views: Vec<Vec<IlluminationView>> = patterns
+            .iter()
+            .map(|p| {
+                let slot = pitch_index
+                    .iter()
+                    .position(|&q| q == p.pitch_px)
+                    .expect("listed above");
+                let n = 2 * p.pitch_px as i64;
+                // Padded index 0 is pattern coordinate −r; the phase is the
+                // unshifted torus read at (coordinate − shift).
+                let [sx, sy] = p.reduced_shift();
+                let x0 = (-(r as i64) - sx).rem_euclid(n) as usize;
+                let y0 = (-(r as i64) - sy).rem_euclid(n) as usize;
+                (0..layers)
+                    .map(|i| IlluminationView {
+                        torus: slot * layers + i,
+                        x0,
+                        y0,
+                    })
+                    .collect()
+            })
             .collect();
         Ok(Self {
             w,
@@ -228,7 +204,8 @@ impl Operator {
             kspec,
             patterns: patterns.to_vec(),
             kernels,
-            illum,
+            tori,
+            views,
             src_x: reflect_table(w, r),
             src_y: reflect_table(h, r),
             ignore_border,
@@ -238,7 +215,16 @@ impl Operator {
     }
 
     fn frames(&self) -> usize {
-        self.illum.len()
+        self.views.len()
+    }
+
+    /// Row `py` of `P_{i,f}` on the padded domain (`W + 2r` samples).
+    fn illumination_row(&self, f: usize, i: usize, py: usize) -> &[f32] {
+        let v = self.views[f][i];
+        let t = &self.tori[v.torus];
+        let y = (v.y0 + py) % t.period;
+        let start = y * t.row_len + v.x0;
+        &t.data[start..start + self.pw]
     }
 
     fn workspace(&self) -> Workspace {
@@ -275,11 +261,11 @@ impl Operator {
     fn forward_frame(&self, f: usize, xpad: &[Vec<f32>], ws: &mut Workspace, out: &mut [f32]) {
         let pw = self.pw;
         ws.acc.clear();
-        for ((p, xi), ks) in self.illum[f].iter().zip(xpad).zip(&self.kspec) {
+        for (i, (xi, ks)) in xpad.iter().zip(&self.kspec).enumerate() {
             // The product P · x is formed straight into the transform's rows.
             self.fft
                 .forward_seq_rows_with(&mut ws.tmp, 0..self.ph, |y, row| {
-                    let a = &p[y * pw..(y + 1) * pw];
+                    let a = self.illumination_row(f, i, y);
                     let b = &xi[y * pw..(y + 1) * pw];
                     for ((d, &u), &v) in row.iter_mut().zip(a).zip(b) {
                         *d = u * v;
@@ -342,10 +328,9 @@ impl Operator {
             });
         for (i, acc_i) in acc.iter_mut().enumerate() {
             ws.tmp.set_mul_conj(&ws.acc, &self.kspec[i]);
-            let p = &self.illum[f][i];
             self.fft
                 .inverse_seq_rows_with(&mut ws.tmp, 0..self.ph, |yy, row, norm| {
-                    let a = &p[yy * pw..(yy + 1) * pw];
+                    let a = self.illumination_row(f, i, yy);
                     let dst = &mut acc_i[yy * pw..(yy + 1) * pw];
                     for ((d, &u), &v) in dst.iter_mut().zip(a).zip(&row[..pw]) {
                         *d += u * (v * norm);
@@ -358,7 +343,7 @@ impl Operator {
     /// kernel energy `Σ h²` times `Σ_f P²`), and the data curvature at zero
     /// frequency, `mean_i mean_u Σ_f P_{i,f}² (Σ h_i)²`.
     pub(super) fn diagonal(&self) -> (Vec<Vec<f32>>, f64) {
-        let (w, h, r, pw) = (self.w, self.h, self.r, self.pw);
+        let (w, h, r) = (self.w, self.h, self.r);
         let per_layer: Vec<(Vec<f32>, f64)> = (0..self.layers)
             .into_par_iter()
             .map(|i| {
@@ -367,9 +352,8 @@ impl Operator {
                 let mass: f64 = k.sum();
                 let mut d = vec![0.0f64; w * h];
                 for f in 0..self.frames() {
-                    let p = &self.illum[f][i];
                     for y in 0..h {
-                        let src = &p[(y + r) * pw + r..(y + r) * pw + r + w];
+                        let src = &self.illumination_row(f, i, y + r)[r..r + w];
                         d[y * w..(y + 1) * w]
                             .iter_mut()
                             .zip(src)
@@ -454,7 +438,8 @@ impl Operator {
         vec![vec![0.0f32; self.pw * self.ph]; self.layers]
     }
 
-    /// `Σ_f F_fᵀ y_f`.
+    /// `Σ_f F_fᵀ y_f` (the tests' reference for the fused passes).
+    #[cfg(test)]
     pub(super) fn adjoint(&self, ys: &[Vec<f32>]) -> Vec<Vec<f32>> {
         let len = reduction_chunk(ys.len());
         let parts: Vec<Vec<Vec<f32>>> = ys
@@ -472,25 +457,78 @@ impl Operator {
         self.reduce_and_fold(parts)
     }
 
-    /// `q_f = F_f p` (written to `q`) and `Σ_f F_fᵀ q_f` (returned), fused per frame.
-    pub(super) fn normal(&self, p: &[Vec<f32>], q: &mut [Vec<f32>]) -> Vec<Vec<f32>> {
+    /// `Σ_f F_fᵀ F_f p` (returned with `Σ_f ‖F_f p‖²`), fused per frame: each
+    /// `q_f = F_f p` lives only in its task's buffer (the conjugate gradients
+    /// track the residual's norm from these sums instead of keeping the frames'
+    /// residuals, which took two frame-sized copies of the capture).
+    pub(super) fn normal(&self, p: &[Vec<f32>]) -> (Vec<Vec<f32>>, f64) {
         let ppad: Vec<Vec<f32>> = p.iter().map(|pi| self.pad(pi)).collect();
-        let len = reduction_chunk(q.len());
-        let parts: Vec<Vec<Vec<f32>>> = q
-            .par_chunks_mut(len)
-            .enumerate()
-            .map(|(c, chunk)| {
+        let frames: Vec<usize> = (0..self.frames()).collect();
+        let len = reduction_chunk(frames.len());
+        let parts: Vec<(Vec<Vec<f32>>, f64)> = frames
+            .par_chunks(len)
+            .map(|chunk| {
                 let (mut ws, mut acc) = (self.take_workspace(), self.take_acc());
-                for (k, qf) in chunk.iter_mut().enumerate() {
-                    let f = c * len + k;
-                    self.forward_frame(f, &ppad, &mut ws, qf);
-                    self.adjoint_frame(f, qf, &mut ws, &mut acc);
+                let mut qf = vec![0.0f32; self.w * self.h];
+                let mut energy = 0.0f64;
+                for &f in chunk {
+                    self.forward_frame(f, &ppad, &mut ws, &mut qf);
+                    energy += dot(&qf, &qf);
+                    self.adjoint_frame(f, &qf, &mut ws, &mut acc);
                 }
                 self.put_workspaces([ws]);
-                acc
+                (acc, energy)
             })
             .collect();
-        self.reduce_and_fold(parts)
+        let energy = parts.iter().map(|p| p.1).sum();
+        (
+            self.reduce_and_fold(parts.into_iter().map(|p| p.0).collect()),
+            energy,
+        )
+    }
+
+    /// The residual `r_f = M (b_f − F_f x)` of every frame (`observed(f)` is
+    /// `b_f`), reduced as it is made: returns `Σ_f F_fᵀ r_f` (when `adjoint`)
+    /// and `Σ_f ‖r_f‖²`. With `x = None` the model is zero (`r_f = M b_f`).
+    /// No frame-sized array outlives its task.
+    pub(super) fn residual<'a>(
+        &self,
+        x: Option<&[Vec<f32>]>,
+        observed: &(dyn Fn(usize) -> &'a [f32] + Sync),
+        adjoint: bool,
+    ) -> (Option<Vec<Vec<f32>>>, f64) {
+        let xpad: Option<Vec<Vec<f32>>> = x.map(|x| x.iter().map(|xi| self.pad(xi)).collect());
+        let frames: Vec<usize> = (0..self.frames()).collect();
+        let len = reduction_chunk(frames.len());
+        let parts: Vec<(Option<Vec<Vec<f32>>>, f64)> = frames
+            .par_chunks(len)
+            .map(|chunk| {
+                let mut ws = self.take_workspace();
+                let mut acc = adjoint.then(|| self.take_acc());
+                let mut rf = vec![0.0f32; self.w * self.h];
+                let mut energy = 0.0f64;
+                for &f in chunk {
+                    let b = observed(f);
+                    match &xpad {
+                        Some(xpad) => {
+                            self.forward_frame(f, xpad, &mut ws, &mut rf);
+                            rf.iter_mut().zip(b).for_each(|(m, &o)| *m = o - *m);
+                        }
+                        None => rf.copy_from_slice(b),
+                    }
+                    self.mask_border(&mut rf);
+                    energy += dot(&rf, &rf);
+                    if let Some(acc) = acc.as_mut() {
+                        self.adjoint_frame(f, &rf, &mut ws, acc);
+                    }
+                }
+                self.put_workspaces([ws]);
+                (acc, energy)
+            })
+            .collect();
+        let energy = parts.iter().map(|p| p.1).sum();
+        let accs: Option<Vec<Vec<Vec<f32>>>> = parts.into_iter().map(|p| p.0).collect();
+        (accs.map(|a| self.reduce_and_fold(a)), energy)
     }
 }
 

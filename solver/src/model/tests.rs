@@ -33,12 +33,30 @@ fn adjoint_is_the_adjoint() {
             "{lhs} vs {rhs}"
         );
         // The fused normal operator agrees with forward + adjoint.
-        let mut q = vec![vec![0.0; w * h]; patterns.len()];
-        let n = op.normal(&x, &mut q);
+        let (n, energy) = op.normal(&x);
         let n2 = op.adjoint(&fx);
         for (a, b) in n.iter().flatten().zip(n2.iter().flatten()) {
             assert!((a - b).abs() < 1e-4 * (1.0 + b.abs()));
         }
+        let fx_energy: f64 = fx.iter().map(|f| dot(f, f)).sum();
+        assert!((energy - fx_energy).abs() <= 1e-6 * fx_energy);
+        // The streamed residual agrees with forward, subtraction and adjoint.
+        let (g, r2) = op.residual(Some(&x), &|f| &y[f][..], true);
+        let res: Vec<Vec<f32>> = y
+            .iter()
+            .zip(&fx)
+            .map(|(b, m)| {
+                let mut r: Vec<f32> = b.iter().zip(m).map(|(&u, &v)| u - v).collect();
+                op.mask_border(&mut r);
+                r
+            })
+            .collect();
+        let g2 = op.adjoint(&res);
+        for (a, b) in g.expect("asked").iter().flatten().zip(g2.iter().flatten()) {
+            assert!((a - b).abs() < 1e-4 * (1.0 + b.abs()));
+        }
+        let res_energy: f64 = res.iter().map(|f| dot(f, f)).sum();
+        assert!((r2 - res_energy).abs() <= 1e-6 * res_energy);
         if border > 0 {
             assert!(
                 fx[0][0] == 0.0 && fx[0][w * h - 1] == 0.0,
