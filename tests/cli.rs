@@ -784,3 +784,81 @@ fn demo_refuses_an_existing_directory_that_is_not_a_demo() {
     );
     assert_eq!(names(&cap), before);
 }
+
+// ---------------------------------------------------------------------------
+// `lamina reproduce noise`: the noise table of issue 19
+// ---------------------------------------------------------------------------
+
+/// The noise table's given-depth columns (the automatic run is the Table-1
+/// code `lamina reproduce table1` runs): one row per level, the scores the
+/// solver's, so the top slice of a 1% capture is recognisable and a 20%
+/// capture scores worse; the automatic columns say they were not run.
+#[test]
+fn reproduce_noise_prints_one_row_per_level_with_real_scores() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let out = run_ok(
+        &cache,
+        &[
+            "reproduce",
+            "noise",
+            "--scenes",
+            "2",
+            "--size",
+            "32",
+            "--levels",
+            "0.01,0.2",
+            "--runs",
+            "given",
+            "-q",
+        ],
+    );
+    let rows: Vec<Vec<&str>> = out
+        .lines()
+        .filter(|l| l.trim_start().starts_with(|c: char| c.is_ascii_digit()))
+        .map(|l| l.split_whitespace().collect())
+        .collect();
+    assert_eq!(rows.len(), 2, "one row per level:\n{out}");
+    assert_eq!((rows[0][0], rows[1][0]), ("1.0%", "20.0%"), "{out}");
+    // Columns: noise, given top, given bottom, given crosstalk, found, auto
+    // T1, auto T2, auto top, auto bottom, auto crosstalk, s/scene.
+    let number = |row: &[&str], i: usize| -> f64 {
+        row[i]
+            .parse()
+            .unwrap_or_else(|_| panic!("column {i} of {row:?} is not a number"))
+    };
+    for row in &rows {
+        assert_eq!(row.len(), 11, "{row:?}");
+        assert!((0.0..=1.0).contains(&number(row, 3)), "{row:?}");
+        assert!(
+            row[4..].iter().all(|c| *c == "-"),
+            "auto was not run: {row:?}"
+        );
+    }
+    let (clean_top, noisy_top) = (number(&rows[0], 1), number(&rows[1], 1));
+    assert!(
+        clean_top >= 0.9,
+        "1% noise, depths given: top {clean_top}\n{out}"
+    );
+    assert!(
+        noisy_top < clean_top,
+        "20% noise scored the top layer {noisy_top}, 1% {clean_top}\n{out}"
+    );
+}
+
+#[test]
+fn reproduce_noise_refuses_levels_outside_0_to_1() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    for levels in ["0", "0.01,1.5", "-0.1"] {
+        let out = run(
+            &cache,
+            &["reproduce", "noise", &format!("--levels={levels}"), "-q"],
+        );
+        assert_error(
+            &out,
+            &format!("--levels {levels}"),
+            &["--levels", "between 0 and 1"],
+        );
+    }
+}

@@ -1,6 +1,6 @@
 //! Developer tool: ZNCC and time of the model inversion against its iteration cap.
 //! `cargo run --release -p lamina-solver --example invert_curve -- SIZE SIGMA IT1,IT2,...`
-//! LAMINA_REG=μ, LAMINA_PRECOND=none|jacobi|block, LAMINA_WARM_STRIDE=N, LAMINA_ONE=1 (one layer).
+//! LAMINA_REG=μ, LAMINA_STALL=tolerance, LAMINA_PRECOND=none|jacobi|block, LAMINA_WARM_STRIDE=N, LAMINA_ONE=1 (one layer).
 use lamina_solver::Medium;
 use lamina_solver::experiments::{layer_scores, simulate_textures, solve_capture};
 use lamina_solver::model::Preconditioner;
@@ -54,6 +54,12 @@ fn main() {
         {
             opts.model.warm_up_pitch_stride = v;
         }
+        if let Some(v) = std::env::var("LAMINA_STALL")
+            .ok()
+            .and_then(|v| v.parse().ok())
+        {
+            opts.model.stall_tolerance = v;
+        }
         if let Ok(p) = std::env::var("LAMINA_PRECOND") {
             opts.model.preconditioner = match p.as_str() {
                 "none" => Preconditioner::None,
@@ -83,13 +89,14 @@ fn main() {
             inner.get(1).copied().unwrap_or(0.0)
         );
         println!(
-            "it {it:4} ran {}+{}  {:.2} s  model {:.2} s  zncc {:.4} / {:.4}  residual {:.3e}",
+            "it {it:4} ran {}+{}  {:.2} s  model {:.2} s  zncc {:.4} / {:.4}  crosstalk {:.3}  residual {:.3e}",
             out.diagnostics["model_warm_up_iterations"],
             out.diagnostics["model_iterations"],
             t.elapsed().as_secs_f64(),
             out.diagnostics["model_seconds"].as_f64().unwrap_or(0.0),
             s[0],
             s.get(1).copied().unwrap_or(0.0),
+            lamina_solver::experiments::crosstalk(&cap, &out),
             out.diagnostics["model_relative_residual"]
                 .as_f64()
                 .unwrap_or(0.0),

@@ -11,9 +11,8 @@ mod photos;
 
 use lamina_solver::Medium;
 use lamina_solver::experiments::{
-    depths_found, given_depths, layer_scores, simulate_planes, solve_capture,
+    crosstalk, depths_found, given_depths, layer_scores, simulate_planes, solve_capture,
 };
-use lamina_solver::metrics::zncc;
 use lamina_solver::pattern::PhaseScheme;
 use lamina_solver::pipeline::SolveOptions;
 use lamina_solver::simulate::Noise;
@@ -53,6 +52,24 @@ fn main() {
     {
         opts.model_selection.fit_iterations = cap;
     }
+    if let Some(mu) = std::env::var("LAMINA_MODEL_MU")
+        .ok()
+        .and_then(|v| v.parse().ok())
+    {
+        opts.model.regularization = mu;
+    }
+    if let Some(cap) = std::env::var("LAMINA_MODEL_CAP")
+        .ok()
+        .and_then(|v| v.parse().ok())
+    {
+        opts.model.max_iterations = cap;
+    }
+    if let Some(stall) = std::env::var("LAMINA_MODEL_STALL")
+        .ok()
+        .and_then(|v| v.parse().ok())
+    {
+        opts.model.stall_tolerance = stall;
+    }
     if let Ok(v) = std::env::var("LAMINA_SEL_SEED") {
         let t: Vec<f64> = v.split(',').map(|x| x.parse().unwrap()).collect();
         opts.model_selection.seed_pairs = vec![[t[0], t[1]]];
@@ -77,26 +94,7 @@ fn main() {
         let out = solve_capture(&cap, &opts).unwrap();
         let secs = started.elapsed().as_secs_f64();
         let z = layer_scores(&cap, &out);
-        let crosstalk = out
-            .slices
-            .iter()
-            .enumerate()
-            .flat_map(|(i, s)| {
-                let mine = (0..cap.scene.layers.len())
-                    .min_by(|&a, &b| {
-                        (cap.scene.layers[a].depth_t - out.depths[i])
-                            .abs()
-                            .total_cmp(&(cap.scene.layers[b].depth_t - out.depths[i]).abs())
-                    })
-                    .unwrap();
-                cap.scene
-                    .layers
-                    .iter()
-                    .enumerate()
-                    .filter(move |(j, _)| *j != mine)
-                    .map(move |(_, l)| zncc(s, &l.radiance).abs())
-            })
-            .fold(0.0, f64::max);
+        let crosstalk = crosstalk(&cap, &out);
         let ok = depths_found(&truth, &out.depths);
         found += ok as usize;
         bottoms.push(*z.last().unwrap());

@@ -102,6 +102,31 @@ pub fn layer_scores(capture: &SimulatedCapture, out: &SolveOutput) -> Vec<f64> {
         .collect()
 }
 
+/// Crosstalk of a solve (issue 19): the largest |ZNCC| of a recovered slice
+/// with the truth of a layer it does not recover. A slice recovers the true
+/// layer nearest it in depth; a slice that carries another layer's structure
+/// (the top layer's texture printed through into the bottom slice) scores
+/// high. 0 when the scene has one layer.
+pub fn crosstalk(capture: &SimulatedCapture, out: &SolveOutput) -> f64 {
+    let layers = &capture.scene.layers;
+    out.slices
+        .iter()
+        .zip(&out.depths)
+        .flat_map(|(slice, &depth)| {
+            let own = (0..layers.len()).min_by(|&a, &b| {
+                (layers[a].depth_t - depth)
+                    .abs()
+                    .total_cmp(&(layers[b].depth_t - depth).abs())
+            });
+            layers
+                .iter()
+                .enumerate()
+                .filter(move |(j, _)| Some(*j) != own)
+                .map(move |(_, l)| zncc(slice, &l.radiance).abs())
+        })
+        .fold(0.0, f64::max)
+}
+
 /// Max, mean and min.
 #[derive(Clone, Copy, Debug, Serialize, PartialEq)]
 pub struct Stats {
@@ -182,6 +207,8 @@ pub struct SceneOutcome {
     pub zncc: Vec<f64>,
     /// Whether every true depth was found within `tolerance` and nothing else.
     pub found: bool,
+    /// [`crosstalk`] of the solve.
+    pub crosstalk: f64,
     /// Solve wall time, s.
     pub seconds: f64,
 }
@@ -225,6 +252,7 @@ pub fn table1(
             textures: (top, bottom),
             depths: res.depths.clone(),
             zncc: layer_scores(&cap, &res),
+            crosstalk: crosstalk(&cap, &res),
             found,
             seconds,
         });

@@ -3,7 +3,8 @@
 
 use lamina_solver::Medium;
 use lamina_solver::experiments::{
-    Stats, Table1Protocol, given_depths, layer_scores, simulate_textures, solve_capture, table1,
+    Stats, Table1Protocol, crosstalk, given_depths, layer_scores, simulate_textures, solve_capture,
+    table1,
 };
 use lamina_solver::pattern::PhaseScheme;
 use lamina_solver::pipeline::{Method, SolveOptions};
@@ -25,9 +26,14 @@ fn table1_with_true_depths_beats_the_paper() {
     let opts = given_depths(&SolveOptions::default(), &protocol.depths);
     let rows = table1(&protocol, &opts, &|_, _| {}).unwrap();
     let (top, bottom) = (stats(&rows, 0), stats(&rows, 1));
-    eprintln!("table1 given depths, model: top {top:?} bottom {bottom:?}");
+    let worst_crosstalk = rows.iter().map(|r| r.crosstalk).fold(0.0, f64::max);
+    eprintln!(
+        "table1 given depths, model: top {top:?} bottom {bottom:?} crosstalk {worst_crosstalk:.3}"
+    );
     assert!(top.mean >= 0.98, "top {top:?}");
     assert!(bottom.mean >= 0.86, "bottom {bottom:?}");
+    // Measured 0.156 (issue 19's goal, 0.10, is not met: see the 54-frame test).
+    assert!(worst_crosstalk <= 0.20, "crosstalk {worst_crosstalk:.3}");
 }
 
 /// The 54-frame diagonal3 protocol at σ = 4 with noise 0.002: the model-based
@@ -59,9 +65,28 @@ fn model_inversion_beats_hfi_on_the_54_frame_protocol() {
     )
     .unwrap();
     let (zm, zh) = (layer_scores(&cap, &model), layer_scores(&cap, &hfi));
-    eprintln!("diagonal3 σ=4: model {zm:?} hfi {zh:?}");
+    let (cm, ch) = (crosstalk(&cap, &model), crosstalk(&cap, &hfi));
+    eprintln!(
+        "truths {:.3}",
+        lamina_solver::metrics::zncc(&cap.scene.layers[0].radiance, &cap.scene.layers[1].radiance)
+    );
+    eprintln!("diagonal3 σ=4: model {zm:?} crosstalk {cm:.3}, hfi {zh:?} crosstalk {ch:.3}");
     assert!(zm[0] >= 0.95 && zm[1] >= 0.65, "model {zm:?}");
     assert!(zm[0] > zh[0] && zm[1] > zh[1], "model {zm:?} vs hfi {zh:?}");
+    // Issue 19 asks for ≤ 0.10; the default gradient penalty (μ = 1e-3)
+    // leaves 0.28 here (the two truths correlate at −0.002), μ = 1e-5 run to
+    // convergence 0.085 at 15× the time. This bound holds the measured level.
+    assert!(cm <= 0.32, "model crosstalk {cm:.3}");
+    assert!(cm < ch, "model crosstalk {cm:.3}, hfi {ch:.3}");
+    // The measure sees a slice that carries the other layer: swapped, each
+    // slice is scored against the truth it resembles.
+    let mut swapped = model.clone();
+    swapped.slices.swap(0, 1);
+    let cs = crosstalk(&cap, &swapped);
+    assert!(
+        cs >= zm[1] - 1e-9,
+        "swapped slices: crosstalk {cs:.3}, ZNCC {zm:?}"
+    );
 }
 
 /// The 54-frame protocol at σ = 2 (broad PSFs), where the deep layer needs

@@ -3,8 +3,8 @@
 use anyhow::{Result, bail};
 use lamina_solver::Medium;
 use lamina_solver::experiments::{
-    SceneOutcome, Stats, Table1Protocol, approximation, given_depths, layer_scores,
-    simulate_textures, solve_capture, table1,
+    SceneOutcome, Stats, Table1Protocol, approximation, crosstalk, depths_found, given_depths,
+    layer_scores, simulate_textures, solve_capture, table1,
 };
 use lamina_solver::pattern::PhaseScheme;
 use lamina_solver::pipeline::{Method, SelectMethod, SolveOptions};
@@ -19,8 +19,12 @@ pub enum Experiment {
     Approximation,
     /// Table 1: 20 two-layer scenes at T = 5 and 15.
     Table1,
-    /// Fig. 5: three layers.
+    /// Fig. 5: three layers (given depths), and three layers at T = 3, 8, 15
+    /// with automatic selection.
     ThreeLayer,
+    /// Table 1's automatic run at camera noise levels `--levels` (Gaussian,
+    /// relative to the frame mean): depths found, ZNCC and crosstalk per level.
+    Noise,
 }
 
 /// Arguments of `lamina reproduce`.
@@ -53,6 +57,9 @@ pub struct Args {
     /// Which Table-1 runs: `given` (true depths), `auto` (automatic selection) or `all`.
     #[arg(long, default_value = "all")]
     pub runs: String,
+    /// Noise levels of `noise`: relative standard deviations, comma-separated.
+    #[arg(long, default_value = "0.01,0.02,0.03,0.05", value_delimiter = ',')]
+    pub levels: Vec<f64>,
     /// Print per-scene rows.
     #[arg(long)]
     pub verbose_rows: bool,
@@ -76,7 +83,7 @@ fn summarise(title: &str, rows: &[SceneOutcome], paper: bool, verbose: bool, aut
     if verbose {
         for (i, r) in rows.iter().enumerate() {
             println!(
-                "  scene {i:>2} textures {:>2}/{:<2} depths {:<24} ZNCC {}  {}  {:.1}s",
+                "  scene {i:>2} textures {:>2}/{:<2} depths {:<24} ZNCC {}  {}  {}  {:.1}s",
                 r.textures.0,
                 r.textures.1,
                 r.depths
@@ -89,6 +96,7 @@ fn summarise(title: &str, rows: &[SceneOutcome], paper: bool, verbose: bool, aut
                     .map(|z| format!("{z:.3}"))
                     .collect::<Vec<_>>()
                     .join(" "),
+                format!("crosstalk {:.3}", r.crosstalk),
                 if r.found { "found" } else { "MISSED" },
                 r.seconds
             );
@@ -106,6 +114,8 @@ fn summarise(title: &str, rows: &[SceneOutcome], paper: bool, verbose: bool, aut
         Stats::of(&bottom),
         paper.then_some((0.92, 0.84, 0.67)),
     );
+    let crosstalk: Vec<f64> = rows.iter().map(|r| r.crosstalk).collect();
+    print_stats("crosstalk", Stats::of(&crosstalk), None);
     if automatic {
         let found = rows.iter().filter(|r| r.found).count();
         println!(
@@ -257,9 +267,168 @@ pub fn run(args: Args) -> Result<()> {
                 let out = solve_capture(&cap, &opts)?;
                 let z = layer_scores(&cap, &out);
                 println!(
-                    "  {label:<16} ZNCC {:.3} / {:.3} / {:.3}    paper 0.98 / 0.83 / 0.51",
-                    z[0], z[1], z[2]
+                    "  {label:<16} ZNCC {:.3} / {:.3} / {:.3}  crosstalk {:.3}    paper 0.98 / 0.83 / 0.51",
+                    z[0],
+                    z[1],
+                    z[2],
+                    crosstalk(&cap, &out)
                 );
+            }
+            // Issue 19's three layers, selected automatically.
+            let depths = [3.0, 8.0, 15.0];
+            let cap = simulate_textures(
+                &[(2, depths[0]), (5, depths[1]), (7, depths[2])],
+                args.size,
+                medium,
+                scheme,
+                noise,
+                args.seed,
+            )?;
+            println!("Three layers at T = 3, 8, 15, automatic selection (--method model):");
+            let started = std::time::Instant::now();
+            let out = solve_capture(&cap, &SolveOptions::default())?;
+            let z = layer_scores(&cap, &out);
+            println!(
+                "  depths {}  {}  ZNCC {}  crosstalk {:.3}  {:.1} s",
+                out.depths
+                    .iter()
+                    .map(|d| format!("{d:.2}"))
+                    .collect::<Vec<_>>()
+                    .join(" / "),
+                if depths_found(&depths, &out.depths) {
+                    "found"
+                } else {
+                    "MISSED"
+                },
+                z.iter()
+                    .map(|v| format!("{v:.3}"))
+                    .collect::<Vec<_>>()
+                    .join(" / "),
+                crosstalk(&cap, &out),
+                started.elapsed().as_secs_f64()
+            );
+            if let Some(message) = out.profile.as_ref().and_then(|p| p.ill_determined()) {
+                println!("  warning: {message}");
+            }
+        }
+        Experiment::Noise => {
+            if args.levels.is_empty() || args.levels.iter().any(|l| !(*l > 0.0 && *l < 1.0)) {
+                let shown: Vec<String> = args.levels.iter().map(|l| l.to_string()).collect();
+                bail!(
+                    "--levels {}: give relative noise levels between 0 and 1, e.g. 0.01,0.02",
+                    shown.join(",")
+                );
+            }
+            if !["all", "given", "auto"].contains(&args.runs.as_str()) {
+                bail!("--runs '{}' is not all, given or auto", args.runs);
+            }
+            let (run_given, run_auto) = (args.runs != "auto", args.runs != "given");
+            let scenes = args.scenes.unwrap_or(5);
+            println!(
+                "Noise: {scenes} two-layer scenes per level, T = 5 and 15, {}x{} px, σ = {}/px, {scheme}, Gaussian camera noise (relative to the frame mean); ZNCC means, crosstalk the worst scene's",
+                args.size, args.size, args.sigma
+            );
+            println!(
+                "  {:>6}  {:>10} {:>13} {:>9}  {:>5}  {:>8} {:>8} {:>9} {:>12} {:>10}  {:>7}",
+                "noise",
+                "given: top",
+                "given: bottom",
+                "crosstalk",
+                "found",
+                "auto: T1",
+                "auto: T2",
+                "auto: top",
+                "auto: bottom",
+                "crosstalk",
+                "s/scene"
+            );
+            for &level in &args.levels {
+                let protocol = Table1Protocol {
+                    scenes,
+                    size: args.size,
+                    medium,
+                    scheme,
+                    noise: Noise::Gaussian {
+                        relative_std: level,
+                    },
+                    seed: args.seed,
+                    ..Table1Protocol::default()
+                };
+                let runs = (run_given as usize + run_auto as usize) * scenes;
+                let bar = bars.counter(runs as u64, &format!("noise {level}"));
+                let given = if run_given {
+                    table1(
+                        &protocol,
+                        &given_depths(&SolveOptions::default(), &protocol.depths),
+                        &|d, _| bar.set_position(d as u64),
+                    )?
+                } else {
+                    Vec::new()
+                };
+                let done = given.len();
+                let auto = if run_auto {
+                    table1(&protocol, &SolveOptions::default(), &|d, _| {
+                        bar.set_position((done + d) as u64)
+                    })?
+                } else {
+                    Vec::new()
+                };
+                bar.finish_and_clear();
+                // A column's mean, or "-" for a run that was not made.
+                let mean = |rows: &[SceneOutcome], f: &dyn Fn(&SceneOutcome) -> f64, digits| {
+                    if rows.is_empty() {
+                        "-".to_string()
+                    } else {
+                        format!(
+                            "{:.digits$}",
+                            rows.iter().map(f).sum::<f64>() / rows.len() as f64
+                        )
+                    }
+                };
+                let worst = |rows: &[SceneOutcome]| {
+                    if rows.is_empty() {
+                        "-".to_string()
+                    } else {
+                        format!(
+                            "{:.3}",
+                            rows.iter().map(|r| r.crosstalk).fold(0.0, f64::max)
+                        )
+                    }
+                };
+                let found = if auto.is_empty() {
+                    "-".to_string()
+                } else {
+                    format!("{}/{}", auto.iter().filter(|r| r.found).count(), auto.len())
+                };
+                let depth =
+                    |k: usize| move |r: &SceneOutcome| r.depths.get(k).copied().unwrap_or(f64::NAN);
+                println!(
+                    "  {:>5.1}%  {:>10} {:>13} {:>9}  {:>5}  {:>8} {:>8} {:>9} {:>12} {:>10}  {:>7}",
+                    level * 100.0,
+                    mean(&given, &|r| r.zncc[0], 3),
+                    mean(&given, &|r| r.zncc[1], 3),
+                    worst(&given),
+                    found,
+                    mean(&auto, &depth(0), 2),
+                    mean(&auto, &depth(1), 2),
+                    mean(&auto, &|r| r.zncc[0], 3),
+                    mean(&auto, &|r| r.zncc[1], 3),
+                    worst(&auto),
+                    mean(&auto, &|r| r.seconds, 1),
+                );
+                if args.verbose_rows {
+                    for r in &auto {
+                        println!(
+                            "          textures {}/{} depths {:.2?} ZNCC {:.3?} crosstalk {:.3} {}",
+                            r.textures.0,
+                            r.textures.1,
+                            r.depths,
+                            r.zncc,
+                            r.crosstalk,
+                            if r.found { "found" } else { "MISSED" }
+                        );
+                    }
+                }
             }
         }
     }
