@@ -83,7 +83,7 @@ fn summarise(title: &str, rows: &[SceneOutcome], paper: bool, verbose: bool, aut
     if verbose {
         for (i, r) in rows.iter().enumerate() {
             println!(
-                "  scene {i:>2} textures {:>2}/{:<2} depths {:<24} ZNCC {}  {}  {}  {:.1}s",
+                "  scene {i:>2} textures {:>2}/{:<2} depths {:<24} ZNCC {}  crosstalk {:.3}  {}  {:.1}s",
                 r.textures.0,
                 r.textures.1,
                 r.depths
@@ -96,7 +96,7 @@ fn summarise(title: &str, rows: &[SceneOutcome], paper: bool, verbose: bool, aut
                     .map(|z| format!("{z:.3}"))
                     .collect::<Vec<_>>()
                     .join(" "),
-                format!("crosstalk {:.3}", r.crosstalk),
+                r.crosstalk,
                 if r.found { "found" } else { "MISSED" },
                 r.seconds
             );
