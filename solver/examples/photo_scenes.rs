@@ -6,6 +6,9 @@
 //! T = 5, 15. PAIR: indices into `PHOTO_PAIRS` (default all).
 //! Prints per scene the depths, ZNCC per layer, the crosstalk (largest |ZNCC|
 //! of a slice with another layer's truth) and the selection's confidence.
+//! Env: LAMINA_PHOTO_SIZE; the search's fits LAMINA_SEL_MU, LAMINA_SEL_CAP,
+//! LAMINA_SEL_SEED=T1,T2; the final fit's LAMINA_MODEL_MU, LAMINA_MODEL_CAP,
+//! LAMINA_MODEL_STALL.
 #[path = "../tests/photos/mod.rs"]
 mod photos;
 
