@@ -687,6 +687,17 @@ fn demo_runs_end_to_end_and_replaces_an_earlier_demo() {
         summary["truth_zncc"]
     );
     assert!((slice_vs_truth(&dir, &results, 0, 0) - summary_zncc(&summary, 5.0)).abs() < 1e-3);
+    // Crosstalk (issue 19): each layer against the *other* slice, as written.
+    for (truth, other_slice) in [(0, 1), (1, 0)] {
+        let reported = summary["truth_zncc"][truth]["crosstalk"]
+            .as_f64()
+            .expect("truth_zncc[].crosstalk");
+        let ours = slice_vs_truth(&dir, &results, other_slice, truth).abs();
+        assert!(
+            (reported - ours).abs() < 1e-3,
+            "crosstalk {reported} against {ours}"
+        );
+    }
     // The selection's evidence (issue 19): a misfit curve per selected depth,
     // the same in summary.json and the plot, and a warning on stdout exactly
     // when a depth is not pinned.

@@ -154,9 +154,15 @@ pub struct TruthScore {
     pub slice_depth: f64,
     /// Their zero-normalised cross-correlation.
     pub zncc: f64,
+    /// Crosstalk: the largest |ZNCC| of this layer with any *other* slice (0
+    /// when there is none). A slice that carries this layer's structure
+    /// although it recovers another depth scores high.
+    #[serde(default)]
+    pub crosstalk: f64,
 }
 
-/// ZNCC of each truth layer against the slice at the nearest recovered depth.
+/// ZNCC of each truth layer against the slice at the nearest recovered depth,
+/// and its crosstalk into the other slices.
 pub fn truth_scores(output: &SolveOutput, truth: &[(f64, Plane)]) -> Vec<TruthScore> {
     truth
         .iter()
@@ -166,10 +172,18 @@ pub fn truth_scores(output: &SolveOutput, truth: &[(f64, Plane)]) -> Vec<TruthSc
                 .iter()
                 .enumerate()
                 .min_by(|a, b| (a.1 - t).abs().total_cmp(&(b.1 - t).abs()))?;
+            let crosstalk = output
+                .slices
+                .iter()
+                .enumerate()
+                .filter(|&(j, s)| j != i && plane.same_size(s))
+                .map(|(_, s)| zncc(plane, s).abs())
+                .fold(0.0, f64::max);
             plane.same_size(&output.slices[i]).then(|| TruthScore {
                 truth_depth: *t,
                 slice_depth: output.depths[i],
                 zncc: zncc(plane, &output.slices[i]),
+                crosstalk,
             })
         })
         .collect()

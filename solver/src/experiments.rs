@@ -108,7 +108,11 @@ pub fn layer_scores(capture: &SimulatedCapture, out: &SolveOutput) -> Vec<f64> {
 /// (the top layer's texture printed through into the bottom slice) scores
 /// high. 0 when the scene has one layer.
 pub fn crosstalk(capture: &SimulatedCapture, out: &SolveOutput) -> f64 {
-    let layers = &capture.scene.layers;
+    layer_crosstalk(&capture.scene.layers, out)
+}
+
+/// [`crosstalk`] against the true `layers` of a scene.
+pub fn layer_crosstalk(layers: &[Layer], out: &SolveOutput) -> f64 {
     out.slices
         .iter()
         .zip(&out.depths)

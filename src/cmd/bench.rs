@@ -523,7 +523,8 @@ fn child_solve(case: &str, variant: &str, n: usize, opts: SolveOptions) -> Resul
         .map(|(_, _, z)| format!("{z:.3}"))
         .collect::<Vec<_>>()
         .join("/");
-    let mut extra = format!("ZNCC {zn}");
+    let crosstalk = lamina_solver::experiments::layer_crosstalk(&scene.layers, &out);
+    let mut extra = format!("ZNCC {zn}, crosstalk {crosstalk:.3}");
     if !given {
         extra = format!("T={}  {extra}", depths_label(&out.depths));
     }
@@ -581,6 +582,7 @@ fn child_solve(case: &str, variant: &str, n: usize, opts: SolveOptions) -> Resul
             "peak_reset": solve.peak_reset,
             "depths": out.depths,
             "zncc": sc.iter().map(|(t, d, z)| json!({"truth_depth": t, "slice_depth": d, "zncc": z})).collect::<Vec<_>>(),
+            "crosstalk": crosstalk,
             "pipeline": out.diagnostics,
         }),
     };

@@ -195,10 +195,11 @@ pub fn run(args: Args) -> Result<()> {
         if let Some(z) = r["truth_zncc"].as_array() {
             for s in z {
                 println!(
-                    "truth   T={} vs slice T={:.2}: ZNCC {:.4}",
+                    "truth   T={} vs slice T={:.2}: ZNCC {:.4}, crosstalk {:.3}",
                     s["truth_depth"],
                     s["slice_depth"].as_f64().unwrap_or(f64::NAN),
-                    s["zncc"].as_f64().unwrap_or(f64::NAN)
+                    s["zncc"].as_f64().unwrap_or(f64::NAN),
+                    s["crosstalk"].as_f64().unwrap_or(f64::NAN)
                 );
             }
         }

@@ -325,7 +325,8 @@ fn print_summary(
     if !truth.is_empty() {
         for score in scores {
             let (t, d, z) = (score.truth_depth, score.slice_depth, score.zncc);
-            println!("truth     T={t:<6.2} vs slice T={d:<6.2} ZNCC {z:.4}");
+            let c = score.crosstalk;
+            println!("truth     T={t:<6.2} vs slice T={d:<6.2} ZNCC {z:.4}  crosstalk {c:.3}");
         }
     }
     if let Some(fit) = &output.medium_fit {
