@@ -23,7 +23,7 @@ pub enum Experiment {
     /// with automatic selection.
     ThreeLayer,
     /// Table 1's automatic run at camera noise levels `--levels` (Gaussian,
-    /// relative to the frame mean): depths found, ZNCC and crosstalk per level.
+    /// relative to the brightest sample of the capture): depths found, ZNCC and crosstalk per level.
     Noise,
 }
 
@@ -325,7 +325,7 @@ pub fn run(args: Args) -> Result<()> {
             let (run_given, run_auto) = (args.runs != "auto", args.runs != "given");
             let scenes = args.scenes.unwrap_or(5);
             println!(
-                "Noise: {scenes} two-layer scenes per level, T = 5 and 15, {}x{} px, σ = {}/px, {scheme}, Gaussian camera noise (relative to the frame mean); ZNCC means, crosstalk the worst scene's",
+                "Noise: {scenes} two-layer scenes per level, T = 5 and 15, {}x{} px, σ = {}/px, {scheme}, Gaussian camera noise (relative to the brightest sample of the capture); ZNCC means, crosstalk the worst scene's",
                 args.size, args.size, args.sigma
             );
             println!(
