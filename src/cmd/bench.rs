@@ -49,10 +49,11 @@ use serde_json::json;
 use crate::cache::DiskRatioStore;
 
 /// The case names `--only` accepts.
-const CASES: [&str; 7] = [
+const CASES: [&str; 8] = [
     "lasso",
     "solve-hfi",
     "solve-model",
+    "solve-auto",
     "select-model",
     "ratio",
     "capture",
@@ -68,7 +69,8 @@ pub struct Args {
     /// Smaller large cases (N = 256).
     #[arg(long)]
     pub quick: bool,
-    /// Run one case only: lasso, solve-hfi, solve-model, select-model, ratio,
+    /// Run one case only: lasso, solve-hfi, solve-model, solve-auto (what
+    /// `lamina solve` runs by default), select-model, ratio,
     /// capture (the daemon: capture overhead on the mock rig, with and without
     /// 200 HTTP clients, and last-frame-to-slices latency), capture-followers,
     /// or scan (a 3 × 3 scan of the simulated painting: tiles per hour, the
@@ -161,6 +163,12 @@ pub fn run(args: Args) -> Result<()> {
             size: n,
         });
     }
+    // What `lamina solve DIR` runs by default (issue 19's speed row).
+    jobs.push(Job {
+        name: "solve-auto",
+        case: "solve-auto",
+        size: n,
+    });
     jobs.push(Job {
         name: "select-model",
         case: "select-model",
@@ -361,6 +369,12 @@ fn run_child(job: &str, n: usize) -> Result<Vec<Row>> {
                 method: Method::Model,
                 ..SolveOptions::default()
             },
+        ),
+        "solve-auto" => child_solve(
+            "solve-auto",
+            "lamina solve's defaults: --depths auto --select model --method model",
+            n,
+            SolveOptions::default(),
         ),
         "select-model" => child_solve(
             "select-model",
