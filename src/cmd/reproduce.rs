@@ -236,15 +236,11 @@ pub fn run(args: Args) -> Result<()> {
             }
         }
         Experiment::ThreeLayer => {
+            let render = |layers: &[(usize, f64)]| {
+                simulate_textures(layers, args.size, medium, scheme, noise, args.seed)
+            };
             let depths = [1.01, 5.0, 15.0];
-            let cap = simulate_textures(
-                &[(6, depths[0]), (3, depths[1]), (4, depths[2])],
-                args.size,
-                medium,
-                scheme,
-                noise,
-                args.seed,
-            )?;
+            let cap = render(&[(6, depths[0]), (3, depths[1]), (4, depths[2])])?;
             println!(
                 "Three layers (Fig. 5): T = 1.01, 5, 15 (the paper's d = 1 is T ≤ 1, where Eq. 4 diverges)"
             );
@@ -276,14 +272,7 @@ pub fn run(args: Args) -> Result<()> {
             }
             // Issue 19's three layers, selected automatically.
             let depths = [3.0, 8.0, 15.0];
-            let cap = simulate_textures(
-                &[(2, depths[0]), (5, depths[1]), (7, depths[2])],
-                args.size,
-                medium,
-                scheme,
-                noise,
-                args.seed,
-            )?;
+            let cap = render(&[(2, depths[0]), (5, depths[1]), (7, depths[2])])?;
             println!("Three layers at T = 3, 8, 15, automatic selection (--method model):");
             let started = std::time::Instant::now();
             let out = solve_capture(&cap, &SolveOptions::default())?;
