@@ -687,12 +687,15 @@ fn demo_runs_end_to_end_and_replaces_an_earlier_demo() {
         summary["truth_zncc"]
     );
     assert!((slice_vs_truth(&dir, &results, 0, 0) - summary_zncc(&summary, 5.0)).abs() < 1e-3);
-    // Crosstalk (issue 19): each layer against the *other* slice, as written.
+    // Crosstalk (issue 19): each layer against the *other* slice, beyond what
+    // the two truth layers share, from the files written.
+    let truth_image = |k: usize| read_image(&dir.join(format!("truth/layer_{k}.tiff"))).2;
+    let truths_shared = zncc(&truth_image(0), &truth_image(1));
     for (truth, other_slice) in [(0, 1), (1, 0)] {
         let reported = summary["truth_zncc"][truth]["crosstalk"]
             .as_f64()
             .expect("truth_zncc[].crosstalk");
-        let ours = slice_vs_truth(&dir, &results, other_slice, truth).abs();
+        let ours = (slice_vs_truth(&dir, &results, other_slice, truth) - truths_shared).abs();
         assert!(
             (reported - ours).abs() < 1e-3,
             "crosstalk {reported} against {ours}"

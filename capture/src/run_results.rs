@@ -154,9 +154,11 @@ pub struct TruthScore {
     pub slice_depth: f64,
     /// Their zero-normalised cross-correlation.
     pub zncc: f64,
-    /// Crosstalk: the largest |ZNCC| of this layer with any *other* slice (0
-    /// when there is none). A slice that carries this layer's structure
-    /// although it recovers another depth scores high.
+    /// Crosstalk: the largest departure of this layer's ZNCC with any *other*
+    /// slice from its ZNCC with that slice's own truth layer,
+    /// `|ZNCC(layer, slice) − ZNCC(layer, slice's layer)|` (0 when there is no
+    /// other slice). A slice that carries this layer's structure although it
+    /// recovers another depth scores high; what the layers share does not.
     #[serde(default)]
     pub crosstalk: f64,
 }
@@ -172,12 +174,25 @@ pub fn truth_scores(output: &SolveOutput, truth: &[(f64, Plane)]) -> Vec<TruthSc
                 .iter()
                 .enumerate()
                 .min_by(|a, b| (a.1 - t).abs().total_cmp(&(b.1 - t).abs()))?;
+            // The truth each other slice recovers: the one nearest its depth.
+            let own_truth = |depth: f64| {
+                truth
+                    .iter()
+                    .min_by(|a, b| (a.0 - depth).abs().total_cmp(&(b.0 - depth).abs()))
+                    .map(|(_, p)| p)
+            };
             let crosstalk = output
                 .slices
                 .iter()
+                .zip(&output.depths)
                 .enumerate()
-                .filter(|&(j, s)| j != i && plane.same_size(s))
-                .map(|(_, s)| zncc(plane, s).abs())
+                .filter(|&(j, (s, _))| j != i && plane.same_size(s))
+                .filter_map(|(_, (s, &d))| {
+                    // A second slice of this same layer is not crosstalk.
+                    let own =
+                        own_truth(d).filter(|o| o.same_size(s) && !std::ptr::eq(*o, plane))?;
+                    Some(lamina_solver::metrics::crosstalk(s, own, plane))
+                })
                 .fold(0.0, f64::max);
             plane.same_size(&output.slices[i]).then(|| TruthScore {
                 truth_depth: *t,

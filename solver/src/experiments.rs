@@ -102,11 +102,14 @@ pub fn layer_scores(capture: &SimulatedCapture, out: &SolveOutput) -> Vec<f64> {
         .collect()
 }
 
-/// Crosstalk of a solve (issue 19): the largest |ZNCC| of a recovered slice
-/// with the truth of a layer it does not recover. A slice recovers the true
-/// layer nearest it in depth; a slice that carries another layer's structure
-/// (the top layer's texture printed through into the bottom slice) scores
-/// high. 0 when the scene has one layer.
+/// Crosstalk of a solve (issue 19): the largest [`metrics::crosstalk`] of a
+/// recovered slice with the truth of a layer it does not recover (a slice
+/// recovers the true layer nearest it in depth). A slice that carries another
+/// layer's structure (the top layer's texture printed through into the bottom
+/// slice) scores high; what the two truths share by themselves does not
+/// count. 0 when the scene has one layer.
+///
+/// [`metrics::crosstalk`]: crate::metrics::crosstalk
 pub fn crosstalk(capture: &SimulatedCapture, out: &SolveOutput) -> f64 {
     layer_crosstalk(&capture.scene.layers, out)
 }
@@ -117,16 +120,20 @@ pub fn layer_crosstalk(layers: &[Layer], out: &SolveOutput) -> f64 {
         .iter()
         .zip(&out.depths)
         .flat_map(|(slice, &depth)| {
-            let own = (0..layers.len()).min_by(|&a, &b| {
-                (layers[a].depth_t - depth)
-                    .abs()
-                    .total_cmp(&(layers[b].depth_t - depth).abs())
-            });
+            let own = (0..layers.len())
+                .min_by(|&a, &b| {
+                    (layers[a].depth_t - depth)
+                        .abs()
+                        .total_cmp(&(layers[b].depth_t - depth).abs())
+                })
+                .expect("the scene has layers");
             layers
                 .iter()
                 .enumerate()
-                .filter(move |(j, _)| Some(*j) != own)
-                .map(move |(_, l)| zncc(slice, &l.radiance).abs())
+                .filter(move |(j, _)| *j != own)
+                .map(move |(_, l)| {
+                    crate::metrics::crosstalk(slice, &layers[own].radiance, &l.radiance)
+                })
         })
         .fold(0.0, f64::max)
 }

@@ -9,6 +9,16 @@ pub fn zncc(a: &Plane, b: &Plane) -> f64 {
     zncc_slices(&a.data, &b.data)
 }
 
+/// Crosstalk of another layer into a slice (issue 19): how far the slice's
+/// ZNCC with the other layer's truth departs from what the slice's own truth
+/// shares with it, `|ZNCC(slice, other) − ZNCC(own, other)|`. 0 for a perfect
+/// slice even when the two truths correlate (two procedural textures of
+/// Table 1 do at −0.43); a slice that carries the other layer's structure
+/// scores up to 1.
+pub fn crosstalk(slice: &Plane, own_truth: &Plane, other_truth: &Plane) -> f64 {
+    (zncc(slice, other_truth) - zncc(own_truth, other_truth)).abs()
+}
+
 /// ZNCC of two equally long sample slices.
 pub fn zncc_slices(a: &[f32], b: &[f32]) -> f64 {
     assert_eq!(a.len(), b.len());
@@ -45,6 +55,26 @@ pub fn zncc_interior(a: &Plane, b: &Plane, margin: usize) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn crosstalk_discounts_what_the_truths_share() {
+        // Two correlated truths (ZNCC 11/√130 ≈ 0.965, as above).
+        let own = Plane::from_vec(2, 2, vec![1.0, 2.0, 3.0, 4.0]).unwrap();
+        let other = Plane::from_vec(2, 2, vec![2.0, 4.0, 5.0, 9.0]).unwrap();
+        // A perfect slice has none, however much the truths correlate.
+        assert!(crosstalk(&own, &own, &other).abs() < 1e-12);
+        // A slice of the other layer instead: 1 − 0.965.
+        let swapped = crosstalk(&other, &own, &other);
+        assert!((swapped - (1.0 - 11.0 / 130f64.sqrt())).abs() < 1e-12);
+        // Uncorrelated truths: the slice's own ZNCC with the other layer.
+        let a = Plane::from_vec(2, 2, vec![1.0, -1.0, 1.0, -1.0]).unwrap();
+        let b = Plane::from_vec(2, 2, vec![1.0, 1.0, -1.0, -1.0]).unwrap();
+        let mixed = Plane::from_vec(2, 2, vec![2.0, 0.0, 0.0, -2.0]).unwrap();
+        assert!((zncc(&a, &b)).abs() < 1e-12);
+        let expected = zncc(&mixed, &b);
+        assert!((expected - 0.5f64.sqrt()).abs() < 1e-12);
+        assert!((crosstalk(&mixed, &a, &b) - expected).abs() < 1e-12);
+    }
 
     #[test]
     fn zncc_by_hand() {
