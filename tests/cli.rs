@@ -186,6 +186,63 @@ fn model_method_recovers_the_bottom_layer_better_than_hfi() {
     assert!(model.0 >= 0.99, "model top-layer ZNCC {} < 0.99", model.0);
 }
 
+/// `--thorough` (issue 19): the weaker penalty run to convergence reaches the
+/// pipeline (summary.json's diagnostics say so) and sharpens the deep layer
+/// without letting more of the top layer into it.
+#[test]
+fn thorough_model_inversion_sharpens_the_deep_layer() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let cap = capture(tmp.path(), &[]);
+    let mut runs = Vec::new();
+    for (name, extra) in [("default", &[][..]), ("thorough", &["--thorough"][..])] {
+        let out = tmp.path().join(name);
+        let mut args = vec!["--depths", "5,15", "--out", out.to_str().unwrap()];
+        args.extend_from_slice(extra);
+        solve(&cache, &cap, &args);
+        let summary = read_json(&out.join("summary.json"));
+        let diag = &summary["diagnostics"];
+        let bottom = slice_vs_truth(&cap, &out, 1, 1);
+        let crosstalk = summary["truth_zncc"][0]["crosstalk"].as_f64().unwrap();
+        eprintln!(
+            "{name}: bottom {bottom:.4}, crosstalk {crosstalk:.3}, μ {}, {} + {} iterations",
+            diag["model_regularization"],
+            diag["model_warm_up_iterations"],
+            diag["model_iterations"]
+        );
+        runs.push((diag["model_regularization"].as_f64(), bottom, crosstalk));
+    }
+    let ((mu_default, bottom_default, xt_default), (mu_thorough, bottom_thorough, xt_thorough)) =
+        (runs[0], runs[1]);
+    assert_eq!((mu_default, mu_thorough), (Some(1e-3), Some(1e-5)));
+    // Measured at 64²: 0.955 → 0.990, crosstalk 0.122 → 0.110.
+    assert!(
+        bottom_thorough >= bottom_default + 0.02,
+        "bottom {bottom_default:.4} → {bottom_thorough:.4}"
+    );
+    assert!(
+        xt_thorough <= xt_default + 0.005,
+        "crosstalk {xt_default:.3} → {xt_thorough:.3}"
+    );
+    // It refines the model inversion only.
+    let out = run(
+        &cache,
+        &[
+            "solve",
+            cap.to_str().unwrap(),
+            "--method",
+            "hfi",
+            "--thorough",
+            "-q",
+        ],
+    );
+    assert_error(
+        &out,
+        "--thorough with hfi",
+        &["--thorough", "--method model"],
+    );
+}
+
 #[test]
 fn paper_selection_writes_depth_profile_and_thickness() {
     let tmp = tempfile::tempdir().unwrap();

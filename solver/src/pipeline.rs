@@ -587,6 +587,15 @@ impl Pipeline {
                 started.elapsed().as_secs_f64().into(),
             );
             diag.insert("model_iterations".into(), fit.iterations.into());
+            // The fit's settings, so a summary says how its slices were made.
+            diag.insert(
+                "model_regularization".into(),
+                opts.model.regularization.into(),
+            );
+            diag.insert(
+                "model_stall_tolerance".into(),
+                opts.model.stall_tolerance.into(),
+            );
             diag.insert(
                 "model_warm_up_iterations".into(),
                 fit.warm_up_iterations.into(),

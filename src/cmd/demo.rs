@@ -74,6 +74,7 @@ pub fn run(args: Args) -> Result<()> {
         patch: lamina_solver::thickness::DEFAULT_PATCH,
         non_negative: false,
         iterations: None,
+        thorough: false,
         preconditioner: None,
         warm_up_pitch_stride: lamina_solver::model::ModelOptions::default().warm_up_pitch_stride,
         medium: crate::sequencer::plan::MediumMode::Given,

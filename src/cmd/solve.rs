@@ -18,6 +18,11 @@ use lamina_solver::recover::Recovery;
 use crate::cache::DiskRatioStore;
 use crate::progress::StageBars;
 
+/// `--thorough`'s gradient penalty μ (README, "What the penalty costs").
+const THOROUGH_REGULARIZATION: f64 = 1e-5;
+/// `--thorough`'s iteration cap of the warm-up and of the full fit each.
+const THOROUGH_ITERATIONS: usize = 300;
+
 /// Arguments of `lamina solve`.
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -60,6 +65,15 @@ pub struct Args {
     /// stalled at the noise floor).
     #[arg(long)]
     pub iterations: Option<usize>,
+    /// A thorough model inversion: a 100× weaker gradient penalty (μ = 1e-5)
+    /// run to convergence (up to 300 iterations each, no stall stop). Less of
+    /// one layer's structure shows in another slice and the deep layer is
+    /// sharper (eight photograph pairs at σ = 4, depths given: crosstalk at
+    /// most 0.081 against 0.270, bottom ZNCC mean 0.744 against 0.619), at
+    /// 10–40× the inversion's time. The depth search is unchanged;
+    /// `--iterations` still caps the fit.
+    #[arg(long)]
+    pub thorough: bool,
     /// Preconditioner of the model inversion: block (per-frequency blocks), jacobi or none.
     #[arg(long)]
     pub preconditioner: Option<String>,
@@ -194,6 +208,14 @@ pub fn options(args: &Args) -> Result<SolveOptions> {
             "none" => lamina_solver::model::Preconditioner::None,
             other => bail!("preconditioner '{other}' is not block, jacobi or none"),
         };
+    }
+    if args.thorough {
+        if opts.method != Method::Model {
+            bail!("--thorough refines the model inversion: use it with --method model");
+        }
+        opts.model.regularization = THOROUGH_REGULARIZATION;
+        opts.model.stall_tolerance = 0.0;
+        opts.model.max_iterations = THOROUGH_ITERATIONS;
     }
     if let Some(it) = args.iterations {
         opts.model.max_iterations = it;
