@@ -784,6 +784,44 @@ fn demo_runs_end_to_end_and_replaces_an_earlier_demo() {
     assert!(svg.contains("How firmly the frames fix each selected depth"));
 }
 
+/// The confidence moves (issue 19): at 64² the search stopped at T = 4.21 /
+/// 12.36 while its own scan fitted 12.86 better; now it moves on until every
+/// depth's misfit curve is lowest at the selected depth.
+#[test]
+fn a_small_demo_ends_where_its_own_refits_are_lowest() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let dir = tmp.path().join("demo64");
+    run_ok(
+        &cache,
+        &[
+            "demo",
+            "--out",
+            dir.to_str().unwrap(),
+            "--size",
+            "64x64",
+            "-q",
+        ],
+    );
+    let summary = read_json(&dir.join("results/summary.json"));
+    let curves = summary["selection"]["depths"]
+        .as_array()
+        .expect("summary.selection.depths");
+    assert_eq!(curves.len(), 2, "{}", summary["selection"]);
+    for c in curves {
+        let depth = c["depth"].as_f64().unwrap();
+        let (moved, misfit) = (f64s(&c["moved_to"]), f64s(&c["misfit"]));
+        let at = moved
+            .iter()
+            .position(|&t| (t - depth).abs() < 1e-9)
+            .expect("the selected depth is among the refits");
+        assert!(
+            misfit.iter().all(|&j| j >= misfit[at] * (1.0 - 1e-9)),
+            "T = {depth}: a refit fits better ({moved:?}: {misfit:?})"
+        );
+    }
+}
+
 #[test]
 fn demo_with_a_bad_size_keeps_an_earlier_demo() {
     let tmp = tempfile::tempdir().unwrap();

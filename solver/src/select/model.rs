@@ -1240,7 +1240,7 @@ fn search(
         };
         let mut set = chosen.clone();
         set[layer] = t;
-        let (mut set, mut v) = (set, v);
+        let mut v = v;
         if set.len() == 2 {
             let (p, pv) =
                 ev.pattern_search(candidates, sep, steps, exact_regime, [set[0], set[1]], v)?;
