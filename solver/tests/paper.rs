@@ -252,10 +252,12 @@ fn model_selection_finds_both_depths_on_a_noise_free_table1_scene() {
                 "no unpenalised fit of {set:?} at {j}"
             );
         }
+        // Noise-free, the chosen fit can be so much better than its
+        // neighbours that the interval shrinks onto the depth itself.
         let [lo, hi] = c.interval;
         let (lo, hi) = (lo.unwrap(), hi.unwrap());
         assert!(
-            lo < depth && hi > depth && hi - lo < 0.2 * depth,
+            lo <= depth && hi >= depth && hi - lo < 0.2 * depth,
             "{lo}..{hi}"
         );
         assert!(c.curvature > 0.0, "{c:?}");
