@@ -20,6 +20,11 @@ use lamina_solver::pattern::PhaseScheme;
 use lamina_solver::pipeline::SolveOptions;
 use lamina_solver::simulate::Noise;
 
+/// A setting from the environment, when set and parseable.
+fn env<T: std::str::FromStr>(key: &str) -> Option<T> {
+    std::env::var(key).ok().and_then(|v| v.parse().ok())
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let protocol = args.first().map(String::as_str).unwrap_or("t1");
@@ -37,40 +42,22 @@ fn main() {
         ),
         other => panic!("unknown protocol {other} (t1 or s4)"),
     };
-    let size = std::env::var("LAMINA_PHOTO_SIZE")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(size);
+    let size = env("LAMINA_PHOTO_SIZE").unwrap_or(size);
     let truth = [5.0, 15.0];
     let mut opts = SolveOptions::default();
-    if let Some(mu) = std::env::var("LAMINA_SEL_MU")
-        .ok()
-        .and_then(|v| v.parse().ok())
-    {
+    if let Some(mu) = env("LAMINA_SEL_MU") {
         opts.model_selection.fit_regularization = mu;
     }
-    if let Some(cap) = std::env::var("LAMINA_SEL_CAP")
-        .ok()
-        .and_then(|v| v.parse().ok())
-    {
+    if let Some(cap) = env("LAMINA_SEL_CAP") {
         opts.model_selection.fit_iterations = cap;
     }
-    if let Some(mu) = std::env::var("LAMINA_MODEL_MU")
-        .ok()
-        .and_then(|v| v.parse().ok())
-    {
+    if let Some(mu) = env("LAMINA_MODEL_MU") {
         opts.model.regularization = mu;
     }
-    if let Some(cap) = std::env::var("LAMINA_MODEL_CAP")
-        .ok()
-        .and_then(|v| v.parse().ok())
-    {
+    if let Some(cap) = env("LAMINA_MODEL_CAP") {
         opts.model.max_iterations = cap;
     }
-    if let Some(stall) = std::env::var("LAMINA_MODEL_STALL")
-        .ok()
-        .and_then(|v| v.parse().ok())
-    {
+    if let Some(stall) = env("LAMINA_MODEL_STALL") {
         opts.model.stall_tolerance = stall;
     }
     if let Ok(v) = std::env::var("LAMINA_SEL_SEED") {
