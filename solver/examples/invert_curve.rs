@@ -1,6 +1,7 @@
 //! Developer tool: ZNCC and time of the model inversion against its iteration cap.
 //! `cargo run --release -p lamina-solver --example invert_curve -- SIZE SIGMA IT1,IT2,...`
-//! LAMINA_REG=μ, LAMINA_STALL=tolerance, LAMINA_PRECOND=none|jacobi|block, LAMINA_WARM_STRIDE=N, LAMINA_ONE=1 (one layer).
+//! LAMINA_REG=μ, LAMINA_STALL=tolerance, LAMINA_PRECOND=none|jacobi|block, LAMINA_WARM_STRIDE=N, LAMINA_ONE=1 (one layer),
+//! LAMINA_UNIFORM=1 (the same penalty for every layer).
 use lamina_solver::Medium;
 use lamina_solver::experiments::{layer_scores, simulate_textures, solve_capture};
 use lamina_solver::model::Preconditioner;
@@ -30,7 +31,10 @@ fn main() {
             .map(|v| v.parse().unwrap())
             .unwrap_or(PhaseScheme::Diagonal3),
         Noise::Gaussian {
-            relative_std: 0.002,
+            relative_std: std::env::var("LAMINA_NOISE")
+                .ok()
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(0.002),
         },
         1,
     )
@@ -60,6 +64,9 @@ fn main() {
         {
             opts.model.stall_tolerance = v;
         }
+        if std::env::var("LAMINA_UNIFORM").is_ok() {
+            opts.model.penalty_weights = lamina_solver::model::PenaltyWeights::Uniform;
+        }
         if let Ok(p) = std::env::var("LAMINA_PRECOND") {
             opts.model.preconditioner = match p.as_str() {
                 "none" => Preconditioner::None,
@@ -83,6 +90,10 @@ fn main() {
                 )
             })
             .collect();
+        println!(
+            "   penalty shares {}",
+            out.diagnostics["model_penalty_shares"]
+        );
         println!(
             "   centre half: {:.4} / {:.4}",
             inner[0],

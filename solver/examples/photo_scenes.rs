@@ -8,7 +8,8 @@
 //! of a slice with another layer's truth) and the selection's confidence.
 //! Env: LAMINA_PHOTO_SIZE; the search's fits LAMINA_SEL_MU, LAMINA_SEL_CAP,
 //! LAMINA_SEL_SEED=T1,T2; the final fit's LAMINA_MODEL_MU, LAMINA_MODEL_CAP,
-//! LAMINA_MODEL_STALL.
+//! LAMINA_MODEL_STALL; LAMINA_UNIFORM=1: the same penalty for every layer
+//! (search and final fit).
 #[path = "../tests/photos/mod.rs"]
 mod photos;
 
@@ -47,6 +48,10 @@ fn main() {
     let mut opts = SolveOptions::default();
     if let Some(mu) = env("LAMINA_SEL_MU") {
         opts.model_selection.fit_regularization = mu;
+    }
+    if std::env::var("LAMINA_UNIFORM").is_ok() {
+        opts.model.penalty_weights = lamina_solver::model::PenaltyWeights::Uniform;
+        opts.model_selection.fit_penalty_weights = lamina_solver::model::PenaltyWeights::Uniform;
     }
     if let Some(cap) = env("LAMINA_SEL_CAP") {
         opts.model_selection.fit_iterations = cap;

@@ -322,6 +322,7 @@ impl HeldDepthFit {
             max_iterations: iterations.max(1),
             stall_tolerance: 0.0,
             regularization: selection.fit_regularization,
+            penalty_weights: selection.fit_penalty_weights,
             warm_up_pitch_stride: 1,
             ignore_border_px: if cropped {
                 selection

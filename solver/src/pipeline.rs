@@ -592,6 +592,11 @@ impl Pipeline {
                 "model_regularization".into(),
                 opts.model.regularization.into(),
             );
+            // Each layer's share of the penalty (`PenaltyWeights`).
+            diag.insert(
+                "model_penalty_shares".into(),
+                fit.penalty_shares.clone().into(),
+            );
             diag.insert(
                 "model_stall_tolerance".into(),
                 opts.model.stall_tolerance.into(),

@@ -6,6 +6,7 @@ use lamina_solver::experiments::{
     Stats, Table1Protocol, crosstalk, given_depths, layer_scores, simulate_textures, solve_capture,
     table1,
 };
+use lamina_solver::model::PenaltyWeights;
 use lamina_solver::pattern::PhaseScheme;
 use lamina_solver::pipeline::{Method, SolveOptions};
 use lamina_solver::simulate::Noise;
@@ -73,10 +74,24 @@ fn model_inversion_beats_hfi_on_the_54_frame_protocol() {
     eprintln!("diagonal3 σ=4: model {zm:?} crosstalk {cm:.3}, hfi {zh:?} crosstalk {ch:.3}");
     assert!(zm[0] >= 0.95 && zm[1] >= 0.65, "model {zm:?}");
     assert!(zm[0] > zh[0] && zm[1] > zh[1], "model {zm:?} vs hfi {zh:?}");
-    // Issue 19 asks for ≤ 0.10; the default gradient penalty (μ = 1e-3)
-    // leaves 0.28 here (the two truths correlate at −0.002), μ = 1e-5 run to
-    // convergence 0.085 at 15× the time. This bound holds the measured level.
-    assert!(cm <= 0.32, "model crosstalk {cm:.3}");
+    // Issue 19 asks for ≤ 0.10. With the same penalty for both layers the
+    // fit smooths the top layer's edges and the bottom slice carries them
+    // (0.28 here; the truths correlate at −0.002); shared by determination,
+    // the default, the top layer's penalty is lower and that crosstalk gone.
+    assert!(cm <= 0.10, "model crosstalk {cm:.3}");
+    let mut same_penalty = given_depths(&SolveOptions::default(), &[5.0, 15.0]);
+    same_penalty.model.penalty_weights = PenaltyWeights::Uniform;
+    let uniform = solve_capture(&cap, &same_penalty).unwrap();
+    let (zu, cu) = (layer_scores(&cap, &uniform), crosstalk(&cap, &uniform));
+    eprintln!("same penalty for both layers: {zu:?} crosstalk {cu:.3}");
+    assert!(
+        cu > cm + 0.1,
+        "crosstalk: uniform {cu:.3}, by determination {cm:.3}"
+    );
+    assert!(
+        zm[1] > zu[1] + 0.01,
+        "bottom: uniform {zu:?}, by determination {zm:?}"
+    );
     assert!(cm < ch, "model crosstalk {cm:.3}, hfi {ch:.3}");
     // The measure sees a slice that carries the other layer: swapped, each
     // slice is scored against the truth it resembles.

@@ -59,6 +59,65 @@
 //! stalled at the noise floor ([`ModelOptions::stall_tolerance`]), so broad
 //! PSFs (σ = 2) get the iterations they need and sharp ones stop early.
 //!
+//! ## Sharing the penalty between the layers (measured; the default)
+//!
+//! With one `λ` for every layer the penalty does more than damp noise: it
+//! smooths the shallow layer's edges, which its sharp kernel would pin down,
+//! and the fit hands what it cannot put there to the deep layer, so the
+//! deep slice carries the shallow layer's structure (crosstalk) and loses
+//! its own. Lowering the *deep* layer's penalty makes it worse (it absorbs
+//! more); lowering the *shallow* one's removes it. Two-layer diagonal3
+//! captures (T = 5, 15, noise 0.002, 96², the inversion alone from the
+//! Eq. 17 start, `examples/invert_curve`; ZNCC top / bottom, crosstalk):
+//!
+//! | σ | same `λ` | shallow `0.1 λ` | shallow `0.01 λ` | by determination |
+//! | --- | --- | --- | --- | --- |
+//! | 2 | 0.996 / 0.949, 0.038 | | | 0.999 / 0.967, 0.010 |
+//! | 4 | 0.9995 / 0.947, 0.281 | 0.999 / 0.987, 0.025 | 0.998 / 0.988, 0.006 | 0.999 / 0.986, 0.051 |
+//! | 8 | 0.9997 / 0.914, 0.393 | | | 0.9998 / 0.995, 0.049 |
+//!
+//! (The deep layer's penalty at `0.01 λ` with the shallow one's at `λ`:
+//! 0.989 / 0.165, crosstalk 0.95.) So each layer's penalty is scaled by how
+//! well the frames determine it ([`PenaltyWeights::ByDetermination`]):
+//! `λ_i = λ · d_min / d_i`, `d_i` the layer's mean Jacobi diagonal
+//! (`Σ h_i² · Σ_f P²`). The least determined layer keeps `λ` (a single
+//! layer too), so the deep layer converges as before and the fits take no
+//! longer; at σ = 2, 4, 8 the shallow layer's share is 0.24, 0.19, 0.11.
+//!
+//! Noisy frames need the shallow layer's penalty: on the README's main job
+//! (`serve --mock`, about 1 % shot noise, depths given) the shallow slice
+//! fell from 0.951 to 0.885 with its share at 0.19. So the share has a floor,
+//! `min(1, (r / 0.012)²)`, `r` the relative residual the warm-up left (0.003
+//! at noise 0.002, 0.0075 at 0.005, 0.012–0.015 at 1 %). Same captures as
+//! above at higher noise (same `λ` → by determination):
+//!
+//! | σ | noise 0.005 | noise 0.01 |
+//! | --- | --- | --- |
+//! | 2 | → 0.997 / 0.941, 0.007 | 0.992 / 0.883, 0.034 → 0.990 / 0.863, 0.003 |
+//! | 4 | → 0.997 / 0.967, 0.070 | 0.996 / 0.918, 0.264 → 0.994 / 0.928, 0.178 |
+//! | 8 | → 0.999 / 0.968, 0.213 | 0.998 / 0.903, 0.385 → 0.997 / 0.902, 0.380 |
+//!
+//! The residual is not a clean noise estimate: a noise-free Table-1 scene
+//! (σ = 24) left 0.0105, the penalty's own misfit, and its share rose to
+//! 0.76, harmlessly. A noise factor on *all* layers grown from that residual
+//! (`(r / 0.005)²`) helped the noisy captures (σ = 4, noise 0.01: 0.997 /
+//! 0.957, crosstalk 0.054) but raised that Table-1 scene's deep penalty 4.4×
+//! (Table-1 crosstalk 0.157 → 0.220), so it was dropped; a penalty above `λ`
+//! for the deep layer also lost on the photographs (bottom mean 0.619 →
+//! 0.572 with shares 1, 5.35). The photographs (`examples/photo_scenes s4
+//! given`) are unchanged by the weights (bottom mean 0.619, worst 0.354
+//! against 0.363): their deep layers hold fine textures (gravel, brick,
+//! grass) that the deep layer's own penalty smooths; they want less of it
+//! and more iterations (`lamina solve --thorough`).
+//!
+//! Two other ideas were measured and dropped (σ = 4, noise 0.002):
+//! penalising the layers' gradients as the camera sees them,
+//! `‖∇(h_i * R_i)‖²` plus a floor of the plain penalty, lets the deep layer
+//! take the shallow one's detail in the frequencies its kernel hides (bottom
+//! 0.69, crosstalk 0.18 with a floor of 0.01; 0.89 and 0.27 with 0.1); and a
+//! continuation from `μ = 1e-3` down to `1e-5` converged no faster than
+//! fitting at `1e-5` directly (0.980 in 2.3 s against 0.979 in 2.4 s).
+//!
 //! ## Warm-up on a third of the pitches (measured; the default)
 //!
 //! The number of iterations a fit needs hardly depends on how many frames it
@@ -121,6 +180,47 @@ pub enum Preconditioner {
     FrequencyBlock,
 }
 
+/// How the gradient penalty `μ` is shared between the layers of [`invert`].
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PenaltyWeights {
+    /// Every layer gets `λ = μ · c₀` (the inversion before the weights).
+    Uniform,
+    /// Each layer's penalty is scaled by how well the frames determine it
+    /// (default): layer `i` gets `λ · max(d_min / d_i, floor)`. `d_i` is the
+    /// mean per-pixel curvature of the data term for that layer
+    /// (`Σ h_i² · mean Σ_f P_{i,f}²`, the Jacobi diagonal) and `d_min` the
+    /// least determined layer's, which keeps the full `λ`; no layer gets more
+    /// than `λ`. A shallow layer, which its sharp kernel pins down, gets less,
+    /// so its edges are no longer smoothed away and left for the deep layer
+    /// to carry (module documentation: the crosstalk this removes). Noisy
+    /// frames need the shallow layer's penalty back:
+    /// `floor = min(1, (r / noisy_residual)²)`, with `r` the relative
+    /// residual the warm-up fit left (a fit without a warm-up takes
+    /// `floor = 0`), so the shares return to uniform as the residual
+    /// reaches `noisy_residual`.
+    ByDetermination {
+        /// The relative residual at which every layer gets the full `λ`
+        /// again (default [`NOISY_RESIDUAL`]).
+        noisy_residual: f64,
+    },
+}
+
+/// Default [`PenaltyWeights::ByDetermination::noisy_residual`]: 0.012, the
+/// relative residual of the README's main job (`serve --mock`, about 1 %
+/// shot noise), where the shallow slice was best with the uniform penalty
+/// (0.951 against 0.885 with its share by determination; module
+/// documentation).
+pub const NOISY_RESIDUAL: f64 = 0.012;
+
+impl Default for PenaltyWeights {
+    fn default() -> Self {
+        Self::ByDetermination {
+            noisy_residual: NOISY_RESIDUAL,
+        }
+    }
+}
+
 /// Options of [`invert`].
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ModelOptions {
@@ -151,6 +251,9 @@ pub struct ModelOptions {
     /// in a third of the iterations `1e-4` needs (module documentation).
     /// `0` disables it.
     pub regularization: f64,
+    /// How `μ` is shared between the layers (default
+    /// [`PenaltyWeights::ByDetermination`]).
+    pub penalty_weights: PenaltyWeights,
     /// Constrain the slices to be `≥ 0` (active-set projected CG with restarts).
     /// Default false.
     pub non_negative: bool,
@@ -186,6 +289,7 @@ impl Default for ModelOptions {
             tolerance: 1e-6,
             stall_tolerance: 2e-3,
             regularization: 1e-3,
+            penalty_weights: PenaltyWeights::default(),
             non_negative: false,
             preconditioner: Preconditioner::FrequencyBlock,
             ignore_border_px: 0,
@@ -213,6 +317,8 @@ pub struct ModelFit {
     /// `(‖model − L‖² + λ Σ_i ‖∇R_i‖²) / ‖L‖²` (the squared relative residual
     /// when there is no gradient penalty).
     pub relative_objective: f64,
+    /// Each layer's share of the penalty `λ` ([`PenaltyWeights`]).
+    pub penalty_shares: Vec<f64>,
 }
 
 // ---------------------------------------------------------------------------
@@ -298,6 +404,23 @@ pub fn invert(
     cancel: &(dyn Fn() -> bool + Sync),
     progress: &(dyn Fn(usize, f64) + Sync),
 ) -> Result<ModelFit> {
+    invert_with_noise(frames, depths, medium, init, opts, None, cancel, progress)
+}
+
+/// [`invert`], with the relative residual the warm-up left (`None` for a fit
+/// without one), which sets the penalty's noise factor
+/// ([`PenaltyWeights::ByDetermination`]).
+#[allow(clippy::too_many_arguments)]
+fn invert_with_noise(
+    frames: &[(CheckerPattern, Plane)],
+    depths: &[f64],
+    medium: &Medium,
+    init: Option<&[Plane]>,
+    opts: &ModelOptions,
+    noise_residual: Option<f64>,
+    cancel: &(dyn Fn() -> bool + Sync),
+    progress: &(dyn Fn(usize, f64) + Sync),
+) -> Result<ModelFit> {
     let (w, h) = check_frames(frames)?;
     if let Some(s) = init {
         check_slices(s, depths, w, h, "initial slice")?;
@@ -314,7 +437,7 @@ pub fn invert(
         ));
     }
     let warm_up = match warm_up_frames(frames, opts) {
-        Some(subset) => Some(invert(
+        Some(subset) => Some(invert_with_noise(
             &subset,
             depths,
             medium,
@@ -323,12 +446,17 @@ pub fn invert(
                 warm_up_pitch_stride: 1,
                 ..*opts
             },
+            noise_residual,
             cancel,
             progress,
         )?),
         None => None,
     };
     let warm_up_iterations = warm_up.as_ref().map_or(0, |f| f.iterations);
+    let noise_residual = warm_up
+        .as_ref()
+        .map(|f| f.relative_residual)
+        .or(noise_residual);
     let init = warm_up.as_ref().map(|f| &f.slices[..]).or(init);
     let progress = |it: usize, res: f64| progress(warm_up_iterations + it, res);
     let patterns: Vec<CheckerPattern> = frames.iter().map(|(p, _)| *p).collect();
@@ -338,22 +466,6 @@ pub fn invert(
     if cancel() {
         return Err(SolverError::Cancelled);
     }
-    let (jacobi_diag, dc_curvature) = op.diagonal();
-    let lambda = (opts.regularization * dc_curvature) as f32;
-    let block = (opts.preconditioner == Preconditioner::FrequencyBlock)
-        .then(|| BlockPreconditioner::new(&op, opts.regularization));
-    let inv_diag: Option<Vec<Vec<f32>>> =
-        (opts.preconditioner == Preconditioner::Jacobi).then(|| {
-            jacobi_diag
-                .iter()
-                .map(|d| {
-                    d.iter()
-                        .map(|&v| 1.0 / (v + 4.0 * lambda).max(1e-12))
-                        .collect()
-                })
-                .collect()
-        });
-
     // The observed frames are read where they are (masked on the fly by the
     // operator): a copy of the capture was a frame-sized array per frame.
     let observed = |f: usize| &frames[f].1.data[..];
@@ -384,6 +496,21 @@ pub fn invert(
         }
     };
 
+    let (jacobi_diag, dc_curvature) = op.diagonal();
+    let lambda = (opts.regularization * dc_curvature) as f32;
+    let weights = penalty_weights(&jacobi_diag, opts.penalty_weights, noise_residual);
+    let lambdas: Vec<f32> = weights.iter().map(|&s| lambda * s as f32).collect();
+    let block = (opts.preconditioner == Preconditioner::FrequencyBlock)
+        .then(|| BlockPreconditioner::new(&op, opts.regularization, &weights));
+    let inv_diag: Option<Vec<Vec<f32>>> =
+        (opts.preconditioner == Preconditioner::Jacobi).then(|| {
+            jacobi_diag
+                .iter()
+                .zip(&lambdas)
+                .map(|(d, &li)| d.iter().map(|&v| 1.0 / (v + 4.0 * li).max(1e-12)).collect())
+                .collect()
+        });
+
     'outer: loop {
         // The residual r = b − F x is never stored: `data_gradient` is Fᵀ r
         // and `r2` = ‖r‖², both exact here and then updated along each step
@@ -399,8 +526,8 @@ pub fn invert(
         // The gradient s = Fᵀ r − λ DᵀD x.
         let mut s = data_gradient.clone();
         if lambda > 0.0 {
-            for (si, xi) in s.iter_mut().zip(&x) {
-                add_gradient_penalty(xi, w, h, -lambda, si);
+            for ((si, xi), &li) in s.iter_mut().zip(&x).zip(&lambdas) {
+                add_gradient_penalty(xi, w, h, -li, si);
             }
         }
         // Active set of the projected variant: pinned at 0 with the gradient pushing down.
@@ -460,8 +587,8 @@ pub fn invert(
             let mut delta = q2;
             let data_step = t.clone();
             if lambda > 0.0 {
-                for (ti, pi) in t.iter_mut().zip(&p) {
-                    add_gradient_penalty(pi, w, h, lambda, ti);
+                for ((ti, pi), &li) in t.iter_mut().zip(&p).zip(&lambdas) {
+                    add_gradient_penalty(pi, w, h, li, ti);
                 }
                 delta = t.iter().zip(&p).map(|(a, b)| dot(a, b)).sum();
             }
@@ -529,13 +656,17 @@ pub fn invert(
     }
     let relative_residual = *history.last().unwrap_or(&0.0);
     let penalty: f64 = if lambda > 0.0 && b_norm > 0.0 {
-        x.iter().map(|xi| gradient_energy(xi, w, h)).sum::<f64>() * lambda as f64
+        x.iter()
+            .zip(&lambdas)
+            .map(|(xi, &li)| gradient_energy(xi, w, h) * li as f64)
+            .sum::<f64>()
             / (b_norm * b_norm)
     } else {
         0.0
     };
     Ok(ModelFit {
         relative_objective: relative_residual * relative_residual + penalty,
+        penalty_shares: weights,
         slices: x
             .into_iter()
             .map(|d| Plane::from_vec(w, h, d))
@@ -545,6 +676,33 @@ pub fn invert(
         relative_residual,
         residual_history: history,
     })
+}
+
+/// The share of `λ` each layer gets ([`PenaltyWeights`]), from the Jacobi
+/// diagonal of the data term and the warm-up's relative residual.
+fn penalty_weights(
+    jacobi_diag: &[Vec<f32>],
+    weights: PenaltyWeights,
+    noise_residual: Option<f64>,
+) -> Vec<f64> {
+    let curvature: Vec<f64> = jacobi_diag
+        .iter()
+        .map(|d| d.iter().map(|&v| v as f64).sum::<f64>() / d.len().max(1) as f64)
+        .collect();
+    match weights {
+        PenaltyWeights::Uniform => vec![1.0; curvature.len()],
+        PenaltyWeights::ByDetermination { noisy_residual } => {
+            let least = curvature.iter().copied().fold(f64::INFINITY, f64::min);
+            if !(least > 0.0 && least.is_finite()) {
+                return vec![1.0; curvature.len()];
+            }
+            let floor = match noise_residual {
+                Some(r) if noisy_residual > 0.0 => (r / noisy_residual).powi(2).min(1.0),
+                _ => 0.0,
+            };
+            curvature.iter().map(|&c| (least / c).max(floor)).collect()
+        }
+    }
 }
 
 /// The frames of the warm-up fit: those of every `stride`-th pitch, ascending

@@ -20,7 +20,8 @@ pub(super) struct BlockPreconditioner {
 impl BlockPreconditioner {
     /// The stationary blocks without regulariser; `lambda_of` turns the DC curvature
     /// into `λ`, which is added as `λ |D̂(k)|²` before inversion.
-    pub(super) fn new(op: &Operator, mu: f64) -> Self {
+    /// `weights`: each layer's share of `λ` (`super::PenaltyWeights`).
+    pub(super) fn new(op: &Operator, mu: f64, weights: &[f64]) -> Self {
         let fft = &op.fft;
         let l = op.layers;
         let (gw, gh) = (fft.width(), fft.height());
@@ -149,7 +150,7 @@ impl BlockPreconditioner {
                                 (v.re as f64, -v.im as f64)
                             };
                         }
-                        m[i * l + i].0 += lambda * d2 + ridge;
+                        m[i * l + i].0 += lambda * weights[i] * d2 + ridge;
                         m[i * l + i].1 = 0.0;
                     }
                     let inv = hermitian_inverse(&m, l, ridge);

@@ -461,3 +461,66 @@ fn cancel_and_bad_input() {
         .is_err()
     );
 }
+
+/// Each layer's share of the penalty: the least determined layer keeps `λ`,
+/// a better determined one gets the inverse ratio of the curvatures, raised
+/// toward `λ` as the warm-up's residual approaches the noisy level.
+#[test]
+fn penalty_shares_follow_the_layers_determination_and_the_noise() {
+    let curvature = vec![vec![4.0f32; 10], vec![1.0; 10]];
+    let by = PenaltyWeights::default();
+    assert_eq!(penalty_weights(&curvature, by, None), vec![0.25, 1.0]);
+    // (0.003 / 0.012)² = 0.0625 stays below the share.
+    assert_eq!(
+        penalty_weights(&curvature, by, Some(0.003)),
+        vec![0.25, 1.0]
+    );
+    // (0.009 / 0.012)² = 0.5625 is the floor.
+    let noisy = penalty_weights(&curvature, by, Some(0.009));
+    assert!(
+        (noisy[0] - 0.5625).abs() < 1e-12 && noisy[1] == 1.0,
+        "{noisy:?}"
+    );
+    assert_eq!(penalty_weights(&curvature, by, Some(0.05)), vec![1.0, 1.0]);
+    assert_eq!(
+        penalty_weights(&curvature, PenaltyWeights::Uniform, None),
+        vec![1.0, 1.0]
+    );
+    // One layer, or a layer the frames do not see, keeps the full penalty.
+    assert_eq!(penalty_weights(&curvature[..1], by, None), vec![1.0]);
+    let blind = vec![vec![4.0f32; 10], vec![0.0; 10]];
+    assert_eq!(penalty_weights(&blind, by, None), vec![1.0, 1.0]);
+}
+
+/// The fit reports the shares it used, and a uniform fit's are all 1.
+#[test]
+fn a_two_layer_fit_reports_a_smaller_share_for_the_shallow_layer() {
+    let depths = [5.0, 15.0];
+    let (_, frames) = capture_noisy(48, 48, &depths, 0.002);
+    let fit = |weights| {
+        invert(
+            &frames,
+            &depths,
+            &medium(),
+            None,
+            &ModelOptions {
+                penalty_weights: weights,
+                ..ModelOptions::default()
+            },
+            &|| false,
+            &|_, _| {},
+        )
+        .unwrap()
+    };
+    let by = fit(PenaltyWeights::default());
+    let shares = by.penalty_shares;
+    assert_eq!(shares.len(), 2);
+    assert!(
+        shares[0] < 0.5 && shares[1] == 1.0,
+        "{shares:?} after {}+{} iterations, residual {:.2e}",
+        by.warm_up_iterations,
+        by.iterations,
+        by.relative_residual
+    );
+    assert_eq!(fit(PenaltyWeights::Uniform).penalty_shares, vec![1.0, 1.0]);
+}

@@ -9,7 +9,7 @@ use super::confidence::{ConfidenceOptions, DepthConfidence, RivalDepths};
 use super::profile::{DepthProfile, IllFitted, depths_at_edge};
 use crate::error::{Result, SolverError};
 
-use crate::model::{ModelOptions, invert};
+use crate::model::{ModelOptions, PenaltyWeights, invert};
 use crate::pattern::CheckerPattern;
 use crate::plane::Plane;
 use crate::psf::Medium;
@@ -100,6 +100,12 @@ pub struct ModelSelection {
     /// default 1e-3 (the slices' default).
     #[serde(default = "default_fit_regularization")]
     pub fit_regularization: f64,
+    /// How the search's fits share the penalty between the layers
+    /// ([`ModelOptions::penalty_weights`]). Default uniform, the search
+    /// every acceptance figure of the depth selection was measured with; the
+    /// final fit shares it by determination.
+    #[serde(default = "default_fit_penalty_weights")]
+    pub fit_penalty_weights: PenaltyWeights,
     /// Stall stop of the search's fits ([`ModelOptions::stall_tolerance`]),
     /// default 2e-3.
     #[serde(default = "default_fit_stall_tolerance")]
@@ -217,6 +223,10 @@ fn default_fit_regularization() -> f64 {
     1e-3
 }
 
+fn default_fit_penalty_weights() -> PenaltyWeights {
+    PenaltyWeights::Uniform
+}
+
 fn default_fit_stall_tolerance() -> f64 {
     2e-3
 }
@@ -252,6 +262,7 @@ impl Default for ModelSelection {
             single_refine_ratio: default_single_refine_ratio(),
             exact_misfit: 1e-6,
             fit_regularization: default_fit_regularization(),
+            fit_penalty_weights: default_fit_penalty_weights(),
             fit_stall_tolerance: default_fit_stall_tolerance(),
             exact_regime_ratio: default_exact_regime_ratio(),
             pattern_steps: default_pattern_steps(),
@@ -968,6 +979,7 @@ fn search(
         max_iterations: opts.fit_iterations,
         ignore_border_px,
         regularization: opts.fit_regularization,
+        penalty_weights: opts.fit_penalty_weights,
         stall_tolerance: opts.fit_stall_tolerance,
         ..ModelOptions::default()
     };
