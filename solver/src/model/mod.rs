@@ -88,14 +88,20 @@
 //! (`serve --mock`, about 1 % shot noise, depths given) the shallow slice
 //! fell from 0.951 to 0.885 with its share at 0.19. So the share has a floor,
 //! `min(1, (r / 0.012)²)`, `r` the relative residual the warm-up left (0.003
-//! at noise 0.002, 0.0075 at 0.005, 0.012–0.015 at 1 %). Same captures as
-//! above at higher noise (same `λ` → by determination):
+//! at noise 0.002, 0.0075 at 0.005, 0.012–0.015 at 1 %). The full fit
+//! stalls within a few iterations of the warm-up's residual, too soon to
+//! smooth a layer again, so when the warm-up's residual asks for larger
+//! shares than it used, the warm-up is run again with them (only on noisy
+//! frames; at noise 0.02 the shallow slice of the noise table lost 0.03
+//! without it). Same captures as above at higher noise (same `λ` → by
+//! determination; at 1 % and above the shares are uniform again and the
+//! slices as before):
 //!
-//! | σ | noise 0.005 | noise 0.01 |
-//! | --- | --- | --- |
-//! | 2 | → 0.997 / 0.941, 0.007 | 0.992 / 0.883, 0.034 → 0.990 / 0.863, 0.003 |
-//! | 4 | → 0.997 / 0.967, 0.070 | 0.996 / 0.918, 0.264 → 0.994 / 0.928, 0.178 |
-//! | 8 | → 0.999 / 0.968, 0.213 | 0.998 / 0.903, 0.385 → 0.997 / 0.902, 0.380 |
+//! | σ | noise 0.005 |
+//! | --- | --- |
+//! | 2 | 0.997 / 0.941, crosstalk 0.007 |
+//! | 4 | 0.998 / 0.961, crosstalk 0.105 |
+//! | 8 | 0.999 / 0.966, crosstalk 0.218 |
 //!
 //! The residual is not a clean noise estimate: a noise-free Table-1 scene
 //! (σ = 24) left 0.0105, the penalty's own misfit, and its share rose to
@@ -437,19 +443,44 @@ fn invert_with_noise(
         ));
     }
     let warm_up = match warm_up_frames(frames, opts) {
-        Some(subset) => Some(invert_with_noise(
-            &subset,
-            depths,
-            medium,
-            init,
-            &ModelOptions {
-                warm_up_pitch_stride: 1,
-                ..*opts
-            },
-            noise_residual,
-            cancel,
-            progress,
-        )?),
+        Some(subset) => {
+            let fit_subset = |noise: Option<f64>| {
+                invert_with_noise(
+                    &subset,
+                    depths,
+                    medium,
+                    init,
+                    &ModelOptions {
+                        warm_up_pitch_stride: 1,
+                        ..*opts
+                    },
+                    noise,
+                    cancel,
+                    progress,
+                )
+            };
+            let first = fit_subset(noise_residual)?;
+            // Noisy frames raise the shallow layers' shares; the full fit
+            // stalls within a few iterations of the warm-up's residual, too
+            // soon to smooth a layer again, so the warm-up is redone with the
+            // shares its residual asks for (measured: at noise 0.02 the
+            // shallow slice lost 0.03 ZNCC without it).
+            let asked = penalty_floor(opts.penalty_weights, Some(first.relative_residual));
+            let used = first
+                .penalty_shares
+                .iter()
+                .copied()
+                .fold(f64::INFINITY, f64::min);
+            if noise_residual.is_none() && asked > 1.5 * used {
+                let again = fit_subset(Some(first.relative_residual))?;
+                Some(ModelFit {
+                    iterations: first.iterations + again.iterations,
+                    ..again
+                })
+            } else {
+                Some(first)
+            }
+        }
         None => None,
     };
     let warm_up_iterations = warm_up.as_ref().map_or(0, |f| f.iterations);
@@ -691,17 +722,27 @@ fn penalty_weights(
         .collect();
     match weights {
         PenaltyWeights::Uniform => vec![1.0; curvature.len()],
-        PenaltyWeights::ByDetermination { noisy_residual } => {
+        PenaltyWeights::ByDetermination { .. } => {
             let least = curvature.iter().copied().fold(f64::INFINITY, f64::min);
             if !(least > 0.0 && least.is_finite()) {
                 return vec![1.0; curvature.len()];
             }
-            let floor = match noise_residual {
-                Some(r) if noisy_residual > 0.0 => (r / noisy_residual).powi(2).min(1.0),
-                _ => 0.0,
-            };
+            let floor = penalty_floor(weights, noise_residual);
             curvature.iter().map(|&c| (least / c).max(floor)).collect()
         }
+    }
+}
+
+/// The smallest share [`PenaltyWeights::ByDetermination`] gives a layer
+/// after a warm-up left the relative residual `noise_residual` (0 without
+/// one, 1 for uniform weights).
+fn penalty_floor(weights: PenaltyWeights, noise_residual: Option<f64>) -> f64 {
+    match (weights, noise_residual) {
+        (PenaltyWeights::Uniform, _) => 1.0,
+        (PenaltyWeights::ByDetermination { noisy_residual }, Some(r)) if noisy_residual > 0.0 => {
+            (r / noisy_residual).powi(2).min(1.0)
+        }
+        (PenaltyWeights::ByDetermination { .. }, _) => 0.0,
     }
 }
 

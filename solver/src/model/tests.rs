@@ -523,4 +523,19 @@ fn a_two_layer_fit_reports_a_smaller_share_for_the_shallow_layer() {
         by.relative_residual
     );
     assert_eq!(fit(PenaltyWeights::Uniform).penalty_shares, vec![1.0, 1.0]);
+    // Noisy frames (the warm-up's residual above 0.012) get the full
+    // penalty on every layer again.
+    let (_, noisy) = capture_noisy(48, 48, &depths, 0.03);
+    let fit = invert(
+        &noisy,
+        &depths,
+        &medium(),
+        None,
+        &ModelOptions::default(),
+        &|| false,
+        &|_, _| {},
+    )
+    .unwrap();
+    assert!(fit.relative_residual > 0.012, "{}", fit.relative_residual);
+    assert_eq!(fit.penalty_shares, vec![1.0, 1.0]);
 }
