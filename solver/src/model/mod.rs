@@ -413,8 +413,8 @@ pub fn invert(
     invert_with_noise(frames, depths, medium, init, opts, None, cancel, progress)
 }
 
-/// [`invert`], with the relative residual the warm-up left (`None` for a fit
-/// without one), which sets the penalty's noise factor
+/// [`invert`], with the relative residual a warm-up left (`None` for a fit
+/// without one), which sets the floor of the penalty's shares
 /// ([`PenaltyWeights::ByDetermination`]).
 #[allow(clippy::too_many_arguments)]
 fn invert_with_noise(
@@ -444,7 +444,8 @@ fn invert_with_noise(
     }
     let warm_up = match warm_up_frames(frames, opts) {
         Some(subset) => {
-            let fit_subset = |noise: Option<f64>| {
+            // `done`: iterations already reported, so progress never goes back.
+            let fit_subset = |noise: Option<f64>, done: usize| {
                 invert_with_noise(
                     &subset,
                     depths,
@@ -456,15 +457,15 @@ fn invert_with_noise(
                     },
                     noise,
                     cancel,
-                    progress,
+                    &|it: usize, res: f64| progress(done + it, res),
                 )
             };
-            let first = fit_subset(noise_residual)?;
+            let first = fit_subset(noise_residual, 0)?;
             // Noisy frames raise the shallow layers' shares; the full fit
             // stalls within a few iterations of the warm-up's residual, too
             // soon to smooth a layer again, so the warm-up is redone with the
-            // shares its residual asks for (measured: at noise 0.02 the
-            // shallow slice lost 0.03 ZNCC without it).
+            // shares its residual asks for (measured: at 2 % noise the
+            // shallow slice lost 0.028 ZNCC without it).
             let asked = penalty_floor(opts.penalty_weights, Some(first.relative_residual));
             let used = first
                 .penalty_shares
@@ -472,7 +473,7 @@ fn invert_with_noise(
                 .copied()
                 .fold(f64::INFINITY, f64::min);
             if noise_residual.is_none() && asked > 1.5 * used {
-                let again = fit_subset(Some(first.relative_residual))?;
+                let again = fit_subset(Some(first.relative_residual), first.iterations)?;
                 Some(ModelFit {
                     iterations: first.iterations + again.iterations,
                     ..again

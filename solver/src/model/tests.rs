@@ -497,21 +497,23 @@ fn penalty_shares_follow_the_layers_determination_and_the_noise() {
 fn a_two_layer_fit_reports_a_smaller_share_for_the_shallow_layer() {
     let depths = [5.0, 15.0];
     let (_, frames) = capture_noisy(48, 48, &depths, 0.002);
-    let fit = |weights| {
+    let fit_frames = |frames: &[(CheckerPattern, Plane)], weights| {
+        let opts = ModelOptions {
+            penalty_weights: weights,
+            ..ModelOptions::default()
+        };
         invert(
-            &frames,
+            frames,
             &depths,
             &medium(),
             None,
-            &ModelOptions {
-                penalty_weights: weights,
-                ..ModelOptions::default()
-            },
+            &opts,
             &|| false,
             &|_, _| {},
         )
         .unwrap()
     };
+    let fit = |weights| fit_frames(&frames, weights);
     let by = fit(PenaltyWeights::default());
     let shares = by.penalty_shares;
     assert_eq!(shares.len(), 2);
@@ -526,16 +528,7 @@ fn a_two_layer_fit_reports_a_smaller_share_for_the_shallow_layer() {
     // Noisy frames (the warm-up's residual above 0.012) get the full
     // penalty on every layer again.
     let (_, noisy) = capture_noisy(48, 48, &depths, 0.03);
-    let fit = invert(
-        &noisy,
-        &depths,
-        &medium(),
-        None,
-        &ModelOptions::default(),
-        &|| false,
-        &|_, _| {},
-    )
-    .unwrap();
+    let fit = fit_frames(&noisy, PenaltyWeights::default());
     assert!(fit.relative_residual > 0.012, "{}", fit.relative_residual);
     assert_eq!(fit.penalty_shares, vec![1.0, 1.0]);
 }
