@@ -786,9 +786,11 @@ fn demo_runs_end_to_end_and_replaces_an_earlier_demo() {
 
 /// The confidence moves (issue 19): at 64² the search stopped at T = 4.21 /
 /// 12.36 while its own scan fitted 12.86 better; now it moves on until every
-/// depth's misfit curve is lowest at the selected depth.
+/// depth's misfit curve is lowest at the selected depth. And the depths are
+/// the truth's, T = 5 and 15 within 10 %: with the same penalty for both
+/// layers the search's fits favoured the shallower pair 4.21 / 12.51.
 #[test]
-fn a_small_demo_ends_where_its_own_refits_are_lowest() {
+fn a_small_demo_finds_both_depths_where_its_own_refits_are_lowest() {
     let tmp = tempfile::tempdir().unwrap();
     let cache = tmp.path().join("cache");
     let dir = tmp.path().join("demo64");
@@ -804,6 +806,14 @@ fn a_small_demo_ends_where_its_own_refits_are_lowest() {
         ],
     );
     let summary = read_json(&dir.join("results/summary.json"));
+    let depths = f64s(&summary["depths"]);
+    assert_eq!(depths.len(), 2, "{depths:?}");
+    for (found, truth) in depths.iter().zip([5.0, 15.0]) {
+        assert!(
+            (found - truth).abs() <= 0.1 * truth,
+            "T = {found} for the truth {truth} ({depths:?})"
+        );
+    }
     let curves = summary["selection"]["depths"]
         .as_array()
         .expect("summary.selection.depths");

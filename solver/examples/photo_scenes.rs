@@ -9,7 +9,7 @@
 //! Env: LAMINA_PHOTO_SIZE; the search's fits LAMINA_SEL_MU, LAMINA_SEL_CAP,
 //! LAMINA_SEL_SEED=T1,T2; the final fit's LAMINA_MODEL_MU, LAMINA_MODEL_CAP,
 //! LAMINA_MODEL_STALL; LAMINA_UNIFORM=1: the same penalty for every layer
-//! (search and final fit).
+//! (search and final fit); LAMINA_SEL_UNIFORM=1: only the search's fits.
 #[path = "../tests/photos/mod.rs"]
 mod photos;
 
@@ -51,6 +51,9 @@ fn main() {
     }
     if std::env::var("LAMINA_UNIFORM").is_ok() {
         opts.model.penalty_weights = lamina_solver::model::PenaltyWeights::Uniform;
+        opts.model_selection.fit_penalty_weights = lamina_solver::model::PenaltyWeights::Uniform;
+    }
+    if std::env::var("LAMINA_SEL_UNIFORM").is_ok() {
         opts.model_selection.fit_penalty_weights = lamina_solver::model::PenaltyWeights::Uniform;
     }
     if let Some(cap) = env("LAMINA_SEL_CAP") {

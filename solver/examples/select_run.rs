@@ -2,13 +2,14 @@
 //! knobs from the environment.
 //! `cargo run --release -p lamina-solver --example select_run -- SCENE…`
 //! SCENE: `d3:SEED` (128² diagonal3, σ = 4, noise 0.002, T = 5, 15, textures 2/5,
-//! as `lamina simulate --seed SEED`), `d3s:SIGMA:SEED`, `d3z:SIZE:SEED` (σ = 4), `d3n:NOISE:SEED`, `d3g:SIZE:NOISE:SEED`, `t1:K` (Table-1 scene K), `t1s:SIZE:K`, or one layer at T:
+//! as `lamina simulate --seed SEED`), `d3s:SIGMA:SEED`, `d3z:SIZE:SEED` (σ = 4), `d3n:NOISE:SEED`, `d3g:SIZE:NOISE:SEED`, `t1:K` (Table-1 scene K), `t1s:SIZE:K`, `t3:SEED[:SIZE]` (three layers at T = 3, 8, 15, 96²), or one layer at T:
 //! `s1:T` (noise-free, as Table 1) or `n1:T` (as `d3`).
 //! Env (the [`ModelSelection`] fields): LAMINA_SEL_MU, LAMINA_SEL_STALL, LAMINA_SEL_CAP,
 //! LAMINA_SEL_CROP, LAMINA_SEL_PHASES, LAMINA_SEL_PITCH_STRIDE, LAMINA_SEL_RATIO, LAMINA_SEL_GAIN, LAMINA_SEL_STEPS=1,0.35,
 //! LAMINA_SEL_EXACT_STEPS, LAMINA_SEL_EXACT_WARM, LAMINA_SEL_COLD (no warm starts),
-//! LAMINA_SEL_NOISY (careful-pass threshold);
-//! LAMINA_SEL_TRACE=1 prints every fit.
+//! LAMINA_SEL_NOISY (careful-pass threshold), LAMINA_SEL_NO_TRIPLE_EXACT, LAMINA_SEL_UNIFORM=1 (the search's fits
+//! share the penalty uniformly), LAMINA_SEL_SHARED=R (shared, noisy residual R);
+//! LAMINA_SEL_TRACE=1 prints every fit; LAMINA_GIVEN, LAMINA_MODEL (below).
 //!
 //! [`ModelSelection`]: lamina_solver::select::ModelSelection
 use lamina_solver::Medium;
@@ -49,6 +50,16 @@ fn scene(spec: &str) -> SimulatedCapture {
             )
             .unwrap()
         }
+        // Three layers at T = 3, 8, 15 (`lamina reproduce three-layer`).
+        "t3" => simulate_textures(
+            &[(2, 3.0), (5, 8.0), (7, 15.0)],
+            parts.get(2).map_or(96, |v| v.parse().unwrap()),
+            Medium::new(0.9, 24.0),
+            PhaseScheme::Full18,
+            Noise::None,
+            parts[1].parse().unwrap(),
+        )
+        .unwrap(),
         // One layer: noise-free Table-1 style, or a noisy diagonal3 capture.
         "s1" | "n1" => {
             let t: f64 = parts[1].parse().unwrap();
@@ -129,11 +140,33 @@ fn main() {
     }
     ms.exact_warm_start = std::env::var("LAMINA_SEL_EXACT_WARM").is_ok();
     ms.warm_start = std::env::var("LAMINA_SEL_COLD").is_err();
+    if let Some(noisy_residual) = env("LAMINA_SEL_SHARED") {
+        ms.fit_penalty_weights =
+            lamina_solver::model::PenaltyWeights::ByDetermination { noisy_residual };
+    }
+    if std::env::var("LAMINA_SEL_UNIFORM").is_ok() {
+        ms.fit_penalty_weights = lamina_solver::model::PenaltyWeights::Uniform;
+    }
+    ms.triple_exact_regime = std::env::var("LAMINA_SEL_NO_TRIPLE_EXACT").is_err();
     if let Some(v) = env("LAMINA_SEL_GAIN") {
         ms.third_layer_gain = v;
     }
     if let Ok(v) = std::env::var("LAMINA_SEL_STEPS") {
         ms.pattern_steps = v.split(',').map(|x| x.parse().unwrap()).collect();
+    }
+    // LAMINA_GIVEN=T1,T2,…: the depths given (no search); LAMINA_MODEL=1:
+    // the slices by the model inversion (LAMINA_MODEL_MU, LAMINA_MODEL_CAP).
+    if let Ok(v) = std::env::var("LAMINA_GIVEN") {
+        opts.depths = DepthChoice::Given(v.split(',').map(|x| x.parse().unwrap()).collect());
+    }
+    if std::env::var("LAMINA_MODEL").is_ok() {
+        opts.method = Method::Model;
+    }
+    if let Some(v) = env("LAMINA_MODEL_MU") {
+        opts.model.regularization = v;
+    }
+    if let Some(v) = env("LAMINA_MODEL_CAP") {
+        opts.model.max_iterations = v;
     }
     let (mut found, mut total, mut secs) = (0, 0, 0.0);
     for spec in std::env::args().skip(1) {

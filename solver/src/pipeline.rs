@@ -490,6 +490,7 @@ impl Pipeline {
                         serde_json::to_value(&sel.by_layer_count).unwrap_or_default(),
                     );
                     diag.insert("selection_careful_pass".into(), sel.careful_pass.into());
+                    diag.insert("selection_exact_fit".into(), sel.exact_fit.into());
                     diag.insert(
                         "selection_confidence".into(),
                         serde_json::to_value(&sel.profile.confidence).unwrap_or_default(),
@@ -566,19 +567,34 @@ impl Pipeline {
 
         if opts.method == Method::Model {
             let started = Instant::now();
+            // Depths the search fitted exactly: the frames are noise-free, and
+            // the final fit needs only a trace of the penalty.
+            let exactly_fitted = matches!(opts.depths, DepthChoice::Auto)
+                && diag.get("selection_exact_fit") == Some(&serde_json::Value::Bool(true));
+            let model_opts = if exactly_fitted {
+                ModelOptions {
+                    regularization: opts
+                        .model
+                        .regularization
+                        .min(opts.model_selection.exact_slice_regularization),
+                    ..opts.model
+                }
+            } else {
+                opts.model
+            };
             // The cap holds for the warm-up and the full fit each.
-            let passes = if opts.model.warm_up_pitch_stride > 1 {
+            let passes = if model_opts.warm_up_pitch_stride > 1 {
                 2
             } else {
                 1
             };
-            let total = (passes * opts.model.max_iterations) as u64;
+            let total = (passes * model_opts.max_iterations) as u64;
             let fit = invert(
                 &frames,
                 &depths,
                 &medium,
                 Some(&slices),
-                &opts.model,
+                &model_opts,
                 cancel,
                 &|it, _res| progress(Stage::Model, it as u64, total),
             )?;
@@ -590,7 +606,7 @@ impl Pipeline {
             // The fit's settings, so a summary says how its slices were made.
             diag.insert(
                 "model_regularization".into(),
-                opts.model.regularization.into(),
+                model_opts.regularization.into(),
             );
             // Each layer's share of the penalty (`PenaltyWeights`).
             diag.insert(
@@ -599,7 +615,7 @@ impl Pipeline {
             );
             diag.insert(
                 "model_stall_tolerance".into(),
-                opts.model.stall_tolerance.into(),
+                model_opts.stall_tolerance.into(),
             );
             diag.insert(
                 "model_warm_up_iterations".into(),

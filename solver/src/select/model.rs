@@ -53,7 +53,11 @@ use crate::recover::{Recovery, recover_slices};
 /// Eq. 17 start and with every joint move at every step size: that landscape's
 /// minimum is sharp and its valley narrow, and warm-started fits or axis-only
 /// fine steps stopped short in it (a 64² Table-1 scene: (4.46, 13.71), where
-/// the truth fits to below 1e-8).
+/// the truth fits to below 1e-8). A pair cannot fit three noise-free layers
+/// exactly, so three layers get a regime test of their own
+/// ([`ModelSelection::triple_exact_regime`]). The slices of depths scored in
+/// the exact regime are fitted with a trace of the penalty
+/// ([`ModelSelection::exact_slice_regularization`]).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ModelSelection {
     /// Largest number of layers considered (1 to 3).
@@ -101,9 +105,14 @@ pub struct ModelSelection {
     #[serde(default = "default_fit_regularization")]
     pub fit_regularization: f64,
     /// How the search's fits share the penalty between the layers
-    /// ([`ModelOptions::penalty_weights`]). Default uniform, the search
-    /// every acceptance figure of the depth selection was measured with; the
-    /// final fit shares it by determination.
+    /// ([`ModelOptions::penalty_weights`]). Default by determination, as the
+    /// final fit: a uniform penalty smooths the shallow layer, which a
+    /// shallower deep layer's sharper kernel then makes up for, so the
+    /// penalised fits favour pairs short of the truth (`lamina demo --size
+    /// 64x64`: T = 4.21 / 12.51 with a uniform penalty, 5.01 / 15.36 shared;
+    /// Table 1 20 / 20 either way). The search's fits have no warm-up, so
+    /// their shares do not return to uniform on noisy frames (measured: the
+    /// same depths found at 1 % and 2 % noise, within 0.35 in `T`).
     #[serde(default = "default_fit_penalty_weights")]
     pub fit_penalty_weights: PenaltyWeights,
     /// Stall stop of the search's fits ([`ModelOptions::stall_tolerance`]),
@@ -146,6 +155,20 @@ pub struct ModelSelection {
     /// information criterion asks for about 50% with the default crop and frames).
     #[serde(default = "default_third_layer_gain")]
     pub third_layer_gain: f64,
+    /// When the pair's regime test kept the penalty, the three layers get
+    /// a regime test of their own (default true): when their unpenalised fit
+    /// reaches below [`Self::exact_regime_ratio`] of the penalised one, they
+    /// are refined by a pattern search over all three depths without the
+    /// penalty, and the fewer layers are scored the same way.
+    #[serde(default = "default_true")]
+    pub triple_exact_regime: bool,
+    /// Iteration cap of the three layers' fits without the penalty (default
+    /// 300): at [`Self::fit_iterations`] they stop near 6e-9 wherever the
+    /// middle depth is (T = 3, 8, 15: 8.3 to 9.2 within 5 % of each other, 8.81
+    /// chosen); at 300 the truth fits to 9e-11 and its neighbours 0.2 away
+    /// to 1.1e-10 or more.
+    #[serde(default = "default_triple_exact_iterations")]
+    pub triple_exact_iterations: usize,
     /// Depth pairs the pair search also starts from (default none): each is
     /// moved to the nearest candidates, fitted and pattern-searched like the
     /// best pair along the Eq. 12 valley, and the lowest misfit of all is the
@@ -154,6 +177,16 @@ pub struct ModelSelection {
     /// scored worse than at the depths it was fitted for.
     #[serde(default)]
     pub seed_pairs: Vec<[f64; 2]>,
+    /// Gradient penalty `μ` of the final fit of the slices when the depths
+    /// were selected in the exact regime (default 1e-6, where the slices'
+    /// default is 1e-3): the frames are then fitted exactly, and the penalty
+    /// only smooths. Measured noise-free, at the depths found: Table 1 (20
+    /// scenes, 96², the true depths) 0.9989 / 0.9886 at 1e-3, 1.000 / 1.000
+    /// at 1e-5 and 1e-6 (29 s and 34 s for the 20 fits); three layers at
+    /// T = 3, 8, 15 (found at 3.06 / 8.01 / 15.01): 0.990 / 0.545 / 0.835 at
+    /// 1e-3, 0.999 / 0.899 / 0.934 at 1e-5, 1.000 / 0.965 / 0.973 at 1e-6.
+    #[serde(default = "default_exact_slice_regularization")]
+    pub exact_slice_regularization: f64,
     /// The confidence scan of the selected depths ([`DepthConfidence`]): where
     /// each is refitted, and when it counts as pinned.
     #[serde(default)]
@@ -224,7 +257,7 @@ fn default_fit_regularization() -> f64 {
 }
 
 fn default_fit_penalty_weights() -> PenaltyWeights {
-    PenaltyWeights::Uniform
+    PenaltyWeights::default()
 }
 
 fn default_fit_stall_tolerance() -> f64 {
@@ -241,6 +274,14 @@ fn default_pattern_steps() -> Vec<f64> {
 
 fn default_exact_pattern_steps() -> Vec<f64> {
     vec![0.5, 0.2]
+}
+
+fn default_exact_slice_regularization() -> f64 {
+    1e-6
+}
+
+fn default_triple_exact_iterations() -> usize {
+    300
 }
 
 fn default_third_layer_gain() -> f64 {
@@ -268,6 +309,9 @@ impl Default for ModelSelection {
             pattern_steps: default_pattern_steps(),
             exact_pattern_steps: default_exact_pattern_steps(),
             third_layer_gain: default_third_layer_gain(),
+            triple_exact_regime: true,
+            triple_exact_iterations: default_triple_exact_iterations(),
+            exact_slice_regularization: default_exact_slice_regularization(),
             exact_warm_start: false,
             warm_start: true,
             noisy_misfit: default_noisy_misfit(),
@@ -310,6 +354,10 @@ pub struct ModelSelectionResult {
     pub by_layer_count: Vec<LayerCountFit>,
     /// Whether this is the careful pass's result ([`ModelSelection::noisy_misfit`]).
     pub careful_pass: bool,
+    /// Whether the depths were scored in the exact regime: fits without the
+    /// penalty explained the frames far better than penalised ones, so the
+    /// frames are (nearly) noise-free ([`ModelSelection::exact_slice_regularization`]).
+    pub exact_fit: bool,
     /// The best pair found in another basin than the selected pair's (see
     /// [`ModelSelection::alternative_basins`]), with its misfit.
     pub other_basin: Option<LayerCountFit>,
@@ -324,6 +372,25 @@ pub struct LayerCountFit {
     pub misfit: f64,
     /// Bayesian information criterion (lower is better).
     pub bic: f64,
+}
+
+/// What makes two fits' misfits comparable: the penalty, the stall stop and
+/// the iteration cap.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct FitSettings {
+    regularization: f64,
+    stall_tolerance: f64,
+    max_iterations: usize,
+}
+
+impl FitSettings {
+    fn of(opts: &ModelOptions) -> Self {
+        Self {
+            regularization: opts.regularization,
+            stall_tolerance: opts.stall_tolerance,
+            max_iterations: opts.max_iterations,
+        }
+    }
 }
 
 /// Stage 1: Eq. 12 residual of depth sets, from `C = Σ_c D(c) D(c)ᵀ`.
@@ -481,8 +548,8 @@ pub(crate) fn selection_data(
 
 /// One model fit of the search.
 struct Scored {
-    /// Penalty and stall tolerance of the fit.
-    settings: (f64, f64),
+    /// Penalty, stall tolerance and iteration cap of the fit.
+    settings: FitSettings,
     depths: Vec<f64>,
     misfit: f64,
     slices: Vec<Plane>,
@@ -495,11 +562,14 @@ struct Evaluator<'a> {
     pitches: Vec<PitchShifts>,
     medium: Medium,
     model_opts: ModelOptions,
-    /// Every fit made: its fit settings (penalty, stall tolerance), depths,
+    /// Every fit made: its fit settings ([`FitSettings`]), depths,
     /// misfit and fitted slices.
     scored: Vec<Scored>,
     /// Start fits from the nearest fitted set (else always from Eq. 17).
     warm_start: bool,
+    /// Without warm starts: start each fit from a fit at the same depths
+    /// with these settings (scored too), else from Eq. 17.
+    start_from: Option<ModelOptions>,
     trace: Vec<Evaluation>,
     cancel: &'a (dyn Fn() -> bool + Sync),
     progress: &'a (dyn Fn(u64, u64) + Sync),
@@ -513,11 +583,8 @@ impl Evaluator<'_> {
         self.model_opts = opts;
     }
 
-    fn settings(&self) -> (f64, f64) {
-        (
-            self.model_opts.regularization,
-            self.model_opts.stall_tolerance,
-        )
+    fn settings(&self) -> FitSettings {
+        FitSettings::of(&self.model_opts)
     }
 
     /// Relative residual of the model fitted at `depths`. The fit starts from the
@@ -558,7 +625,21 @@ impl Evaluator<'_> {
         } else {
             None
         };
-        let init = match near {
+        let first = match (&near, self.start_from) {
+            (None, Some(start)) if start != self.model_opts => {
+                let own = std::mem::replace(&mut self.model_opts, start);
+                let fitted = self.misfit(&key);
+                self.model_opts = own;
+                fitted?;
+                let start_settings = FitSettings::of(&start);
+                self.scored
+                    .iter()
+                    .find(|done| done.settings == start_settings && done.depths == key)
+                    .map(|done| done.slices.clone())
+            }
+            _ => None,
+        };
+        let init = match near.or(first) {
             Some(slices) => slices,
             None => {
                 let a = ratio_matrix(
@@ -730,6 +811,82 @@ impl Evaluator<'_> {
         }
         Ok((pair, value))
     }
+
+    /// Pattern search of a set of any size on the candidate grid (the three
+    /// layers' refinement in the exact regime): at each step size, moves of
+    /// one depth and joint moves of two (together and apart) are tried until
+    /// none helps, each repeated while it helps, then the sweep's whole
+    /// displacement (Hooke–Jeeves), as [`Self::pattern_search`] does for a pair.
+    fn pattern_search_set(
+        &mut self,
+        candidates: &[f64],
+        min_separation: f64,
+        steps: &[f64],
+        mut set: Vec<f64>,
+        mut value: f64,
+    ) -> Result<(Vec<f64>, f64)> {
+        let k = set.len();
+        let mut directions: Vec<Vec<f64>> = Vec::new();
+        for i in 0..k {
+            let mut d = vec![0.0; k];
+            d[i] = 1.0;
+            directions.push(d);
+        }
+        for i in 0..k {
+            for j in i + 1..k {
+                for b in [1.0, -1.0] {
+                    let mut d = vec![0.0; k];
+                    d[i] = 1.0;
+                    d[j] = b;
+                    directions.push(d);
+                }
+            }
+        }
+        let snap = |set: &[f64], shift: &[f64]| -> Option<Vec<f64>> {
+            let trial: Vec<f64> = set
+                .iter()
+                .zip(shift)
+                .map(|(t, s)| candidates[nearest_index(candidates, t + s)])
+                .collect();
+            let spaced = trial.windows(2).all(|w| w[1] - w[0] >= min_separation);
+            (spaced && trial != set).then_some(trial)
+        };
+        for &step in steps {
+            let mut moved = true;
+            let mut sweeps = 0;
+            while moved && sweeps < 6 {
+                moved = false;
+                sweeps += 1;
+                let sweep_start = set.clone();
+                for d in &directions {
+                    for sign in [-1.0, 1.0] {
+                        let shift: Vec<f64> = d.iter().map(|v| sign * v * step).collect();
+                        while let Some(trial) = snap(&set, &shift) {
+                            let v = self.misfit(&trial)?;
+                            if v >= value {
+                                break;
+                            }
+                            (set, value, moved) = (trial, v, true);
+                        }
+                    }
+                }
+                let mut shift: Vec<f64> =
+                    set.iter().zip(&sweep_start).map(|(a, b)| a - b).collect();
+                while moved && shift.iter().any(|&v| v != 0.0) {
+                    let Some(trial) = snap(&set, &shift) else {
+                        break;
+                    };
+                    let v = self.misfit(&trial)?;
+                    if v >= value {
+                        break;
+                    }
+                    shift = trial.iter().zip(&set).map(|(a, b)| a - b).collect();
+                    (set, value) = (trial, v);
+                }
+            }
+        }
+        Ok((set, value))
+    }
 }
 
 /// Starting pairs in other basins: pairs fitted with `settings` whose misfit
@@ -737,7 +894,7 @@ impl Evaluator<'_> {
 /// `best` and from each other, lowest first, at most `count`.
 fn alternative_starts(
     ev: &Evaluator<'_>,
-    settings: (f64, f64),
+    settings: FitSettings,
     best: [f64; 2],
     ceiling: f64,
     distance: f64,
@@ -997,6 +1154,7 @@ fn search(
         model_opts: penalised,
         scored: Vec::new(),
         warm_start: opts.warm_start,
+        start_from: None,
         trace: Vec::new(),
         cancel,
         progress,
@@ -1220,6 +1378,40 @@ fn search(
                         value = v;
                     }
                 }
+                // The regime test again, for the three layers: a pair cannot
+                // fit three noise-free layers exactly, so the pair's test
+                // keeps the penalty, and the penalised fits then pull the
+                // deeper two apart (T = 3, 8, 15: 3.11 / 10.61 / 30.46).
+                if !exact_regime && opts.triple_exact_regime {
+                    let penalised_value = value;
+                    ev.set_fit_options(ModelOptions {
+                        max_iterations: opts.triple_exact_iterations,
+                        ..exact
+                    });
+                    let exact_value = ev.misfit(&set)?;
+                    if exact_value < opts.exact_regime_ratio * penalised_value {
+                        exact_regime = true;
+                        // Three-layer fits without the penalty do not
+                        // converge from Eq. 17 within the cap (measured:
+                        // 1.3e-3 where a warm start reached 3.1e-8), and
+                        // warm starts from a neighbour make the misfit
+                        // depend on the path (the shallow depth stuck at
+                        // 2.36 for 3). Each fit starts from the penalised
+                        // fit at its own depths.
+                        ev.warm_start = false;
+                        ev.start_from = Some(penalised);
+                        let mut steps = vec![1.0];
+                        steps.extend(opts.exact_pattern_steps.iter().copied());
+                        (set, value) =
+                            ev.pattern_search_set(candidates, sep, &steps, set, exact_value)?;
+                        // The fewer layers' misfits in the same terms.
+                        for fewer in best.iter_mut() {
+                            fewer.1 = ev.misfit(&fewer.0)?;
+                        }
+                    } else {
+                        ev.set_fit_options(penalised);
+                    }
+                }
             }
             best.push((set, value));
         }
@@ -1319,6 +1511,7 @@ fn search(
         trace: ev.trace,
         by_layer_count,
         careful_pass: false,
+        exact_fit: exact_regime,
         other_basin: runner_up.map(|(d, j)| LayerCountFit {
             bic: bic(d.len(), j),
             depths: d,
@@ -1400,6 +1593,7 @@ mod model_selection_tests {
             model_opts: ModelOptions::default(),
             scored: Vec::new(),
             warm_start: true,
+            start_from: None,
             trace: Vec::new(),
             cancel: &cancel,
             progress: &progress,
