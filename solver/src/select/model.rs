@@ -110,9 +110,11 @@ pub struct ModelSelection {
     /// shallower deep layer's sharper kernel then makes up for, so the
     /// penalised fits favour pairs short of the truth (`lamina demo --size
     /// 64x64`: T = 4.21 / 12.51 with a uniform penalty, 5.01 / 15.36 shared;
-    /// Table 1 20 / 20 either way). The search's fits have no warm-up, so
-    /// their shares do not return to uniform on noisy frames (measured: the
-    /// same depths found at 1 % and 2 % noise, within 0.35 in `T`).
+    /// Table 1 20 / 20 either way; the 54-frame photographs 6 / 8 uniform,
+    /// 8 / 8 shared). The fast pass's fits have no warm-up, so their shares
+    /// stay below 1 on noisy frames; the careful pass's fits have one, and on
+    /// frames noisy enough for that pass their shares are back at 1 (measured
+    /// at 1 % and 2 % noise: the same depths within 0.35 in `T` either way).
     #[serde(default = "default_fit_penalty_weights")]
     pub fit_penalty_weights: PenaltyWeights,
     /// Stall stop of the search's fits ([`ModelOptions::stall_tolerance`]),
