@@ -14,7 +14,8 @@
 //! [`ModelSelection`]: lamina_solver::select::ModelSelection
 use lamina_solver::Medium;
 use lamina_solver::experiments::{
-    SimulatedCapture, depths_found, layer_scores, simulate_textures, solve_capture, texture_pairs,
+    SimulatedCapture, crosstalk, depths_found, layer_scores, simulate_textures, solve_capture,
+    texture_pairs,
 };
 use lamina_solver::pattern::PhaseScheme;
 use lamina_solver::pipeline::{DepthChoice, Method, SolveOptions};
@@ -185,10 +186,11 @@ fn main() {
         let careful = out.diagnostics["selection_careful_pass"] == true;
         let z = layer_scores(&cap, &out);
         println!(
-            "{spec:8} {} depths {:?}  fits {fits:3}{}  {s:6.1} s  zncc {z:.3?}",
+            "{spec:8} {} depths {:?}  fits {fits:3}{}  {s:6.1} s  zncc {z:.3?}  crosstalk {:.3}",
             if ok { "ok  " } else { "MISS" },
             out.depths,
-            if careful { " (careful)" } else { "" }
+            if careful { " (careful)" } else { "" },
+            crosstalk(&cap, &out)
         );
         if std::env::var("LAMINA_SEL_TRACE").is_ok() {
             for (i, e) in out.diagnostics["selection_fits"]

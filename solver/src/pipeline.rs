@@ -577,6 +577,10 @@ impl Pipeline {
                         .model
                         .regularization
                         .min(opts.model_selection.exact_slice_regularization),
+                    max_iterations: opts
+                        .model
+                        .max_iterations
+                        .max(opts.model_selection.exact_slice_iterations),
                     ..opts.model
                 }
             } else {

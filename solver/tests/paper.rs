@@ -358,7 +358,7 @@ fn model_selection_takes_a_careful_pass_on_a_very_noisy_capture() {
 }
 
 /// Issue 19's bounds for three layers (the paper's Fig. 5 has 0.98 / 0.83 /
-/// 0.51); measured 1.000 / 0.965 / 0.973 (0.990 / 0.545 / 0.835 with the
+/// 0.51); measured 1.000 / 0.991 / 0.994 (0.990 / 0.545 / 0.835 with the
 /// default penalty's slices).
 const THREE_LAYER_ZNCC: [f64; 3] = [0.98, 0.90, 0.70];
 
@@ -406,8 +406,8 @@ fn model_selection_finds_three_layers() {
         "ZNCC {z:?}"
     );
     assert_eq!(out.diagnostics["selection_exact_fit"], true);
-    assert_eq!(out.diagnostics["model_regularization"], 1e-6);
-    // Measured 0.116: issue 19's goal, 0.10, is not met (0.828 with the
-    // default penalty's slices).
-    assert!(worst_crosstalk <= 0.15, "crosstalk {worst_crosstalk:.3}");
+    assert_eq!(out.diagnostics["model_regularization"], 1e-7);
+    // Issue 19's goal; measured 0.073 (0.828 with the default penalty's
+    // slices, 0.116 at 1e-6).
+    assert!(worst_crosstalk <= 0.10, "crosstalk {worst_crosstalk:.3}");
 }

@@ -180,15 +180,23 @@ pub struct ModelSelection {
     #[serde(default)]
     pub seed_pairs: Vec<[f64; 2]>,
     /// Gradient penalty `μ` of the final fit of the slices when the depths
-    /// were selected in the exact regime (default 1e-6, where the slices'
-    /// default is 1e-3): the frames are then fitted exactly, and the penalty
-    /// only smooths. Measured noise-free, at the depths found: Table 1 (20
-    /// scenes, 96², the true depths) 0.9989 / 0.9886 at 1e-3, 1.000 / 1.000
-    /// at 1e-5 and 1e-6 (29 s and 34 s for the 20 fits); three layers at
-    /// T = 3, 8, 15 (found at 3.06 / 8.01 / 15.01): 0.990 / 0.545 / 0.835 at
-    /// 1e-3, 0.999 / 0.899 / 0.934 at 1e-5, 1.000 / 0.965 / 0.973 at 1e-6.
+    /// were selected in the exact regime (default 1e-7, where the slices'
+    /// default is 1e-3), with at least [`Self::exact_slice_iterations`]: the
+    /// frames are then fitted exactly, and the penalty only smooths. Measured
+    /// noise-free, at the depths found: Table 1 (20 scenes, 96², the true
+    /// depths) 0.9989 / 0.9886 at 1e-3, 1.000 / 1.000 at 1e-5 to 1e-7 (29 s,
+    /// 34 s and, with 150 iterations, 41 s for the 20 fits beside a test
+    /// run); three layers at T = 3, 8, 15 (found at 3.06 / 8.01 / 15.01):
+    /// 0.990 / 0.545 / 0.835, crosstalk 0.828 at 1e-3; 0.999 / 0.899 / 0.934
+    /// at 1e-5; 1.000 / 0.965 / 0.973, crosstalk 0.116 at 1e-6 (60 or 150
+    /// iterations alike); 1.000 / 0.991 / 0.994, crosstalk 0.073 at 1e-7
+    /// with 150 (0.962 / 0.974 with 60: it converges more slowly).
     #[serde(default = "default_exact_slice_regularization")]
     pub exact_slice_regularization: f64,
+    /// Iteration cap of the final fit (warm-up and full fit each) of an
+    /// exactly fitted capture, at least (default 150; see above).
+    #[serde(default = "default_exact_slice_iterations")]
+    pub exact_slice_iterations: usize,
     /// The confidence scan of the selected depths ([`DepthConfidence`]): where
     /// each is refitted, and when it counts as pinned.
     #[serde(default)]
@@ -279,7 +287,11 @@ fn default_exact_pattern_steps() -> Vec<f64> {
 }
 
 fn default_exact_slice_regularization() -> f64 {
-    1e-6
+    1e-7
+}
+
+fn default_exact_slice_iterations() -> usize {
+    150
 }
 
 fn default_triple_exact_iterations() -> usize {
@@ -314,6 +326,7 @@ impl Default for ModelSelection {
             triple_exact_regime: true,
             triple_exact_iterations: default_triple_exact_iterations(),
             exact_slice_regularization: default_exact_slice_regularization(),
+            exact_slice_iterations: default_exact_slice_iterations(),
             exact_warm_start: false,
             warm_start: true,
             noisy_misfit: default_noisy_misfit(),
